@@ -1,0 +1,77 @@
+"""``firmware-sim``: the emulated drive-and-table process."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import sys
+import time
+
+from firmware_sim.drive import Drive
+from firmware_sim.node import DriveNode
+from firmware_sim.scenario import builtin_scenario_path, load_scenario
+from firmware_sim.truth import TruthWriter
+from hilservo import realtime
+from hilservo.cliutil import UsageError, add_bus_arguments, bus_spec, run_main
+from hilservo.protocol import default_protocol
+from hilservo.transport import open_bus
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="firmware-sim", description="Emulated two-axis drive and X-Y table on CAN.")
+    add_bus_arguments(ap)
+    ap.add_argument("--scenario", default=str(builtin_scenario_path()),
+                    help="scenario TOML (default: the paper's X-Y table, %(default)s)")
+    ap.add_argument("--clock", choices=("realtime", "lockstep"), help="override the scenario's drive.clock")
+    ap.add_argument("--apply", choices=("on_receipt", "next_sync"), help="override the scenario's drive.apply")
+    ap.add_argument("--truth", help="write the ground-truth CSV here (one row per period)")
+    ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds")
+    ap.add_argument("--rt-priority", type=int, default=70, help="SCHED_FIFO priority (0: none)")
+    ap.add_argument("--cpu", type=int, default=0, help="pin to this CPU (-1: no pinning)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    return run_main("firmware-sim", lambda: _serve(args))
+
+
+def _serve(args) -> int:
+    if args.duration_s is not None and args.duration_s <= 0:
+        raise UsageError(f"--duration-s {args.duration_s}: must be positive")
+    sc = load_scenario(args.scenario)
+    clock = args.clock or sc.clock
+    if args.apply:
+        sc = dataclasses.replace(sc, apply=args.apply)
+    protocol = default_protocol()
+    spec = bus_spec(args)
+    bus = open_bus(spec)
+    truth = TruthWriter(args.truth, protocol.state_name) if args.truth else None
+    drive = Drive(sc, truth.defer if truth else None, protocol.counter_modulo)
+    node = DriveNode(bus, protocol, drive, clock)
+    if truth:
+        node.after_reply = truth.write_deferred
+    signal.signal(signal.SIGTERM, lambda *_: node.stop())
+    signal.signal(signal.SIGINT, lambda *_: node.stop())
+    rt = realtime.enter(args.rt_priority, None if args.cpu < 0 else args.cpu) if args.rt_priority > 0 else {}
+    print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}",
+          flush=True)
+    until = time.perf_counter() + args.duration_s if args.duration_s else float("inf")
+    try:
+        node.serve(until)
+    finally:
+        if truth:
+            truth.close()
+        bus.shutdown()
+        realtime.leave()
+    report = {"cycles": drive.cycles, "state": protocol.state_name(drive.state),
+              "fault_reason": protocol.reason_name(drive.reason), "drive": drive.counters,
+              "node": node.counters, "realtime": rt}
+    print("firmware-sim: stopped " + json.dumps(report), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

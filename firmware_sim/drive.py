@@ -1,0 +1,197 @@
+"""The drive: two amplifier+axis channels, encoder quantisation, a state machine and a watchdog.
+
+Pure and transport-free: the node (``firmware_sim.node``) or a direct runner calls ``on_sync``,
+``on_dac``, ``on_command`` and ``poll`` with times in seconds since the first SYNC (the scenario's t = 0).
+
+Cycle semantics (the DBC's): at SYNC k both encoders are latched; the DAC_COMMAND with counter k is applied
+when received (``apply = "on_receipt"``; in lockstep at SYNC time + ``lockstep_command_delay_s``) or at
+SYNC k+1 (``apply = "next_sync"``). A command whose counter is not the latest SYNC's, or a second command
+for the same cycle, is never applied. A cycle that closes without its command is a deadline miss.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+from firmware_sim.plant import AxisPlant
+from firmware_sim.scenario import Scenario
+
+# State and reason codes as in the DBC's value tables (checked against the DBC by tests/test_protocol.py).
+DISABLED, ENABLED, FAULT = 0, 1, 2
+NONE, WATCHDOG, ESTOP, FOLLOWING_ERROR, TRAVEL_LIMIT, BAD_COMMAND, INTERNAL = range(7)
+CMD_NOP, CMD_ENABLE, CMD_DISABLE, CMD_FAULT_RESET, CMD_ESTOP = range(5)
+
+# What on_dac says about a command.
+APPLIED, STALE, NOT_ENABLED, REJECTED = "applied", "stale", "not_enabled", "rejected"
+
+AMPLIFIER_LIMIT_V = 10.0
+
+RowSink = Callable[[int, int, float, float, float, int, int, float, float, int, float, int], None]
+"""sink(cycle, session, t_s, x_m, y_m, x_count, y_count, x_u_v, y_u_v, state, rtt_us, on_time)"""
+
+
+class Drive:
+    def __init__(self, scenario: Scenario, row_sink: RowSink | None = None, counter_modulo: int = 256):
+        self.sc = scenario
+        self.axes = [AxisPlant(p, x0) for p, x0 in zip(scenario.axes, scenario.initial_position_m)]
+        self.resolution = scenario.encoder_resolution_m
+        self.period = scenario.period_s
+        self.counter_modulo = counter_modulo
+        self.row_sink = row_sink
+        self.state, self.reason = DISABLED, NONE
+        self.t = 0.0
+        self.u = [0.0, 0.0]
+        self.d = [0.0, 0.0]
+        self._events = list(scenario.events)
+        self._pending: tuple[float, float, float] | None = None  # (t_apply, ux, uy)
+        self._pending_at_sync: tuple[float, float] | None = None
+        self.cycles = 0  # SYNCs received
+        self.session = 0  # incremented by every ENABLE
+        self._cycle_open = False
+        self.sync_counter = -1
+        self.sync_t = 0.0
+        self._commanded = False
+        self._rtt_us = math.nan
+        self._latched = (0, 0)
+        self._missing_in_row = 0
+        self.last_command_t = 0.0
+        self.counters = {"deadline_misses": 0, "stale_commands": 0, "commands_while_not_enabled": 0,
+                         "bad_commands": 0}
+        self.state_changed = False  # set on every transition; the node clears it after telling the bus
+
+    # -- state machine -------------------------------------------------------------------------------
+    def on_command(self, command: int, t: float) -> None:
+        if command == CMD_ESTOP:
+            self.fault(ESTOP)
+        elif command == CMD_ENABLE and self.state == DISABLED:
+            self.finish(t)
+            self.session += 1
+            for key in self.counters:
+                self.counters[key] = 0
+            self._set_state(ENABLED, NONE)
+            self.last_command_t = t
+            self._missing_in_row = 0
+        elif command == CMD_DISABLE and self.state == ENABLED:
+            self.finish(t)
+            self._zero_outputs()
+            self._set_state(DISABLED, NONE)
+        elif command == CMD_FAULT_RESET and self.state == FAULT:
+            self._set_state(DISABLED, NONE)
+
+    def fault(self, reason: int) -> None:
+        """Zero both amplifier commands and enter FAULT (a repeated fault keeps the first reason)."""
+        self._zero_outputs()
+        if self.state != FAULT:
+            self._set_state(FAULT, reason)
+
+    def _set_state(self, state: int, reason: int) -> None:
+        self.state, self.reason = state, reason
+        self.state_changed = True
+
+    def _zero_outputs(self) -> None:
+        self.u[0] = self.u[1] = 0.0
+        self._pending = self._pending_at_sync = None
+
+    @property
+    def awaiting_command(self) -> bool:
+        """A cycle is open and its DAC_COMMAND has not arrived yet."""
+        return self._cycle_open and not self._commanded
+
+    # -- cycle ---------------------------------------------------------------------------------------
+    def on_sync(self, counter: int, t: float) -> tuple[int, int]:
+        """Close the previous cycle, advance the table to ``t``, latch and return both encoder counts."""
+        self.finish(t)
+        self.advance_to(t)
+        if self._pending_at_sync is not None:
+            self.u[0], self.u[1] = self._pending_at_sync
+            self._pending_at_sync = None
+        x, y = self.axes[0].x, self.axes[1].x
+        counts = (math.floor(x / self.resolution[0] + 1e-9), math.floor(y / self.resolution[1] + 1e-9))
+        self._latched = counts
+        self.sync_counter = counter
+        self.sync_t = t
+        self._commanded = False
+        self._rtt_us = math.nan
+        self._cycle_open = True
+        self.cycles += 1
+        self._row = (t, x, y)
+        return counts
+
+    def on_dac(self, counter: int, ux: float, uy: float, t_apply: float, rtt_s: float) -> str:
+        """A DAC_COMMAND for cycle ``counter``; ``t_apply`` is when it takes effect (receipt time in real
+        time, SYNC time + command delay in lockstep); ``rtt_s`` is SYNC received -> this received."""
+        if not self._cycle_open or counter != self.sync_counter or self._commanded:
+            self.counters["stale_commands"] += 1
+            return STALE
+        if self.state != ENABLED:
+            self.counters["commands_while_not_enabled"] += 1
+            return NOT_ENABLED
+        if not (math.isfinite(ux) and math.isfinite(uy)):
+            self.counters["bad_commands"] += 1
+            self.fault(BAD_COMMAND)
+            return REJECTED
+        ux = min(max(ux, -AMPLIFIER_LIMIT_V), AMPLIFIER_LIMIT_V)
+        uy = min(max(uy, -AMPLIFIER_LIMIT_V), AMPLIFIER_LIMIT_V)
+        self._commanded = True
+        self._rtt_us = rtt_s * 1e6
+        self.last_command_t = t_apply
+        self._missing_in_row = 0
+        if self.sc.apply == "on_receipt":
+            self._pending = (max(t_apply, self.t), ux, uy)
+        else:
+            self._pending_at_sync = (ux, uy)
+        return APPLIED
+
+    def poll(self, t: float) -> None:
+        """Wall-clock watchdog (real time): no command for ``watchdog_periods`` periods while enabled."""
+        if self.state == ENABLED and t - self.last_command_t > self.sc.watchdog_periods * self.period:
+            self.fault(WATCHDOG)
+
+    def finish(self, t: float) -> None:
+        """Close the open cycle, if any (at the next SYNC, at DISABLE or at stop): it gets its truth row."""
+        if self._cycle_open:
+            self._cycle_open = False
+            self._close_cycle(max(t, self.t))
+
+    def _close_cycle(self, t_next: float) -> None:
+        on_time = 1 if self._commanded else 0
+        if not self._commanded and self.state == ENABLED:
+            self.counters["deadline_misses"] += 1
+            self._missing_in_row += 1
+            if self._missing_in_row >= self.sc.watchdog_periods:
+                self.fault(WATCHDOG)
+        self.advance_to(t_next)
+        if self.row_sink is not None:
+            t, x, y = self._row
+            self.row_sink(self.cycles - 1, self.session, t, x, y, self._latched[0], self._latched[1],
+                          self.u[0], self.u[1], self.state, self._rtt_us, on_time)
+
+    # -- physics -------------------------------------------------------------------------------------
+    def advance_to(self, t_end: float) -> None:
+        """Integrate both axes to ``t_end``, switching commands and scenario events at their exact times."""
+        while True:
+            self._fire_due()
+            if self.t >= t_end:
+                return
+            t_next = t_end
+            if self._pending is not None and self._pending[0] < t_next:
+                t_next = self._pending[0]
+            if self._events and self._events[0].at_s < t_next:
+                t_next = self._events[0].at_s
+            dt = t_next - self.t
+            ax, ay = self.axes
+            ax.advance(dt, self.u[0], self.d[0])
+            ay.advance(dt, self.u[1], self.d[1])
+            self.t = t_next
+
+    def _fire_due(self) -> None:
+        if self._pending is not None and self._pending[0] <= self.t:
+            _, self.u[0], self.u[1] = self._pending
+            self._pending = None
+        while self._events and self._events[0].at_s <= self.t:
+            ev = self._events.pop(0)
+            if ev.kind == "disturbance":
+                self.d[ev.axis] = ev.value
+            else:
+                self.axes[ev.axis].inertia = ev.value

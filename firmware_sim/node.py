@@ -1,0 +1,168 @@
+"""The drive on the bus: frames in, ``Drive`` calls, frames out; heartbeat, watchdog, counters.
+
+Frames with unknown IDs, wrong lengths, extended IDs or RTR/error flags are counted and ignored; our own
+frames echoed back by the bus (udp_multicast loops them back) are skipped. Nothing a frame carries can
+raise out of the loop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import can
+
+from firmware_sim.drive import ENABLED, FAULT, WATCHDOG, Drive
+from hilservo.protocol import Protocol
+
+HEARTBEAT_S = 0.1
+
+
+class DriveNode:
+    def __init__(self, bus: can.BusABC, protocol: Protocol, drive: Drive, clock: str):
+        self.bus, self.p, self.drive = bus, protocol, drive
+        self.lockstep = clock == "lockstep"
+        self.period = drive.period
+        self.enc_msg = can.Message(arbitration_id=protocol.encoder.frame_id, is_extended_id=False,
+                                   data=bytearray(protocol.encoder.length))
+        self.state_msg = can.Message(arbitration_id=protocol.drive_state.frame_id, is_extended_id=False,
+                                     data=bytearray(protocol.drive_state.length))
+        self.emcy_msg = can.Message(arbitration_id=protocol.emergency.frame_id, is_extended_id=False,
+                                    data=bytearray(protocol.emergency.length))
+        self.handlers = {
+            protocol.sync.frame_id: (protocol.sync.length, self._on_sync),
+            protocol.dac.frame_id: (protocol.dac.length, self._on_dac),
+            protocol.control_command.frame_id: (protocol.control_command.length, self._on_command),
+        }
+        self.own_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
+        self.counters = {"frames": 0, "unknown_ids": 0, "wrong_lengths": 0, "echoes": 0, "send_errors": 0}
+        self.t0: float | None = None  # wall time of the first SYNC: the scenario's t = 0
+        self.sync_wall = 0.0
+        self.last_sync_wall = 0.0
+        self.rtt_window_max = math.nan
+        self.next_heartbeat = 0.0
+        self.running = True
+        self.after_reply = None  # called after each ENCODER reply (the truth writer's deferred rows)
+
+    # -- time ----------------------------------------------------------------------------------------
+    def plant_time(self, wall: float) -> float:
+        return 0.0 if self.t0 is None else wall - self.t0
+
+    # -- handlers ------------------------------------------------------------------------------------
+    def _on_sync(self, data, wall: float) -> None:
+        (counter,) = self.p.sync.decode(data)
+        d = self.drive
+        if self.lockstep:
+            t = d.sync_t + self.period if d.cycles else 0.0
+        else:
+            if self.t0 is None:
+                self.t0 = wall
+            t = wall - self.t0
+        cx, cy = d.on_sync(counter, t)
+        self.p.encoder.encode_into(self.enc_msg.data, counter, cx, cy)
+        self._send(self.enc_msg)
+        self.sync_wall = self.last_sync_wall = wall
+        if self.after_reply is not None:
+            self.after_reply()
+
+    def _on_dac(self, data, wall: float) -> None:
+        counter, ux, uy = self.p.dac.decode(data)
+        d = self.drive
+        rtt = wall - self.sync_wall
+        t_apply = d.sync_t + d.sc.lockstep_command_delay_s if self.lockstep else self.plant_time(wall)
+        if d.on_dac(counter, ux, uy, t_apply, rtt) == "applied":
+            if not rtt <= self.rtt_window_max:
+                self.rtt_window_max = rtt
+
+    def _on_command(self, data, wall: float) -> None:
+        (command,) = self.p.control_command.decode(data)
+        t = self.drive.sync_t if self.lockstep else self.plant_time(wall)
+        self.drive.on_command(command, t)
+        self.last_sync_wall = wall
+
+    # -- loop ----------------------------------------------------------------------------------------
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            self.counters["send_errors"] += 1
+
+    def heartbeat(self) -> None:
+        d = self.drive
+        rtt = 1020.0 if math.isnan(self.rtt_window_max) else min(self.rtt_window_max * 1e6, 1020.0)
+        self.p.drive_state.encode_into(self.state_msg.data, d.state, d.reason,
+                                       d.counters["deadline_misses"] & 0xFFFF, rtt)
+        self._send(self.state_msg)
+        self.rtt_window_max = math.nan
+
+    def housekeeping(self, wall: float) -> None:
+        d = self.drive
+        if d.state == ENABLED:  # watchdogs
+            if self.lockstep:
+                if wall - self.last_sync_wall > d.sc.lockstep_watchdog_s:
+                    d.fault(WATCHDOG)
+            elif self.t0 is not None:
+                d.poll(wall - self.t0)
+        if d.state_changed:
+            d.state_changed = False
+            if d.state == FAULT:
+                self.p.emergency.encode_into(self.emcy_msg.data, d.reason, d.state, max(d.sync_counter, 0))
+                self._send(self.emcy_msg)
+            self.heartbeat()
+            self.next_heartbeat = wall + HEARTBEAT_S
+        elif wall >= self.next_heartbeat:
+            self.heartbeat()
+            self.next_heartbeat = wall + HEARTBEAT_S
+
+    def handle(self, msg: can.Message, wall: float) -> None:
+        self.counters["frames"] += 1
+        entry = self.handlers.get(msg.arbitration_id)
+        if entry is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            if msg.arbitration_id in self.own_ids and not msg.is_extended_id:
+                self.counters["echoes"] += 1
+            else:
+                self.counters["unknown_ids"] += 1
+            return
+        length, handler = entry
+        if msg.dlc != length or len(msg.data) != length:
+            self.counters["wrong_lengths"] += 1
+            return
+        handler(msg.data, wall)
+
+    def serve(self, until: float = math.inf, spin_s: float = 0.00012) -> None:
+        """Serve the bus until ``stop()`` (or a signal handler clears ``running``) or wall time ``until``.
+
+        In real time, while enabled, the node blocks until ``spin_s`` before the next expected SYNC and
+        polls from then on: on a virtual machine a blocked process takes tens of microseconds to wake, and
+        polling takes that out of the round trip. ``spin_s = 0`` always blocks.
+        """
+        recv, perf, wall_clock = self.bus.recv, time.perf_counter, time.time
+        poll_s = self.period / 2
+        spin = spin_s > 0 and not self.lockstep
+        while self.running:
+            wall = perf()
+            if wall >= until:
+                break
+            d = self.drive
+            if d.state == ENABLED:
+                timeout = poll_s
+                if spin:
+                    wake = self.sync_wall + self.period - spin_s
+                    timeout = 0.0 if wall >= wake or d.awaiting_command else min(wake - wall, poll_s)
+            else:
+                timeout = min(HEARTBEAT_S, max(self.next_heartbeat - wall, 0))
+            msg = recv(timeout)
+            now = perf()
+            if msg is not None:
+                # When the frame reached this node: its receive timestamp (CLOCK_REALTIME, so measured as an
+                # age against the wall clock now; NTP may slew that clock), else now.
+                age = wall_clock() - msg.timestamp
+                self.handle(msg, now - age if 0.0 <= age < 0.5 else now)
+                continue  # drain queued frames before judging the watchdog
+            if not self.lockstep and self.t0 is not None:
+                d.advance_to(wall - self.t0)  # idle: keep the table moving with the wall clock
+            self.housekeeping(now)
+        self.drive.finish(self.drive.t if self.lockstep else self.plant_time(perf()))
+
+    def stop(self) -> None:
+        self.running = False

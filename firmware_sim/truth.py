@@ -1,0 +1,44 @@
+"""The drive's ground-truth CSV: one row per control period, written as it runs (flushed every 100 ms)."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+HEADER = ("cycle", "session", "t_s", "x_pos_m", "y_pos_m", "x_count", "y_count", "x_u_v", "y_u_v", "state",
+          "rtt_us", "on_time")
+
+
+class TruthWriter:
+    def __init__(self, path: Path | str, state_name: Callable[[int], str], flush_every_s: float = 0.1):
+        self.fh = open(path, "w", buffering=1 << 16)
+        self.fh.write(",".join(HEADER) + "\n")
+        self.state_name = state_name
+        self.flush_every = flush_every_s
+        self.next_flush = time.monotonic() + flush_every_s
+        self._deferred: list[tuple] = []
+
+    def defer(self, *row) -> None:
+        """Keep a row to write later (``write_deferred``), off the SYNC-to-ENCODER path."""
+        self._deferred.append(row)
+
+    def write_deferred(self) -> None:
+        for row in self._deferred:
+            self.row(*row)
+        self._deferred.clear()
+
+    def row(self, cycle, session, t, x, y, cx, cy, ux, uy, state, rtt_us, on_time) -> None:
+        rtt = "" if math.isnan(rtt_us) else f"{rtt_us:.1f}"
+        self.fh.write(f"{cycle},{session},{t:.7f},{x:.10e},{y:.10e},{cx},{cy},{ux:.8g},{uy:.8g},"
+                      f"{self.state_name(state)},{rtt},{on_time}\n")
+        now = time.monotonic()
+        if now >= self.next_flush:
+            self.fh.flush()
+            self.next_flush = now + self.flush_every
+
+    def close(self) -> None:
+        self.write_deferred()
+        if not self.fh.closed:
+            self.fh.close()

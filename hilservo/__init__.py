@@ -1,0 +1,11 @@
+"""hilservo: hardware-in-the-loop servo control over CAN.
+
+Reproduces the rig of Yao, Al-Majed and Tomizuka, "High-performance robust motion control of machine
+tools: an adaptive robust control approach and comparative experiments" (IEEE/ASME Trans. Mechatronics,
+1997): a DSP servo loop at 0.4 ms on an X-Y table, here with a CAN bus between controller and drive.
+"""
+
+__version__ = "0.1.0"
+
+PERIOD_S = 0.0004
+"""The paper's sampling period Delta T (Section V-A)."""

@@ -1,0 +1,94 @@
+"""Shared pieces of every controller: nominal axis model, velocity estimate, the two-axis wrapper."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, Sequence
+
+from scipy import signal
+
+PAPER_NOMINAL = {
+    "x": (0.58522, 32.385),  # J_xid V/(m/s^2), B_xid V/(m/s), Section V-A
+    "y": (0.7216, 32.19),
+}
+PAPER_FRICTION_V = {"x": 0.22, "y": 0.24}  # f_xM, f_yM of eq. (29)
+
+
+@dataclass(frozen=True)
+class AxisNominal:
+    """The nominal model J_n y'' + B_n y' = mu of eq. (8)."""
+
+    jn: float
+    bn: float
+
+    @property
+    def lam(self) -> float:
+        """lambda = B_n / J_n of eq. (9)."""
+        return self.bn / self.jn
+
+
+class VelocityEstimator:
+    """Difference of two consecutive positions through a first-order low-pass at ``corner_rad_s``
+    (Section V-A: 3750 rad/s), discretised with the bilinear transform."""
+
+    __slots__ = ("b0", "b1", "a1", "period", "y_prev", "raw_prev", "v")
+
+    def __init__(self, period_s: float, corner_rad_s: float = 3750.0):
+        num, den, _ = signal.cont2discrete(([corner_rad_s], [1.0, corner_rad_s]), period_s, method="bilinear")
+        num = num.ravel()
+        self.b0, self.b1 = float(num[0] / den[0]), float(num[1] / den[0])
+        self.a1 = float(den[1] / den[0])
+        self.period = period_s
+        self.reset(0.0)
+
+    def reset(self, y0: float) -> None:
+        self.y_prev, self.raw_prev, self.v = y0, 0.0, 0.0
+
+    def update(self, y: float) -> float:
+        raw = (y - self.y_prev) / self.period
+        self.v = self.b0 * raw + self.b1 * self.raw_prev - self.a1 * self.v
+        self.y_prev, self.raw_prev = y, raw
+        return self.v
+
+
+class AxisLaw(Protocol):
+    name: str
+
+    def reset(self) -> None: ...
+
+    def step(self, k: int, y: float, v: float) -> float: ...
+
+
+class XYController:
+    """Two axis laws fed by encoder counts; ``step`` returns both commands in volts.
+
+    The desired positions (for the tracking error e = y_d - y, logged by the runner) are the trajectory's.
+    """
+
+    def __init__(self, laws: Sequence[AxisLaw], resolution_m: Sequence[float], period_s: float,
+                 velocity_corner_rad_s: float = 3750.0):
+        self.laws = tuple(laws)
+        self.name = self.laws[0].name
+        self.resolution = tuple(float(r) for r in resolution_m)
+        self.estimators = tuple(VelocityEstimator(period_s, velocity_corner_rad_s) for _ in self.laws)
+        self.v = [0.0, 0.0]
+
+    def reset(self, counts: Sequence[int] = (0, 0)) -> None:
+        for law, est, c, res in zip(self.laws, self.estimators, counts, self.resolution):
+            law.reset()
+            est.reset(c * res)
+
+    def step(self, k: int, cx: int, cy: int) -> tuple[float, float]:
+        lx, ly = self.laws
+        ex, ey = self.estimators
+        yx = cx * self.resolution[0]
+        yy = cy * self.resolution[1]
+        vx = ex.update(yx)
+        vy = ey.update(yy)
+        self.v[0], self.v[1] = vx, vy
+        return lx.step(k, yx, vx), ly.step(k, yy, vy)
+
+
+def sign(x: float) -> float:
+    return 0.0 if x == 0.0 else math.copysign(1.0, x)

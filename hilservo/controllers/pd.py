@@ -1,0 +1,49 @@
+"""PD position loop with ZPETC feedforward and optional Coulomb friction compensation (Section V-C-1).
+
+Gc(s) = (2 Jn wn - Bn) s + Jn wn^2 places the nominal closed loop at a critically damped pair with corner
+wn (200 rad/s in the paper). Discretised ``backward`` (default: the derivative is the difference of two
+consecutive samples) or ``bilinear`` (a controller pole at z = -1). The paper's PD chatter index
+(c_u = 0.14 x, 0.16 y in Table I) is what encoder quantisation through the backward difference gives:
+Kd * 1 um / T * sqrt(1/2) / L2[u] = 0.504 V * 0.707 / 2.6 V = 0.137 for x; the bilinear form makes the
+nominal loop unstable outright (a closed-loop pole at |z| = 1.0005 near z = -1).
+
+    mu = Gc(z) (r - y),  r = ZPETC(y_d),  u = mu - F_f,  F_f = -f_M sign(y_d')   (eq. 29)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hilservo.controllers.base import AxisNominal
+from hilservo.zpetc import Zpetc, design_for_pd, pd_discrete
+
+
+def pd_gains(nominal: AxisNominal, wn: float) -> tuple[float, float]:
+    """(Kp, Kd) of Gc(s) = Kd s + Kp for a critically damped nominal loop at ``wn``."""
+    return nominal.jn * wn**2, 2.0 * nominal.jn * wn - nominal.bn
+
+
+class PdZpetcAxis:
+    name = "pd"
+
+    def __init__(self, nominal: AxisNominal, desired_pos: np.ndarray, desired_vel: np.ndarray, period_s: float,
+                 wn: float = 200.0, discretisation: str = "backward", friction_v: float = 0.0):
+        self.nominal = nominal
+        self.kp, self.kd = pd_gains(nominal, wn)
+        num, den = pd_discrete(self.kp, self.kd, period_s, discretisation)
+        self.c0, self.c1 = float(num[0] / den[0]), float(num[1] / den[0])
+        self.d1 = float(den[1] / den[0])
+        self.zpetc: Zpetc = design_for_pd(nominal.jn, nominal.bn, self.kp, self.kd, period_s, discretisation)
+        self.r = self.zpetc.apply(desired_pos).tolist()
+        self.friction_ff = (friction_v * np.sign(desired_vel)).tolist()  # -F_f of eq. (29)
+        self.reset()
+
+    def reset(self) -> None:
+        self.e_prev = 0.0
+        self.mu_prev = 0.0
+
+    def step(self, k: int, y: float, v: float) -> float:
+        e = self.r[k] - y
+        mu = self.c0 * e + self.c1 * self.e_prev - self.d1 * self.mu_prev
+        self.e_prev, self.mu_prev = e, mu
+        return mu + self.friction_ff[k]

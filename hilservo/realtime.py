@@ -1,0 +1,104 @@
+"""Real-time settings for a cycle loop: SCHED_FIFO, CPU affinity, mlockall and a quiet garbage collector.
+
+Each is tried and falls back gracefully (non-root, containers, other OSes); ``enter`` reports what took
+effect, and that report goes into ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def enter(priority: int = 80, cpu: int | None = None, lock_memory: bool = True) -> dict:
+    report: dict = {}
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        report["sched"] = f"SCHED_FIFO {priority}"
+    except (AttributeError, PermissionError, OSError) as exc:
+        report["sched"] = f"default ({type(exc).__name__})"
+    if cpu is not None:
+        try:
+            available = os.sched_getaffinity(0)
+            if cpu in available and len(available) > 1:
+                os.sched_setaffinity(0, {cpu})
+            report["cpus"] = sorted(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            report["cpus"] = None
+    if lock_memory:
+        report["mlockall"] = _mlockall()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    report["gc"] = "frozen and disabled during the loop"
+    return report
+
+
+def leave() -> None:
+    gc.enable()
+    gc.unfreeze()
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+
+
+def _mlockall() -> bool:
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+_POLLER_CODE = """
+import os, sys
+cpu, parent = int(sys.argv[1]), int(sys.argv[2])
+try:
+    os.sched_setaffinity(0, {cpu})
+except OSError:
+    pass
+os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+n = 0
+while True:
+    n += 1
+    if n == 200000:
+        n = 0
+        if os.getppid() != parent:
+            break
+"""
+
+
+class IdlePoller:
+    """Keep the CPUs busy at SCHED_IDLE while a real-time run is on: the user-space form of the kernel's
+    ``idle=poll``.
+
+    On a virtual machine an idle vCPU halts, and waking it (a timer expiring, a frame arriving) costs a
+    hypervisor exit: measured here, a 0.4 ms sleep-then-spin loop at SCHED_FIFO overshot its deadline by
+    more than 300 us 60 times in 10 s (worst 9 ms) with idle CPUs, and never (worst 121 us) with a
+    SCHED_IDLE poller on its CPU. The pollers run only when nothing else can, and exit with their parent.
+    """
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled and hasattr(os, "SCHED_IDLE")
+        self.procs: list = []
+
+    def __enter__(self) -> "IdlePoller":
+        if self.enabled:
+            import subprocess
+            import sys
+
+            for cpu in sorted(os.sched_getaffinity(0)):
+                self.procs.append(subprocess.Popen([sys.executable, "-c", _POLLER_CODE, str(cpu), str(os.getpid())]))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in self.procs:
+            p.terminate()
+        for p in self.procs:
+            p.wait()
+        self.procs.clear()

@@ -1,0 +1,48 @@
+"""The controller's per-cycle log: a preallocated array memory-mapped onto ``signals.npy``.
+
+Rows are written in place as the loop runs, so a killed process leaves every completed cycle on disk
+(the kernel writes back the mapped pages); unwritten rows keep ``cycle = -1``. ``to_csv`` writes the
+human-readable copy at the end.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+COLUMNS = (
+    "cycle", "t_s", "yd_x_m", "yd_y_m", "r_x_m", "r_y_m", "x_count", "y_count", "v_x_m_s", "v_y_m_s",
+    "u_x_v", "u_y_v", "e_x_m", "e_y_m", "period_error_us", "enc_wait_us", "compute_us", "enc_ok",
+)
+INDEX = {name: i for i, name in enumerate(COLUMNS)}
+
+
+class SignalLog:
+    def __init__(self, rows: int, path: Path | str | None = None):
+        self.path = Path(path) if path is not None else None
+        shape = (rows, len(COLUMNS))
+        if self.path is None:
+            self.data = np.full(shape, np.nan)
+        else:
+            self.data = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.float64, shape=shape)
+            self.data[:] = np.nan
+        self.data[:, 0] = -1.0
+        self.rows_written = 0
+
+    def column(self, name: str) -> np.ndarray:
+        return self.data[: self.rows_written, INDEX[name]]
+
+    def close(self) -> None:
+        if isinstance(self.data, np.memmap):
+            self.data.flush()
+
+    def to_csv(self, path: Path | str) -> None:
+        data = self.data[: self.rows_written]
+        np.savetxt(path, data, delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.10g")
+
+    @staticmethod
+    def load(path: Path | str) -> np.ndarray:
+        """The rows a (possibly killed) run left in ``signals.npy``."""
+        data = np.load(path, mmap_mode="r")
+        return np.asarray(data[data[:, 0] >= 0])

@@ -1,0 +1,79 @@
+"""Desired X-Y trajectories (paper Section V-D, Fig. 5).
+
+The circle: radius 20 mm, feed 7 m/min. The table accelerates on the circle to the feed rate, runs one full
+circle, then decelerates to a stop. The angular velocity ramps follow the septic smoothstep
+s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7, so the angular acceleration and its first two
+derivatives are continuous ("an angular acceleration profile with continuous derivatives up to second
+order"). The start point is the top of the circle, so X velocity reverses twice and Y once, at about
+0.40 s and 0.94 s (X) and 0.67 s (Y) for a 0.26 s ramp (the paper: 0.4, 0.92 and 0.65 s).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Sampled desired positions and velocities, one sample per control period, relative to the start."""
+
+    period_s: float
+    t: np.ndarray
+    pos: np.ndarray  # shape (2, N): x, y in m
+    vel: np.ndarray  # shape (2, N): m/s
+    name: str = ""
+
+    @property
+    def cycles(self) -> int:
+        return self.t.size
+
+
+def _smoothstep7(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """s(tau) and its integral S(tau) = int_0^tau s, for tau in [0, 1]."""
+    s = tau**4 * (35 - 84 * tau + 70 * tau**2 - 20 * tau**3)
+    integral = tau**5 * (7 - 14 * tau + 10 * tau**2 - 2.5 * tau**3)
+    return s, integral
+
+
+def circle(period_s: float = 0.0004, radius_m: float = 0.02, feed_m_per_s: float = 7.0 / 60.0,
+           ramp_s: float = 0.26, dwell_s: float = 0.16) -> Trajectory:
+    """One circle at constant feed between smooth ramps, then ``dwell_s`` at rest."""
+    if min(period_s, radius_m, feed_m_per_s, ramp_s) <= 0 or dwell_s < 0:
+        raise ValueError("period, radius, feed and ramp must be positive; dwell non-negative")
+    w = feed_m_per_s / radius_m  # angular velocity at the feed rate
+    ramp_angle = w * ramp_s / 2.0
+    if 2 * ramp_angle > 2 * math.pi:
+        raise ValueError("ramps too long for one circle")
+    cruise_s = (2 * math.pi - 2 * ramp_angle) / w
+    end_s = 2 * ramp_s + cruise_s
+    n = int(round((end_s + dwell_s) / period_s)) + 1
+    t = np.arange(n) * period_s
+    theta = np.empty(n)
+    omega = np.empty(n)
+    a = t < ramp_s
+    s, integral = _smoothstep7(t[a] / ramp_s)
+    omega[a], theta[a] = w * s, w * ramp_s * integral
+    c = (t >= ramp_s) & (t < ramp_s + cruise_s)
+    omega[c], theta[c] = w, ramp_angle + w * (t[c] - ramp_s)
+    d = (t >= ramp_s + cruise_s) & (t < end_s)
+    tau = (end_s - t[d]) / ramp_s  # mirror image of the acceleration ramp
+    s, integral = _smoothstep7(tau)
+    omega[d], theta[d] = w * s, 2 * math.pi - w * ramp_s * integral
+    e = t >= end_s
+    omega[e], theta[e] = 0.0, 2 * math.pi
+    phi = math.pi / 2 + theta  # start at the top of the circle
+    pos = np.vstack([radius_m * np.cos(phi), radius_m * (np.sin(phi) - 1.0)])
+    vel = np.vstack([-radius_m * np.sin(phi) * omega, radius_m * np.cos(phi) * omega])
+    return Trajectory(period_s, t, pos, vel, f"circle r={radius_m * 1e3:g} mm, {feed_m_per_s * 60:g} m/min")
+
+
+def velocity_reversals(traj: Trajectory, axis: int) -> list[float]:
+    """Times at which the desired velocity of ``axis`` changes sign (not counting start and stop)."""
+    v = traj.vel[axis]
+    moving = np.abs(v) > 1e-9
+    sign = np.sign(v[moving])
+    idx = np.nonzero(np.diff(sign))[0]
+    return [float(traj.t[moving][i + 1]) for i in idx]
