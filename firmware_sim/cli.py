@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import signal
 import sys
 import time
@@ -28,8 +29,13 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--apply", choices=("on_receipt", "next_sync"), help="override the scenario's drive.apply")
     ap.add_argument("--truth", help="write the ground-truth CSV here (one row per period)")
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds")
-    ap.add_argument("--rt-priority", type=int, default=70, help="SCHED_FIFO priority (0: none)")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="SCHED_FIFO priority; 0 (default): SCHED_OTHER at nice -20, which may poll a whole "
+                         "CPU without being throttled")
     ap.add_argument("--cpu", type=int, default=0, help="pin to this CPU (-1: no pinning)")
+    ap.add_argument("--spin-us", type=float, default=-1.0,
+                    help="real time, while enabled: poll from this long before the next expected SYNC; "
+                         "-1 (default): poll all the time, like firmware owning its core; 0: always block")
     return ap
 
 
@@ -55,12 +61,12 @@ def _serve(args) -> int:
         node.after_reply = truth.write_deferred
     signal.signal(signal.SIGTERM, lambda *_: node.stop())
     signal.signal(signal.SIGINT, lambda *_: node.stop())
-    rt = realtime.enter(args.rt_priority, None if args.cpu < 0 else args.cpu) if args.rt_priority > 0 else {}
+    rt = realtime.enter(args.rt_priority, None if args.cpu < 0 else args.cpu)
     print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}",
           flush=True)
     until = time.perf_counter() + args.duration_s if args.duration_s else float("inf")
     try:
-        node.serve(until)
+        node.serve(until, math.inf if args.spin_us < 0 else args.spin_us * 1e-6)
     finally:
         if truth:
             truth.close()
@@ -68,7 +74,8 @@ def _serve(args) -> int:
         realtime.leave()
     report = {"cycles": drive.cycles, "state": protocol.state_name(drive.state),
               "fault_reason": protocol.reason_name(drive.reason), "drive": drive.counters,
-              "node": node.counters, "realtime": rt}
+              "node": node.counters, "realtime": rt,
+              "loop_stalls": len(node.stalls), "worst_stalls": sorted(node.stalls, key=lambda x: -x[1])[:5]}
     print("firmware-sim: stopped " + json.dumps(report), flush=True)
     return 0
 

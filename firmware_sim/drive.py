@@ -54,10 +54,11 @@ class Drive:
         self._commanded = False
         self._rtt_us = math.nan
         self._latched = (0, 0)
+        self._served_late = False
         self._missing_in_row = 0
         self.last_command_t = 0.0
         self.counters = {"deadline_misses": 0, "stale_commands": 0, "commands_while_not_enabled": 0,
-                         "bad_commands": 0}
+                         "bad_commands": 0, "served_late": 0}
         self.state_changed = False  # set on every transition; the node clears it after telling the bus
 
     # -- state machine -------------------------------------------------------------------------------
@@ -99,8 +100,13 @@ class Drive:
         return self._cycle_open and not self._commanded
 
     # -- cycle ---------------------------------------------------------------------------------------
-    def on_sync(self, counter: int, t: float) -> tuple[int, int]:
-        """Close the previous cycle, advance the table to ``t``, latch and return both encoder counts."""
+    def on_sync(self, counter: int, t: float, served_late: bool = False) -> tuple[int, int]:
+        """Close the previous cycle, advance the table to ``t``, latch and return both encoder counts.
+
+        ``served_late``: the node handles this SYNC long after it arrived (the drive itself was stalled),
+        so its ENCODER reply goes out late and a missing command is not the controller's fault: the cycle
+        still counts as a deadline miss, but the watchdog does not hold it against the controller.
+        """
         self.finish(t)
         self.advance_to(t)
         if self._pending_at_sync is not None:
@@ -113,6 +119,9 @@ class Drive:
         self.sync_t = t
         self._commanded = False
         self._rtt_us = math.nan
+        self._served_late = served_late
+        if served_late:
+            self.last_command_t = max(self.last_command_t, t)
         self._cycle_open = True
         self.cycles += 1
         self._row = (t, x, y)
@@ -158,9 +167,12 @@ class Drive:
         on_time = 1 if self._commanded else 0
         if not self._commanded and self.state == ENABLED:
             self.counters["deadline_misses"] += 1
-            self._missing_in_row += 1
-            if self._missing_in_row >= self.sc.watchdog_periods:
-                self.fault(WATCHDOG)
+            if self._served_late:
+                self.counters["served_late"] += 1
+            else:
+                self._missing_in_row += 1
+                if self._missing_in_row >= self.sc.watchdog_periods:
+                    self.fault(WATCHDOG)
         self.advance_to(t_next)
         if self.row_sink is not None:
             t, x, y = self._row

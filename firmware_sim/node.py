@@ -16,6 +16,7 @@ from firmware_sim.drive import ENABLED, FAULT, WATCHDOG, Drive
 from hilservo.protocol import Protocol
 
 HEARTBEAT_S = 0.1
+STALL_S = 0.0003
 
 
 class DriveNode:
@@ -43,6 +44,8 @@ class DriveNode:
         self.next_heartbeat = 0.0
         self.running = True
         self.after_reply = None  # called after each ENCODER reply (the truth writer's deferred rows)
+        self.stalls: list[tuple] = []  # (t_s, gap_us, what ran before): loop iterations over STALL_S
+        self.where = ""
 
     # -- time ----------------------------------------------------------------------------------------
     def plant_time(self, wall: float) -> float:
@@ -58,7 +61,7 @@ class DriveNode:
             if self.t0 is None:
                 self.t0 = wall
             t = wall - self.t0
-        cx, cy = d.on_sync(counter, t)
+        cx, cy = d.on_sync(counter, t, not self.lockstep and time.perf_counter() - wall > self.period / 2)
         self.p.encoder.encode_into(self.enc_msg.data, counter, cx, cy)
         self._send(self.enc_msg)
         self.sync_wall = self.last_sync_wall = wall
@@ -133,14 +136,20 @@ class DriveNode:
         """Serve the bus until ``stop()`` (or a signal handler clears ``running``) or wall time ``until``.
 
         In real time, while enabled, the node blocks until ``spin_s`` before the next expected SYNC and
-        polls from then on: on a virtual machine a blocked process takes tens of microseconds to wake, and
-        polling takes that out of the round trip. ``spin_s = 0`` always blocks.
+        polls from then on (``spin_s = inf``: polls all the time; 0: always blocks): on a virtual machine
+        a blocked process takes tens of microseconds, sometimes milliseconds, to wake, and polling takes
+        that out of the round trip.
         """
         recv, perf, wall_clock = self.bus.recv, time.perf_counter, time.time
         poll_s = self.period / 2
         spin = spin_s > 0 and not self.lockstep
+        last = perf()
+        stalls = self.stalls
         while self.running:
             wall = perf()
+            if wall - last > STALL_S and self.drive.state == ENABLED:
+                stalls.append((round(wall - (self.t0 or wall), 4), round((wall - last) * 1e6), self.where))
+            last = wall
             if wall >= until:
                 break
             d = self.drive
@@ -158,10 +167,12 @@ class DriveNode:
                 # age against the wall clock now; NTP may slew that clock), else now.
                 age = wall_clock() - msg.timestamp
                 self.handle(msg, now - age if 0.0 <= age < 0.5 else now)
+                self.where = f"frame {msg.arbitration_id:#x} after recv({timeout:.6f})"
                 continue  # drain queued frames before judging the watchdog
             if not self.lockstep and self.t0 is not None:
                 d.advance_to(wall - self.t0)  # idle: keep the table moving with the wall clock
             self.housekeeping(now)
+            self.where = f"idle recv({timeout:.6f})"
         self.drive.finish(self.drive.t if self.lockstep else self.plant_time(perf()))
 
     def stop(self) -> None:

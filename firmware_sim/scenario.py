@@ -25,7 +25,7 @@ DRIVE_FIELDS = {
     "clock": Field(("realtime", "lockstep"), "realtime"),
     "apply": Field(("on_receipt", "next_sync"), "on_receipt"),
     "lockstep_command_delay_s": Field(float, 0.0001, 0.0, 0.1),
-    "watchdog_periods": Field(int, 3, 1, 1000),
+    "watchdog_periods": Field(int, 50, 1, 10000),
     "lockstep_watchdog_s": Field(float, 1.0, 0.01, 3600.0),
     "max_substep_s": Field(float, 5e-5, 1e-7, 0.01),
 }

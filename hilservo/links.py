@@ -34,6 +34,9 @@ class DirectLink:
     def start(self) -> None:
         self.drive.on_command(ENABLE, 0.0)
 
+    def silent_for(self) -> float:
+        return 0.0
+
     def sync(self, counter: int):
         self.t = self.k * self.period
         self.k += 1
@@ -77,10 +80,18 @@ class BusLink:
         self.drive_state = None  # (state, reason, deadline_misses, rtt_max_us) from the last heartbeat
         self.emergency = None
         self.heartbeat_rtt_max_us = 0.0
+        self.last_drive_frame = time.perf_counter()
+        self.drive_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
+
+    def silent_for(self) -> float:
+        """Seconds since the last frame of any kind from the drive."""
+        return time.perf_counter() - self.last_drive_frame
 
     # -- frames --------------------------------------------------------------------------------------
     def _other(self, msg: can.Message) -> None:
         fid = msg.arbitration_id
+        if fid in self.drive_ids:
+            self.last_drive_frame = time.perf_counter()
         want = self.known_lengths.get(fid)
         if want is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             self.counters["unknown_ids"] += 1
@@ -116,6 +127,7 @@ class BusLink:
                     continue
                 break
             if msg.arbitration_id == enc_id and msg.dlc == enc_len and not msg.is_extended_id:
+                self.last_drive_frame = time.perf_counter()
                 c, x, y = self.p.encoder.decode(msg.data)
                 if c == counter:
                     return x, y
@@ -162,6 +174,7 @@ class BusLink:
             raise DriveFault(f"no drive answered ENABLE within {timeout_s:g} s "
                              f"(is firmware-sim running on this bus?)")
         self._drain()
+        self.last_drive_frame = time.perf_counter()
 
     def stop(self) -> None:
         try:

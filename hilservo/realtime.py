@@ -15,12 +15,21 @@ MCL_CURRENT, MCL_FUTURE = 1, 2
 
 
 def enter(priority: int = 80, cpu: int | None = None, lock_memory: bool = True) -> dict:
+    """``priority`` > 0: SCHED_FIFO at that priority. 0: SCHED_OTHER at nice -20, for a loop that polls a
+    whole CPU (SCHED_FIFO would be throttled to 95 % of each second: a 50 ms stall every second)."""
     report: dict = {}
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        report["sched"] = f"SCHED_FIFO {priority}"
-    except (AttributeError, PermissionError, OSError) as exc:
-        report["sched"] = f"default ({type(exc).__name__})"
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            report["sched"] = f"SCHED_FIFO {priority}"
+        except (AttributeError, PermissionError, OSError) as exc:
+            report["sched"] = f"default ({type(exc).__name__})"
+    else:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, -20)
+            report["sched"] = "SCHED_OTHER nice -20"
+        except (AttributeError, PermissionError, OSError) as exc:
+            report["sched"] = f"default ({type(exc).__name__})"
     if cpu is not None:
         try:
             available = os.sched_getaffinity(0)
@@ -83,8 +92,9 @@ class IdlePoller:
     SCHED_IDLE poller on its CPU. The pollers run only when nothing else can, and exit with their parent.
     """
 
-    def __init__(self, enabled: bool = True):
+    def __init__(self, enabled: bool = True, cpus: list[int] | None = None):
         self.enabled = enabled and hasattr(os, "SCHED_IDLE")
+        self.cpus = cpus
         self.procs: list = []
 
     def __enter__(self) -> "IdlePoller":
@@ -92,7 +102,7 @@ class IdlePoller:
             import subprocess
             import sys
 
-            for cpu in sorted(os.sched_getaffinity(0)):
+            for cpu in self.cpus if self.cpus is not None else sorted(os.sched_getaffinity(0)):
                 self.procs.append(subprocess.Popen([sys.executable, "-c", _POLLER_CODE, str(cpu), str(os.getpid())]))
         return self
 

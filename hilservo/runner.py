@@ -18,7 +18,7 @@ from hilservo.links import DriveFault
 from hilservo.signal_log import SignalLog
 from hilservo.trajectory import Trajectory
 
-MAX_CONSECUTIVE_ENCODER_TIMEOUTS = 3
+DRIVE_TIMEOUT_S = 0.02  # no frame at all from the drive for this long: lost (see the drive's watchdog)
 
 
 class RunAborted(Exception):
@@ -36,26 +36,37 @@ class RunResult:
 
 
 def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog, pacing: str = "lockstep",
-               spin_s: float = 0.00015, start_delay_s: float = 0.005) -> RunResult:
-    """Run every cycle of ``traj``; on a drive fault, lost encoder frames or Ctrl-C, stop early, cleanly."""
+               spin_s: float = 0.00015, start_delay_s: float = 0.005,
+               drive_timeout_s: float = DRIVE_TIMEOUT_S) -> RunResult:
+    """Run every cycle of ``traj``; on a drive fault, a silent drive or Ctrl-C, stop early, cleanly.
+
+    A cycle whose ENCODER frame does not come in time is skipped (no command; the drive holds the last
+    one). The drive counts as lost only when nothing at all came from it for ``drive_timeout_s``: a drive
+    that answers late is slow, not gone.
+
+    In real time a loop that wakes up more than a period late does not send the SYNCs it missed in a
+    burst: it skips those slots (logged with ``enc_ok = 0``, counted as ``overruns``) and carries on at
+    the current one, as a time master must.
+    """
     n = traj.cycles
     period = traj.period_s
     yd_x, yd_y = traj.pos[0].tolist(), traj.pos[1].tolist()
     rx, ry = controller.laws[0].r, controller.laws[1].r
     res_x, res_y = controller.resolution
     data = log.data
+    nan = math.nan
     realtime = pacing == "realtime"
     perf, sleep = time.perf_counter, time.sleep
     interrupted = []
     previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(1))
     link.start()
     origin = None
-    lost = 0
+    overruns = 0
     reason = ""
     k = 0
     t0 = perf() + start_delay_s
     try:
-        for k in range(n):
+        while k < n:
             if interrupted:
                 reason = "interrupted (Ctrl-C)"
                 break
@@ -64,26 +75,34 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
                 remaining = deadline - perf()
                 if remaining > spin_s:
                     sleep(remaining - spin_s)
+                elif remaining < -period:  # woke up too late: skip the slots that have passed
+                    late_slots = min(int(-remaining / period), n - k)
+                    for j in range(k, k + late_slots):
+                        data[j] = (j, j * period, yd_x[j], yd_y[j], rx[j], ry[j], nan, nan, nan, nan, nan, nan,
+                                   nan, nan, nan, nan, nan, 0.0)
+                    overruns += late_slots
+                    k += late_slots
+                    log.rows_written = k
+                    continue
                 while perf() < deadline:
                     pass
                 t_sync = perf()
                 period_error_us = (t_sync - deadline) * 1e6
             else:
                 t_sync = perf()
-                period_error_us = math.nan
+                period_error_us = nan
             counts = link.sync(k & 0xFF)
             t_enc = perf()
             if counts is None:
-                lost += 1
-                data[k] = (k, k * period, yd_x[k], yd_y[k], rx[k], ry[k], math.nan, math.nan, math.nan,
-                           math.nan, math.nan, math.nan, math.nan, math.nan, period_error_us, math.nan,
-                           math.nan, 0.0)
-                log.rows_written = k + 1
-                if lost >= MAX_CONSECUTIVE_ENCODER_TIMEOUTS:
-                    reason = f"drive lost: no ENCODER frame for {lost} consecutive cycles"
+                data[k] = (k, k * period, yd_x[k], yd_y[k], rx[k], ry[k], nan, nan, nan, nan, nan, nan, nan,
+                           nan, period_error_us, nan, nan, 0.0)
+                k += 1
+                log.rows_written = k
+                silent = link.silent_for()
+                if silent > drive_timeout_s:
+                    reason = f"drive lost: no frame from it for {silent * 1e3:.1f} ms"
                     break
                 continue
-            lost = 0
             cx, cy = counts
             if origin is None:
                 origin = counts
@@ -96,9 +115,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
             data[k] = (k, k * period, yd_x[k], yd_y[k], rx[k], ry[k], cx, cy, controller.v[0],
                        controller.v[1], ux, uy, yd_x[k] - cx * res_x, yd_y[k] - cy * res_y, period_error_us,
                        (t_enc - t_sync) * 1e6, (t_dac - t_enc) * 1e6, 1.0)
-            log.rows_written = k + 1
-        else:
-            k = n
+            k += 1
+            log.rows_written = k
     except DriveFault as exc:
         reason = str(exc)
     finally:
@@ -108,6 +126,7 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
         except Exception as exc:  # the bus may be gone; the log must still be saved
             reason = reason or f"stop failed: {exc}"
         log.close()
+    counters = dict(link.counters)
+    counters["overruns"] = overruns
     completed = not reason and log.rows_written == n
-    return RunResult(log.rows_written, completed, reason, link_counters=dict(link.counters),
-                     drive=link.drive_report())
+    return RunResult(log.rows_written, completed, reason, link_counters=counters, drive=link.drive_report())

@@ -1,0 +1,5 @@
+import sys
+
+from hilservo.cli import main
+
+sys.exit(main())

@@ -1,0 +1,170 @@
+"""``hilservo``: the controller side of the rig (the DSP's role) and the user's commands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from hilservo import busload, summary
+from hilservo.cliutil import UsageError, add_bus_arguments, bus_spec, run_main
+from hilservo.experiment import ControllerConfig
+from hilservo.links import DriveFault
+from hilservo.processes import ChildError
+from hilservo.protocol import default_protocol
+
+MODES = ("realtime", "lockstep")
+
+
+def _controller_arguments(ap: argparse.ArgumentParser) -> None:
+    g = ap.add_argument_group("controller (PD + ZPETC, paper Section V-C-1)")
+    g.add_argument("--wn", type=float, default=200.0, help="PD corner frequency, rad/s (default 200)")
+    g.add_argument("--pd-discretisation", choices=("backward", "bilinear"), default="backward",
+                   help="derivative as backward difference (default) or bilinear (pole at z = -1)")
+    g.add_argument("--no-friction-compensation", action="store_true",
+                   help="Set 1: no Coulomb friction compensation (default: Set 2, eq. 29)")
+
+
+def _controller_config(args) -> ControllerConfig:
+    if not 1.0 <= args.wn <= 20000.0:
+        raise UsageError(f"--wn {args.wn:g}: must be in [1, 20000] rad/s")
+    return ControllerConfig(wn=args.wn, discretisation=args.pd_discretisation,
+                            friction_compensation=not args.no_friction_compensation)
+
+
+def _out_dir(args) -> Path:
+    from hilservo.session import default_out_dir
+
+    return Path(args.out) if args.out else default_out_dir()
+
+
+def cmd_demo(args) -> int:
+    from hilservo.session import demo
+
+    spec = bus_spec(args)
+    out = _out_dir(args)
+    print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
+    t = time.monotonic()
+    s = demo(spec, _controller_config(args), out, args.mode, args.scenario, not args.no_idle_poll)
+    print(summary.format_summary(s))
+    print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
+    return 0 if s["completed"] else 1
+
+
+def cmd_run(args) -> int:
+    from hilservo.session import run_on_bus
+
+    spec = bus_spec(args)
+    out = _out_dir(args)
+    print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
+    s = run_on_bus(spec, _controller_config(args), args.mode, out, idle_poll=not args.no_idle_poll)
+    print(summary.format_summary(s))
+    return 0 if s["completed"] else 1
+
+
+def cmd_direct(args) -> int:
+    from hilservo.session import run_direct
+    from firmware_sim.scenario import load_scenario
+
+    sc = load_scenario(args.scenario) if args.scenario else None
+    out = Path(args.out) if args.out else None
+    s = run_direct(_controller_config(args), sc, out=out)
+    print(summary.format_summary(s))
+    return 0 if s["completed"] else 1
+
+
+def cmd_busload(args) -> int:
+    if not 10_000 <= args.bitrate <= 1_000_000:
+        raise UsageError(f"--bitrate {args.bitrate}: classic CAN runs at 10 kbit/s to 1 Mbit/s")
+    load = busload.cycle_load(default_protocol(), args.bitrate)
+    print(json.dumps(load, indent=2) if args.json else busload.format_load(load))
+    return 0 if load["within_budget"] else 1
+
+
+def cmd_bench(args) -> int:
+    from hilservo.bench import bench, format_bench
+
+    if not 0.5 <= args.seconds <= 600:
+        raise UsageError(f"--seconds {args.seconds:g}: must be in [0.5, 600]")
+    spec = bus_spec(args)
+    result = bench(spec, args.seconds, not args.no_idle_poll)
+    print(json.dumps(result, indent=2) if args.json else format_bench(result))
+    return 0
+
+
+def cmd_state_command(args) -> int:
+    from hilservo.links import BusLink
+    from hilservo.transport import open_bus
+
+    codes = {"estop": 4, "reset": 3, "disable": 2}
+    bus = open_bus(bus_spec(args))
+    try:
+        link = BusLink(bus, default_protocol(), 0.1)
+        link.send_command(codes[args.command])
+        want = {"estop": 2, "reset": 0, "disable": 0}[args.command]
+        ok = link.wait_state(want, 1.0, resend=codes[args.command]) if args.command != "estop" else \
+            link.wait_state(want, 1.0)
+    except DriveFault:
+        ok = args.command == "estop"
+    finally:
+        bus.shutdown()
+    print(f"hilservo {args.command}: {'confirmed by the drive' if ok else 'sent; no drive confirmed it'}")
+    return 0 if ok else 1
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hilservo", description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demo", help="THE main job: emulator + controller, the paper's circle, in real time")
+    add_bus_arguments(p)
+    _controller_arguments(p)
+    p.add_argument("--out", help="results folder (default runs/<timestamp>)")
+    p.add_argument("--mode", choices=MODES, default="realtime")
+    p.add_argument("--scenario", help="emulator scenario TOML (default: the paper's X-Y table)")
+    p.add_argument("--no-idle-poll", action="store_true", help="let idle CPUs halt (see README, timing)")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("run", help="the controller alone against a running drive (emulator or real)")
+    add_bus_arguments(p)
+    _controller_arguments(p)
+    p.add_argument("--out", help="results folder (default runs/<timestamp>)")
+    p.add_argument("--mode", choices=MODES, default="realtime")
+    p.add_argument("--no-idle-poll", action="store_true")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("direct", help="controller and drive model in one process, no bus (lockstep)")
+    _controller_arguments(p)
+    p.add_argument("--out", help="results folder (default: print only)")
+    p.add_argument("--scenario", help="emulator scenario TOML")
+    p.set_defaults(func=cmd_direct)
+
+    p = sub.add_parser("busload", help="worst-case bus load of one cycle, from the DBC")
+    p.add_argument("--bitrate", type=int, default=1_000_000)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_busload)
+
+    p = sub.add_parser("bench", help="real-time cycle vs a naive python-can+cantools loop, same run")
+    add_bus_arguments(p)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--no-idle-poll", action="store_true")
+    p.set_defaults(func=cmd_bench)
+
+    for name, text in (("estop", "emergency stop: the drive disables at once"),
+                       ("reset", "fault reset: FAULT -> DISABLED"), ("disable", "disable the drive")):
+        p = sub.add_parser(name, help=text)
+        add_bus_arguments(p)
+        p.set_defaults(func=cmd_state_command, command=name)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    return run_main("hilservo", lambda: args.func(args), expected=(DriveFault, ChildError))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

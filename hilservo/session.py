@@ -1,0 +1,128 @@
+"""Runs as a user starts them: direct (in-process), the controller alone on a bus, and the full demo.
+
+Every run writes its folder as it goes: ``signals.npy`` (memory-mapped, incremental), then
+``signals.csv``, ``summary.json`` and ``errors.png``; the demo adds the drive's ``truth.csv`` and the
+recorder's candump-format ``bus.log``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from pathlib import Path
+
+import numpy as np
+
+from firmware_sim.drive import Drive
+from firmware_sim.scenario import Scenario, default_scenario, load_scenario
+from hilservo import plots, realtime, summary
+from hilservo.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.links import BusLink, DirectLink
+from hilservo.processes import cpu_plan, drive_report, start_drive, start_recorder
+from hilservo.protocol import default_protocol
+from hilservo.runner import run_cycles
+from hilservo.signal_log import SignalLog
+from hilservo.trajectory import Trajectory
+from hilservo.transport import BusSpec, open_bus
+
+ENC_TIMEOUT_REALTIME_S = 0.0003
+ENC_TIMEOUT_LOCKSTEP_S = 2.0
+
+
+def default_out_dir() -> Path:
+    return Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+
+
+def _finish(out: Path, s: dict, log: SignalLog, title: str) -> dict:
+    data = log.data[: log.rows_written]
+    log.to_csv(out / "signals.csv")
+    summary.write(s, out / "summary.json")
+    if data.shape[0]:
+        plots.tracking_errors(data, out / "errors.png", title)
+    return s
+
+
+def controller_description(cfg: ControllerConfig, ctl) -> dict:
+    d = cfg.describe()
+    z = ctl.laws[0].zpetc
+    d["zpetc_preview_samples"] = int(z.preview)
+    d["nominal_closed_loop_stable"] = bool(all(np.all(np.abs(np.roots(law.zpetc.closed_den)) < 1)
+                                               for law in ctl.laws))
+    return d
+
+
+def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
+               out: Path | None = None) -> dict:
+    """Controller and drive model in one process, lockstep, no bus: the reference for bus runs."""
+    scenario = scenario or default_scenario()
+    traj = traj or paper_circle()
+    ctl = build_controller(cfg, traj)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    log = SignalLog(traj.cycles, out / "signals.npy" if out else None)
+    drive = Drive(scenario)
+    link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s)
+    result = run_cycles(ctl, traj, link, log, "lockstep")
+    s = summary.build("direct", controller_description(cfg, ctl), {"interface": None, "channel": None},
+                      log.data[: log.rows_written], result)
+    s["scenario"] = scenario.name
+    return _finish(out, s, log, f"direct, {cfg.name}") if out is not None else s
+
+
+def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj: Trajectory | None = None,
+               truth: Path | None = None, cpu: int | None = None, idle_poll: bool = True,
+               drive_stopper=None) -> dict:
+    """The controller alone against whatever drive answers on the bus (emulator or real drives)."""
+    traj = traj or paper_circle()
+    ctl = build_controller(cfg, traj)
+    out.mkdir(parents=True, exist_ok=True)
+    log = SignalLog(traj.cycles, out / "signals.npy")
+    bus = open_bus(spec)
+    rt_report = {}
+    try:
+        realtime_mode = mode == "realtime"
+        link = BusLink(bus, default_protocol(),
+                       ENC_TIMEOUT_REALTIME_S if realtime_mode else ENC_TIMEOUT_LOCKSTEP_S, spin=realtime_mode)
+        with realtime.IdlePoller(realtime_mode and idle_poll, None if cpu is None else [cpu]) as poller:
+            if realtime_mode:
+                rt_report = realtime.enter(80, cpu)
+                rt_report["idle_poller"] = bool(poller.procs)
+            try:
+                result = run_cycles(ctl, traj, link, log, "realtime" if realtime_mode else "lockstep")
+            finally:
+                if realtime_mode:
+                    realtime.leave()
+    finally:
+        bus.shutdown()
+    drive = drive_stopper() if drive_stopper is not None else None
+    truth_cols = summary.read_truth(truth, session=None) if truth is not None and truth.exists() else None
+    transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source}
+    s = summary.build(mode, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
+                      truth_cols, rt_report, drive)
+    return _finish(out, s, log, f"{mode} over {spec.interface}, {cfg.name}")
+
+
+def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime", scenario: str | None = None,
+         idle_poll: bool = True) -> dict:
+    """Start firmware-sim and a bus recorder as child processes, run the circle, stop all, merge."""
+    if scenario is not None:
+        load_scenario(scenario)  # validate here, for a one-line error before anything starts
+    out.mkdir(parents=True, exist_ok=True)
+    drive_cpu, ctl_cpu = cpu_plan()
+    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    drive = None
+    try:
+        drive = start_drive(spec, scenario, mode, out / "truth.csv", drive_cpu)
+
+        def stop_drive() -> dict:
+            code, stdout, _ = drive.stop()
+            report = drive_report(stdout)
+            report["exit_code"] = code
+            return report
+
+        s = run_on_bus(spec, cfg, mode, out, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
+                       drive_stopper=stop_drive)
+    finally:
+        if drive is not None and drive.alive():
+            drive.stop()
+        recorder.stop()
+    return s

@@ -1,0 +1,137 @@
+"""``summary.json``: per-axis indexes, timing and provenance of one run (keys stable from v0.1)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from hilservo.indexes import indexes
+from hilservo.signal_log import INDEX
+
+SATURATION_V = 9.99
+STABLE_E_MAX_UM = 1000.0
+STABLE_SATURATED_FRACTION = 0.01
+
+
+def percentiles(values) -> dict:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(v, [50, 99])
+    return {"p50": round(float(p50), 2), "p99": round(float(p99), 2), "max": round(float(v.max()), 2)}
+
+
+def read_truth(path: Path | str, session: int | None = None) -> dict[str, np.ndarray]:
+    """The drive's truth CSV as columns (``state`` stays text); only ``session`` if given."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if session is not None:
+        rows = [r for r in rows if r["session"] == str(session)]
+    out: dict[str, np.ndarray] = {}
+    if not rows:
+        return out
+    for key in rows[0]:
+        if key == "state":
+            out[key] = np.array([r[key] for r in rows])
+        else:
+            out[key] = np.array([float(r[key]) if r[key] != "" else math.nan for r in rows])
+    return out
+
+
+def axis_indexes(data: np.ndarray) -> dict:
+    """Indexes per axis from the signal log rows: errors where the encoder was read, commands held
+    (zero-order) through cycles without a command, as the drive held them."""
+    ok = data[:, INDEX["enc_ok"]] == 1.0
+    out = {}
+    for axis in ("x", "y"):
+        e = data[ok, INDEX[f"e_{axis}_m"]]
+        u = data[:, INDEX[f"u_{axis}_v"]].copy()
+        for i in range(u.size):  # forward fill (rare gaps only)
+            if not math.isfinite(u[i]):
+                u[i] = u[i - 1] if i else 0.0
+        out[axis] = {k: round(v, 4) for k, v in indexes(e, u).items()} if e.size else \
+            {"e_max_um": None, "l2_e_um": None, "l2_u_v": None, "c_u": None}
+    return out
+
+
+def is_stable(axes: dict, data: np.ndarray, completed: bool) -> bool:
+    if not completed:
+        return False
+    for axis in ("x", "y"):
+        e_max = axes[axis]["e_max_um"]
+        if e_max is None or not e_max < STABLE_E_MAX_UM:
+            return False
+        u = data[:, INDEX[f"u_{axis}_v"]]
+        if np.mean(np.abs(u[np.isfinite(u)]) >= SATURATION_V) > STABLE_SATURATED_FRACTION:
+            return False
+    return True
+
+
+def build(mode: str, controller: dict, transport: dict, data: np.ndarray, result, truth: dict | None = None,
+          realtime_report: dict | None = None, drive_report: dict | None = None) -> dict:
+    axes = axis_indexes(data)
+    col = lambda name: data[:, INDEX[name]]  # noqa: E731
+    timing = {
+        "cycles": int(data.shape[0]),
+        "cycles_with_encoder": int(np.sum(col("enc_ok") == 1.0)),
+        "period_error_us": percentiles(col("period_error_us")),
+        "enc_wait_us": percentiles(col("enc_wait_us")),
+        "compute_us": percentiles(col("compute_us")),
+        "overruns": int(result.link_counters.get("overruns", 0)),
+    }
+    if truth:
+        on_time = truth["on_time"]
+        enabled = truth["state"] == "ENABLED"
+        drive_misses = int(np.sum((on_time == 0) & enabled))
+        timing["rtt_us"] = percentiles(truth["rtt_us"])
+        timing["rtt_source"] = "drive: SYNC received to DAC_COMMAND received, every cycle (truth.csv)"
+    else:
+        drive_misses = int((result.drive or {}).get("deadline_misses_mod_65536", 0))
+        hb = (result.drive or {}).get("heartbeat_rtt_max_us")
+        timing["rtt_us"] = {"p50": None, "p99": None, "max": hb}
+        timing["rtt_source"] = "drive heartbeats: window maxima only (no truth file)"
+    if mode in ("direct", "lockstep"):
+        timing["rtt_source"] += "; lockstep: the plant sees the fixed command delay, not this"
+    timing["deadline_misses"] = drive_misses + timing["overruns"]
+    return {
+        "mode": mode,
+        "controller": controller,
+        "transport": transport,
+        "stable": is_stable(axes, data, result.completed),
+        "completed": result.completed,
+        "stop_reason": result.reason,
+        "axes": axes,
+        "timing": timing,
+        "counters": result.link_counters,
+        "drive": drive_report if drive_report is not None else result.drive,
+        "realtime": realtime_report or {},
+    }
+
+
+def write(summary: dict, path: Path | str) -> None:
+    Path(path).write_text(json.dumps(summary, indent=2, default=float) + "\n")
+
+
+def format_summary(s: dict) -> str:
+    t = s["timing"]
+    lines = [f"mode {s['mode']}, controller {s['controller'].get('name')}, bus {s['transport'].get('interface')} "
+             f"{s['transport'].get('channel')}: {'stable' if s['stable'] else 'NOT STABLE'}"
+             + (f" ({s['stop_reason']})" if s["stop_reason"] else "")]
+    lines.append(f"{'axis':<5}{'e_M um':>9}{'L2[e] um':>10}{'L2[u] V':>9}{'c_u':>7}")
+    for axis in ("x", "y"):
+        a = s["axes"][axis]
+        fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+        lines.append(f"{axis:<5}{fmt(a['e_max_um'], '9.2f')}{fmt(a['l2_e_um'], '10.2f')}"
+                     f"{fmt(a['l2_u_v'], '9.2f')}{fmt(a['c_u'], '7.3f')}")
+    pct = lambda d: "  ".join(f"{k} {'-' if v is None else v}" for k, v in d.items())  # noqa: E731
+    lines.append(f"cycles {t['cycles']}, deadline misses {t['deadline_misses']}, overruns {t['overruns']}")
+    lines.append(f"round trip us      {pct(t['rtt_us'])}")
+    lines.append(f"period error us    {pct(t['period_error_us'])}")
+    lines.append(f"SYNC->ENCODER us   {pct(t['enc_wait_us'])}")
+    lines.append(f"compute+send us    {pct(t['compute_us'])}")
+    return "\n".join(lines)
