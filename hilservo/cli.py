@@ -47,7 +47,7 @@ def cmd_demo(args) -> int:
     out = _out_dir(args)
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
     t = time.monotonic()
-    s = demo(spec, _controller_config(args), out, args.mode, args.scenario, not args.no_idle_poll)
+    s = demo(spec, _controller_config(args), out, args.mode, args.scenario, args.idle_poll)
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
     return 0 if s["completed"] else 1
@@ -59,7 +59,7 @@ def cmd_run(args) -> int:
     spec = bus_spec(args)
     out = _out_dir(args)
     print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
-    s = run_on_bus(spec, _controller_config(args), args.mode, out, idle_poll=not args.no_idle_poll)
+    s = run_on_bus(spec, _controller_config(args), args.mode, out, idle_poll=args.idle_poll)
     print(summary.format_summary(s))
     return 0 if s["completed"] else 1
 
@@ -89,7 +89,7 @@ def cmd_bench(args) -> int:
     if not 0.5 <= args.seconds <= 600:
         raise UsageError(f"--seconds {args.seconds:g}: must be in [0.5, 600]")
     spec = bus_spec(args)
-    result = bench(spec, args.seconds, not args.no_idle_poll)
+    result = bench(spec, args.seconds, args.idle_poll)
     print(json.dumps(result, indent=2) if args.json else format_bench(result))
     return 0
 
@@ -124,7 +124,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     p.add_argument("--mode", choices=MODES, default="realtime")
     p.add_argument("--scenario", help="emulator scenario TOML (default: the paper's X-Y table)")
-    p.add_argument("--no-idle-poll", action="store_true", help="let idle CPUs halt (see README, timing)")
+    p.add_argument("--idle-poll", action="store_true",
+                   help="keep the controller's CPU from halting with a SCHED_IDLE poller (see README, timing)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="the controller alone against a running drive (emulator or real)")
@@ -132,7 +133,7 @@ def parser() -> argparse.ArgumentParser:
     _controller_arguments(p)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     p.add_argument("--mode", choices=MODES, default="realtime")
-    p.add_argument("--no-idle-poll", action="store_true")
+    p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("direct", help="controller and drive model in one process, no bus (lockstep)")
@@ -150,7 +151,7 @@ def parser() -> argparse.ArgumentParser:
     add_bus_arguments(p)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--json", action="store_true")
-    p.add_argument("--no-idle-poll", action="store_true")
+    p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
     p.set_defaults(func=cmd_bench)
 
     for name, text in (("estop", "emergency stop: the drive disables at once"),

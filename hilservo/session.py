@@ -69,7 +69,7 @@ def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Tr
 
 
 def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj: Trajectory | None = None,
-               truth: Path | None = None, cpu: int | None = None, idle_poll: bool = True,
+               truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
                drive_stopper=None) -> dict:
     """The controller alone against whatever drive answers on the bus (emulator or real drives)."""
     traj = traj or paper_circle()
@@ -102,7 +102,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
 
 
 def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime", scenario: str | None = None,
-         idle_poll: bool = True) -> dict:
+         idle_poll: bool = False) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle, stop all, merge."""
     if scenario is not None:
         load_scenario(scenario)  # validate here, for a one-line error before anything starts

@@ -77,3 +77,14 @@ def velocity_reversals(traj: Trajectory, axis: int) -> list[float]:
     sign = np.sign(v[moving])
     idx = np.nonzero(np.diff(sign))[0]
     return [float(traj.t[moving][i + 1]) for i in idx]
+
+
+def repeated(traj: Trajectory, seconds: float) -> Trajectory:
+    """``traj`` back to back until ``seconds`` (it must end where it starts, at rest, like the circle)."""
+    if np.max(np.abs(traj.pos[:, -1] - traj.pos[:, 0])) > 1e-12 or np.max(np.abs(traj.vel[:, -1])) > 0:
+        raise ValueError("only a trajectory that ends at rest where it started can be repeated")
+    n = max(1, int(round(seconds / traj.period_s)))
+    reps = -(-n // traj.cycles)
+    pos = np.tile(traj.pos, reps)[:, :n]
+    vel = np.tile(traj.vel, reps)[:, :n]
+    return Trajectory(traj.period_s, np.arange(n) * traj.period_s, pos, vel, f"{traj.name}, repeated {seconds:g} s")
