@@ -59,6 +59,7 @@ def _serve(args) -> int:
     node = DriveNode(bus, protocol, drive, clock)
     if truth:
         node.after_reply = truth.write_deferred
+        node.on_idle = truth.maybe_flush
     signal.signal(signal.SIGTERM, lambda *_: node.stop())
     signal.signal(signal.SIGINT, lambda *_: node.stop())
     rt = realtime.enter(args.rt_priority, None if args.cpu < 0 else args.cpu)

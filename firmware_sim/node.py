@@ -17,6 +17,7 @@ from hilservo.protocol import Protocol
 
 HEARTBEAT_S = 0.1
 STALL_S = 0.0003
+BUSY_HOUSEKEEPING_S = 0.01
 
 
 class DriveNode:
@@ -44,6 +45,7 @@ class DriveNode:
         self.next_heartbeat = 0.0
         self.running = True
         self.after_reply = None  # called after each ENCODER reply (the truth writer's deferred rows)
+        self.on_idle = None  # called from housekeeping (the truth writer's periodic flush)
         self.stalls: list[tuple] = []  # (t_s, gap_us, what ran before): loop iterations over STALL_S
         self.where = ""
 
@@ -98,9 +100,13 @@ class DriveNode:
         self._send(self.state_msg)
         self.rtt_window_max = math.nan
 
-    def housekeeping(self, wall: float) -> None:
+    def housekeeping(self, wall: float, idle: bool = True) -> None:
+        """Heartbeat, state-change frames, the truth flush and (only when no frame is queued: a backlog
+        means the controller is alive and this node was slow) the watchdogs."""
+        if self.on_idle is not None:
+            self.on_idle()
         d = self.drive
-        if d.state == ENABLED:  # watchdogs
+        if d.state == ENABLED and idle:  # watchdogs
             if self.lockstep:
                 if wall - self.last_sync_wall > d.sc.lockstep_watchdog_s:
                     d.fault(WATCHDOG)
@@ -143,7 +149,7 @@ class DriveNode:
         recv, perf, wall_clock = self.bus.recv, time.perf_counter, time.time
         poll_s = self.period / 2
         spin = spin_s > 0 and not self.lockstep
-        last = perf()
+        last = busy_housekeeping = perf()
         stalls = self.stalls
         while self.running:
             wall = perf()
@@ -168,6 +174,9 @@ class DriveNode:
                 age = wall_clock() - msg.timestamp
                 self.handle(msg, now - age if 0.0 <= age < 0.5 else now)
                 self.where = f"frame {msg.arbitration_id:#x} after recv({timeout:.6f})"
+                if now >= busy_housekeeping:  # a busy bus must not starve heartbeats and flushes
+                    busy_housekeeping = now + BUSY_HOUSEKEEPING_S
+                    self.housekeeping(now, idle=False)
                 continue  # drain queued frames before judging the watchdog
             if not self.lockstep and self.t0 is not None:
                 d.advance_to(wall - self.t0)  # idle: keep the table moving with the wall clock

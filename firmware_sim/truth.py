@@ -33,6 +33,10 @@ class TruthWriter:
         rtt = "" if math.isnan(rtt_us) else f"{rtt_us:.1f}"
         self.fh.write(f"{cycle},{session},{t:.7f},{x:.10e},{y:.10e},{cx},{cy},{ux:.8g},{uy:.8g},"
                       f"{self.state_name(state)},{rtt},{on_time}\n")
+        self.maybe_flush()
+
+    def maybe_flush(self) -> None:
+        """Flush if the last flush is ``flush_every_s`` old (called per row and when the node is idle)."""
         now = time.monotonic()
         if now >= self.next_flush:
             self.fh.flush()

@@ -126,3 +126,40 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime"
             drive.stop()
         recorder.stop()
     return s
+
+
+def run_virtual(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
+                out: Path | None = None, channel: str | None = None) -> dict:
+    """Controller and drive node in one process, over python-can's ``virtual`` bus (the drive in a thread),
+    in lockstep: the whole CAN path, frames and codec included, without processes or a kernel."""
+    import threading
+    import uuid
+
+    from firmware_sim.node import DriveNode
+
+    scenario = scenario or default_scenario()
+    traj = traj or paper_circle()
+    channel = channel or f"hilservo-{uuid.uuid4().hex[:8]}"
+    spec = BusSpec("virtual", channel, {}, "in-process")
+    protocol = default_protocol()
+    drive_bus = open_bus(spec)
+    node = DriveNode(drive_bus, protocol, Drive(scenario), "lockstep")
+    thread = threading.Thread(target=node.serve, name="drive", daemon=True)
+    thread.start()
+    ctl = build_controller(cfg, traj)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    log = SignalLog(traj.cycles, out / "signals.npy" if out else None)
+    bus = open_bus(spec)
+    try:
+        result = run_cycles(ctl, traj, BusLink(bus, protocol, ENC_TIMEOUT_LOCKSTEP_S), log, "lockstep")
+    finally:
+        node.stop()
+        thread.join(5)
+        bus.shutdown()
+        drive_bus.shutdown()
+    s = summary.build("lockstep", controller_description(cfg, ctl), {"interface": "virtual", "channel": channel},
+                      log.data[: log.rows_written], result, drive_report={"node": node.counters,
+                                                                         "drive": node.drive.counters})
+    s["scenario"] = scenario.name
+    return _finish(out, s, log, f"virtual bus, {cfg.name}") if out is not None else s

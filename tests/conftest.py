@@ -1,0 +1,19 @@
+import os
+import random
+
+import pytest
+
+from hilservo.transport import LOCAL_GROUP, BusSpec
+
+
+@pytest.fixture
+def local_bus() -> BusSpec:
+    """A udp_multicast bus on the interface-local group with a port of its own, so tests never cross."""
+    return BusSpec("udp_multicast", LOCAL_GROUP, {"port": random.randint(44000, 48999)}, "test")
+
+
+@pytest.fixture(autouse=True)
+def _no_python_can_config(monkeypatch):
+    monkeypatch.delenv("CAN_INTERFACE", raising=False)
+    monkeypatch.delenv("CAN_CHANNEL", raising=False)
+    monkeypatch.setenv("HOME", os.environ.get("HOME", "/root"))

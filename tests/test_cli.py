@@ -1,0 +1,43 @@
+"""Command-line errors are one line, never a traceback."""
+
+import subprocess
+import sys
+
+import pytest
+
+
+def run(*args, module="hilservo"):
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("args,words", [
+    (("direct", "--wn", "-5"), "--wn"),
+    (("bench", "--seconds", "0"), "--seconds"),
+    (("busload", "--bitrate", "5"), "--bitrate"),
+    (("direct", "--scenario", "/nonexistent.toml"), "no such file"),
+    (("run", "--port", "70000"), "--port"),
+])
+def test_bad_values_are_one_line_errors(args, words):
+    out = run(*args)
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0]
+
+
+def test_run_without_a_drive_says_so(local_bus):
+    out = run("run", "--interface", "udp_multicast", "--channel", local_bus.channel, "--port",
+              str(local_bus.options["port"]), "--mode", "lockstep", "--out", "/tmp/hilservo-no-drive")
+    assert out.returncode == 2
+    assert "no drive answered ENABLE" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_firmware_sim_unknown_interface():
+    out = run("--interface", "nosuchinterface", module="firmware_sim")
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+
+
+def test_help_lists_the_commands():
+    out = run("--help")
+    for cmd in ("demo", "run", "direct", "busload", "bench", "estop", "reset"):
+        assert cmd in out.stdout

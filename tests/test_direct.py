@@ -1,0 +1,63 @@
+"""Direct (in-process) runs of the paper's circle: the loop's behaviour, deterministic and fast."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from firmware_sim.scenario import default_scenario
+from hilservo.experiment import ControllerConfig
+from hilservo.session import run_direct
+
+
+@pytest.fixture(scope="module")
+def set2():
+    return run_direct(ControllerConfig())
+
+
+def test_pd_zpetc_tracks_the_circle(set2):
+    assert set2["stable"] and set2["completed"]
+    for axis in ("x", "y"):
+        a = set2["axes"][axis]
+        assert a["e_max_um"] < 5.0  # stated bound: 5 um (the paper's PD, Set 2: 9.5 and 18.9 um)
+        assert a["l2_e_um"] < 2.0
+        assert 2.0 < a["l2_u_v"] < 3.0  # the paper: 2.60 and 2.82 V
+
+
+def test_chatter_index_is_the_backward_difference_pds(set2):
+    """Table I, PD: c_u = 0.14 (x) and 0.16-0.17 (y); the backward-difference PD reproduces that."""
+    assert set2["axes"]["x"]["c_u"] == pytest.approx(0.14, rel=0.15)
+    assert set2["axes"]["y"]["c_u"] == pytest.approx(0.165, rel=0.15)
+
+
+def test_bilinear_pd_chatters_at_nyquist():
+    s = run_direct(ControllerConfig(discretisation="bilinear"))
+    assert s["controller"]["nominal_closed_loop_stable"] is False
+    assert min(s["axes"][a]["c_u"] for a in ("x", "y")) > 1.0  # u flips sign nearly every sample
+
+
+def test_friction_compensation_reduces_the_error():
+    set1 = run_direct(ControllerConfig(friction_compensation=False))
+    set2 = run_direct(ControllerConfig())
+    for axis in ("x", "y"):
+        assert set2["axes"][axis]["l2_e_um"] < 0.5 * set1["axes"][axis]["l2_e_um"]
+
+
+def test_gains_far_above_the_papers_go_unstable():
+    """The amplifier lag (unmodelled dynamics) limits the gains, as the paper's tuning describes."""
+    s = run_direct(ControllerConfig(wn=2000.0))
+    assert not s["stable"]
+
+
+def test_it_is_the_amplifier_lag_that_sets_the_limit():
+    """A control for the test above: at wn = 1000 rad/s the loop holds without the lag, not with it."""
+    sc = default_scenario()
+    axes = tuple(dataclasses.replace(a, amplifier_lag_s=0.0) for a in sc.axes)
+    assert run_direct(ControllerConfig(wn=1000.0), dataclasses.replace(sc, axes=axes))["stable"]
+    assert not run_direct(ControllerConfig(wn=1000.0), sc)["stable"]
+
+
+def test_direct_runs_are_deterministic():
+    a = run_direct(ControllerConfig())
+    b = run_direct(ControllerConfig())
+    assert a["axes"] == b["axes"]

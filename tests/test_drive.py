@@ -1,0 +1,149 @@
+"""The drive model: quantisation, cycle rules, state machine, watchdog, events."""
+
+import dataclasses
+import math
+
+import pytest
+
+from firmware_sim import drive as D
+from firmware_sim.scenario import Event, default_scenario
+
+T = 0.0004
+
+
+def make(**changes):
+    sc = dataclasses.replace(default_scenario(), **changes)
+    rows = []
+    d = D.Drive(sc, lambda *row: rows.append(row))
+    return d, rows
+
+
+def enabled(**changes):
+    d, rows = make(**changes)
+    d.on_command(D.CMD_ENABLE, 0.0)
+    return d, rows
+
+
+def test_encoder_counts_are_floor_of_position():
+    d, _ = enabled()
+    d.axes[0].x = 12.9999e-6
+    d.axes[1].x = -0.5e-6
+    assert d.on_sync(0, 0.0) == (12, -1)
+
+
+def test_command_applies_only_for_the_latest_sync():
+    d, _ = enabled()
+    d.on_sync(5, 0.0)
+    assert d.on_dac(4, 1.0, 1.0, 1e-4, 1e-4) == D.STALE  # older counter
+    assert d.on_dac(5, 1.0, -1.0, 1e-4, 1e-4) == D.APPLIED
+    assert d.on_dac(5, 2.0, 2.0, 1e-4, 1e-4) == D.STALE  # duplicate for the same cycle
+    d.on_sync(6, T)
+    assert d.u == [1.0, -1.0]
+    assert d.on_dac(5, 3.0, 3.0, T + 1e-4, 1e-4) == D.STALE  # late: after the next SYNC
+    assert d.counters["stale_commands"] == 3
+
+
+def test_disabled_drive_ignores_commands_and_stays_put():
+    d, _ = make()
+    d.on_sync(0, 0.0)
+    assert d.on_dac(0, 5.0, 5.0, 1e-4, 1e-4) == D.NOT_ENABLED
+    d.on_sync(1, 0.1)
+    assert d.axes[0].x == 0.0 and d.u == [0.0, 0.0]
+
+
+def test_on_receipt_switches_at_the_command_time():
+    """No friction, no lag: x after one period = response to 0 V for the delay, then u."""
+    sc = default_scenario()
+    axes = tuple(dataclasses.replace(a, coulomb=0.0, stiction=0.0, amplifier_lag_s=0.0) for a in sc.axes)
+    d, _ = enabled(axes=axes)
+    d.on_sync(0, 0.0)
+    d.on_dac(0, 1.0, 0.0, 1e-4, 1e-4)
+    d.on_sync(1, T)
+    a = axes[0].damping / axes[0].inertia
+    h = T - 1e-4
+    expect = 1.0 / axes[0].damping * (h - (1 - math.exp(-a * h)) / a)
+    assert d.axes[0].x == pytest.approx(expect, rel=1e-10)
+
+
+def test_next_sync_mode_applies_one_period_later():
+    d, _ = enabled(apply="next_sync")
+    d.on_sync(0, 0.0)
+    d.on_dac(0, 2.0, 2.0, 1e-4, 1e-4)
+    assert d.u == [0.0, 0.0]
+    d.advance_to(T * 0.99)
+    assert d.u == [0.0, 0.0]
+    d.on_sync(1, T)
+    assert d.u == [2.0, 2.0]
+
+
+def test_missing_commands_are_deadline_misses_then_a_watchdog_fault():
+    d, rows = enabled(watchdog_periods=3)
+    d.on_sync(0, 0.0)
+    d.on_dac(0, 1.0, 1.0, 1e-4, 1e-4)
+    for k in range(1, 4):
+        d.on_sync(k, k * T)
+    assert d.counters["deadline_misses"] == 2 and d.state == D.ENABLED
+    d.on_sync(4, 4 * T)
+    assert d.state == D.FAULT and d.reason == D.WATCHDOG
+    assert d.u == [0.0, 0.0]
+    assert [r[11] for r in rows] == [1, 0, 0, 0]  # on_time column of the truth rows
+
+
+def test_cycles_the_drive_served_late_do_not_count_against_the_controller():
+    d, _ = enabled(watchdog_periods=3)
+    for k in range(10):
+        d.on_sync(k, k * T, served_late=True)
+    assert d.state == D.ENABLED
+    assert d.counters["deadline_misses"] == 9 and d.counters["served_late"] == 9
+
+
+def test_wall_clock_watchdog():
+    d, _ = enabled(watchdog_periods=3)
+    d.on_sync(0, 0.0)
+    d.on_dac(0, 1.0, 1.0, 1e-4, 1e-4)
+    d.poll(1e-4 + 3 * T - 1e-6)
+    assert d.state == D.ENABLED
+    d.poll(1e-4 + 3 * T + 1e-6)
+    assert d.state == D.FAULT and d.reason == D.WATCHDOG
+
+
+def test_state_machine():
+    d, _ = make()
+    d.on_command(D.CMD_FAULT_RESET, 0.0)
+    assert d.state == D.DISABLED
+    d.on_command(D.CMD_ENABLE, 0.0)
+    assert d.state == D.ENABLED and d.session == 1
+    d.on_command(D.CMD_ESTOP, 0.0)
+    assert (d.state, d.reason) == (D.FAULT, D.ESTOP)
+    d.on_command(D.CMD_ENABLE, 0.0)
+    assert d.state == D.FAULT  # a fault needs a reset first
+    d.on_command(D.CMD_FAULT_RESET, 0.0)
+    assert (d.state, d.reason) == (D.DISABLED, D.NONE)
+    d.on_command(D.CMD_ENABLE, 0.0)
+    assert d.session == 2
+
+
+def test_non_finite_command_faults_instead_of_moving():
+    d, _ = enabled()
+    d.on_sync(0, 0.0)
+    assert d.on_dac(0, math.nan, 0.0, 1e-4, 1e-4) == D.REJECTED
+    assert (d.state, d.reason) == (D.FAULT, D.BAD_COMMAND)
+
+
+def test_disturbance_event_switches_at_its_exact_time():
+    sc = default_scenario()
+    axes = tuple(dataclasses.replace(a, coulomb=0.0, stiction=0.0, amplifier_lag_s=0.0) for a in sc.axes)
+    d, _ = enabled(axes=axes, events=(Event(0.00025, 0, "disturbance", 1.5),))
+    d.on_sync(0, 0.0)
+    d.on_sync(1, T)
+    a = axes[0].damping / axes[0].inertia
+    h = T - 0.00025
+    assert d.axes[0].x == pytest.approx(1.5 / axes[0].damping * (h - (1 - math.exp(-a * h)) / a), rel=1e-10)
+    assert d.axes[1].x == 0.0
+
+
+def test_load_event_changes_the_inertia():
+    d, _ = enabled(events=(Event(0.0, 1, "load", 2.0),))
+    d.on_sync(0, 0.0)
+    d.on_sync(1, T)
+    assert d.axes[1].inertia == 2.0 and d.axes[0].inertia == default_scenario().axes[0].inertia

@@ -1,0 +1,94 @@
+"""The compiled codec against cantools, byte for byte, and the DBC's tables against the drive's codes."""
+
+import cantools
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_sim import drive
+from hilservo.protocol import DBC_PATH, Protocol, ProtocolError, default_protocol
+
+DB = cantools.database.load_file(str(DBC_PATH))
+P = default_protocol()
+
+
+def _physical_strategy(sig):
+    if sig.scale == 1 and sig.offset == 0:
+        return st.integers(int(sig.minimum), int(sig.maximum))
+    lo = round((sig.minimum - sig.offset) / sig.scale)
+    hi = round((sig.maximum - sig.offset) / sig.scale)
+    # exact LSB multiples, half-LSB ties and arbitrary values in range
+    return st.one_of(st.integers(lo, hi).map(lambda r: r * sig.scale + sig.offset),
+                     st.integers(lo, hi - 1).map(lambda r: (r + 0.5) * sig.scale + sig.offset),
+                     st.floats(sig.minimum, sig.maximum, allow_nan=False))
+
+
+@pytest.mark.parametrize("name", [m.name for m in DB.messages])
+@settings(max_examples=300, deadline=None)
+@given(data=st.data())
+def test_encode_matches_cantools(name, data):
+    msg = DB.get_message_by_name(name)
+    values = {s.name: data.draw(_physical_strategy(s)) for s in msg.signals}
+    ours = P.messages[name].encode(*(values[s.name] for s in msg.signals))
+    assert ours == msg.encode(values, scaling=True, strict=True)
+
+
+@pytest.mark.parametrize("name", [m.name for m in DB.messages])
+@settings(max_examples=300, deadline=None)
+@given(data=st.data())
+def test_decode_matches_cantools(name, data):
+    msg = DB.get_message_by_name(name)
+    payload = data.draw(st.binary(min_size=msg.length, max_size=msg.length))
+    ref = msg.decode(payload, decode_choices=False, scaling=True)
+    ours = P.messages[name].decode_dict(payload)
+    assert ours.keys() == ref.keys()
+    for key in ref:
+        assert ours[key] == pytest.approx(ref[key], abs=0, rel=1e-15), key
+
+
+def test_encode_saturates_like_a_dac():
+    dac = P.dac
+    _, lo, hi = dac.decode(dac.encode(0, -12.0, 15.0))
+    assert lo == -10.0
+    assert hi == pytest.approx(10.0 - 20.0 / 65536)
+    assert P.dac_lsb_v == 20.0 / 65536
+    assert dac.quantise(1, 1.00001) == pytest.approx(round(1.00001 / P.dac_lsb_v) * P.dac_lsb_v)
+
+
+def test_encode_into_reuses_the_buffer():
+    buf = bytearray(P.encoder.length)
+    out = P.encoder.encode_into(buf, 7, -5, 1 << 22)
+    assert out is buf
+    assert P.encoder.decode(buf) == (7, -5, 1 << 22)
+
+
+def test_value_tables_match_the_drive_codes():
+    assert P.states == {"DISABLED": drive.DISABLED, "ENABLED": drive.ENABLED, "FAULT": drive.FAULT}
+    assert P.fault_reasons["WATCHDOG"] == drive.WATCHDOG
+    assert P.fault_reasons["ESTOP"] == drive.ESTOP
+    assert P.fault_reasons["BAD_COMMAND"] == drive.BAD_COMMAND
+    assert P.commands == {"NOP": 0, "ENABLE": drive.CMD_ENABLE, "DISABLE": drive.CMD_DISABLE,
+                          "FAULT_RESET": drive.CMD_FAULT_RESET, "ESTOP": drive.CMD_ESTOP}
+
+
+def test_counters_agree_across_cyclic_frames():
+    lengths = {P.sync.signals[0].length, P.encoder.signals[0].length, P.dac.signals[0].length}
+    assert lengths == {8}
+    assert P.counter_modulo == 256
+
+
+def test_bad_dbc_is_a_one_line_error(tmp_path):
+    bad = tmp_path / "bad.dbc"
+    bad.write_text("this is not a DBC\n")
+    with pytest.raises(ProtocolError) as err:
+        Protocol(bad)
+    assert "\n" not in str(err.value)
+
+
+def test_big_endian_signals_are_refused(tmp_path):
+    text = DBC_PATH.read_text().replace("SG_ cycle_counter : 0|8@1+ (1,0) [0|255] \"\" Drive\n\nBO_ 129",
+                                        "SG_ cycle_counter : 7|8@0+ (1,0) [0|255] \"\" Drive\n\nBO_ 129", 1)
+    path = tmp_path / "be.dbc"
+    path.write_text(text)
+    with pytest.raises(ProtocolError, match="little-endian"):
+        Protocol(path)

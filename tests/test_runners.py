@@ -1,0 +1,93 @@
+"""The three runners against each other: direct, in-process virtual bus, two processes over a bus."""
+
+import csv
+import json
+import subprocess
+import sys
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from hilservo.experiment import ControllerConfig
+from hilservo.protocol import DBC_PATH, default_protocol
+from hilservo.session import demo, run_direct, run_virtual
+from hilservo.signal_log import INDEX, SignalLog
+
+COMPARED = ("x_count", "y_count", "u_x_v", "u_y_v", "r_x_m", "r_y_m", "v_x_m_s", "v_y_m_s")
+
+
+def same_signals(a, b):
+    for name in COMPARED:
+        np.testing.assert_array_equal(a[:, INDEX[name]], b[:, INDEX[name]], err_msg=name)
+
+
+@pytest.fixture(scope="module")
+def direct_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("direct")
+    s = run_direct(ControllerConfig(), out=out)
+    return s, SignalLog.load(out / "signals.npy")
+
+
+def test_virtual_bus_is_bit_identical_to_direct(direct_run, tmp_path):
+    s = run_virtual(ControllerConfig(), out=tmp_path)
+    assert s["completed"]
+    same_signals(direct_run[1], SignalLog.load(tmp_path / "signals.npy"))
+    assert s["axes"] == direct_run[0]["axes"]
+
+
+@pytest.mark.slow
+def test_two_processes_in_lockstep_over_the_node_local_bus(direct_run, local_bus, tmp_path):
+    """firmware-sim and a bus recorder as processes, the controller here; then the candump log."""
+    s = demo(local_bus, ControllerConfig(), tmp_path, mode="lockstep")
+    assert s["completed"] and s["stable"]
+    # PD + ZPETC on the paper's circle within the stated bound
+    assert s["axes"]["x"]["e_max_um"] < 5.0 and s["axes"]["y"]["e_max_um"] < 5.0
+    # the bus carried exactly what the controller computed: identical to the in-process run
+    same_signals(direct_run[1], SignalLog.load(tmp_path / "signals.npy"))
+    assert s["timing"]["deadline_misses"] == 0
+    n = s["timing"]["cycles"]
+    # truth: one row per period, header as documented
+    with open(tmp_path / "truth.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == n
+    assert {"t_s", "x_pos_m", "y_pos_m", "x_u_v", "y_u_v", "state"} <= rows[0].keys()
+    assert {r["state"] for r in rows} == {"ENABLED"}
+    # candump log: every frame decodes with the DBC, per-ID counts match the cycles, counters consecutive
+    decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC_PATH)],
+                             stdin=open(tmp_path / "bus.log"), capture_output=True, text=True, check=True)
+    lines = decoded.stdout.splitlines()
+    assert not [ln for ln in lines if "Unknown frame id" in ln]
+    names = Counter(ln.split(" :: ")[1].split("(")[0] for ln in lines)
+    assert names["SYNC"] == names["ENCODER"] == names["DAC_COMMAND"] == n
+    p = default_protocol()
+    counters = []
+    for ln in open(tmp_path / "bus.log"):
+        frame = ln.split()[2]
+        fid, data = frame.split("#")
+        if int(fid, 16) == p.sync.frame_id:
+            counters.append(p.sync.decode(bytes.fromhex(data))[0])
+    assert counters == [k % 256 for k in range(n)]
+
+
+@pytest.mark.slow
+def test_demo_in_real_time_from_the_command_line(local_bus, tmp_path):
+    """THE main job, as a user runs it; timing is recorded but not asserted (benchmarks do that)."""
+    out = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--out", str(tmp_path),
+                          "--interface", "udp_multicast", "--channel", local_bus.channel,
+                          "--port", str(local_bus.options["port"])],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    s = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("mode", "controller", "stable"):
+        assert key in s
+    assert s["transport"]["interface"] == "udp_multicast" and s["transport"]["channel"].startswith("ff01:")
+    for axis in ("x", "y"):
+        assert set(s["axes"][axis]) == {"e_max_um", "l2_e_um", "l2_u_v", "c_u"}
+    t = s["timing"]
+    assert t["cycles"] == 3744 and isinstance(t["deadline_misses"], int)
+    for key in ("rtt_us", "period_error_us"):
+        assert set(t[key]) == {"p50", "p99", "max"} and t[key]["p50"] is not None
+    for name in ("signals.csv", "truth.csv", "bus.log", "errors.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert "round trip" in out.stdout
