@@ -33,9 +33,11 @@ def parser() -> argparse.ArgumentParser:
                     help="SCHED_FIFO priority; 0 (default): SCHED_OTHER at nice -20, which may poll a whole "
                          "CPU without being throttled")
     ap.add_argument("--cpu", type=int, default=0, help="pin to this CPU (-1: no pinning)")
-    ap.add_argument("--spin-us", type=float, default=-1.0,
-                    help="real time, while enabled: poll from this long before the next expected SYNC; "
-                         "-1 (default): poll all the time, like firmware owning its core; 0: always block")
+    ap.add_argument("--spin-us", type=float, default=150.0,
+                    help="real time, while enabled: block until this long before the next expected SYNC, "
+                         "then poll (default 150); -1: poll all the time (lowest round trip, but on a shared "
+                         "VM it keeps both vCPUs busy and the host's preemptions jitter the SYNC timing: "
+                         "see README); 0: always block")
     return ap
 
 

@@ -47,7 +47,7 @@ def cmd_demo(args) -> int:
     out = _out_dir(args)
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
     t = time.monotonic()
-    s = demo(spec, _controller_config(args), out, args.mode, args.scenario, args.idle_poll)
+    s = demo(spec, _controller_config(args), out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us)
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
     return 0 if s["completed"] else 1
@@ -126,6 +126,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", help="emulator scenario TOML (default: the paper's X-Y table)")
     p.add_argument("--idle-poll", action="store_true",
                    help="keep the controller's CPU from halting with a SCHED_IDLE poller (see README, timing)")
+    p.add_argument("--drive-spin-us", type=float, default=None,
+                   help="passed to firmware-sim --spin-us (how the emulated drive waits for frames)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="the controller alone against a running drive (emulator or real)")

@@ -102,7 +102,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
 
 
 def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime", scenario: str | None = None,
-         idle_poll: bool = False) -> dict:
+         idle_poll: bool = False, drive_spin_us: float | None = None) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle, stop all, merge."""
     if scenario is not None:
         load_scenario(scenario)  # validate here, for a one-line error before anything starts
@@ -111,7 +111,8 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime"
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     drive = None
     try:
-        drive = start_drive(spec, scenario, mode, out / "truth.csv", drive_cpu)
+        extra = [] if drive_spin_us is None else ["--spin-us", str(drive_spin_us)]
+        drive = start_drive(spec, scenario, mode, out / "truth.csv", drive_cpu, extra)
 
         def stop_drive() -> dict:
             code, stdout, _ = drive.stop()
