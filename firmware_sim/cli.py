@@ -78,7 +78,10 @@ def _serve(args) -> int:
     report = {"cycles": drive.cycles, "state": protocol.state_name(drive.state),
               "fault_reason": protocol.reason_name(drive.reason), "drive": drive.counters,
               "node": node.counters, "realtime": rt,
-              "loop_stalls": len(node.stalls), "worst_stalls": sorted(node.stalls, key=lambda x: -x[1])[:5]}
+              "loop_stalls": len(node.stalls),
+              "worst_stalls": [{"t_s": t, "gap_us": gap, "after_frame": None if fid is None else hex(fid),
+                                "recv_timeout_us": tmo}
+                               for t, gap, fid, tmo in sorted(node.stalls, key=lambda x: -x[1])[:5]]}
     print("firmware-sim: stopped " + json.dumps(report), flush=True)
     return 0
 

@@ -42,8 +42,9 @@ class Drive:
         self.state, self.reason = DISABLED, NONE
         self.t = 0.0
         self.u = [0.0, 0.0]
-        self.d = [0.0, 0.0]
-        self._events = list(scenario.events)
+        self._events = list(scenario.events)  # not started yet, by start time
+        self._active: list = []  # force events acting now
+        self._max_substep = min(a.max_substep_s for a in scenario.axes)
         self._pending: tuple[float, float, float] | None = None  # (t_apply, ux, uy)
         self._pending_at_sync: tuple[float, float] | None = None
         self.cycles = 0  # SYNCs received
@@ -181,7 +182,11 @@ class Drive:
 
     # -- physics -------------------------------------------------------------------------------------
     def advance_to(self, t_end: float) -> None:
-        """Integrate both axes to ``t_end``, switching commands and scenario events at their exact times."""
+        """Integrate both axes to ``t_end``, switching commands and scenario events at their exact times.
+
+        Constant forces are held exactly between switching times; a cutting force's ripple is sampled at
+        the middle of substeps no longer than the plant's ``max_substep_s``.
+        """
         while True:
             self._fire_due()
             if self.t >= t_end:
@@ -191,19 +196,37 @@ class Drive:
                 t_next = self._pending[0]
             if self._events and self._events[0].at_s < t_next:
                 t_next = self._events[0].at_s
+            rippled = False
+            for ev in self._active:
+                if ev.until_s < t_next:
+                    t_next = ev.until_s
+                rippled = rippled or ev.ripple_v != 0.0
+            if rippled and t_next - self.t > self._max_substep:
+                t_next = self.t + self._max_substep
+            t_mid = 0.5 * (self.t + t_next)
             dt = t_next - self.t
             ax, ay = self.axes
-            ax.advance(dt, self.u[0], self.d[0])
-            ay.advance(dt, self.u[1], self.d[1])
+            ax.advance(dt, self.u[0], self.force(0, t_mid))
+            ay.advance(dt, self.u[1], self.force(1, t_mid))
             self.t = t_next
+
+    def force(self, axis: int, t: float) -> float:
+        """The external force (disturbances, cutting) on ``axis`` at ``t``, in volts."""
+        total = 0.0
+        for ev in self._active:
+            if ev.axis == axis:
+                total += ev.force(t)
+        return total
 
     def _fire_due(self) -> None:
         if self._pending is not None and self._pending[0] <= self.t:
             _, self.u[0], self.u[1] = self._pending
             self._pending = None
+        if self._active:
+            self._active = [ev for ev in self._active if ev.until_s > self.t]
         while self._events and self._events[0].at_s <= self.t:
             ev = self._events.pop(0)
-            if ev.kind == "disturbance":
-                self.d[ev.axis] = ev.value
-            else:
+            if ev.kind == "load":
                 self.axes[ev.axis].inertia = ev.value
+            elif ev.until_s > self.t:
+                self._active.append(ev)

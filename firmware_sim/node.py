@@ -46,8 +46,7 @@ class DriveNode:
         self.running = True
         self.after_reply = None  # called after each ENCODER reply (the truth writer's deferred rows)
         self.on_idle = None  # called from housekeeping (the truth writer's periodic flush)
-        self.stalls: list[tuple] = []  # (t_s, gap_us, what ran before): loop iterations over STALL_S
-        self.where = ""
+        self.stalls: list[tuple] = []  # (t_s, gap_us, frame id or None if idle, recv timeout us)
 
     # -- time ----------------------------------------------------------------------------------------
     def plant_time(self, wall: float) -> float:
@@ -151,10 +150,12 @@ class DriveNode:
         spin = spin_s > 0 and not self.lockstep
         last = busy_housekeeping = perf()
         stalls = self.stalls
+        last_id, last_timeout = None, 0.0  # what the previous iteration did, for the stall report
         while self.running:
             wall = perf()
             if wall - last > STALL_S and self.drive.state == ENABLED:
-                stalls.append((round(wall - (self.t0 or wall), 4), round((wall - last) * 1e6), self.where))
+                stalls.append((round(wall - (self.t0 or wall), 4), round((wall - last) * 1e6), last_id,
+                               round(last_timeout * 1e6)))
             last = wall
             if wall >= until:
                 break
@@ -173,7 +174,7 @@ class DriveNode:
                 # age against the wall clock now; NTP may slew that clock), else now.
                 age = wall_clock() - msg.timestamp
                 self.handle(msg, now - age if 0.0 <= age < 0.5 else now)
-                self.where = f"frame {msg.arbitration_id:#x} after recv({timeout:.6f})"
+                last_id, last_timeout = msg.arbitration_id, timeout
                 if now >= busy_housekeeping:  # a busy bus must not starve heartbeats and flushes
                     busy_housekeeping = now + BUSY_HOUSEKEEPING_S
                     self.housekeeping(now, idle=False)
@@ -181,7 +182,7 @@ class DriveNode:
             if not self.lockstep and self.t0 is not None:
                 d.advance_to(wall - self.t0)  # idle: keep the table moving with the wall clock
             self.housekeeping(now)
-            self.where = f"idle recv({timeout:.6f})"
+            last_id, last_timeout = None, timeout
         self.drive.finish(self.drive.t if self.lockstep else self.plant_time(perf()))
 
     def stop(self) -> None:

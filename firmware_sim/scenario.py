@@ -5,13 +5,18 @@ Schema ``hilservo-scenario/1``::
     schema = "hilservo-scenario/1"
     name = "..."
     [drive]          period, clock, when commands apply, watchdog, integration substep
-    [axes.x], [axes.y]   J, B, friction, amplifier lag, encoder resolution, travel
-    [[events]]       at_s, axis, kind = "disturbance" (force_v) | "load" (inertia_v_per_m_s2)
+    [axes.x], [axes.y]   J, B, friction, amplifier lag, encoder resolution, initial position
+    [[events]]       at_s, axis, kind, and by kind:
+                     "disturbance": force_v (a step) from at_s until until_s (default: for ever)
+                     "cutting": force_v mean + ripple_v * sin(2 pi frequency_hz (t - at_s)), the same window
+                     "load": inertia_v_per_m_s2, the axis's new inertia from at_s on
+    Forces of overlapping events add up.
 """
 
 from __future__ import annotations
 
 import importlib.resources
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,13 +45,20 @@ AXIS_FIELDS = {
     "initial_position_m": Field(float, 0.0, -1.0, 1.0),
 }
 
+FOREVER_S = 1e9
+
 EVENT_FIELDS = {
     "at_s": Field(float, None, 0.0, 1e6),
+    "until_s": Field(float, FOREVER_S, 0.0, FOREVER_S),
     "axis": Field(("x", "y", "both"), None),
-    "kind": Field(("disturbance", "load"), None),
+    "kind": Field(("disturbance", "cutting", "load"), None),
     "force_v": Field(float, 0.0, -100.0, 100.0),
+    "ripple_v": Field(float, 0.0, 0.0, 100.0),
+    "frequency_hz": Field(float, 0.0, 0.0, 1e5),
     "inertia_v_per_m_s2": Field(float, 0.0, 0.0, 1e3),
 }
+EVENT_KEYS = {"disturbance": {"force_v", "until_s"}, "cutting": {"force_v", "ripple_v", "frequency_hz", "until_s"},
+              "load": {"inertia_v_per_m_s2"}}
 
 TOP_FIELDS = {
     "schema": Field((SCHEMA,), None),
@@ -60,7 +72,15 @@ class Event:
     at_s: float
     axis: int  # 0 x, 1 y
     kind: str
-    value: float  # force_v for disturbance, inertia for load
+    value: float  # force_v (disturbance, cutting: the mean) or the inertia (load)
+    until_s: float = FOREVER_S
+    ripple_v: float = 0.0
+    frequency_hz: float = 0.0
+
+    def force(self, t: float) -> float:
+        if self.ripple_v == 0.0:
+            return self.value
+        return self.value + self.ripple_v * math.sin(2 * math.pi * self.frequency_hz * (t - self.at_s))
 
 
 @dataclass(frozen=True)
@@ -108,11 +128,21 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         raise ConfigError(f"{source}: events: must be an array of tables ([[events]])")
     for i, raw in enumerate(raw_events):
         e = check_table(f"{source}: events[{i}]", raw, EVENT_FIELDS)
+        where = f"{source}: events[{i}]"
+        if isinstance(raw, dict):
+            stray = sorted(set(raw) - {"at_s", "axis", "kind"} - EVENT_KEYS[e["kind"]])
+            if stray:
+                raise ConfigError(f"{where}.{stray[0]}: not a key of a {e['kind']} event "
+                                  f"(allowed: {', '.join(sorted(EVENT_KEYS[e['kind']]))})")
         if e["kind"] == "load" and e["inertia_v_per_m_s2"] <= 0:
-            raise ConfigError(f"{source}: events[{i}].inertia_v_per_m_s2: a load event needs a positive inertia")
-        value = e["force_v"] if e["kind"] == "disturbance" else e["inertia_v_per_m_s2"]
+            raise ConfigError(f"{where}.inertia_v_per_m_s2: a load event needs a positive inertia")
+        if e["kind"] == "cutting" and e["ripple_v"] > 0 and e["frequency_hz"] <= 0:
+            raise ConfigError(f"{where}.frequency_hz: a cutting force with ripple needs a positive frequency")
+        if e["until_s"] <= e["at_s"]:
+            raise ConfigError(f"{where}.until_s = {e['until_s']}: must be after at_s ({e['at_s']})")
+        value = e["inertia_v_per_m_s2"] if e["kind"] == "load" else e["force_v"]
         for axis in ((0, 1) if e["axis"] == "both" else (("x", "y").index(e["axis"]),)):
-            events.append(Event(e["at_s"], axis, e["kind"], value))
+            events.append(Event(e["at_s"], axis, e["kind"], value, e["until_s"], e["ripple_v"], e["frequency_hz"]))
     events.sort(key=lambda ev: ev.at_s)
     return Scenario(top["name"], top["description"], drive["period_s"], drive["clock"], drive["apply"],
                     drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],

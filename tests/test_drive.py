@@ -142,6 +142,35 @@ def test_disturbance_event_switches_at_its_exact_time():
     assert d.axes[1].x == 0.0
 
 
+def test_disturbance_window_and_overlapping_forces_add():
+    d, _ = enabled(events=(Event(0.0, 0, "disturbance", 1.0, until_s=0.01), Event(0.005, 0, "disturbance", 0.5)))
+    d.on_sync(0, 0.0)
+    d.advance_to(0.004)
+    assert d.force(0, d.t) == 1.0
+    d.advance_to(0.006)
+    assert d.force(0, d.t) == 1.5
+    d.advance_to(0.02)
+    assert d.force(0, d.t) == 0.5 and d.force(1, d.t) == 0.0
+
+
+def test_cutting_force_ripple_is_integrated():
+    """A pure sinusoidal force on a frictionless, lag-free axis: compare with the analytic response."""
+    sc = default_scenario()
+    axes = tuple(dataclasses.replace(a, coulomb=0.0, stiction=0.0, amplifier_lag_s=0.0) for a in sc.axes)
+    f, amp = 50.0, 1.0
+    d, _ = enabled(axes=axes, events=(Event(0.0, 0, "cutting", 0.0, ripple_v=amp, frequency_hz=f),))
+    d.on_sync(0, 0.0)
+    d.advance_to(0.1)
+    # J x'' + B x' = amp sin(w t), x(0) = x'(0) = 0: the exact solution
+    J, B = axes[0].inertia, axes[0].damping
+    w, t = 2 * math.pi * f, 0.1
+    import numpy as np
+    from scipy import signal
+    tt = np.linspace(0, t, 20001)
+    _, x, _ = signal.lsim(([1.0], [J, B, 0.0]), amp * np.sin(w * tt), tt)
+    assert d.axes[0].x == pytest.approx(x[-1], rel=2e-3, abs=1e-9)
+
+
 def test_load_event_changes_the_inertia():
     d, _ = enabled(events=(Event(0.0, 1, "load", 2.0),))
     d.on_sync(0, 0.0)

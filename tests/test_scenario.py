@@ -50,10 +50,25 @@ def test_not_toml_and_missing_file(tmp_path):
 
 
 def test_events_are_parsed_and_sorted(tmp_path):
-    text = GOOD + '\n[[events]]\nat_s = 1.22\naxis = "both"\nkind = "disturbance"\nforce_v = 0.0\n' \
-                  '\n[[events]]\nat_s = 0.22\naxis = "x"\nkind = "disturbance"\nforce_v = 3.0\n'
+    text = GOOD + '\n[[events]]\nat_s = 1.22\naxis = "both"\nkind = "cutting"\nforce_v = 0.1\n' \
+                  'ripple_v = 0.05\nfrequency_hz = 466.7\n' \
+                  '\n[[events]]\nat_s = 0.22\nuntil_s = 1.22\naxis = "x"\nkind = "disturbance"\nforce_v = 3.0\n'
     sc = load_scenario(write(tmp_path, text))
-    assert [(e.at_s, e.axis, e.value) for e in sc.events] == [(0.22, 0, 3.0), (1.22, 0, 0.0), (1.22, 1, 0.0)]
+    assert [(e.at_s, e.axis, e.kind, e.value) for e in sc.events] == [
+        (0.22, 0, "disturbance", 3.0), (1.22, 0, "cutting", 0.1), (1.22, 1, "cutting", 0.1)]
+    assert sc.events[0].until_s == 1.22 and sc.events[1].frequency_hz == 466.7
+
+
+@pytest.mark.parametrize("event,words", [
+    ('kind = "load"\nforce_v = 1.0\ninertia_v_per_m_s2 = 1.0', "not a key of a load event"),
+    ('kind = "disturbance"\nforce_v = 1.0\nuntil_s = 0.1', "must be after at_s"),
+    ('kind = "cutting"\nripple_v = 1.0', "needs a positive frequency"),
+    ('kind = "quake"', "'disturbance'"),
+])
+def test_bad_events(tmp_path, event, words):
+    text = GOOD + f'\n[[events]]\nat_s = 0.5\naxis = "x"\n{event}\n'
+    with pytest.raises(ConfigError, match=words):
+        load_scenario(write(tmp_path, text))
 
 
 def test_firmware_sim_reports_a_bad_scenario_in_one_line(tmp_path):
