@@ -95,19 +95,15 @@ def cmd_bench(args) -> int:
 
 
 def cmd_state_command(args) -> int:
-    from hilservo.links import BusLink
+    from hilservo.links import DISABLE, ESTOP, FAULT_RESET, STATE_DISABLED, STATE_FAULT, BusLink
     from hilservo.transport import open_bus
 
-    codes = {"estop": 4, "reset": 3, "disable": 2}
+    codes = {"estop": ESTOP, "reset": FAULT_RESET, "disable": DISABLE}
     bus = open_bus(bus_spec(args))
     try:
         link = BusLink(bus, default_protocol(), 0.1)
-        link.send_command(codes[args.command])
-        want = {"estop": 2, "reset": 0, "disable": 0}[args.command]
-        ok = link.wait_state(want, 1.0, resend=codes[args.command]) if args.command != "estop" else \
-            link.wait_state(want, 1.0)
-    except DriveFault:
-        ok = args.command == "estop"
+        want = {"estop": STATE_FAULT, "reset": STATE_DISABLED, "disable": STATE_DISABLED}[args.command]
+        ok = link.wait_state(want, 1.0, resend=codes[args.command])
     finally:
         bus.shutdown()
     print(f"hilservo {args.command}: {'confirmed by the drive' if ok else 'sent; no drive confirmed it'}")

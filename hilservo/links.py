@@ -164,7 +164,7 @@ class BusLink:
             self.drive_state = self.p.drive_state.decode(msg.data)
             if self.drive_state[0] == want:
                 return True
-            if self.drive_state[0] == STATE_FAULT and want != STATE_FAULT:
+            if self.drive_state[0] == STATE_FAULT and want == STATE_ENABLED:
                 raise DriveFault(f"drive is in FAULT ({self.p.reason_name(self.drive_state[1])}); "
                                  f"clear it with 'hilservo reset'")
         return False

@@ -21,16 +21,11 @@ from hilservo.trajectory import Trajectory
 DRIVE_TIMEOUT_S = 0.02  # no frame at all from the drive for this long: lost (see the drive's watchdog)
 
 
-class RunAborted(Exception):
-    """The loop stopped before the end of the trajectory; the log holds every completed cycle."""
-
-
 @dataclass
 class RunResult:
     cycles: int
     completed: bool
     reason: str = ""
-    realtime: dict = field(default_factory=dict)
     link_counters: dict = field(default_factory=dict)
     drive: dict = field(default_factory=dict)
 

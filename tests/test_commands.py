@@ -1,0 +1,39 @@
+"""The state commands from another terminal: estop, reset, against a running firmware-sim."""
+
+import subprocess
+import sys
+
+import pytest
+
+from hilservo.links import STATE_DISABLED, STATE_ENABLED, STATE_FAULT, BusLink
+from hilservo.processes import start_drive
+from hilservo.protocol import default_protocol
+from hilservo.transport import open_bus
+
+
+def cli(spec, *args):
+    return subprocess.run([sys.executable, "-m", "hilservo", *args, "--interface", spec.interface,
+                           "--channel", spec.channel, "--port", str(spec.options["port"])],
+                          capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.slow
+def test_estop_then_reset(local_bus):
+    drive = start_drive(local_bus, None, "realtime", None)
+    bus = open_bus(local_bus)
+    try:
+        link = BusLink(bus, default_protocol(), 0.1)
+        assert link.wait_state(STATE_ENABLED, 5.0, resend=1)
+        out = cli(local_bus, "estop")
+        assert out.returncode == 0 and "confirmed" in out.stdout, out.stderr
+        assert link.wait_state(STATE_FAULT, 2.0)
+        assert default_protocol().reason_name(link.drive_state[1]) == "ESTOP"
+        with pytest.raises(DriveFault, match="FAULT"):  # ENABLE is refused until a reset
+            link.wait_state(STATE_ENABLED, 0.5, resend=1)
+        out = cli(local_bus, "reset")
+        assert out.returncode == 0 and "confirmed" in out.stdout
+        assert link.wait_state(STATE_DISABLED, 2.0)
+    finally:
+        bus.shutdown()
+        code, stdout, _ = drive.stop()
+    assert code == 0 and '"fault_reason": "NONE"' in stdout
