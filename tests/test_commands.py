@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from hilservo.links import STATE_DISABLED, STATE_ENABLED, STATE_FAULT, BusLink
+from hilservo.links import STATE_DISABLED, STATE_ENABLED, STATE_FAULT, BusLink, DriveFault
 from hilservo.processes import start_drive
 from hilservo.protocol import default_protocol
 from hilservo.transport import open_bus
