@@ -21,6 +21,10 @@ class DriveFault(Exception):
     """The drive reported FAULT (or stopped answering) during a run."""
 
 
+class LinkError(Exception):
+    """The bus failed under the link (interface down, socket error); the message is one line."""
+
+
 class DirectLink:
     """The drive model called in-process at lockstep times k*T (no bus, no wall clock)."""
 
@@ -113,6 +117,12 @@ class BusLink:
             self.counters["stale_encoder"] += 1
 
     def sync(self, counter: int):
+        try:
+            return self._sync(counter)
+        except (can.CanError, OSError) as exc:
+            raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
+
+    def _sync(self, counter: int):
         self.sync_msg.data[0] = counter
         self.bus.send(self.sync_msg)
         end = time.perf_counter() + self.enc_timeout
@@ -139,7 +149,10 @@ class BusLink:
 
     def command(self, counter: int, ux: float, uy: float):
         data = self.p.dac.encode_into(self.dac_msg.data, counter, ux, uy)
-        self.bus.send(self.dac_msg)
+        try:
+            self.bus.send(self.dac_msg)
+        except (can.CanError, OSError) as exc:
+            raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
         _, qx, qy = self.p.dac.decode(data)
         return qx, qy
 

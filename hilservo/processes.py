@@ -21,7 +21,7 @@ class ChildError(Exception):
 class Child:
     """A Python module run as a child process that prints one line containing ``ready`` when listening."""
 
-    def __init__(self, name: str, module: str, args: list[str], ready_timeout_s: float = 30.0,
+    def __init__(self, name: str, module: str, args: list[str], ready_timeout_s: float = 120.0,
                  cpu: int | None = None):
         self.name = name
         pin = (lambda: os.sched_setaffinity(0, {cpu})) if cpu is not None else None

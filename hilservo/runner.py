@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass, field
 
 from hilservo.controllers.base import XYController
-from hilservo.links import DriveFault
+from hilservo.links import DriveFault, LinkError
 from hilservo.signal_log import SignalLog
 from hilservo.trajectory import Trajectory
 
@@ -112,7 +112,7 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
                        (t_enc - t_sync) * 1e6, (t_dac - t_enc) * 1e6, 1.0)
             k += 1
             log.rows_written = k
-    except DriveFault as exc:
+    except (DriveFault, LinkError) as exc:
         reason = str(exc)
     finally:
         signal.signal(signal.SIGINT, previous_handler)

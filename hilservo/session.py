@@ -34,6 +34,7 @@ def default_out_dir() -> Path:
 
 def _finish(out: Path, s: dict, log: SignalLog, title: str) -> dict:
     data = log.data[: log.rows_written]
+    s["signal_log"] = log.storage
     log.to_csv(out / "signals.csv")
     summary.write(s, out / "summary.json")
     if data.shape[0]:

@@ -22,11 +22,17 @@ class SignalLog:
     def __init__(self, rows: int, path: Path | str | None = None):
         self.path = Path(path) if path is not None else None
         shape = (rows, len(COLUMNS))
-        if self.path is None:
-            self.data = np.full(shape, np.nan)
-        else:
-            self.data = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.float64, shape=shape)
-            self.data[:] = np.nan
+        self.storage = "memory"
+        self.data = None
+        if self.path is not None:
+            try:
+                self.data = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.float64, shape=shape)
+                self.storage = "memory-mapped file, written as the loop runs"
+            except OSError:  # some filesystems (9p, some network mounts) cannot map files shared
+                self.storage = "memory, saved at the end (this filesystem cannot memory-map)"
+        if self.data is None:
+            self.data = np.empty(shape)
+        self.data[:] = np.nan
         self.data[:, 0] = -1.0
         self.rows_written = 0
 
@@ -36,6 +42,8 @@ class SignalLog:
     def close(self) -> None:
         if isinstance(self.data, np.memmap):
             self.data.flush()
+        elif self.path is not None:
+            np.save(self.path, self.data)
 
     def to_csv(self, path: Path | str) -> None:
         data = self.data[: self.rows_written]

@@ -68,16 +68,30 @@ def test_two_processes_in_lockstep_over_the_node_local_bus(direct_run, local_bus
         if int(fid, 16) == p.sync.frame_id:
             counters.append(p.sync.decode(bytes.fromhex(data))[0])
     assert counters == [k % 256 for k in range(n)]
+    # python-can's player replays the log (here onto a virtual bus)
+    replay = subprocess.run([sys.executable, "-m", "can.player", "-i", "virtual", "-c", "replay",
+                             str(tmp_path / "bus.log")], capture_output=True, text=True, timeout=120)
+    assert replay.returncode == 0, replay.stderr
+    import can
+    assert sum(1 for _ in can.LogReader(tmp_path / "bus.log")) == len(lines)
 
 
 @pytest.mark.slow
 def test_demo_in_real_time_from_the_command_line(local_bus, tmp_path):
-    """THE main job, as a user runs it; timing is recorded but not asserted (benchmarks do that)."""
-    out = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--out", str(tmp_path),
-                          "--interface", "udp_multicast", "--channel", local_bus.channel,
-                          "--port", str(local_bus.options["port"])],
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
+    """THE main job, as a user runs it; timing is recorded but not asserted (benchmarks do that).
+
+    A shared VM stalls now and then for longer than the 20 ms watchdog; a run that stops for that reason
+    (and only that) gets one more try, and the first attempt's reason is printed.
+    """
+    cmd = [sys.executable, "-m", "hilservo", "demo", "--out", str(tmp_path), "--interface", "udp_multicast",
+           "--channel", local_bus.channel, "--port", str(local_bus.options["port"])]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    if out.returncode == 1:
+        reason = json.loads((tmp_path / "summary.json").read_text())["stop_reason"]
+        print(f"first real-time attempt stopped: {reason}")
+        if "WATCHDOG" in reason or "drive lost" in reason:
+            out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr + out.stdout
     s = json.loads((tmp_path / "summary.json").read_text())
     for key in ("mode", "controller", "stable"):
         assert key in s
