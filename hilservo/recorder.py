@@ -8,7 +8,9 @@ SocketCAN interface, or ``udp0`` for the udp_multicast bus (candump format has n
 from __future__ import annotations
 
 import argparse
+import os
 import signal
+import socket
 import sys
 import time
 
@@ -30,15 +32,36 @@ def main(argv: list[str] | None = None) -> int:
     return run_main("hilservo-recorder", lambda: record(args))
 
 
+RECEIVE_BUFFER_BYTES = 16 << 20
+
+
+def enlarge_receive_buffer(bus, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
+    """Give the bus's socket a large receive buffer, so that a recorder that falls behind for a while (a
+    slow machine, a VM) catches up instead of the kernel dropping frames. Returns the size in effect."""
+    try:
+        sock = socket.socket(fileno=os.dup(bus.fileno()))
+    except (AttributeError, NotImplementedError, OSError, ValueError):
+        return None
+    with sock:
+        for option in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, option, size)
+                break
+            except OSError:
+                continue
+        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
 def record(args) -> int:
     spec = bus_spec(args)
     bus = open_bus(spec)
+    rcvbuf = enlarge_receive_buffer(bus)
     running = [True]
     signal.signal(signal.SIGTERM, lambda *_: running.clear())
     signal.signal(signal.SIGINT, lambda *_: running.clear())
     writer = can.CanutilsLogWriter(args.out, channel=log_channel_name(spec.interface, spec.channel))
     frames = 0
-    print(f"hilservo-recorder: ready on {spec.describe()}", flush=True)
+    print(f"hilservo-recorder: ready on {spec.describe()}, receive buffer {rcvbuf} bytes", flush=True)
     next_flush = time.monotonic() + 0.1
     try:
         while running:
