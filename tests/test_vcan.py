@@ -100,11 +100,17 @@ def test_decoded_frames_equal_the_controllers_log(circle_on_vcan0):
 
 
 def test_the_runs_own_bus_log_matches_candumps(circle_on_vcan0):
-    """python-can's recorder saw exactly what candump saw, and can-utils' log2long reads its file."""
+    """python-can's recorder saw exactly the frames candump saw, and can-utils' log2long reads its file.
+
+    Frame by frame per ID, in order; across IDs the interleaving may differ: vcan has no arbitration, so
+    two frames sent at once by different processes reach different listeners in either order.
+    """
     _, out, log = circle_on_vcan0
     ours = parse_candump(out / "run" / "bus.log")
     theirs = parse_candump(log)
-    assert ours == theirs
+    assert len(ours) == len(theirs)
+    for fid in {f for f, _ in theirs}:
+        assert [d for f, d in ours if f == fid] == [d for f, d in theirs if f == fid], hex(fid)
     if shutil.which("log2long"):
         long = subprocess.run(["log2long"], stdin=open(out / "run" / "bus.log"), capture_output=True,
                               text=True, check=True).stdout.splitlines()
