@@ -28,7 +28,7 @@ def test_python_can_environment_configuration_is_honoured(monkeypatch):
     assert resolve("udp_multicast").interface == "udp_multicast"  # the command line wins
 
 
-@pytest.mark.parametrize("group", ["239.74.163.2", "ff15:7079:7468:6f6e:6465:6d6f:6d63:6173", "ff02::1",
+@pytest.mark.parametrize("group", ["239.1.2.3", "ff15::4853:5256", "ff0e::1", "ff02::1",
                                    "ff05::1234", "224.0.0.1", "not-an-address", "::1"])
 def test_groups_that_could_leave_the_machine_are_refused(group):
     with pytest.raises(BusError) as err:
@@ -78,6 +78,6 @@ def test_udp_traffic_stays_on_this_machine(local_bus):
 
 def test_cli_reports_a_refused_group_in_one_line():
     out = subprocess.run([sys.executable, "-m", "hilservo", "run", "--interface", "udp_multicast",
-                          "--channel", "239.74.163.2"], capture_output=True, text=True, timeout=60)
+                          "--channel", "239.1.2.3"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
