@@ -137,7 +137,7 @@ class DriveNode:
             return
         handler(msg.data, wall)
 
-    def serve(self, until: float = math.inf, spin_s: float = 0.00012) -> None:
+    def serve(self, until: float = math.inf, spin_s: float = 0.00015) -> None:
         """Serve the bus until ``stop()`` (or a signal handler clears ``running``) or wall time ``until``.
 
         In real time, while enabled, the node blocks until ``spin_s`` before the next expected SYNC and

@@ -54,13 +54,21 @@ def cmd_demo(args) -> int:
 
 
 def cmd_run(args) -> int:
+    from hilservo.processes import cpu_plan, start_recorder
     from hilservo.session import run_on_bus
 
     spec = bus_spec(args)
     out = _out_dir(args)
+    out.mkdir(parents=True, exist_ok=True)
     print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
-    s = run_on_bus(spec, _controller_config(args), args.mode, out, idle_poll=args.idle_poll)
+    _, ctl_cpu = cpu_plan()
+    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    try:
+        s = run_on_bus(spec, _controller_config(args), args.mode, out, cpu=ctl_cpu, idle_poll=args.idle_poll)
+    finally:
+        recorder.stop()
     print(summary.format_summary(s))
+    print(f"wrote {out}/summary.json, signals.csv, bus.log, errors.png")
     return 0 if s["completed"] else 1
 
 
