@@ -19,15 +19,30 @@ def test_pd_step_is_backward_difference_pd_plus_coulomb_compensation():
     law = PdZpetcAxis(nominal, traj.pos[0], traj.vel[0], T, 200.0, "backward", friction_v=0.22)
     kp, kd = nominal.jn * 200**2, 2 * nominal.jn * 200 - nominal.bn
     e_prev = 0.0
-    for k, y in [(100, 1e-6), (101, 3e-6), (102, -2e-6), (2000, 0.0)]:
-        law.e_prev = e_prev if k != 2000 else law.e_prev
-        e_prev = law.e_prev
+    for k, y in [(100, 1e-6), (101, 3e-6), (102, -2e-6), (103, 0.0)]:
         u = law.step(k, y, 0.0)
         e = law.r[k] - y
         mu = kp * e + kd * (e - e_prev) / T  # Gc(z) = Kp + Kd (1 - z^-1) / T
         ff = 0.22 * math.copysign(1.0, traj.vel[0][k]) if traj.vel[0][k] else 0.0  # -F_f, eq. (29)
         assert u == pytest.approx(mu + ff, rel=1e-12)
         e_prev = e
+
+
+def test_skipped_cycles_differentiate_over_the_gap():
+    """After cycles without a measurement, the derivative spans the real interval, not one period."""
+    traj = circle(T)
+    nominal = AxisNominal(*PAPER_NOMINAL["x"])
+    law = PdZpetcAxis(nominal, traj.pos[0], traj.vel[0], T)
+    law.step(500, 1e-3, 0.0)
+    e_prev = law.e_prev
+    u = law.step(503, 1.01e-3, 0.0)  # cycles 501 and 502 were skipped
+    e = law.r[503] - 1.01e-3
+    assert u - law.friction_ff[503] == pytest.approx(law.kp * e + law.kd * (e - e_prev) / (3 * T), rel=1e-12)
+    est = VelocityEstimator(T)
+    est.update(0.0)
+    fresh = VelocityEstimator(T)
+    fresh.update(0.0)
+    assert est.update(3e-6, gap=3) == pytest.approx(fresh.update(1e-6))
 
 
 def test_no_friction_compensation_at_rest():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Protocol, Sequence
 
@@ -45,8 +44,10 @@ class VelocityEstimator:
     def reset(self, y0: float) -> None:
         self.y_prev, self.raw_prev, self.v = y0, 0.0, 0.0
 
-    def update(self, y: float) -> float:
-        raw = (y - self.y_prev) / self.period
+    def update(self, y: float, gap: int = 1) -> float:
+        """The estimate after position ``y``, ``gap`` periods after the previous one (1 unless cycles were
+        skipped)."""
+        raw = (y - self.y_prev) / (self.period if gap == 1 else gap * self.period)
         self.v = self.b0 * raw + self.b1 * self.raw_prev - self.a1 * self.v
         self.y_prev, self.raw_prev = y, raw
         return self.v
@@ -73,8 +74,10 @@ class XYController:
         self.resolution = tuple(float(r) for r in resolution_m)
         self.estimators = tuple(VelocityEstimator(period_s, velocity_corner_rad_s) for _ in self.laws)
         self.v = [0.0, 0.0]
+        self.k_prev = -1
 
     def reset(self, counts: Sequence[int] = (0, 0)) -> None:
+        self.k_prev = -1
         for law, est, c, res in zip(self.laws, self.estimators, counts, self.resolution):
             law.reset()
             est.reset(c * res)
@@ -84,11 +87,10 @@ class XYController:
         ex, ey = self.estimators
         yx = cx * self.resolution[0]
         yy = cy * self.resolution[1]
-        vx = ex.update(yx)
-        vy = ey.update(yy)
+        gap = k - self.k_prev if self.k_prev >= 0 else 1
+        self.k_prev = k
+        vx = ex.update(yx, gap)
+        vy = ey.update(yy, gap)
         self.v[0], self.v[1] = vx, vy
         return lx.step(k, yx, vx), ly.step(k, yy, vy)
 
-
-def sign(x: float) -> float:
-    return 0.0 if x == 0.0 else math.copysign(1.0, x)

@@ -33,6 +33,8 @@ class PdZpetcAxis:
         num, den = pd_discrete(self.kp, self.kd, period_s, discretisation)
         self.c0, self.c1 = float(num[0] / den[0]), float(num[1] / den[0])
         self.d1 = float(den[1] / den[0])
+        self.period = period_s
+        self.backward = discretisation == "backward"
         self.zpetc: Zpetc = design_for_pd(nominal.jn, nominal.bn, self.kp, self.kd, period_s, discretisation)
         self.r = self.zpetc.apply(desired_pos).tolist()
         self.friction_ff = (friction_v * np.sign(desired_vel)).tolist()  # -F_f of eq. (29)
@@ -41,9 +43,14 @@ class PdZpetcAxis:
     def reset(self) -> None:
         self.e_prev = 0.0
         self.mu_prev = 0.0
+        self.k_prev = -1
 
     def step(self, k: int, y: float, v: float) -> float:
         e = self.r[k] - y
-        mu = self.c0 * e + self.c1 * self.e_prev - self.d1 * self.mu_prev
-        self.e_prev, self.mu_prev = e, mu
+        gap = k - self.k_prev
+        if gap > 1 and self.backward and self.k_prev >= 0:  # cycles were skipped: differentiate over the gap
+            mu = self.kp * e + self.kd * (e - self.e_prev) / (gap * self.period)
+        else:
+            mu = self.c0 * e + self.c1 * self.e_prev - self.d1 * self.mu_prev
+        self.e_prev, self.mu_prev, self.k_prev = e, mu, k
         return mu + self.friction_ff[k]
