@@ -120,7 +120,10 @@ class BusLink:
         try:
             return self._sync(counter)
         except (can.CanError, OSError) as exc:
-            raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
+            raise self._bus_error(exc) from None
+
+    def _bus_error(self, exc: Exception) -> LinkError:
+        return LinkError(f"bus error on {self.bus.channel_info}: {exc}")
 
     def _sync(self, counter: int):
         self.sync_msg.data[0] = counter
@@ -152,7 +155,7 @@ class BusLink:
         try:
             self.bus.send(self.dac_msg)
         except (can.CanError, OSError) as exc:
-            raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
+            raise self._bus_error(exc) from None
         _, qx, qy = self.p.dac.decode(data)
         return qx, qy
 

@@ -51,6 +51,12 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
     data = log.data
     nan = math.nan
     realtime = pacing == "realtime"
+
+    def missed(j: int, period_error_us: float) -> None:
+        """The row of a cycle without a measurement (skipped slot or ENCODER frame not in time)."""
+        data[j] = (j, j * period, yd_x[j], yd_y[j], rx[j], ry[j], nan, nan, nan, nan, nan, nan, nan, nan,
+                   period_error_us, nan, nan, 0.0)
+
     perf, sleep = time.perf_counter, time.sleep
     interrupted = []
     previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(1))
@@ -73,8 +79,7 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
                 elif remaining < -period:  # woke up too late: skip the slots that have passed
                     late_slots = min(int(-remaining / period), n - k)
                     for j in range(k, k + late_slots):
-                        data[j] = (j, j * period, yd_x[j], yd_y[j], rx[j], ry[j], nan, nan, nan, nan, nan, nan,
-                                   nan, nan, nan, nan, nan, 0.0)
+                        missed(j, nan)
                     overruns += late_slots
                     k += late_slots
                     log.rows_written = k
@@ -89,8 +94,7 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
             counts = link.sync(k & 0xFF)
             t_enc = perf()
             if counts is None:
-                data[k] = (k, k * period, yd_x[k], yd_y[k], rx[k], ry[k], nan, nan, nan, nan, nan, nan, nan,
-                           nan, period_error_us, nan, nan, 0.0)
+                missed(k, period_error_us)
                 k += 1
                 log.rows_written = k
                 silent = link.silent_for()
