@@ -41,6 +41,11 @@ AXIS_FIELDS = {
     "coulomb_friction_v": Field(float, 0.0, 0.0, 10.0),
     "stiction_v": Field(float, 0.0, 0.0, 10.0),
     "amplifier_lag_s": Field(float, 0.0, 0.0, 0.1),
+    "table_fraction": Field(float, 0.0, 0.0, 0.95, "table share of J (two-mass axis; 0: rigid)"),
+    "resonance_hz": Field(float, 0.0, 0.0, 1e4, "coupled mode of a two-mass axis"),
+    "resonance_damping": Field(float, 0.0, 0.0, 2.0, "damping ratio of that mode"),
+    "strengthening_friction_v": Field(float, 0.0, 0.0, 10.0, "velocity-strengthening friction at speed"),
+    "strengthening_speed_m_s": Field(float, 0.001, 1e-6, 1.0, "speed at which it reaches 63 %"),
     "encoder_resolution_m": Field(float, 1e-6, 1e-9, 1e-3),
     "initial_position_m": Field(float, 0.0, -1.0, 1.0),
 }
@@ -118,8 +123,13 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         if a["stiction_v"] < a["coulomb_friction_v"]:
             raise ConfigError(f"{source}: axes.{name}.stiction_v = {a['stiction_v']}: must be >= "
                               f"coulomb_friction_v ({a['coulomb_friction_v']})")
+        if a["table_fraction"] > 0 and a["resonance_hz"] <= 0:
+            raise ConfigError(f"{source}: axes.{name}.resonance_hz: a two-mass axis (table_fraction > 0) needs "
+                              "a positive resonance")
         params.append(AxisParams(a["inertia_v_per_m_s2"], a["damping_v_per_m_s"], a["coulomb_friction_v"],
-                                 a["stiction_v"], a["amplifier_lag_s"], drive["max_substep_s"]))
+                                 a["stiction_v"], a["amplifier_lag_s"], drive["max_substep_s"],
+                                 a["table_fraction"], a["resonance_hz"], a["resonance_damping"],
+                                 a["strengthening_friction_v"], a["strengthening_speed_m_s"]))
         res.append(a["encoder_resolution_m"])
         x0.append(a["initial_position_m"])
     events = []

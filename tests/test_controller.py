@@ -52,13 +52,18 @@ def test_no_friction_compensation_at_rest():
 
 
 def test_velocity_estimate_is_the_filtered_difference():
-    est = VelocityEstimator(T, 3750.0)
-    num, den, _ = signal.cont2discrete(([3750.0], [1, 3750.0]), T, method="bilinear")
+    """Default: v(k) = a v(k-1) + (1 - a) (y(k) - y(k-1)) / T with a = exp(-3750 T) (the DSP's recursive
+    first-order filter); ``bilinear``: the Tustin form of the same filter."""
     y = np.cumsum(np.random.default_rng(1).normal(0, 1e-6, 500))
     raw = np.diff(np.r_[0.0, y]) / T
+    a = math.exp(-3750.0 * T)
+    ref = signal.lfilter([1 - a], [1, -a], raw)
+    est = VelocityEstimator(T, 3750.0)
+    assert np.allclose([est.update(v) for v in y], ref, rtol=1e-12, atol=1e-15)
+    num, den, _ = signal.cont2discrete(([3750.0], [1, 3750.0]), T, method="bilinear")
     ref = signal.lfilter(num.ravel(), den, raw)
-    ours = [est.update(v) for v in y]
-    assert np.allclose(ours, ref, rtol=1e-12, atol=1e-15)
+    est = VelocityEstimator(T, 3750.0, "bilinear")
+    assert np.allclose([est.update(v) for v in y], ref, rtol=1e-12, atol=1e-15)
 
 
 def test_velocity_estimate_settles_on_a_ramp():

@@ -54,7 +54,8 @@ def test_disabled_drive_ignores_commands_and_stays_put():
 def test_on_receipt_switches_at_the_command_time():
     """No friction, no lag: x after one period = response to 0 V for the delay, then u."""
     sc = default_scenario()
-    axes = tuple(dataclasses.replace(a, coulomb=0.0, stiction=0.0, amplifier_lag_s=0.0) for a in sc.axes)
+    axes = tuple(dataclasses.replace(a, coulomb=0.0, stiction=0.0, amplifier_lag_s=0.0, table_fraction=0.0,
+                                      strengthening_v=0.0) for a in sc.axes)
     d, _ = enabled(axes=axes)
     d.on_sync(0, 0.0)
     d.on_dac(0, 1.0, 0.0, 1e-4, 1e-4)
@@ -132,7 +133,8 @@ def test_non_finite_command_faults_instead_of_moving():
 
 def test_disturbance_event_switches_at_its_exact_time():
     sc = default_scenario()
-    axes = tuple(dataclasses.replace(a, coulomb=0.0, stiction=0.0, amplifier_lag_s=0.0) for a in sc.axes)
+    axes = tuple(dataclasses.replace(a, coulomb=0.0, stiction=0.0, amplifier_lag_s=0.0, table_fraction=0.0,
+                                      strengthening_v=0.0) for a in sc.axes)
     d, _ = enabled(axes=axes, events=(Event(0.00025, 0, "disturbance", 1.5),))
     d.on_sync(0, 0.0)
     d.on_sync(1, T)
@@ -156,7 +158,8 @@ def test_disturbance_window_and_overlapping_forces_add():
 def test_cutting_force_ripple_is_integrated():
     """A pure sinusoidal force on a frictionless, lag-free axis: compare with the analytic response."""
     sc = default_scenario()
-    axes = tuple(dataclasses.replace(a, coulomb=0.0, stiction=0.0, amplifier_lag_s=0.0) for a in sc.axes)
+    axes = tuple(dataclasses.replace(a, coulomb=0.0, stiction=0.0, amplifier_lag_s=0.0, table_fraction=0.0,
+                                      strengthening_v=0.0) for a in sc.axes)
     f, amp = 50.0, 1.0
     d, _ = enabled(axes=axes, events=(Event(0.0, 0, "cutting", 0.0, ripple_v=amp, frequency_hz=f),))
     d.on_sync(0, 0.0)

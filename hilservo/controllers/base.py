@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol, Sequence
 
+import numpy as np
 from scipy import signal
 
 PAPER_NOMINAL = {
@@ -29,13 +30,18 @@ class AxisNominal:
 
 class VelocityEstimator:
     """Difference of two consecutive positions through a first-order low-pass at ``corner_rad_s``
-    (Section V-A: 3750 rad/s), discretised with the bilinear transform."""
+    (Section V-A: 3750 rad/s), discretised ``zoh`` (v(k) = a v(k-1) + (1 - a) raw(k), a = e^{-w T}: the
+    recursive filter a DSP runs) or ``bilinear`` (a zero at z = -1 that also removes the Nyquist part)."""
 
     __slots__ = ("b0", "b1", "a1", "period", "y_prev", "raw_prev", "v")
 
-    def __init__(self, period_s: float, corner_rad_s: float = 3750.0):
-        num, den, _ = signal.cont2discrete(([corner_rad_s], [1.0, corner_rad_s]), period_s, method="bilinear")
-        num = num.ravel()
+    def __init__(self, period_s: float, corner_rad_s: float = 3750.0, method: str = "zoh"):
+        if method not in ("zoh", "bilinear"):
+            raise ValueError(f"unknown velocity filter discretisation {method!r} (zoh, bilinear)")
+        num, den, _ = signal.cont2discrete(([corner_rad_s], [1.0, corner_rad_s]), period_s, method=method)
+        num = np.pad(num.ravel(), (2 - num.size, 0))
+        if method == "zoh":  # the sample of raw(k) acts at once (the difference is already a step behind)
+            num = num[::-1]
         self.b0, self.b1 = float(num[0] / den[0]), float(num[1] / den[0])
         self.a1 = float(den[1] / den[0])
         self.period = period_s
@@ -68,11 +74,11 @@ class XYController:
     """
 
     def __init__(self, laws: Sequence[AxisLaw], resolution_m: Sequence[float], period_s: float,
-                 velocity_corner_rad_s: float = 3750.0):
+                 velocity_corner_rad_s: float = 3750.0, velocity_filter: str = "zoh"):
         self.laws = tuple(laws)
         self.name = self.laws[0].name
         self.resolution = tuple(float(r) for r in resolution_m)
-        self.estimators = tuple(VelocityEstimator(period_s, velocity_corner_rad_s) for _ in self.laws)
+        self.estimators = tuple(VelocityEstimator(period_s, velocity_corner_rad_s, velocity_filter) for _ in self.laws)
         self.v = [0.0, 0.0]
         self.k_prev = -1
 

@@ -45,7 +45,8 @@ class PdZpetcAxis:
         self.mu_prev = 0.0
         self.k_prev = -1
 
-    def step(self, k: int, y: float, v: float) -> float:
+    def position_loop(self, k: int, y: float) -> float:
+        """mu(k) = Gc(z) (r - y): the PD position loop on the ZPETC reference (Fig. 1)."""
         e = self.r[k] - y
         gap = k - self.k_prev
         if gap > 1 and self.backward and self.k_prev >= 0:  # cycles were skipped: differentiate over the gap
@@ -53,4 +54,7 @@ class PdZpetcAxis:
         else:
             mu = self.c0 * e + self.c1 * self.e_prev - self.d1 * self.mu_prev
         self.e_prev, self.mu_prev, self.k_prev = e, mu, k
-        return mu + self.friction_ff[k]
+        return mu
+
+    def step(self, k: int, y: float, v: float) -> float:
+        return self.position_loop(k, y) + self.friction_ff[k]
