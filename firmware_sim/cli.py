@@ -9,12 +9,14 @@ import math
 import signal
 import sys
 import time
+from pathlib import Path
 
 from firmware_sim.drive import Drive
 from firmware_sim.node import DriveNode
-from firmware_sim.scenario import builtin_scenario_path, load_scenario
+from firmware_sim.scenario import builtin_scenario_path, experiment_scenario, load_scenario
 from firmware_sim.truth import TruthWriter
 from hilservo import realtime
+from hilservo.configcheck import load_toml
 from hilservo.cliutil import UsageError, add_bus_arguments, bus_spec, run_main
 from hilservo.protocol import default_protocol
 from hilservo.transport import open_bus
@@ -25,6 +27,8 @@ def parser() -> argparse.ArgumentParser:
     add_bus_arguments(ap)
     ap.add_argument("--scenario", default=str(builtin_scenario_path()),
                     help="scenario TOML (default: the paper's X-Y table, %(default)s)")
+    ap.add_argument("--experiment", help="an experiment TOML (hilservo-experiment/1): its scenario plus its "
+                                         "[[events]]; the controller's parts of the file are not read here")
     ap.add_argument("--clock", choices=("realtime", "lockstep"), help="override the scenario's drive.clock")
     ap.add_argument("--apply", choices=("on_receipt", "next_sync"), help="override the scenario's drive.apply")
     ap.add_argument("--truth", help="write the ground-truth CSV here (one row per period)")
@@ -49,7 +53,11 @@ def main(argv: list[str] | None = None) -> int:
 def _serve(args) -> int:
     if args.duration_s is not None and args.duration_s <= 0:
         raise UsageError(f"--duration-s {args.duration_s}: must be positive")
-    sc = load_scenario(args.scenario)
+    if args.experiment:
+        path = Path(args.experiment)
+        sc = experiment_scenario(load_toml(path), str(path), path.parent)
+    else:
+        sc = load_scenario(args.scenario)
     clock = args.clock or sc.clock
     if args.apply:
         sc = dataclasses.replace(sc, apply=args.apply)

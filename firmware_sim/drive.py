@@ -200,7 +200,7 @@ class Drive:
             for ev in self._active:
                 if ev.until_s < t_next:
                     t_next = ev.until_s
-                rippled = rippled or ev.ripple_v != 0.0
+                rippled = rippled or ev.varying
             if rippled and t_next - self.t > self._max_substep:
                 t_next = self.t + self._max_substep
             t_mid = 0.5 * (self.t + t_next)
@@ -215,7 +215,11 @@ class Drive:
         total = 0.0
         for ev in self._active:
             if ev.axis == axis:
-                total += ev.force(t)
+                if ev.milling is not None:
+                    f = ev.milling.on_table(t, self.axes[0].table_v, self.axes[1].table_v)[axis]
+                    total += f / self.sc.force_constant_n_per_v[axis]
+                else:
+                    total += ev.force(t)
         return total
 
     def _fire_due(self) -> None:

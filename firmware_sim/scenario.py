@@ -9,13 +9,17 @@ Schema ``hilservo-scenario/1``::
     [[events]]       at_s, axis, kind, and by kind:
                      "disturbance": force_v (a step) from at_s until until_s (default: for ever)
                      "cutting": force_v mean + ripple_v * sin(2 pi frequency_hz (t - at_s)), the same window
-                     "load": inertia_v_per_m_s2, the axis's new inertia from at_s on
+                     "load": from at_s on, the axis's inertia becomes inertia_v_per_m_s2, or grows by
+                             mass_kg / force_constant_n_per_v (a mass mounted on the table)
+                     "milling": end-milling forces (``firmware_sim.milling``), axis "both": spindle_rpm,
+                             flutes, tool_diameter_mm, axial_depth_mm, radial_depth_mm, until_s
     Forces of overlapping events add up.
 """
 
 from __future__ import annotations
 
 import importlib.resources
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +51,7 @@ AXIS_FIELDS = {
     "strengthening_friction_v": Field(float, 0.0, 0.0, 10.0, "velocity-strengthening friction at speed"),
     "strengthening_speed_m_s": Field(float, 0.001, 1e-6, 1.0, "speed at which it reaches 63 %"),
     "encoder_resolution_m": Field(float, 1e-6, 1e-9, 1e-3),
+    "force_constant_n_per_v": Field(float, 1000.0, 1.0, 1e6, "thrust per volt of command"),
     "initial_position_m": Field(float, 0.0, -1.0, 1.0),
 }
 
@@ -56,14 +61,22 @@ EVENT_FIELDS = {
     "at_s": Field(float, None, 0.0, 1e6),
     "until_s": Field(float, FOREVER_S, 0.0, FOREVER_S),
     "axis": Field(("x", "y", "both"), None),
-    "kind": Field(("disturbance", "cutting", "load"), None),
+    "kind": Field(("disturbance", "cutting", "load", "milling"), None),
     "force_v": Field(float, 0.0, -100.0, 100.0),
     "ripple_v": Field(float, 0.0, 0.0, 100.0),
     "frequency_hz": Field(float, 0.0, 0.0, 1e5),
     "inertia_v_per_m_s2": Field(float, 0.0, 0.0, 1e3),
+    "mass_kg": Field(float, 0.0, 0.0, 1e5),
+    "spindle_rpm": Field(float, 14000.0, 1.0, 1e6),
+    "flutes": Field(int, 2, 1, 64),
+    "tool_diameter_mm": Field(float, 25.4, 0.1, 1000.0),
+    "axial_depth_mm": Field(float, 5.0, 0.0, 1000.0),
+    "radial_depth_mm": Field(float, 0.2, 0.0, 1000.0),
 }
 EVENT_KEYS = {"disturbance": {"force_v", "until_s"}, "cutting": {"force_v", "ripple_v", "frequency_hz", "until_s"},
-              "load": {"inertia_v_per_m_s2"}}
+              "load": {"inertia_v_per_m_s2", "mass_kg"},
+              "milling": {"spindle_rpm", "flutes", "tool_diameter_mm", "axial_depth_mm", "radial_depth_mm",
+                          "until_s"}}
 
 TOP_FIELDS = {
     "schema": Field((SCHEMA,), None),
@@ -81,6 +94,12 @@ class Event:
     until_s: float = FOREVER_S
     ripple_v: float = 0.0
     frequency_hz: float = 0.0
+    milling: object = None  # a firmware_sim.milling.MillingForce for kind "milling"
+
+    @property
+    def varying(self) -> bool:
+        """The force changes within a period (sampled at the middle of short substeps)."""
+        return self.ripple_v != 0.0 or self.milling is not None
 
     def force(self, t: float) -> float:
         if self.ripple_v == 0.0:
@@ -100,6 +119,7 @@ class Scenario:
     lockstep_watchdog_s: float
     axes: tuple[AxisParams, AxisParams]
     encoder_resolution_m: tuple[float, float]
+    force_constant_n_per_v: tuple[float, float]
     initial_position_m: tuple[float, float]
     events: tuple[Event, ...]
     source: str = "<built-in>"
@@ -115,7 +135,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     extra = sorted(set(axes_table) - {"x", "y"})
     if extra:
         raise ConfigError(f"{source}: axes.{extra[0]}: unknown axis (allowed: x, y)")
-    params, res, x0 = [], [], []
+    params, res, x0, kf = [], [], [], []
     for name in ("x", "y"):
         if name not in axes_table:
             raise ConfigError(f"{source}: axes.{name}: missing")
@@ -131,9 +151,17 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                                  a["table_fraction"], a["resonance_hz"], a["resonance_damping"],
                                  a["strengthening_friction_v"], a["strengthening_speed_m_s"]))
         res.append(a["encoder_resolution_m"])
+        kf.append(a["force_constant_n_per_v"])
         x0.append(a["initial_position_m"])
+    events = parse_events(data.get("events", []), params, kf, source)
+    return Scenario(top["name"], top["description"], drive["period_s"], drive["clock"], drive["apply"],
+                    drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
+                    tuple(params), tuple(res), tuple(kf), tuple(x0), tuple(events), source)
+
+
+def parse_events(raw_events, params, kf, source: str) -> list[Event]:
+    """The ``[[events]]`` of a scenario or an experiment file, validated, by start time."""
     events = []
-    raw_events = data.get("events", [])
     if not isinstance(raw_events, list):
         raise ConfigError(f"{source}: events: must be an array of tables ([[events]])")
     for i, raw in enumerate(raw_events):
@@ -144,19 +172,32 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
             if stray:
                 raise ConfigError(f"{where}.{stray[0]}: not a key of a {e['kind']} event "
                                   f"(allowed: {', '.join(sorted(EVENT_KEYS[e['kind']]))})")
-        if e["kind"] == "load" and e["inertia_v_per_m_s2"] <= 0:
-            raise ConfigError(f"{where}.inertia_v_per_m_s2: a load event needs a positive inertia")
+        if e["kind"] == "load" and (e["inertia_v_per_m_s2"] > 0) == (e["mass_kg"] > 0):
+            raise ConfigError(f"{where}: a load event needs exactly one of inertia_v_per_m_s2 and mass_kg > 0")
         if e["kind"] == "cutting" and e["ripple_v"] > 0 and e["frequency_hz"] <= 0:
             raise ConfigError(f"{where}.frequency_hz: a cutting force with ripple needs a positive frequency")
+        if e["kind"] == "milling" and e["axis"] != "both":
+            raise ConfigError(f"{where}.axis = {e['axis']!r}: a milling force acts on both axes (\"both\")")
+        if e["kind"] == "milling" and e["radial_depth_mm"] > e["tool_diameter_mm"]:
+            raise ConfigError(f"{where}.radial_depth_mm = {e['radial_depth_mm']}: must not exceed the tool "
+                              f"diameter ({e['tool_diameter_mm']})")
         if e["until_s"] <= e["at_s"]:
             raise ConfigError(f"{where}.until_s = {e['until_s']}: must be after at_s ({e['at_s']})")
-        value = e["inertia_v_per_m_s2"] if e["kind"] == "load" else e["force_v"]
+        milling = None
+        if e["kind"] == "milling":
+            from firmware_sim.milling import EndMill, MillingForce
+
+            milling = MillingForce(EndMill(e["spindle_rpm"], e["flutes"], e["tool_diameter_mm"],
+                                           e["axial_depth_mm"], e["radial_depth_mm"]))
         for axis in ((0, 1) if e["axis"] == "both" else (("x", "y").index(e["axis"]),)):
-            events.append(Event(e["at_s"], axis, e["kind"], value, e["until_s"], e["ripple_v"], e["frequency_hz"]))
+            if e["kind"] == "load":
+                value = e["inertia_v_per_m_s2"] or params[axis].inertia + e["mass_kg"] / kf[axis]
+            else:
+                value = e["force_v"]
+            events.append(Event(e["at_s"], axis, e["kind"], value, e["until_s"], e["ripple_v"], e["frequency_hz"],
+                                milling))
     events.sort(key=lambda ev: ev.at_s)
-    return Scenario(top["name"], top["description"], drive["period_s"], drive["clock"], drive["apply"],
-                    drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
-                    tuple(params), tuple(res), tuple(x0), tuple(events), source)
+    return events
 
 
 def load_scenario(path: Path | str) -> Scenario:
@@ -169,3 +210,26 @@ def builtin_scenario_path(name: str = "paper_xy") -> Path:
 
 def default_scenario() -> Scenario:
     return load_scenario(builtin_scenario_path())
+
+
+def resolve_scenario(name: str, base_dir: Path) -> Path:
+    """A built-in scenario's name (``paper_xy``) or a path, relative to ``base_dir``."""
+    if name.endswith(".toml") or "/" in name:
+        return (base_dir / name).resolve()
+    path = builtin_scenario_path(name)
+    if not path.exists():
+        raise ConfigError(f"scenario {name!r}: no such built-in scenario (and not a .toml path)")
+    return path
+
+
+def experiment_scenario(data: dict, source: str, base_dir: Path) -> Scenario:
+    """The machine of an experiment file: its ``scenario`` plus the experiment's own ``[[events]]``
+    (conditions such as a disturbance, a load or a cut; never different machine parameters)."""
+    name = data.get("scenario")
+    if not isinstance(name, str):
+        raise ConfigError(f"{source}: scenario: missing (a built-in name such as 'paper_xy', or a path)")
+    sc = load_scenario(resolve_scenario(name, base_dir))
+    params = list(sc.axes)
+    extra = parse_events(data.get("events", []), params, list(sc.force_constant_n_per_v), source)
+    events = tuple(sorted(sc.events + tuple(extra), key=lambda ev: ev.at_s))
+    return dataclasses.replace(sc, events=events, source=f"{sc.source} + {source}")

@@ -19,7 +19,9 @@ MODES = ("realtime", "lockstep")
 
 
 def _controller_arguments(ap: argparse.ArgumentParser) -> None:
-    g = ap.add_argument_group("controller (PD + ZPETC, paper Section V-C-1)")
+    g = ap.add_argument_group("controller (PD + ZPETC of Section V-C-1; DOB and ARC on top of it)")
+    g.add_argument("--controller", choices=("pd", "dob", "arc"), default="pd",
+                   help="pd (default), dob (Section II, tau = 0.006 s) or arc (Section III, K = 350 J_id)")
     g.add_argument("--wn", type=float, default=200.0, help="PD corner frequency, rad/s (default 200)")
     g.add_argument("--pd-discretisation", choices=("backward", "bilinear"), default="backward",
                    help="derivative as backward difference (default) or bilinear (pole at z = -1)")
@@ -30,7 +32,7 @@ def _controller_arguments(ap: argparse.ArgumentParser) -> None:
 def _controller_config(args) -> ControllerConfig:
     if not 1.0 <= args.wn <= 20000.0:
         raise UsageError(f"--wn {args.wn:g}: must be in [1, 20000] rad/s")
-    return ControllerConfig(wn=args.wn, discretisation=args.pd_discretisation,
+    return ControllerConfig(name=args.controller, wn=args.wn, discretisation=args.pd_discretisation,
                             friction_compensation=not args.no_friction_compensation)
 
 
@@ -118,6 +120,39 @@ def cmd_state_command(args) -> int:
     return 0 if ok else 1
 
 
+def cmd_experiment(args) -> int:
+    from hilservo.experiment import builtin_experiment, load_experiment
+    from hilservo.table import run_experiment
+
+    exp = load_experiment(args.file) if args.file else builtin_experiment(args.set)
+    if args.controller not in exp.controllers:
+        print(f"hilservo experiment: note: the paper ran set {exp.set} with {', '.join(exp.controllers)} only")
+    out = _out_dir(args)
+    spec = bus_spec(args) if args.mode != "direct" else None
+    print(f"hilservo experiment: {exp.title}, {args.controller}, mode {args.mode}; results in {out}/", flush=True)
+    s = run_experiment(exp, args.controller, args.mode, out, spec)
+    print(summary.format_summary(s))
+    print(f"wrote {out}/summary.json, signals.csv, errors.png")
+    return 0 if s["completed"] else 1
+
+
+def cmd_table(args) -> int:
+    from hilservo.table import format_table, run_table, table_json
+
+    out = Path(args.out) if args.out else None
+    if out is None and args.mode != "direct":
+        out = _out_dir(args)
+    spec = bus_spec(args) if args.mode != "direct" else None
+    result = run_table(args.number, args.mode, out, spec, progress=not args.no_progress)
+    print(format_table(result))
+    print(f"{sum(len(r) for r in result['sets'].values())} runs in {result['seconds']:.1f} s"
+          + (f"; runs and figures in {out}/" if out else ""))
+    if args.json:
+        Path(args.json).write_text(json.dumps(table_json(result), indent=2, default=float) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hilservo", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -147,6 +182,27 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results folder (default: print only)")
     p.add_argument("--scenario", help="emulator scenario TOML")
     p.set_defaults(func=cmd_direct)
+
+    p = sub.add_parser("experiment", help="one of the paper's experiments (Sets 1-8) with one controller")
+    add_bus_arguments(p)
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--set", type=int, choices=range(1, 9), metavar="N", help="the paper's set, 1-8")
+    which.add_argument("--file", help="an experiment TOML (hilservo-experiment/1) of your own")
+    p.add_argument("--controller", choices=("pd", "dob", "arc"), required=True)
+    p.add_argument("--mode", choices=("direct", "lockstep", "realtime"), default="direct",
+                   help="direct (default: in-process, no bus), lockstep (firmware-sim over the bus, one period "
+                        "per SYNC) or realtime")
+    p.add_argument("--out", help="results folder (default runs/<timestamp>)")
+    p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser("table", help="rerun Table I or II of the paper and print it beside the paper's")
+    add_bus_arguments(p)
+    p.add_argument("number", type=int, choices=(1, 2))
+    p.add_argument("--mode", choices=("direct", "lockstep", "realtime"), default="direct")
+    p.add_argument("--json", help="write sets.<set>.<controller> -> summary here")
+    p.add_argument("--out", help="write every run and the figures here (default for bus modes: runs/<timestamp>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("busload", help="worst-case bus load of one cycle, from the DBC")
     p.add_argument("--bitrate", type=int, default=1_000_000)

@@ -19,13 +19,18 @@ class ConfigError(Exception):
 
 @dataclass(frozen=True)
 class Field:
-    kind: type | tuple  # float, int, str, bool, or a tuple of allowed strings
+    kind: type | tuple | str  # float, int, str, bool, a tuple of allowed strings, or "pair" ([x, y] floats)
     default: Any = None  # None means required
     lo: float | None = None
     hi: float | None = None
     doc: str = ""
 
     def check(self, where: str, value: Any) -> Any:
+        if self.kind == "pair":  # [x, y]: two numbers, each in range
+            if not isinstance(value, list) or len(value) != 2:
+                raise ConfigError(f"{where} = {value!r}: must be a pair [x, y] of numbers{self._range()}")
+            scalar = Field(float, None, self.lo, self.hi)
+            return tuple(scalar.check(f"{where}[{i}]", v) for i, v in enumerate(value))
         if isinstance(self.kind, tuple):
             if value not in self.kind:
                 raise ConfigError(f"{where} = {value!r}: must be one of {', '.join(map(repr, self.kind))}")

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import importlib.resources
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
+from firmware_sim.scenario import Scenario, experiment_scenario
 from hilservo import PERIOD_S
+from hilservo.configcheck import ConfigError, Field, check_table, load_toml
 from hilservo.controllers import AxisNominal, XYController
 from hilservo.controllers.arc import GeneralArcAxis
 from hilservo.controllers.base import PAPER_FRICTION_V, PAPER_NOMINAL
 from hilservo.controllers.dob import PAPER_TAU_S, DobAxis
 from hilservo.controllers.pd import PdZpetcAxis
-from hilservo.trajectory import Trajectory, circle
+from hilservo.trajectory import Trajectory, circle, tangent_circle
 
 CONTROLLERS = ("pd", "dob", "arc")
 Pair = tuple[float, float]
@@ -65,6 +69,7 @@ def build_axis(cfg: ControllerConfig, i: int, traj: Trajectory):
         return GeneralArcAxis(*args, k=cfg.k_per_j * jref, gamma=cfg.gamma_per_j * jref,
                               d_bounds=cfg.d_bounds_v, k1=cfg.k1, p1=cfg.p1,
                               j_bounds=cfg.j_bounds[i] if cfg.j_bounds else None, gamma_j=cfg.gamma_j[i],
+                              gain_reference_j=jref,
                               robust=cfg.robust, k_s=cfg.k_s, eps=cfg.eps)
     raise ValueError(f"unknown controller {cfg.name!r} ({', '.join(CONTROLLERS)})")
 
@@ -76,3 +81,126 @@ def build_controller(cfg: ControllerConfig, traj: Trajectory) -> XYController:
 
 def paper_circle() -> Trajectory:
     return circle(PERIOD_S)
+
+
+# -- experiment files (hilservo-experiment/1) ---------------------------------------------------------
+
+EXPERIMENT_SCHEMA = "hilservo-experiment/1"
+SETS = tuple(range(1, 9))
+
+TOP_FIELDS = {
+    "schema": Field((EXPERIMENT_SCHEMA,), None),
+    "set": Field(int, None, 1, 99),
+    "name": Field(str, None),
+    "title": Field(str, ""),
+    "description": Field(str, ""),
+    "paper": Field(str, ""),
+    "table": Field(int, 0, 0, 2),
+    "scenario": Field(str, None),
+}
+TRAJECTORY_FIELDS = {
+    "kind": Field(("circle", "tangent_circle"), None),
+    "radius_m": Field(float, 0.02, 1e-4, 1.0),
+    "feed_m_per_min": Field(float, 7.0, 0.01, 100.0),
+    "ramp_s": Field(float, 0.0, 0.0, 10.0, "0: the kind's default (0.26 s circle, 0.35 s tangent_circle)"),
+    "dwell_s": Field(float, -1.0, -1.0, 10.0, "-1: the kind's default (0.16 s, 0.1 s)"),
+}
+CONTROLLER_FIELDS = {
+    "friction_compensation": Field(bool, True),
+    "nominal_inertia_ratio": Field("pair", (1.0, 1.0), 0.01, 100.0, "Jn / J_id per axis"),
+    "wn_rad_s": Field(float, 200.0, 1.0, 20000.0),
+    "discretisation": Field(("backward", "bilinear"), "backward"),
+    "velocity_filter": Field(("zoh", "bilinear"), "zoh"),
+}
+DOB_FIELDS = {"tau_s": Field(float, PAPER_TAU_S, 1e-5, 1.0)}
+ARC_FIELDS = {
+    "k_per_j": Field(float, 350.0, 0.0, 1e5, "K / J_id"),
+    "gamma_per_j": Field(float, 5000.0, 0.0, 1e7, "Gamma / J_id"),
+    "d_bounds_v": Field("pair", (-2.0, 2.0), -10.0, 10.0),
+    "inertia_adaptation": Field(bool, False),
+    "gamma_j": Field("pair", (7500.0, 7000.0), 0.0, 1e7),
+    "j_bounds_ratio": Field("pair", (1.0 / 3.0, 1.0), 0.01, 100.0, "[J_m, J_M] / J_id"),
+}
+
+
+@dataclass(frozen=True)
+class Experiment:
+    set: int
+    name: str
+    title: str
+    description: str
+    paper: str
+    table: int
+    controllers: tuple[str, ...]
+    trajectory: dict
+    controller: dict
+    dob: dict
+    arc: dict
+    path: Path
+    data: dict  # the raw file, for the emulator's part (scenario and events)
+
+    def scenario(self) -> Scenario:
+        return experiment_scenario(self.data, str(self.path), self.path.parent)
+
+    def trajectory_(self) -> Trajectory:
+        t = self.trajectory
+        feed = t["feed_m_per_min"] / 60.0
+        if t["kind"] == "circle":
+            return circle(PERIOD_S, t["radius_m"], feed, t["ramp_s"] or 0.26,
+                          0.16 if t["dwell_s"] < 0 else t["dwell_s"])
+        return tangent_circle(PERIOD_S, t["radius_m"], feed, t["ramp_s"] or 0.35,
+                              0.1 if t["dwell_s"] < 0 else t["dwell_s"])
+
+    def controller_config(self, name: str) -> ControllerConfig:
+        if name not in CONTROLLERS:
+            raise ConfigError(f"controller {name!r}: unknown (allowed: {', '.join(CONTROLLERS)})")
+        c, arc = self.controller, self.arc
+        jid = (PAPER_NOMINAL["x"][0], PAPER_NOMINAL["y"][0])
+        nominal = tuple((jid[i] * c["nominal_inertia_ratio"][i], PAPER_NOMINAL["xy"[i]][1]) for i in range(2))
+        adapt = name == "arc" and arc["inertia_adaptation"]
+        return ControllerConfig(
+            name=name, wn=c["wn_rad_s"], discretisation=c["discretisation"],
+            friction_compensation=c["friction_compensation"], nominal=nominal,
+            velocity_filter=c["velocity_filter"], tau_s=self.dob["tau_s"], gain_reference_j=jid,
+            k_per_j=arc["k_per_j"], gamma_per_j=arc["gamma_per_j"], d_bounds_v=arc["d_bounds_v"],
+            gamma_j=arc["gamma_j"] if adapt else (0.0, 0.0),
+            j_bounds=tuple((jid[i] * arc["j_bounds_ratio"][0], jid[i] * arc["j_bounds_ratio"][1])
+                           for i in range(2)) if adapt else None)
+
+
+def load_experiment(path: Path | str) -> Experiment:
+    path = Path(path)
+    data = load_toml(path)
+    src = str(path)
+    top = check_table(src, {k: v for k, v in data.items()
+                            if k not in ("trajectory", "controller", "events", "controllers")}, TOP_FIELDS)
+    names = data.get("controllers", list(CONTROLLERS))
+    if not isinstance(names, list) or not names or any(n not in CONTROLLERS for n in names):
+        raise ConfigError(f"{src}: controllers = {names!r}: must be a list of {', '.join(CONTROLLERS)}")
+    traj = check_table(f"{src}: trajectory", data.get("trajectory", {}), TRAJECTORY_FIELDS)
+    ctl_raw = dict(data.get("controller", {}))
+    dob = check_table(f"{src}: controller.dob", ctl_raw.pop("dob", {}), DOB_FIELDS)
+    arc = check_table(f"{src}: controller.arc", ctl_raw.pop("arc", {}), ARC_FIELDS)
+    ctl = check_table(f"{src}: controller", ctl_raw, CONTROLLER_FIELDS)
+    if arc["d_bounds_v"][0] >= arc["d_bounds_v"][1] or arc["j_bounds_ratio"][0] > arc["j_bounds_ratio"][1]:
+        raise ConfigError(f"{src}: controller.arc: bounds must be [lower, upper] with lower < upper")
+    exp = Experiment(top["set"], top["name"], top["title"], top["description"], top["paper"], top["table"],
+                     tuple(names), traj, ctl, dob, arc, path, data)
+    exp.scenario()  # validate the emulator's part now
+    for n in names:
+        r = ctl["nominal_inertia_ratio"]
+        lo, hi = arc["j_bounds_ratio"]
+        if n == "arc" and arc["inertia_adaptation"] and not all(lo - 1e-9 <= x <= hi + 1e-9 for x in r):
+            raise ConfigError(f"{src}: controller.arc.j_bounds_ratio = [{lo:g}, {hi:g}]: must contain the "
+                              f"nominal_inertia_ratio (J_hat(0) = Jn)")
+    return exp
+
+
+def builtin_experiment_path(set_number: int) -> Path:
+    return Path(str(importlib.resources.files("hilservo.experiments").joinpath(f"set{set_number}.toml")))
+
+
+def builtin_experiment(set_number: int) -> Experiment:
+    if set_number not in SETS:
+        raise ConfigError(f"--set {set_number}: no such experiment (1-8)")
+    return load_experiment(builtin_experiment_path(set_number))

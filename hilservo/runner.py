@@ -46,7 +46,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
     n = traj.cycles
     period = traj.period_s
     yd_x, yd_y = traj.pos[0].tolist(), traj.pos[1].tolist()
-    rx, ry = controller.laws[0].r, controller.laws[1].r
+    law_x, law_y = controller.laws
+    rx, ry = law_x.r, law_y.r
     res_x, res_y = controller.resolution
     data = log.data
     nan = math.nan
@@ -55,7 +56,7 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
     def missed(j: int, period_error_us: float) -> None:
         """The row of a cycle without a measurement (skipped slot or ENCODER frame not in time)."""
         data[j] = (j, j * period, yd_x[j], yd_y[j], rx[j], ry[j], nan, nan, nan, nan, nan, nan, nan, nan,
-                   period_error_us, nan, nan, 0.0)
+                   period_error_us, nan, nan, 0.0, nan, nan, nan, nan)
 
     perf, sleep = time.perf_counter, time.sleep
     interrupted = []
@@ -113,7 +114,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
             t_dac = perf()
             data[k] = (k, k * period, yd_x[k], yd_y[k], rx[k], ry[k], cx, cy, controller.v[0],
                        controller.v[1], ux, uy, yd_x[k] - cx * res_x, yd_y[k] - cy * res_y, period_error_us,
-                       (t_enc - t_sync) * 1e6, (t_dac - t_enc) * 1e6, 1.0)
+                       (t_enc - t_sync) * 1e6, (t_dac - t_enc) * 1e6, 1.0, law_x.d_hat, law_y.d_hat,
+                       law_x.j_hat, law_y.j_hat)
             k += 1
             log.rows_written = k
     except (DriveFault, LinkError) as exc:

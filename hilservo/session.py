@@ -103,8 +103,10 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
 
 
 def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime", scenario: str | None = None,
-         idle_poll: bool = False, drive_spin_us: float | None = None) -> dict:
-    """Start firmware-sim and a bus recorder as child processes, run the circle, stop all, merge."""
+         idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
+         traj: Trajectory | None = None) -> dict:
+    """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
+    merge. ``experiment``: the drive runs that experiment file's scenario and events."""
     if scenario is not None:
         load_scenario(scenario)  # validate here, for a one-line error before anything starts
     out.mkdir(parents=True, exist_ok=True)
@@ -113,6 +115,8 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime"
     drive = None
     try:
         extra = [] if drive_spin_us is None else ["--spin-us", str(drive_spin_us)]
+        if experiment is not None:
+            extra += ["--experiment", str(experiment)]
         drive = start_drive(spec, scenario, mode, out / "truth.csv", drive_cpu, extra)
 
         def stop_drive() -> dict:
@@ -121,7 +125,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime"
             report["exit_code"] = code
             return report
 
-        s = run_on_bus(spec, cfg, mode, out, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
+        s = run_on_bus(spec, cfg, mode, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
                        drive_stopper=stop_drive)
     finally:
         if drive is not None and drive.alive():

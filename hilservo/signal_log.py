@@ -14,6 +14,7 @@ import numpy as np
 COLUMNS = (
     "cycle", "t_s", "yd_x_m", "yd_y_m", "r_x_m", "r_y_m", "x_count", "y_count", "v_x_m_s", "v_y_m_s",
     "u_x_v", "u_y_v", "e_x_m", "e_y_m", "period_error_us", "enc_wait_us", "compute_us", "enc_ok",
+    "dhat_x_v", "dhat_y_v", "jhat_x", "jhat_y",
 )
 INDEX = {name: i for i, name in enumerate(COLUMNS)}
 

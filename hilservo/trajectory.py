@@ -88,3 +88,40 @@ def repeated(traj: Trajectory, seconds: float) -> Trajectory:
     pos = np.tile(traj.pos, reps)[:, :n]
     vel = np.tile(traj.vel, reps)[:, :n]
     return Trajectory(traj.period_s, np.arange(n) * traj.period_s, pos, vel, f"{traj.name}, repeated {seconds:g} s")
+
+
+def tangent_circle(period_s: float = 0.0004, radius_m: float = 0.02, feed_m_per_s: float = 7.0 / 60.0,
+                   ramp_s: float = 0.35, dwell_s: float = 0.1) -> Trajectory:
+    """The Fig. 9 path: a straight acceleration segment along +Y, tangent to the circle at its +X point,
+    one circle counter-clockwise at the constant feed, then a straight deceleration segment along +Y.
+
+    On the lines the speed follows the septic smoothstep (so Y's acceleration is continuous); entering and
+    leaving the circle, X's acceleration jumps between 0 and the centripetal feed^2 / radius, which is the
+    discontinuity of Section V-D (at about 0.35 s and 1.42 s for the paper's circle).
+    """
+    if min(period_s, radius_m, feed_m_per_s, ramp_s) <= 0 or dwell_s < 0:
+        raise ValueError("period, radius, feed and ramp must be positive; dwell non-negative")
+    f, r = feed_m_per_s, radius_m
+    ramp_len = f * ramp_s / 2.0
+    circle_s = 2 * math.pi * r / f
+    end_s = 2 * ramp_s + circle_s
+    n = int(round((end_s + dwell_s) / period_s)) + 1
+    t = np.arange(n) * period_s
+    pos = np.empty((2, n))
+    vel = np.empty((2, n))
+    a = t < ramp_s  # accelerating along +Y towards (r, 0)
+    s, integral = _smoothstep7(t[a] / ramp_s)
+    pos[0, a], pos[1, a] = r, -ramp_len + f * ramp_s * integral
+    vel[0, a], vel[1, a] = 0.0, f * s
+    c = (t >= ramp_s) & (t < ramp_s + circle_s)
+    theta = f * (t[c] - ramp_s) / r
+    pos[0, c], pos[1, c] = r * np.cos(theta), r * np.sin(theta)
+    vel[0, c], vel[1, c] = -f * np.sin(theta), f * np.cos(theta)
+    d = t >= ramp_s + circle_s  # decelerating along +Y, mirror image of the first segment
+    tau = np.clip((t[d] - ramp_s - circle_s) / ramp_s, 0.0, 1.0)
+    s, integral = _smoothstep7(1.0 - tau)
+    pos[0, d], pos[1, d] = r, ramp_len - f * ramp_s * integral
+    vel[0, d], vel[1, d] = 0.0, f * s
+    pos -= np.array([[r], [-ramp_len]])  # relative to the start
+    return Trajectory(period_s, t, pos, vel,
+                      f"lines tangent to a circle r={r * 1e3:g} mm, {f * 60:g} m/min")

@@ -25,6 +25,8 @@ def pd_gains(nominal: AxisNominal, wn: float) -> tuple[float, float]:
 
 class PdZpetcAxis:
     name = "pd"
+    d_hat = float("nan")  # the disturbance estimate (V) of the laws that have one, for the signal log
+    j_hat = float("nan")  # the inertia estimate (V/(m/s^2)) of the adaptive law
 
     def __init__(self, nominal: AxisNominal, desired_pos: np.ndarray, desired_vel: np.ndarray, period_s: float,
                  wn: float = 200.0, discretisation: str = "backward", friction_v: float = 0.0):
