@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,6 +28,10 @@ def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: 
     """One run; ``out`` gets summary.json, the signals and errors.png (direct mode without ``out``: none)."""
     cfg = exp.controller_config(controller)
     traj = exp.trajectory_()
+    injected = [ev for ev in exp.scenario().events if ev.kind == "disturbance"]
+    if mode == "direct" and out is None and injected:
+        with tempfile.TemporaryDirectory() as tmp:  # the amplifier-input indexes need the signals
+            return run_experiment(exp, controller, mode, Path(tmp), bus)
     if mode == "direct":
         s = run_direct(cfg, exp.scenario(), traj, out)
     elif mode in ("lockstep", "realtime"):
@@ -35,8 +40,7 @@ def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: 
         s = demo(bus, cfg, out, mode, experiment=exp.path, traj=traj)
     else:
         raise ValueError(f"unknown mode {mode!r} ({', '.join(MODES)})")
-    injected = [ev for ev in exp.scenario().events if ev.kind == "disturbance"]
-    if injected and out is not None:
+    if injected:
         s["axes_amplifier_input"] = amplifier_input_indexes(SignalLog.load(out / "signals.npy"), injected)
     s["experiment"] = {"set": exp.set, "name": exp.name, "title": exp.title, "file": str(exp.path),
                        "trajectory": traj.name, "paper": exp.paper}

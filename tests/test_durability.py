@@ -16,7 +16,7 @@ CHILD = textwrap.dedent("""
     from hilservo.signal_log import SignalLog
     log = SignalLog(10000, sys.argv[1])
     for k in range(10000):
-        log.data[k] = (k,) + (float(k),) * 17
+        log.data[k] = (k,) + (float(k),) * (log.data.shape[1] - 1)
         log.rows_written = k + 1
         if k == 2500:
             print("half", flush=True)
