@@ -94,6 +94,12 @@ def cmd_busload(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.direct:
+        from hilservo.bench_direct import bench_direct, format_bench_direct
+
+        result = bench_direct()
+        print(json.dumps(result, indent=2) if args.json else format_bench_direct(result))
+        return 0
     from hilservo.bench import bench, format_bench
 
     if not 0.5 <= args.seconds <= 600:
@@ -153,6 +159,16 @@ def cmd_table(args) -> int:
     return 0
 
 
+def cmd_claims(args) -> int:
+    from hilservo.claims import check, format_claims
+    from hilservo.table import run_table
+
+    tables = {n: run_table(n, progress=not args.no_progress) for n in (1, 2)}
+    results = check(tables)
+    print(format_claims(results, only_failed=not args.all))
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hilservo", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -204,6 +220,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_table)
 
+    p = sub.add_parser("claims", help="rerun both tables (direct) and check Section V's claims and tolerances")
+    p.add_argument("--all", action="store_true", help="list the met claims too")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_claims)
+
     p = sub.add_parser("busload", help="worst-case bus load of one cycle, from the DBC")
     p.add_argument("--bitrate", type=int, default=1_000_000)
     p.add_argument("--json", action="store_true")
@@ -214,6 +235,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
+    p.add_argument("--direct", action="store_true",
+                   help="instead: the speed of direct mode (compiled vs plain-Python plant) and of both tables")
     p.set_defaults(func=cmd_bench)
 
     for name, text in (("estop", "emergency stop: the drive disables at once"),
