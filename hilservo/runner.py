@@ -39,6 +39,9 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
     one). The drive counts as lost only when nothing at all came from it for ``drive_timeout_s``: a drive
     that answers late is slow, not gone.
 
+    A non-finite command (NaN or inf from the control law) is never sent: the run stops at that cycle
+    with the reason, and the link's stop disables the drive.
+
     In real time a loop that wakes up more than a period late does not send the SYNCs it missed in a
     burst: it skips those slots (logged with ``enc_ok = 0``, counted as ``overruns``) and carries on at
     the current one, as a time master must.
@@ -110,6 +113,13 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
             cx -= origin[0]
             cy -= origin[1]
             ux, uy = controller.step(k, cx, cy)
+            if not (-1e300 < ux < 1e300 and -1e300 < uy < 1e300):  # NaN fails both comparisons
+                missed(k, period_error_us)
+                k += 1
+                log.rows_written = k
+                reason = (f"controller produced a non-finite command (x {ux!r}, y {uy!r}) at cycle {k - 1}: "
+                          "not sent; the drive was disabled")
+                break
             ux, uy = link.command(k & 0xFF, ux, uy)
             t_dac = perf()
             data[k] = (k, k * period, yd_x[k], yd_y[k], rx[k], ry[k], cx, cy, controller.v[0],

@@ -65,3 +65,25 @@ def test_direct_runs_are_deterministic():
     a = run_direct(ControllerConfig())
     b = run_direct(ControllerConfig())
     assert a["axes"] == b["axes"]
+
+
+def test_a_non_finite_command_is_never_sent(tmp_path):
+    """A control law that returns NaN stops the run at that cycle with the reason; the drive never sees
+    the value (no BAD_COMMAND), ends DISABLED, and the log keeps every cycle before it."""
+    from hilservo.experiment import build_controller, paper_circle
+    from hilservo.links import DirectLink
+    from hilservo.protocol import default_protocol
+    from hilservo.runner import run_cycles
+    from hilservo.signal_log import SignalLog
+    from firmware_sim.drive import DISABLED, Drive
+
+    traj = paper_circle()
+    ctl = build_controller(ControllerConfig(name="arc"), traj)
+    step = ctl.laws[1].step
+    ctl.laws[1].step = lambda k, y, v: float("nan") if k == 700 else step(k, y, v)
+    drive = Drive(default_scenario())
+    log = SignalLog(traj.cycles)
+    result = run_cycles(ctl, traj, DirectLink(drive, default_protocol(), traj.period_s, 1e-4), log)
+    assert not result.completed and "non-finite command" in result.reason and "cycle 700" in result.reason
+    assert drive.counters["bad_commands"] == 0 and drive.state == DISABLED
+    assert result.cycles == 701 and np.all(np.isfinite(log.data[:700, 10:12]))
