@@ -31,6 +31,9 @@ def parser() -> argparse.ArgumentParser:
                                          "[[events]]; the controller's parts of the file are not read here")
     ap.add_argument("--clock", choices=("realtime", "lockstep"), help="override the scenario's drive.clock")
     ap.add_argument("--apply", choices=("on_receipt", "next_sync"), help="override the scenario's drive.apply")
+    ap.add_argument("--watchdog-periods", type=int, default=None,
+                    help="override the scenario's drive.watchdog_periods (fault after this many periods "
+                         "without a command; 3 = 1.2 ms)")
     ap.add_argument("--truth", help="write the ground-truth CSV here (one row per period)")
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds")
     ap.add_argument("--rt-priority", type=int, default=0,
@@ -61,6 +64,10 @@ def _serve(args) -> int:
     clock = args.clock or sc.clock
     if args.apply:
         sc = dataclasses.replace(sc, apply=args.apply)
+    if args.watchdog_periods is not None:
+        if not 1 <= args.watchdog_periods <= 10000:
+            raise UsageError(f"--watchdog-periods {args.watchdog_periods}: must be in [1, 10000]")
+        sc = dataclasses.replace(sc, watchdog_periods=args.watchdog_periods)
     protocol = default_protocol()
     spec = bus_spec(args)
     bus = open_bus(spec)
@@ -86,6 +93,9 @@ def _serve(args) -> int:
     report = {"cycles": drive.cycles, "state": protocol.state_name(drive.state),
               "fault_reason": protocol.reason_name(drive.reason), "drive": drive.counters,
               "node": node.counters, "realtime": rt,
+              "fault": None if math.isnan(drive.fault_t) else
+              {"reason": protocol.reason_name(drive.reason), "t_s": round(drive.fault_t, 6),
+               "after_last_command_ms": round(drive.fault_after_command_s * 1e3, 3)},
               "loop_stalls": len(node.stalls),
               "worst_stalls": [{"t_s": t, "gap_us": gap, "after_frame": None if fid is None else hex(fid),
                                 "recv_timeout_us": tmo}

@@ -61,11 +61,13 @@ class Drive:
         self.counters = {"deadline_misses": 0, "stale_commands": 0, "commands_while_not_enabled": 0,
                          "bad_commands": 0, "served_late": 0}
         self.state_changed = False  # set on every transition; the node clears it after telling the bus
+        self.fault_t = math.nan  # when the first fault of this run happened (plant time, s)
+        self.fault_after_command_s = math.nan  # ... and how long after the last command
 
     # -- state machine -------------------------------------------------------------------------------
     def on_command(self, command: int, t: float) -> None:
         if command == CMD_ESTOP:
-            self.fault(ESTOP)
+            self.fault(ESTOP, t)
         elif command == CMD_ENABLE and self.state == DISABLED:
             self.finish(t)
             self.session += 1
@@ -81,11 +83,16 @@ class Drive:
         elif command == CMD_FAULT_RESET and self.state == FAULT:
             self._set_state(DISABLED, NONE)
 
-    def fault(self, reason: int) -> None:
-        """Zero both amplifier commands and enter FAULT (a repeated fault keeps the first reason)."""
+    def fault(self, reason: int, t: float | None = None) -> None:
+        """Zero both amplifier commands and enter FAULT (a repeated fault keeps the first reason). With the
+        time ``t`` of the fault, the open cycle closes there, so its truth row shows the zeroed output."""
         self._zero_outputs()
         if self.state != FAULT:
             self._set_state(FAULT, reason)
+            self.fault_t = self.t if t is None else t
+            self.fault_after_command_s = self.fault_t - self.last_command_t
+        if t is not None:
+            self.finish(t)
 
     def _set_state(self, state: int, reason: int) -> None:
         self.state, self.reason = state, reason
@@ -156,7 +163,7 @@ class Drive:
     def poll(self, t: float) -> None:
         """Wall-clock watchdog (real time): no command for ``watchdog_periods`` periods while enabled."""
         if self.state == ENABLED and t - self.last_command_t > self.sc.watchdog_periods * self.period:
-            self.fault(WATCHDOG)
+            self.fault(WATCHDOG, t)
 
     def finish(self, t: float) -> None:
         """Close the open cycle, if any (at the next SYNC, at DISABLE or at stop): it gets its truth row."""

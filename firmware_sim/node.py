@@ -175,7 +175,9 @@ class DriveNode:
                 age = wall_clock() - msg.timestamp
                 self.handle(msg, now - age if 0.0 <= age < 0.5 else now)
                 last_id, last_timeout = msg.arbitration_id, timeout
-                if now >= busy_housekeeping:  # a busy bus must not starve heartbeats and flushes
+                if d.state_changed:  # a fault or a transition goes out at once (EMCY, DRIVE_STATE)
+                    self.housekeeping(now, idle=False)
+                elif now >= busy_housekeeping:  # a busy bus must not starve heartbeats and flushes
                     busy_housekeeping = now + BUSY_HOUSEKEEPING_S
                     self.housekeeping(now, idle=False)
                 continue  # drain queued frames before judging the watchdog

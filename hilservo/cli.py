@@ -36,6 +36,23 @@ def _controller_config(args) -> ControllerConfig:
                             friction_compensation=not args.no_friction_compensation)
 
 
+def _drive_timeout(args) -> float:
+    if not 0.4 <= args.drive_timeout_ms <= 10000:
+        raise UsageError(f"--drive-timeout-ms {args.drive_timeout_ms:g}: must be in [0.4, 10000]")
+    return args.drive_timeout_ms * 1e-3
+
+
+def _trajectory(args):
+    from hilservo.experiment import paper_circle
+    from hilservo.trajectory import repeated
+
+    if args.seconds is None:
+        return None
+    if not 0.1 <= args.seconds <= 3600:
+        raise UsageError(f"--seconds {args.seconds:g}: must be in [0.1, 3600]")
+    return repeated(paper_circle(), args.seconds)
+
+
 def _out_dir(args) -> Path:
     from hilservo.session import default_out_dir
 
@@ -45,11 +62,11 @@ def _out_dir(args) -> Path:
 def cmd_demo(args) -> int:
     from hilservo.session import demo
 
-    spec = bus_spec(args)
+    spec, cfg, timeout = bus_spec(args), _controller_config(args), _drive_timeout(args)
     out = _out_dir(args)
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
     t = time.monotonic()
-    s = demo(spec, _controller_config(args), out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us)
+    s = demo(spec, cfg, out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us, drive_timeout_s=timeout)
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
     return 0 if s["completed"] else 1
@@ -59,14 +76,16 @@ def cmd_run(args) -> int:
     from hilservo.processes import cpu_plan, start_recorder
     from hilservo.session import run_on_bus
 
-    spec = bus_spec(args)
+    spec, cfg, timeout = bus_spec(args), _controller_config(args), _drive_timeout(args)
+    traj = _trajectory(args)
     out = _out_dir(args)
     out.mkdir(parents=True, exist_ok=True)
     print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
     _, ctl_cpu = cpu_plan()
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     try:
-        s = run_on_bus(spec, _controller_config(args), args.mode, out, cpu=ctl_cpu, idle_poll=args.idle_poll)
+        s = run_on_bus(spec, cfg, args.mode, out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
+                       drive_timeout_s=timeout)
     finally:
         recorder.stop()
     print(summary.format_summary(s))
@@ -183,6 +202,8 @@ def parser() -> argparse.ArgumentParser:
                    help="keep the controller's CPU from halting with a SCHED_IDLE poller (see README, timing)")
     p.add_argument("--drive-spin-us", type=float, default=None,
                    help="passed to firmware-sim --spin-us (how the emulated drive waits for frames)")
+    p.add_argument("--drive-timeout-ms", type=float, default=20.0,
+                   help="stop when nothing came from the drive for this long (default 20; 1.2 = 3 periods)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="the controller alone against a running drive (emulator or real)")
@@ -191,6 +212,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     p.add_argument("--mode", choices=MODES, default="realtime")
     p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
+    p.add_argument("--drive-timeout-ms", type=float, default=20.0,
+                   help="stop when nothing came from the drive for this long (default 20; 1.2 = 3 periods)")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="repeat the circle back to back for this long (default: one circle, 1.5 s)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("direct", help="controller and drive model in one process, no bus (lockstep)")

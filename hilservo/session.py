@@ -19,7 +19,7 @@ from hilservo.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.links import BusLink, DirectLink
 from hilservo.processes import cpu_plan, drive_report, start_drive, start_recorder
 from hilservo.protocol import default_protocol
-from hilservo.runner import run_cycles
+from hilservo.runner import DRIVE_TIMEOUT_S, run_cycles
 from hilservo.signal_log import SignalLog
 from hilservo.trajectory import Trajectory
 from hilservo.transport import BusSpec, open_bus
@@ -71,7 +71,7 @@ def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Tr
 
 def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj: Trajectory | None = None,
                truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
-               drive_stopper=None) -> dict:
+               drive_stopper=None, drive_timeout_s: float = DRIVE_TIMEOUT_S) -> dict:
     """The controller alone against whatever drive answers on the bus (emulator or real drives)."""
     traj = traj or paper_circle()
     ctl = build_controller(cfg, traj)
@@ -88,7 +88,8 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
                 rt_report = realtime.enter(80, cpu)
                 rt_report["idle_poller"] = bool(poller.procs)
             try:
-                result = run_cycles(ctl, traj, link, log, "realtime" if realtime_mode else "lockstep")
+                result = run_cycles(ctl, traj, link, log, "realtime" if realtime_mode else "lockstep",
+                                    drive_timeout_s=drive_timeout_s)
             finally:
                 if realtime_mode:
                     realtime.leave()
@@ -104,7 +105,8 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
 
 def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime", scenario: str | None = None,
          idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
-         traj: Trajectory | None = None) -> dict:
+         traj: Trajectory | None = None, drive_timeout_s: float = DRIVE_TIMEOUT_S,
+         drive_args: list[str] | None = None) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
     merge. ``experiment``: the drive runs that experiment file's scenario and events."""
     if scenario is not None:
@@ -117,6 +119,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime"
         extra = [] if drive_spin_us is None else ["--spin-us", str(drive_spin_us)]
         if experiment is not None:
             extra += ["--experiment", str(experiment)]
+        extra += drive_args or []
         drive = start_drive(spec, scenario, mode, out / "truth.csv", drive_cpu, extra)
 
         def stop_drive() -> dict:
@@ -126,7 +129,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime"
             return report
 
         s = run_on_bus(spec, cfg, mode, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
-                       drive_stopper=stop_drive)
+                       drive_stopper=stop_drive, drive_timeout_s=drive_timeout_s)
     finally:
         if drive is not None and drive.alive():
             drive.stop()

@@ -1,0 +1,190 @@
+"""The fault matrix (issue 5): each fault run with the real processes on a bus, and its measured reaction.
+
+Every function starts firmware-sim and a bus recorder as child processes and the controller as a third
+(``hilservo run``), injects the fault, stops everything and returns what happened, read from the
+processes' own records (the drive's stop report and truth.csv, the controller's summary.json, the
+recorder's candump log), so the reaction times are measured, not inferred:
+
+- ``controller_killed``: SIGKILL to the controller mid-motion; the drive's watchdog.
+- ``emulator_killed``: SIGKILL to firmware-sim mid-run; the controller's drive-lost detection.
+- ``estop_during_motion``: ``hilservo estop`` from another process mid-motion.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+
+from hilservo.processes import cpu_plan, drive_report, start_drive, start_recorder
+from hilservo.protocol import default_protocol
+from hilservo.summary import read_truth
+from hilservo.transport import BusSpec
+
+PERIOD_S = 0.0004
+
+
+def _controller(spec: BusSpec, out: Path, cpu: int | None, extra: list[str]) -> subprocess.Popen:
+    args = [sys.executable, "-m", "hilservo", "run", "--mode", "realtime", "--out", str(out), *spec.cli_args(),
+            *extra]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc
+
+
+def _wait_started(proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
+    """Until the controller has announced its run (then it enables the drive and starts cycling)."""
+    line = proc.stdout.readline()
+    if "results in" not in line:
+        raise RuntimeError(f"controller did not start: {line.strip() or proc.stderr.read().strip()}")
+
+
+def bus_frames(path: Path) -> list[can.Message]:
+    return list(can.LogReader(str(path)))
+
+
+def _last(frames, frame_id, before=math.inf):
+    ts = [m.timestamp for m in frames if m.arbitration_id == frame_id and m.timestamp < before]
+    return ts[-1] if ts else None
+
+
+def _first(frames, frame_id, after=-math.inf, where=lambda m: True):
+    for m in frames:
+        if m.arbitration_id == frame_id and m.timestamp > after and where(m):
+            return m.timestamp
+    return None
+
+
+def controller_killed(spec: BusSpec, out: Path, watchdog_periods: int = 3, kill_after_s: float = 0.6) -> dict:
+    """SIGKILL the controller while the table moves; the drive must fault on its watchdog."""
+    p = default_protocol()
+    out.mkdir(parents=True, exist_ok=True)
+    drive_cpu, ctl_cpu = cpu_plan()
+    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    drive = start_drive(spec, None, "realtime", out / "truth.csv", drive_cpu,
+                        ["--watchdog-periods", str(watchdog_periods)])
+    try:
+        ctl = _controller(spec, out / "controller", ctl_cpu, [])
+        _wait_started(ctl)
+        time.sleep(kill_after_s)
+        killed = ctl.poll() is None
+        ctl.send_signal(signal.SIGKILL)
+        ctl.communicate()
+        time.sleep(0.2)
+    finally:
+        code, stdout, _ = drive.stop()
+        recorder.stop()
+    report = drive_report(stdout)
+    frames = bus_frames(out / "bus.log")
+    t_dac = _last(frames, p.dac.frame_id)
+    t_emcy = _first(frames, p.emergency.frame_id, after=t_dac or 0)
+    t_state = _first(frames, p.drive_state.frame_id, after=t_dac or 0,
+                     where=lambda m: p.drive_state.decode(m.data)[0] == 2)
+    truth = read_truth(out / "truth.csv")
+    last = {k: v[-1] for k, v in truth.items()} if truth else {}
+    fault = report.get("fault") or {}
+    return {
+        "killed_mid_motion": killed,
+        "fault_reason": fault.get("reason"),
+        "reaction_ms": fault.get("after_last_command_ms"),  # drive's clock: last command -> fault
+        "bus_reaction_ms": None if None in (t_dac, t_emcy) else round((t_emcy - t_dac) * 1e3, 3),
+        "state_frame_after_ms": None if None in (t_dac, t_state) else round((t_state - t_dac) * 1e3, 3),
+        "truth_last_state": last.get("state"),
+        "truth_last_u_v": (last.get("x_u_v"), last.get("y_u_v")),
+        "drive_exit_code": code,
+        "watchdog_periods": watchdog_periods,
+    }
+
+
+def emulator_killed(spec: BusSpec, out: Path, drive_timeout_ms: float = 20.0, kill_after_s: float = 0.6) -> dict:
+    """SIGKILL firmware-sim mid-run; the controller must stop, save its results and exit non-zero."""
+    p = default_protocol()
+    out.mkdir(parents=True, exist_ok=True)
+    drive_cpu, ctl_cpu = cpu_plan()
+    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    drive = start_drive(spec, None, "realtime", out / "truth.csv", drive_cpu)
+    try:
+        ctl = _controller(spec, out / "controller", ctl_cpu, ["--drive-timeout-ms", str(drive_timeout_ms)])
+        _wait_started(ctl)
+        time.sleep(kill_after_s)
+        still_running = ctl.poll() is None
+        drive.proc.send_signal(signal.SIGKILL)
+        t_kill = time.time()
+        stdout, stderr = ctl.communicate(timeout=60)
+    finally:
+        if drive.alive():
+            drive.stop()
+        recorder.stop()
+    summary_path = out / "controller" / "summary.json"
+    s = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    frames = bus_frames(out / "bus.log")
+    last_drive = _last(frames, p.encoder.frame_id)  # the drive's last reply
+    last_sync = _last(frames, p.sync.frame_id)
+    reason = s.get("stop_reason", "")
+    # the kill, not an earlier scheduling stall, ended the run: the controller was still cycling at the kill
+    by_the_kill = last_sync is not None and last_sync >= t_kill - 0.005
+    silent_ms = float(reason.split("for ")[1].split(" ms")[0]) if "no frame from it for" in reason else None
+    return {
+        "killed_mid_run": still_running and by_the_kill,
+        "exit_code": ctl.returncode,
+        "message": (stdout.strip().splitlines() or [""])[0] if stdout.strip() else stderr.strip(),
+        "stderr_lines": len(stderr.strip().splitlines()),
+        "stop_reason": reason,
+        "reaction_ms": silent_ms,  # controller's clock: last frame from the drive -> stop
+        "bus_sync_after_drive_ms": None if None in (last_drive, last_sync)
+        else round((last_sync - last_drive) * 1e3, 3),  # SYNCs still sent after the drive's last reply
+        "rows_saved": s.get("timing", {}).get("cycles"),
+        "syncs_on_bus": sum(1 for m in frames if m.arbitration_id == p.sync.frame_id),
+        "files": sorted(f.name for f in (out / "controller").iterdir()),
+        "kill_to_exit_s": round(time.time() - t_kill, 2),
+        "drive_timeout_ms": drive_timeout_ms,
+    }
+
+
+def estop_during_motion(spec: BusSpec, out: Path, after_s: float = 0.6) -> dict:
+    """``hilservo estop`` from another process while the table moves; the drive must disable at once."""
+    p = default_protocol()
+    out.mkdir(parents=True, exist_ok=True)
+    drive_cpu, ctl_cpu = cpu_plan()
+    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    drive = start_drive(spec, None, "realtime", out / "truth.csv", drive_cpu)
+    try:
+        ctl = _controller(spec, out / "controller", ctl_cpu, ["--seconds", "10"])
+        _wait_started(ctl)
+        time.sleep(after_s)
+        estop = subprocess.run([sys.executable, "-m", "hilservo", "estop", *spec.cli_args()], capture_output=True,
+                               text=True, timeout=60)  # starting Python takes about a second: still moving
+        stdout, _ = ctl.communicate(timeout=60)
+    finally:
+        code, dstdout, _ = drive.stop()
+        recorder.stop()
+    frames = bus_frames(out / "bus.log")
+    t_cmd = _first(frames, p.control_command.frame_id, where=lambda m: p.control_command.decode(m.data)[0] == 4)
+    t_emcy = _first(frames, p.emergency.frame_id, after=t_cmd or 0)
+    truth = read_truth(out / "truth.csv")
+    report = drive_report(dstdout)
+    applied_after = 0
+    if t_cmd is not None:  # DAC commands the drive took after the e-stop: truth rows with a command on time
+        fault_rows = [i for i, st in enumerate(truth.get("state", [])) if st == "FAULT"]
+        applied_after = int(sum(truth["on_time"][fault_rows[0] + 1:])) if fault_rows else None
+    states = list(truth.get("state", []))
+    moving = False
+    if "FAULT" in states:  # the table moved over the last 10 cycles before the e-stop
+        i = states.index("FAULT")
+        span = slice(max(0, i - 10), i + 1)
+        moving = any(float(truth[k][span].max() - truth[k][span].min()) > 2e-6 for k in ("x_pos_m", "y_pos_m"))
+    return {
+        "moving": moving,
+        "estop_exit_code": estop.returncode,
+        "estop_output": estop.stdout.strip(),
+        "fault_reason": (report.get("fault") or {}).get("reason"),
+        "bus_reaction_ms": None if None in (t_cmd, t_emcy) else round((t_emcy - t_cmd) * 1e3, 3),
+        "commands_applied_after": applied_after,
+        "controller_exit_code": ctl.returncode,
+        "controller_message": (stdout.strip().splitlines() or [""])[0] if stdout.strip() else "",
+    }
