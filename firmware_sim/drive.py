@@ -27,8 +27,8 @@ APPLIED, STALE, NOT_ENABLED, REJECTED = "applied", "stale", "not_enabled", "reje
 
 AMPLIFIER_LIMIT_V = 10.0
 
-RowSink = Callable[[int, int, float, float, float, int, int, float, float, int, float, int], None]
-"""sink(cycle, session, t_s, x_m, y_m, x_count, y_count, x_u_v, y_u_v, state, rtt_us, on_time)"""
+RowSink = Callable[[int, int, float, float, float, int, int, float, float, int, float, int, int], None]
+"""sink(cycle, session, t_s, x_m, y_m, x_count, y_count, x_u_v, y_u_v, state, rtt_us, on_time, sync_counter)"""
 
 
 class Drive:
@@ -59,7 +59,7 @@ class Drive:
         self._missing_in_row = 0
         self.last_command_t = 0.0
         self.counters = {"deadline_misses": 0, "stale_commands": 0, "commands_while_not_enabled": 0,
-                         "bad_commands": 0, "served_late": 0}
+                         "bad_commands": 0, "served_late": 0, "stale_syncs": 0}
         self.state_changed = False  # set on every transition; the node clears it after telling the bus
         self.fault_t = math.nan  # when the first fault of this run happened (plant time, s)
         self.fault_after_command_s = math.nan  # ... and how long after the last command
@@ -74,6 +74,7 @@ class Drive:
             for key in self.counters:
                 self.counters[key] = 0
             self._set_state(ENABLED, NONE)
+            self.sync_counter = -1  # a new session: its SYNC counter starts afresh
             self.last_command_t = t
             self._missing_in_row = 0
         elif command == CMD_DISABLE and self.state == ENABLED:
@@ -108,6 +109,18 @@ class Drive:
         return self._cycle_open and not self._commanded
 
     # -- cycle ---------------------------------------------------------------------------------------
+    def accepts_sync(self, counter: int) -> bool:
+        """While enabled, a SYNC must be newer than the latest (counter ahead by 1 to half the modulo): a
+        duplicated or reordered (older) SYNC is refused and counted, so it neither re-latches nor opens a
+        cycle. Skipped slots (the controller's overruns) are jumps ahead and accepted."""
+        if self.state != ENABLED or self.sync_counter < 0:
+            return True
+        ahead = (counter - self.sync_counter) % self.counter_modulo
+        if 1 <= ahead <= self.counter_modulo // 2:
+            return True
+        self.counters["stale_syncs"] += 1
+        return False
+
     def on_sync(self, counter: int, t: float, served_late: bool = False) -> tuple[int, int]:
         """Close the previous cycle, advance the table to ``t``, latch and return both encoder counts.
 
@@ -185,7 +198,7 @@ class Drive:
         if self.row_sink is not None:
             t, x, y = self._row
             self.row_sink(self.cycles - 1, self.session, t, x, y, self._latched[0], self._latched[1],
-                          self.u[0], self.u[1], self.state, self._rtt_us, on_time)
+                          self.u[0], self.u[1], self.state, self._rtt_us, on_time, self.sync_counter)
 
     # -- physics -------------------------------------------------------------------------------------
     def advance_to(self, t_end: float) -> None:

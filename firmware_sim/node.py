@@ -56,6 +56,8 @@ class DriveNode:
     def _on_sync(self, data, wall: float) -> None:
         (counter,) = self.p.sync.decode(data)
         d = self.drive
+        if not d.accepts_sync(counter):
+            return
         if self.lockstep:
             t = d.sync_t + self.period if d.cycles else 0.0
         else:

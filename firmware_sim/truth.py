@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Callable
 
 HEADER = ("cycle", "session", "t_s", "x_pos_m", "y_pos_m", "x_count", "y_count", "x_u_v", "y_u_v", "state",
-          "rtt_us", "on_time")
+          "rtt_us", "on_time", "sync_counter")
 
 
 class TruthWriter:
@@ -29,10 +29,10 @@ class TruthWriter:
             self.row(*row)
         self._deferred.clear()
 
-    def row(self, cycle, session, t, x, y, cx, cy, ux, uy, state, rtt_us, on_time) -> None:
+    def row(self, cycle, session, t, x, y, cx, cy, ux, uy, state, rtt_us, on_time, sync_counter) -> None:
         rtt = "" if math.isnan(rtt_us) else f"{rtt_us:.1f}"
         self.fh.write(f"{cycle},{session},{t:.7f},{x:.10e},{y:.10e},{cx},{cy},{ux:.8g},{uy:.8g},"
-                      f"{self.state_name(state)},{rtt},{on_time}\n")
+                      f"{self.state_name(state)},{rtt},{on_time},{sync_counter}\n")
         self.maybe_flush()
 
     def maybe_flush(self) -> None:

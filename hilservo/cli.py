@@ -42,6 +42,17 @@ def _drive_timeout(args) -> float:
     return args.drive_timeout_ms * 1e-3
 
 
+def _inject(args) -> dict | None:
+    from hilservo.faultbus import parse_inject
+
+    if not args.inject:
+        return None
+    try:
+        return parse_inject(args.inject)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _trajectory(args):
     from hilservo.experiment import paper_circle
     from hilservo.trajectory import repeated
@@ -77,7 +88,7 @@ def cmd_run(args) -> int:
     from hilservo.session import run_on_bus
 
     spec, cfg, timeout = bus_spec(args), _controller_config(args), _drive_timeout(args)
-    traj = _trajectory(args)
+    traj, inject = _trajectory(args), _inject(args)
     out = _out_dir(args)
     out.mkdir(parents=True, exist_ok=True)
     print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
@@ -85,7 +96,7 @@ def cmd_run(args) -> int:
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     try:
         s = run_on_bus(spec, cfg, args.mode, out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
-                       drive_timeout_s=timeout)
+                       drive_timeout_s=timeout, inject=inject)
     finally:
         recorder.stop()
     print(summary.format_summary(s))
@@ -216,6 +227,8 @@ def parser() -> argparse.ArgumentParser:
                    help="stop when nothing came from the drive for this long (default 20; 1.2 = 3 periods)")
     p.add_argument("--seconds", type=float, default=None,
                    help="repeat the circle back to back for this long (default: one circle, 1.5 s)")
+    p.add_argument("--inject", help="fault injection on the frames this controller sends, e.g. "
+                                     "drop=0.01,late=0.01,dup=0.01,seed=1 (probabilities per frame)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("direct", help="controller and drive model in one process, no bus (lockstep)")

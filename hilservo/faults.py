@@ -188,3 +188,67 @@ def estop_during_motion(spec: BusSpec, out: Path, after_s: float = 0.6) -> dict:
         "controller_exit_code": ctl.returncode,
         "controller_message": (stdout.strip().splitlines() or [""])[0] if stdout.strip() else "",
     }
+
+
+def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str]) -> tuple[dict, dict, dict]:
+    """Drive, recorder and ``hilservo run`` (real time) to the end; (controller summary, drive report, truth)."""
+    out.mkdir(parents=True, exist_ok=True)
+    drive_cpu, ctl_cpu = cpu_plan()
+    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    drive = start_drive(spec, None, "realtime", out / "truth.csv", drive_cpu)
+    try:
+        ctl = _controller(spec, out / "controller", ctl_cpu, controller_args)
+        ctl.communicate(timeout=120)
+    finally:
+        _, stdout, _ = drive.stop()
+        recorder.stop()
+    s = json.loads((out / "controller" / "summary.json").read_text())
+    return s, drive_report(stdout), read_truth(out / "truth.csv")
+
+
+def applied_commands_check(signals, truth: dict) -> dict:
+    """Every command the drive applied (truth ``on_time``) is the one the controller computed for that very
+    SYNC; every cycle without its command holds the previous output (nothing stale, nothing else)."""
+    import numpy as np
+
+    from hilservo.signal_log import INDEX
+
+    sent = signals[signals[:, INDEX["enc_ok"]] == 1.0]
+    counters = sent[:, INDEX["cycle"]].astype(int) & 0xFF
+    enabled = truth["state"] == "ENABLED"
+    u = np.column_stack([truth["x_u_v"], truth["y_u_v"]])
+    mismatched, unmatched, changed_without_command, pointer = 0, 0, 0, 0
+    for i in np.flatnonzero(enabled):
+        if truth["on_time"][i] == 1:
+            c = int(truth["sync_counter"][i])
+            j = next((j for j in range(max(0, pointer - 8), min(len(sent), pointer + 64)) if counters[j] == c), None)
+            if j is None:
+                unmatched += 1
+                continue
+            pointer = j + 1
+            want = sent[j, [INDEX["u_x_v"], INDEX["u_y_v"]]]
+            if np.max(np.abs(u[i] - want)) > 1e-6:
+                mismatched += 1
+        elif i > 0 and np.max(np.abs(u[i] - u[i - 1])) > 1e-9:
+            changed_without_command += 1
+    return {"applied": int(np.sum(truth["on_time"][enabled] == 1)), "not_the_controllers": mismatched,
+            "unmatched": unmatched, "changed_without_command": changed_without_command}
+
+
+def frame_faults(spec_factory, out: Path, inject: str, seconds: float = 3.0) -> dict:
+    """A clean run and one with ``--inject`` on the controller's frames, side by side: what the drive
+    did with the damaged stream and what it cost in tracking."""
+    from hilservo.signal_log import SignalLog
+
+    result = {"inject": inject}
+    for name, extra in (("clean", []), ("injected", ["--inject", inject])):
+        s, report, truth = _run_with_drive(spec_factory(), out / name, ["--seconds", str(seconds), *extra])
+        check = applied_commands_check(SignalLog.load(out / name / "controller" / "signals.npy"), truth)
+        result[name] = {
+            "completed": s["completed"], "stop_reason": s["stop_reason"],
+            "e_max_um": [s["axes"][a]["e_max_um"] for a in "xy"], "l2_e_um": [s["axes"][a]["l2_e_um"] for a in "xy"],
+            "c_u": [s["axes"][a]["c_u"] for a in "xy"],
+            "cycles": s["timing"]["cycles"], "deadline_misses": s["timing"]["deadline_misses"],
+            "drive": report.get("drive", {}), "injected": s.get("injected"), "commands": check,
+        }
+    return result

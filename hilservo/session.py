@@ -71,13 +71,18 @@ def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Tr
 
 def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj: Trajectory | None = None,
                truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
-               drive_stopper=None, drive_timeout_s: float = DRIVE_TIMEOUT_S) -> dict:
-    """The controller alone against whatever drive answers on the bus (emulator or real drives)."""
+               drive_stopper=None, drive_timeout_s: float = DRIVE_TIMEOUT_S, inject: dict | None = None) -> dict:
+    """The controller alone against whatever drive answers on the bus (emulator or real drives).
+    ``inject``: the controller's sent frames go through a ``FaultInjectingBus`` with these settings."""
     traj = traj or paper_circle()
     ctl = build_controller(cfg, traj)
     out.mkdir(parents=True, exist_ok=True)
     log = SignalLog(traj.cycles, out / "signals.npy")
     bus = open_bus(spec)
+    if inject:
+        from hilservo.faultbus import FaultInjectingBus
+
+        bus = FaultInjectingBus(bus, **inject)
     rt_report = {}
     try:
         realtime_mode = mode == "realtime"
@@ -100,6 +105,8 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
     transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source}
     s = summary.build(mode, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
                       truth_cols, rt_report, drive)
+    if inject:
+        s["injected"] = {"settings": inject, **bus.counters}
     return _finish(out, s, log, f"{mode} over {spec.interface}, {cfg.name}")
 
 

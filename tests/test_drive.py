@@ -179,3 +179,16 @@ def test_load_event_changes_the_inertia():
     d.on_sync(0, 0.0)
     d.on_sync(1, T)
     assert d.axes[1].inertia == 2.0 and d.axes[0].inertia == default_scenario().axes[0].inertia
+
+
+def test_duplicated_and_reordered_syncs_are_refused_while_enabled():
+    d, _ = enabled()
+    assert d.accepts_sync(0)
+    d.on_sync(0, 0.0)
+    assert not d.accepts_sync(0)  # a duplicate
+    assert d.accepts_sync(1) and d.accepts_sync(5)  # next, or after skipped slots
+    d.on_sync(1, T)
+    assert not d.accepts_sync(0)  # older: reordered
+    assert d.counters["stale_syncs"] == 2
+    d.sync_counter = 255
+    assert d.accepts_sync(0)  # the 8-bit wrap

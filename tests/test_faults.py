@@ -42,3 +42,27 @@ def test_estop_from_another_process_disables_the_drive_at_once(local_bus, tmp_pa
     assert r["fault_reason"] == "ESTOP"
     assert r["commands_applied_after"] == 0  # no command moved the table after the e-stop
     assert r["controller_exit_code"] == 1 and "drive emergency: ESTOP" in r["controller_message"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("inject", ["drop=0.05,seed=2", "late=0.02,dup=0.02,seed=3"])
+def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, tmp_path, inject):
+    """The controller's frames lost (5 %), or delayed past the next SYNC and duplicated (2 % each): the run
+    completes, the damage is counted on both sides, and every command the drive applied is the one the
+    controller computed for that very SYNC (a late or repeated one is rejected by its counter)."""
+    import random
+
+    from hilservo.transport import LOCAL_GROUP, BusSpec
+
+    port = local_bus.options["port"]
+    r = faults.frame_faults(lambda: BusSpec("udp_multicast", LOCAL_GROUP, {"port": port + random.randint(1, 50)},
+                                            "test"), tmp_path, inject, seconds=2.0)
+    bad = r["injected"]
+    assert bad["completed"], bad["stop_reason"]
+    counts = bad["injected"]
+    assert counts["dropped"] + counts["late"] + counts["duplicated"] > 50
+    assert bad["commands"] == {**bad["commands"], "not_the_controllers": 0, "unmatched": 0,
+                               "changed_without_command": 0}
+    if counts["late"] or counts["duplicated"]:
+        assert bad["drive"]["stale_commands"] >= counts["duplicated"]  # every repeat was refused
+    assert bad["deadline_misses"] > r["clean"]["deadline_misses"]
