@@ -20,7 +20,7 @@ from firmware_sim.scenario import Scenario
 # State and reason codes as in the DBC's value tables (checked against the DBC by tests/test_protocol.py).
 DISABLED, ENABLED, FAULT = 0, 1, 2
 NONE, WATCHDOG, ESTOP, FOLLOWING_ERROR, TRAVEL_LIMIT, BAD_COMMAND, INTERNAL = range(7)
-CMD_NOP, CMD_ENABLE, CMD_DISABLE, CMD_FAULT_RESET, CMD_ESTOP = range(5)
+CMD_NOP, CMD_ENABLE, CMD_DISABLE, CMD_FAULT_RESET, CMD_ESTOP, CMD_FOLLOWING_ERROR = range(6)
 
 # What on_dac says about a command.
 APPLIED, STALE, NOT_ENABLED, REJECTED = "applied", "stale", "not_enabled", "rejected"
@@ -68,6 +68,8 @@ class Drive:
     def on_command(self, command: int, t: float) -> None:
         if command == CMD_ESTOP:
             self.fault(ESTOP, t)
+        elif command == CMD_FOLLOWING_ERROR:
+            self.fault(FOLLOWING_ERROR, t)
         elif command == CMD_ENABLE and self.state == DISABLED:
             self.finish(t)
             self.session += 1
@@ -135,6 +137,10 @@ class Drive:
             self._pending_at_sync = None
         x, y = self.axes[0].x, self.axes[1].x
         counts = (math.floor(x / self.resolution[0] + 1e-9), math.floor(y / self.resolution[1] + 1e-9))
+        if self.state == ENABLED:
+            (x_lo, x_hi), (y_lo, y_hi) = self.sc.travel_m
+            if not (x_lo <= x <= x_hi and y_lo <= y <= y_hi):
+                self.fault(TRAVEL_LIMIT)  # soft travel limit: outputs zeroed from this SYNC on
         self._latched = counts
         self.sync_counter = counter
         self.sync_t = t

@@ -53,6 +53,8 @@ AXIS_FIELDS = {
     "encoder_resolution_m": Field(float, 1e-6, 1e-9, 1e-3),
     "force_constant_n_per_v": Field(float, 1000.0, 1.0, 1e6, "thrust per volt of command"),
     "initial_position_m": Field(float, 0.0, -1.0, 1.0),
+    "travel_min_m": Field(float, -1.0, -10.0, 10.0, "soft travel limit: the drive faults below it"),
+    "travel_max_m": Field(float, 1.0, -10.0, 10.0, "soft travel limit: the drive faults above it"),
 }
 
 FOREVER_S = 1e9
@@ -121,6 +123,7 @@ class Scenario:
     encoder_resolution_m: tuple[float, float]
     force_constant_n_per_v: tuple[float, float]
     initial_position_m: tuple[float, float]
+    travel_m: tuple[tuple[float, float], tuple[float, float]]
     events: tuple[Event, ...]
     source: str = "<built-in>"
 
@@ -135,7 +138,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     extra = sorted(set(axes_table) - {"x", "y"})
     if extra:
         raise ConfigError(f"{source}: axes.{extra[0]}: unknown axis (allowed: x, y)")
-    params, res, x0, kf = [], [], [], []
+    params, res, x0, kf, travel = [], [], [], [], []
     for name in ("x", "y"):
         if name not in axes_table:
             raise ConfigError(f"{source}: axes.{name}: missing")
@@ -152,11 +155,15 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                                  a["strengthening_friction_v"], a["strengthening_speed_m_s"]))
         res.append(a["encoder_resolution_m"])
         kf.append(a["force_constant_n_per_v"])
+        if not a["travel_min_m"] < a["initial_position_m"] < a["travel_max_m"]:
+            raise ConfigError(f"{source}: axes.{name}: need travel_min_m < initial_position_m < travel_max_m "
+                              f"({a['travel_min_m']}, {a['initial_position_m']}, {a['travel_max_m']})")
+        travel.append((a["travel_min_m"], a["travel_max_m"]))
         x0.append(a["initial_position_m"])
     events = parse_events(data.get("events", []), params, kf, source)
     return Scenario(top["name"], top["description"], drive["period_s"], drive["clock"], drive["apply"],
                     drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
-                    tuple(params), tuple(res), tuple(kf), tuple(x0), tuple(events), source)
+                    tuple(params), tuple(res), tuple(kf), tuple(x0), tuple(travel), tuple(events), source)
 
 
 def parse_events(raw_events, params, kf, source: str) -> list[Event]:

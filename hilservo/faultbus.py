@@ -51,6 +51,7 @@ class FaultInjectingBus:
         self.edges = edges
         self.held: can.Message | None = None  # a late frame waiting for the next send
         self.counters = {"sent": 0, "dropped": 0, "late": 0, "duplicated": 0}
+        self.by_id: dict[str, dict[str, int]] = {}  # "0x201" -> {"dropped": n, "late": n, "duplicated": n}
 
     def _copy(self, msg: can.Message) -> can.Message:
         return can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data), is_extended_id=msg.is_extended_id,
@@ -61,19 +62,24 @@ class FaultInjectingBus:
         kind = next((k for edge, k in self.edges if x < edge), None)
         held, self.held = self.held, None
         if kind == "drop":
-            self.counters["dropped"] += 1
+            self._count("dropped", msg)
         elif kind == "late" and held is None:
             self.held = self._copy(msg)  # messages are reused by the sender: keep a copy
-            self.counters["late"] += 1
+            self._count("late", msg)
         else:
             self.bus.send(msg, timeout)
             self.counters["sent"] += 1
             if kind == "dup":
                 self.bus.send(msg, timeout)
-                self.counters["duplicated"] += 1
+                self._count("duplicated", msg)
         if held is not None:
             self.bus.send(held, timeout)
             self.counters["sent"] += 1
+
+    def _count(self, what: str, msg: can.Message) -> None:
+        self.counters[what] += 1
+        per = self.by_id.setdefault(f"0x{msg.arbitration_id:03x}", {"dropped": 0, "late": 0, "duplicated": 0})
+        per[what] += 1
 
     def __getattr__(self, name):
         return getattr(self.bus, name)

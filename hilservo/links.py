@@ -13,7 +13,7 @@ import can
 
 from hilservo.protocol import Protocol
 
-ENABLE, DISABLE, FAULT_RESET, ESTOP = 1, 2, 3, 4
+ENABLE, DISABLE, FAULT_RESET, ESTOP, FOLLOWING_ERROR = 1, 2, 3, 4, 5
 STATE_FAULT, STATE_ENABLED, STATE_DISABLED = 2, 1, 0
 
 
@@ -53,6 +53,9 @@ class DirectLink:
         self.drive.on_dac(counter, qx, qy, self.t + self.delay, self.delay)
         return qx, qy
 
+    def send_command(self, command: int) -> None:
+        self.drive.on_command(command, self.t)
+
     def stop(self) -> None:
         self.drive.finish(self.k * self.period)
         self.drive.on_command(DISABLE, self.k * self.period)
@@ -79,7 +82,9 @@ class BusLink:
         self.emcy_id = protocol.emergency.frame_id
         self.own_ids = {protocol.sync.frame_id, protocol.dac.frame_id, protocol.control_command.frame_id}
         self.known_lengths = {m.frame_id: m.length for m in protocol.messages.values()}
-        self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "stale_encoder": 0, "encoder_timeouts": 0,
+        self.valid_states = set(protocol.states.values())
+        self.valid_reasons = set(protocol.fault_reasons.values())
+        self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "bad_payloads": 0, "stale_encoder": 0, "encoder_timeouts": 0,
                          "echoes": 0}
         self.drive_state = None  # (state, reason, deadline_misses, rtt_max_us) from the last heartbeat
         self.emergency = None
@@ -102,14 +107,22 @@ class BusLink:
         elif msg.dlc != want:
             self.counters["wrong_lengths"] += 1
         elif fid == self.state_id:
-            self.drive_state = self.p.drive_state.decode(msg.data)
+            state = self.p.drive_state.decode(msg.data)
+            if state[0] not in self.valid_states or state[1] not in self.valid_reasons:
+                self.counters["bad_payloads"] += 1  # values outside the DBC's tables: not a drive's frame
+                return
+            self.drive_state = state
             if self.drive_state[0] == STATE_FAULT:
                 raise DriveFault(f"drive fault: {self.p.reason_name(self.drive_state[1])}")
             rtt = self.drive_state[3]
             if rtt < 1020 and rtt > self.heartbeat_rtt_max_us:
                 self.heartbeat_rtt_max_us = rtt
         elif fid == self.emcy_id:
-            self.emergency = self.p.emergency.decode(msg.data)
+            emcy = self.p.emergency.decode(msg.data)
+            if emcy[0] not in self.valid_reasons or emcy[0] == 0 or emcy[1] != STATE_FAULT:
+                self.counters["bad_payloads"] += 1
+                return
+            self.emergency = emcy
             raise DriveFault(f"drive emergency: {self.p.reason_name(self.emergency[0])}")
         elif fid in self.own_ids:
             self.counters["echoes"] += 1

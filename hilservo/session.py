@@ -106,7 +106,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
     s = summary.build(mode, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
                       truth_cols, rt_report, drive)
     if inject:
-        s["injected"] = {"settings": inject, **bus.counters}
+        s["injected"] = {"settings": inject, **bus.counters, "by_id": bus.by_id}
     return _finish(out, s, log, f"{mode} over {spec.interface}, {cfg.name}")
 
 

@@ -87,3 +87,59 @@ def test_a_non_finite_command_is_never_sent(tmp_path):
     assert not result.completed and "non-finite command" in result.reason and "cycle 700" in result.reason
     assert drive.counters["bad_commands"] == 0 and drive.state == DISABLED
     assert result.cycles == 701 and np.all(np.isfinite(log.data[:700, 10:12]))
+
+
+def test_ctrl_c_is_a_controlled_stop():
+    """SIGINT mid-circle: the desired motion ramps to rest in 50 ms, the loop holds the position, then the
+    run ends with the drive disabled; the table is at rest and the error stayed small throughout."""
+    import os
+    import signal as sig
+
+    from firmware_sim.drive import DISABLED, Drive
+    from hilservo.experiment import build_controller, paper_circle
+    from hilservo.links import DirectLink
+    from hilservo.protocol import default_protocol
+    from hilservo.runner import STOP_S, STOP_SETTLE_CYCLES, run_cycles
+    from hilservo.signal_log import INDEX, SignalLog
+
+    traj = paper_circle()
+    ctl = build_controller(ControllerConfig(name="arc"), traj)
+    step = ctl.laws[0].step
+
+    def law(k, y, v):
+        if k == 1000:  # mid-circle, at full feed
+            os.kill(os.getpid(), sig.SIGINT)
+        return step(k, y, v)
+
+    ctl.laws[0].step = law
+    drive = Drive(default_scenario())
+    log = SignalLog(traj.cycles)
+    result = run_cycles(ctl, traj, DirectLink(drive, default_protocol(), traj.period_s, 1e-4), log)
+    assert "controlled stop" in result.reason and not result.completed
+    assert result.cycles == 1001 + int(STOP_S / traj.period_s) + STOP_SETTLE_CYCLES
+    assert drive.state == DISABLED
+    # at rest when disabled: what is left is the +-1 count hunting of a servo at standstill (feed: 117 mm/s)
+    assert abs(drive.axes[0].v) < 3e-3 and abs(drive.axes[1].v) < 3e-3
+    data = log.data[: result.cycles]
+    assert np.nanmax(np.abs(data[:, INDEX["e_x_m"]])) < 20e-6 and np.nanmax(np.abs(data[:, INDEX["e_y_m"]])) < 20e-6
+
+
+def test_following_error_faults_the_drive():
+    """A 12 V disturbance on X saturates the amplifier; the error passes 1 mm and the drive faults with
+    FOLLOWING_ERROR at that cycle."""
+    from firmware_sim.drive import FAULT, FOLLOWING_ERROR
+    from firmware_sim.scenario import Event
+
+    sc = dataclasses.replace(default_scenario(), events=(Event(0.3, 0, "disturbance", -12.0),))
+    s = run_direct(ControllerConfig(), sc)
+    assert "following error" in s["stop_reason"] and "on x" in s["stop_reason"] and "(limit 1 mm)" in s["stop_reason"]
+    assert s["stable"] is False
+
+
+def test_soft_travel_limit_faults_the_drive():
+    from firmware_sim.drive import FAULT, TRAVEL_LIMIT, Drive
+    from firmware_sim.scenario import Event  # noqa: F401
+
+    sc = dataclasses.replace(default_scenario(), travel_m=((-0.005, 0.25), (-0.25, 0.25)))
+    s = run_direct(ControllerConfig(), sc)
+    assert s["stop_reason"] == "drive fault: TRAVEL_LIMIT"

@@ -4,6 +4,9 @@ Reaction times are recorded, not held to timing limits here (this VM's schedulin
 ``tools/fault-matrix`` measures their spread for the README's table.
 """
 
+import time
+
+import numpy as np
 import pytest
 
 from hilservo import faults
@@ -63,6 +66,201 @@ def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, 
     assert counts["dropped"] + counts["late"] + counts["duplicated"] > 50
     assert bad["commands"] == {**bad["commands"], "not_the_controllers": 0, "unmatched": 0,
                                "changed_without_command": 0}
-    if counts["late"] or counts["duplicated"]:
-        assert bad["drive"]["stale_commands"] >= counts["duplicated"]  # every repeat was refused
-    assert bad["deadline_misses"] > r["clean"]["deadline_misses"]
+    from hilservo.protocol import default_protocol
+
+    p = default_protocol()
+    none = {"dropped": 0, "late": 0, "duplicated": 0}
+    dac, sync = (counts["by_id"].get(f"0x{m.frame_id:03x}", none) for m in (p.dac, p.sync))
+    # exactly the late and repeated frames were refused by their counters, no more, no fewer
+    assert bad["drive"]["stale_commands"] == dac["late"] + dac["duplicated"]
+    assert bad["drive"]["stale_syncs"] == sync["late"] + sync["duplicated"]
+
+
+def _scenario_file(tmp_path, extra_axis_x: str = "", events: str = "") -> str:
+    from firmware_sim.scenario import builtin_scenario_path
+
+    text = builtin_scenario_path().read_text()
+    text = text.replace("[axes.x]\n", "[axes.x]\n" + extra_axis_x)
+    path = tmp_path / "scenario.toml"
+    path.write_text(text.replace("travel_max_m = 0.25\n\n[axes.y]", "travel_max_m = 0.25\n\n[axes.y]", 1) + events)
+    return str(path)
+
+
+def _demo(local_bus, tmp_path, *args, timeout=120):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "hilservo", "demo", "--out", str(tmp_path / "run"),
+                           *local_bus.cli_args(), *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.slow
+def test_following_error_with_the_processes(local_bus, tmp_path):
+    """A 12 V disturbance on X (a jammed axis) in firmware-sim: the controller sees its error pass 1 mm,
+    faults the drive with FOLLOWING_ERROR and stops; the drive's report says so."""
+    events = '\n[[events]]\nat_s = 0.3\naxis = "x"\nkind = "disturbance"\nforce_v = -12.0\n'
+    out = _demo(local_bus, tmp_path, "--mode", "lockstep", "--scenario", _scenario_file(tmp_path, events=events))
+    assert out.returncode == 1 and "following error" in out.stdout and "(limit 1 mm): drive faulted" in out.stdout
+    import json
+
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["drive"]["fault"]["reason"] == "FOLLOWING_ERROR"
+
+
+@pytest.mark.slow
+def test_soft_travel_limit_with_the_processes(local_bus, tmp_path):
+    """X may not go below -5 mm: the circle does (to -20 mm), the drive faults with TRAVEL_LIMIT at the
+    first SYNC past it and zeroes its outputs."""
+    import json
+
+    from hilservo.summary import read_truth
+
+    scenario = _scenario_file(tmp_path).replace("", "")
+    text = open(scenario).read().replace("travel_min_m = -0.25", "travel_min_m = -0.005", 1)
+    open(scenario, "w").write(text)
+    out = _demo(local_bus, tmp_path, "--mode", "lockstep", "--scenario", scenario)
+    assert out.returncode == 1 and "TRAVEL_LIMIT" in out.stdout
+    truth = read_truth(tmp_path / "run" / "truth.csv")
+    first = list(truth["state"]).index("FAULT")
+    assert truth["x_pos_m"][first] < -0.005 <= truth["x_pos_m"][first - 1]  # at the first SYNC past the limit
+    assert truth["x_u_v"][first] == 0.0 and truth["y_u_v"][first] == 0.0
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["drive"]["fault"]["reason"] == "TRAVEL_LIMIT"
+
+
+@pytest.mark.slow
+def test_ctrl_c_with_the_processes_is_a_controlled_stop_with_complete_results(local_bus, tmp_path):
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from hilservo.summary import read_truth
+
+    proc = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--mode", "realtime", "--seconds", "10",
+                             "--out", str(tmp_path / "ctl"), *local_bus.cli_args()], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    from hilservo.processes import start_drive
+
+    drive = start_drive(local_bus, None, "realtime", tmp_path / "truth.csv")
+    try:
+        proc.stdout.readline()
+        time.sleep(1.0)
+        os.kill(proc.pid, signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        _, drive_out, _ = drive.stop()
+    from hilservo.processes import drive_report
+    assert proc.returncode == 1 and "Traceback" not in stderr
+    assert "controlled stop" in stdout
+    s = json.loads((tmp_path / "ctl" / "summary.json").read_text())
+    assert "controlled stop" in s["stop_reason"]
+    for name in ("signals.npy", "signals.csv", "summary.json", "errors.png", "bus.log"):
+        assert (tmp_path / "ctl" / name).exists()
+    truth = read_truth(tmp_path / "truth.csv")
+    enabled = truth["state"] == "ENABLED"
+    last = np.flatnonzero(enabled)[-40:]  # the last 16 ms before the disable: at rest
+    # at full feed the table covers 1.9 mm in that time; at rest it creeps a few um under the servo
+    assert np.ptp(truth["x_pos_m"][last]) < 20e-6 and np.ptp(truth["y_pos_m"][last]) < 20e-6
+    assert drive_report(drive_out)["state"] == "DISABLED"  # disabled by the controller, not faulted
+
+
+@pytest.mark.slow
+def test_commands_move_the_table_only_when_enabled(local_bus):
+    """DAC_COMMAND frames from anyone while the drive is DISABLED are counted and not applied; after a
+    fault ENABLE is refused until FAULT_RESET (tests/test_commands.py has the e-stop half)."""
+    import can
+
+    from hilservo.links import STATE_DISABLED, BusLink
+    from hilservo.processes import drive_report, start_drive
+    from hilservo.protocol import default_protocol
+    from hilservo.transport import open_bus
+
+    p = default_protocol()
+    drive = start_drive(local_bus, None, "realtime", None)
+    bus = open_bus(local_bus)
+    try:
+        link = BusLink(bus, p, 0.1)
+        assert link.wait_state(STATE_DISABLED, 5.0)
+        for k in range(50):
+            bus.send(can.Message(arbitration_id=p.sync.frame_id, data=p.sync.encode(k), is_extended_id=False))
+            bus.send(can.Message(arbitration_id=p.dac.frame_id, data=p.dac.encode(k, 5.0, -5.0), is_extended_id=False))
+            time.sleep(0.0004)
+    finally:
+        bus.shutdown()
+        _, stdout, _ = drive.stop()
+    report = drive_report(stdout)
+    assert report["drive"]["commands_while_not_enabled"] == 50 and report["state"] == "DISABLED"
+
+
+@pytest.mark.slow
+def test_garbage_frames_on_the_bus_do_not_change_the_control(local_bus, tmp_path):
+    """Random frames from a third party during a lockstep run with the processes: unknown IDs, the
+    protocol's IDs with wrong lengths, and DRIVE_STATE / EMERGENCY payloads whose values are outside the
+    DBC's tables. The run is bit-identical to the direct one, and both sides counted what they ignored.
+    (A well-formed frame on a protocol ID is a real frame: CAN has no sender address.)"""
+    import random
+    import threading
+
+    import can
+
+    from hilservo.experiment import ControllerConfig
+    from hilservo.protocol import default_protocol
+    from hilservo.session import demo, run_direct
+    from hilservo.signal_log import SignalLog
+    from hilservo.transport import open_bus
+
+    p = default_protocol()
+    direct_dir = tmp_path / "direct"
+    run_direct(ControllerConfig(), out=direct_dir)
+    stop = threading.Event()
+    sent = {"n": 0}
+    rng = random.Random(5)
+    lengths = {m.frame_id: m.length for m in (p.sync, p.encoder, p.dac, p.drive_state, p.emergency,
+                                               p.control_command)}
+
+    def frame() -> can.Message:
+        kind = rng.randrange(3)
+        if kind == 0:  # an ID the protocol does not use
+            fid = rng.choice([0x7FF, 0x123, 0x555, 0x300, 0x182, 0x202, 0x011])
+            data = bytes(rng.randrange(256) for _ in range(rng.randint(0, 8)))
+        elif kind == 1:  # a protocol ID with a wrong length
+            fid = rng.choice(sorted(lengths))
+            n = rng.choice([k for k in range(9) if k != lengths[fid]])
+            data = bytes(rng.randrange(256) for _ in range(n))
+        else:  # a drive frame with values outside the DBC's tables
+            fid = rng.choice([p.drive_state.frame_id, p.emergency.frame_id])
+            data = bytearray(rng.randrange(256) for _ in range(lengths[fid]))
+            if fid == p.emergency.frame_id:
+                data[0] = rng.randrange(7, 256)  # no such fault reason
+            else:
+                data[0] = (data[0] & 0xF0) | rng.randrange(3, 16)  # no such state
+        return can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=False)
+
+    def noise():
+        bus = open_bus(local_bus)
+        try:
+            while not stop.is_set():
+                bus.send(frame())
+                sent["n"] += 1
+                time.sleep(0.002)
+        finally:
+            bus.shutdown()
+
+    thread = threading.Thread(target=noise, daemon=True)
+    thread.start()
+    try:
+        s = demo(local_bus, ControllerConfig(), tmp_path / "bus", mode="lockstep")
+    finally:
+        stop.set()
+        thread.join(5)
+    assert s["completed"] and sent["n"] > 100
+    a, b = SignalLog.load(direct_dir / "signals.npy"), SignalLog.load(tmp_path / "bus" / "signals.npy")
+    cols = [i for i in range(a.shape[1]) if i not in (14, 15, 16)]
+    assert np.array_equal(a[:, cols], b[:, cols], equal_nan=True)
+    node = s["drive"]["node"]
+    assert node["unknown_ids"] > 20 and node["wrong_lengths"] > 20
+    ours = s["counters"]
+    assert ours["unknown_ids"] > 20 and ours["wrong_lengths"] > 20 and ours["bad_payloads"] > 20

@@ -68,7 +68,8 @@ def test_value_tables_match_the_drive_codes():
     assert P.fault_reasons["ESTOP"] == drive.ESTOP
     assert P.fault_reasons["BAD_COMMAND"] == drive.BAD_COMMAND
     assert P.commands == {"NOP": 0, "ENABLE": drive.CMD_ENABLE, "DISABLE": drive.CMD_DISABLE,
-                          "FAULT_RESET": drive.CMD_FAULT_RESET, "ESTOP": drive.CMD_ESTOP}
+                          "FAULT_RESET": drive.CMD_FAULT_RESET, "ESTOP": drive.CMD_ESTOP,
+                          "FOLLOWING_ERROR": drive.CMD_FOLLOWING_ERROR}
 
 
 def test_counters_agree_across_cyclic_frames():
