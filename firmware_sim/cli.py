@@ -19,7 +19,7 @@ from hilservo import realtime
 from hilservo.configcheck import load_toml
 from hilservo.cliutil import UsageError, add_bus_arguments, bus_spec, run_main
 from hilservo.protocol import default_protocol
-from hilservo.transport import open_bus
+from hilservo.transport import BusError, open_bus
 
 
 def parser() -> argparse.ArgumentParser:
@@ -100,7 +100,11 @@ def _serve(args) -> int:
               "worst_stalls": [{"t_s": t, "gap_us": gap, "after_frame": None if fid is None else hex(fid),
                                 "recv_timeout_us": tmo}
                                for t, gap, fid, tmo in sorted(node.stalls, key=lambda x: -x[1])[:5]]}
+    if node.bus_error:
+        report["bus_error"] = node.bus_error
     print("firmware-sim: stopped " + json.dumps(report), flush=True)
+    if node.bus_error:  # one line on stderr, outputs already zeroed, truth written
+        raise BusError(node.bus_error)
     return 0
 
 

@@ -7,17 +7,20 @@ raise out of the loop.
 
 from __future__ import annotations
 
+import errno
 import math
 import time
 
 import can
 
-from firmware_sim.drive import ENABLED, FAULT, WATCHDOG, Drive
+from firmware_sim.drive import ENABLED, FAULT, INTERNAL, WATCHDOG, Drive
 from hilservo.protocol import Protocol
 
 HEARTBEAT_S = 0.1
 STALL_S = 0.0003
 BUSY_HOUSEKEEPING_S = 0.01
+SEND_ERRORS_TO_GIVE_UP = 20  # sends failing in a row: the bus is gone, not congested
+BUS_GONE_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)  # at once (a full queue, ENOBUFS, is not)
 
 
 class DriveNode:
@@ -37,6 +40,8 @@ class DriveNode:
             protocol.control_command.frame_id: (protocol.control_command.length, self._on_command),
         }
         self.own_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
+        self.bus_error: str | None = None
+        self._send_errors_in_row = 0
         self.counters = {"frames": 0, "unknown_ids": 0, "wrong_lengths": 0, "echoes": 0, "send_errors": 0}
         self.t0: float | None = None  # wall time of the first SYNC: the scenario's t = 0
         self.sync_wall = 0.0
@@ -90,8 +95,20 @@ class DriveNode:
     def _send(self, msg: can.Message) -> None:
         try:
             self.bus.send(msg)
-        except can.CanError:
+            self._send_errors_in_row = 0
+        except (can.CanError, OSError) as exc:
             self.counters["send_errors"] += 1
+            self._send_errors_in_row += 1
+            code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+            if code in BUS_GONE_ERRNOS or self._send_errors_in_row >= SEND_ERRORS_TO_GIVE_UP:
+                self._lose_bus(exc)
+
+    def _lose_bus(self, exc: Exception) -> None:
+        """The bus is gone (interface down, device removed): zero the outputs, fault, stop serving."""
+        if self.bus_error is None:
+            self.bus_error = f"bus error on {getattr(self.bus, 'channel_info', '?')}: {exc}"
+            self.drive.fault(INTERNAL)
+        self.running = False
 
     def heartbeat(self) -> None:
         d = self.drive
@@ -169,7 +186,11 @@ class DriveNode:
                     timeout = 0.0 if wall >= wake or d.awaiting_command else min(wake - wall, poll_s)
             else:
                 timeout = min(HEARTBEAT_S, max(self.next_heartbeat - wall, 0))
-            msg = recv(timeout)
+            try:
+                msg = recv(timeout)
+            except (can.CanError, OSError) as exc:
+                self._lose_bus(exc)
+                break
             now = perf()
             if msg is not None:
                 # When the frame reached this node: its receive timestamp (CLOCK_REALTIME, so measured as an

@@ -14,6 +14,7 @@ import can
 from hilservo.protocol import Protocol
 
 ENABLE, DISABLE, FAULT_RESET, ESTOP, FOLLOWING_ERROR = 1, 2, 3, 4, 5
+CLAMP_V = 10.0  # the DAC's range (DBC: DAC_COMMAND, +-10 V)
 STATE_FAULT, STATE_ENABLED, STATE_DISABLED = 2, 1, 0
 
 
@@ -49,6 +50,8 @@ class DirectLink:
         return self.drive.on_sync(counter, self.t)
 
     def command(self, counter: int, ux: float, uy: float):
+        if not (-CLAMP_V <= ux <= CLAMP_V and -CLAMP_V <= uy <= CLAMP_V):
+            self.counters["clamped_commands"] = self.counters.get("clamped_commands", 0) + 1
         _, qx, qy = self.p.dac.decode(self.p.dac.encode_into(self.buf, counter, ux, uy))
         self.drive.on_dac(counter, qx, qy, self.t + self.delay, self.delay)
         return qx, qy
@@ -84,7 +87,8 @@ class BusLink:
         self.known_lengths = {m.frame_id: m.length for m in protocol.messages.values()}
         self.valid_states = set(protocol.states.values())
         self.valid_reasons = set(protocol.fault_reasons.values())
-        self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "bad_payloads": 0, "stale_encoder": 0, "encoder_timeouts": 0,
+        self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "bad_payloads": 0, "clamped_commands": 0,
+                         "stale_encoder": 0, "encoder_timeouts": 0,
                          "echoes": 0}
         self.drive_state = None  # (state, reason, deadline_misses, rtt_max_us) from the last heartbeat
         self.emergency = None
@@ -164,6 +168,10 @@ class BusLink:
         return None
 
     def command(self, counter: int, ux: float, uy: float):
+        """Send cycle ``counter``'s command; values beyond the DAC's +-10 V are clamped by the codec and
+        counted (``clamped_commands``); the returned values are what the drive receives."""
+        if not (-CLAMP_V <= ux <= CLAMP_V and -CLAMP_V <= uy <= CLAMP_V):
+            self.counters["clamped_commands"] += 1
         data = self.p.dac.encode_into(self.dac_msg.data, counter, ux, uy)
         try:
             self.bus.send(self.dac_msg)

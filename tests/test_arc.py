@@ -109,7 +109,8 @@ def test_no_windup_under_a_disturbance_far_outside_the_bounds(tmp_path):
     runs = {}
     for name, bounds in (("projected", (-2.0, 2.0)), ("wide", (-100.0, 100.0))):
         out = tmp_path / name
-        run_direct(ControllerConfig(name="arc", d_bounds_v=bounds), sc, out=out)
+        s = run_direct(ControllerConfig(name="arc", d_bounds_v=bounds), sc, out=out)
+        assert s["counters"]["clamped_commands"] > 0  # beyond +-10 V: clamped by the DAC, and counted
         runs[name] = SignalLog.load(out / "signals.npy")
     data, wide = runs["projected"], runs["wide"]
     t = data[:, INDEX["t_s"]]

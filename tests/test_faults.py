@@ -17,7 +17,7 @@ def test_controller_killed_mid_motion_trips_the_drive_watchdog(local_bus, tmp_pa
     r = faults.controller_killed(local_bus, tmp_path, watchdog_periods=3)
     assert r["killed_mid_motion"], r
     assert r["fault_reason"] == "WATCHDOG"
-    assert r["reaction_ms"] >= 3 * 0.4  # it waited its 3 periods, no less
+    assert r["reaction_ms"] >= 1.2 - 1e-3  # it waited its 3 periods (1.2 ms), no less (rounded to 1 us)
     assert r["bus_reaction_ms"] is not None and r["state_frame_after_ms"] is not None  # EMCY and FAULT state
     assert r["truth_last_state"] == "FAULT" and r["truth_last_u_v"] == (0.0, 0.0)  # outputs zeroed
     assert r["drive_exit_code"] == 0

@@ -127,18 +127,29 @@ def test_results_equal_direct_mode(circle_on_vcan0, tmp_path):
 
 
 def test_vcan0_going_down_mid_run_stops_cleanly(tmp_path):
-    drive = start_drive(VCAN, None, "lockstep", None)
+    """Both processes: the controller stops with a one-line bus error and its results; firmware-sim zeroes
+    its outputs, faults, writes its truth and exits non-zero with one line on stderr. No hang."""
+    drive = start_drive(VCAN, None, "lockstep", tmp_path / "truth.csv")
     started = time.monotonic()
     timer = threading.Timer(4.0, lambda: subprocess.run(["ip", "link", "set", "down", "vcan0"], check=True))
     try:
         timer.start()
         s = run_on_bus(VCAN, ControllerConfig(), "lockstep", tmp_path)
+        try:
+            drive_code = drive.proc.wait(timeout=30)  # on its own: its bus is gone
+        except subprocess.TimeoutExpired:
+            drive_code = None
     finally:
         timer.cancel()
         subprocess.run(["ip", "link", "set", "up", "vcan0"], check=True)
-        drive.stop()
+        code, stdout, stderr = drive.stop()
     assert not s["completed"]
     assert "bus error" in s["stop_reason"] and "\n" not in s["stop_reason"]
     assert 0 < s["timing"]["cycles"] < 3744  # it ran, then stopped: no hang
     assert time.monotonic() - started < 300
     assert (tmp_path / "summary.json").exists() and (tmp_path / "signals.csv").exists()
+    assert drive_code == 2, (drive_code, stderr)
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("firmware-sim: error: bus error") and "Traceback" not in stderr
+    assert '"fault_reason": "INTERNAL"' in stdout
+    assert (tmp_path / "truth.csv").stat().st_size > 1000
