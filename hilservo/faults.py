@@ -88,7 +88,12 @@ def controller_killed(spec: BusSpec, out: Path, watchdog_periods: int = 3, kill_
     truth = read_truth(out / "truth.csv")
     last = {k: v[-1] for k, v in truth.items()} if truth else {}
     fault = report.get("fault") or {}
+    from hilservo.signal_log import SignalLog
+
+    rows = SignalLog.load(out / "controller" / "signals.npy").shape[0]  # what the killed process left
+    syncs = sum(1 for m in frames if m.arbitration_id == p.sync.frame_id)
     return {
+        "killed_signal_rows": rows, "syncs_on_bus": syncs,
         "killed_mid_motion": killed,
         "fault_reason": fault.get("reason"),
         "reaction_ms": fault.get("after_last_command_ms"),  # drive's clock: last command -> fault
@@ -126,11 +131,14 @@ def emulator_killed(spec: BusSpec, out: Path, drive_timeout_ms: float = 20.0, ki
     last_drive = _last(frames, p.encoder.frame_id)  # the drive's last reply
     last_sync = _last(frames, p.sync.frame_id)
     reason = s.get("stop_reason", "")
+    truth_rows = len(read_truth(out / "truth.csv").get("cycle", []))  # what the killed drive left on disk
+    encoders = sum(1 for m in frames if m.arbitration_id == p.encoder.frame_id)
     # the kill, not an earlier scheduling stall, ended the run: the controller was still cycling at the kill
     by_the_kill = last_sync is not None and last_sync >= t_kill - 0.005
     silent_ms = float(reason.split("for ")[1].split(" ms")[0]) if "no frame from it for" in reason else None
     return {
         "killed_mid_run": still_running and by_the_kill,
+        "killed_truth_rows": truth_rows, "encoders_on_bus": encoders,
         "exit_code": ctl.returncode,
         "message": (stdout.strip().splitlines() or [""])[0] if stdout.strip() else stderr.strip(),
         "stderr_lines": len(stderr.strip().splitlines()),

@@ -16,6 +16,12 @@ def run(*args, module="hilservo"):
     (("busload", "--bitrate", "5"), "--bitrate"),
     (("direct", "--scenario", "/nonexistent.toml"), "no such file"),
     (("run", "--port", "70000"), "--port"),
+    (("run", "--inject", "drop=1.5"), "must be a probability in [0, 1]"),
+    (("run", "--inject", "lose=0.1"), "unknown fault 'lose'"),
+    (("run", "--drive-timeout-ms", "0"), "must be in [0.4, 10000]"),
+    (("run", "--seconds", "-1"), "must be in [0.1, 3600]"),
+    (("demo", "--drive-timeout-ms", "1e9"), "--drive-timeout-ms"),
+    (("experiment", "--set", "1", "--controller", "arc", "--mode", "lockstep", "--port", "0"), "--port"),
 ])
 def test_bad_values_are_one_line_errors(args, words):
     out = run(*args)
@@ -30,6 +36,11 @@ def test_run_without_a_drive_says_so(local_bus):
               str(local_bus.options["port"]), "--mode", "lockstep", "--out", "/tmp/hilservo-no-drive")
     assert out.returncode == 2
     assert "no drive answered ENABLE" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_firmware_sim_bad_watchdog():
+    out = run("--watchdog-periods", "0", module="firmware_sim")
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "[1, 10000]" in out.stderr
 
 
 def test_firmware_sim_unknown_interface():

@@ -21,6 +21,8 @@ def test_controller_killed_mid_motion_trips_the_drive_watchdog(local_bus, tmp_pa
     assert r["bus_reaction_ms"] is not None and r["state_frame_after_ms"] is not None  # EMCY and FAULT state
     assert r["truth_last_state"] == "FAULT" and r["truth_last_u_v"] == (0.0, 0.0)  # outputs zeroed
     assert r["drive_exit_code"] == 0
+    # the SIGKILLed controller's memory-mapped log: every cycle it sent a SYNC for (all but the last 100 ms)
+    assert r["killed_signal_rows"] >= r["syncs_on_bus"] - 250 and r["syncs_on_bus"] > 250
 
 
 @pytest.mark.slow
@@ -32,6 +34,8 @@ def test_emulator_killed_mid_run_stops_the_controller_with_its_results(local_bus
     assert {"summary.json", "signals.npy", "signals.csv", "bus.log"} <= set(r["files"])
     assert r["rows_saved"] >= r["syncs_on_bus"] > 250  # a row for every cycle it ran, up to the kill
     assert r["bus_sync_after_drive_ms"] <= r["drive_timeout_ms"] + 5  # no SYNC long after the drive died
+    # the SIGKILLed drive's truth.csv (flushed every 100 ms): all but the last 100 ms = 250 cycles
+    assert r["encoders_on_bus"] - 250 <= r["killed_truth_rows"] <= r["encoders_on_bus"]
 
 
 @pytest.mark.slow
