@@ -36,6 +36,12 @@ def _controller_config(args) -> ControllerConfig:
                             friction_compensation=not args.no_friction_compensation)
 
 
+def _following_error(args) -> float:
+    if not 0.001 <= args.following_error_mm <= 1000:
+        raise UsageError(f"--following-error-mm {args.following_error_mm:g}: must be in [0.001, 1000]")
+    return args.following_error_mm * 1e-3
+
+
 def _drive_timeout(args) -> float:
     if not 0.4 <= args.drive_timeout_ms <= 10000:
         raise UsageError(f"--drive-timeout-ms {args.drive_timeout_ms:g}: must be in [0.4, 10000]")
@@ -73,11 +79,12 @@ def _out_dir(args) -> Path:
 def cmd_demo(args) -> int:
     from hilservo.session import demo
 
-    spec, cfg, timeout = bus_spec(args), _controller_config(args), _drive_timeout(args)
+    spec, cfg, timeout, ferror = bus_spec(args), _controller_config(args), _drive_timeout(args), _following_error(args)
     out = _out_dir(args)
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
     t = time.monotonic()
-    s = demo(spec, cfg, out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us, drive_timeout_s=timeout)
+    s = demo(spec, cfg, out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us, drive_timeout_s=timeout,
+             following_error_m=ferror)
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
     return 0 if s["completed"] else 1
@@ -87,7 +94,7 @@ def cmd_run(args) -> int:
     from hilservo.processes import cpu_plan, start_recorder
     from hilservo.session import run_on_bus
 
-    spec, cfg, timeout = bus_spec(args), _controller_config(args), _drive_timeout(args)
+    spec, cfg, timeout, ferror = bus_spec(args), _controller_config(args), _drive_timeout(args), _following_error(args)
     traj, inject = _trajectory(args), _inject(args)
     out = _out_dir(args)
     out.mkdir(parents=True, exist_ok=True)
@@ -96,7 +103,7 @@ def cmd_run(args) -> int:
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     try:
         s = run_on_bus(spec, cfg, args.mode, out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
-                       drive_timeout_s=timeout, inject=inject)
+                       drive_timeout_s=timeout, inject=inject, following_error_m=ferror)
     finally:
         recorder.stop()
     print(summary.format_summary(s))
@@ -215,6 +222,8 @@ def parser() -> argparse.ArgumentParser:
                    help="passed to firmware-sim --spin-us (how the emulated drive waits for frames)")
     p.add_argument("--drive-timeout-ms", type=float, default=20.0,
                    help="stop when nothing came from the drive for this long (default 20; 1.2 = 3 periods)")
+    p.add_argument("--following-error-mm", type=float, default=1.0,
+                   help="fault the drive when the tracking error exceeds this (default 1 mm)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="the controller alone against a running drive (emulator or real)")
@@ -229,6 +238,8 @@ def parser() -> argparse.ArgumentParser:
                    help="repeat the circle back to back for this long (default: one circle, 1.5 s)")
     p.add_argument("--inject", help="fault injection on the frames this controller sends, e.g. "
                                      "drop=0.01,late=0.01,dup=0.01,seed=1 (probabilities per frame)")
+    p.add_argument("--following-error-mm", type=float, default=1.0,
+                   help="fault the drive when the tracking error exceeds this (default 1 mm)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("direct", help="controller and drive model in one process, no bus (lockstep)")

@@ -44,6 +44,21 @@ def _wait_started(proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
         raise RuntimeError(f"controller did not start: {line.strip() or proc.stderr.read().strip()}")
 
 
+def wait_cycling(truth: Path, rows: int = 100, timeout_s: float = 60.0) -> None:
+    """Until the drive's truth file shows ``rows`` cycles: the run is under way (a cold machine may take
+    seconds to start the controller)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            with open(truth) as fh:
+                if sum(1 for _ in fh) > rows:
+                    return
+        except FileNotFoundError:
+            pass
+        time.sleep(0.02)
+    raise RuntimeError(f"the run did not start within {timeout_s:g} s")
+
+
 def bus_frames(path: Path) -> list[can.Message]:
     return list(can.LogReader(str(path)))
 
@@ -60,7 +75,7 @@ def _first(frames, frame_id, after=-math.inf, where=lambda m: True):
     return None
 
 
-def controller_killed(spec: BusSpec, out: Path, watchdog_periods: int = 3, kill_after_s: float = 0.6) -> dict:
+def controller_killed(spec: BusSpec, out: Path, watchdog_periods: int = 3, kill_after_s: float = 0.4) -> dict:
     """SIGKILL the controller while the table moves; the drive must fault on its watchdog."""
     p = default_protocol()
     out.mkdir(parents=True, exist_ok=True)
@@ -71,6 +86,7 @@ def controller_killed(spec: BusSpec, out: Path, watchdog_periods: int = 3, kill_
     try:
         ctl = _controller(spec, out / "controller", ctl_cpu, [])
         _wait_started(ctl)
+        wait_cycling(out / "truth.csv")
         time.sleep(kill_after_s)
         killed = ctl.poll() is None
         ctl.send_signal(signal.SIGKILL)
@@ -106,7 +122,7 @@ def controller_killed(spec: BusSpec, out: Path, watchdog_periods: int = 3, kill_
     }
 
 
-def emulator_killed(spec: BusSpec, out: Path, drive_timeout_ms: float = 20.0, kill_after_s: float = 0.6) -> dict:
+def emulator_killed(spec: BusSpec, out: Path, drive_timeout_ms: float = 20.0, kill_after_s: float = 0.4) -> dict:
     """SIGKILL firmware-sim mid-run; the controller must stop, save its results and exit non-zero."""
     p = default_protocol()
     out.mkdir(parents=True, exist_ok=True)
@@ -116,6 +132,7 @@ def emulator_killed(spec: BusSpec, out: Path, drive_timeout_ms: float = 20.0, ki
     try:
         ctl = _controller(spec, out / "controller", ctl_cpu, ["--drive-timeout-ms", str(drive_timeout_ms)])
         _wait_started(ctl)
+        wait_cycling(out / "truth.csv")
         time.sleep(kill_after_s)
         still_running = ctl.poll() is None
         drive.proc.send_signal(signal.SIGKILL)
@@ -154,7 +171,7 @@ def emulator_killed(spec: BusSpec, out: Path, drive_timeout_ms: float = 20.0, ki
     }
 
 
-def estop_during_motion(spec: BusSpec, out: Path, after_s: float = 0.6) -> dict:
+def estop_during_motion(spec: BusSpec, out: Path, after_s: float = 0.2) -> dict:
     """``hilservo estop`` from another process while the table moves; the drive must disable at once."""
     p = default_protocol()
     out.mkdir(parents=True, exist_ok=True)
@@ -162,11 +179,15 @@ def estop_during_motion(spec: BusSpec, out: Path, after_s: float = 0.6) -> dict:
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     drive = start_drive(spec, None, "realtime", out / "truth.csv", drive_cpu)
     try:
-        ctl = _controller(spec, out / "controller", ctl_cpu, ["--seconds", "10"])
+        # a wide following-error limit: this row is about the e-stop, not about a stall before it
+        ctl = _controller(spec, out / "controller", ctl_cpu, ["--seconds", "10", "--following-error-mm", "20"])
         _wait_started(ctl)
+        wait_cycling(out / "truth.csv")
         time.sleep(after_s)
-        estop = subprocess.run([sys.executable, "-m", "hilservo", "estop", *spec.cli_args()], capture_output=True,
-                               text=True, timeout=60)  # starting Python takes about a second: still moving
+        # starting Python takes about a second of CPU on a 2-CPU machine that the drive and the controller
+        # already fill: at nice 19 it does not stall them (from another terminal it would run at nice 0)
+        estop = subprocess.run(["nice", "-n", "19", sys.executable, "-m", "hilservo", "estop", *spec.cli_args()],
+                               capture_output=True, text=True, timeout=60)
         stdout, _ = ctl.communicate(timeout=60)
     finally:
         code, dstdout, _ = drive.stop()

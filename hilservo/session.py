@@ -19,7 +19,7 @@ from hilservo.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.links import BusLink, DirectLink
 from hilservo.processes import cpu_plan, drive_report, start_drive, start_recorder
 from hilservo.protocol import default_protocol
-from hilservo.runner import DRIVE_TIMEOUT_S, run_cycles
+from hilservo.runner import DRIVE_TIMEOUT_S, FOLLOWING_ERROR_M, run_cycles
 from hilservo.signal_log import SignalLog
 from hilservo.trajectory import Trajectory
 from hilservo.transport import BusSpec, open_bus
@@ -71,7 +71,8 @@ def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Tr
 
 def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj: Trajectory | None = None,
                truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
-               drive_stopper=None, drive_timeout_s: float = DRIVE_TIMEOUT_S, inject: dict | None = None) -> dict:
+               drive_stopper=None, drive_timeout_s: float = DRIVE_TIMEOUT_S, inject: dict | None = None,
+               following_error_m: float = FOLLOWING_ERROR_M) -> dict:
     """The controller alone against whatever drive answers on the bus (emulator or real drives).
     ``inject``: the controller's sent frames go through a ``FaultInjectingBus`` with these settings."""
     traj = traj or paper_circle()
@@ -94,7 +95,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
                 rt_report["idle_poller"] = bool(poller.procs)
             try:
                 result = run_cycles(ctl, traj, link, log, "realtime" if realtime_mode else "lockstep",
-                                    drive_timeout_s=drive_timeout_s)
+                                    drive_timeout_s=drive_timeout_s, following_error_m=following_error_m)
             finally:
                 if realtime_mode:
                     realtime.leave()
@@ -113,7 +114,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
 def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime", scenario: str | None = None,
          idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
          traj: Trajectory | None = None, drive_timeout_s: float = DRIVE_TIMEOUT_S,
-         drive_args: list[str] | None = None) -> dict:
+         drive_args: list[str] | None = None, following_error_m: float = FOLLOWING_ERROR_M) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
     merge. ``experiment``: the drive runs that experiment file's scenario and events."""
     if scenario is not None:
@@ -136,7 +137,8 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime"
             return report
 
         s = run_on_bus(spec, cfg, mode, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
-                       drive_stopper=stop_drive, drive_timeout_s=drive_timeout_s)
+                       drive_stopper=stop_drive, drive_timeout_s=drive_timeout_s,
+                       following_error_m=following_error_m)
     finally:
         if drive is not None and drive.alive():
             drive.stop()

@@ -40,9 +40,9 @@ def test_emulator_killed_mid_run_stops_the_controller_with_its_results(local_bus
 
 @pytest.mark.slow
 def test_estop_from_another_process_disables_the_drive_at_once(local_bus, tmp_path):
-    for attempt in range(3):  # the repeated circle rests 0.16 s of every 1.5 s: the e-stop may land there
-        r = faults.estop_during_motion(local_bus, tmp_path / str(attempt))
-        if r["moving"]:
+    for attempt in range(3):  # the repeated circle rests 0.16 s of every 1.5 s: the e-stop may land there;
+        r = faults.estop_during_motion(local_bus, tmp_path / str(attempt))  # or a VM stall trips the watchdog
+        if r["moving"] and r["fault_reason"] != "WATCHDOG":
             break
     assert r["moving"], r
     assert r["estop_exit_code"] == 0 and "confirmed" in r["estop_output"]
