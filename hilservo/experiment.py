@@ -187,12 +187,11 @@ def load_experiment(path: Path | str) -> Experiment:
     exp = Experiment(top["set"], top["name"], top["title"], top["description"], top["paper"], top["table"],
                      tuple(names), traj, ctl, dob, arc, path, data)
     exp.scenario()  # validate the emulator's part now
-    for n in names:
-        r = ctl["nominal_inertia_ratio"]
-        lo, hi = arc["j_bounds_ratio"]
-        if n == "arc" and arc["inertia_adaptation"] and not all(lo - 1e-9 <= x <= hi + 1e-9 for x in r):
-            raise ConfigError(f"{src}: controller.arc.j_bounds_ratio = [{lo:g}, {hi:g}]: must contain the "
-                              f"nominal_inertia_ratio (J_hat(0) = Jn)")
+    lo, hi = arc["j_bounds_ratio"]
+    if "arc" in names and arc["inertia_adaptation"] and \
+            not all(lo - 1e-9 <= x <= hi + 1e-9 for x in ctl["nominal_inertia_ratio"]):
+        raise ConfigError(f"{src}: controller.arc.j_bounds_ratio = [{lo:g}, {hi:g}]: must contain the "
+                          f"nominal_inertia_ratio (J_hat(0) = Jn)")
     return exp
 
 

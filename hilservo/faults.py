@@ -27,7 +27,6 @@ from hilservo.protocol import default_protocol
 from hilservo.summary import read_truth
 from hilservo.transport import BusSpec
 
-PERIOD_S = 0.0004
 
 
 def _controller(spec: BusSpec, out: Path, cpu: int | None, extra: list[str]) -> subprocess.Popen:
@@ -37,11 +36,46 @@ def _controller(spec: BusSpec, out: Path, cpu: int | None, extra: list[str]) -> 
     return proc
 
 
-def _wait_started(proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
+def _wait_started(proc: subprocess.Popen) -> None:
     """Until the controller has announced its run (then it enables the drive and starts cycling)."""
     line = proc.stdout.readline()
     if "results in" not in line:
         raise RuntimeError(f"controller did not start: {line.strip() or proc.stderr.read().strip()}")
+
+
+class _Rig:
+    """firmware-sim (real time, truth.csv) and a bus recorder as children in ``out``; ``controller``
+    starts ``hilservo run`` as a third process. After the ``with`` block, ``drive_code`` and
+    ``drive_stdout`` hold what firmware-sim said when it stopped (or had said when it was killed)."""
+
+    def __init__(self, spec: BusSpec, out: Path, drive_args: list[str]):
+        self.spec, self.out, self.drive_args = spec, out, drive_args
+        self.truth = out / "truth.csv"
+
+    def __enter__(self) -> "_Rig":
+        self.out.mkdir(parents=True, exist_ok=True)
+        drive_cpu, self.ctl_cpu = cpu_plan()
+        self.recorder = start_recorder(self.spec, self.out / "bus.log", self.ctl_cpu)
+        try:
+            self.drive = start_drive(self.spec, None, "realtime", self.truth, drive_cpu, self.drive_args)
+        except BaseException:
+            self.recorder.stop()
+            raise
+        return self
+
+    def controller(self, extra: list[str], wait: bool = True) -> subprocess.Popen:
+        """``hilservo run`` in real time; with ``wait``, return once the drive's truth shows it cycling."""
+        proc = _controller(self.spec, self.out / "controller", self.ctl_cpu, extra)
+        if wait:
+            _wait_started(proc)
+            wait_cycling(self.truth)
+        return proc
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self.drive_code, self.drive_stdout, _ = self.drive.stop()
+        finally:
+            self.recorder.stop()
 
 
 def wait_cycling(truth: Path, rows: int = 100, timeout_s: float = 60.0) -> None:
@@ -78,24 +112,14 @@ def _first(frames, frame_id, after=-math.inf, where=lambda m: True):
 def controller_killed(spec: BusSpec, out: Path, watchdog_periods: int = 3, kill_after_s: float = 0.4) -> dict:
     """SIGKILL the controller while the table moves; the drive must fault on its watchdog."""
     p = default_protocol()
-    out.mkdir(parents=True, exist_ok=True)
-    drive_cpu, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
-    drive = start_drive(spec, None, "realtime", out / "truth.csv", drive_cpu,
-                        ["--watchdog-periods", str(watchdog_periods)])
-    try:
-        ctl = _controller(spec, out / "controller", ctl_cpu, [])
-        _wait_started(ctl)
-        wait_cycling(out / "truth.csv")
+    with _Rig(spec, out, ["--watchdog-periods", str(watchdog_periods)]) as rig:
+        ctl = rig.controller([])
         time.sleep(kill_after_s)
         killed = ctl.poll() is None
         ctl.send_signal(signal.SIGKILL)
         ctl.communicate()
         time.sleep(0.2)
-    finally:
-        code, stdout, _ = drive.stop()
-        recorder.stop()
-    report = drive_report(stdout)
+    code, report = rig.drive_code, drive_report(rig.drive_stdout)
     frames = bus_frames(out / "bus.log")
     t_dac = _last(frames, p.dac.frame_id)
     t_emcy = _first(frames, p.emergency.frame_id, after=t_dac or 0)
@@ -125,23 +149,13 @@ def controller_killed(spec: BusSpec, out: Path, watchdog_periods: int = 3, kill_
 def emulator_killed(spec: BusSpec, out: Path, drive_timeout_ms: float = 20.0, kill_after_s: float = 0.4) -> dict:
     """SIGKILL firmware-sim mid-run; the controller must stop, save its results and exit non-zero."""
     p = default_protocol()
-    out.mkdir(parents=True, exist_ok=True)
-    drive_cpu, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
-    drive = start_drive(spec, None, "realtime", out / "truth.csv", drive_cpu)
-    try:
-        ctl = _controller(spec, out / "controller", ctl_cpu, ["--drive-timeout-ms", str(drive_timeout_ms)])
-        _wait_started(ctl)
-        wait_cycling(out / "truth.csv")
+    with _Rig(spec, out, []) as rig:
+        ctl = rig.controller(["--drive-timeout-ms", str(drive_timeout_ms)])
         time.sleep(kill_after_s)
         still_running = ctl.poll() is None
-        drive.proc.send_signal(signal.SIGKILL)
+        rig.drive.proc.send_signal(signal.SIGKILL)
         t_kill = time.time()
         stdout, stderr = ctl.communicate(timeout=60)
-    finally:
-        if drive.alive():
-            drive.stop()
-        recorder.stop()
     summary_path = out / "controller" / "summary.json"
     s = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     frames = bus_frames(out / "bus.log")
@@ -174,29 +188,20 @@ def emulator_killed(spec: BusSpec, out: Path, drive_timeout_ms: float = 20.0, ki
 def estop_during_motion(spec: BusSpec, out: Path, after_s: float = 0.2) -> dict:
     """``hilservo estop`` from another process while the table moves; the drive must disable at once."""
     p = default_protocol()
-    out.mkdir(parents=True, exist_ok=True)
-    drive_cpu, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
-    drive = start_drive(spec, None, "realtime", out / "truth.csv", drive_cpu)
-    try:
+    with _Rig(spec, out, []) as rig:
         # a wide following-error limit: this row is about the e-stop, not about a stall before it
-        ctl = _controller(spec, out / "controller", ctl_cpu, ["--seconds", "10", "--following-error-mm", "20"])
-        _wait_started(ctl)
-        wait_cycling(out / "truth.csv")
+        ctl = rig.controller(["--seconds", "10", "--following-error-mm", "20"])
         time.sleep(after_s)
         # starting Python takes about a second of CPU on a 2-CPU machine that the drive and the controller
         # already fill: at nice 19 it does not stall them (from another terminal it would run at nice 0)
         estop = subprocess.run(["nice", "-n", "19", sys.executable, "-m", "hilservo", "estop", *spec.cli_args()],
                                capture_output=True, text=True, timeout=60)
         stdout, _ = ctl.communicate(timeout=60)
-    finally:
-        code, dstdout, _ = drive.stop()
-        recorder.stop()
     frames = bus_frames(out / "bus.log")
     t_cmd = _first(frames, p.control_command.frame_id, where=lambda m: p.control_command.decode(m.data)[0] == 4)
     t_emcy = _first(frames, p.emergency.frame_id, after=t_cmd or 0)
     truth = read_truth(out / "truth.csv")
-    report = drive_report(dstdout)
+    report = drive_report(rig.drive_stdout)
     applied_after = 0
     if t_cmd is not None:  # DAC commands the drive took after the e-stop: truth rows with a command on time
         fault_rows = [i for i, st in enumerate(truth.get("state", [])) if st == "FAULT"]
@@ -221,18 +226,10 @@ def estop_during_motion(spec: BusSpec, out: Path, after_s: float = 0.2) -> dict:
 
 def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str]) -> tuple[dict, dict, dict]:
     """Drive, recorder and ``hilservo run`` (real time) to the end; (controller summary, drive report, truth)."""
-    out.mkdir(parents=True, exist_ok=True)
-    drive_cpu, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
-    drive = start_drive(spec, None, "realtime", out / "truth.csv", drive_cpu)
-    try:
-        ctl = _controller(spec, out / "controller", ctl_cpu, controller_args)
-        ctl.communicate(timeout=120)
-    finally:
-        _, stdout, _ = drive.stop()
-        recorder.stop()
+    with _Rig(spec, out, []) as rig:
+        rig.controller(controller_args, wait=False).communicate(timeout=120)
     s = json.loads((out / "controller" / "summary.json").read_text())
-    return s, drive_report(stdout), read_truth(out / "truth.csv")
+    return s, drive_report(rig.drive_stdout), read_truth(out / "truth.csv")
 
 
 def applied_commands_check(signals, truth: dict) -> dict:

@@ -9,20 +9,24 @@ import numpy as np
 from hilservo.signal_log import INDEX
 
 
-def tracking_errors(data: np.ndarray, path: Path | str, title: str = "") -> None:
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _per_axis(data: np.ndarray, path: Path | str, title: str, draw) -> None:
+    """Two stacked panels over the measured cycles' time, X then Y; ``draw(ax, axis, i, t, ok)``."""
+    plt = _pyplot()
     ok = data[:, INDEX["enc_ok"]] == 1.0
     t = data[ok, INDEX["t_s"]]
     fig, axes = plt.subplots(2, 1, figsize=(7.5, 5.2), sharex=True)
-    for ax, axis in zip(axes, ("x", "y")):
-        ax.plot(t, data[ok, INDEX[f"e_{axis}_m"]] * 1e6, lw=0.8)
-        ax.set_ylabel(f"{axis.upper()} error (µm)")
+    for i, (ax, axis) in enumerate(zip(axes, ("x", "y"))):
+        draw(ax, axis, i, t, ok)
         ax.grid(True, alpha=0.3)
-        ax.axhline(0, color="k", lw=0.5)
     axes[-1].set_xlabel("time (s)")
     if title:
         axes[0].set_title(title, fontsize=10)
@@ -31,17 +35,21 @@ def tracking_errors(data: np.ndarray, path: Path | str, title: str = "") -> None
     plt.close(fig)
 
 
+def tracking_errors(data: np.ndarray, path: Path | str, title: str = "") -> None:
+    def draw(ax, axis, i, t, ok):
+        ax.plot(t, data[ok, INDEX[f"e_{axis}_m"]] * 1e6, lw=0.8)
+        ax.set_ylabel(f"{axis.upper()} error (µm)")
+        ax.axhline(0, color="k", lw=0.5)
+
+    _per_axis(data, path, title, draw)
+
 COLOURS = {"arc": "tab:blue", "dob": "tab:orange", "pd": "tab:green"}
 
 
 def set_errors(logs: dict, summaries: dict, path: Path | str, title: str = "") -> None:
     """Tracking errors of one set, each controller in its own row, X and Y side by side (Figs. 6-8, 10,
     11, 13, 14, 16); an unstable run is drawn clipped, marked as such."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     names = list(logs)
     fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.3 * len(names) + 0.6), sharex=True, squeeze=False)
     for row, name in enumerate(names):
@@ -73,24 +81,11 @@ def set_errors(logs: dict, summaries: dict, path: Path | str, title: str = "") -
 
 
 def inertia_estimate(data: np.ndarray, path: Path | str, j_id: tuple[float, float], title: str = "") -> None:
-    """J_hat of both axes over time against J_id and the initial Jn (Fig. 15)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ok = data[:, INDEX["enc_ok"]] == 1.0
-    t = data[ok, INDEX["t_s"]]
-    fig, axes = plt.subplots(2, 1, figsize=(7.5, 5.2), sharex=True)
-    for ax, axis, jid in zip(axes, ("x", "y"), j_id):
+    """J_hat of both axes over time against J_id (Fig. 15)."""
+    def draw(ax, axis, i, t, ok):
         ax.plot(t, data[ok, INDEX[f"jhat_{axis}"]], lw=0.9, label="J_hat")
-        ax.axhline(jid, color="k", ls="--", lw=0.8, label="J_id")
+        ax.axhline(j_id[i], color="k", ls="--", lw=0.8, label="J_id")
         ax.set_ylabel(f"J_{axis} (V/(m/s²))")
-        ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
-    axes[-1].set_xlabel("time (s)")
-    if title:
-        axes[0].set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+
+    _per_axis(data, path, title, draw)

@@ -9,7 +9,6 @@ every set x controller of Table I or II and ``format_table`` prints it in the pa
 from __future__ import annotations
 
 import json
-import math
 import tempfile
 import time
 from pathlib import Path
@@ -28,12 +27,13 @@ def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: 
     """One run; ``out`` gets summary.json, the signals and errors.png (direct mode without ``out``: none)."""
     cfg = exp.controller_config(controller)
     traj = exp.trajectory_()
-    injected = [ev for ev in exp.scenario().events if ev.kind == "disturbance"]
+    scenario = exp.scenario()
+    injected = [ev for ev in scenario.events if ev.kind == "disturbance"]
     if mode == "direct" and out is None and injected:
         with tempfile.TemporaryDirectory() as tmp:  # the amplifier-input indexes need the signals
             return run_experiment(exp, controller, mode, Path(tmp), bus)
     if mode == "direct":
-        s = run_direct(cfg, exp.scenario(), traj, out)
+        s = run_direct(cfg, scenario, traj, out)
     elif mode in ("lockstep", "realtime"):
         if out is None or bus is None:
             raise ValueError("bus runs need an output folder and a bus")
@@ -74,7 +74,8 @@ def run_table(number: int, mode: str = "direct", out: Path | None = None, bus=No
     """Every set x controller of Table ``number``: ``{"table": n, "mode": ..., "sets": {set: {ctl: summary}}}``."""
     from tqdm import tqdm
 
-    jobs = [(builtin_experiment(n), c) for n in TABLE_SETS[number] for c in builtin_experiment(n).controllers]
+    experiments = [builtin_experiment(n) for n in TABLE_SETS[number]]
+    jobs = [(exp, c) for exp in experiments for c in exp.controllers]
     result = {"table": number, "mode": mode, "sets": {}}
     t0 = time.perf_counter()
     bar = tqdm(jobs, desc=f"table {number}", unit="run", disable=not progress, leave=False)
@@ -85,8 +86,8 @@ def run_table(number: int, mode: str = "direct", out: Path | None = None, bus=No
     bar.close()
     result["seconds"] = round(time.perf_counter() - t0, 2)
     if out is not None and figures:
-        for n in TABLE_SETS[number]:
-            exp = builtin_experiment(n)
+        for exp in experiments:
+            n = exp.set
             logs = {c: SignalLog.load(out / f"set{n}" / c / "signals.npy") for c in exp.controllers}
             plots.set_errors(logs, result["sets"][str(n)], out / f"set{n}.png", f"{exp.title} ({exp.paper})")
             if n == 7:
@@ -141,6 +142,3 @@ def table_json(result: dict) -> dict:
             out["sets"][n][c] = dict(s, paper=paper.paper_cells(int(n))[c])
     return out
 
-
-def finite(v) -> bool:
-    return v is not None and math.isfinite(v)

@@ -1,7 +1,6 @@
 """Frames with unknown IDs, wrong lengths, odd flags or random payloads: counted and ignored, never a crash."""
 
 import can
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

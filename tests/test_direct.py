@@ -127,7 +127,6 @@ def test_ctrl_c_is_a_controlled_stop():
 def test_following_error_faults_the_drive():
     """A 12 V disturbance on X saturates the amplifier; the error passes 1 mm and the drive faults with
     FOLLOWING_ERROR at that cycle."""
-    from firmware_sim.drive import FAULT, FOLLOWING_ERROR
     from firmware_sim.scenario import Event
 
     sc = dataclasses.replace(default_scenario(), events=(Event(0.3, 0, "disturbance", -12.0),))
@@ -137,9 +136,6 @@ def test_following_error_faults_the_drive():
 
 
 def test_soft_travel_limit_faults_the_drive():
-    from firmware_sim.drive import FAULT, TRAVEL_LIMIT, Drive
-    from firmware_sim.scenario import Event  # noqa: F401
-
     sc = dataclasses.replace(default_scenario(), travel_m=((-0.005, 0.25), (-0.25, 0.25)))
     s = run_direct(ControllerConfig(), sc)
     assert s["stop_reason"] == "drive fault: TRAVEL_LIMIT"

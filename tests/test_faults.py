@@ -82,13 +82,11 @@ def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, 
     assert sync["late"] + sync["duplicated"] - 1 <= bad["drive"]["stale_syncs"] <= sync["late"] + sync["duplicated"]
 
 
-def _scenario_file(tmp_path, extra_axis_x: str = "", events: str = "") -> str:
+def _scenario_file(tmp_path, events: str = "") -> str:
     from firmware_sim.scenario import builtin_scenario_path
 
-    text = builtin_scenario_path().read_text()
-    text = text.replace("[axes.x]\n", "[axes.x]\n" + extra_axis_x)
     path = tmp_path / "scenario.toml"
-    path.write_text(text.replace("travel_max_m = 0.25\n\n[axes.y]", "travel_max_m = 0.25\n\n[axes.y]", 1) + events)
+    path.write_text(builtin_scenario_path().read_text() + events)
     return str(path)
 
 
@@ -121,7 +119,7 @@ def test_soft_travel_limit_with_the_processes(local_bus, tmp_path):
 
     from hilservo.summary import read_truth
 
-    scenario = _scenario_file(tmp_path).replace("", "")
+    scenario = _scenario_file(tmp_path)
     text = open(scenario).read().replace("travel_min_m = -0.25", "travel_min_m = -0.005", 1)
     open(scenario, "w").write(text)
     out = _demo(local_bus, tmp_path, "--mode", "lockstep", "--scenario", scenario)

@@ -111,8 +111,6 @@ class GeneralArcAxis(ArcAxis):
                  j_bounds: tuple[float, float] | None = None, gamma_j: float = 0.0, j0: float | None = None,
                  b_bounds: tuple[float, float] | None = None, gamma_b: float = 0.0, b0: float | None = None,
                  robust: str = "fixed", k_s: float = 0.0, eps: float = 1.0):
-        super().__init__(nominal, desired_pos, desired_vel, period_s, wn, discretisation, friction_v, k, gamma,
-                         d_bounds, k1, p1, gain_reference_j)
         self.j_lo, self.j_hi = j_bounds or (nominal.jn, nominal.jn)
         self.b_lo, self.b_hi = b_bounds or (nominal.bn, nominal.bn)
         self.j0 = nominal.jn if j0 is None else j0
@@ -123,11 +121,12 @@ class GeneralArcAxis(ArcAxis):
             raise ValueError(f"unknown robust term {robust!r} (fixed, k_t)")
         self.gamma_j, self.gamma_b = gamma_j, gamma_b
         self.robust, self.k_s, self.eps = robust, k_s, eps
-        self.j_hat, self.b_hat = self.j0, self.b0
+        super().__init__(nominal, desired_pos, desired_vel, period_s, wn, discretisation, friction_v, k, gamma,
+                         d_bounds, k1, p1, gain_reference_j)  # ends with reset(), which sets the estimates
 
     def reset(self) -> None:
         super().reset()
-        self.j_hat, self.b_hat = getattr(self, "j0", None), getattr(self, "b0", None)
+        self.j_hat, self.b_hat = self.j0, self.b0
 
     def gain(self, v: float, phi: float) -> float:
         """K(t) of (28)."""
