@@ -232,21 +232,29 @@ class Drive:
             t_mid = 0.5 * (self.t + t_next)
             dt = t_next - self.t
             ax, ay = self.axes
-            ax.advance(dt, self.u[0], self.force(0, t_mid))
-            ay.advance(dt, self.u[1], self.force(1, t_mid))
+            fx, fy = self.forces(t_mid)
+            ax.advance(dt, self.u[0], fx)
+            ay.advance(dt, self.u[1], fy)
             self.t = t_next
 
-    def force(self, axis: int, t: float) -> float:
-        """The external force (disturbances, cutting) on ``axis`` at ``t``, in volts."""
-        total = 0.0
+    def forces(self, t: float) -> tuple[float, float]:
+        """The external forces (disturbances, cutting, milling) on X and Y at ``t``, in volts."""
+        fx = fy = 0.0
         for ev in self._active:
-            if ev.axis == axis:
-                if ev.milling is not None:
-                    f = ev.milling.on_table(t, self.axes[0].table_v, self.axes[1].table_v)[axis]
-                    total += f / self.sc.force_constant_n_per_v[axis]
-                else:
-                    total += ev.force(t)
-        return total
+            if ev.milling is not None:
+                nx, ny = ev.milling.on_table(t, self.axes[0].table_v, self.axes[1].table_v)
+                kf = self.sc.force_constant_n_per_v
+                fx += nx / kf[0]
+                fy += ny / kf[1]
+            elif ev.axis == 0:
+                fx += ev.force(t)
+            else:
+                fy += ev.force(t)
+        return fx, fy
+
+    def force(self, axis: int, t: float) -> float:
+        """The external force on ``axis`` (0 X, 1 Y) at ``t``, in volts."""
+        return self.forces(t)[axis]
 
     def _fire_due(self) -> None:
         if self._pending is not None and self._pending[0] <= self.t:

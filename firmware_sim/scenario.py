@@ -87,10 +87,13 @@ TOP_FIELDS = {
 }
 
 
+BOTH_AXES = 2
+
+
 @dataclass(frozen=True)
 class Event:
     at_s: float
-    axis: int  # 0 x, 1 y
+    axis: int  # 0 x, 1 y, BOTH_AXES (milling)
     kind: str
     value: float  # force_v (disturbance, cutting: the mean) or the inertia (load)
     until_s: float = FOREVER_S
@@ -196,6 +199,9 @@ def parse_events(raw_events, params, kf, source: str) -> list[Event]:
 
             milling = MillingForce(EndMill(e["spindle_rpm"], e["flutes"], e["tool_diameter_mm"],
                                            e["axial_depth_mm"], e["radial_depth_mm"]))
+        if milling is not None:  # one event for both axes: the force model gives X and Y together
+            events.append(Event(e["at_s"], BOTH_AXES, e["kind"], 0.0, e["until_s"], milling=milling))
+            continue
         for axis in ((0, 1) if e["axis"] == "both" else (("x", "y").index(e["axis"]),)):
             if e["kind"] == "load":
                 value = e["inertia_v_per_m_s2"] or params[axis].inertia + e["mass_kg"] / kf[axis]
