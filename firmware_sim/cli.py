@@ -29,11 +29,19 @@ def parser() -> argparse.ArgumentParser:
                     help="scenario TOML (default: the paper's X-Y table, %(default)s)")
     ap.add_argument("--experiment", help="an experiment TOML (hilservo-experiment/1): its scenario plus its "
                                          "[[events]]; the controller's parts of the file are not read here")
-    ap.add_argument("--clock", choices=("realtime", "lockstep"), help="override the scenario's drive.clock")
+    ap.add_argument("--clock", choices=("realtime", "paced", "lockstep"),
+                    help="override the scenario's drive.clock: realtime (wall time), paced (one period per SYNC, "
+                         "commands at their measured latency) or lockstep (one period per SYNC, fixed delay)")
     ap.add_argument("--apply", choices=("on_receipt", "next_sync"), help="override the scenario's drive.apply")
     ap.add_argument("--watchdog-periods", type=int, default=None,
                     help="override the scenario's drive.watchdog_periods (fault after this many periods "
                          "without a command; 3 = 1.2 ms)")
+    ap.add_argument("--hold-periods", type=int, default=None,
+                    help="override the scenario's drive.hold_periods (missed commands the last one is held "
+                         "for before the outputs go to zero; default 3)")
+    ap.add_argument("--sync-timeout-ms", type=float, default=None,
+                    help="paced clock: fault when the drive ran this long without a SYNC (override the "
+                         "scenario's drive.paced_sync_timeout_s; default 100 ms)")
     ap.add_argument("--truth", help="write the ground-truth CSV here (one row per period)")
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds")
     ap.add_argument("--rt-priority", type=int, default=0,
@@ -68,6 +76,14 @@ def _serve(args) -> int:
         if not 1 <= args.watchdog_periods <= 10000:
             raise UsageError(f"--watchdog-periods {args.watchdog_periods}: must be in [1, 10000]")
         sc = dataclasses.replace(sc, watchdog_periods=args.watchdog_periods)
+    if args.hold_periods is not None:
+        if not 0 <= args.hold_periods <= 10000:
+            raise UsageError(f"--hold-periods {args.hold_periods}: must be in [0, 10000]")
+        sc = dataclasses.replace(sc, hold_periods=args.hold_periods)
+    if args.sync_timeout_ms is not None:
+        if not 1 <= args.sync_timeout_ms <= 3_600_000:
+            raise UsageError(f"--sync-timeout-ms {args.sync_timeout_ms:g}: must be in [1, 3600000]")
+        sc = dataclasses.replace(sc, paced_sync_timeout_s=args.sync_timeout_ms * 1e-3)
     protocol = default_protocol()
     spec = bus_spec(args)
     bus = open_bus(spec)
@@ -76,9 +92,12 @@ def _serve(args) -> int:
     node = DriveNode(bus, protocol, drive, clock)
     if truth:
         node.after_reply = truth.write_deferred
-        node.on_idle = truth.maybe_flush
+        node.on_idle = truth.idle
+        node.on_state_change = truth.flush_now
     signal.signal(signal.SIGTERM, lambda *_: node.stop())
     signal.signal(signal.SIGINT, lambda *_: node.stop())
+    # a child of hilservo demo/run gets SIGHUP when its parent dies (PR_SET_PDEATHSIG, hilservo.processes)
+    signal.signal(signal.SIGHUP, lambda *_: node.lose_master())
     rt = realtime.enter(args.rt_priority, None if args.cpu < 0 else args.cpu)
     print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}",
           flush=True)
@@ -95,8 +114,13 @@ def _serve(args) -> int:
               "node": node.counters, "realtime": rt,
               "fault": None if math.isnan(drive.fault_t) else
               {"reason": protocol.reason_name(drive.reason), "t_s": round(drive.fault_t, 6),
-               "after_last_command_ms": round(drive.fault_after_command_s * 1e3, 3)},
+               "after_last_command_ms": round(drive.fault_after_command_s * 1e3, 3),
+               "sync_silence_ms": None if math.isnan(node.watchdog_silence_s) else
+               round(node.watchdog_silence_s * 1e3, 3)},
+              "master_lost": node.master_lost,
               "loop_stalls": len(node.stalls),
+              "pauses": node.pauses.report("host_pause"),
+              "sync_relocks": node.sync_clock.relocks,
               "worst_stalls": [{"t_s": t, "gap_us": gap, "after_frame": None if fid is None else hex(fid),
                                 "recv_timeout_us": tmo}
                                for t, gap, fid, tmo in sorted(node.stalls, key=lambda x: -x[1])[:5]]}

@@ -7,6 +7,10 @@ Cycle semantics (the DBC's): at SYNC k both encoders are latched; the DAC_COMMAN
 when received (``apply = "on_receipt"``; in lockstep at SYNC time + ``lockstep_command_delay_s``) or at
 SYNC k+1 (``apply = "next_sync"``). A command whose counter is not the latest SYNC's, or a second command
 for the same cycle, is never applied. A cycle that closes without its command is a deadline miss.
+
+Hold, then coast: a command is held through at most ``hold_periods`` missed cycles (its expiry is a
+switching time of the integration, so a pause of the drive's own process cannot stretch it); then both
+outputs are zero and the table coasts, until a new command or the watchdog's fault.
 """
 
 from __future__ import annotations
@@ -27,8 +31,10 @@ APPLIED, STALE, NOT_ENABLED, REJECTED = "applied", "stale", "not_enabled", "reje
 
 AMPLIFIER_LIMIT_V = 10.0
 
-RowSink = Callable[[int, int, float, float, float, int, int, float, float, int, float, int, int], None]
-"""sink(cycle, session, t_s, x_m, y_m, x_count, y_count, x_u_v, y_u_v, state, rtt_us, on_time, sync_counter)"""
+RowSink = Callable[[int, int, float, float, float, int, int, float, float, int, float, int, int, float], None]
+"""sink(cycle, session, t_s, x_m, y_m, x_count, y_count, x_u_v, y_u_v, state, rtt_us, on_time, sync_counter,
+sync_arrival_s): ``t_s`` is the sampling instant (plant time), ``sync_arrival_s`` when the SYNC arrived
+(wall time since the first SYNC arrived; NaN where no bus is involved)."""
 
 
 class Drive:
@@ -46,6 +52,8 @@ class Drive:
         self._active: list = []  # force events acting now
         self._max_substep = min(a.max_substep_s for a in scenario.axes)
         self._pending: tuple[float, float, float] | None = None  # (t_apply, ux, uy)
+        self._hold_s = (1 + scenario.hold_periods) * scenario.period_s  # a command's life: its period + hold
+        self.hold_until = math.inf  # when the output in effect expires (then: zero, the table coasts)
         self._pending_at_sync: tuple[float, float] | None = None
         self.cycles = 0  # SYNCs received
         self.session = 0  # incremented by every ENABLE
@@ -53,13 +61,15 @@ class Drive:
         self.sync_counter = -1
         self.sync_t = 0.0
         self._commanded = False
+        self._refused_late = False
         self._rtt_us = math.nan
         self._latched = (0, 0)
         self._served_late = False
         self._missing_in_row = 0
         self.last_command_t = 0.0
         self.counters = {"deadline_misses": 0, "stale_commands": 0, "commands_while_not_enabled": 0,
-                         "bad_commands": 0, "served_late": 0, "stale_syncs": 0}
+                         "bad_commands": 0, "served_late": 0, "stale_syncs": 0, "late_commands": 0,
+                         "coasts": 0}
         self.state_changed = False  # set on every transition; the node clears it after telling the bus
         self.fault_t = math.nan  # when the first fault of this run happened (plant time, s)
         self.fault_after_command_s = math.nan  # ... and how long after the last command
@@ -104,6 +114,7 @@ class Drive:
     def _zero_outputs(self) -> None:
         self.u[0] = self.u[1] = 0.0
         self._pending = self._pending_at_sync = None
+        self.hold_until = math.inf
 
     @property
     def awaiting_command(self) -> bool:
@@ -123,7 +134,7 @@ class Drive:
         self.counters["stale_syncs"] += 1
         return False
 
-    def on_sync(self, counter: int, t: float, served_late: bool = False) -> tuple[int, int]:
+    def on_sync(self, counter: int, t: float, served_late: bool = False, arrival_t: float = math.nan) -> tuple[int, int]:
         """Close the previous cycle, advance the table to ``t``, latch and return both encoder counts.
 
         ``served_late``: the node handles this SYNC long after it arrived (the drive itself was stalled),
@@ -135,6 +146,7 @@ class Drive:
         if self._pending_at_sync is not None:
             self.u[0], self.u[1] = self._pending_at_sync
             self._pending_at_sync = None
+            self.hold_until = t + self._hold_s
         x, y = self.axes[0].x, self.axes[1].x
         counts = (math.floor(x / self.resolution[0] + 1e-9), math.floor(y / self.resolution[1] + 1e-9))
         if self.state == ENABLED:
@@ -145,19 +157,20 @@ class Drive:
         self.sync_counter = counter
         self.sync_t = t
         self._commanded = False
+        self._refused_late = False
         self._rtt_us = math.nan
         self._served_late = served_late
         if served_late:
             self.last_command_t = max(self.last_command_t, t)
         self._cycle_open = True
         self.cycles += 1
-        self._row = (t, x, y)
+        self._row = (t, x, y, arrival_t)
         return counts
 
     def on_dac(self, counter: int, ux: float, uy: float, t_apply: float, rtt_s: float) -> str:
         """A DAC_COMMAND for cycle ``counter``; ``t_apply`` is when it takes effect (receipt time in real
         time, SYNC time + command delay in lockstep); ``rtt_s`` is SYNC received -> this received."""
-        if not self._cycle_open or counter != self.sync_counter or self._commanded:
+        if not self._cycle_open or counter != self.sync_counter or self._commanded or self._refused_late:
             self.counters["stale_commands"] += 1
             return STALE
         if self.state != ENABLED:
@@ -178,6 +191,15 @@ class Drive:
         else:
             self._pending_at_sync = (ux, uy)
         return APPLIED
+
+    def refuse_late(self, counter: int) -> bool:
+        """The node's clock says this cycle's command came after the cycle's end: a miss (the previous
+        output holds), and any copy of it after this one is stale. False if it is no such command."""
+        if self.state != ENABLED or not self.awaiting_command or counter != self.sync_counter or self._refused_late:
+            return False
+        self._refused_late = True
+        self.counters["late_commands"] += 1
+        return True
 
     def poll(self, t: float) -> None:
         """Wall-clock watchdog (real time): no command for ``watchdog_periods`` periods while enabled."""
@@ -202,9 +224,9 @@ class Drive:
                     self.fault(WATCHDOG)
         self.advance_to(t_next)
         if self.row_sink is not None:
-            t, x, y = self._row
+            t, x, y, arrival = self._row
             self.row_sink(self.cycles - 1, self.session, t, x, y, self._latched[0], self._latched[1],
-                          self.u[0], self.u[1], self.state, self._rtt_us, on_time, self.sync_counter)
+                          self.u[0], self.u[1], self.state, self._rtt_us, on_time, self.sync_counter, arrival)
 
     # -- physics -------------------------------------------------------------------------------------
     def advance_to(self, t_end: float) -> None:
@@ -220,6 +242,8 @@ class Drive:
             t_next = t_end
             if self._pending is not None and self._pending[0] < t_next:
                 t_next = self._pending[0]
+            if self.hold_until < t_next:
+                t_next = self.hold_until
             if self._events and self._events[0].at_s < t_next:
                 t_next = self._events[0].at_s
             rippled = False
@@ -258,8 +282,13 @@ class Drive:
 
     def _fire_due(self) -> None:
         if self._pending is not None and self._pending[0] <= self.t:
-            _, self.u[0], self.u[1] = self._pending
+            t_eff, self.u[0], self.u[1] = self._pending
             self._pending = None
+            self.hold_until = t_eff + self._hold_s
+        elif self.hold_until <= self.t:  # held through hold_periods missed cycles: coast
+            self.u[0] = self.u[1] = 0.0
+            self.hold_until = math.inf
+            self.counters["coasts"] += 1
         if self._active:
             self._active = [ev for ev in self._active if ev.until_s > self.t]
         while self._events and self._events[0].at_s <= self.t:

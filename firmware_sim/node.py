@@ -1,5 +1,18 @@
 """The drive on the bus: frames in, ``Drive`` calls, frames out; heartbeat, watchdog, counters.
 
+The clock decides what plant time a frame happens at:
+
+- ``realtime`` (strict): wall time. The encoders are sampled at the instants of a SYNC-locked clock
+  (``SyncClock``), not at each SYNC's arrival; a command acts when it is received, and one received after
+  its cycle's end (the next sampling instant) is a miss.
+- ``paced``: the table advances exactly one period per SYNC slot (the counter's step), whatever the wall
+  clock did meanwhile, and a command acts at its measured latency within the period (kernel receive
+  timestamps: SYNC received -> DAC_COMMAND received). A command later than the period is a miss: the
+  previous one is held. A pause of the whole host thus costs at most a missed cycle. The SYNC watchdog
+  reads the drive's own running clock (``PauseMeter``): a master silent for ``paced_sync_timeout_s`` while
+  this process ran is lost; a pause of this process is not held against the master.
+- ``lockstep``: one period per SYNC, every command at the fixed ``lockstep_command_delay_s``.
+
 Frames with unknown IDs, wrong lengths, extended IDs or RTR/error flags are counted and ignored; our own
 frames echoed back by the bus (udp_multicast loops them back) are skipped. Nothing a frame carries can
 raise out of the loop.
@@ -14,6 +27,8 @@ import time
 import can
 
 from firmware_sim.drive import ENABLED, FAULT, INTERNAL, WATCHDOG, Drive
+from firmware_sim.syncclock import SyncClock
+from hilservo.pacing import PauseMeter
 from hilservo.protocol import Protocol
 
 HEARTBEAT_S = 0.1
@@ -26,8 +41,15 @@ BUS_GONE_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)  # at once (a full
 class DriveNode:
     def __init__(self, bus: can.BusABC, protocol: Protocol, drive: Drive, clock: str):
         self.bus, self.p, self.drive = bus, protocol, drive
+        self.clock = clock
         self.lockstep = clock == "lockstep"
+        self.paced = clock == "paced"
         self.period = drive.period
+        self.sync_clock = SyncClock(drive.period, protocol.counter_modulo)
+        self.pauses = PauseMeter()  # intervals in which this process did not run
+        self.running_at_sync = 0.0  # the running clock at the latest SYNC (paced watchdog)
+        self.master_lost = False  # set by the parent-death signal: the controller process is gone
+        self.watchdog_silence_s = math.nan  # paced: the running time without SYNC when the watchdog tripped
         self.enc_msg = can.Message(arbitration_id=protocol.encoder.frame_id, is_extended_id=False,
                                    data=bytearray(protocol.encoder.length))
         self.state_msg = can.Message(arbitration_id=protocol.drive_state.frame_id, is_extended_id=False,
@@ -43,7 +65,8 @@ class DriveNode:
         self.bus_error: str | None = None
         self._send_errors_in_row = 0
         self.counters = {"frames": 0, "unknown_ids": 0, "wrong_lengths": 0, "echoes": 0, "send_errors": 0}
-        self.t0: float | None = None  # wall time of the first SYNC: the scenario's t = 0
+        self.t0: float | None = None  # wall time of the first SYNC (its sample): the scenario's t = 0
+        self.t0_arrival: float | None = None  # wall time at which the first SYNC arrived
         self.sync_wall = 0.0
         self.last_sync_wall = 0.0
         self.rtt_window_max = math.nan
@@ -51,11 +74,20 @@ class DriveNode:
         self.running = True
         self.after_reply = None  # called after each ENCODER reply (the truth writer's deferred rows)
         self.on_idle = None  # called from housekeeping (the truth writer's periodic flush)
+        self.on_state_change = None  # called after a transition went out (the truth writer's flush)
         self.stalls: list[tuple] = []  # (t_s, gap_us, frame id or None if idle, recv timeout us)
 
     # -- time ----------------------------------------------------------------------------------------
     def plant_time(self, wall: float) -> float:
         return 0.0 if self.t0 is None else wall - self.t0
+
+    def sync_silence(self, wall: float) -> float:
+        """Seconds of this process's running time since the latest SYNC (or command)."""
+        return self.pauses.running(wall) - self.running_at_sync
+
+    def lose_master(self) -> None:
+        """The controller process is gone (its parent-death signal): fault at once if enabled, then stop."""
+        self.master_lost = True
 
     # -- handlers ------------------------------------------------------------------------------------
     def _on_sync(self, data, wall: float) -> None:
@@ -63,16 +95,25 @@ class DriveNode:
         d = self.drive
         if not d.accepts_sync(counter):
             return
+        if self.t0_arrival is None:
+            self.t0_arrival = wall
+        served_late = False
         if self.lockstep:
             t = d.sync_t + self.period if d.cycles else 0.0
+        elif self.paced:
+            slots = (counter - d.sync_counter) % self.p.counter_modulo if d.sync_counter >= 0 else 1
+            t = d.sync_t + max(slots, 1) * self.period if d.cycles else 0.0
         else:
+            instant = self.sync_clock.sample(counter, wall)
             if self.t0 is None:
-                self.t0 = wall
-            t = wall - self.t0
-        cx, cy = d.on_sync(counter, t, not self.lockstep and time.perf_counter() - wall > self.period / 2)
+                self.t0 = instant
+            t = instant - self.t0
+            served_late = time.perf_counter() - wall > self.period / 2
+        cx, cy = d.on_sync(counter, t, served_late, wall - self.t0_arrival)
         self.p.encoder.encode_into(self.enc_msg.data, counter, cx, cy)
         self._send(self.enc_msg)
         self.sync_wall = self.last_sync_wall = wall
+        self.running_at_sync = self.pauses.running(wall)
         if self.after_reply is not None:
             self.after_reply()
 
@@ -80,16 +121,29 @@ class DriveNode:
         counter, ux, uy = self.p.dac.decode(data)
         d = self.drive
         rtt = wall - self.sync_wall
-        t_apply = d.sync_t + d.sc.lockstep_command_delay_s if self.lockstep else self.plant_time(wall)
+        if self.lockstep:
+            t_apply = d.sync_t + d.sc.lockstep_command_delay_s
+        elif self.paced:
+            if rtt >= self.period and d.refuse_late(counter):  # later than its period: a miss, the previous holds
+                return
+            t_apply = d.sync_t + rtt
+        else:
+            if wall > self.sync_clock.next_sample and d.refuse_late(counter):  # after its cycle's end: a miss
+                return
+            t_apply = self.plant_time(wall)
         if d.on_dac(counter, ux, uy, t_apply, rtt) == "applied":
             if not rtt <= self.rtt_window_max:
                 self.rtt_window_max = rtt
 
     def _on_command(self, data, wall: float) -> None:
         (command,) = self.p.control_command.decode(data)
-        t = self.drive.sync_t if self.lockstep else self.plant_time(wall)
+        t = self.plant_time(wall) if self.clock == "realtime" else self.drive.sync_t
+        was_enabled = self.drive.state == ENABLED
         self.drive.on_command(command, t)
+        if self.drive.state == ENABLED and not was_enabled:
+            self.sync_clock.reset()  # a new session: the master's SYNC schedule starts afresh
         self.last_sync_wall = wall
+        self.running_at_sync = self.pauses.running(wall)
 
     # -- loop ----------------------------------------------------------------------------------------
     def _send(self, msg: can.Message) -> None:
@@ -128,6 +182,11 @@ class DriveNode:
             if self.lockstep:
                 if wall - self.last_sync_wall > d.sc.lockstep_watchdog_s:
                     d.fault(WATCHDOG)
+            elif self.paced:
+                silence = self.sync_silence(wall)
+                if silence > d.sc.paced_sync_timeout_s:
+                    self.watchdog_silence_s = silence
+                    d.fault(WATCHDOG, d.sync_t)
             elif self.t0 is not None:
                 d.poll(wall - self.t0)
         if d.state_changed:
@@ -137,6 +196,8 @@ class DriveNode:
                 self._send(self.emcy_msg)
             self.heartbeat()
             self.next_heartbeat = wall + HEARTBEAT_S
+            if self.on_state_change is not None:  # the truth row of a fault reaches the file now
+                self.on_state_change()
         elif wall >= self.next_heartbeat:
             self.heartbeat()
             self.next_heartbeat = wall + HEARTBEAT_S
@@ -172,13 +233,20 @@ class DriveNode:
         last_id, last_timeout = None, 0.0  # what the previous iteration did, for the stall report
         while self.running:
             wall = perf()
-            if wall - last > STALL_S and self.drive.state == ENABLED:
-                stalls.append((round(wall - (self.t0 or wall), 4), round((wall - last) * 1e6), last_id,
-                               round(last_timeout * 1e6)))
+            d = self.drive
+            if d.state == ENABLED:
+                self.pauses.gap(last_timeout, wall - last)
+                if wall - last > STALL_S:
+                    stalls.append((round(wall - (self.t0 or wall), 4), round((wall - last) * 1e6), last_id,
+                                   round(last_timeout * 1e6)))
             last = wall
+            if self.master_lost:
+                if d.state == ENABLED:
+                    d.fault(WATCHDOG, self.plant_time(wall) if self.clock == "realtime" else d.sync_t)
+                self.housekeeping(wall, idle=False)
+                break
             if wall >= until:
                 break
-            d = self.drive
             if d.state == ENABLED:
                 timeout = poll_s
                 if spin:
@@ -204,11 +272,12 @@ class DriveNode:
                     busy_housekeeping = now + BUSY_HOUSEKEEPING_S
                     self.housekeeping(now, idle=False)
                 continue  # drain queued frames before judging the watchdog
-            if not self.lockstep and self.t0 is not None:
-                d.advance_to(wall - self.t0)  # idle: keep the table moving with the wall clock
+            if self.clock == "realtime" and self.t0 is not None:
+                # idle: keep the table moving with the wall clock, up to the next sampling instant
+                d.advance_to(min(wall, self.sync_clock.next_sample) - self.t0)
             self.housekeeping(now)
             last_id, last_timeout = None, timeout
-        self.drive.finish(self.drive.t if self.lockstep else self.plant_time(perf()))
+        self.drive.finish(self.plant_time(perf()) if self.clock == "realtime" else self.drive.t)
 
     def stop(self) -> None:
         self.running = False

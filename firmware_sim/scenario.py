@@ -31,10 +31,13 @@ SCHEMA = "hilservo-scenario/1"
 
 DRIVE_FIELDS = {
     "period_s": Field(float, 0.0004, 5e-5, 0.1, "control period the drive expects"),
-    "clock": Field(("realtime", "lockstep"), "realtime"),
+    "clock": Field(("realtime", "paced", "lockstep"), "realtime"),
     "apply": Field(("on_receipt", "next_sync"), "on_receipt"),
     "lockstep_command_delay_s": Field(float, 0.0001, 0.0, 0.1),
     "watchdog_periods": Field(int, 50, 1, 10000),
+    "hold_periods": Field(int, 3, 0, 10000, "missed commands the last one is held for; then the output is 0"),
+    "paced_sync_timeout_s": Field(float, 0.1, 0.001, 3600.0,
+                                  "paced clock: fault when the drive ran this long without a SYNC"),
     "lockstep_watchdog_s": Field(float, 1.0, 0.01, 3600.0),
     "max_substep_s": Field(float, 5e-5, 1e-7, 0.01),
 }
@@ -129,6 +132,8 @@ class Scenario:
     travel_m: tuple[tuple[float, float], tuple[float, float]]
     events: tuple[Event, ...]
     source: str = "<built-in>"
+    hold_periods: int = 3
+    paced_sync_timeout_s: float = 0.1
 
 
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
@@ -166,7 +171,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     events = parse_events(data.get("events", []), params, kf, source)
     return Scenario(top["name"], top["description"], drive["period_s"], drive["clock"], drive["apply"],
                     drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
-                    tuple(params), tuple(res), tuple(kf), tuple(x0), tuple(travel), tuple(events), source)
+                    tuple(params), tuple(res), tuple(kf), tuple(x0), tuple(travel), tuple(events), source,
+                    hold_periods=drive["hold_periods"], paced_sync_timeout_s=drive["paced_sync_timeout_s"])
 
 
 def parse_events(raw_events, params, kf, source: str) -> list[Event]:

@@ -15,7 +15,10 @@ from hilservo.links import DriveFault
 from hilservo.processes import ChildError
 from hilservo.protocol import default_protocol
 
-MODES = ("realtime", "lockstep")
+MODES = ("realtime", "paced", "lockstep")
+MODE_HELP = ("realtime: strict wall clock, for a real-time host; paced: SYNC on wall-clock deadlines, the table "
+             "one period per SYNC, so a pause of the host costs at most a missed cycle; lockstep: one period per "
+             "SYNC as fast as the round trip allows")
 
 
 def _controller_arguments(ap: argparse.ArgumentParser) -> None:
@@ -42,7 +45,9 @@ def _following_error(args) -> float:
     return args.following_error_mm * 1e-3
 
 
-def _drive_timeout(args) -> float:
+def _drive_timeout(args) -> float | None:
+    if args.drive_timeout_ms is None:
+        return None  # the mode's default (session.default_drive_timeout)
     if not 0.4 <= args.drive_timeout_ms <= 10000:
         raise UsageError(f"--drive-timeout-ms {args.drive_timeout_ms:g}: must be in [0.4, 10000]")
     return args.drive_timeout_ms * 1e-3
@@ -84,7 +89,7 @@ def cmd_demo(args) -> int:
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
     t = time.monotonic()
     s = demo(spec, cfg, out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us, drive_timeout_s=timeout,
-             following_error_m=ferror)
+             following_error_m=ferror, announce=lambda line: print(f"hilservo demo: {line}", flush=True))
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
     return 0 if s["completed"] else 1
@@ -120,6 +125,16 @@ def cmd_direct(args) -> int:
     s = run_direct(_controller_config(args), sc, out=out)
     print(summary.format_summary(s))
     return 0 if s["completed"] else 1
+
+
+def cmd_latency(args) -> int:
+    from hilservo.hostprobe import format_report, measure
+
+    if not 0.1 <= args.seconds <= 3600:
+        raise UsageError(f"--seconds {args.seconds:g}: must be in [0.1, 3600]")
+    report = measure(args.seconds)
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    return 0
 
 
 def cmd_busload(args) -> int:
@@ -210,18 +225,22 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hilservo", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("demo", help="THE main job: emulator + controller, the paper's circle, in real time")
+    p = sub.add_parser("demo", help="THE main job: emulator + controller, the paper's circle, in real time "
+                                    "(paced where the host pauses)")
     add_bus_arguments(p)
     _controller_arguments(p)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
-    p.add_argument("--mode", choices=MODES, default="realtime")
+    p.add_argument("--mode", choices=("auto", *MODES), default="auto",
+                   help="auto (default): a 0.5 s host probe, then realtime where the host holds 0.4 ms, else "
+                        "paced. " + MODE_HELP)
     p.add_argument("--scenario", help="emulator scenario TOML (default: the paper's X-Y table)")
     p.add_argument("--idle-poll", action="store_true",
                    help="keep the controller's CPU from halting with a SCHED_IDLE poller (see README, timing)")
     p.add_argument("--drive-spin-us", type=float, default=None,
                    help="passed to firmware-sim --spin-us (how the emulated drive waits for frames)")
-    p.add_argument("--drive-timeout-ms", type=float, default=20.0,
-                   help="stop when nothing came from the drive for this long (default 20; 1.2 = 3 periods)")
+    p.add_argument("--drive-timeout-ms", type=float, default=None,
+                   help="stop when nothing came from the drive for this long (default 20 in real time, 250 "
+                        "paced, of the controller's running time; 1.2 = 3 periods)")
     p.add_argument("--following-error-mm", type=float, default=1.0,
                    help="fault the drive when the tracking error exceeds this (default 1 mm)")
     p.set_defaults(func=cmd_demo)
@@ -230,10 +249,13 @@ def parser() -> argparse.ArgumentParser:
     add_bus_arguments(p)
     _controller_arguments(p)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
-    p.add_argument("--mode", choices=MODES, default="realtime")
+    p.add_argument("--mode", choices=MODES, default="realtime",
+                   help="realtime (default; what real drives need). paced and lockstep need firmware-sim "
+                        "with the same --clock. " + MODE_HELP)
     p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
-    p.add_argument("--drive-timeout-ms", type=float, default=20.0,
-                   help="stop when nothing came from the drive for this long (default 20; 1.2 = 3 periods)")
+    p.add_argument("--drive-timeout-ms", type=float, default=None,
+                   help="stop when nothing came from the drive for this long (default 20 in real time, 250 "
+                        "paced, of the controller's running time; 1.2 = 3 periods)")
     p.add_argument("--seconds", type=float, default=None,
                    help="repeat the circle back to back for this long (default: one circle, 1.5 s)")
     p.add_argument("--inject", help="fault injection on the frames this controller sends, e.g. "
@@ -254,16 +276,15 @@ def parser() -> argparse.ArgumentParser:
     which.add_argument("--set", type=int, choices=range(1, 9), metavar="N", help="the paper's set, 1-8")
     which.add_argument("--file", help="an experiment TOML (hilservo-experiment/1) of your own")
     p.add_argument("--controller", choices=("pd", "dob", "arc"), required=True)
-    p.add_argument("--mode", choices=("direct", "lockstep", "realtime"), default="direct",
-                   help="direct (default: in-process, no bus), lockstep (firmware-sim over the bus, one period "
-                        "per SYNC) or realtime")
+    p.add_argument("--mode", choices=("direct", *MODES), default="direct",
+                   help="direct (default: in-process, no bus), or firmware-sim over the bus: " + MODE_HELP)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("table", help="rerun Table I or II of the paper and print it beside the paper's")
     add_bus_arguments(p)
     p.add_argument("number", type=int, choices=(1, 2))
-    p.add_argument("--mode", choices=("direct", "lockstep", "realtime"), default="direct")
+    p.add_argument("--mode", choices=("direct", *MODES), default="direct")
     p.add_argument("--json", help="write sets.<set>.<controller> -> summary here")
     p.add_argument("--out", help="write every run and the figures here (default for bus modes: runs/<timestamp>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -273,6 +294,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--all", action="store_true", help="list the met claims too")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_claims)
+
+    p = sub.add_parser("latency", help="how late this host wakes the 0.4 ms loop (one probe per CPU, as "
+                                       "cyclictest), and whether it holds the period")
+    p.add_argument("--seconds", type=float, default=10.0, help="how long to probe (default 10)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_latency)
 
     p = sub.add_parser("busload", help="worst-case bus load of one cycle, from the DBC")
     p.add_argument("--bitrate", type=int, default=1_000_000)

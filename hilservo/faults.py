@@ -7,7 +7,14 @@ recorder's candump log), so the reaction times are measured, not inferred:
 
 - ``controller_killed``: SIGKILL to the controller mid-motion; the drive's watchdog.
 - ``emulator_killed``: SIGKILL to firmware-sim mid-run; the controller's drive-lost detection.
-- ``estop_during_motion``: ``hilservo estop`` from another process mid-motion.
+- ``estop_during_motion``: an ESTOP command from a third process mid-motion.
+- ``frame_faults``: the controller's frames lost, late or duplicated.
+
+``mode`` is the rig's clock: ``paced`` (default: a pause of the host is absorbed, so the fault's own logic
+is what decides) or ``realtime`` (strict wall clock). Strict runs use ``STRICT_DRIVE_ARGS`` and
+``STRICT_CONTROLLER_ARGS``: limits above the pauses of this project's hosts (24-42 ms at most seen), so that
+only the injected fault trips them; each result carries the pauses both processes observed
+(``*_pause_*_ms``), and the reaction is judged against the limit plus those pauses.
 """
 
 from __future__ import annotations
@@ -27,11 +34,15 @@ from hilservo.protocol import default_protocol
 from hilservo.summary import read_truth
 from hilservo.transport import BusSpec
 
+STRICT_WATCHDOG_PERIODS = 250  # 100 ms
+STRICT_DRIVE_ARGS = ["--watchdog-periods", str(STRICT_WATCHDOG_PERIODS)]
+STRICT_CONTROLLER_ARGS = ["--drive-timeout-ms", "250", "--following-error-mm", "50"]
 
 
-def _controller(spec: BusSpec, out: Path, cpu: int | None, extra: list[str]) -> subprocess.Popen:
-    args = [sys.executable, "-m", "hilservo", "run", "--mode", "realtime", "--out", str(out), *spec.cli_args(),
-            *extra]
+def _controller(spec: BusSpec, out: Path, extra: list[str], mode: str = "paced") -> subprocess.Popen:
+    margins = STRICT_CONTROLLER_ARGS if mode == "realtime" else []
+    args = [sys.executable, "-m", "hilservo", "run", "--mode", mode, "--out", str(out), *spec.cli_args(),
+            *margins, *extra]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     return proc
 
@@ -44,12 +55,13 @@ def _wait_started(proc: subprocess.Popen) -> None:
 
 
 class _Rig:
-    """firmware-sim (real time, truth.csv) and a bus recorder as children in ``out``; ``controller``
-    starts ``hilservo run`` as a third process. After the ``with`` block, ``drive_code`` and
-    ``drive_stdout`` hold what firmware-sim said when it stopped (or had said when it was killed)."""
+    """firmware-sim (clock ``mode``, truth.csv) and a bus recorder as children in ``out``; ``controller``
+    starts ``hilservo run`` in the same mode as a third process. After the ``with`` block, ``drive_code``
+    and ``drive_stdout`` hold what firmware-sim said when it stopped (or had said when it was killed)."""
 
-    def __init__(self, spec: BusSpec, out: Path, drive_args: list[str]):
-        self.spec, self.out, self.drive_args = spec, out, drive_args
+    def __init__(self, spec: BusSpec, out: Path, drive_args: list[str], mode: str = "paced"):
+        margins = STRICT_DRIVE_ARGS if mode == "realtime" else []
+        self.spec, self.out, self.drive_args, self.mode = spec, out, margins + drive_args, mode
         self.truth = out / "truth.csv"
 
     def __enter__(self) -> "_Rig":
@@ -57,15 +69,15 @@ class _Rig:
         drive_cpu, self.ctl_cpu = cpu_plan()
         self.recorder = start_recorder(self.spec, self.out / "bus.log", self.ctl_cpu)
         try:
-            self.drive = start_drive(self.spec, None, "realtime", self.truth, drive_cpu, self.drive_args)
+            self.drive = start_drive(self.spec, None, self.mode, self.truth, drive_cpu, self.drive_args)
         except BaseException:
             self.recorder.stop()
             raise
         return self
 
     def controller(self, extra: list[str], wait: bool = True) -> subprocess.Popen:
-        """``hilservo run`` in real time; with ``wait``, return once the drive's truth shows it cycling."""
-        proc = _controller(self.spec, self.out / "controller", self.ctl_cpu, extra)
+        """``hilservo run`` in the rig's mode; with ``wait``, return once the drive's truth shows it cycling."""
+        proc = _controller(self.spec, self.out / "controller", extra, self.mode)
         if wait:
             _wait_started(proc)
             wait_cycling(self.truth)
@@ -109,16 +121,27 @@ def _first(frames, frame_id, after=-math.inf, where=lambda m: True):
     return None
 
 
-def controller_killed(spec: BusSpec, out: Path, watchdog_periods: int = 3, kill_after_s: float = 0.4) -> dict:
-    """SIGKILL the controller while the table moves; the drive must fault on its watchdog."""
+def _pauses(report: dict, prefix: str) -> dict:
+    """The pauses a process observed (a PauseMeter report), renamed with ``prefix``."""
+    return {f"{prefix}_pauses": report.get("host_pauses"), f"{prefix}_pause_max_ms": report.get("host_pause_max_ms"),
+            f"{prefix}_pause_total_ms": report.get("host_pause_total_ms")}
+
+
+def controller_killed(spec: BusSpec, out: Path, mode: str = "paced", kill_after_s: float = 0.4,
+                      sync_timeout_ms: float = 100.0) -> dict:
+    """SIGKILL the controller while the table moves; the drive must fault on its watchdog: paced, after
+    ``sync_timeout_ms`` of its own running time without SYNC; strict, ``STRICT_WATCHDOG_PERIODS`` after
+    the last command (wall time)."""
     p = default_protocol()
-    with _Rig(spec, out, ["--watchdog-periods", str(watchdog_periods)]) as rig:
+    drive_args = ["--sync-timeout-ms", str(sync_timeout_ms)] if mode == "paced" else []
+    limit_ms = sync_timeout_ms if mode == "paced" else STRICT_WATCHDOG_PERIODS * 0.4
+    with _Rig(spec, out, drive_args, mode) as rig:
         ctl = rig.controller([])
         time.sleep(kill_after_s)
         killed = ctl.poll() is None
         ctl.send_signal(signal.SIGKILL)
         ctl.communicate()
-        time.sleep(0.2)
+        time.sleep(limit_ms * 1e-3 + 0.2)
     code, report = rig.drive_code, drive_report(rig.drive_stdout)
     frames = bus_frames(out / "bus.log")
     t_dac = _last(frames, p.dac.frame_id)
@@ -135,21 +158,26 @@ def controller_killed(spec: BusSpec, out: Path, watchdog_periods: int = 3, kill_
     return {
         "killed_signal_rows": rows, "syncs_on_bus": syncs,
         "killed_mid_motion": killed,
+        "mode": mode,
         "fault_reason": fault.get("reason"),
-        "reaction_ms": fault.get("after_last_command_ms"),  # drive's clock: last command -> fault
+        # paced: the drive's running time without SYNC; strict: last command -> fault (wall time)
+        "reaction_ms": fault.get("sync_silence_ms") if mode == "paced" else fault.get("after_last_command_ms"),
+        "limit_ms": limit_ms,
+        **_pauses(report.get("pauses", {}), "drive"),
         "bus_reaction_ms": None if None in (t_dac, t_emcy) else round((t_emcy - t_dac) * 1e3, 3),
         "state_frame_after_ms": None if None in (t_dac, t_state) else round((t_state - t_dac) * 1e3, 3),
         "truth_last_state": last.get("state"),
         "truth_last_u_v": (last.get("x_u_v"), last.get("y_u_v")),
         "drive_exit_code": code,
-        "watchdog_periods": watchdog_periods,
     }
 
 
-def emulator_killed(spec: BusSpec, out: Path, drive_timeout_ms: float = 20.0, kill_after_s: float = 0.4) -> dict:
-    """SIGKILL firmware-sim mid-run; the controller must stop, save its results and exit non-zero."""
+def emulator_killed(spec: BusSpec, out: Path, mode: str = "paced", drive_timeout_ms: float = 250.0,
+                    kill_after_s: float = 0.4) -> dict:
+    """SIGKILL firmware-sim mid-run; the controller must stop, save its results and exit non-zero
+    (after ``drive_timeout_ms`` without a frame: paced, of its own running time)."""
     p = default_protocol()
-    with _Rig(spec, out, []) as rig:
+    with _Rig(spec, out, [], mode) as rig:
         ctl = rig.controller(["--drive-timeout-ms", str(drive_timeout_ms)])
         time.sleep(kill_after_s)
         still_running = ctl.poll() is None
@@ -182,20 +210,32 @@ def emulator_killed(spec: BusSpec, out: Path, drive_timeout_ms: float = 20.0, ki
         "files": sorted(f.name for f in (out / "controller").iterdir()),
         "kill_to_exit_s": round(time.time() - t_kill, 2),
         "drive_timeout_ms": drive_timeout_ms,
+        "mode": mode,
+        **_pauses(s.get("timing", {}), "controller"),
     }
 
 
-def estop_during_motion(spec: BusSpec, out: Path, after_s: float = 0.2) -> dict:
-    """``hilservo estop`` from another process while the table moves; the drive must disable at once."""
+def send_estop(spec: BusSpec) -> bool:
+    """ESTOP on the bus from this process, as ``hilservo estop`` sends it; True once the drive says FAULT."""
+    from hilservo.links import ESTOP, STATE_FAULT, BusLink
+    from hilservo.transport import open_bus
+
+    bus = open_bus(spec)
+    try:
+        return BusLink(bus, default_protocol(), 0.1).wait_state(STATE_FAULT, 2.0, resend=ESTOP)
+    finally:
+        bus.shutdown()
+
+
+def estop_during_motion(spec: BusSpec, out: Path, mode: str = "paced", after_s: float = 0.4) -> dict:
+    """An ESTOP from a third process (this one: the bus open before, so the command goes out at a chosen
+    moment, ``after_s`` into the circle's motion) while the table moves; the drive must disable at once.
+    (``hilservo estop`` is the same frame from the command line: tests/test_commands.py.)"""
     p = default_protocol()
-    with _Rig(spec, out, []) as rig:
-        # a wide following-error limit: this row is about the e-stop, not about a stall before it
-        ctl = rig.controller(["--seconds", "10", "--following-error-mm", "20"])
+    with _Rig(spec, out, [], mode) as rig:
+        ctl = rig.controller(["--seconds", "10"])
         time.sleep(after_s)
-        # starting Python takes about a second of CPU on a 2-CPU machine that the drive and the controller
-        # already fill: at nice 19 it does not stall them (from another terminal it would run at nice 0)
-        estop = subprocess.run(["nice", "-n", "19", sys.executable, "-m", "hilservo", "estop", *spec.cli_args()],
-                               capture_output=True, text=True, timeout=60)
+        confirmed = send_estop(spec)
         stdout, _ = ctl.communicate(timeout=60)
     frames = bus_frames(out / "bus.log")
     t_cmd = _first(frames, p.control_command.frame_id, where=lambda m: p.control_command.decode(m.data)[0] == 4)
@@ -214,8 +254,8 @@ def estop_during_motion(spec: BusSpec, out: Path, after_s: float = 0.2) -> dict:
         moving = any(float(truth[k][span].max() - truth[k][span].min()) > 2e-6 for k in ("x_pos_m", "y_pos_m"))
     return {
         "moving": moving,
-        "estop_exit_code": estop.returncode,
-        "estop_output": estop.stdout.strip(),
+        "mode": mode,
+        "estop_confirmed": confirmed,
         "fault_reason": (report.get("fault") or {}).get("reason"),
         "bus_reaction_ms": None if None in (t_cmd, t_emcy) else round((t_emcy - t_cmd) * 1e3, 3),
         "commands_applied_after": applied_after,
@@ -224,17 +264,18 @@ def estop_during_motion(spec: BusSpec, out: Path, after_s: float = 0.2) -> dict:
     }
 
 
-def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str]) -> tuple[dict, dict, dict]:
-    """Drive, recorder and ``hilservo run`` (real time) to the end; (controller summary, drive report, truth)."""
-    with _Rig(spec, out, []) as rig:
+def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str], mode: str = "paced") -> tuple[dict, dict, dict]:
+    """Drive, recorder and ``hilservo run`` to the end; (controller summary, drive report, truth)."""
+    with _Rig(spec, out, [], mode) as rig:
         rig.controller(controller_args, wait=False).communicate(timeout=120)
     s = json.loads((out / "controller" / "summary.json").read_text())
     return s, drive_report(rig.drive_stdout), read_truth(out / "truth.csv")
 
 
-def applied_commands_check(signals, truth: dict) -> dict:
+def applied_commands_check(signals, truth: dict, hold_periods: int = 3) -> dict:
     """Every command the drive applied (truth ``on_time``) is the one the controller computed for that very
-    SYNC; every cycle without its command holds the previous output (nothing stale, nothing else)."""
+    SYNC; every cycle without its command holds the previous output, or after ``hold_periods`` missed
+    cycles in a row outputs zero (``coasts``): nothing stale, nothing else."""
     import numpy as np
 
     from hilservo.signal_log import INDEX
@@ -243,10 +284,15 @@ def applied_commands_check(signals, truth: dict) -> dict:
     counters = sent[:, INDEX["cycle"]].astype(int) & 0xFF
     enabled = truth["state"] == "ENABLED"
     u = np.column_stack([truth["x_u_v"], truth["y_u_v"]])
-    mismatched, unmatched, changed_without_command, pointer = 0, 0, 0, 0
+    mismatched, unmatched, changed_without_command, pointer, coasts, missed = 0, 0, 0, 0, 0, 0
+    previous = None
     for i in np.flatnonzero(enabled):
+        c = int(truth["sync_counter"][i])
+        if previous is not None:  # slots whose SYNC never reached the drive were missed cycles too
+            missed += (c - previous) % 256 - 1
+        previous = c
+        missed = 0 if truth["on_time"][i] == 1 else missed + 1
         if truth["on_time"][i] == 1:
-            c = int(truth["sync_counter"][i])
             j = next((j for j in range(max(0, pointer - 8), min(len(sent), pointer + 64)) if counters[j] == c), None)
             if j is None:
                 unmatched += 1
@@ -256,19 +302,22 @@ def applied_commands_check(signals, truth: dict) -> dict:
             if np.max(np.abs(u[i] - want)) > 1e-6:
                 mismatched += 1
         elif i > 0 and np.max(np.abs(u[i] - u[i - 1])) > 1e-9:
-            changed_without_command += 1
+            if missed >= hold_periods and not np.any(u[i]):
+                coasts += 1
+            else:
+                changed_without_command += 1
     return {"applied": int(np.sum(truth["on_time"][enabled] == 1)), "not_the_controllers": mismatched,
-            "unmatched": unmatched, "changed_without_command": changed_without_command}
+            "unmatched": unmatched, "changed_without_command": changed_without_command, "coasts": coasts}
 
 
-def frame_faults(spec_factory, out: Path, inject: str, seconds: float = 3.0) -> dict:
+def frame_faults(spec_factory, out: Path, inject: str, seconds: float = 3.0, mode: str = "paced") -> dict:
     """A clean run and one with ``--inject`` on the controller's frames, side by side: what the drive
     did with the damaged stream and what it cost in tracking."""
     from hilservo.signal_log import SignalLog
 
-    result = {"inject": inject}
+    result = {"inject": inject, "mode": mode}
     for name, extra in (("clean", []), ("injected", ["--inject", inject])):
-        s, report, truth = _run_with_drive(spec_factory(), out / name, ["--seconds", str(seconds), *extra])
+        s, report, truth = _run_with_drive(spec_factory(), out / name, ["--seconds", str(seconds), *extra], mode)
         check = applied_commands_check(SignalLog.load(out / name / "controller" / "signals.npy"), truth)
         result[name] = {
             "completed": s["completed"], "stop_reason": s["stop_reason"],
@@ -276,5 +325,6 @@ def frame_faults(spec_factory, out: Path, inject: str, seconds: float = 3.0) -> 
             "c_u": [s["axes"][a]["c_u"] for a in "xy"],
             "cycles": s["timing"]["cycles"], "deadline_misses": s["timing"]["deadline_misses"],
             "drive": report.get("drive", {}), "injected": s.get("injected"), "commands": check,
+            **_pauses(s["timing"], "controller"), **_pauses(report.get("pauses", {}), "drive"),
         }
     return result

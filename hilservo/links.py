@@ -11,6 +11,7 @@ import time
 
 import can
 
+from hilservo.pacing import PAUSE_S
 from hilservo.protocol import Protocol
 
 ENABLE, DISABLE, FAULT_RESET, ESTOP, FOLLOWING_ERROR = 1, 2, 3, 4, 5
@@ -42,7 +43,7 @@ class DirectLink:
     def silent_for(self) -> float:
         return 0.0
 
-    def sync(self, counter: int):
+    def sync(self, counter: int, timeout_s: float | None = None):
         self.t = self.k * self.period
         self.k += 1
         if self.drive.state == STATE_FAULT:
@@ -133,27 +134,34 @@ class BusLink:
         else:
             self.counters["stale_encoder"] += 1
 
-    def sync(self, counter: int):
+    def sync(self, counter: int, timeout_s: float | None = None):
+        """Send SYNC ``counter`` and wait for its ENCODER frame up to ``timeout_s`` (default: the link's)
+        of this process's running time: a pause of the process during the wait extends it, and a frame
+        that arrived meanwhile is still taken."""
         try:
-            return self._sync(counter)
+            return self._sync(counter, self.enc_timeout if timeout_s is None else timeout_s)
         except (can.CanError, OSError) as exc:
             raise self._bus_error(exc) from None
 
     def _bus_error(self, exc: Exception) -> LinkError:
         return LinkError(f"bus error on {self.bus.channel_info}: {exc}")
 
-    def _sync(self, counter: int):
+    def _sync(self, counter: int, timeout_s: float):
         self.sync_msg.data[0] = counter
         self.bus.send(self.sync_msg)
-        end = time.perf_counter() + self.enc_timeout
+        perf = time.perf_counter
+        last = perf()
+        end = last + timeout_s
         recv, enc_id, enc_len, spin = self.bus.recv, self.enc_id, self.enc_len, self.spin
         while True:
-            remaining = end - time.perf_counter()
-            if remaining <= 0.0:
-                break
-            msg = recv(0.0 if spin else remaining)
+            now = perf()
+            if now - last > PAUSE_S:  # this process did not run meanwhile: that time does not count
+                end += now - last
+            remaining = end - now
+            last = now
+            msg = recv(0.0 if spin or remaining <= 0.0 else min(remaining, PAUSE_S / 2))
             if msg is None:
-                if spin:
+                if remaining > 0.0:
                     continue
                 break
             if msg.arbitration_id == enc_id and msg.dlc == enc_len and not msg.is_extended_id:

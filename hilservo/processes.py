@@ -1,4 +1,9 @@
-"""Child processes of a run: the emulated drive and the bus recorder, started and stopped cleanly."""
+"""Child processes of a run: the emulated drive and the bus recorder, started and stopped cleanly.
+
+A child dies with its parent, also when the parent is SIGKILLed: it asks the kernel for SIGHUP at its
+parent's death (``PR_SET_PDEATHSIG``), and firmware-sim answers that signal as a drive answers a lost
+master (outputs zeroed, FAULT, the truth row written, exit); the recorder flushes its log and exits.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +13,31 @@ import select
 import signal
 import subprocess
 import sys
+import ctypes
+import ctypes.util
 import time
 from pathlib import Path
 
 from hilservo.transport import BusSpec
+
+
+PR_SET_PDEATHSIG = 1
+try:
+    _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+except OSError:  # not Linux: no parent-death signal; stop() still ends the children
+    _LIBC = None
+
+
+def _die_with(parent: int, cpu: int | None):
+    """The child's first act (between fork and exec): SIGHUP when ``parent`` dies, pinned to ``cpu``."""
+    def setup() -> None:
+        if _LIBC is not None and hasattr(_LIBC, "prctl"):
+            _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGHUP)
+            if os.getppid() != parent:  # the parent died before the request took effect
+                os.kill(os.getpid(), signal.SIGHUP)
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})
+    return setup
 
 
 class ChildError(Exception):
@@ -24,9 +50,9 @@ class Child:
     def __init__(self, name: str, module: str, args: list[str], ready_timeout_s: float = 120.0,
                  cpu: int | None = None):
         self.name = name
-        pin = (lambda: os.sched_setaffinity(0, {cpu})) if cpu is not None else None
         self.proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True, bufsize=1, preexec_fn=pin)
+                                     stderr=subprocess.PIPE, text=True, bufsize=1,
+                                     preexec_fn=_die_with(os.getpid(), cpu))
         self._wait_ready(ready_timeout_s)
 
     def _wait_ready(self, timeout_s: float) -> None:

@@ -59,6 +59,7 @@ def record(args) -> int:
     running = [True]
     signal.signal(signal.SIGTERM, lambda *_: running.clear())
     signal.signal(signal.SIGINT, lambda *_: running.clear())
+    signal.signal(signal.SIGHUP, lambda *_: running.clear())  # the parent died (hilservo.processes)
     writer = can.CanutilsLogWriter(args.out, channel=log_channel_name(spec.interface, spec.channel))
     frames = 0
     print(f"hilservo-recorder: ready on {spec.describe()}, receive buffer {rcvbuf} bytes", flush=True)

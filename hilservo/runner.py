@@ -1,9 +1,15 @@
 """The controller's cycle loop, composing a controller, a link to the drive, pacing and the signal log.
 
-Pacing ``realtime``: SYNC k goes out at the absolute deadline t0 + k T on the monotonic clock (sleep until
-``spin_s`` before it, then spin). Pacing ``lockstep``: the next SYNC goes out as soon as the previous
-command is sent (the drive then advances exactly one period per SYNC). ``direct`` is lockstep with the
-drive in-process.
+Pacing ``realtime`` (strict): SYNC k goes out at the absolute deadline t0 + k T on the monotonic clock
+(``pacing.wait_until``: sleep, then spin); a loop that wakes a period late or more skips the slots that
+passed, and the table (in wall time) has moved on without commands. Pacing ``paced``: the same deadlines,
+but after a pause (a wake-up more than a period late) the schedule is re-anchored at the current slot
+instead: nothing is skipped, and the drive in its paced clock advances one period per SYNC, so the pause
+costs the rig wall time, not motion. Pacing ``lockstep``: the next SYNC goes out as soon as the previous
+command is sent. ``direct`` is lockstep with the drive in-process.
+
+Every run counts the pauses it met (``pauses``: wake-ups more than a period late; absorbed in paced, not
+in strict real time) and the wall time it took, for ``timing.host_pause*`` and ``timing.realtime_factor``.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from scipy import signal as scipy_signal
 
 from hilservo.controllers.base import XYController
 from hilservo.links import FOLLOWING_ERROR, DriveFault, LinkError
+from hilservo.pacing import SPIN_S, PauseMeter, realtime_factor, wait_until
 from hilservo.signal_log import SignalLog
 from hilservo.trajectory import Trajectory
 
@@ -25,6 +32,9 @@ DRIVE_TIMEOUT_S = 0.02  # no frame at all from the drive for this long: lost (se
 STOP_S = 0.05  # Ctrl-C: the desired motion ramps to rest in this long
 STOP_SETTLE_CYCLES = 125  # ... and the loop holds the rest position this long (50 ms) before it disables
 FOLLOWING_ERROR_M = 1e-3  # LinuxCNC's idea: beyond this tracking error something is wrong; fault the drive
+PACED_DRIVE_TIMEOUT_S = 0.25  # paced: a drive silent this long (of this process's running time) is lost
+PACED_ENC_WAIT = 1.0  # paced: after a cycle with its ENCODER frame, wait this share of a period for the next
+PACED_MISS_WAIT_S = 0.02  # ... and after a cycle without, this long (a drive stalled alone is waited for)
 
 
 @dataclass
@@ -34,6 +44,8 @@ class RunResult:
     reason: str = ""
     link_counters: dict = field(default_factory=dict)
     drive: dict = field(default_factory=dict)
+    pauses: dict = field(default_factory=dict)  # PauseMeter.report(): host_pauses, host_pause_max_ms, ..._total_ms
+    realtime_factor: float | None = None  # plant seconds per wall second over the cycling
 
 
 def plan_controlled_stop(controller: XYController, traj: Trajectory, desired: tuple[list, list], k: int,
@@ -66,7 +78,7 @@ def plan_controlled_stop(controller: XYController, traj: Trajectory, desired: tu
 
 
 def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog, pacing: str = "lockstep",
-               spin_s: float = 0.00015, start_delay_s: float = 0.005,
+               spin_s: float = SPIN_S, start_delay_s: float = 0.005,
                drive_timeout_s: float = DRIVE_TIMEOUT_S, following_error_m: float = FOLLOWING_ERROR_M) -> RunResult:
     """Run every cycle of ``traj``; on a drive fault, a silent drive or Ctrl-C, stop early, cleanly.
 
@@ -83,9 +95,12 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
     A non-finite command (NaN or inf from the control law) is never sent: the run stops at that cycle
     with the reason, and the link's stop disables the drive.
 
-    In real time a loop that wakes up more than a period late does not send the SYNCs it missed in a
-    burst: it skips those slots (logged with ``enc_ok = 0``, counted as ``overruns``) and carries on at
-    the current one, as a time master must.
+    In strict real time a loop that wakes up more than a period late does not send the SYNCs it missed
+    in a burst: it skips those slots (logged with ``enc_ok = 0``, counted as ``overruns``) and carries on
+    at the current one, as a time master must. Paced, it re-anchors its schedule there instead; it waits
+    ``PACED_ENC_WAIT`` of a period for an ENCODER frame after a good cycle (a lost frame costs one cycle),
+    and after a miss up to ``PACED_MISS_WAIT_S`` (a drive stalled alone is waited for, not flooded with
+    SYNCs that would each cost it a period), then re-anchors; that wait is not a host pause.
     """
     n = traj.cycles
     period = traj.period_s
@@ -96,6 +111,10 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
     data = log.data
     nan = math.nan
     realtime = pacing == "realtime"
+    paced = pacing == "paced"
+    scheduled = realtime or paced
+    pauses = PauseMeter(period)
+    short_wait, enc_ok = PACED_ENC_WAIT * period, True
 
     def missed(j: int, period_error_us: float) -> None:
         """The row of a cycle without a measurement (skipped slot or ENCODER frame not in time)."""
@@ -110,7 +129,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
     overruns = 0
     reason = ""
     k = 0
-    t0 = perf() + start_delay_s
+    anchor = t0 = perf() + start_delay_s
+    k_anchor = 0
     stop_end = None
     try:
         while k < n:
@@ -121,29 +141,32 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
                 reason = (f"interrupted (Ctrl-C): controlled stop from t = {t_stop:.3f} s in {STOP_S * 1e3:g} ms"
                           if len(interrupted) == 1 else "interrupted twice (Ctrl-C): stopped at once")
                 break
-            if realtime:
-                deadline = t0 + k * period
-                remaining = deadline - perf()
-                if remaining > spin_s:
-                    sleep(remaining - spin_s)
-                elif remaining < -period:  # woke up too late: skip the slots that have passed
-                    late_slots = min(int(-remaining / period), n - k)
-                    for j in range(k, k + late_slots):
-                        missed(j, nan)
-                    overruns += late_slots
-                    k += late_slots
-                    log.rows_written = k
-                    continue
-                while perf() < deadline:
-                    pass
-                t_sync = perf()
+            if scheduled:
+                deadline = anchor + (k - k_anchor) * period
+                late = perf() - deadline
+                if pauses.gap(0.0, late):  # a period late or more: the host paused this loop
+                    if paced:  # the rig's time waits: carry on from this slot, one period a SYNC
+                        anchor, k_anchor, deadline = deadline + late, k, deadline + late
+                    else:  # strict: skip the slots that have passed
+                        late_slots = min(int(late / period), n - k)
+                        for j in range(k, k + late_slots):
+                            missed(j, nan)
+                        overruns += late_slots
+                        k += late_slots
+                        log.rows_written = k
+                        continue
+                t_sync = wait_until(deadline, spin_s, perf, sleep)
                 period_error_us = (t_sync - deadline) * 1e6
             else:
                 t_sync = perf()
                 period_error_us = nan
-            counts = link.sync(k & 0xFF)
+            waited_long = paced and not enc_ok
+            counts = link.sync(k & 0xFF, (PACED_MISS_WAIT_S if waited_long else short_wait) if paced else None)
             t_enc = perf()
+            enc_ok = counts is not None
             if counts is None:
+                if waited_long:  # the schedule carries on from here; the wait was ours, not the host's
+                    anchor, k_anchor = t_enc, k + 1
                 missed(k, period_error_us)
                 k += 1
                 log.rows_written = k
@@ -187,6 +210,7 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
     except (DriveFault, LinkError) as exc:
         reason = str(exc)
     finally:
+        wall_s = perf() - t0
         signal.signal(signal.SIGINT, previous_handler)
         try:
             link.stop()
@@ -196,4 +220,6 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
     counters = dict(link.counters)
     counters["overruns"] = overruns
     completed = not reason and log.rows_written == n
-    return RunResult(log.rows_written, completed, reason, link_counters=counters, drive=link.drive_report())
+    return RunResult(log.rows_written, completed, reason, link_counters=counters, drive=link.drive_report(),
+                     pauses=pauses.report("host_pause"),
+                     realtime_factor=realtime_factor(log.rows_written * period, wall_s))

@@ -19,13 +19,33 @@ from hilservo.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.links import BusLink, DirectLink
 from hilservo.processes import cpu_plan, drive_report, start_drive, start_recorder
 from hilservo.protocol import default_protocol
-from hilservo.runner import DRIVE_TIMEOUT_S, FOLLOWING_ERROR_M, run_cycles
+from hilservo.runner import DRIVE_TIMEOUT_S, FOLLOWING_ERROR_M, PACED_DRIVE_TIMEOUT_S, run_cycles
 from hilservo.signal_log import SignalLog
 from hilservo.trajectory import Trajectory
 from hilservo.transport import BusSpec, open_bus
 
 ENC_TIMEOUT_REALTIME_S = 0.0003
 ENC_TIMEOUT_LOCKSTEP_S = 2.0
+BUS_MODES = ("realtime", "paced", "lockstep")  # the controller's pacing = the emulated drive's clock
+PROBE_S = 0.5  # the demo's host probe before it chooses a mode
+
+
+def default_drive_timeout(mode: str) -> float:
+    """No frame from the drive for this long ends the run: 20 ms in real time; in the paced clock a silent
+    drive costs only waiting (the table does not move), so 250 ms of this process's running time."""
+    return PACED_DRIVE_TIMEOUT_S if mode == "paced" else DRIVE_TIMEOUT_S
+
+
+def choose_mode(probe_s: float = PROBE_S) -> tuple[str, dict]:
+    """The demo's ``auto``: a short host probe (``hilservo latency``); strict real time where the host holds
+    the period, else paced. Returns the mode and the probe's report (with its verdict line)."""
+    from hilservo import hostprobe
+
+    host = hostprobe.measure(probe_s)
+    mode = "realtime" if host["holds_period"] else "paced"
+    host["chosen_mode"] = mode
+    host["verdict"] += ": running " + ("in strict real time" if mode == "realtime" else "paced")
+    return mode, host
 
 
 def default_out_dir() -> Path:
@@ -71,10 +91,14 @@ def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Tr
 
 def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj: Trajectory | None = None,
                truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
-               drive_stopper=None, drive_timeout_s: float = DRIVE_TIMEOUT_S, inject: dict | None = None,
-               following_error_m: float = FOLLOWING_ERROR_M) -> dict:
-    """The controller alone against whatever drive answers on the bus (emulator or real drives).
-    ``inject``: the controller's sent frames go through a ``FaultInjectingBus`` with these settings."""
+               drive_stopper=None, drive_timeout_s: float | None = None, inject: dict | None = None,
+               following_error_m: float = FOLLOWING_ERROR_M, host: dict | None = None) -> dict:
+    """The controller alone against whatever drive answers on the bus (emulator or real drives), paced as
+    ``mode`` (``BUS_MODES``; a real drive runs in wall time: ``realtime``). ``inject``: the controller's
+    sent frames go through a ``FaultInjectingBus`` with these settings. ``host``: a host probe's report,
+    kept under ``host`` in the summary."""
+    if drive_timeout_s is None:
+        drive_timeout_s = default_drive_timeout(mode)
     traj = traj or paper_circle()
     ctl = build_controller(cfg, traj)
     out.mkdir(parents=True, exist_ok=True)
@@ -86,7 +110,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
         bus = FaultInjectingBus(bus, **inject)
     rt_report = {}
     try:
-        realtime_mode = mode == "realtime"
+        realtime_mode = mode in ("realtime", "paced")  # scheduled on the wall clock, with the RT settings
         link = BusLink(bus, default_protocol(),
                        ENC_TIMEOUT_REALTIME_S if realtime_mode else ENC_TIMEOUT_LOCKSTEP_S, spin=realtime_mode)
         with realtime.IdlePoller(realtime_mode and idle_poll, None if cpu is None else [cpu]) as poller:
@@ -94,8 +118,8 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
                 rt_report = realtime.enter(80, cpu)
                 rt_report["idle_poller"] = bool(poller.procs)
             try:
-                result = run_cycles(ctl, traj, link, log, "realtime" if realtime_mode else "lockstep",
-                                    drive_timeout_s=drive_timeout_s, following_error_m=following_error_m)
+                result = run_cycles(ctl, traj, link, log, mode, drive_timeout_s=drive_timeout_s,
+                                    following_error_m=following_error_m)
             finally:
                 if realtime_mode:
                     realtime.leave()
@@ -108,17 +132,25 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
                       truth_cols, rt_report, drive)
     if inject:
         s["injected"] = {"settings": inject, **bus.counters, "by_id": bus.by_id}
+    if host is not None:
+        s["host"] = host
     return _finish(out, s, log, f"{mode} over {spec.interface}, {cfg.name}")
 
 
-def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime", scenario: str | None = None,
+def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "auto", scenario: str | None = None,
          idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
-         traj: Trajectory | None = None, drive_timeout_s: float = DRIVE_TIMEOUT_S,
-         drive_args: list[str] | None = None, following_error_m: float = FOLLOWING_ERROR_M) -> dict:
+         traj: Trajectory | None = None, drive_timeout_s: float | None = None,
+         drive_args: list[str] | None = None, following_error_m: float = FOLLOWING_ERROR_M,
+         host: dict | None = None, announce=None) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
-    merge. ``experiment``: the drive runs that experiment file's scenario and events."""
+    merge. ``experiment``: the drive runs that experiment file's scenario and events. ``mode`` ``auto``:
+    probe the host first (``choose_mode``) and ``announce`` its verdict line."""
     if scenario is not None:
         load_scenario(scenario)  # validate here, for a one-line error before anything starts
+    if mode == "auto":
+        mode, host = choose_mode()
+        if announce is not None:
+            announce(host["verdict"])
     out.mkdir(parents=True, exist_ok=True)
     drive_cpu, ctl_cpu = cpu_plan()
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
@@ -138,7 +170,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "realtime"
 
         s = run_on_bus(spec, cfg, mode, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
                        drive_stopper=stop_drive, drive_timeout_s=drive_timeout_s,
-                       following_error_m=following_error_m)
+                       following_error_m=following_error_m, host=host)
     finally:
         if drive is not None and drive.alive():
             drive.stop()

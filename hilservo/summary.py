@@ -17,6 +17,14 @@ STABLE_E_MAX_UM = 1000.0
 STABLE_SATURATED_FRACTION = 0.01
 
 
+PAUSE_HANDLING = {
+    "paced": "absorbed: the schedule re-anchored after each, the table advanced one period per SYNC",
+    "realtime": "not absorbed (strict real time): the slots were skipped while the table moved in wall time",
+    "lockstep": "none measured (lockstep: the table advances one period per SYNC)",
+    "direct": "none (in-process, no wall clock)",
+}
+
+
 def percentiles(values) -> dict:
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
@@ -83,6 +91,10 @@ def build(mode: str, controller: dict, transport: dict, data: np.ndarray, result
         "enc_wait_us": percentiles(col("enc_wait_us")),
         "compute_us": percentiles(col("compute_us")),
         "overruns": int(result.link_counters.get("overruns", 0)),
+        "host_pauses": 0, "host_pause_max_ms": 0.0, "host_pause_total_ms": 0.0,
+        **(result.pauses or {}),
+        "realtime_factor": result.realtime_factor,
+        "pauses": PAUSE_HANDLING.get(mode, PAUSE_HANDLING["direct"]),
     }
     if truth:
         on_time = truth["on_time"]
@@ -130,6 +142,9 @@ def format_summary(s: dict) -> str:
                      f"{fmt(a['l2_u_v'], '9.2f')}{fmt(a['c_u'], '7.3f')}")
     pct = lambda d: "  ".join(f"{k} {'-' if v is None else v}" for k, v in d.items())  # noqa: E731
     lines.append(f"cycles {t['cycles']}, deadline misses {t['deadline_misses']}, overruns {t['overruns']}")
+    if t.get("realtime_factor") is not None:
+        lines.append(f"host pauses {t['host_pauses']} (max {t['host_pause_max_ms']:g} ms, total "
+                     f"{t['host_pause_total_ms']:g} ms), realtime factor {t['realtime_factor']:g}")
     lines.append(f"round trip us      {pct(t['rtt_us'])}")
     lines.append(f"period error us    {pct(t['period_error_us'])}")
     lines.append(f"SYNC->ENCODER us   {pct(t['enc_wait_us'])}")

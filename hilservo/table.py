@@ -18,7 +18,7 @@ from hilservo.experiment import Experiment, builtin_experiment
 from hilservo.session import demo, run_direct
 from hilservo.signal_log import SignalLog
 
-MODES = ("direct", "lockstep", "realtime")
+MODES = ("direct", "lockstep", "paced", "realtime")
 TABLE_SETS = {1: (1, 2, 3), 2: (4, 5, 6, 7, 8)}
 
 
@@ -34,7 +34,7 @@ def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: 
             return run_experiment(exp, controller, mode, Path(tmp), bus)
     if mode == "direct":
         s = run_direct(cfg, scenario, traj, out)
-    elif mode in ("lockstep", "realtime"):
+    elif mode in ("lockstep", "paced", "realtime"):
         if out is None or bus is None:
             raise ValueError("bus runs need an output folder and a bus")
         s = demo(bus, cfg, out, mode, experiment=exp.path, traj=traj)

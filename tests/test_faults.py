@@ -12,12 +12,28 @@ import pytest
 from hilservo import faults
 
 
+MODES = ["paced", "realtime"]  # paced: the fault logic decides; realtime: strict wall clock, wide margins
+
+
+def strict_margin_guard(r: dict, prefix: str, limit_ms: float) -> None:
+    """A strict run whose margin (``limit_ms``, above this project's hosts' pauses) a pause of the host
+    itself exceeded cannot show the fault it injects: say so with the figures, instead of failing on it."""
+    if r.get("mode") == "realtime" and (r.get(f"{prefix}_pause_max_ms") or 0.0) >= limit_ms:
+        pytest.skip(f"the host paused {r[f'{prefix}_pause_max_ms']} ms, beyond this strict test's "
+                    f"{limit_ms:g} ms margin")
+
+
 @pytest.mark.slow
-def test_controller_killed_mid_motion_trips_the_drive_watchdog(local_bus, tmp_path):
-    r = faults.controller_killed(local_bus, tmp_path, watchdog_periods=3)
+@pytest.mark.parametrize("mode", MODES)
+def test_controller_killed_mid_motion_trips_the_drive_watchdog(local_bus, tmp_path, mode):
+    r = faults.controller_killed(local_bus, tmp_path, mode)
+    strict_margin_guard(r, "drive", r["limit_ms"])
     assert r["killed_mid_motion"], r
     assert r["fault_reason"] == "WATCHDOG"
-    assert r["reaction_ms"] >= 1.2 - 1e-3  # it waited its 3 periods (1.2 ms), no less (rounded to 1 us)
+    # paced: the drive's own running time without SYNC, so its pauses are already left out; strict: wall
+    # time since the last command, which the drive's pauses (measured) may lengthen
+    slack_ms = 5.0 + (r["drive_pause_total_ms"] if mode == "realtime" else 0.0)
+    assert r["limit_ms"] - 1e-3 <= r["reaction_ms"] <= r["limit_ms"] + slack_ms, r
     assert r["bus_reaction_ms"] is not None and r["state_frame_after_ms"] is not None  # EMCY and FAULT state
     assert r["truth_last_state"] == "FAULT" and r["truth_last_u_v"] == (0.0, 0.0)  # outputs zeroed
     assert r["drive_exit_code"] == 0
@@ -26,45 +42,54 @@ def test_controller_killed_mid_motion_trips_the_drive_watchdog(local_bus, tmp_pa
 
 
 @pytest.mark.slow
-def test_emulator_killed_mid_run_stops_the_controller_with_its_results(local_bus, tmp_path):
-    r = faults.emulator_killed(local_bus, tmp_path)
+@pytest.mark.parametrize("mode", MODES)
+def test_emulator_killed_mid_run_stops_the_controller_with_its_results(local_bus, tmp_path, mode):
+    r = faults.emulator_killed(local_bus, tmp_path, mode)
+    strict_margin_guard(r, "controller", r["drive_timeout_ms"])
     assert r["killed_mid_run"], r
     assert r["exit_code"] == 1 and r["stderr_lines"] == 0
     assert "drive lost: no frame from it for" in r["message"]
     assert {"summary.json", "signals.npy", "signals.csv", "bus.log"} <= set(r["files"])
     assert r["rows_saved"] >= r["syncs_on_bus"] > 250  # a row for every cycle it ran, up to the kill
-    assert r["bus_sync_after_drive_ms"] <= r["drive_timeout_ms"] + 5  # no SYNC long after the drive died
+    assert r["reaction_ms"] >= r["drive_timeout_ms"]
+    # no SYNC long after the drive died: strict, one a period until the timeout (which the controller's
+    # pauses may lengthen); paced, the controller waits for the drive instead of sending more
+    bound = r["drive_timeout_ms"] + r["controller_pause_total_ms"] + 5
+    assert r["bus_sync_after_drive_ms"] <= bound, r
     # the SIGKILLed drive's truth.csv (flushed every 100 ms): all but the last 100 ms = 250 cycles
     assert r["encoders_on_bus"] - 250 <= r["killed_truth_rows"] <= r["encoders_on_bus"]
 
 
 @pytest.mark.slow
-def test_estop_from_another_process_disables_the_drive_at_once(local_bus, tmp_path):
-    for attempt in range(3):  # the repeated circle rests 0.16 s of every 1.5 s: the e-stop may land there;
-        r = faults.estop_during_motion(local_bus, tmp_path / str(attempt))  # or a VM stall trips the watchdog
-        if r["moving"] and r["fault_reason"] != "WATCHDOG":
-            break
+@pytest.mark.parametrize("mode", MODES)
+def test_estop_from_another_process_disables_the_drive_at_once(local_bus, tmp_path, mode):
+    r = faults.estop_during_motion(local_bus, tmp_path, mode)
     assert r["moving"], r
-    assert r["estop_exit_code"] == 0 and "confirmed" in r["estop_output"]
+    assert r["estop_confirmed"]
     assert r["fault_reason"] == "ESTOP"
     assert r["commands_applied_after"] == 0  # no command moved the table after the e-stop
     assert r["controller_exit_code"] == 1 and "drive emergency: ESTOP" in r["controller_message"]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("inject", ["drop=0.05,seed=2", "late=0.02,dup=0.02,seed=3"])
-def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, tmp_path, inject):
-    """The controller's frames lost (5 %), or delayed past the next SYNC and duplicated (2 % each): the run
-    completes, the damage is counted on both sides, and every command the drive applied is the one the
-    controller computed for that very SYNC (a late or repeated one is rejected by its counter)."""
+def _frame_fault_spec(local_bus):
     import random
 
     from hilservo.transport import LOCAL_GROUP, BusSpec
 
     port = local_bus.options["port"]
-    r = faults.frame_faults(lambda: BusSpec("udp_multicast", LOCAL_GROUP, {"port": port + random.randint(1, 50)},
-                                            "test"), tmp_path, inject, seconds=2.0)
+    return lambda: BusSpec("udp_multicast", LOCAL_GROUP, {"port": port + random.randint(1, 50)}, "test")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("inject,mode", [("drop=0.05,seed=2", "paced"), ("late=0.02,dup=0.02,seed=3", "paced"),
+                                         ("late=0.02,dup=0.02,seed=4", "realtime")])
+def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, tmp_path, inject, mode):
+    """The controller's frames lost, delayed past the next SYNC or duplicated: the run completes, the
+    damage is counted on both sides, and every command the drive applied is the one the controller
+    computed for that very SYNC (a late or repeated one is rejected by its counter)."""
+    r = faults.frame_faults(_frame_fault_spec(local_bus), tmp_path, inject, seconds=2.0, mode=mode)
     bad = r["injected"]
+    strict_margin_guard(bad, "controller", 250.0)
     assert bad["completed"], bad["stop_reason"]
     counts = bad["injected"]
     assert counts["dropped"] + counts["late"] + counts["duplicated"] > 50
@@ -75,10 +100,13 @@ def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, 
     p = default_protocol()
     none = {"dropped": 0, "late": 0, "duplicated": 0}
     dac, sync = (counts["by_id"].get(f"0x{m.frame_id:03x}", none) for m in (p.dac, p.sync))
-    # exactly the late and repeated frames were refused by their counters, no more, no fewer (a DAC_COMMAND
-    # held back in the last cycle goes out after the DISABLE, or not at all: refused as "not enabled")
-    refused = bad["drive"]["stale_commands"] + bad["drive"]["commands_while_not_enabled"]
-    assert dac["late"] + dac["duplicated"] - 1 <= refused <= dac["late"] + dac["duplicated"]
+    # every late and repeated frame was refused, by its counter (stale), or by its time where the SYNC after
+    # it was lost (late: after its cycle's end); nothing else was stale (a DAC_COMMAND held back in the last
+    # cycle goes out after the DISABLE, or not at all: refused as "not enabled")
+    d = bad["drive"]
+    by_counter = d["stale_commands"] + d["commands_while_not_enabled"]
+    assert by_counter <= dac["late"] + dac["duplicated"]
+    assert by_counter + d["late_commands"] >= dac["late"] + dac["duplicated"] - 1
     assert sync["late"] + sync["duplicated"] - 1 <= bad["drive"]["stale_syncs"] <= sync["late"] + sync["duplicated"]
 
 
@@ -133,7 +161,8 @@ def test_soft_travel_limit_with_the_processes(local_bus, tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_with_the_processes_is_a_controlled_stop_with_complete_results(local_bus, tmp_path):
+@pytest.mark.parametrize("mode", MODES)
+def test_ctrl_c_with_the_processes_is_a_controlled_stop_with_complete_results(local_bus, tmp_path, mode):
     import json
     import os
     import signal
@@ -143,12 +172,14 @@ def test_ctrl_c_with_the_processes_is_a_controlled_stop_with_complete_results(lo
 
     from hilservo.summary import read_truth
 
-    proc = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--mode", "realtime", "--seconds", "10",
-                             "--out", str(tmp_path / "ctl"), *local_bus.cli_args()], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    margins = faults.STRICT_CONTROLLER_ARGS if mode == "realtime" else []
+    proc = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--mode", mode, "--seconds", "10",
+                             "--out", str(tmp_path / "ctl"), *local_bus.cli_args(), *margins],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     from hilservo.processes import start_drive
 
-    drive = start_drive(local_bus, None, "realtime", tmp_path / "truth.csv")
+    drive = start_drive(local_bus, None, mode, tmp_path / "truth.csv", None,
+                        faults.STRICT_DRIVE_ARGS if mode == "realtime" else [])
     try:
         proc.stdout.readline()
         time.sleep(1.0)

@@ -78,20 +78,12 @@ def test_two_processes_in_lockstep_over_the_node_local_bus(direct_run, local_bus
 
 @pytest.mark.slow
 def test_demo_in_real_time_from_the_command_line(local_bus, tmp_path):
-    """THE main job, as a user runs it; timing is recorded but not asserted (benchmarks do that).
-
-    A shared VM stalls now and then for longer than the 20 ms watchdog (or long enough for the table to
-    fall 1 mm behind); a run that stops for those reasons (and only those) gets one more try, and the first
-    attempt's reason is printed.
-    """
+    """THE main job, as a user runs it (``--mode auto``: it probes the host and runs paced where the host
+    pauses); timing is recorded but not asserted (benchmarks do that). No retry: a pause of this host is
+    absorbed by the paced clock, not by a second attempt."""
     cmd = [sys.executable, "-m", "hilservo", "demo", "--out", str(tmp_path), "--interface", "udp_multicast",
            "--channel", local_bus.channel, "--port", str(local_bus.options["port"])]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    if out.returncode == 1:
-        reason = json.loads((tmp_path / "summary.json").read_text())["stop_reason"]
-        print(f"first real-time attempt stopped: {reason}")
-        if "WATCHDOG" in reason or "drive lost" in reason or "following error" in reason:
-            out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr + out.stdout
     s = json.loads((tmp_path / "summary.json").read_text())
     for key in ("mode", "controller", "stable"):
@@ -106,3 +98,11 @@ def test_demo_in_real_time_from_the_command_line(local_bus, tmp_path):
     for name in ("signals.csv", "truth.csv", "bus.log", "errors.png"):
         assert (tmp_path / name).stat().st_size > 0
     assert "round trip" in out.stdout
+    # the probe's verdict line, its figures, and what the run absorbed
+    host = s["host"]
+    assert host["verdict"] in out.stdout and host["chosen_mode"] == s["mode"] in ("paced", "realtime")
+    assert {"p50", "p99", "p99.9", "max"} == set(host["late_us"])
+    for key in ("late_over_period", "late_over_10ms", "stalls_on_both_cpus_share"):
+        assert key in host
+    assert isinstance(t["host_pauses"], int) and t["host_pause_max_ms"] >= 0.0 and t["host_pause_total_ms"] >= 0.0
+    assert 0.0 < t["realtime_factor"] <= 1.01

@@ -1,0 +1,61 @@
+"""The drive's sampling instants, locked to the SYNC schedule (what a drive's SYNC PLL does).
+
+A drive does not latch its encoders when a SYNC frame happens to arrive: it samples at its own instants,
+locked to the master's SYNC period. Both sides read the same monotonic clock here, so there is no
+frequency to track, only the phase: the instant of slot n is ``base + n T + offset``, where ``offset`` is
+the least ``arrival - base - n T`` over the last ``window`` SYNCs (the minimum filter NTP applies to its
+delays). A SYNC sent or delivered late never lowers that minimum, so it does not move the sample; a
+changed schedule (more than a period off the prediction, either way) locks afresh.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+
+class SyncClock:
+    def __init__(self, period_s: float, counter_modulo: int = 256, window: int = 64):
+        self.period = period_s
+        self.modulo = counter_modulo
+        self.window = window
+        self.relocks = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.base = 0.0
+        self.n: int | None = None  # the latest slot, counted from the lock
+        self.counter = 0
+        self.minima: deque = deque()  # (slot, offset), offsets increasing: a sliding minimum
+        self.last: float | None = None  # the latest sampling instant
+
+    @property
+    def next_sample(self) -> float:
+        """The instant at which the next SYNC's sample is due (infinite before the first SYNC)."""
+        return float("inf") if self.last is None else self.last + self.period
+
+    def _lock(self, counter: int, arrival: float) -> float:
+        self.base, self.n, self.counter = arrival, 0, counter
+        self.minima.clear()
+        self.minima.append((0, 0.0))
+        self.last = arrival
+        return arrival
+
+    def sample(self, counter: int, arrival: float) -> float:
+        """The sampling instant of SYNC ``counter`` that arrived at ``arrival`` (same clock)."""
+        if self.n is None:
+            return self._lock(counter, arrival)
+        slots = (counter - self.counter) % self.modulo
+        n = self.n + (slots or self.modulo)
+        offset = arrival - self.base - n * self.period
+        minima = self.minima
+        if abs(offset - minima[0][1]) > self.period:  # not the schedule this clock follows
+            self.relocks += 1
+            return self._lock(counter, arrival)
+        while minima and minima[-1][1] >= offset:
+            minima.pop()
+        minima.append((n, offset))
+        while minima[0][0] <= n - self.window:
+            minima.popleft()
+        self.n, self.counter = n, counter
+        self.last = self.base + n * self.period + minima[0][1]
+        return self.last

@@ -1,0 +1,124 @@
+"""Pauses with the real processes: frozen with SIGSTOP for a chosen time, as the host freezes them.
+
+Paced, a pause of both processes (the whole host, as 94-95 % of this VM's stalls are) costs at most a
+missed cycle and never moves the table; strict real time is what it says; a controller frozen alone is
+its drive's watchdog trip; and the children of a SIGKILLed demo leave with it.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from hilservo import faults
+from hilservo.summary import read_truth
+
+T = 0.0004
+
+
+def freeze(pids, seconds):
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    time.sleep(seconds)
+    for pid in reversed(pids):
+        os.kill(pid, signal.SIGCONT)
+
+
+def run_with_pauses(local_bus, out, mode, pauses_s, frozen=("controller", "drive"), seconds=2.5, drive_args=()):
+    with faults._Rig(local_bus, out, list(drive_args), mode) as rig:
+        ctl = rig.controller(["--seconds", str(seconds)])
+        pids = {"controller": ctl.pid, "drive": rig.drive.proc.pid}
+        for p in pauses_s:
+            time.sleep(0.3)
+            freeze([pids[name] for name in frozen], p)
+        stdout, _ = ctl.communicate(timeout=120)
+    summary = json.loads((out / "controller" / "summary.json").read_text())
+    return ctl.returncode, stdout, summary, read_truth(out / "truth.csv"), rig
+
+
+@pytest.mark.slow
+def test_paced_rig_absorbs_pauses_of_the_whole_host(local_bus, tmp_path):
+    code, stdout, s, truth, _ = run_with_pauses(local_bus, tmp_path, "paced", [0.06, 0.06, 0.06])
+    assert code == 0 and s["completed"] and s["stable"], stdout
+    t = s["timing"]
+    assert t["host_pauses"] >= 3 and t["host_pause_max_ms"] >= 50.0 and t["host_pause_total_ms"] >= 150.0
+    assert t["realtime_factor"] < 0.97  # the rig's time waited
+    enabled = truth["state"] == "ENABLED"
+    # the table advanced exactly one period per SYNC, through every pause: it never moved on alone
+    assert np.allclose(np.diff(truth["t_s"][enabled]), T, rtol=0, atol=1e-9)
+    gaps = np.flatnonzero(np.diff(truth["sync_arrival_s"][enabled]) > 0.05)
+    assert len(gaps) >= 3  # ... while the wall clock jumped by each pause (truth keeps both times)
+    on_time = truth["on_time"][enabled]
+    for g in gaps:  # each pause cost at most one missed cycle
+        assert np.sum(on_time[max(g - 2, 0):g + 4] == 0) <= 1, on_time[g - 2:g + 4]
+    for axis in ("x", "y"):
+        assert s["axes"][axis]["e_max_um"] < 30.0
+
+
+@pytest.mark.slow
+def test_strict_real_time_is_strict_a_pause_of_the_host_trips_the_watchdog(local_bus, tmp_path):
+    """The same pause, strict: the table moved in wall time without commands (held 3 periods, then coasting)
+    and the drive's 20 ms watchdog faulted it; the controller stops on the EMCY."""
+    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, "realtime", [0.06],
+                                                  drive_args=["--watchdog-periods", "50"])
+    report = faults.drive_report(rig.drive_stdout)
+    assert code == 1 and not s["completed"]
+    assert report["fault"]["reason"] == "WATCHDOG" and report["fault"]["after_last_command_ms"] >= 20.0
+    assert truth["state"][-1] == "FAULT" and truth["x_u_v"][-1] == 0.0 and truth["y_u_v"][-1] == 0.0
+    assert report["drive"]["coasts"] >= 1  # the output went to zero 1.6 ms after the last command
+
+
+@pytest.mark.slow
+def test_paced_controller_frozen_alone_is_a_watchdog_trip_of_its_drive(local_bus, tmp_path):
+    """The controller alone stops for 0.3 s while its drive runs: past the drive's 100 ms of running time
+    without SYNC, the drive faults on its watchdog (the table, paced, waited meanwhile)."""
+    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, "paced", [0.3], frozen=("controller",))
+    report = faults.drive_report(rig.drive_stdout)
+    assert code == 1 and "WATCHDOG" in s["stop_reason"]
+    assert report["fault"]["reason"] == "WATCHDOG"
+    assert 100.0 <= report["fault"]["sync_silence_ms"] <= 110.0
+    assert truth["state"][-1] == "FAULT" and truth["x_u_v"][-1] == 0.0 and truth["y_u_v"][-1] == 0.0
+
+
+def children_of(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as fh:
+            return [int(c) for c in fh.read().split()]
+    except FileNotFoundError:
+        return []
+
+
+def alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(") ")[1][0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+@pytest.mark.slow
+def test_sigkill_of_the_demo_takes_its_children_and_leaves_the_drive_faulted(local_bus, tmp_path):
+    out = tmp_path / "demo"
+    demo = subprocess.Popen([sys.executable, "-m", "hilservo", "demo", "--mode", "paced", "--out", str(out),
+                             *local_bus.cli_args()], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        faults.wait_cycling(out / "truth.csv", rows=600)
+        kids = children_of(demo.pid)
+        assert len(kids) == 2  # firmware-sim and the recorder
+        demo.send_signal(signal.SIGKILL)
+        demo.communicate(timeout=10)
+        time.sleep(2.0)
+        left = [k for k in kids if alive(k)]
+    finally:
+        for k in children_of(demo.pid):
+            os.kill(k, signal.SIGKILL)
+    assert left == []
+    truth = read_truth(out / "truth.csv")
+    assert truth["state"][-1] == "FAULT" and truth["x_u_v"][-1] == 0.0 and truth["y_u_v"][-1] == 0.0
+    assert "ENABLED" in set(truth["state"])
+    assert (out / "bus.log").stat().st_size > 0  # the recorder flushed its log as it left

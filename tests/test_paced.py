@@ -1,0 +1,193 @@
+"""The paced clock and hold-then-coast, with the time each needs: the drive node fed frames at chosen
+times, the controller loop on an injected clock, and the drive model through a gap. Nothing here reads
+this host's clock, so no pause of the host can change an outcome."""
+
+import dataclasses
+import math
+import time
+
+import can
+import numpy as np
+import pytest
+
+from firmware_sim import drive as D
+from firmware_sim.node import DriveNode
+from firmware_sim.scenario import default_scenario
+from hilservo.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.links import DirectLink
+from hilservo.protocol import default_protocol
+from hilservo.runner import run_cycles
+from hilservo.signal_log import INDEX, SignalLog
+
+T = 0.0004
+P = default_protocol()
+
+
+class SentFrames:
+    """A bus that only records what the node sends."""
+
+    def __init__(self):
+        self.sent = []
+        self.channel_info = "test"
+
+    def send(self, msg, timeout=None):
+        self.sent.append((msg.arbitration_id, bytes(msg.data)))
+
+    def recv(self, timeout=None):
+        return None
+
+
+def frame(message, *values) -> can.Message:
+    return can.Message(arbitration_id=message.frame_id, data=message.encode(*values), is_extended_id=False)
+
+
+def paced_node(**changes):
+    rows = []
+    sc = dataclasses.replace(default_scenario(), **changes)
+    node = DriveNode(SentFrames(), P, D.Drive(sc, lambda *r: rows.append(r)), "paced")
+    node.handle(frame(P.control_command, D.CMD_ENABLE), 0.0)
+    return node, rows
+
+
+def test_paced_table_advances_one_period_per_sync_whatever_the_wall_clock_did():
+    node, rows = paced_node()
+    walls = [1.0, 1.0004, 1.0008, 1.0308, 1.0312, 3.0]  # a 30 ms pause, then a 2 s one
+    for k, wall in enumerate(walls):
+        node.handle(frame(P.sync, k), wall)
+        node.handle(frame(P.dac, k, 1.0, 1.0), wall + 0.0001)
+    node.drive.finish(node.drive.sync_t + T)
+    t = [r[2] for r in rows]
+    assert t == pytest.approx([k * T for k in range(len(walls))], abs=1e-12)
+    arrivals = [r[13] for r in rows]
+    assert arrivals == pytest.approx([w - 1.0 for w in walls])  # truth keeps both times
+    assert node.drive.counters["deadline_misses"] == 0
+
+
+def test_paced_command_acts_at_its_measured_latency_and_a_late_one_is_a_miss():
+    node, rows = paced_node()
+    d = node.drive
+    node.handle(frame(P.sync, 0), 1.0)
+    node.handle(frame(P.dac, 0, 2.0, -2.0), 1.00025)  # 250 us after the SYNC
+    assert d._pending == pytest.approx((0.00025, 2.0, -2.0), abs=1e-3)  # (t_apply, the DAC's volts)
+    node.handle(frame(P.sync, 1), 1.0004)
+    node.handle(frame(P.dac, 1, 5.0, 5.0), 1.0004 + 0.0125)  # the host paused 12.5 ms: later than the period
+    assert d.counters["late_commands"] == 1
+    node.handle(frame(P.sync, 2), 1.0130)
+    assert d.u == pytest.approx([2.0, -2.0], abs=1e-3)  # the previous command held through the missed cycle
+    assert d.counters["deadline_misses"] == 1 and rows[1][11] == 0  # truth: cycle 1 not on time
+
+
+def test_paced_sync_watchdog_counts_only_the_time_the_drive_ran():
+    node, _ = paced_node(paced_sync_timeout_s=0.1)
+    d = node.drive
+    node.handle(frame(P.sync, 0), 1.0)
+    node.handle(frame(P.dac, 0, 1.0, 1.0), 1.0001)
+    node.pauses.gap(0.0002, 0.5)  # the drive itself did not run for 0.5 s
+    node.housekeeping(1.45)
+    assert d.state == D.ENABLED  # 0.45 s of wall time, but under 0.1 s of running time without SYNC
+    node.housekeeping(1.0 + 0.5 + 0.11)
+    assert d.state == D.FAULT and d.reason == D.WATCHDOG
+    assert node.watchdog_silence_s == pytest.approx(0.11 + 0.0002, abs=1e-6)  # the 0.2 ms wait did run
+    assert d.u == [0.0, 0.0]
+    emcy = [data for fid, data in node.bus.sent if fid == P.emergency.frame_id]
+    assert emcy and P.emergency.decode(emcy[0])[0] == D.WATCHDOG
+
+
+def test_a_lost_master_faults_the_drive_at_once():
+    node, rows = paced_node()
+    node.handle(frame(P.sync, 0), 1.0)
+    node.handle(frame(P.dac, 0, -8.7, 3.0), 1.0001)
+    node.lose_master()
+    node.serve(until=time.perf_counter() + 1.0)  # returns at once: the master is gone
+    assert node.drive.state == D.FAULT and node.drive.reason == D.WATCHDOG
+    assert rows[-1][9] == D.FAULT and rows[-1][7:9] == (0.0, 0.0)  # truth's last row: FAULT, outputs zero
+
+
+# -- hold, then coast --------------------------------------------------------------------------------
+
+def test_a_command_is_held_for_hold_periods_then_the_table_coasts():
+    """A -8.7 V chatter spike, then the commands stop for 33 ms (a host pause, seen before): the spike is
+    held for its period and 3 missed ones, then both outputs are zero; the watchdog faults at 20 ms."""
+    d = D.Drive(default_scenario())
+    d.on_command(D.CMD_ENABLE, 0.0)
+    d.on_sync(0, 0.0)
+    d.on_dac(0, -8.7, 1.0, 1e-4, 1e-4)
+    d.advance_to(1e-4 + 4 * T - 1e-9)
+    assert d.u == [-8.7, 1.0]
+    d.advance_to(1e-4 + 4 * T)
+    assert d.u == [0.0, 0.0] and d.counters["coasts"] == 1
+    d.poll(0.0331)
+    assert d.state == D.FAULT and d.reason == D.WATCHDOG
+    assert d.fault_after_command_s == pytest.approx(0.0331 - 1e-4)
+
+
+def test_coasting_is_the_unforced_motion_of_the_axis():
+    """After the hold the amplifier input is zero: a rigid, frictionless, lag-free axis moving at v0
+    decays as v0 exp(-B t / J), so it coasts v0 J / B (1 - exp(-B t / J)) in t."""
+    sc = default_scenario()
+    axes = tuple(dataclasses.replace(a, coulomb=0.0, stiction=0.0, amplifier_lag_s=0.0, table_fraction=0.0,
+                                      strengthening_v=0.0) for a in sc.axes)
+    sc = dataclasses.replace(sc, axes=axes, hold_periods=0)
+    d = D.Drive(sc)
+    d.on_command(D.CMD_ENABLE, 0.0)
+    ax = d.axes[0]
+    ax.v = v0 = 0.1
+    for a in d.axes:
+        a.v = v0
+    d.on_sync(0, 0.0)
+    d.on_dac(0, 0.0, 0.0, 0.0, 0.0)
+    d.advance_to(0.01)
+    j, b = sc.axes[0].inertia, sc.axes[0].damping
+    assert ax.x == pytest.approx(v0 * j / b * (1 - math.exp(-b * 0.01 / j)), rel=1e-6)
+
+
+# -- the controller loop on an injected clock ----------------------------------------------------------
+
+class FakeClock:
+    def __init__(self):
+        self.t = 100.0
+
+    def perf_counter(self):
+        self.t += 2e-6
+        return self.t
+
+    def sleep(self, s):
+        self.t += max(s, 0.0)
+
+
+class PausingLink(DirectLink):
+    """The in-process drive, with the whole rig stopped for ``pause_s`` before the SYNC of ``at``."""
+
+    def __init__(self, clock, at, pause_s):
+        super().__init__(D.Drive(default_scenario()), P, T, default_scenario().lockstep_command_delay_s)
+        self.clock, self.at, self.pause_s = clock, at, pause_s
+
+    def sync(self, counter, timeout_s=None):
+        self.k += (counter - self.k) % 256  # the drive's time follows the slot (strict mode skips some)
+        if self.k == self.at:
+            self.clock.t += self.pause_s
+        return super().sync(counter, timeout_s)
+
+
+@pytest.mark.parametrize("pacing", ["paced", "realtime"])
+def test_controller_loop_re_anchors_after_a_pause_when_paced_and_skips_slots_when_strict(monkeypatch, pacing):
+    clock = FakeClock()
+    monkeypatch.setattr(time, "perf_counter", clock.perf_counter)
+    monkeypatch.setattr(time, "sleep", clock.sleep)
+    traj = paper_circle()
+    ctl = build_controller(ControllerConfig(), traj)
+    log = SignalLog(traj.cycles)
+    link = PausingLink(clock, 1000, 0.030)
+    # strict: the table coasted through the pause, 3.4 mm off the path: a wide following-error limit
+    result = run_cycles(ctl, traj, link, log, pacing, following_error_m=0.05)
+    monkeypatch.undo()
+    assert result.completed
+    assert result.pauses["host_pauses"] == 1 and result.pauses["host_pause_max_ms"] == pytest.approx(30, abs=0.5)
+    enc_ok = log.data[:, INDEX["enc_ok"]]
+    if pacing == "paced":  # every slot served; 30 ms more wall time than plant time
+        assert result.link_counters["overruns"] == 0 and np.all(enc_ok == 1.0)
+        assert result.realtime_factor == pytest.approx(traj.cycles * T / (traj.cycles * T + 0.030), rel=1e-3)
+    else:  # the slots that passed during the pause (29.6 ms of it fell past the deadline) were skipped
+        skipped = int(result.pauses["host_pause_max_ms"] * 1e-3 / T)
+        assert skipped == 74 and result.link_counters["overruns"] == skipped and np.sum(enc_ok == 0.0) == skipped
+        assert result.realtime_factor == pytest.approx(1.0, rel=1e-3)
