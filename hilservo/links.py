@@ -135,9 +135,9 @@ class BusLink:
             self.counters["stale_encoder"] += 1
 
     def sync(self, counter: int, timeout_s: float | None = None):
-        """Send SYNC ``counter`` and wait for its ENCODER frame up to ``timeout_s`` (default: the link's)
-        of this process's running time: a pause of the process during the wait extends it, and a frame
-        that arrived meanwhile is still taken."""
+        """Send SYNC ``counter`` and wait for its ENCODER frame up to ``timeout_s`` (default: the link's).
+        Polling (``spin``), the wait counts this process's running time: a pause of the process between
+        two polls extends it. Either way a frame that arrived by the end is still taken."""
         try:
             return self._sync(counter, self.enc_timeout if timeout_s is None else timeout_s)
         except (can.CanError, OSError) as exc:
@@ -155,11 +155,11 @@ class BusLink:
         recv, enc_id, enc_len, spin = self.bus.recv, self.enc_id, self.enc_len, self.spin
         while True:
             now = perf()
-            if now - last > PAUSE_S:  # this process did not run meanwhile: that time does not count
+            if spin and now - last > PAUSE_S:  # between two polls: this process did not run meanwhile
                 end += now - last
             remaining = end - now
             last = now
-            msg = recv(0.0 if spin or remaining <= 0.0 else min(remaining, PAUSE_S / 2))
+            msg = recv(0.0 if spin or remaining <= 0.0 else remaining)
             if msg is None:
                 if remaining > 0.0:
                     continue
