@@ -257,14 +257,29 @@ class Drive:
             dt = t_next - self.t
             ax, ay = self.axes
             fx, fy = self.forces(t_mid)
-            ax.advance(dt, self.u[0], fx)
-            ay.advance(dt, self.u[1], fy)
+            ux, uy = self.amplifier_inputs()
+            ax.advance(dt, ux, fx)
+            ay.advance(dt, uy, fy)
             self.t = t_next
+
+    def amplifier_inputs(self) -> tuple[float, float]:
+        """What the amplifiers are given: the commands, plus any ``amplifier_input`` signal acting now
+        (Set 3's "simulated electrical signal"), limited together to the amplifier's +-10 V."""
+        ux, uy = self.u
+        for ev in self._active:
+            if ev.kind == "amplifier_input":
+                if ev.axis == 0:
+                    ux = min(max(ux + ev.value, -AMPLIFIER_LIMIT_V), AMPLIFIER_LIMIT_V)
+                else:
+                    uy = min(max(uy + ev.value, -AMPLIFIER_LIMIT_V), AMPLIFIER_LIMIT_V)
+        return ux, uy
 
     def forces(self, t: float) -> tuple[float, float]:
         """The external forces (disturbances, cutting, milling) on X and Y at ``t``, in volts."""
         fx = fy = 0.0
         for ev in self._active:
+            if ev.kind == "amplifier_input":
+                continue
             if ev.milling is not None:
                 nx, ny = ev.milling.on_table(t, self.axes[0].table_v, self.axes[1].table_v)
                 kf = self.sc.force_constant_n_per_v

@@ -8,6 +8,8 @@ Schema ``hilservo-scenario/1``::
     [axes.x], [axes.y]   J, B, friction, amplifier lag, encoder resolution, initial position
     [[events]]       at_s, axis, kind, and by kind:
                      "disturbance": force_v (a step) from at_s until until_s (default: for ever)
+                     "amplifier_input": signal_v (volts) added to the amplifier's input, the same window:
+                             it passes the amplifier's lag and saturates with the command at +-10 V
                      "cutting": force_v mean + ripple_v * sin(2 pi frequency_hz (t - at_s)), the same window
                      "load": from at_s on, the axis's inertia becomes inertia_v_per_m_s2, or grows by
                              mass_kg / force_constant_n_per_v (a mass mounted on the table)
@@ -66,8 +68,9 @@ EVENT_FIELDS = {
     "at_s": Field(float, None, 0.0, 1e6),
     "until_s": Field(float, FOREVER_S, 0.0, FOREVER_S),
     "axis": Field(("x", "y", "both"), None),
-    "kind": Field(("disturbance", "cutting", "load", "milling"), None),
+    "kind": Field(("disturbance", "amplifier_input", "cutting", "load", "milling"), None),
     "force_v": Field(float, 0.0, -100.0, 100.0),
+    "signal_v": Field(float, 0.0, -20.0, 20.0),
     "ripple_v": Field(float, 0.0, 0.0, 100.0),
     "frequency_hz": Field(float, 0.0, 0.0, 1e5),
     "inertia_v_per_m_s2": Field(float, 0.0, 0.0, 1e3),
@@ -78,7 +81,8 @@ EVENT_FIELDS = {
     "axial_depth_mm": Field(float, 5.0, 0.0, 1000.0),
     "radial_depth_mm": Field(float, 0.2, 0.0, 1000.0),
 }
-EVENT_KEYS = {"disturbance": {"force_v", "until_s"}, "cutting": {"force_v", "ripple_v", "frequency_hz", "until_s"},
+EVENT_KEYS = {"disturbance": {"force_v", "until_s"}, "amplifier_input": {"signal_v", "until_s"},
+              "cutting": {"force_v", "ripple_v", "frequency_hz", "until_s"},
               "load": {"inertia_v_per_m_s2", "mass_kg"},
               "milling": {"spindle_rpm", "flutes", "tool_diameter_mm", "axial_depth_mm", "radial_depth_mm",
                           "until_s"}}
@@ -98,7 +102,7 @@ class Event:
     at_s: float
     axis: int  # 0 x, 1 y, BOTH_AXES (milling)
     kind: str
-    value: float  # force_v (disturbance, cutting: the mean) or the inertia (load)
+    value: float  # force_v (disturbance, cutting: the mean), signal_v (amplifier_input) or the inertia (load)
     until_s: float = FOREVER_S
     ripple_v: float = 0.0
     frequency_hz: float = 0.0
@@ -138,7 +142,7 @@ class Scenario:
 
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     top = {k: v for k, v in data.items() if k not in ("drive", "axes", "events")}
-    top = check_table(source, top, TOP_FIELDS)
+    top = check_table(source, top, TOP_FIELDS, top=True)
     drive = check_table(f"{source}: drive", data.get("drive", {}), DRIVE_FIELDS)
     axes_table = data.get("axes")
     if not isinstance(axes_table, dict):
@@ -211,6 +215,8 @@ def parse_events(raw_events, params, kf, source: str) -> list[Event]:
         for axis in ((0, 1) if e["axis"] == "both" else (("x", "y").index(e["axis"]),)):
             if e["kind"] == "load":
                 value = e["inertia_v_per_m_s2"] or params[axis].inertia + e["mass_kg"] / kf[axis]
+            elif e["kind"] == "amplifier_input":
+                value = e["signal_v"]
             else:
                 value = e["force_v"]
             events.append(Event(e["at_s"], axis, e["kind"], value, e["until_s"], e["ripple_v"], e["frequency_hz"],

@@ -43,9 +43,12 @@ def check(tables: dict) -> list[dict]:
             continue
         for idx, label in (("e_max_um", "e_M"), ("l2_e_um", "L2[e]")):
             vals = {c: {a: _axis(runs[n][c], a)[idx] for a in "xy"} for c in ("arc", "dob")}
-            ok = runs[n]["dob"]["stable"] and all(vals["arc"][a] < vals["dob"][a] for a in "xy")
+            # a DOB run that diverged (or was unstable) beside a stable ARC run: ARC is the better one
+            dob_fails = not runs[n]["dob"]["stable"]
+            ok = runs[n]["arc"]["stable"] and (dob_fails or all(vals["arc"][a] < vals["dob"][a] for a in "xy"))
             claim(f"Set {n}: ARC < DOB on {label}, both axes", ok,
-                  "; ".join(f"{a}: {vals['arc'][a]:.2f} < {vals['dob'][a]:.2f}" for a in "xy"))
+                  "; ".join(f"{a}: {vals['arc'][a]:.2f} < {vals['dob'][a]:.2f}" for a in "xy")
+                  + (f" (DOB {runs[n]['dob']['stability']['verdict']})" if dob_fails else ""))
     if 7 in runs:
         claim("Set 7: DOB unstable", not runs[7]["dob"]["stable"])
         if 2 in runs:

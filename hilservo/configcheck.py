@@ -56,19 +56,21 @@ class Field:
         return f" in [{'-inf' if self.lo is None else self.lo:g}, {'inf' if self.hi is None else self.hi:g}]"
 
 
-def check_table(where: str, table: Any, schema: dict[str, Field]) -> dict[str, Any]:
-    """Validate one TOML table against ``schema``, filling defaults."""
+def check_table(where: str, table: Any, schema: dict[str, Field], top: bool = False) -> dict[str, Any]:
+    """Validate one TOML table against ``schema``, filling defaults. ``where`` names the table (``file:
+    trajectory``), or with ``top`` the file itself, whose keys then read ``file: key``."""
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: must be a table")
+    name = (lambda key: f"{where}: {key}") if top else (lambda key: f"{where}.{key}")
     unknown = sorted(set(table) - set(schema))
     if unknown:
-        raise ConfigError(f"{where}.{unknown[0]}: unknown key (allowed: {', '.join(sorted(schema))})")
+        raise ConfigError(f"{name(unknown[0])}: unknown key (allowed: {', '.join(sorted(schema))})")
     out = {}
     for key, field in schema.items():
         if key in table:
-            out[key] = field.check(f"{where}.{key}", table[key])
+            out[key] = field.check(name(key), table[key])
         elif field.default is None:
-            raise ConfigError(f"{where}.{key}: missing (required)")
+            raise ConfigError(f"{name(key)}: missing (required)")
         else:
             out[key] = field.default
     return out

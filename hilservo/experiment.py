@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.resources
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -168,12 +169,25 @@ class Experiment:
                            for i in range(2)) if adapt else None)
 
 
+def check_trajectory(t: dict, where: str) -> None:
+    """The trajectory table's keys together: the circle's two ramps must fit in its one turn."""
+    if t["kind"] != "circle":
+        return
+    ramp = t["ramp_s"] or 0.26
+    limit = 2 * math.pi * t["radius_m"] / (t["feed_m_per_min"] / 60.0)  # the ramps turn w ramp_s in all
+    if ramp > limit:
+        raise ConfigError(f"{where}.ramp_s = {ramp:g}: the two ramps do not fit in one turn at feed_m_per_min = "
+                          f"{t['feed_m_per_min']:g} on radius_m = {t['radius_m']:g} (need ramp_s <= 2 pi radius "
+                          f"/ feed = {limit:.4g} s)")
+
+
 def load_experiment(path: Path | str) -> Experiment:
     path = Path(path)
     data = load_toml(path)
     src = str(path)
     top = check_table(src, {k: v for k, v in data.items()
-                            if k not in ("trajectory", "controller", "events", "controllers")}, TOP_FIELDS)
+                            if k not in ("trajectory", "controller", "events", "controllers")}, TOP_FIELDS,
+                      top=True)
     names = data.get("controllers", list(CONTROLLERS))
     if not isinstance(names, list) or not names or any(n not in CONTROLLERS for n in names):
         raise ConfigError(f"{src}: controllers = {names!r}: must be a list of {', '.join(CONTROLLERS)}")
@@ -187,6 +201,7 @@ def load_experiment(path: Path | str) -> Experiment:
     exp = Experiment(top["set"], top["name"], top["title"], top["description"], top["paper"], top["table"],
                      tuple(names), traj, ctl, dob, arc, path, data)
     exp.scenario()  # validate the emulator's part now
+    check_trajectory(traj, f"{src}: trajectory")
     lo, hi = arc["j_bounds_ratio"]
     if "arc" in names and arc["inertia_adaptation"] and \
             not all(lo - 1e-9 <= x <= hi + 1e-9 for x in ctl["nominal_inertia_ratio"]):

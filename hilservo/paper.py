@@ -53,8 +53,9 @@ def paper_cells(set_number: int) -> dict:
 
 
 def our_cells(summary: dict) -> dict:
-    """A run's summary in the paper's rows (None where the run was not stable)."""
-    if not summary.get("stable"):
+    """A run's summary in the paper's rows (None where the run was unstable; a diverging run that completed
+    keeps its numbers: ``format_table`` marks them)."""
+    if not summary.get("stable") and summary.get("stability", {}).get("verdict") != "diverging":
         return dict(UNSTABLE)
     x, y = summary["axes"]["x"], summary["axes"]["y"]
     return _cells(x["e_max_um"], y["e_max_um"], x["l2_e_um"], y["l2_e_um"], x["l2_u_v"], y["l2_u_v"],

@@ -15,6 +15,18 @@ from hilservo.signal_log import INDEX
 SATURATION_V = 9.99
 STABLE_E_MAX_UM = 1000.0
 STABLE_SATURATED_FRACTION = 0.01
+# The growth test (``stability``): the peak |e| in windows of ENVELOPE_WINDOW_S, floored at ENVELOPE_FLOOR_UM
+# (the limit cycles of 1 um quantisation and stick-slip live below it), fitted as exp(g t) over the last
+# MOTION_SPAN_S of the motion and over the rest after it. g > GROWTH_LIMIT_PER_S, with the envelope at least
+# doubled over the span and rising from window to window (GROWTH_STEADY_SHARE of the steps: a transient, such
+# as a disturbance switched off, jumps once and then decays), is a growing oscillation: the run diverges,
+# whatever its errors so far.
+ENVELOPE_WINDOW_S = 0.05
+ENVELOPE_FLOOR_UM = 5.0
+MOTION_SPAN_S = 0.5
+GROWTH_LIMIT_PER_S = 1.0
+GROWTH_MIN_RATIO = 2.0
+GROWTH_STEADY_SHARE = 0.7
 
 
 PAUSE_HANDLING = {
@@ -67,17 +79,63 @@ def axis_indexes(data: np.ndarray) -> dict:
     return out
 
 
-def is_stable(axes: dict, data: np.ndarray, completed: bool) -> bool:
+def envelope_growth(t: np.ndarray, e_um: np.ndarray, start: float, end: float) -> tuple[float, float, float, float]:
+    """(growth per second, first and last window's envelope in um, share of rising steps) of |e| between
+    ``start`` and ``end``: the least-squares slope of log(peak |e| per window), every peak floored at
+    ``ENVELOPE_FLOOR_UM``; the share counts the steps between windows not both at the floor."""
+    edges = np.arange(start, end - 0.5 * ENVELOPE_WINDOW_S, ENVELOPE_WINDOW_S)
+    centres, logs = [], []
+    for a in edges:
+        inside = (t >= a) & (t < a + ENVELOPE_WINDOW_S)
+        if np.any(inside):
+            centres.append(a + 0.5 * ENVELOPE_WINDOW_S)
+            logs.append(math.log(max(float(np.max(np.abs(e_um[inside]))), ENVELOPE_FLOOR_UM)))
+    if len(centres) < 3:
+        return 0.0, math.nan, math.nan, 0.0
+    slope = float(np.polyfit(centres, logs, 1)[0])
+    floor = math.log(ENVELOPE_FLOOR_UM)
+    steps = [b - a for a, b in zip(logs, logs[1:]) if max(a, b) > floor]
+    rising = sum(1 for d in steps if d > 0) / len(steps) if steps else 0.0
+    return slope, math.exp(logs[0]), math.exp(logs[-1]), rising
+
+
+def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "") -> dict:
+    """The run's verdict, and which test decided it: ``unstable`` (it did not complete, |e| reached 1 mm,
+    or a command sat at the +-10 V limit for over 1 % of the cycles), ``diverging`` (the error envelope
+    grows, over the last part of the motion or over the rest: see ``envelope_growth``), else ``stable``."""
+    out = {"verdict": "stable", "reason": "", "growth_per_s": None}
     if not completed:
-        return False
+        return {**out, "verdict": "unstable", "reason": f"did not complete: {reason}" if reason else "did not complete"}
     for axis in ("x", "y"):
         e_max = axes[axis]["e_max_um"]
         if e_max is None or not e_max < STABLE_E_MAX_UM:
-            return False
+            return {**out, "verdict": "unstable", "reason": f"{axis}: |e| reached {STABLE_E_MAX_UM:g} um"}
         u = data[:, INDEX[f"u_{axis}_v"]]
-        if np.mean(np.abs(u[np.isfinite(u)]) >= SATURATION_V) > STABLE_SATURATED_FRACTION:
-            return False
-    return True
+        share = float(np.mean(np.abs(u[np.isfinite(u)]) >= SATURATION_V))
+        if share > STABLE_SATURATED_FRACTION:
+            return {**out, "verdict": "unstable", "reason": f"{axis}: command saturated in {share:.1%} of the cycles"}
+    ok = data[:, INDEX["enc_ok"]] == 1.0
+    t = data[ok, INDEX["t_s"]]
+    moving = np.flatnonzero(np.diff(data[:, INDEX["yd_x_m"]]) != 0) if data.shape[0] > 1 else np.array([])
+    moving_y = np.flatnonzero(np.diff(data[:, INDEX["yd_y_m"]]) != 0) if data.shape[0] > 1 else np.array([])
+    last_move = max(moving.max(initial=-1), moving_y.max(initial=-1))
+    if t.size == 0 or last_move < 0:
+        return {**out, "reason": "no motion to judge"}
+    motion_end = float(data[last_move + 1, INDEX["t_s"]])
+    worst, judged = -math.inf, []
+    for axis in ("x", "y"):
+        e_um = data[ok, INDEX[f"e_{axis}_m"]] * 1e6
+        for span, a, b in (("the last part of the motion", max(motion_end - MOTION_SPAN_S, 0.0), motion_end),
+                           ("the rest", motion_end, float(t[-1]) + 1e-9)):
+            g, first, last, rising = envelope_growth(t, e_um, a, b)
+            worst = max(worst, g)
+            judged.append(f"{axis} {span} {g:+.2f}/s")
+            if g > GROWTH_LIMIT_PER_S and last >= GROWTH_MIN_RATIO * first and rising >= GROWTH_STEADY_SHARE:
+                return {"verdict": "diverging", "growth_per_s": round(g, 3),
+                        "reason": f"{axis}: the error envelope grows {g:.2f}/s over {span} "
+                                  f"({first:.1f} -> {last:.1f} um in {b - a:.2f} s)"}
+    return {**out, "growth_per_s": round(worst, 3), "reason": "no growing error envelope (" + ", ".join(judged) + ")"}
+
 
 
 def build(mode: str, controller: dict, transport: dict, data: np.ndarray, result, truth: dict | None = None,
@@ -110,11 +168,13 @@ def build(mode: str, controller: dict, transport: dict, data: np.ndarray, result
     if mode in ("direct", "lockstep"):
         timing["rtt_source"] += "; lockstep: the plant sees the fixed command delay, not this"
     timing["deadline_misses"] = drive_misses + timing["overruns"]
+    verdict = stability(axes, data, result.completed, result.reason)
     return {
         "mode": mode,
         "controller": controller,
         "transport": transport,
-        "stable": is_stable(axes, data, result.completed),
+        "stable": verdict["verdict"] == "stable",
+        "stability": verdict,
         "completed": result.completed,
         "stop_reason": result.reason,
         "axes": axes,
@@ -133,7 +193,9 @@ def format_summary(s: dict) -> str:
     t = s["timing"]
     lines = [f"mode {s['mode']}, controller {s['controller'].get('name')}, bus {s['transport'].get('interface')} "
              f"{s['transport'].get('channel')}: {'stable' if s['stable'] else 'NOT STABLE'}"
-             + (f" ({s['stop_reason']})" if s["stop_reason"] else "")]
+             + (f" ({s['stop_reason']})" if s["stop_reason"] else "")
+             + (f" (diverging: {s['stability']['reason']})" if s.get("stability", {}).get("verdict") == "diverging"
+                else "")]
     lines.append(f"{'axis':<5}{'e_M um':>9}{'L2[e] um':>10}{'L2[u] V':>9}{'c_u':>7}")
     for axis in ("x", "y"):
         a = s["axes"][axis]

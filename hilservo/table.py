@@ -28,7 +28,7 @@ def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: 
     cfg = exp.controller_config(controller)
     traj = exp.trajectory_()
     scenario = exp.scenario()
-    injected = [ev for ev in scenario.events if ev.kind == "disturbance"]
+    injected = [ev for ev in scenario.events if ev.kind == "amplifier_input"]
     if mode == "direct" and out is None and injected:
         with tempfile.TemporaryDirectory() as tmp:  # the amplifier-input indexes need the signals
             return run_experiment(exp, controller, mode, Path(tmp), bus)
@@ -65,6 +65,7 @@ def amplifier_input_indexes(data, events) -> dict:
         for ev in events:
             if ev.axis == i:
                 u += np.where((t >= ev.at_s) & (t < ev.until_s), ev.value, 0.0)
+        u = np.clip(u, -10.0, 10.0)  # the amplifier's limit, as firmware_sim.drive applies it
         out[axis] = {k: round(v, 4) for k, v in indexes(data[ok, INDEX[f"e_{axis}_m"]], u).items()}
     return out
 
@@ -97,9 +98,9 @@ def run_table(number: int, mode: str = "direct", out: Path | None = None, bus=No
     return result
 
 
-def _cell(ours, theirs, row: str) -> str:
+def _cell(ours, theirs, row: str, diverging: bool = False) -> str:
     digits = 3 if row.startswith("c_u") else 2
-    o = "unstable" if ours is None else f"{ours:.{digits}f}"
+    o = "unstable" if ours is None else f"{ours:.{digits}f}" + (" div" if diverging else "")
     t = "unstable" if theirs is None else f"{theirs:g}"
     return f"{o} ({t})"
 
@@ -120,9 +121,14 @@ def format_table(result: dict) -> str:
     for row, label in zip(paper.ROWS, paper.ROW_LABELS):
         cells = []
         for n, c in cols:
-            ours = paper.our_cells(result["sets"][str(n)][c])[row]
-            cells.append(f"{_cell(ours, paper.paper_cells(n)[c][row], row):<{width}}")
+            s = result["sets"][str(n)][c]
+            diverging = s.get("stability", {}).get("verdict") == "diverging"
+            cells.append(f"{_cell(paper.our_cells(s)[row], paper.paper_cells(n)[c][row], row, diverging):<{width}}")
         lines.append(f"{label:<14}" + "".join(cells).rstrip())
+    for n, c in cols:
+        st = result["sets"][str(n)][c].get("stability", {})
+        if st.get("verdict") == "diverging":
+            lines.append(f"  Set {n} {c.upper()} div = diverging (not stable): {st['reason']}")
     for n, c in cols:
         amp = result["sets"][str(n)][c].get("axes_amplifier_input")
         if amp:

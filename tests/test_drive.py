@@ -155,6 +155,29 @@ def test_disturbance_window_and_overlapping_forces_add():
     assert d.force(0, d.t) == 0.5 and d.force(1, d.t) == 0.0
 
 
+def _run(events=(), command=0.0, seconds=0.01):
+    d, _ = enabled(events=tuple(events), hold_periods=10**6)  # one command held for the whole run
+    d.on_sync(0, 0.0)
+    d.on_dac(0, command, command, 0.0, 0.0)
+    d.advance_to(seconds)
+    return d.axes[0].x, d.axes[1].x
+
+
+def test_an_amplifier_input_signal_passes_the_amplifier_like_a_command():
+    """Set 3's signal is added at the amplifier's input (issue 10): with it and no command the table moves
+    exactly as under that command (through the same lag), not as under a force after the amplifier."""
+    signal = [Event(0.0, axis, "amplifier_input", 3.45) for axis in (0, 1)]
+    assert _run(signal) == _run(command=3.45)
+    force = [Event(0.0, axis, "disturbance", 3.45) for axis in (0, 1)]
+    assert _run(force) != _run(signal)  # the old model: a force that bypasses the amplifier's lag
+
+
+def test_an_amplifier_input_signal_saturates_with_the_command():
+    signal = [Event(0.0, axis, "amplifier_input", 3.45) for axis in (0, 1)]
+    assert _run(signal, command=8.0) == _run(command=10.0)  # 8 + 3.45 V is limited to the amplifier's 10 V
+    assert _run(signal, command=-8.0) == _run(command=-8.0 + 3.45)
+
+
 def test_cutting_force_ripple_is_integrated():
     """A pure sinusoidal force on a frictionless, lag-free axis: compare with the analytic response."""
     sc = default_scenario()

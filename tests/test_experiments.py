@@ -29,7 +29,7 @@ def test_every_set_is_one_machine_plus_conditions():
     for n in SETS:
         sc = builtin_experiment(n).scenario()
         assert sc.axes == base.axes and sc.period_s == base.period_s and sc.watchdog_periods == base.watchdog_periods
-    assert {ev.kind for ev in builtin_experiment(3).scenario().events} == {"disturbance"}
+    assert {ev.kind for ev in builtin_experiment(3).scenario().events} == {"amplifier_input"}  # issue 10
     assert {ev.kind for ev in builtin_experiment(5).scenario().events} == {"load"}
     assert {ev.kind for ev in builtin_experiment(6).scenario().events} == {"milling"}
 
@@ -49,6 +49,31 @@ def test_section_v_qualitative_claims_hold(tables):
     assert len(ordering) == 6 + 8 + 2
     for r in ordering:
         assert r["met"], r
+
+
+def test_the_papers_stable_rows_stay_stable_and_set8_dob_diverges(tables):
+    """The growth test (issue 10) leaves every run the paper calls stable stable; Set 7 DOB is unstable
+    (it stops at 1 mm); Set 8 DOB, "near unstable" in the paper, grows a mode under motion here: its
+    envelope rises > 1/s over the last 0.5 s of the circle (repeated, it reaches 1 mm at 2.6 s)."""
+    verdicts = {(n, c): s["stability"]["verdict"] for t in tables.values() for n, runs in t["sets"].items()
+                for c, s in runs.items()}
+    assert verdicts.pop(("7", "dob")) == "unstable"
+    assert verdicts.pop(("8", "dob")) == "diverging"
+    assert set(verdicts.values()) == {"stable"}, verdicts
+    st = tables[2]["sets"]["8"]["dob"]["stability"]
+    assert st["growth_per_s"] > 1.0 and "the last part of the motion" in st["reason"]
+
+
+def test_a_growing_oscillation_is_diverging_although_it_is_still_under_1_mm(tmp_path):
+    """DOB with 300 kg on the table: a 19 Hz mode grows 3 -> 13 -> 52 um over successive 0.5 s. The run
+    completes under 1 mm and used to be called stable; the envelope's growth says it diverges."""
+    path = tmp_path / "set5_300kg.toml"
+    path.write_text(builtin_experiment_path(5).read_text().replace("mass_kg = 120.0", "mass_kg = 300.0"))
+    s = run_experiment(load_experiment(path), "dob", "direct")
+    assert s["completed"] and max(s["axes"][a]["e_max_um"] for a in "xy") < 1000.0
+    assert s["stable"] is False and s["stability"]["verdict"] == "diverging"
+    assert s["stability"]["growth_per_s"] > 2.0
+    assert run_experiment(load_experiment(path), "arc", "direct")["stability"]["verdict"] == "stable"
 
 
 def test_tolerance_claims_are_as_the_readme_reports(tables):
@@ -74,6 +99,7 @@ def test_table_layout_and_json(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "TABLE II  PERFORMANCE INDEXES" in out.stdout
     assert "unstable (unstable)" in out.stdout  # Set 7, DOB, as the paper prints it
+    assert " div (23.1)" in out.stdout and "Set 8 DOB div = diverging (not stable): " in out.stdout
     data = json.loads((tmp_path / "t2.json").read_text())
     assert set(data["sets"]) == {"4", "5", "6", "7", "8"}
     assert data["sets"]["7"]["dob"]["stable"] is False and data["sets"]["7"]["arc"]["stable"] is True
@@ -105,6 +131,13 @@ def test_bad_experiment_files_give_one_line_errors(tmp_path):
         (good.replace('scenario = "paper_xy"', 'scenario = "nope"'), "no such built-in scenario"),
         (good.replace("j_bounds_ratio = [0.333333333333, 1.0]", "j_bounds_ratio = [0.5, 1.0]"),
          "must contain the nominal_inertia_ratio"),
+        # defects of issue 10: ramps that do not fit in one turn (was a ValueError traceback from
+        # trajectory.py), and a top-level key's message (was "bad.toml.axes")
+        (good.replace("feed_m_per_min = 7.0", "feed_m_per_min = 30.0"),
+         "bad.toml: trajectory.ramp_s = 0.26: the two ramps do not fit in one turn at feed_m_per_min = 30"),
+        (good.replace("feed_m_per_min = 7.0", "feed_m_per_min = 7.0\nramp_s = 5"),
+         "trajectory.ramp_s = 5: the two ramps do not fit in one turn"),
+        (good + "\n[axes.x]\ninertia_v_per_m_s2 = 1.0\n", "bad.toml: axes: unknown key"),
     ]
     for text, expect in cases:
         path = tmp_path / "bad.toml"
@@ -112,10 +145,11 @@ def test_bad_experiment_files_give_one_line_errors(tmp_path):
         with pytest.raises(ConfigError) as exc:
             load_experiment(path)
         assert expect in str(exc.value) and "\n" not in str(exc.value)
-    path.write_text(cases[0][0])
-    out = subprocess.run([sys.executable, "-m", "hilservo", "experiment", "--file", str(path), "--controller", "arc"],
-                         capture_output=True, text=True)
-    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+    for text in (cases[0][0], cases[-3][0]):
+        path.write_text(text)
+        out = subprocess.run([sys.executable, "-m", "hilservo", "experiment", "--file", str(path), "--controller",
+                              "arc"], capture_output=True, text=True)
+        assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
 
 
 def test_fig9_path_has_the_acceleration_jumps_of_section_v_d():
