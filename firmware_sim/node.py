@@ -137,7 +137,13 @@ class DriveNode:
 
     def _on_command(self, data, wall: float) -> None:
         (command,) = self.p.control_command.decode(data)
-        t = self.plant_time(wall) if self.clock == "realtime" else self.drive.sync_t
+        d = self.drive
+        if self.clock == "realtime":
+            t = self.plant_time(wall)
+        elif self.paced:  # at its measured latency within the period, as a command acts
+            t = d.sync_t + min(max(wall - self.sync_wall, 0.0), self.period) if d.cycles else d.sync_t
+        else:
+            t = d.sync_t
         was_enabled = self.drive.state == ENABLED
         self.drive.on_command(command, t)
         if self.drive.state == ENABLED and not was_enabled:

@@ -257,7 +257,8 @@ def parser() -> argparse.ArgumentParser:
                    help="stop when nothing came from the drive for this long (default 20 in real time, 250 "
                         "paced, of the controller's running time; 1.2 = 3 periods)")
     p.add_argument("--seconds", type=float, default=None,
-                   help="repeat the circle back to back for this long (default: one circle, 1.5 s)")
+                   help="repeat the circle back to back, whole circles, for at least this long (default: "
+                        "one circle, 1.5 s)")
     p.add_argument("--inject", help="fault injection on the frames this controller sends, e.g. "
                                      "drop=0.01,late=0.01,dup=0.01,seed=1 (probabilities per frame)")
     p.add_argument("--following-error-mm", type=float, default=1.0,

@@ -80,13 +80,15 @@ def velocity_reversals(traj: Trajectory, axis: int) -> list[float]:
 
 
 def repeated(traj: Trajectory, seconds: float) -> Trajectory:
-    """``traj`` back to back until ``seconds`` (it must end where it starts, at rest, like the circle)."""
+    """``traj`` back to back, as many whole times as it takes to last ``seconds`` (it must end where it
+    starts, at rest, like the circle). Whole repetitions, so that the run ends at rest: a path cut in
+    mid-motion leaves the ZPETC's preview a step at its end (a full-scale command in the last cycle)."""
     if np.max(np.abs(traj.pos[:, -1] - traj.pos[:, 0])) > 1e-12 or np.max(np.abs(traj.vel[:, -1])) > 0:
         raise ValueError("only a trajectory that ends at rest where it started can be repeated")
-    n = max(1, int(round(seconds / traj.period_s)))
-    reps = -(-n // traj.cycles)
-    pos = np.tile(traj.pos, reps)[:, :n]
-    vel = np.tile(traj.vel, reps)[:, :n]
+    reps = max(1, -(-int(round(seconds / traj.period_s)) // traj.cycles))
+    n = reps * traj.cycles
+    pos = np.tile(traj.pos, reps)
+    vel = np.tile(traj.vel, reps)
     return Trajectory(traj.period_s, np.arange(n) * traj.period_s, pos, vel, f"{traj.name}, repeated {seconds:g} s")
 
 

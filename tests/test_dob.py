@@ -94,10 +94,14 @@ def test_condition_5_predicts_the_simulated_stability(ratio):
     assert dob_condition6_holds(J, B, jn, B) == (ratio < 2.0)
 
 
-def test_the_machines_unmodelled_dynamics_make_set_7_unstable_and_leave_set_8_stable():
+def test_the_machines_unmodelled_dynamics_make_set_7_unstable_and_set_8_near_unstable():
     """On the default machine (two-mass axis, amplifier lag) DOB loses stability before (5) says: J = 3 Jn
-    (Set 7) diverges while J = 2 Jn and 1.8 Jn (Set 8) stay stable, as the paper found."""
+    (Set 7) reaches 1 mm within the circle, while J = 2 Jn and 1.8 Jn (Set 8) complete it under 1 mm with a
+    growing error envelope (near unstable in the paper; diverging by the growth test, and a repeated
+    circle does reach 1 mm: see README), and J = Jn is stable."""
     sc = default_scenario()
-    for ratios, stable in (((3.0, 3.0), False), ((2.0, 1.8), True)):
+    for ratios, verdict in (((3.0, 3.0), "unstable"), ((2.0, 1.8), "diverging"), ((1.0, 1.0), "stable")):
         nominal = tuple((PAPER_NOMINAL[a][0] / r, PAPER_NOMINAL[a][1]) for a, r in zip("xy", ratios))
-        assert run_direct(ControllerConfig(name="dob", nominal=nominal), sc)["stable"] == stable
+        s = run_direct(ControllerConfig(name="dob", nominal=nominal), sc)
+        assert s["stability"]["verdict"] == verdict, s["stability"]
+        assert s["completed"] == (verdict != "unstable")

@@ -47,5 +47,6 @@ def test_positions_integrate_the_velocities():
 def test_repeated():
     tr = circle()
     r = repeated(tr, 3.5)
-    assert r.cycles == round(3.5 / tr.period_s)
-    assert np.array_equal(r.pos[:, : tr.cycles], tr.pos)
+    assert r.cycles == 3 * tr.cycles  # whole circles, at least 3.5 s: it ends at rest where it started
+    assert np.array_equal(r.pos[:, : tr.cycles], tr.pos) and np.array_equal(r.pos[:, -tr.cycles:], tr.pos)
+    assert np.all(r.vel[:, -1] == 0.0)
