@@ -98,7 +98,10 @@ class Drive:
 
     def fault(self, reason: int, t: float | None = None) -> None:
         """Zero both amplifier commands and enter FAULT (a repeated fault keeps the first reason). With the
-        time ``t`` of the fault, the open cycle closes there, so its truth row shows the zeroed output."""
+        time ``t`` of the fault, the table first moves to ``t`` under what it had (a held command, its
+        expiry, coasting), and the open cycle closes there, so its truth row shows the zeroed output."""
+        if t is not None and self.state == ENABLED:
+            self.advance_to(t)
         self._zero_outputs()
         if self.state != FAULT:
             self._set_state(FAULT, reason)
@@ -202,9 +205,11 @@ class Drive:
         return True
 
     def poll(self, t: float) -> None:
-        """Wall-clock watchdog (real time): no command for ``watchdog_periods`` periods while enabled."""
-        if self.state == ENABLED and t - self.last_command_t > self.sc.watchdog_periods * self.period:
-            self.fault(WATCHDOG, t)
+        """Wall-clock watchdog (real time): no command for ``watchdog_periods`` periods while enabled. It
+        fires at that instant, also when the drive's own process looks only later (it was paused)."""
+        limit = self.sc.watchdog_periods * self.period
+        if self.state == ENABLED and t - self.last_command_t > limit:
+            self.fault(WATCHDOG, min(t, self.last_command_t + limit))
 
     def finish(self, t: float) -> None:
         """Close the open cycle, if any (at the next SYNC, at DISABLE or at stop): it gets its truth row."""
@@ -213,6 +218,8 @@ class Drive:
             self._close_cycle(max(t, self.t))
 
     def _close_cycle(self, t_next: float) -> None:
+        if self._pending is not None and self._pending[0] > t_next:  # accepted on time: it acts by the close
+            self._pending = (t_next, self._pending[1], self._pending[2])
         on_time = 1 if self._commanded else 0
         if not self._commanded and self.state == ENABLED:
             self.counters["deadline_misses"] += 1

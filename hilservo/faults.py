@@ -272,41 +272,48 @@ def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str], mode: 
     return s, drive_report(rig.drive_stdout), read_truth(out / "truth.csv")
 
 
-def applied_commands_check(signals, truth: dict, hold_periods: int = 3) -> dict:
+def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s: float = 0.0004) -> dict:
     """Every command the drive applied (truth ``on_time``) is the one the controller computed for that very
-    SYNC; every cycle without its command holds the previous output, or after ``hold_periods`` missed
-    cycles in a row outputs zero (``coasts``): nothing stale, nothing else."""
+    SYNC; every cycle without its command holds the previous output. The one exception is the hold's
+    expiry: ``hold_periods`` periods after the period of the last applied command the output is zero
+    (``coasts``), which a row shows once its cycle lasts past that instant. Nothing stale, nothing else."""
+    import math
+
     import numpy as np
 
     from hilservo.signal_log import INDEX
 
     sent = signals[signals[:, INDEX["enc_ok"]] == 1.0]
     counters = sent[:, INDEX["cycle"]].astype(int) & 0xFF
-    enabled = truth["state"] == "ENABLED"
+    rows = np.flatnonzero(truth["state"] == "ENABLED")
     u = np.column_stack([truth["x_u_v"], truth["y_u_v"]])
-    mismatched, unmatched, changed_without_command, pointer, coasts, missed = 0, 0, 0, 0, 0, 0
-    previous = None
-    for i in np.flatnonzero(enabled):
-        c = int(truth["sync_counter"][i])
-        if previous is not None:  # slots whose SYNC never reached the drive were missed cycles too
-            missed += (c - previous) % 256 - 1
-        previous = c
-        missed = 0 if truth["on_time"][i] == 1 else missed + 1
+    t, rtt = truth["t_s"], truth["rtt_us"]
+    life = (1 + hold_periods) * period_s
+    mismatched, unmatched, changed_without_command, pointer, coasts = 0, 0, 0, 0, 0
+    expires = math.inf  # when the output in effect runs out (the applied command's time + its life)
+    for n, i in enumerate(rows):
+        close = t[rows[n + 1]] if n + 1 < len(rows) else math.inf  # the row shows u at its cycle's close
         if truth["on_time"][i] == 1:
-            j = next((j for j in range(max(0, pointer - 8), min(len(sent), pointer + 64)) if counters[j] == c), None)
+            j = next((j for j in range(max(0, pointer - 8), min(len(sent), pointer + 64))
+                      if counters[j] == int(truth["sync_counter"][i])), None)
             if j is None:
                 unmatched += 1
                 continue
             pointer = j + 1
             want = sent[j, [INDEX["u_x_v"], INDEX["u_y_v"]]]
-            if np.max(np.abs(u[i] - want)) > 1e-6:
-                mismatched += 1
-        elif i > 0 and np.max(np.abs(u[i] - u[i - 1])) > 1e-9:
-            if missed >= hold_periods and not np.any(u[i]):
-                coasts += 1
-            else:
-                changed_without_command += 1
-    return {"applied": int(np.sum(truth["on_time"][enabled] == 1)), "not_the_controllers": mismatched,
+            expires = t[i] + (0.0 if math.isnan(rtt[i]) else rtt[i] * 1e-6) + life
+        else:
+            want = u[i - 1] if n else u[i]
+        if np.max(np.abs(u[i] - want)) <= 1e-6:
+            continue
+        if close >= expires - 1e-9 and not np.any(u[i]):
+            coasts += 1
+            expires = math.inf
+        elif truth["on_time"][i] == 1:
+            mismatched += 1
+        else:
+            changed_without_command += 1
+    return {"applied": int(np.sum(truth["on_time"][rows] == 1)), "not_the_controllers": mismatched,
             "unmatched": unmatched, "changed_without_command": changed_without_command, "coasts": coasts}
 
 

@@ -116,9 +116,10 @@ def test_a_command_is_held_for_hold_periods_then_the_table_coasts():
     assert d.u == [-8.7, 1.0]
     d.advance_to(1e-4 + 4 * T)
     assert d.u == [0.0, 0.0] and d.counters["coasts"] == 1
-    d.poll(0.0331)
+    d.poll(0.0331)  # the drive looks only after the gap: its watchdog fired 20 ms after the command
     assert d.state == D.FAULT and d.reason == D.WATCHDOG
-    assert d.fault_after_command_s == pytest.approx(0.0331 - 1e-4)
+    assert d.fault_t == pytest.approx(1e-4 + 0.020) and d.fault_after_command_s == pytest.approx(0.020)
+    assert d.t == pytest.approx(1e-4 + 0.020)  # the table moved to the fault under hold, then coasting
 
 
 def test_coasting_is_the_unforced_motion_of_the_axis():
@@ -191,3 +192,43 @@ def test_controller_loop_re_anchors_after_a_pause_when_paced_and_skips_slots_whe
         skipped = int(result.pauses["host_pause_max_ms"] * 1e-3 / T)
         assert skipped == 74 and result.link_counters["overruns"] == skipped and np.sum(enc_ok == 0.0) == skipped
         assert result.realtime_factor == pytest.approx(1.0, rel=1e-3)
+
+
+def test_the_applied_commands_check_tells_a_coast_from_a_wrong_command():
+    """tools/fault-matrix's check (faults.applied_commands_check) on made-up records: it must catch a stale
+    command and an output that changed without one, and accept the hold's expiry in a long cycle."""
+    from hilservo import faults
+    from hilservo.signal_log import COLUMNS
+
+    n = 8
+    sig = np.zeros((n, len(COLUMNS)))
+    sig[:, INDEX["cycle"]] = np.arange(n)
+    sig[:, INDEX["enc_ok"]] = 1.0
+    sig[:, INDEX["u_x_v"]] = sig[:, INDEX["u_y_v"]] = np.arange(1, n + 1) * 0.5
+
+    def truth(u, on_time, t=None):
+        return {"state": np.array(["ENABLED"] * n), "sync_counter": np.arange(n, dtype=float),
+                "t_s": np.arange(n) * T if t is None else np.asarray(t), "rtt_us": np.full(n, 100.0),
+                "on_time": np.asarray(on_time, dtype=float), "x_u_v": np.asarray(u), "y_u_v": np.asarray(u)}
+
+    good = list(sig[:, INDEX["u_x_v"]])
+    clean = faults.applied_commands_check(sig, truth(good, [1] * n))
+    assert clean == {"applied": n, "not_the_controllers": 0, "unmatched": 0, "changed_without_command": 0,
+                     "coasts": 0}
+    stale = good.copy()
+    stale[4] = good[3]  # cycle 4 "on time" with cycle 3's command
+    assert faults.applied_commands_check(sig, truth(stale, [1] * n))["not_the_controllers"] == 1
+    on = [1, 1, 1, 0, 1, 1, 1, 1]
+    drift = good.copy()
+    drift[3] = 7.0  # a missed cycle whose output changed anyway
+    assert faults.applied_commands_check(sig, truth(drift, on))["changed_without_command"] == 1
+    held = good.copy()
+    held[3] = good[2]
+    assert faults.applied_commands_check(sig, truth(held, on))["changed_without_command"] == 0
+    times = np.arange(n) * T
+    times[4:] += 0.010  # cycle 3 lasted 10 ms: cycle 2's command expired within it
+    expired = held.copy()
+    expired[3] = 0.0
+    r = faults.applied_commands_check(sig, truth(expired, on, times))
+    assert r["coasts"] == 1 and r["changed_without_command"] == 0
+    assert faults.applied_commands_check(sig, truth(expired, on))["changed_without_command"] == 1  # 0.4 ms: no
