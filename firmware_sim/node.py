@@ -234,14 +234,15 @@ class DriveNode:
         recv, perf, wall_clock = self.bus.recv, time.perf_counter, time.time
         poll_s = self.period / 2
         spin = spin_s > 0 and not self.lockstep
-        last = busy_housekeeping = perf()
+        last = handled = busy_housekeeping = perf()
         stalls = self.stalls
+        pauses = self.pauses
         last_id, last_timeout = None, 0.0  # what the previous iteration did, for the stall report
         while self.running:
             wall = perf()
             d = self.drive
             if d.state == ENABLED:
-                self.pauses.gap(last_timeout, wall - last)
+                pauses.gap(0.0, wall - handled)  # handling the previous frame (the wait is judged below)
                 if wall - last > STALL_S:
                     stalls.append((round(wall - (self.t0 or wall), 4), round((wall - last) * 1e6), last_id,
                                    round(last_timeout * 1e6)))
@@ -265,7 +266,9 @@ class DriveNode:
             except (can.CanError, OSError) as exc:
                 self._lose_bus(exc)
                 break
-            now = perf()
+            now = handled = perf()
+            if d.state == ENABLED:  # a pause inside the wait counts before the watchdog reads the clock
+                pauses.gap(timeout, now - wall)
             if msg is not None:
                 # When the frame reached this node: its receive timestamp (CLOCK_REALTIME, so measured as an
                 # age against the wall clock now; NTP may slew that clock), else now.
