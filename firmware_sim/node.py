@@ -7,8 +7,9 @@ The clock decides what plant time a frame happens at:
   its cycle's end (the next sampling instant) is a miss.
 - ``paced``: the table advances exactly one period per SYNC slot (the counter's step), whatever the wall
   clock did meanwhile, and a command acts at its measured latency within the period (kernel receive
-  timestamps: SYNC received -> DAC_COMMAND received). A command later than the period is a miss: the
-  previous one is held. A pause of the whole host thus costs at most a missed cycle. The SYNC watchdog
+  timestamps: SYNC received -> DAC_COMMAND received, less any delay of this process in serving the SYNC
+  beyond ``SERVICE_BUDGET_S``: the emulator's own stall is not the controller's lateness). A command later
+  than the period is a miss: the previous one is held. A pause of the whole host thus costs at most a missed cycle. The SYNC watchdog
   reads the drive's own running clock (``PauseMeter``): a master silent for ``paced_sync_timeout_s`` while
   this process ran is lost; a pause of this process is not held against the master.
 - ``lockstep``: one period per SYNC, every command at the fixed ``lockstep_command_delay_s``.
@@ -32,6 +33,7 @@ from hilservo.pacing import PauseMeter
 from hilservo.protocol import Protocol
 
 HEARTBEAT_S = 0.1
+SERVICE_BUDGET_S = 0.0001  # paced: a SYNC served later than this after its receipt was the emulator's stall
 STALL_S = 0.0003
 BUSY_HOUSEKEEPING_S = 0.01
 SEND_ERRORS_TO_GIVE_UP = 20  # sends failing in a row: the bus is gone, not congested
@@ -48,6 +50,8 @@ class DriveNode:
         self.sync_clock = SyncClock(drive.period, protocol.counter_modulo)
         self.pauses = PauseMeter()  # intervals in which this process did not run
         self.running_at_sync = 0.0  # the running clock at the latest SYNC (paced watchdog)
+        self.service_excess = 0.0  # paced: how much later than SERVICE_BUDGET_S the latest SYNC was served
+        self.now = time.perf_counter  # the clock of the receive times handed to handle()
         self.master_lost = False  # set by the parent-death signal: the controller process is gone
         self.watchdog_silence_s = math.nan  # paced: the running time without SYNC when the watchdog tripped
         self.enc_msg = can.Message(arbitration_id=protocol.encoder.frame_id, is_extended_id=False,
@@ -108,11 +112,14 @@ class DriveNode:
             if self.t0 is None:
                 self.t0 = instant
             t = instant - self.t0
-            served_late = time.perf_counter() - wall > self.period / 2
+            served_late = self.now() - wall > self.period / 2
         cx, cy = d.on_sync(counter, t, served_late, wall - self.t0_arrival)
         self.p.encoder.encode_into(self.enc_msg.data, counter, cx, cy)
         self._send(self.enc_msg)
         self.sync_wall = self.last_sync_wall = wall
+        # paced: the part of this node's own delay in serving the SYNC that no drive would have; a command
+        # is not held late for it (the controller's latency starts when the drive answered, less the budget)
+        self.service_excess = max(0.0, self.now() - wall - SERVICE_BUDGET_S) if self.paced else 0.0
         self.running_at_sync = self.pauses.running(wall)
         if self.after_reply is not None:
             self.after_reply()
@@ -120,7 +127,7 @@ class DriveNode:
     def _on_dac(self, data, wall: float) -> None:
         counter, ux, uy = self.p.dac.decode(data)
         d = self.drive
-        rtt = wall - self.sync_wall
+        rtt = wall - self.sync_wall - self.service_excess
         if self.lockstep:
             t_apply = d.sync_t + d.sc.lockstep_command_delay_s
         elif self.paced:

@@ -22,9 +22,13 @@ MODE_HELP = ("realtime: strict wall clock, for a real-time host; paced: SYNC on 
 
 
 def _controller_arguments(ap: argparse.ArgumentParser) -> None:
-    g = ap.add_argument_group("controller (PD + ZPETC of Section V-C-1; DOB and ARC on top of it)")
-    g.add_argument("--controller", choices=("pd", "dob", "arc"), default="pd",
-                   help="pd (default), dob (Section II, tau = 0.006 s) or arc (Section III, K = 350 J_id)")
+    g = ap.add_argument_group("controller (PD + ZPETC of Section V-C-1; DOB and ARC on top of it; or your own)")
+    g.add_argument("--controller", default="pd", metavar="NAME",
+                   help="pd (default), dob (Section II, tau = 0.006 s), arc (Section III, K = 350 J_id), a name "
+                        "registered under the entry-point group hilservo.controllers, package.module:NAME or "
+                        "path/to/file.py:NAME (see README, plug-ins)")
+    g.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="a parameter for the controller (repeatable; numbers are parsed as numbers)")
     g.add_argument("--wn", type=float, default=200.0, help="PD corner frequency, rad/s (default 200)")
     g.add_argument("--pd-discretisation", choices=("backward", "bilinear"), default="backward",
                    help="derivative as backward difference (default) or bilinear (pole at z = -1)")
@@ -32,11 +36,24 @@ def _controller_arguments(ap: argparse.ArgumentParser) -> None:
                    help="Set 1: no Coulomb friction compensation (default: Set 2, eq. 29)")
 
 
+def _params(args) -> dict:
+    from hilservo.plugins import parse_param
+
+    return dict(parse_param(p) for p in args.param)
+
+
 def _controller_config(args) -> ControllerConfig:
+    """The controller the arguments name, checked by building it once on the circle: a plug-in that does
+    not import, or whose law lacks step(), is one line and exit 2 before any process starts."""
+    from hilservo.experiment import build_controller, paper_circle
+
     if not 1.0 <= args.wn <= 20000.0:
         raise UsageError(f"--wn {args.wn:g}: must be in [1, 20000] rad/s")
-    return ControllerConfig(name=args.controller, wn=args.wn, discretisation=args.pd_discretisation,
-                            friction_compensation=not args.no_friction_compensation)
+    cfg = ControllerConfig(name=args.controller, wn=args.wn, discretisation=args.pd_discretisation,
+                           friction_compensation=not args.no_friction_compensation,
+                           params=tuple(sorted(_params(args).items())))
+    build_controller(cfg, paper_circle())
+    return cfg
 
 
 def _following_error(args) -> float:
@@ -65,9 +82,11 @@ def _inject(args) -> dict | None:
 
 
 def _trajectory(args):
-    from hilservo.experiment import paper_circle
+    from hilservo.experiment import paper_circle, path_trajectory
     from hilservo.trajectory import repeated
 
+    if getattr(args, "path", None):
+        return path_trajectory(Path(args.path))
     if args.seconds is None:
         return None
     if not 0.1 <= args.seconds <= 3600:
@@ -85,11 +104,13 @@ def cmd_demo(args) -> int:
     from hilservo.session import demo
 
     spec, cfg, timeout, ferror = bus_spec(args), _controller_config(args), _drive_timeout(args), _following_error(args)
+    traj = _trajectory(args)
     out = _out_dir(args)
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
     t = time.monotonic()
-    s = demo(spec, cfg, out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us, drive_timeout_s=timeout,
-             following_error_m=ferror, announce=lambda line: print(f"hilservo demo: {line}", flush=True))
+    s = demo(spec, cfg, out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us, traj=traj,
+             drive_timeout_s=timeout, following_error_m=ferror,
+             announce=lambda line: print(f"hilservo demo: {line}", flush=True))
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
     return 0 if s["completed"] else 1
@@ -182,13 +203,18 @@ def cmd_experiment(args) -> int:
     from hilservo.experiment import builtin_experiment, load_experiment
     from hilservo.table import run_experiment
 
+    from hilservo.experiment import build_controller
+
     exp = load_experiment(args.file) if args.file else builtin_experiment(args.set)
-    if args.controller not in exp.controllers:
+    if args.controller in ("pd", "dob", "arc") and args.controller not in exp.controllers:
         print(f"hilservo experiment: note: the paper ran set {exp.set} with {', '.join(exp.controllers)} only")
+    params = _params(args)
+    traj = _trajectory(args) if args.path else None
+    build_controller(exp.controller_config(args.controller, params), traj or exp.trajectory_())  # fail early
     out = _out_dir(args)
     spec = bus_spec(args) if args.mode != "direct" else None
     print(f"hilservo experiment: {exp.title}, {args.controller}, mode {args.mode}; results in {out}/", flush=True)
-    s = run_experiment(exp, args.controller, args.mode, out, spec)
+    s = run_experiment(exp, args.controller, args.mode, out, spec, params, traj)
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, errors.png")
     return 0 if s["completed"] else 1
@@ -243,6 +269,8 @@ def parser() -> argparse.ArgumentParser:
                         "paced, of the controller's running time; 1.2 = 3 periods)")
     p.add_argument("--following-error-mm", type=float, default=1.0,
                    help="fault the drive when the tracking error exceeds this (default 1 mm)")
+    p.add_argument("--path", help="a part program (G-code) or a CSV path (t_s,x_m,y_m) instead of the circle")
+    p.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="the controller alone against a running drive (emulator or real)")
@@ -276,9 +304,13 @@ def parser() -> argparse.ArgumentParser:
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--set", type=int, choices=range(1, 9), metavar="N", help="the paper's set, 1-8")
     which.add_argument("--file", help="an experiment TOML (hilservo-experiment/1) of your own")
-    p.add_argument("--controller", choices=("pd", "dob", "arc"), required=True)
+    p.add_argument("--controller", required=True, metavar="NAME",
+                   help="pd, dob, arc, or a plug-in (as for demo)")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="a parameter for the controller, over the file's [controller.params] (repeatable)")
     p.add_argument("--mode", choices=("direct", *MODES), default="direct",
                    help="direct (default: in-process, no bus), or firmware-sim over the bus: " + MODE_HELP)
+    p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the file's trajectory")
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     p.set_defaults(func=cmd_experiment)
 
@@ -326,7 +358,9 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    return run_main("hilservo", lambda: args.func(args), expected=(DriveFault, ChildError))
+    from hilservo.plugins import PluginError
+
+    return run_main("hilservo", lambda: args.func(args), expected=(DriveFault, ChildError, PluginError))
 
 
 if __name__ == "__main__":

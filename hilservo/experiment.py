@@ -10,11 +10,12 @@ from pathlib import Path
 from firmware_sim.scenario import Scenario, experiment_scenario
 from hilservo import PERIOD_S
 from hilservo.configcheck import ConfigError, Field, check_table, load_toml
-from hilservo.controllers import AxisNominal, XYController
-from hilservo.controllers.arc import GeneralArcAxis
+import numpy as np
+
+from hilservo import plugins
+from hilservo.controllers import XYController
 from hilservo.controllers.base import PAPER_FRICTION_V, PAPER_NOMINAL
-from hilservo.controllers.dob import PAPER_TAU_S, DobAxis
-from hilservo.controllers.pd import PdZpetcAxis
+from hilservo.controllers.dob import PAPER_TAU_S
 from hilservo.trajectory import Trajectory, circle, tangent_circle
 
 CONTROLLERS = ("pd", "dob", "arc")
@@ -23,7 +24,9 @@ Pair = tuple[float, float]
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Everything a controller needs besides the trajectory; per axis values are (x, y) pairs."""
+    """Everything a controller needs besides the trajectory; per axis values are (x, y) pairs. ``name`` is
+    a built-in (pd, dob, arc) or any plug-in spec (``hilservo.plugins``); ``params`` are (key, value)
+    pairs for it (``--param``, ``[controller.params]``), which override the fields of the same name."""
 
     name: str = "pd"
     wn: float = 200.0
@@ -49,30 +52,35 @@ class ControllerConfig:
     robust: str = "fixed"
     k_s: float = 0.0
     eps: float = 1.0
+    params: tuple = ()
 
     def describe(self) -> dict:
         d = asdict(self)
         d["wn_rad_s"] = d.pop("wn")
         d["nominal"] = {"x": list(self.nominal[0]), "y": list(self.nominal[1])}
+        d["params"] = dict(self.params)
         return d
 
 
+def axis_context(cfg: ControllerConfig, i: int, traj: Trajectory) -> plugins.LawContext:
+    """What axis ``i``'s law is built from: the nominal model, the desired motion (copies: a controlled
+    stop rewrites them), f_M, and the parameters (the config's fields, then ``cfg.params`` over them)."""
+    jref = cfg.gain_reference_j[i]
+    params = {"wn": cfg.wn, "discretisation": cfg.discretisation, "tau_s": cfg.tau_s,
+              "k": cfg.k_per_j * jref, "gamma": cfg.gamma_per_j * jref, "d_bounds_v": cfg.d_bounds_v,
+              "k1": cfg.k1, "p1": cfg.p1, "j_bounds": cfg.j_bounds[i] if cfg.j_bounds else None,
+              "gamma_j": cfg.gamma_j[i], "gain_reference_j": jref, "robust": cfg.robust, "k_s": cfg.k_s,
+              "eps": cfg.eps}
+    params.update(dict(cfg.params))
+    vel = np.array(traj.vel[i])
+    return plugins.LawContext("xy"[i], plugins.Nominal(*cfg.nominal[i]), traj.period_s, np.array(traj.pos[i]),
+                              vel, np.gradient(vel, traj.period_s),
+                              cfg.friction_v[i] if cfg.friction_compensation else 0.0, params)
+
+
 def build_axis(cfg: ControllerConfig, i: int, traj: Trajectory):
-    nominal = AxisNominal(*cfg.nominal[i])
-    f = cfg.friction_v[i] if cfg.friction_compensation else 0.0
-    args = (nominal, traj.pos[i], traj.vel[i], traj.period_s, cfg.wn, cfg.discretisation, f)
-    if cfg.name == "pd":
-        return PdZpetcAxis(*args)
-    if cfg.name == "dob":
-        return DobAxis(*args, tau=cfg.tau_s)
-    if cfg.name == "arc":
-        jref = cfg.gain_reference_j[i]
-        return GeneralArcAxis(*args, k=cfg.k_per_j * jref, gamma=cfg.gamma_per_j * jref,
-                              d_bounds=cfg.d_bounds_v, k1=cfg.k1, p1=cfg.p1,
-                              j_bounds=cfg.j_bounds[i] if cfg.j_bounds else None, gamma_j=cfg.gamma_j[i],
-                              gain_reference_j=jref,
-                              robust=cfg.robust, k_s=cfg.k_s, eps=cfg.eps)
-    raise ValueError(f"unknown controller {cfg.name!r} ({', '.join(CONTROLLERS)})")
+    """Axis ``i``'s law, from the registry (``hilservo.plugins``): the built-ins the same way as plug-ins."""
+    return plugins.build(cfg.name, axis_context(cfg, i, traj))
 
 
 def build_controller(cfg: ControllerConfig, traj: Trajectory) -> XYController:
@@ -100,7 +108,11 @@ TOP_FIELDS = {
     "scenario": Field(str, None),
 }
 TRAJECTORY_FIELDS = {
-    "kind": Field(("circle", "tangent_circle"), None),
+    "kind": Field(("circle", "tangent_circle", "gcode", "csv"), None),
+    "file": Field(str, "", doc="gcode, csv: the path's file, relative to the experiment file"),
+    "rapid_m_per_min": Field(float, 10.0, 0.01, 100.0, "gcode: G0's feed"),
+    "max_acc_m_s2": Field(float, 1.5, 0.01, 100.0, "gcode: the path's acceleration limit"),
+    "max_jerk_m_s3": Field(float, 30.0, 0.1, 1e5, "gcode: the path's jerk limit"),
     "radius_m": Field(float, 0.02, 1e-4, 1.0),
     "feed_m_per_min": Field(float, 7.0, 0.01, 100.0),
     "ramp_s": Field(float, 0.0, 0.0, 10.0, "0: the kind's default (0.26 s circle, 0.35 s tangent_circle)"),
@@ -139,12 +151,15 @@ class Experiment:
     arc: dict
     path: Path
     data: dict  # the raw file, for the emulator's part (scenario and events)
+    params: dict = None  # [controller.params]: for plug-ins (and over the built-ins' fields)
 
     def scenario(self) -> Scenario:
         return experiment_scenario(self.data, str(self.path), self.path.parent)
 
     def trajectory_(self) -> Trajectory:
         t = self.trajectory
+        if t["kind"] in ("gcode", "csv"):
+            return path_trajectory(self.path.parent / t["file"], t)
         feed = t["feed_m_per_min"] / 60.0
         if t["kind"] == "circle":
             return circle(PERIOD_S, t["radius_m"], feed, t["ramp_s"] or 0.26,
@@ -152,9 +167,9 @@ class Experiment:
         return tangent_circle(PERIOD_S, t["radius_m"], feed, t["ramp_s"] or 0.35,
                               0.1 if t["dwell_s"] < 0 else t["dwell_s"])
 
-    def controller_config(self, name: str) -> ControllerConfig:
-        if name not in CONTROLLERS:
-            raise ConfigError(f"controller {name!r}: unknown (allowed: {', '.join(CONTROLLERS)})")
+    def controller_config(self, name: str, params: dict | None = None) -> ControllerConfig:
+        """The config of controller ``name`` (built-in or plug-in) in this experiment; ``params`` (from
+        ``--param``) override the file's ``[controller.params]``."""
         c, arc = self.controller, self.arc
         jid = (PAPER_NOMINAL["x"][0], PAPER_NOMINAL["y"][0])
         nominal = tuple((jid[i] * c["nominal_inertia_ratio"][i], PAPER_NOMINAL["xy"[i]][1]) for i in range(2))
@@ -166,11 +181,27 @@ class Experiment:
             k_per_j=arc["k_per_j"], gamma_per_j=arc["gamma_per_j"], d_bounds_v=arc["d_bounds_v"],
             gamma_j=arc["gamma_j"] if adapt else (0.0, 0.0),
             j_bounds=tuple((jid[i] * arc["j_bounds_ratio"][0], jid[i] * arc["j_bounds_ratio"][1])
-                           for i in range(2)) if adapt else None)
+                           for i in range(2)) if adapt else None,
+            params=tuple(sorted({**self.params, **(params or {})}.items())))
 
 
-def check_trajectory(t: dict, where: str) -> None:
-    """The trajectory table's keys together: the circle's two ramps must fit in its one turn."""
+def path_trajectory(path: Path, t: dict | None = None) -> Trajectory:
+    """A user's path (G-code, or CSV by the ending .csv) with a trajectory table's limits."""
+    from hilservo.paths import ProfileLimits, load_path
+
+    t = t or {k: f.default for k, f in TRAJECTORY_FIELDS.items()}
+    limits = ProfileLimits(t["rapid_m_per_min"] / 60.0, t["max_acc_m_s2"], t["max_jerk_m_s3"])
+    return load_path(path, PERIOD_S, limits, 0.1 if t["dwell_s"] < 0 else t["dwell_s"])
+
+
+def check_trajectory(t: dict, where: str, base_dir: Path | None = None) -> None:
+    """The trajectory table's keys together: the circle's two ramps must fit in its one turn; a path
+    file must exist and read (its errors name its line)."""
+    if t["kind"] in ("gcode", "csv"):
+        if not t["file"]:
+            raise ConfigError(f"{where}.file: missing (kind {t['kind']!r} reads its path from a file)")
+        path_trajectory((base_dir or Path(".")) / t["file"], t)
+        return
     if t["kind"] != "circle":
         return
     ramp = t["ramp_s"] or 0.26
@@ -193,15 +224,20 @@ def load_experiment(path: Path | str) -> Experiment:
         raise ConfigError(f"{src}: controllers = {names!r}: must be a list of {', '.join(CONTROLLERS)}")
     traj = check_table(f"{src}: trajectory", data.get("trajectory", {}), TRAJECTORY_FIELDS)
     ctl_raw = dict(data.get("controller", {}))
+    params = ctl_raw.pop("params", {})
+    if not isinstance(params, dict) or any(isinstance(v, (dict, list)) and not (
+            isinstance(v, list) and all(isinstance(x, (int, float)) for x in v)) for v in params.values()):
+        raise ConfigError(f"{src}: controller.params: must be a table of numbers, strings, booleans or "
+                          "lists of numbers")
     dob = check_table(f"{src}: controller.dob", ctl_raw.pop("dob", {}), DOB_FIELDS)
     arc = check_table(f"{src}: controller.arc", ctl_raw.pop("arc", {}), ARC_FIELDS)
     ctl = check_table(f"{src}: controller", ctl_raw, CONTROLLER_FIELDS)
     if arc["d_bounds_v"][0] >= arc["d_bounds_v"][1] or arc["j_bounds_ratio"][0] > arc["j_bounds_ratio"][1]:
         raise ConfigError(f"{src}: controller.arc: bounds must be [lower, upper] with lower < upper")
     exp = Experiment(top["set"], top["name"], top["title"], top["description"], top["paper"], top["table"],
-                     tuple(names), traj, ctl, dob, arc, path, data)
+                     tuple(names), traj, ctl, dob, arc, path, data, dict(params))
     exp.scenario()  # validate the emulator's part now
-    check_trajectory(traj, f"{src}: trajectory")
+    check_trajectory(traj, f"{src}: trajectory", path.parent)
     lo, hi = arc["j_bounds_ratio"]
     if "arc" in names and arc["inertia_adaptation"] and \
             not all(lo - 1e-9 <= x <= hi + 1e-9 for x in ctl["nominal_inertia_ratio"]):

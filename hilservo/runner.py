@@ -33,7 +33,7 @@ STOP_S = 0.05  # Ctrl-C: the desired motion ramps to rest in this long
 STOP_SETTLE_CYCLES = 125  # ... and the loop holds the rest position this long (50 ms) before it disables
 FOLLOWING_ERROR_M = 1e-3  # LinuxCNC's idea: beyond this tracking error something is wrong; fault the drive
 PACED_DRIVE_TIMEOUT_S = 0.25  # paced: a drive silent this long (of this process's running time) is lost
-PACED_ENC_WAIT = 1.0  # paced: after a cycle with its ENCODER frame, wait this share of a period for the next
+PACED_ENC_WAIT = 2.5  # paced: after a cycle with its ENCODER frame, wait this many periods for the next
 PACED_MISS_WAIT_S = 0.02  # ... and after a cycle without, this long (a drive stalled alone is waited for)
 
 
@@ -60,6 +60,9 @@ def plan_controlled_stop(controller: XYController, traj: Trajectory, desired: tu
     end = min(n, k + max(1, int(round(stop_s / period))) + settle_cycles)
     for i, law in enumerate(controller.laws):
         z = law.zpetc
+        if z is None:  # a plug-in: its desired motion (which it reads) becomes the stop
+            _plan_stop_for_plugin(law.ctx, traj, desired[i], k, end, stop_s)
+            continue
         window = min(n, end + z.preview + 1)
         p0, v0 = desired[i][k], float(traj.vel[i][k])
         change = np.zeros(window - k)
@@ -77,6 +80,18 @@ def plan_controlled_stop(controller: XYController, traj: Trajectory, desired: tu
     return end
 
 
+def _plan_stop_for_plugin(ctx, traj: Trajectory, desired: list, k: int, end: int, stop_s: float) -> None:
+    """The same cosine-ramped stop, written into a plug-in's desired position, velocity and acceleration."""
+    period = traj.period_s
+    p0, v0 = desired[k], float(ctx.desired_vel[k])
+    for j in range(k, len(desired)):
+        t = min((j - k) * period, stop_s)
+        pos = p0 + v0 / 2 * (t + stop_s / math.pi * math.sin(math.pi * t / stop_s))
+        desired[j] = ctx.desired_pos[j] = pos
+        ctx.desired_vel[j] = v0 * (1 + math.cos(math.pi * t / stop_s)) / 2
+        ctx.desired_acc[j] = -v0 * math.pi / (2 * stop_s) * math.sin(math.pi * t / stop_s) if t < stop_s else 0.0
+
+
 def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog, pacing: str = "lockstep",
                spin_s: float = SPIN_S, start_delay_s: float = 0.005,
                drive_timeout_s: float = DRIVE_TIMEOUT_S, following_error_m: float = FOLLOWING_ERROR_M) -> RunResult:
@@ -92,13 +107,15 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
     A tracking error beyond ``following_error_m`` on either axis faults the drive (CONTROL_COMMAND
     FOLLOWING_ERROR: outputs zeroed at once) and stops the run with the reason.
 
-    A non-finite command (NaN or inf from the control law) is never sent: the run stops at that cycle
-    with the reason, and the link's stop disables the drive.
+    A non-finite command (NaN or inf from the control law), or a law that raises, sends nothing: the run
+    stops at that cycle with the reason (naming the law and the cycle), and the link's stop disables the
+    drive.
 
     In strict real time a loop that wakes up more than a period late does not send the SYNCs it missed
     in a burst: it skips those slots (logged with ``enc_ok = 0``, counted as ``overruns``) and carries on
     at the current one, as a time master must. Paced, it re-anchors its schedule there instead; it waits
-    ``PACED_ENC_WAIT`` of a period for an ENCODER frame after a good cycle (a lost frame costs one cycle),
+    ``PACED_ENC_WAIT`` periods for an ENCODER frame after a good cycle (a lost frame costs one cycle and a
+    millisecond; a drive that answers late is answered, and its command still counts),
     and after a miss up to ``PACED_MISS_WAIT_S`` (a drive stalled alone is waited for, not flooded with
     SYNCs that would each cost it a period), then re-anchors; that wait is not a host pause.
     """
@@ -191,13 +208,21 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
                 reason = (f"following error {e * 1e3:+.3f} mm on {axis} at cycle {k - 1} (limit "
                           f"{following_error_m * 1e3:g} mm): drive faulted")
                 break
-            ux, uy = controller.step(k, cx, cy)
+            try:
+                ux, uy = controller.step(k, cx, cy)
+            except Exception as exc:  # a user's law that raises: stop safely, say where
+                missed(k, period_error_us)
+                k += 1
+                log.rows_written = k
+                reason = (f"controller {controller.name} raised {type(exc).__name__}: {exc} at cycle {k - 1}: "
+                          "nothing sent; the drive was disabled")
+                break
             if not (-1e300 < ux < 1e300 and -1e300 < uy < 1e300):  # NaN fails both comparisons
                 missed(k, period_error_us)
                 k += 1
                 log.rows_written = k
-                reason = (f"controller produced a non-finite command (x {ux!r}, y {uy!r}) at cycle {k - 1}: "
-                          "not sent; the drive was disabled")
+                reason = (f"controller {controller.name} produced a non-finite command (x {ux!r}, y {uy!r}) at "
+                          f"cycle {k - 1}: not sent; the drive was disabled")
                 break
             ux, uy = link.command(k & 0xFF, ux, uy)
             t_dac = perf()

@@ -64,7 +64,11 @@ def _finish(out: Path, s: dict, log: SignalLog, title: str) -> dict:
 
 def controller_description(cfg: ControllerConfig, ctl) -> dict:
     d = cfg.describe()
+    d["law"] = ctl.name
     z = ctl.laws[0].zpetc
+    if z is None:  # a plug-in: its own feedforward, no ZPETC of ours
+        d["plugin"] = True
+        return d
     d["zpetc_preview_samples"] = int(z.preview)
     d["nominal_closed_loop_stable"] = bool(all(np.all(np.abs(np.roots(law.zpetc.closed_den)) < 1)
                                                for law in ctl.laws))

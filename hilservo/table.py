@@ -23,15 +23,16 @@ TABLE_SETS = {1: (1, 2, 3), 2: (4, 5, 6, 7, 8)}
 
 
 def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: Path | None = None,
-                   bus=None) -> dict:
-    """One run; ``out`` gets summary.json, the signals and errors.png (direct mode without ``out``: none)."""
-    cfg = exp.controller_config(controller)
-    traj = exp.trajectory_()
+                   bus=None, params: dict | None = None, traj=None) -> dict:
+    """One run; ``out`` gets summary.json, the signals and errors.png (direct mode without ``out``: none).
+    ``controller``: a built-in or a plug-in; ``params`` over the file's ``[controller.params]``."""
+    cfg = exp.controller_config(controller, params)
+    traj = traj or exp.trajectory_()
     scenario = exp.scenario()
     injected = [ev for ev in scenario.events if ev.kind == "amplifier_input"]
     if mode == "direct" and out is None and injected:
         with tempfile.TemporaryDirectory() as tmp:  # the amplifier-input indexes need the signals
-            return run_experiment(exp, controller, mode, Path(tmp), bus)
+            return run_experiment(exp, controller, mode, Path(tmp), bus, params, traj)
     if mode == "direct":
         s = run_direct(cfg, scenario, traj, out)
     elif mode in ("lockstep", "paced", "realtime"):

@@ -41,10 +41,18 @@ def frame(message, *values) -> can.Message:
     return can.Message(arbitration_id=message.frame_id, data=message.encode(*values), is_extended_id=False)
 
 
+class FedNode(DriveNode):
+    """A node whose frames are handled the moment they arrive, at the times the test gives."""
+
+    def handle(self, msg, wall):
+        self.now = lambda: wall
+        super().handle(msg, wall)
+
+
 def paced_node(**changes):
     rows = []
     sc = dataclasses.replace(default_scenario(), **changes)
-    node = DriveNode(SentFrames(), P, D.Drive(sc, lambda *r: rows.append(r)), "paced")
+    node = FedNode(SentFrames(), P, D.Drive(sc, lambda *r: rows.append(r)), "paced")
     node.handle(frame(P.control_command, D.CMD_ENABLE), 0.0)
     return node, rows
 
@@ -75,6 +83,19 @@ def test_paced_command_acts_at_its_measured_latency_and_a_late_one_is_a_miss():
     node.handle(frame(P.sync, 2), 1.0130)
     assert d.u == pytest.approx([2.0, -2.0], abs=1e-3)  # the previous command held through the missed cycle
     assert d.counters["deadline_misses"] == 1 and rows[1][11] == 0  # truth: cycle 1 not on time
+
+
+def test_paced_latency_leaves_out_the_emulators_own_delay_in_serving_a_sync():
+    """The drive process stalls 5 ms between a SYNC's receipt and its reply (a pause of its CPU alone):
+    the controller answers 150 us after the reply, so its command acts 250 us into the period (100 us of
+    serving budget plus its 150 us), not 5.15 ms late."""
+    node, rows = paced_node()
+    d = node.drive
+    node.now = lambda: 1.005
+    DriveNode.handle(node, frame(P.sync, 0), 1.0)  # received at 1.0, served at 1.005
+    node.handle(frame(P.dac, 0, 2.0, -2.0), 1.00515)
+    assert d.counters["late_commands"] == 0
+    assert d._pending[0] == pytest.approx(0.00025, abs=1e-9)
 
 
 def test_paced_sync_watchdog_counts_only_the_time_the_drive_ran():
