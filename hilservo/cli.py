@@ -143,7 +143,7 @@ def cmd_direct(args) -> int:
 
     sc = load_scenario(args.scenario) if args.scenario else None
     out = Path(args.out) if args.out else None
-    s = run_direct(_controller_config(args), sc, out=out)
+    s = run_direct(_controller_config(args), sc, _trajectory(args), out=out)
     print(summary.format_summary(s))
     return 0 if s["completed"] else 1
 
@@ -297,6 +297,8 @@ def parser() -> argparse.ArgumentParser:
     _controller_arguments(p)
     p.add_argument("--out", help="results folder (default: print only)")
     p.add_argument("--scenario", help="emulator scenario TOML")
+    p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the circle")
+    p.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_direct)
 
     p = sub.add_parser("experiment", help="one of the paper's experiments (Sets 1-8) with one controller")

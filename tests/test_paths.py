@@ -135,3 +135,27 @@ def test_the_shipped_part_runs_with_each_controller(controller):
     s = run_experiment(builtin_experiment(2), controller, "direct", traj=load_path(POCKET))
     assert s["completed"] and s["stable"], s["stability"]
     assert max(s["axes"][a]["e_max_um"] for a in "xy") < 15.0
+
+
+@pytest.mark.slow
+def test_a_part_program_through_the_processes_is_bit_identical_to_direct(local_bus, tmp_path):
+    """``hilservo demo --path`` in lockstep: firmware-sim and the bus carry a G-code path exactly as the
+    in-process run does."""
+    import json
+
+    from hilservo.signal_log import INDEX, SignalLog
+
+    part = tmp_path / "small.nc"
+    part.write_text("G21 G90\nG1 X5 F3000\nG3 X5 Y5 R2.5\nG2 X0 Y0 I-2.5 J-2.5\n")
+    out = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--mode", "lockstep", "--controller", "arc",
+                          "--path", str(part), "--out", str(tmp_path / "bus"), *local_bus.cli_args()],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr + out.stdout
+    direct = subprocess.run([sys.executable, "-m", "hilservo", "direct", "--controller", "arc", "--path", str(part),
+                             "--out", str(tmp_path / "direct")], capture_output=True, text=True, timeout=300)
+    assert direct.returncode == 0, direct.stderr
+    a, b = SignalLog.load(tmp_path / "direct" / "signals.npy"), SignalLog.load(tmp_path / "bus" / "signals.npy")
+    for col in ("x_count", "y_count", "u_x_v", "u_y_v"):
+        np.testing.assert_array_equal(a[:, INDEX[col]], b[:, INDEX[col]], err_msg=col)
+    assert json.loads((tmp_path / "bus" / "summary.json").read_text())["stable"]
+    assert (tmp_path / "bus" / "errors.png").stat().st_size > 0
