@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from firmware_sim.drive import Drive
+from firmware_sim.drive import FAULT, Drive
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import builtin_scenario_path, experiment_scenario, load_scenario
 from firmware_sim.truth import TruthWriter
@@ -41,7 +41,7 @@ def parser() -> argparse.ArgumentParser:
                          "for before the outputs go to zero; default 3)")
     ap.add_argument("--sync-timeout-ms", type=float, default=None,
                     help="paced clock: fault when the drive ran this long without a SYNC (override the "
-                         "scenario's drive.paced_sync_timeout_s; default 100 ms)")
+                         "scenario's drive.paced_sync_timeout_s; default 500 ms)")
     ap.add_argument("--truth", help="write the ground-truth CSV here (one row per period)")
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds")
     ap.add_argument("--rt-priority", type=int, default=0,
@@ -93,7 +93,7 @@ def _serve(args) -> int:
     if truth:
         node.after_reply = truth.write_deferred
         node.on_idle = truth.idle
-        node.on_state_change = truth.flush_now
+        node.on_state_change = lambda: truth.flush_now() if drive.state == FAULT else None
     signal.signal(signal.SIGTERM, lambda *_: node.stop())
     signal.signal(signal.SIGINT, lambda *_: node.stop())
     # a child of hilservo demo/run gets SIGHUP when its parent dies (PR_SET_PDEATHSIG, hilservo.processes)

@@ -78,7 +78,7 @@ class DriveNode:
         self.running = True
         self.after_reply = None  # called after each ENCODER reply (the truth writer's deferred rows)
         self.on_idle = None  # called from housekeeping (the truth writer's periodic flush)
-        self.on_state_change = None  # called after a transition went out (the truth writer's flush)
+        self.on_state_change = None  # called after a transition went out (firmware-sim: a fault's truth flush)
         self.stalls: list[tuple] = []  # (t_s, gap_us, frame id or None if idle, recv timeout us)
 
     # -- time ----------------------------------------------------------------------------------------

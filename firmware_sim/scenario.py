@@ -38,7 +38,7 @@ DRIVE_FIELDS = {
     "lockstep_command_delay_s": Field(float, 0.0001, 0.0, 0.1),
     "watchdog_periods": Field(int, 50, 1, 10000),
     "hold_periods": Field(int, 3, 0, 10000, "missed commands the last one is held for; then the output is 0"),
-    "paced_sync_timeout_s": Field(float, 0.1, 0.001, 3600.0,
+    "paced_sync_timeout_s": Field(float, 0.5, 0.001, 3600.0,
                                   "paced clock: fault when the drive ran this long without a SYNC"),
     "lockstep_watchdog_s": Field(float, 1.0, 0.01, 3600.0),
     "max_substep_s": Field(float, 5e-5, 1e-7, 0.01),
@@ -137,7 +137,7 @@ class Scenario:
     events: tuple[Event, ...]
     source: str = "<built-in>"
     hold_periods: int = 3
-    paced_sync_timeout_s: float = 0.1
+    paced_sync_timeout_s: float = 0.5
 
 
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:

@@ -265,7 +265,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--drive-spin-us", type=float, default=None,
                    help="passed to firmware-sim --spin-us (how the emulated drive waits for frames)")
     p.add_argument("--drive-timeout-ms", type=float, default=None,
-                   help="stop when nothing came from the drive for this long (default 20 in real time, 250 "
+                   help="stop when nothing came from the drive for this long (default 20 in real time, 1000 "
                         "paced, of the controller's running time; 1.2 = 3 periods)")
     p.add_argument("--following-error-mm", type=float, default=1.0,
                    help="fault the drive when the tracking error exceeds this (default 1 mm)")
@@ -282,7 +282,7 @@ def parser() -> argparse.ArgumentParser:
                         "with the same --clock. " + MODE_HELP)
     p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
     p.add_argument("--drive-timeout-ms", type=float, default=None,
-                   help="stop when nothing came from the drive for this long (default 20 in real time, 250 "
+                   help="stop when nothing came from the drive for this long (default 20 in real time, 1000 "
                         "paced, of the controller's running time; 1.2 = 3 periods)")
     p.add_argument("--seconds", type=float, default=None,
                    help="repeat the circle back to back, whole circles, for at least this long (default: "

@@ -128,7 +128,7 @@ def _pauses(report: dict, prefix: str) -> dict:
 
 
 def controller_killed(spec: BusSpec, out: Path, mode: str = "paced", kill_after_s: float = 0.4,
-                      sync_timeout_ms: float = 100.0) -> dict:
+                      sync_timeout_ms: float = 500.0) -> dict:
     """SIGKILL the controller while the table moves; the drive must fault on its watchdog: paced, after
     ``sync_timeout_ms`` of its own running time without SYNC; strict, ``STRICT_WATCHDOG_PERIODS`` after
     the last command (wall time)."""
@@ -172,7 +172,7 @@ def controller_killed(spec: BusSpec, out: Path, mode: str = "paced", kill_after_
     }
 
 
-def emulator_killed(spec: BusSpec, out: Path, mode: str = "paced", drive_timeout_ms: float = 250.0,
+def emulator_killed(spec: BusSpec, out: Path, mode: str = "paced", drive_timeout_ms: float = 1000.0,
                     kill_after_s: float = 0.4) -> dict:
     """SIGKILL firmware-sim mid-run; the controller must stop, save its results and exit non-zero
     (after ``drive_timeout_ms`` without a frame: paced, of its own running time)."""

@@ -32,7 +32,7 @@ DRIVE_TIMEOUT_S = 0.02  # no frame at all from the drive for this long: lost (se
 STOP_S = 0.05  # Ctrl-C: the desired motion ramps to rest in this long
 STOP_SETTLE_CYCLES = 125  # ... and the loop holds the rest position this long (50 ms) before it disables
 FOLLOWING_ERROR_M = 1e-3  # LinuxCNC's idea: beyond this tracking error something is wrong; fault the drive
-PACED_DRIVE_TIMEOUT_S = 0.25  # paced: a drive silent this long (of this process's running time) is lost
+PACED_DRIVE_TIMEOUT_S = 1.0  # paced: a drive silent this long (of this process's running time) is lost
 PACED_ENC_WAIT = 2.5  # paced: after a cycle with its ENCODER frame, wait this many periods for the next
 PACED_MISS_WAIT_S = 0.02  # ... and after a cycle without, this long (a drive stalled alone is waited for)
 

@@ -32,7 +32,8 @@ PROBE_S = 0.5  # the demo's host probe before it chooses a mode
 
 def default_drive_timeout(mode: str) -> float:
     """No frame from the drive for this long ends the run: 20 ms in real time; in the paced clock a silent
-    drive costs only waiting (the table does not move), so 250 ms of this process's running time."""
+    drive costs only waiting (the table does not move), so 1 s of this process's running time (a drive
+    process alone stalled 262 ms once here, its write of truth.csv held up by the kernel's writeback)."""
     return PACED_DRIVE_TIMEOUT_S if mode == "paced" else DRIVE_TIMEOUT_S
 
 

@@ -75,13 +75,13 @@ def test_strict_real_time_is_strict_a_pause_of_the_host_trips_the_watchdog(local
 
 @pytest.mark.slow
 def test_paced_controller_frozen_alone_is_a_watchdog_trip_of_its_drive(local_bus, tmp_path):
-    """The controller alone stops for 0.3 s while its drive runs: past the drive's 100 ms of running time
+    """The controller alone stops for 0.8 s while its drive runs: past the drive's 500 ms of running time
     without SYNC, the drive faults on its watchdog (the table, paced, waited meanwhile)."""
-    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, "paced", [0.3], frozen=("controller",))
+    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, "paced", [0.8], frozen=("controller",))
     report = faults.drive_report(rig.drive_stdout)
     assert code == 1 and "WATCHDOG" in s["stop_reason"]
     assert report["fault"]["reason"] == "WATCHDOG"
-    assert 100.0 <= report["fault"]["sync_silence_ms"] <= 110.0
+    assert 500.0 <= report["fault"]["sync_silence_ms"] <= 510.0
     assert truth["state"][-1] == "FAULT" and truth["x_u_v"][-1] == 0.0 and truth["y_u_v"][-1] == 0.0
 
 
