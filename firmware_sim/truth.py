@@ -1,5 +1,9 @@
-"""The drive's ground-truth CSV: one row per control period, written as it runs (flushed every 100 ms, and
-at once after a state change, so that a fault's row is on disk while the drive idles in FAULT).
+"""The drive's ground-truth CSV: one row per control period, written as it runs.
+
+The drive's loop only formats a row and queues it; a writer thread does the file I/O, flushing every
+100 ms and at once after a fault (so a fault's row is on disk while the drive idles in FAULT). The loop
+thus never waits on the disk: a write held up by the kernel's writeback once stalled the drive 262 ms.
+A killed drive loses at most the last 100 ms.
 
 ``t_s`` is the sampling instant of the row's SYNC (plant time), ``sync_arrival_s`` when that SYNC arrived
 (wall time since the first SYNC arrived): the two differ by the bus latency in real time, and by every
@@ -7,8 +11,9 @@ pause the rig waited out in the paced clock."""
 
 from __future__ import annotations
 
+import collections
 import math
-import time
+import threading
 from pathlib import Path
 from typing import Callable
 
@@ -20,10 +25,15 @@ class TruthWriter:
     def __init__(self, path: Path | str, state_name: Callable[[int], str], flush_every_s: float = 0.1):
         self.fh = open(path, "w", buffering=1 << 16)
         self.fh.write(",".join(HEADER) + "\n")
+        self.fh.flush()
         self.state_name = state_name
         self.flush_every = flush_every_s
-        self.next_flush = time.monotonic() + flush_every_s
         self._deferred: list[tuple] = []
+        self._lines: collections.deque[str] = collections.deque()  # formatted, for the writer thread
+        self._wake = threading.Event()
+        self._closing = False
+        self._thread = threading.Thread(target=self._write_loop, name="truth-writer", daemon=True)
+        self._thread.start()
 
     def defer(self, *row) -> None:
         """Keep a row to write later (``write_deferred``), off the SYNC-to-ENCODER path."""
@@ -38,29 +48,39 @@ class TruthWriter:
             arrival=math.nan) -> None:
         rtt = "" if math.isnan(rtt_us) else f"{rtt_us:.1f}"
         arr = "" if math.isnan(arrival) else f"{arrival:.7f}"
-        self.fh.write(f"{cycle},{session},{t:.7f},{x:.10e},{y:.10e},{cx},{cy},{ux:.8g},{uy:.8g},"
-                      f"{self.state_name(state)},{rtt},{on_time},{sync_counter},{arr}\n")
-        self.maybe_flush()
-
-    def maybe_flush(self) -> None:
-        """Flush if the last flush is ``flush_every_s`` old (called per row and when the node is idle)."""
-        now = time.monotonic()
-        if now >= self.next_flush:
-            self.fh.flush()
-            self.next_flush = now + self.flush_every
+        self._lines.append(f"{cycle},{session},{t:.7f},{x:.10e},{y:.10e},{cx},{cy},{ux:.8g},{uy:.8g},"
+                           f"{self.state_name(state)},{rtt},{on_time},{sync_counter},{arr}\n")
 
     def idle(self) -> None:
-        """While the node waits: rows kept back (a fault closes its cycle outside a reply), then a flush."""
+        """While the node waits: rows kept back (a fault closes its cycle outside a reply) go to the queue."""
         if self._deferred:
             self.write_deferred()
-        self.maybe_flush()
 
     def flush_now(self) -> None:
+        """Queue what is kept back and have the writer put it on disk now (a fault)."""
         self.write_deferred()
-        self.fh.flush()
-        self.next_flush = time.monotonic() + self.flush_every
+        self._wake.set()
+
+    def _drain(self) -> None:
+        lines = self._lines
+        batch = []
+        while lines:
+            batch.append(lines.popleft())
+        if batch:
+            self.fh.write("".join(batch))
+            self.fh.flush()
+
+    def _write_loop(self) -> None:
+        while not self._closing:
+            self._wake.wait(self.flush_every)
+            self._wake.clear()
+            self._drain()
 
     def close(self) -> None:
         self.write_deferred()
+        self._closing = True
+        self._wake.set()
+        self._thread.join()
+        self._drain()
         if not self.fh.closed:
             self.fh.close()
