@@ -1,7 +1,9 @@
 """Real-time settings for a cycle loop: SCHED_FIFO, CPU affinity, mlockall and a quiet garbage collector.
 
 Each is tried and falls back gracefully (non-root, containers, other OSes); ``enter`` reports what took
-effect, and that report goes into ``summary.json``.
+effect, and that report goes into ``summary.json``. ``leave`` restores what ``enter`` changed, the CPU
+affinity included: a process that ran one real-time loop (a test, a notebook) must not stay pinned, or
+the children it starts next inherit one CPU and their loops share it.
 """
 
 from __future__ import annotations
@@ -12,12 +14,14 @@ import gc
 import os
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+_saved: list[dict] = []  # what enter() changed, for leave()
 
 
 def enter(priority: int = 80, cpu: int | None = None, lock_memory: bool = True) -> dict:
     """``priority`` > 0: SCHED_FIFO at that priority. 0: SCHED_OTHER at nice -20, for a loop that polls a
     whole CPU (SCHED_FIFO would be throttled to 95 % of each second: a 50 ms stall every second)."""
     report: dict = {}
+    _saved.append(_current())
     if priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
@@ -47,12 +51,36 @@ def enter(priority: int = 80, cpu: int | None = None, lock_memory: bool = True) 
     return report
 
 
+def _current() -> dict:
+    state = {}
+    for key, get in (("affinity", lambda: os.sched_getaffinity(0)), ("nice", lambda: os.getpriority(os.PRIO_PROCESS, 0)),
+                     ("policy", lambda: os.sched_getscheduler(0)), ("param", lambda: os.sched_getparam(0))):
+        try:
+            state[key] = get()
+        except (AttributeError, OSError):
+            pass
+    return state
+
+
 def leave() -> None:
+    """Undo the latest ``enter``: the garbage collector, the scheduling policy, nice, the CPU affinity and
+    the memory lock."""
     gc.enable()
     gc.unfreeze()
+    saved = _saved.pop() if _saved else {}
     try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setscheduler(0, saved.get("policy", os.SCHED_OTHER), saved.get("param", os.sched_param(0)))
     except (AttributeError, OSError):
+        pass
+    for restore in (lambda: os.setpriority(os.PRIO_PROCESS, 0, saved["nice"]),
+                    lambda: os.sched_setaffinity(0, saved["affinity"])):
+        try:
+            restore()
+        except (AttributeError, KeyError, OSError):
+            pass
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).munlockall()
+    except (OSError, AttributeError):
         pass
 
 

@@ -108,3 +108,25 @@ def test_sync_clock_follows_skipped_slots_and_relocks_on_a_new_schedule():
     assert early == pytest.approx(1.0 + 16 * T + 0.01 - 20e-6)
     clock.reset()
     assert math.isinf(clock.next_sample)
+
+
+def test_leaving_a_real_time_loop_restores_the_process():
+    """A process that ran a real-time loop in-process (a test, a notebook) must not stay pinned to one CPU:
+    the children it starts next would inherit it, and a polling SCHED_FIFO controller would starve its
+    drive there (seen: 950 ms of every second, the kernel's real-time throttle)."""
+    import os
+
+    from hilservo import realtime
+
+    before = (os.sched_getaffinity(0), os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))
+    cpu = sorted(before[0])[-1]
+    report = realtime.enter(80, cpu)
+    try:
+        if len(before[0]) > 1:
+            assert report["cpus"] == [cpu]
+    finally:
+        realtime.leave()
+    assert (os.sched_getaffinity(0), os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0)) == before
+    realtime.enter(0, cpu)  # the drive's way: SCHED_OTHER at nice -20
+    realtime.leave()
+    assert (os.sched_getaffinity(0), os.getpriority(os.PRIO_PROCESS, 0)) == (before[0], before[2])
