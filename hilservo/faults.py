@@ -172,10 +172,12 @@ def controller_killed(spec: BusSpec, out: Path, mode: str = "paced", kill_after_
     }
 
 
-def emulator_killed(spec: BusSpec, out: Path, mode: str = "paced", drive_timeout_ms: float = 1000.0,
+def emulator_killed(spec: BusSpec, out: Path, mode: str = "paced", drive_timeout_ms: float | None = None,
                     kill_after_s: float = 0.4) -> dict:
     """SIGKILL firmware-sim mid-run; the controller must stop, save its results and exit non-zero
-    (after ``drive_timeout_ms`` without a frame: paced, of its own running time)."""
+    (after ``drive_timeout_ms`` without a frame: paced 1000, of its own running time; strict 250)."""
+    if drive_timeout_ms is None:
+        drive_timeout_ms = 1000.0 if mode == "paced" else 250.0
     p = default_protocol()
     with _Rig(spec, out, [], mode) as rig:
         ctl = rig.controller(["--drive-timeout-ms", str(drive_timeout_ms)])
