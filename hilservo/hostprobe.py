@@ -10,7 +10,6 @@ scheduling inside it can avoid).
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -34,7 +33,7 @@ def probe_cpu(seconds: float, start_at: float, out: Path, cpu: int | None, perio
     realtime.enter(80, cpu)
     n = max(1, int(round(seconds / period_s)))
     late = np.empty(n)
-    wait, perf = pacing.wait_until, time.perf_counter
+    wait = pacing.wait_until
     try:
         for k in range(n):
             deadline = start_at + k * period_s
