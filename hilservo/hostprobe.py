@@ -90,10 +90,13 @@ def summarise(lates: list[np.ndarray], period_s: float = PERIOD_S, start_at: flo
 
 
 def verdict(report: dict) -> str:
+    late = report["late_us"]
     if report["holds_period"]:
-        return f"this host holds {report['period_us'] / 1e3:g} ms (max {report['late_us']['max']:.0f} us late)"
-    return (f"this host pauses (p99 {report['late_us']['p99'] / 1e3:.1f} ms, max "
-            f"{report['late_us']['max'] / 1e3:.1f} ms late)")
+        return f"this host holds {report['period_us'] / 1e3:g} ms (max {late['max']:.0f} us late)"
+    if late["max"] < report["period_us"]:  # late, but never by a whole period
+        return (f"this host wakes up to {late['max']:.0f} us late (p99 {late['p99']:.0f} us), more than the "
+                f"{report['period_us'] / 4:.0f} us the round trip leaves of a period")
+    return f"this host pauses (p99 {late['p99'] / 1e3:.1f} ms, max {late['max'] / 1e3:.1f} ms late)"
 
 
 def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: float = PERIOD_S) -> dict:

@@ -75,6 +75,10 @@ def test_summary_and_verdict_of_a_host_that_pauses_and_of_one_that_holds():
     assert r["late_over_10ms"] == 2 * 26 and r["late_over_period"] == 2 * 49
     assert r["stalls_on_both_cpus_share"] == 1.0 and r["late_us"]["max"] == pytest.approx(20000.0)
     assert hostprobe.verdict(r) == "this host pauses (p99 10.0 ms, max 20.0 ms late)"
+    late = [x.copy() for x in calm]
+    late[0][7] = 250e-6  # late by more than the round trip's budget, never by a period
+    r = hostprobe.summarise(late)
+    assert not r["holds_period"] and hostprobe.verdict(r).startswith("this host wakes up to 250 us late")
 
 
 # -- the drive's sampling clock ----------------------------------------------------------------------
