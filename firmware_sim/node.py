@@ -9,9 +9,10 @@ The clock decides what plant time a frame happens at:
   clock did meanwhile, and a command acts at its measured latency within the period (kernel receive
   timestamps: SYNC received -> DAC_COMMAND received, less any delay of this process in serving the SYNC
   beyond ``SERVICE_BUDGET_S``: the emulator's own stall is not the controller's lateness). A command later
-  than the period is a miss: the previous one is held. A pause of the whole host thus costs at most a missed cycle. The SYNC watchdog
-  reads the drive's own running clock (``PauseMeter``): a master silent for ``paced_sync_timeout_s`` while
-  this process ran is lost; a pause of this process is not held against the master.
+  than the period is a miss: the previous one is held. A pause of the whole host thus costs at most a
+  missed cycle. The SYNC watchdog reads the drive's own running clock (``PauseMeter``): a master silent
+  for ``paced_sync_timeout_s`` while this process ran is lost; a pause of this process is not held
+  against the master.
 - ``lockstep``: one period per SYNC, every command at the fixed ``lockstep_command_delay_s``.
 
 Frames with unknown IDs, wrong lengths, extended IDs or RTR/error flags are counted and ignored; our own
@@ -85,6 +86,16 @@ class DriveNode:
     def plant_time(self, wall: float) -> float:
         return 0.0 if self.t0 is None else wall - self.t0
 
+    def frame_time(self, wall: float) -> float:
+        """The plant time at which a frame received at ``wall`` acts (CONTROL_COMMAND, a lost master): wall
+        time in real time; paced, at its latency within the period; lockstep, at the latest SYNC."""
+        d = self.drive
+        if self.clock == "realtime":
+            return self.plant_time(wall)
+        if self.paced and d.cycles:
+            return d.sync_t + min(max(wall - self.sync_wall, 0.0), self.period)
+        return d.sync_t
+
     def sync_silence(self, wall: float) -> float:
         """Seconds of this process's running time since the latest SYNC (or command)."""
         return self.pauses.running(wall) - self.running_at_sync
@@ -144,15 +155,8 @@ class DriveNode:
 
     def _on_command(self, data, wall: float) -> None:
         (command,) = self.p.control_command.decode(data)
-        d = self.drive
-        if self.clock == "realtime":
-            t = self.plant_time(wall)
-        elif self.paced:  # at its measured latency within the period, as a command acts
-            t = d.sync_t + min(max(wall - self.sync_wall, 0.0), self.period) if d.cycles else d.sync_t
-        else:
-            t = d.sync_t
         was_enabled = self.drive.state == ENABLED
-        self.drive.on_command(command, t)
+        self.drive.on_command(command, self.frame_time(wall))
         if self.drive.state == ENABLED and not was_enabled:
             self.sync_clock.reset()  # a new session: the master's SYNC schedule starts afresh
         self.last_sync_wall = wall
@@ -256,7 +260,7 @@ class DriveNode:
             last = wall
             if self.master_lost:
                 if d.state == ENABLED:
-                    d.fault(WATCHDOG, self.plant_time(wall) if self.clock == "realtime" else d.sync_t)
+                    d.fault(WATCHDOG, self.frame_time(wall))
                 self.housekeeping(wall, idle=False)
                 break
             if wall >= until:
