@@ -247,13 +247,15 @@ def resolve_scenario(name: str, base_dir: Path) -> Path:
     return path
 
 
-def experiment_scenario(data: dict, source: str, base_dir: Path) -> Scenario:
+def experiment_scenario(data: dict, source: str, base_dir: Path, scenario_data: dict | None = None) -> Scenario:
     """The machine of an experiment file: its ``scenario`` plus the experiment's own ``[[events]]``
-    (conditions such as a disturbance, a load or a cut; never different machine parameters)."""
+    (conditions such as a disturbance, a load or a cut; never different machine parameters).
+    ``scenario_data``: that machine's TOML as a sweep changed it, instead of the file."""
     name = data.get("scenario")
     if not isinstance(name, str):
         raise ConfigError(f"{source}: scenario: missing (a built-in name such as 'paper_xy', or a path)")
-    sc = load_scenario(resolve_scenario(name, base_dir))
+    path = resolve_scenario(name, base_dir)
+    sc = load_scenario(path) if scenario_data is None else parse_scenario(scenario_data, str(path))
     params = list(sc.axes)
     extra = parse_events(data.get("events", []), params, list(sc.force_constant_n_per_v), source)
     events = tuple(sorted(sc.events + tuple(extra), key=lambda ev: ev.at_s))

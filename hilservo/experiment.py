@@ -152,9 +152,10 @@ class Experiment:
     path: Path
     data: dict  # the raw file, for the emulator's part (scenario and events)
     params: dict = None  # [controller.params]: for plug-ins (and over the built-ins' fields)
+    scenario_data: dict | None = None  # the machine's TOML as changed by a sweep (None: the named file)
 
     def scenario(self) -> Scenario:
-        return experiment_scenario(self.data, str(self.path), self.path.parent)
+        return experiment_scenario(self.data, str(self.path), self.path.parent, self.scenario_data)
 
     def trajectory_(self) -> Trajectory:
         t = self.trajectory
@@ -167,16 +168,26 @@ class Experiment:
         return tangent_circle(PERIOD_S, t["radius_m"], feed, t["ramp_s"] or 0.35,
                               0.1 if t["dwell_s"] < 0 else t["dwell_s"])
 
-    def controller_config(self, name: str, params: dict | None = None) -> ControllerConfig:
+    def controller_config(self, name: str, params: dict | None = None, identify: bool = False) -> ControllerConfig:
         """The config of controller ``name`` (built-in or plug-in) in this experiment; ``params`` (from
-        ``--param``) override the file's ``[controller.params]``."""
+        ``--param``) override the file's ``[controller.params]``. ``identify``: the identified model (J_id,
+        B_id of Section V-A, f_M of eq. 29) is this experiment's machine, as if identified on it, instead
+        of the paper's numbers (which equal the ``paper_xy`` machine's: the same run either way there)."""
         c, arc = self.controller, self.arc
-        jid = (PAPER_NOMINAL["x"][0], PAPER_NOMINAL["y"][0])
-        nominal = tuple((jid[i] * c["nominal_inertia_ratio"][i], PAPER_NOMINAL["xy"[i]][1]) for i in range(2))
+        if identify:
+            sc = self.scenario()
+            jid = (sc.axes[0].inertia, sc.axes[1].inertia)
+            bid = (sc.axes[0].damping, sc.axes[1].damping)
+            friction = (sc.axes[0].stiction, sc.axes[1].stiction)
+        else:
+            jid = (PAPER_NOMINAL["x"][0], PAPER_NOMINAL["y"][0])
+            bid = (PAPER_NOMINAL["x"][1], PAPER_NOMINAL["y"][1])
+            friction = (PAPER_FRICTION_V["x"], PAPER_FRICTION_V["y"])
+        nominal = tuple((jid[i] * c["nominal_inertia_ratio"][i], bid[i]) for i in range(2))
         adapt = name == "arc" and arc["inertia_adaptation"]
         return ControllerConfig(
             name=name, wn=c["wn_rad_s"], discretisation=c["discretisation"],
-            friction_compensation=c["friction_compensation"], nominal=nominal,
+            friction_compensation=c["friction_compensation"], nominal=nominal, friction_v=friction,
             velocity_filter=c["velocity_filter"], tau_s=self.dob["tau_s"], gain_reference_j=jid,
             k_per_j=arc["k_per_j"], gamma_per_j=arc["gamma_per_j"], d_bounds_v=arc["d_bounds_v"],
             gamma_j=arc["gamma_j"] if adapt else (0.0, 0.0),
@@ -214,7 +225,12 @@ def check_trajectory(t: dict, where: str, base_dir: Path | None = None) -> None:
 
 def load_experiment(path: Path | str) -> Experiment:
     path = Path(path)
-    data = load_toml(path)
+    return parse_experiment(load_toml(path), path)
+
+
+def parse_experiment(data: dict, path: Path, scenario_data: dict | None = None) -> Experiment:
+    """An experiment from its TOML ``data`` (read from ``path``, which relative names resolve against),
+    validated whole; ``scenario_data`` replaces the named machine's file (a sweep's changed copy)."""
     src = str(path)
     top = check_table(src, {k: v for k, v in data.items()
                             if k not in ("trajectory", "controller", "events", "controllers")}, TOP_FIELDS,
@@ -235,7 +251,7 @@ def load_experiment(path: Path | str) -> Experiment:
     if arc["d_bounds_v"][0] >= arc["d_bounds_v"][1] or arc["j_bounds_ratio"][0] > arc["j_bounds_ratio"][1]:
         raise ConfigError(f"{src}: controller.arc: bounds must be [lower, upper] with lower < upper")
     exp = Experiment(top["set"], top["name"], top["title"], top["description"], top["paper"], top["table"],
-                     tuple(names), traj, ctl, dob, arc, path, data, dict(params))
+                     tuple(names), traj, ctl, dob, arc, path, data, dict(params), scenario_data)
     exp.scenario()  # validate the emulator's part now
     check_trajectory(traj, f"{src}: trajectory", path.parent)
     lo, hi = arc["j_bounds_ratio"]

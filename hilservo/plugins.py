@@ -15,6 +15,7 @@ sees the bus: it runs unchanged in direct, lockstep, paced and real-time modes a
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.metadata
 import importlib.util
@@ -71,7 +72,10 @@ def parse_param(text: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
+@functools.cache
 def _entry_points() -> dict:
+    """Read once per process: the scan of installed metadata costs milliseconds, a sweep builds laws
+    thousands of times."""
     return {ep.name: ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)}
 
 

@@ -79,6 +79,16 @@ def controller_description(cfg: ControllerConfig, ctl) -> dict:
 def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
                out: Path | None = None) -> dict:
     """Controller and drive model in one process, lockstep, no bus: the reference for bus runs."""
+    return run_direct_signals(cfg, scenario, traj, out)[0]
+
+
+def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
+                       out: Path | None = None, timings: dict | None = None) -> tuple[dict, np.ndarray]:
+    """``run_direct``, returning the signal log's rows too (in memory without ``out``). ``timings`` gets
+    the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``."""
+    import time
+
+    t0 = time.perf_counter()
     scenario = scenario or default_scenario()
     traj = traj or paper_circle()
     ctl = build_controller(cfg, traj)
@@ -87,11 +97,16 @@ def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Tr
     log = SignalLog(traj.cycles, out / "signals.npy" if out else None)
     drive = Drive(scenario)
     link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s)
+    t1 = time.perf_counter()
     result = run_cycles(ctl, traj, link, log, "lockstep")
+    t2 = time.perf_counter()
+    data = log.data[: log.rows_written]
     s = summary.build("direct", controller_description(cfg, ctl), {"interface": None, "channel": None},
-                      log.data[: log.rows_written], result)
+                      data, result)
     s["scenario"] = scenario.name
-    return _finish(out, s, log, f"direct, {cfg.name}") if out is not None else s
+    if timings is not None:
+        timings.update(build_s=t1 - t0, cycles_s=t2 - t1, summary_s=time.perf_counter() - t2)
+    return (_finish(out, s, log, f"direct, {cfg.name}") if out is not None else s), data
 
 
 def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj: Trajectory | None = None,

@@ -9,13 +9,12 @@ every set x controller of Table I or II and ``format_table`` prints it in the pa
 from __future__ import annotations
 
 import json
-import tempfile
 import time
 from pathlib import Path
 
 from hilservo import paper, plots
 from hilservo.experiment import Experiment, builtin_experiment
-from hilservo.session import demo, run_direct
+from hilservo.session import demo, run_direct_signals
 from hilservo.signal_log import SignalLog
 
 MODES = ("direct", "lockstep", "paced", "realtime")
@@ -30,11 +29,9 @@ def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: 
     traj = traj or exp.trajectory_()
     scenario = exp.scenario()
     injected = [ev for ev in scenario.events if ev.kind == "amplifier_input"]
-    if mode == "direct" and out is None and injected:
-        with tempfile.TemporaryDirectory() as tmp:  # the amplifier-input indexes need the signals
-            return run_experiment(exp, controller, mode, Path(tmp), bus, params, traj)
+    data = None
     if mode == "direct":
-        s = run_direct(cfg, scenario, traj, out)
+        s, data = run_direct_signals(cfg, scenario, traj, out)
     elif mode in ("lockstep", "paced", "realtime"):
         if out is None or bus is None:
             raise ValueError("bus runs need an output folder and a bus")
@@ -42,7 +39,9 @@ def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: 
     else:
         raise ValueError(f"unknown mode {mode!r} ({', '.join(MODES)})")
     if injected:
-        s["axes_amplifier_input"] = amplifier_input_indexes(SignalLog.load(out / "signals.npy"), injected)
+        if data is None:
+            data = SignalLog.load(out / "signals.npy")
+        s["axes_amplifier_input"] = amplifier_input_indexes(data, injected)
     s["experiment"] = {"set": exp.set, "name": exp.name, "title": exp.title, "file": str(exp.path),
                        "trajectory": traj.name, "paper": exp.paper}
     if out is not None:
