@@ -350,6 +350,9 @@ def parser() -> argparse.ArgumentParser:
                    help="instead: the speed of direct mode (compiled vs plain-Python plant) and of both tables")
     p.set_defaults(func=cmd_bench)
 
+    from hilservo.commands import register_all
+
+    register_all(sub)
     for name, text in (("estop", "emergency stop: the drive disables at once"),
                        ("reset", "fault reset: FAULT -> DISABLED"), ("disable", "disable the drive")):
         p = sub.add_parser(name, help=text)
@@ -361,8 +364,9 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     from hilservo.plugins import PluginError
+    from hilservo.sweep.run import SweepError
 
-    return run_main("hilservo", lambda: args.func(args), expected=(DriveFault, ChildError, PluginError))
+    return run_main("hilservo", lambda: args.func(args), expected=(DriveFault, ChildError, PluginError, SweepError))
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -140,7 +141,10 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
 
     perf, sleep = time.perf_counter, time.sleep
     interrupted = []
-    previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(1))
+    # Ctrl-C ends the run cleanly, except in a thread (a Dask worker) or a process that ignores it (a
+    # sweep's pool process: the sweep handles Ctrl-C, and a cut run must not count as finished)
+    catch = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+    previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(1)) if catch else None
     link.start()
     origin = None
     overruns = 0
@@ -236,7 +240,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
         reason = str(exc)
     finally:
         wall_s = perf() - t0
-        signal.signal(signal.SIGINT, previous_handler)
+        if catch:
+            signal.signal(signal.SIGINT, previous_handler)
         try:
             link.stop()
         except Exception as exc:  # the bus may be gone; the log must still be saved

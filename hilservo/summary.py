@@ -71,9 +71,10 @@ def axis_indexes(data: np.ndarray) -> dict:
     for axis in ("x", "y"):
         e = data[ok, INDEX[f"e_{axis}_m"]]
         u = data[:, INDEX[f"u_{axis}_v"]].copy()
-        for i in range(u.size):  # forward fill (rare gaps only)
-            if not math.isfinite(u[i]):
-                u[i] = u[i - 1] if i else 0.0
+        if not np.isfinite(u).all():  # forward fill (rare gaps only)
+            for i in range(u.size):
+                if not math.isfinite(u[i]):
+                    u[i] = u[i - 1] if i else 0.0
         out[axis] = {k: round(v, 4) for k, v in indexes(e, u).items()} if e.size else \
             {"e_max_um": None, "l2_e_um": None, "l2_u_v": None, "c_u": None}
     return out

@@ -1,0 +1,59 @@
+"""One sweep run, as a worker process does it: the point's experiment, a direct run, one results row.
+
+Pure and picklable: a task is a list of ``Point`` and the plan's parameters; it returns rows and timings.
+The same function runs in the local process pool and on Dask workers.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from hilservo.session import run_direct_signals
+from hilservo.sweep import paths
+
+AXIS_KEYS = (("e_max_um", "e_max_um"), ("l2_e_um", "l2_e_um"), ("l2_u_v", "l2_u_v"), ("c_u", "c_u"))
+
+
+def run_point(point, params, identify: bool) -> tuple[dict, dict]:
+    """The point's run: (row of results, timings in seconds)."""
+    t0 = time.perf_counter()
+    exp = paths.experiment(point.base, dict(point.values), params, identify)
+    cfg = exp.controller_config(point.controller, identify=identify)
+    traj = exp.trajectory_()
+    scenario = exp.scenario()
+    t1 = time.perf_counter()
+    timings = {}
+    s, _ = run_direct_signals(cfg, scenario, traj, timings=timings)
+    row = {"run": point.run, "key": point.key}
+    if point.sample is not None:
+        row["sample"] = point.sample
+    row.update(dict(point.values))
+    if point.base.set:
+        row["set"] = point.base.set
+    row["controller"] = point.controller
+    row["stable"] = bool(s["stable"])
+    row["verdict"] = s["stability"]["verdict"]
+    for axis in "xy":
+        a = s["axes"][axis]
+        for key, col in AXIS_KEYS:
+            row[f"{axis}_{col}"] = a.get(key)
+    row["seconds"] = round(traj.cycles * traj.period_s, 6)
+    timings.update(setup_s=t1 - t0, total_s=time.perf_counter() - t0, pid=os.getpid())
+    return row, timings
+
+
+def run_chunk(points, params, identify: bool) -> list[tuple[dict, dict]]:
+    return [run_point(p, params, identify) for p in points]
+
+
+def warm() -> int:
+    """Load the compiled plant kernel, the imports and the ZPETC design's code paths once (a worker's
+    first run would pay 40 ms for them)."""
+    from firmware_sim.plant import AxisParams, AxisPlant
+    from hilservo.experiment import ControllerConfig, build_controller, paper_circle
+
+    AxisPlant(AxisParams(1.0, 1.0, 0.0, 0.0))
+    for name in ("pd", "dob", "arc"):
+        build_controller(ControllerConfig(name=name), paper_circle())
+    return os.getpid()
