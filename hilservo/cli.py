@@ -167,6 +167,14 @@ def cmd_busload(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.sweep:
+        from hilservo.sweep.bench import bench_sweep, format_bench_sweep
+
+        if not 6 <= args.runs <= 100_000:
+            raise UsageError(f"--runs {args.runs}: must be in [6, 100000]")
+        result = bench_sweep(args.runs)
+        print(json.dumps(result, indent=2) if args.json else format_bench_sweep(result))
+        return 0
     if args.direct:
         from hilservo.bench_direct import bench_direct, format_bench_direct
 
@@ -348,6 +356,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
     p.add_argument("--direct", action="store_true",
                    help="instead: the speed of direct mode (compiled vs plain-Python plant) and of both tables")
+    p.add_argument("--sweep", action="store_true",
+                   help="instead: sweep throughput, runs per minute with 1 and 2 workers in one run")
+    p.add_argument("--runs", type=int, default=150, help="--sweep: runs per sweep (default 150)")
     p.set_defaults(func=cmd_bench)
 
     from hilservo.commands import register_all

@@ -157,8 +157,11 @@ def _sample(src: str, table) -> tuple[int, list[tuple[Param, np.ndarray]]]:
     if not isinstance(raw_params, dict) or not raw_params:
         raise ConfigError(f"{src}: sample.params: missing (a table of parameter = {{ range = [lo, hi] }})")
     rng = np.random.default_rng(head["seed"])
+    # one row of uniforms per draw, in C order: draw i depends only on the seed, i and the parameter count,
+    # so a larger n keeps the first draws (and a rerun with more draws resumes the runs already done)
+    uniform = rng.random((head["n"], len(raw_params)))
     out = []
-    for name, raw in raw_params.items():
+    for j, (name, raw) in enumerate(raw_params.items()):
         where = f"{src}: sample.params.{name!r}" if "." in name else f"{src}: sample.params.{name}"
         if not isinstance(raw, dict) or set(raw) - {"range", "factor", "log", "paths"} or \
                 ("range" in raw) == ("factor" in raw):
@@ -173,7 +176,8 @@ def _sample(src: str, table) -> tuple[int, list[tuple[Param, np.ndarray]]]:
             raise ConfigError(f"{where} = {bounds!r}: must be [lo, hi] with lo < hi"
                               + (" and lo > 0" if log or "factor" in raw else ""))
         lo, hi = float(bounds[0]), float(bounds[1])
-        draws = np.exp(rng.uniform(math.log(lo), math.log(hi), head["n"])) if log else rng.uniform(lo, hi, head["n"])
+        u = uniform[:, j]
+        draws = np.exp(math.log(lo) + u * (math.log(hi) - math.log(lo))) if log else lo + u * (hi - lo)
         out.append((_param(where, name, raw, "factor" in raw), draws))
     return head["n"], out
 
