@@ -220,3 +220,13 @@ def test_check_path_rejects_malformed_paths():
                 "trajectory.a.b"):
         with pytest.raises(ConfigError, match="unknown parameter path"):
             paths.check_path("spec", bad)
+
+
+@pytest.mark.parametrize("spec", sorted((Path(__file__).resolve().parents[1] / "examples" / "sweeps").glob("*.toml"))
+                         + [Path(__file__).resolve().parents[1] / "hilservo" / "sweep" / "robustness.toml"],
+                         ids=lambda p: p.name)
+def test_the_shipped_specs_load(spec):
+    from hilservo.sweep.spec import load_spec
+
+    plan = load_spec(spec)
+    assert plan.points and len({p.key for p in plan.points}) == len(plan.points)
