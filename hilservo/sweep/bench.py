@@ -32,6 +32,7 @@ def bench_sweep(runs: int = 150, worker_counts: tuple[int, ...] = (1, 2), rounds
     rates = {w: [] for w in worker_counts}
     startup = {w: [] for w in worker_counts}
     parts = {"setup_s": [], "build_s": [], "cycles_s": [], "summary_s": [], "total_s": []}
+    run_time = {w: [] for w in worker_counts}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
             for w in worker_counts:
@@ -46,8 +47,10 @@ def bench_sweep(runs: int = 150, worker_counts: tuple[int, ...] = (1, 2), rounds
                 rates[w].append(record["runs_per_minute"])
                 with (out / "timing.csv").open() as fh:
                     for row in csv.DictReader(fh):
-                        for k in parts:
-                            parts[k].append(float(row[k]))
+                        run_time[w].append(float(row["total_s"]))
+                        if w == worker_counts[0]:  # the parts of a run alone on its core
+                            for k in parts:
+                                parts[k].append(float(row[k]))
     med = {w: statistics.median(v) for w, v in rates.items()}
     per_run = {k: round(statistics.median(v) * 1e3, 2) for k, v in parts.items()}
     overhead = per_run["setup_s"] + per_run["build_s"] + per_run["summary_s"]
@@ -56,6 +59,7 @@ def bench_sweep(runs: int = 150, worker_counts: tuple[int, ...] = (1, 2), rounds
             "runs_per_minute": {str(w): round(v, 1) for w, v in med.items()},
             "all_rates": {str(w): v for w, v in rates.items()},
             "speedup": {str(w): round(med[w] / med[one], 3) for w in worker_counts},
+            "run_ms": {str(w): round(statistics.median(v) * 1e3, 2) for w, v in run_time.items()},
             "pool_startup_s": {str(w): round(statistics.median(v), 3) for w, v in startup.items()},
             "per_run_ms": per_run, "overhead_ms": round(overhead, 2),
             "overhead_share_of_cycles": round(overhead / per_run["cycles_s"], 3)}
@@ -66,9 +70,9 @@ def format_bench_sweep(r: dict) -> str:
              f"median of {r['rounds']} rounds"]
     for w, rate in r["runs_per_minute"].items():
         lines.append(f"  {w} worker(s): {rate:8.1f} runs/min  ({r['speedup'][w]:.2f}x; pool start-up "
-                     f"{r['pool_startup_s'][w]:.2f} s, not counted)")
+                     f"{r['pool_startup_s'][w]:.2f} s, not counted; a run takes {r['run_ms'][w]:.1f} ms)")
     p = r["per_run_ms"]
-    lines.append(f"per run (median ms): documents + trajectory {p['setup_s']:.2f}, laws + ZPETC {p['build_s']:.2f}, "
+    lines.append(f"per run with 1 worker (median ms): documents + trajectory {p['setup_s']:.2f}, laws + ZPETC {p['build_s']:.2f}, "
                  f"cycle loop {p['cycles_s']:.2f}, summary {p['summary_s']:.2f}; overhead "
                  f"{r['overhead_ms']:.2f} ms = {r['overhead_share_of_cycles']:.1%} of the cycle loop")
     return "\n".join(lines)

@@ -40,6 +40,7 @@ def _init_worker() -> None:
 
     if _LIBC is not None and hasattr(_LIBC, "prctl"):
         _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    worker.one_blas_thread()
     worker.warm()
 
 
@@ -74,8 +75,6 @@ class Executor:
             self.description = f"Dask scheduler {scheduler}, {self.workers} worker thread(s)"
         else:
             self.workers = workers or local_workers()
-            for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-                os.environ.setdefault(var, "1")  # one run per core; BLAS threads would only contend
             # fork: the workers start with this process's imports and loaded kernels, and a user's script
             # without a __main__ guard works (spawn and forkserver re-import it). The fork context starts
             # every worker at the first task, before the pool's own thread, and warm() makes that now,

@@ -44,7 +44,21 @@ def run_point(point, params, identify: bool) -> tuple[dict, dict]:
 
 
 def run_chunk(points, params, identify: bool) -> list[tuple[dict, dict]]:
+    if _limits is None:  # a Dask worker, which no initializer of ours started
+        one_blas_thread()
     return [run_point(p, params, identify) for p in points]
+
+
+_limits = None
+
+
+def one_blas_thread() -> None:
+    """One BLAS thread in this worker. The runs' linear algebra is tiny, and OpenBLAS's idle threads spin:
+    with a worker per core they took the other worker's CPU, and 2 workers ran slower than 1."""
+    global _limits
+    from threadpoolctl import threadpool_limits
+
+    _limits = threadpool_limits(1)
 
 
 def warm() -> int:
