@@ -42,6 +42,13 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--sync-timeout-ms", type=float, default=None,
                     help="paced clock: fault when the drive ran this long without a SYNC (override the "
                          "scenario's drive.paced_sync_timeout_s; default 500 ms)")
+    ap.add_argument("--profile", choices=("dbc", "cia402"), default="dbc",
+                    help="dbc (default): the frames of dbc/hilservo.dbc; cia402: a CANopen CiA 402 device in "
+                         "cyclic synchronous torque (EDS dbc/hilservo_cia402.eds, README: CiA 402)")
+    ap.add_argument("--node-id", type=int, default=1, help="cia402: the CANopen node ID (1-127, default 1)")
+    ap.add_argument("--torque-scale-v", type=float, default=10.0,
+                    help="cia402: amplifier volts at 1000 per mille of rated torque (default 10; also object "
+                         "0x2000 in mV)")
     ap.add_argument("--truth", help="write the ground-truth CSV here (one row per period)")
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds")
     ap.add_argument("--rt-priority", type=int, default=0,
@@ -84,12 +91,23 @@ def _serve(args) -> int:
         if not 1 <= args.sync_timeout_ms <= 3_600_000:
             raise UsageError(f"--sync-timeout-ms {args.sync_timeout_ms:g}: must be in [1, 3600000]")
         sc = dataclasses.replace(sc, paced_sync_timeout_s=args.sync_timeout_ms * 1e-3)
+    if not 1 <= args.node_id <= 127:
+        raise UsageError(f"--node-id {args.node_id}: must be in [1, 127]")
+    if not 0.1 <= args.torque_scale_v <= 65.0:
+        raise UsageError(f"--torque-scale-v {args.torque_scale_v:g}: must be in [0.1, 65]")
     protocol = default_protocol()
     spec = bus_spec(args)
     bus = open_bus(spec)
     truth = TruthWriter(args.truth, protocol.state_name) if args.truth else None
-    drive = Drive(sc, truth.defer if truth else None, protocol.counter_modulo)
-    node = DriveNode(bus, protocol, drive, clock)
+    if args.profile == "cia402":
+        from firmware_sim.cia402_node import Cia402Node
+        from hilservo.cia402.objects import SYNC_OVERFLOW
+
+        drive = Drive(sc, truth.defer if truth else None, SYNC_OVERFLOW)
+        node = Cia402Node(bus, protocol, drive, clock, args.node_id, volts_at_rated=args.torque_scale_v)
+    else:
+        drive = Drive(sc, truth.defer if truth else None, protocol.counter_modulo)
+        node = DriveNode(bus, protocol, drive, clock)
     if truth:
         node.after_reply = truth.write_deferred
         node.on_idle = truth.idle
@@ -99,8 +117,8 @@ def _serve(args) -> int:
     # a child of hilservo demo/run gets SIGHUP when its parent dies (PR_SET_PDEATHSIG, hilservo.processes)
     signal.signal(signal.SIGHUP, lambda *_: node.lose_master())
     rt = realtime.enter(args.rt_priority, None if args.cpu < 0 else args.cpu)
-    print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}",
-          flush=True)
+    print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}, "
+          f"profile {args.profile}" + (f" node {args.node_id}" if args.profile == "cia402" else ""), flush=True)
     until = time.perf_counter() + args.duration_s if args.duration_s else float("inf")
     try:
         node.serve(until, math.inf if args.spin_us < 0 else args.spin_us * 1e-6)

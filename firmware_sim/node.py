@@ -48,7 +48,7 @@ class DriveNode:
         self.lockstep = clock == "lockstep"
         self.paced = clock == "paced"
         self.period = drive.period
-        self.sync_clock = SyncClock(drive.period, protocol.counter_modulo)
+        self.sync_clock = SyncClock(drive.period, drive.counter_modulo)
         self.pauses = PauseMeter()  # intervals in which this process did not run
         self.running_at_sync = 0.0  # the running clock at the latest SYNC (paced watchdog)
         self.service_excess = 0.0  # paced: how much later than SERVICE_BUDGET_S the latest SYNC was served
@@ -105,8 +105,26 @@ class DriveNode:
         self.master_lost = True
 
     # -- handlers ------------------------------------------------------------------------------------
+    # -- the profile's frames (the DBC's here; firmware_sim.cia402_node overrides these) ----------------
+    def _sync_counter(self, data) -> int | None:
+        return self.p.sync.decode(data)[0]
+
+    def _reply_positions(self, counter: int, cx: int, cy: int) -> None:
+        self.p.encoder.encode_into(self.enc_msg.data, counter, cx, cy)
+        self._send(self.enc_msg)
+
+    def _command_values(self, data) -> tuple[int, float, float]:
+        return self.p.dac.decode(data)
+
+    def _send_emergency(self) -> None:
+        d = self.drive
+        self.p.emergency.encode_into(self.emcy_msg.data, d.reason, d.state, max(d.sync_counter, 0))
+        self._send(self.emcy_msg)
+
     def _on_sync(self, data, wall: float) -> None:
-        (counter,) = self.p.sync.decode(data)
+        counter = self._sync_counter(data)
+        if counter is None:
+            return
         d = self.drive
         if not d.accepts_sync(counter):
             return
@@ -116,7 +134,7 @@ class DriveNode:
         if self.lockstep:
             t = d.sync_t + self.period if d.cycles else 0.0
         elif self.paced:
-            slots = (counter - d.sync_counter) % self.p.counter_modulo if d.sync_counter >= 0 else 1
+            slots = (counter - d.sync_counter) % d.counter_modulo if d.sync_counter >= 0 else 1
             t = d.sync_t + max(slots, 1) * self.period if d.cycles else 0.0
         else:
             instant = self.sync_clock.sample(counter, wall)
@@ -125,8 +143,7 @@ class DriveNode:
             t = instant - self.t0
             served_late = self.now() - wall > self.period / 2
         cx, cy = d.on_sync(counter, t, served_late, wall - self.t0_arrival)
-        self.p.encoder.encode_into(self.enc_msg.data, counter, cx, cy)
-        self._send(self.enc_msg)
+        self._reply_positions(counter, cx, cy)
         self.sync_wall = self.last_sync_wall = wall
         # paced: the part of this node's own delay in serving the SYNC that no drive would have; a command
         # is not held late for it (the controller's latency starts when the drive answered, less the budget)
@@ -136,7 +153,7 @@ class DriveNode:
             self.after_reply()
 
     def _on_dac(self, data, wall: float) -> None:
-        counter, ux, uy = self.p.dac.decode(data)
+        counter, ux, uy = self._command_values(data)
         d = self.drive
         rtt = wall - self.sync_wall - self.service_excess
         if self.lockstep:
@@ -209,8 +226,7 @@ class DriveNode:
         if d.state_changed:
             d.state_changed = False
             if d.state == FAULT:
-                self.p.emergency.encode_into(self.emcy_msg.data, d.reason, d.state, max(d.sync_counter, 0))
-                self._send(self.emcy_msg)
+                self._send_emergency()
             self.heartbeat()
             self.next_heartbeat = wall + HEARTBEAT_S
             if self.on_state_change is not None:  # the truth row of a fault reaches the file now
