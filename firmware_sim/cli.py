@@ -142,6 +142,11 @@ def _serve(args) -> int:
               "worst_stalls": [{"t_s": t, "gap_us": gap, "after_frame": None if fid is None else hex(fid),
                                 "recv_timeout_us": tmo}
                                for t, gap, fid, tmo in sorted(node.stalls, key=lambda x: -x[1])[:5]]}
+    if args.profile == "cia402":
+        from hilservo.cia402.objects import state_of
+
+        report["cia402"] = {"node_id": node.node_id, "nmt": node.nmt, "axes": [state_of(ax.statusword) for ax in node.axes],
+                            "error_code": f"0x{node.error_code:04X}"}
     if node.bus_error:
         report["bus_error"] = node.bus_error
     print("firmware-sim: stopped " + json.dumps(report), flush=True)

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from hilservo import busload, summary
-from hilservo.cliutil import UsageError, add_bus_arguments, bus_spec, run_main
+from hilservo.cliutil import UsageError, add_bus_arguments, add_profile_arguments, bus_spec, profile_of, run_main
 from hilservo.experiment import ControllerConfig
 from hilservo.links import DriveFault
 from hilservo.processes import ChildError
@@ -110,7 +110,7 @@ def cmd_demo(args) -> int:
     t = time.monotonic()
     s = demo(spec, cfg, out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us, traj=traj,
              drive_timeout_s=timeout, following_error_m=ferror,
-             announce=lambda line: print(f"hilservo demo: {line}", flush=True))
+             announce=lambda line: print(f"hilservo demo: {line}", flush=True), profile=profile_of(args))
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
     return 0 if s["completed"] else 1
@@ -129,7 +129,7 @@ def cmd_run(args) -> int:
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     try:
         s = run_on_bus(spec, cfg, args.mode, out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
-                       drive_timeout_s=timeout, inject=inject, following_error_m=ferror)
+                       drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile_of(args))
     finally:
         recorder.stop()
     print(summary.format_summary(s))
@@ -161,6 +161,12 @@ def cmd_latency(args) -> int:
 def cmd_busload(args) -> int:
     if not 10_000 <= args.bitrate <= 1_000_000:
         raise UsageError(f"--bitrate {args.bitrate}: classic CAN runs at 10 kbit/s to 1 Mbit/s")
+    if args.profile == "cia402":
+        from hilservo.cia402 import busload as cia402_busload
+
+        load = cia402_busload.cycle_load(args.bitrate)
+        print(json.dumps(load, indent=2) if args.json else cia402_busload.format_load(load))
+        return 0 if load["within_budget"] else 1
     load = busload.cycle_load(default_protocol(), args.bitrate)
     print(json.dumps(load, indent=2) if args.json else busload.format_load(load))
     return 0 if load["within_budget"] else 1
@@ -222,7 +228,7 @@ def cmd_experiment(args) -> int:
     out = _out_dir(args)
     spec = bus_spec(args) if args.mode != "direct" else None
     print(f"hilservo experiment: {exp.title}, {args.controller}, mode {args.mode}; results in {out}/", flush=True)
-    s = run_experiment(exp, args.controller, args.mode, out, spec, params, traj)
+    s = run_experiment(exp, args.controller, args.mode, out, spec, params, traj, profile=profile_of(args))
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, errors.png")
     return 0 if s["completed"] else 1
@@ -235,7 +241,7 @@ def cmd_table(args) -> int:
     if out is None and args.mode != "direct":
         out = _out_dir(args)
     spec = bus_spec(args) if args.mode != "direct" else None
-    result = run_table(args.number, args.mode, out, spec, progress=not args.no_progress)
+    result = run_table(args.number, args.mode, out, spec, progress=not args.no_progress, profile=profile_of(args))
     print(format_table(result))
     print(f"{sum(len(r) for r in result['sets'].values())} runs in {result['seconds']:.1f} s"
           + (f"; runs and figures in {out}/" if out else ""))
@@ -279,6 +285,7 @@ def parser() -> argparse.ArgumentParser:
                    help="fault the drive when the tracking error exceeds this (default 1 mm)")
     p.add_argument("--path", help="a part program (G-code) or a CSV path (t_s,x_m,y_m) instead of the circle")
     p.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
+    add_profile_arguments(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="the controller alone against a running drive (emulator or real)")
@@ -299,6 +306,7 @@ def parser() -> argparse.ArgumentParser:
                                      "drop=0.01,late=0.01,dup=0.01,seed=1 (probabilities per frame)")
     p.add_argument("--following-error-mm", type=float, default=1.0,
                    help="fault the drive when the tracking error exceeds this (default 1 mm)")
+    add_profile_arguments(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("direct", help="controller and drive model in one process, no bus (lockstep)")
@@ -322,6 +330,7 @@ def parser() -> argparse.ArgumentParser:
                    help="direct (default: in-process, no bus), or firmware-sim over the bus: " + MODE_HELP)
     p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the file's trajectory")
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
+    add_profile_arguments(p)
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("table", help="rerun Table I or II of the paper and print it beside the paper's")
@@ -331,6 +340,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write sets.<set>.<controller> -> summary here")
     p.add_argument("--out", help="write every run and the figures here (default for bus modes: runs/<timestamp>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_profile_arguments(p)
     p.set_defaults(func=cmd_table)
 
     p = sub.add_parser("claims", help="rerun both tables (direct) and check Section V's claims and tolerances")
@@ -347,6 +357,8 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("busload", help="worst-case bus load of one cycle, from the DBC")
     p.add_argument("--bitrate", type=int, default=1_000_000)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--profile", choices=("dbc", "cia402"), default="dbc",
+                   help="dbc: from the DBC; cia402: the CiA 402 PDO layout (README), and the layouts that do not fit")
     p.set_defaults(func=cmd_busload)
 
     p = sub.add_parser("bench", help="real-time cycle vs a naive python-can+cantools loop, same run")

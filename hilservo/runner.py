@@ -93,6 +93,9 @@ def _plan_stop_for_plugin(ctx, traj: Trajectory, desired: list, k: int, end: int
         ctx.desired_acc[j] = -v0 * math.pi / (2 * stop_s) * math.sin(math.pi * t / stop_s) if t < stop_s else 0.0
 
 
+CATCH_SIGINT = True  # a sweep's pool process sets it False (hilservo.sweep.run)
+
+
 def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog, pacing: str = "lockstep",
                spin_s: float = SPIN_S, start_delay_s: float = 0.005,
                drive_timeout_s: float = DRIVE_TIMEOUT_S, following_error_m: float = FOLLOWING_ERROR_M) -> RunResult:
@@ -141,9 +144,9 @@ def run_cycles(controller: XYController, traj: Trajectory, link, log: SignalLog,
 
     perf, sleep = time.perf_counter, time.sleep
     interrupted = []
-    # Ctrl-C ends the run cleanly, except in a thread (a Dask worker) or a process that ignores it (a
-    # sweep's pool process: the sweep handles Ctrl-C, and a cut run must not count as finished)
-    catch = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+    # Ctrl-C ends the run cleanly, except in a thread (a Dask worker) or a sweep's pool process (the sweep
+    # handles Ctrl-C there, and a cut run must not count as finished)
+    catch = CATCH_SIGINT and threading.current_thread() is threading.main_thread()
     previous_handler = signal.signal(signal.SIGINT, lambda *_: interrupted.append(1)) if catch else None
     link.start()
     origin = None

@@ -18,6 +18,7 @@ from hilservo import plots, realtime, summary
 from hilservo.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.links import BusLink, DirectLink
 from hilservo.processes import cpu_plan, drive_report, start_drive, start_recorder
+from hilservo.profiles import DBC, Profile
 from hilservo.protocol import default_protocol
 from hilservo.runner import DRIVE_TIMEOUT_S, FOLLOWING_ERROR_M, PACED_DRIVE_TIMEOUT_S, run_cycles
 from hilservo.signal_log import SignalLog
@@ -112,7 +113,8 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
 def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj: Trajectory | None = None,
                truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
                drive_stopper=None, drive_timeout_s: float | None = None, inject: dict | None = None,
-               following_error_m: float = FOLLOWING_ERROR_M, host: dict | None = None) -> dict:
+               following_error_m: float = FOLLOWING_ERROR_M, host: dict | None = None,
+               profile: Profile = DBC) -> dict:
     """The controller alone against whatever drive answers on the bus (emulator or real drives), paced as
     ``mode`` (``BUS_MODES``; a real drive runs in wall time: ``realtime``). ``inject``: the controller's
     sent frames go through a ``FaultInjectingBus`` with these settings. ``host``: a host probe's report,
@@ -131,8 +133,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
     rt_report = {}
     try:
         realtime_mode = mode in ("realtime", "paced")  # scheduled on the wall clock, with the RT settings
-        link = BusLink(bus, default_protocol(),
-                       ENC_TIMEOUT_REALTIME_S if realtime_mode else ENC_TIMEOUT_LOCKSTEP_S, spin=realtime_mode)
+        link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if realtime_mode else ENC_TIMEOUT_LOCKSTEP_S, realtime_mode)
         with realtime.IdlePoller(realtime_mode and idle_poll, None if cpu is None else [cpu]) as poller:
             if realtime_mode:
                 rt_report = realtime.enter(80, cpu)
@@ -147,9 +148,12 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
         bus.shutdown()
     drive = drive_stopper() if drive_stopper is not None else None
     truth_cols = summary.read_truth(truth, session=None) if truth is not None and truth.exists() else None
-    transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source}
+    transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source,
+                 "profile": profile.describe()}
     s = summary.build(mode, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
                       truth_cols, rt_report, drive)
+    if profile.name != "dbc":  # the master's view: NMT, both axes' states, the last EMCY
+        s[profile.name] = result.drive
     if inject:
         s["injected"] = {"settings": inject, **bus.counters, "by_id": bus.by_id}
     if host is not None:
@@ -161,7 +165,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "auto", sc
          idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
          traj: Trajectory | None = None, drive_timeout_s: float | None = None,
          drive_args: list[str] | None = None, following_error_m: float = FOLLOWING_ERROR_M,
-         host: dict | None = None, announce=None) -> dict:
+         host: dict | None = None, announce=None, profile: Profile = DBC) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
     merge. ``experiment``: the drive runs that experiment file's scenario and events. ``mode`` ``auto``:
     probe the host first (``choose_mode``) and ``announce`` its verdict line."""
@@ -179,7 +183,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "auto", sc
         extra = [] if drive_spin_us is None else ["--spin-us", str(drive_spin_us)]
         if experiment is not None:
             extra += ["--experiment", str(experiment)]
-        extra += drive_args or []
+        extra += profile.drive_args() + (drive_args or [])
         drive = start_drive(spec, scenario, mode, out / "truth.csv", drive_cpu, extra)
 
         def stop_drive() -> dict:
@@ -190,7 +194,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "auto", sc
 
         s = run_on_bus(spec, cfg, mode, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
                        drive_stopper=stop_drive, drive_timeout_s=drive_timeout_s,
-                       following_error_m=following_error_m, host=host)
+                       following_error_m=following_error_m, host=host, profile=profile)
     finally:
         if drive is not None and drive.alive():
             drive.stop()

@@ -22,7 +22,7 @@ TABLE_SETS = {1: (1, 2, 3), 2: (4, 5, 6, 7, 8)}
 
 
 def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: Path | None = None,
-                   bus=None, params: dict | None = None, traj=None) -> dict:
+                   bus=None, params: dict | None = None, traj=None, profile=None) -> dict:
     """One run; ``out`` gets summary.json, the signals and errors.png (direct mode without ``out``: none).
     ``controller``: a built-in or a plug-in; ``params`` over the file's ``[controller.params]``."""
     cfg = exp.controller_config(controller, params)
@@ -35,7 +35,7 @@ def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: 
     elif mode in ("lockstep", "paced", "realtime"):
         if out is None or bus is None:
             raise ValueError("bus runs need an output folder and a bus")
-        s = demo(bus, cfg, out, mode, experiment=exp.path, traj=traj)
+        s = demo(bus, cfg, out, mode, experiment=exp.path, traj=traj, **({"profile": profile} if profile else {}))
     else:
         raise ValueError(f"unknown mode {mode!r} ({', '.join(MODES)})")
     if injected:
@@ -71,7 +71,7 @@ def amplifier_input_indexes(data, events) -> dict:
 
 
 def run_table(number: int, mode: str = "direct", out: Path | None = None, bus=None, progress: bool = True,
-              figures: bool = True) -> dict:
+              figures: bool = True, profile=None) -> dict:
     """Every set x controller of Table ``number``: ``{"table": n, "mode": ..., "sets": {set: {ctl: summary}}}``."""
     from tqdm import tqdm
 
@@ -83,7 +83,7 @@ def run_table(number: int, mode: str = "direct", out: Path | None = None, bus=No
     for exp, ctl in bar:
         bar.set_postfix_str(f"set {exp.set} {ctl}")
         run_out = out / f"set{exp.set}" / ctl if out is not None else None
-        result["sets"].setdefault(str(exp.set), {})[ctl] = run_experiment(exp, ctl, mode, run_out, bus)
+        result["sets"].setdefault(str(exp.set), {})[ctl] = run_experiment(exp, ctl, mode, run_out, bus, profile=profile)
     bar.close()
     result["seconds"] = round(time.perf_counter() - t0, 2)
     if out is not None and figures:

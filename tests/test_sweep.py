@@ -199,10 +199,13 @@ def test_the_same_sweep_on_a_dask_scheduler_gives_the_same_results_file(tmp_path
         assert dask_run.returncode == 0, dask_run.stderr
         assert "Dask scheduler" in dask_run.stdout
     finally:
-        worker.terminate()
-        scheduler.terminate()
-        worker.wait(20)
-        scheduler.wait(20)
+        for proc in (worker, scheduler):  # the worker first, while its scheduler is still there to leave
+            proc.terminate()
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
     local = hilservo("sweep", str(spec), "--out", str(tmp_path / "local"), "--no-progress", "--no-figures")
     assert local.returncode == 0, local.stderr
     assert (tmp_path / "dask" / "results.csv").read_bytes() == (tmp_path / "local" / "results.csv").read_bytes()

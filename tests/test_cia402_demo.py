@@ -1,0 +1,73 @@
+"""The rig on the CiA 402 profile: the demo in lockstep against the DBC profile's, every frame of its bus.log
+decoded by the generated DBC, the bus load, and the shipped DBC is the generator's."""
+
+import json
+import subprocess
+import sys
+
+import cantools
+import pytest
+
+from hilservo.cia402 import dbcgen
+
+INDEXES = ("e_max_um", "l2_e_um", "l2_u_v", "c_u")
+
+
+def demo(tmp_path, local_bus, profile, name):
+    out = tmp_path / name
+    res = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--mode", "lockstep", "--profile", profile,
+                          "--out", str(out), *local_bus.cli_args()], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return out, json.loads((out / "summary.json").read_text())
+
+
+@pytest.mark.slow
+def test_cia402_lockstep_demo_is_the_dbc_demo_within_the_torque_quantisation(tmp_path, local_bus):
+    _, dbc = demo(tmp_path, local_bus, "dbc", "dbc")
+    out, c4 = demo(tmp_path, local_bus, "cia402", "cia402")
+    assert c4["stable"] and c4["completed"] and c4["transport"]["profile"]["name"] == "cia402"
+    for axis in "xy":
+        for key in INDEXES:
+            a, b = dbc["axes"][axis][key], c4["axes"][axis][key]
+            assert abs(b / a - 1) < 0.05, (axis, key, a, b)  # 1 per mille = 10 mV against the DAC's 0.3 mV
+    assert c4["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2 and c4["cia402"]["nmt"] == "PRE-OPERATIONAL"
+    assert c4["drive"]["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2  # the device's own view agrees
+    assert c4["drive"]["cia402"]["nmt"] == 0x7F
+    # every frame of the run decodes with the generated DBC (cantools' own command line, as a user runs it)
+    log = (out / "bus.log").read_text()
+    decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(dbcgen_path())],
+                             input=log, capture_output=True, text=True, timeout=120)
+    assert decoded.returncode == 0, decoded.stderr
+    lines = decoded.stdout.splitlines()
+    assert len(lines) == len(log.splitlines()) > 3 * 3744
+    assert not [line for line in lines if "Unknown frame id" in line or "::" not in line]
+    for name in ("SYNC(", "TPDO1(", "RPDO1(", "TPDO2(", "RPDO2(", "NMT(", "SDO_REQUEST(", "SDO_RESPONSE(",
+                 "HEARTBEAT("):
+        assert any(name in line for line in lines), name
+
+
+def dbcgen_path():
+    from hilservo.cia402.eds import eds_path
+
+    return eds_path().with_name(dbcgen.DBC_NAME)
+
+
+def test_the_shipped_inspection_dbc_is_generated_from_the_eds():
+    assert dbcgen_path().read_bytes() == dbcgen.render().encode()  # cantools writes CRLF lines
+    db = cantools.database.load_file(str(dbcgen_path()))
+    tpdo1 = db.get_message_by_name("TPDO1")
+    assert tpdo1.frame_id == 0x181 and [s.length for s in tpdo1.signals] == [32, 32]
+    assert db.decode_message(0x181, (-5).to_bytes(4, "little", signed=True) + (7).to_bytes(4, "little")) == {
+        "Position_actual_value_axis_1": -5, "Position_actual_value_axis_2": 7}
+    assert db.get_message_by_name("RPDO1").signals[0].unit == "permille"
+
+
+def test_busload_of_the_cia402_layout():
+    res = subprocess.run([sys.executable, "-m", "hilservo", "busload", "--profile", "cia402", "--json"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0
+    load = json.loads(res.stdout)
+    assert load["cyclic_bits"] == 65 + 135 + 95 and load["cyclic_load"] == pytest.approx(0.7375)
+    alt = load["alternatives"]
+    assert alt["the same without the SYNC counter"] == pytest.approx(0.7125)
+    assert alt["two single-axis nodes (SYNC, 2 TPDO of 4 B, 2 RPDO of 2 B)"] == pytest.approx(0.9875)
