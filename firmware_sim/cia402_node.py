@@ -18,6 +18,7 @@ watchdogs and hold-then-coast rule are the DBC profile's; only the frames differ
 
 from __future__ import annotations
 
+import math
 import struct
 
 import can
@@ -254,6 +255,7 @@ class Cia402Node(DriveNode):
         if d.state == FAULT and all(s == o.SWITCH_ON_DISABLED for s in states):
             d.on_command(CMD_FAULT_RESET, t)
             self.error_code = 0
+            self._emergency(0x0000)  # CiA 301: an EMCY with code 0 says the error is reset
         if d.state == DISABLED and all(s == o.OPERATION_ENABLED for s in states):
             if any(m != o.MODE_CST for m in self.mode):
                 for ax in self.axes:  # CST is the one mode: refuse to enable without it
@@ -302,6 +304,8 @@ class Cia402Node(DriveNode):
         if self.nmt != o.OPERATIONAL or self.tpdo2 is None:
             return
         status = tuple(self._tpdo_value(index, 0, 0) for index, _ in self.tpdo2.objects)
+        self.wake_at = self.status_due if status != self.sent_status or any(
+            ax.state == o.QUICK_STOP_ACTIVE for ax in self.axes) else math.inf
         last_sent = self.status_due - self.status_inhibit_s
         if (status != self.sent_status and wall >= self.status_due) or \
                 (self.status_event_s > 0 and wall >= last_sent + self.status_event_s):

@@ -80,6 +80,7 @@ class DriveNode:
         self.after_reply = None  # called after each ENCODER reply (the truth writer's deferred rows)
         self.on_idle = None  # called from housekeeping (the truth writer's periodic flush)
         self.on_state_change = None  # called after a transition went out (firmware-sim: a fault's truth flush)
+        self.wake_at = math.inf  # a profile's housekeeping due before the next heartbeat (CiA 402: a statusword)
         self.stalls: list[tuple] = []  # (t_s, gap_us, frame id or None if idle, recv timeout us)
 
     # -- time ----------------------------------------------------------------------------------------
@@ -287,7 +288,7 @@ class DriveNode:
                     wake = self.sync_wall + self.period - spin_s
                     timeout = 0.0 if wall >= wake or d.awaiting_command else min(wake - wall, poll_s)
             else:
-                timeout = min(HEARTBEAT_S, max(self.next_heartbeat - wall, 0))
+                timeout = min(HEARTBEAT_S, max(min(self.next_heartbeat, self.wake_at) - wall, 0))
             try:
                 msg = recv(timeout)
             except (can.CanError, OSError) as exc:

@@ -202,7 +202,17 @@ def cmd_state_command(args) -> int:
     from hilservo.transport import open_bus
 
     codes = {"estop": ESTOP, "reset": FAULT_RESET, "disable": DISABLE}
+    profile = profile_of(args)
     bus = open_bus(bus_spec(args))
+    if profile.name == "cia402":
+        from hilservo.cia402.commands import state_command
+
+        try:
+            ok = state_command(bus, profile.node_id, args.command)
+        finally:
+            bus.shutdown()
+        print(f"hilservo {args.command}: {'confirmed by the drive' if ok else 'sent; no drive confirmed it'}")
+        return 0 if ok else 1
     try:
         link = BusLink(bus, default_protocol(), 0.1)
         want = {"estop": STATE_FAULT, "reset": STATE_DISABLED, "disable": STATE_DISABLED}[args.command]
@@ -380,6 +390,7 @@ def parser() -> argparse.ArgumentParser:
                        ("reset", "fault reset: FAULT -> DISABLED"), ("disable", "disable the drive")):
         p = sub.add_parser(name, help=text)
         add_bus_arguments(p)
+        add_profile_arguments(p)
         p.set_defaults(func=cmd_state_command, command=name)
     return ap
 

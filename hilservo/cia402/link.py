@@ -52,6 +52,7 @@ class Cia402Link:
                          "stale_encoder": 0, "encoder_timeouts": 0, "echoes": 0}
         self.last_drive_frame = time.perf_counter()
         self.tpdo1 = self.tpdo2 = self.rpdo1 = self.rpdo2 = None
+        self.cycling = False  # between the walk up and stop(): an axis leaving Operation enabled ends the run
 
     def silent_for(self) -> float:
         return time.perf_counter() - self.last_drive_frame
@@ -70,6 +71,7 @@ class Cia402Link:
         while self.bus.recv(0.0) is not None:
             pass
         self.last_drive_frame = time.perf_counter()
+        self.cycling = True
 
     def _configure(self, timeout_s: float) -> None:
         node, n = self.node, self.node_id
@@ -197,6 +199,8 @@ class Cia402Link:
             if any(sw & o.SW_FAULT for sw in self.statuswords):
                 raise DriveFault(f"drive fault: axes {self._states()}"
                                  + (f"; {self._emcy_text(self.emergency)}" if self.emergency else ""))
+            if self.cycling and any(o.state_of(sw) != o.OPERATION_ENABLED for sw in self.statuswords):
+                raise DriveFault(f"drive left Operation enabled: axes {self._states()}")
         elif fid == o.EMCY_BASE + self.node_id:
             code = int.from_bytes(msg.data[:2], "little")
             if code:
@@ -281,6 +285,7 @@ class Cia402Link:
 
     def stop(self) -> None:
         """Walk both axes down (disable operation, shutdown, disable voltage), then NMT pre-operational."""
+        self.cycling = False
         try:
             for word, want in ((o.CW_DISABLE_OPERATION, o.SWITCHED_ON), (o.CW_SHUTDOWN, o.READY_TO_SWITCH_ON),
                                (o.CW_DISABLE_VOLTAGE, o.SWITCH_ON_DISABLED)):

@@ -1,0 +1,32 @@
+"""The fault matrix's CiA 402 rows with the processes (paced: a pause of the host is absorbed)."""
+
+import pytest
+
+from hilservo import faults_cia402
+
+
+@pytest.mark.slow
+def test_master_killed_trips_the_watchdog_with_emcy_and_the_fault_bit(local_bus, tmp_path):
+    r = faults_cia402.master_killed(local_bus, tmp_path)
+    assert r["killed_mid_run"] and r["emcy_codes"] == ["0x8250"] and r["fault_reason"] == "WATCHDOG"
+    assert r["limit_ms"] <= r["reaction_ms"] < r["limit_ms"] + 50  # the drive's running time without SYNC
+    assert r["bus_rpdo_to_fault_status_ms"] is not None and r["device"]["axes"] == ["FAULT", "FAULT"]
+    assert r["truth_last_u_v"] == (0.0, 0.0)
+
+
+@pytest.mark.slow
+def test_sync_lost_then_fault_reset(local_bus, tmp_path):
+    r = faults_cia402.sync_lost(local_bus, tmp_path)
+    assert r["emcy_code"] == "0x8250" and r["fault_status"] == ["FAULT", "FAULT"]
+    assert r["reaction_ms"] >= 500 and r["bus_sync_to_emcy_ms"] >= 500
+    assert r["reset_confirmed"] and r["emcy_error_reset_seen"]
+    assert r["device"]["axes"] == ["SWITCH_ON_DISABLED"] * 2 and r["device"]["error_code"] == "0x0000"
+
+
+@pytest.mark.slow
+def test_estop_is_a_quick_stop_that_ends_the_run(local_bus, tmp_path):
+    r = faults_cia402.quick_stop(local_bus, tmp_path)
+    assert r["confirmed"] and r["bus_quick_stop_to_status_ms"] is not None
+    assert r["commands_applied_after"] == 0 and r["truth_last_u_v"] == (0.0, 0.0)
+    assert r["controller_exit_code"] == 1 and "left Operation enabled" in r["controller_message"]
+    assert r["device"]["axes"] == ["SWITCH_ON_DISABLED"] * 2
