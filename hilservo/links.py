@@ -30,8 +30,11 @@ class LinkError(Exception):
 class DirectLink:
     """The drive model called in-process at lockstep times k*T (no bus, no wall clock)."""
 
-    def __init__(self, drive, protocol: Protocol, period_s: float, command_delay_s: float):
+    def __init__(self, drive, protocol: Protocol, period_s: float, command_delay_s: float, quantise=None):
+        """``quantise(ux, uy) -> (ux, uy)``: another profile's command resolution (CiA 402: 1 per mille of
+        rated torque) instead of the DBC's 16-bit DAC."""
         self.drive, self.p = drive, protocol
+        self.quantise = quantise
         self.period, self.delay = period_s, command_delay_s
         self.buf = bytearray(protocol.dac.length)
         self.k = 0
@@ -53,7 +56,10 @@ class DirectLink:
     def command(self, counter: int, ux: float, uy: float):
         if not (-CLAMP_V <= ux <= CLAMP_V and -CLAMP_V <= uy <= CLAMP_V):
             self.counters["clamped_commands"] = self.counters.get("clamped_commands", 0) + 1
-        _, qx, qy = self.p.dac.decode(self.p.dac.encode_into(self.buf, counter, ux, uy))
+        if self.quantise is not None:
+            qx, qy = self.quantise(ux, uy)
+        else:
+            _, qx, qy = self.p.dac.decode(self.p.dac.encode_into(self.buf, counter, ux, uy))
         self.drive.on_dac(counter, qx, qy, self.t + self.delay, self.delay)
         return qx, qy
 

@@ -30,6 +30,16 @@ class Profile:
 
         return BusLink(bus, default_protocol(), enc_timeout_s, spin=spin)
 
+    def quantiser(self):
+        """The command resolution of the profile for a direct run (None: the DBC's DAC codec)."""
+        if self.name == "dbc":
+            return None
+        from hilservo.cia402.objects import per_mille_to_volts, volts_to_per_mille
+
+        scale = self.volts_at_rated
+        return lambda ux, uy: (per_mille_to_volts(volts_to_per_mille(ux, scale), scale),
+                               per_mille_to_volts(volts_to_per_mille(uy, scale), scale))
+
     def drive_args(self) -> list[str]:
         """firmware-sim's arguments for this profile."""
         if self.name == "dbc":

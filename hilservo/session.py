@@ -78,13 +78,15 @@ def controller_description(cfg: ControllerConfig, ctl) -> dict:
 
 
 def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
-               out: Path | None = None) -> dict:
-    """Controller and drive model in one process, lockstep, no bus: the reference for bus runs."""
-    return run_direct_signals(cfg, scenario, traj, out)[0]
+               out: Path | None = None, profile: Profile = DBC) -> dict:
+    """Controller and drive model in one process, lockstep, no bus: the reference for bus runs (with the
+    command resolution of ``profile``: a CiA 402 lockstep run is this, bit for bit)."""
+    return run_direct_signals(cfg, scenario, traj, out, profile=profile)[0]
 
 
 def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
-                       out: Path | None = None, timings: dict | None = None) -> tuple[dict, np.ndarray]:
+                       out: Path | None = None, timings: dict | None = None,
+                       profile: Profile = DBC) -> tuple[dict, np.ndarray]:
     """``run_direct``, returning the signal log's rows too (in memory without ``out``). ``timings`` gets
     the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``."""
     import time
@@ -97,7 +99,8 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
         out.mkdir(parents=True, exist_ok=True)
     log = SignalLog(traj.cycles, out / "signals.npy" if out else None)
     drive = Drive(scenario)
-    link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s)
+    link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
+                      profile.quantiser())
     t1 = time.perf_counter()
     result = run_cycles(ctl, traj, link, log, "lockstep")
     t2 = time.perf_counter()

@@ -214,7 +214,7 @@ def test_the_same_sweep_on_a_dask_scheduler_gives_the_same_results_file(tmp_path
 def test_an_unreachable_scheduler_is_one_line(tmp_path):
     pytest.importorskip("distributed")
     res = hilservo("sweep", str(write_spec(tmp_path, WN_SPEC)), "--scheduler", f"tcp://127.0.0.1:{_free_port()}",
-                   "--out", str(tmp_path / "o"), timeout=120)
+                   "--out", str(tmp_path / "o"), timeout=120, env=dict(os.environ, HILSERVO_SCHEDULER_TIMEOUT="2s"))
     assert res.returncode == 2 and "cannot connect" in res.stderr and "Traceback" not in res.stderr
 
 

@@ -153,3 +153,42 @@ def test_vcan0_going_down_mid_run_stops_cleanly(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("firmware-sim: error: bus error") and "Traceback" not in stderr
     assert '"fault_reason": "INTERNAL"' in stdout
     assert (tmp_path / "truth.csv").stat().st_size > 1000
+
+
+def test_a_cia402_run_over_vcan0_decodes_with_the_generated_dbc(tmp_path):
+    """The CiA 402 profile end to end on SocketCAN: firmware-sim --profile cia402 and the NMT master,
+    candump -l of every frame, decoded by dbc/hilservo_cia402.dbc with no unknown frame."""
+    from hilservo import PERIOD_S
+    from hilservo.cia402 import dbcgen
+    from hilservo.cia402.eds import eds_path
+    from hilservo.profiles import Profile
+    from hilservo.trajectory import circle
+
+    if shutil.which("candump") is None:
+        pytest.skip("candump (can-utils) not installed")
+    dump_dir = tmp_path / "candump"
+    dump_dir.mkdir()
+    candump = subprocess.Popen(["candump", "-l", "vcan0"], cwd=dump_dir)
+    time.sleep(0.5)
+    try:  # a 5 mm circle (0.9 s): the VM runs Python ~45x slower
+        s = demo(VCAN, ControllerConfig(), tmp_path / "run", mode="lockstep", traj=circle(PERIOD_S, 0.005),
+                 profile=Profile("cia402"))
+    finally:
+        time.sleep(0.5)
+        candump.terminate()
+        candump.wait(10)
+    assert s["completed"] and s["stable"], s["stop_reason"]
+    assert s["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2
+    (log,) = dump_dir.glob("candump-*.log")
+    dbc = eds_path().with_name(dbcgen.DBC_NAME)
+    out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(dbc)],
+                         stdin=open(log), capture_output=True, text=True, check=True)
+    lines = out.stdout.splitlines()
+    cycles = s["timing"]["cycles"]
+    assert len(lines) >= 3 * cycles and not [ln for ln in lines if "Unknown frame id" in ln]
+    for name in ("NMT(", "SYNC(", "TPDO1(", "RPDO1(", "TPDO2(", "RPDO2(", "SDO_REQUEST(", "SDO_RESPONSE(",
+                 "HEARTBEAT("):
+        assert any(name in ln for ln in lines), name
+    frames = parse_candump(log)
+    assert sum(1 for fid, _ in frames if fid == 0x080) == cycles  # one SYNC, with its counter, per cycle
+    assert all(len(d) == 1 and 1 <= d[0] <= 240 for fid, d in frames if fid == 0x080)

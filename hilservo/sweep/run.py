@@ -62,7 +62,7 @@ class Executor:
             except ImportError:
                 raise SweepError("--scheduler needs dask.distributed: pip install 'hilservo[cluster]'") from None
             try:
-                self.client = Client(scheduler, timeout="10s")
+                self.client = Client(scheduler, timeout=os.environ.get("HILSERVO_SCHEDULER_TIMEOUT", "10s"))
             except (OSError, TimeoutError) as exc:
                 raise SweepError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
             if not self.client.nthreads():
