@@ -181,6 +181,12 @@ def cmd_bench(args) -> int:
         result = bench_sweep(args.runs)
         print(json.dumps(result, indent=2) if args.json else format_bench_sweep(result))
         return 0
+    if args.profile == "cia402":
+        from hilservo.cia402.bench import bench_codec, format_bench_codec
+
+        result = bench_codec()
+        print(json.dumps(result, indent=2) if args.json else format_bench_codec(result))
+        return 0
     if args.direct:
         from hilservo.bench_direct import bench_direct, format_bench_direct
 
@@ -381,6 +387,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep", action="store_true",
                    help="instead: sweep throughput, runs per minute with 1 and 2 workers in one run")
     p.add_argument("--runs", type=int, default=150, help="--sweep: runs per sweep (default 150)")
+    p.add_argument("--profile", choices=("dbc", "cia402"), default="dbc",
+                   help="cia402: the cyclic PDOs' cost per cycle, the canopen library's path against ours")
     p.set_defaults(func=cmd_bench)
 
     from hilservo.commands import register_all

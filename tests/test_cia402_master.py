@@ -127,3 +127,58 @@ def test_pdo_mapping_is_refused_while_operational(device):
     node.sdo[0x1A00][0].raw = 2  # allowed again in pre-operational
     with pytest.raises(canopen.SdoAbortedError):  # a mode other than CST
         node.sdo[0x6060].raw = 8
+
+
+def _walk_up(node):
+    for mode in (0x6060, 0x6860):
+        node.sdo[mode].raw = 10
+    node.nmt.state = "OPERATIONAL"
+    time.sleep(0.05)
+    for word in (0x06, 0x07, 0x0F):
+        for cw in (0x6040, 0x6840):
+            node.sdo[cw].raw = word
+    assert [state(node.sdo[sw].raw) for sw in (0x6041, 0x6841)] == ["OPERATION_ENABLED"] * 2
+
+
+def test_target_torques_lost_while_sync_runs_trip_the_watchdog(device):
+    """SYNC keeps coming, RPDO1 stops: the last torque holds, then zero, then the watchdog (50 periods)."""
+    network = device
+    node = network.add_node(NODE, str(EDS))
+    node.tpdo.read(from_od=False)
+    _walk_up(node)
+    for k in range(120):
+        network.sync.transmit(k % 240 + 1)
+        time.sleep(0.002)
+    deadline = time.time() + 3  # the EMCY came during the SYNCs: look in the library's log, not for a new one
+    while not any(e.code == 0x8250 for e in node.emcy.log) and time.time() < deadline:
+        time.sleep(0.01)
+    assert any(e.code == 0x8250 for e in node.emcy.log), node.emcy.log
+    assert state(node.sdo[0x6041].raw) == "FAULT" and node.sdo[0x603F].raw == 0x8250
+
+
+def test_nmt_stopped_silences_pdos_and_reset_node_restores_the_defaults(device):
+    network = device
+    beats = []
+    network.subscribe(0x700 + NODE, lambda cob, data, ts: beats.append(data[0]))
+    node = network.add_node(NODE, str(EDS))
+    node.sdo[0x1017].raw = 50  # heartbeat every 50 ms from now on
+    node.tpdo.read(from_od=False)
+    node.nmt.state = "OPERATIONAL"
+    time.sleep(0.05)
+    received = []
+    network.subscribe(0x180 + NODE, lambda cob, data, ts: received.append(bytes(data)))
+    network.sync.transmit(1)
+    time.sleep(0.1)
+    assert received, "no TPDO1 on SYNC while operational"
+    node.nmt.send_command(0x02)  # stop
+    time.sleep(0.15)
+    assert beats[-1] == 0x04  # STOPPED
+    received.clear()
+    network.sync.transmit(2)
+    time.sleep(0.1)
+    assert not received, "a TPDO while stopped"
+    beats.clear()
+    node.nmt.send_command(0x81)  # reset node: boot-up, then pre-operational, every object to its default
+    time.sleep(0.3)
+    assert 0x00 in beats and beats[-1] == 0x7F
+    assert node.sdo[0x1017].raw == 100

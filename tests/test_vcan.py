@@ -170,9 +170,9 @@ def test_a_cia402_run_over_vcan0_decodes_with_the_generated_dbc(tmp_path):
     dump_dir.mkdir()
     candump = subprocess.Popen(["candump", "-l", "vcan0"], cwd=dump_dir)
     time.sleep(0.5)
-    try:  # a 5 mm circle (0.9 s): the VM runs Python ~45x slower
-        s = demo(VCAN, ControllerConfig(), tmp_path / "run", mode="lockstep", traj=circle(PERIOD_S, 0.005),
-                 profile=Profile("cia402"))
+    try:  # a 2 mm circle with short ramps (445 cycles, 0.18 s): the VM runs Python ~45x slower
+        s = demo(VCAN, ControllerConfig(), tmp_path / "run", mode="lockstep",
+                 traj=circle(PERIOD_S, 0.002, ramp_s=0.05, dwell_s=0.02), profile=Profile("cia402"))
     finally:
         time.sleep(0.5)
         candump.terminate()

@@ -31,7 +31,8 @@ from hilservo.links import CLAMP_V, DISABLE, ESTOP, FAULT_RESET, FOLLOWING_ERROR
 from hilservo.pacing import PAUSE_S
 
 STALE_SLACK_S = 20e-6
-WALK_STEP_TIMEOUT_S = 1.0
+WALK_STEP_TIMEOUT_S = 2.0
+SDO_TIMEOUT_S = 1.0  # the library's 0.3 s is short for a paused host or an emulated CPU (the vcan VM)
 
 
 class Cia402Link:
@@ -43,6 +44,7 @@ class Cia402Link:
         self.network = canopen.Network(bus)  # no connect(): this link owns the bus and its reads
         self.node = canopen.RemoteNode(node_id, str(eds or eds_path()))
         self.network.add_node(self.node)
+        self.node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
         self.sync_msg = can.Message(arbitration_id=o.SYNC_ID, is_extended_id=False, data=bytearray(1))
         self.k = 0
         self.statuswords = [0, 0]
