@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from pathlib import Path
@@ -49,7 +50,10 @@ def percentiles(values) -> dict:
 def read_truth(path: Path | str, session: int | None = None) -> dict[str, np.ndarray]:
     """The drive's truth CSV as columns (``state`` stays text); only ``session`` if given."""
     with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
+        text = fh.read()
+    if text and not text.endswith("\n"):  # a drive killed while writing leaves its last line cut short
+        text = text[: text.rfind("\n") + 1]
+    rows = list(csv.DictReader(io.StringIO(text)))
     if session is not None:
         rows = [r for r in rows if r["session"] == str(session)]
     out: dict[str, np.ndarray] = {}

@@ -62,3 +62,13 @@ def test_truth_file_is_flushed_while_running(tmp_path, local_bus):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_a_truth_file_cut_mid_line_by_a_kill_reads_up_to_its_last_whole_row(tmp_path):
+    from hilservo.summary import read_truth
+
+    path = tmp_path / "truth.csv"
+    for cut in ("2,1,0.00", "2,1,0.0008,ENAB"):  # killed mid-row: a field short, or a field cut
+        path.write_text("cycle,session,t_s,state\n0,1,0.0,ENABLED\n1,1,0.0004,ENABLED\n" + cut)
+        truth = read_truth(path)
+        assert list(truth["cycle"]) == [0.0, 1.0] and list(truth["state"]) == ["ENABLED", "ENABLED"]
