@@ -170,10 +170,16 @@ def test_a_cia402_run_over_vcan0_decodes_with_the_generated_dbc(tmp_path):
     dump_dir.mkdir()
     candump = subprocess.Popen(["candump", "-l", "vcan0"], cwd=dump_dir)
     time.sleep(0.5)
-    try:  # a 2 mm circle with short ramps (445 cycles, 0.18 s): the VM runs Python ~45x slower
-        s = demo(VCAN, ControllerConfig(), tmp_path / "run", mode="lockstep",
-                 traj=circle(PERIOD_S, 0.002, ramp_s=0.05, dwell_s=0.02), profile=Profile("cia402"))
+    profile = Profile("cia402")
+    drive = None
+    try:  # a 2 mm circle with short ramps (445 cycles, 0.18 s), and no recorder (candump records): the VM
+        # runs Python ~45x slower, and each process start costs it tens of seconds
+        drive = start_drive(VCAN, None, "lockstep", None, None, profile.drive_args())
+        s = run_on_bus(VCAN, ControllerConfig(), "lockstep", tmp_path / "run",
+                       circle(PERIOD_S, 0.002, ramp_s=0.05, dwell_s=0.02), profile=profile)
     finally:
+        if drive is not None:
+            drive.stop()
         time.sleep(0.5)
         candump.terminate()
         candump.wait(10)
