@@ -27,6 +27,29 @@ class LinkError(Exception):
     """The bus failed under the link (interface down, socket error); the message is one line."""
 
 
+def receive_reply(recv, timeout_s: float, spin: bool, take):
+    """Receive frames until ``take(msg)`` returns a value (returned), for up to ``timeout_s``; None after.
+    Polling (``spin``), the wait counts this process's running time: a pause of the process between two
+    polls extends it. Either way a frame that arrived by the end is still taken."""
+    perf = time.perf_counter
+    last = perf()
+    end = last + timeout_s
+    while True:
+        now = perf()
+        if spin and now - last > PAUSE_S:  # between two polls: this process did not run meanwhile
+            end += now - last
+        remaining = end - now
+        last = now
+        msg = recv(0.0 if spin or remaining <= 0.0 else remaining)
+        if msg is None:
+            if remaining > 0.0:
+                continue
+            return None
+        value = take(msg)
+        if value is not None:
+            return value
+
+
 class DirectLink:
     """The drive model called in-process at lockstep times k*T (no bus, no wall clock)."""
 
@@ -102,6 +125,8 @@ class BusLink:
         self.heartbeat_rtt_max_us = 0.0
         self.last_drive_frame = time.perf_counter()
         self.drive_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
+        self._counter = 0
+        self._take = self._encoder  # bound once: the cycle allocates no method object
 
     def silent_for(self) -> float:
         """Seconds since the last frame of any kind from the drive."""
@@ -154,31 +179,23 @@ class BusLink:
 
     def _sync(self, counter: int, timeout_s: float):
         self.sync_msg.data[0] = counter
+        self._counter = counter
         self.bus.send(self.sync_msg)
-        perf = time.perf_counter
-        last = perf()
-        end = last + timeout_s
-        recv, enc_id, enc_len, spin = self.bus.recv, self.enc_id, self.enc_len, self.spin
-        while True:
-            now = perf()
-            if spin and now - last > PAUSE_S:  # between two polls: this process did not run meanwhile
-                end += now - last
-            remaining = end - now
-            last = now
-            msg = recv(0.0 if spin or remaining <= 0.0 else remaining)
-            if msg is None:
-                if remaining > 0.0:
-                    continue
-                break
-            if msg.arbitration_id == enc_id and msg.dlc == enc_len and not msg.is_extended_id:
-                self.last_drive_frame = time.perf_counter()
-                c, x, y = self.p.encoder.decode(msg.data)
-                if c == counter:
-                    return x, y
-                self.counters["stale_encoder"] += 1
-            else:
-                self._other(msg)
-        self.counters["encoder_timeouts"] += 1
+        reply = receive_reply(self.bus.recv, timeout_s, self.spin, self._take)
+        if reply is None:
+            self.counters["encoder_timeouts"] += 1
+        return reply
+
+    def _encoder(self, msg: can.Message):
+        """The positions if ``msg`` is this cycle's ENCODER frame; any other frame is handled and None."""
+        if msg.arbitration_id == self.enc_id and msg.dlc == self.enc_len and not msg.is_extended_id:
+            self.last_drive_frame = time.perf_counter()
+            c, x, y = self.p.encoder.decode(msg.data)
+            if c == self._counter:
+                return x, y
+            self.counters["stale_encoder"] += 1
+        else:
+            self._other(msg)
         return None
 
     def command(self, counter: int, ux: float, uy: float):

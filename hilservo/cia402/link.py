@@ -27,8 +27,8 @@ import canopen
 from hilservo.cia402 import codec
 from hilservo.cia402 import objects as o
 from hilservo.cia402.eds import eds_path
-from hilservo.links import CLAMP_V, DISABLE, ESTOP, FAULT_RESET, FOLLOWING_ERROR, DriveFault, LinkError
-from hilservo.pacing import PAUSE_S
+from hilservo.links import (CLAMP_V, DISABLE, ESTOP, FAULT_RESET, FOLLOWING_ERROR, DriveFault, LinkError,
+                            receive_reply)
 
 STALE_SLACK_S = 20e-6
 WALK_STEP_TIMEOUT_S = 2.0
@@ -55,6 +55,8 @@ class Cia402Link:
         self.last_drive_frame = time.perf_counter()
         self.tpdo1 = self.tpdo2 = self.rpdo1 = self.rpdo2 = None
         self.cycling = False  # between the walk up and stop(): an axis leaving Operation enabled ends the run
+        self._sent_at = 0.0
+        self._take = self._positions  # bound once: the cycle allocates no method object
 
     def silent_for(self) -> float:
         return time.perf_counter() - self.last_drive_frame
@@ -130,6 +132,8 @@ class Cia402Link:
                                      data=bytearray(self.rpdo1.length))
         self.rpdo2_msg = can.Message(arbitration_id=self.rpdo2.cob_id, is_extended_id=False,
                                      data=bytearray(self.rpdo2.length))
+        self._x_at = self.tpdo1.index_of(o.POSITION_ACTUAL)
+        self._y_at = self.tpdo1.index_of(o.POSITION_ACTUAL + o.AXIS_OFFSET)
         self.own_ids = {o.SYNC_ID, o.NMT, self.rpdo1.cob_id, self.rpdo2.cob_id, o.SDO_RX + self.node_id}
         self.known = {self.tpdo1.cob_id: self.tpdo1.length, self.tpdo2.cob_id: self.tpdo2.length,
                       o.EMCY_BASE + self.node_id: 8, o.HEARTBEAT + self.node_id: 1, o.SDO_TX + self.node_id: 8}
@@ -220,34 +224,24 @@ class Cia402Link:
     def _sync(self, timeout_s: float):
         self.sync_msg.data[0] = self.k % o.SYNC_OVERFLOW + 1
         self.k += 1
-        sent_at = time.time()
+        self._sent_at = time.time()
         self.bus.send(self.sync_msg)
-        perf = time.perf_counter
-        last = perf()
-        end = last + timeout_s
-        recv, spin, tpdo = self.bus.recv, self.spin, self.tpdo1
-        x_at = tpdo.index_of(o.POSITION_ACTUAL)
-        y_at = tpdo.index_of(o.POSITION_ACTUAL + o.AXIS_OFFSET)
-        while True:
-            now = perf()
-            if spin and now - last > PAUSE_S:
-                end += now - last
-            remaining = end - now
-            last = now
-            msg = recv(0.0 if spin or remaining <= 0.0 else remaining)
-            if msg is None:
-                if remaining > 0.0:
-                    continue
-                break
-            if msg.arbitration_id == tpdo.cob_id and msg.dlc == tpdo.length and not msg.is_extended_id:
-                self.last_drive_frame = perf()
-                if msg.timestamp and msg.timestamp < sent_at - STALE_SLACK_S:
-                    self.counters["stale_encoder"] += 1  # received before this SYNC went out: an old reply
-                    continue
-                values = tpdo.codec.unpack_from(msg.data)
-                return values[x_at], values[y_at]
-            self._other(msg)
-        self.counters["encoder_timeouts"] += 1
+        reply = receive_reply(self.bus.recv, timeout_s, self.spin, self._take)
+        if reply is None:
+            self.counters["encoder_timeouts"] += 1
+        return reply
+
+    def _positions(self, msg: can.Message):
+        """Both positions if ``msg`` is the TPDO1 answering this SYNC; any other frame is handled and None."""
+        tpdo = self.tpdo1
+        if msg.arbitration_id == tpdo.cob_id and msg.dlc == tpdo.length and not msg.is_extended_id:
+            self.last_drive_frame = time.perf_counter()
+            if msg.timestamp and msg.timestamp < self._sent_at - STALE_SLACK_S:
+                self.counters["stale_encoder"] += 1  # received before this SYNC went out: an old reply
+                return None
+            values = tpdo.codec.unpack_from(msg.data)
+            return values[self._x_at], values[self._y_at]
+        self._other(msg)
         return None
 
     def command(self, counter: int, ux: float, uy: float):
