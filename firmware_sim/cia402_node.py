@@ -154,6 +154,8 @@ class Cia402Node(DriveNode):
         for name, pdo in (("TPDO1", self.tpdo1), ("RPDO1", self.rpdo1)):
             if pdo.length == 0:
                 raise codec.MappingError(f"{name} maps nothing")
+        x, y = (o.POSITION_ACTUAL, 0), (o.POSITION_ACTUAL + o.AXIS_OFFSET, 0)
+        self._tpdo1_positions = {(x, y): "xy", (y, x): "yx"}.get(self.tpdo1.objects)
         self._torque_at = [self.rpdo1.objects.index((o.axis_index(o.TARGET_TORQUE, a), 0)) for a in (0, 1)]
         self._cw_at = [self.rpdo2.objects.index((o.axis_index(o.CONTROLWORD, a), 0)) for a in (0, 1)]
 
@@ -215,10 +217,13 @@ class Cia402Node(DriveNode):
         return c - 1
 
     def _reply_positions(self, counter: int, cx: int, cy: int) -> None:
-        values = []
-        for index, sub in self.tpdo1.objects:
-            values.append(self._tpdo_value(index, cx, cy))
-        self.tpdo1.codec.pack_into(self.tpdo1_msg.data, 0, *values)
+        if self._tpdo1_positions == "xy":  # the layout that fits the bus: no per-object lookups
+            self.tpdo1.codec.pack_into(self.tpdo1_msg.data, 0, cx, cy)
+        elif self._tpdo1_positions == "yx":
+            self.tpdo1.codec.pack_into(self.tpdo1_msg.data, 0, cy, cx)
+        else:  # whatever else the master mapped
+            self.tpdo1.codec.pack_into(self.tpdo1_msg.data, 0,
+                                       *[self._tpdo_value(index, cx, cy) for index, _ in self.tpdo1.objects])
         self._send(self.tpdo1_msg)
 
     def _tpdo_value(self, index: int, cx: int, cy: int) -> int:

@@ -132,6 +132,8 @@ class Cia402Link:
                                      data=bytearray(self.rpdo1.length))
         self.rpdo2_msg = can.Message(arbitration_id=self.rpdo2.cob_id, is_extended_id=False,
                                      data=bytearray(self.rpdo2.length))
+        self._torques_swapped = self.rpdo1.index_of(o.TARGET_TORQUE) == 1
+        self._pack_torques = self.rpdo1.codec.pack_into
         self._x_at = self.tpdo1.index_of(o.POSITION_ACTUAL)
         self._y_at = self.tpdo1.index_of(o.POSITION_ACTUAL + o.AXIS_OFFSET)
         self.own_ids = {o.SYNC_ID, o.NMT, self.rpdo1.cob_id, self.rpdo2.cob_id, o.SDO_RX + self.node_id}
@@ -251,17 +253,15 @@ class Cia402Link:
             self.counters["clamped_commands"] += 1
         tx = o.volts_to_per_mille(ux, self.volts_at_rated)
         ty = o.volts_to_per_mille(uy, self.volts_at_rated)
-        values = [0] * len(self.rpdo1.objects)
-        values[self._torque_at(0)], values[self._torque_at(1)] = tx, ty
-        self.rpdo1.codec.pack_into(self.rpdo1_msg.data, 0, *values)
+        if self._torques_swapped:  # the layout this link wrote: both torques, nothing else
+            self._pack_torques(self.rpdo1_msg.data, 0, ty, tx)
+        else:
+            self._pack_torques(self.rpdo1_msg.data, 0, tx, ty)
         try:
             self.bus.send(self.rpdo1_msg)
         except (can.CanError, OSError) as exc:
             raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
         return o.per_mille_to_volts(tx, self.volts_at_rated), o.per_mille_to_volts(ty, self.volts_at_rated)
-
-    def _torque_at(self, axis: int) -> int:
-        return self.rpdo1.index_of(o.axis_index(o.TARGET_TORQUE, axis))
 
     # -- session ---------------------------------------------------------------------------------------
     def send_command(self, command: int) -> None:
