@@ -31,6 +31,7 @@ from hilservo.links import (CLAMP_V, DISABLE, ESTOP, FAULT_RESET, FOLLOWING_ERRO
                             receive_reply)
 
 STALE_SLACK_S = 20e-6
+MAX_UNANSWERED = 4  # a drive that misses more SYNCs than this in a row has lost them, not delayed them
 WALK_STEP_TIMEOUT_S = 2.0
 SDO_TIMEOUT_S = 1.0  # the library's 0.3 s is short for a paused host or an emulated CPU (the vcan VM)
 
@@ -56,6 +57,9 @@ class Cia402Link:
         self.tpdo1 = self.tpdo2 = self.rpdo1 = self.rpdo2 = None
         self.cycling = False  # between the walk up and stop(): an axis leaving Operation enabled ends the run
         self._sent_at = 0.0
+        self._last_counter = None
+        self._unanswered = 0  # SYNCs sent whose TPDO1 has not come (capped)
+        self._candidate = None  # a TPDO1 set aside: perhaps an older SYNC's late reply
         self._take = self._positions  # bound once: the cycle allocates no method object
 
     def silent_for(self) -> float:
@@ -214,34 +218,55 @@ class Cia402Link:
             if code:
                 self.emergency = code
                 raise DriveFault(self._emcy_text(code))
-        elif fid == self.tpdo1.cob_id:
+        elif fid == self.tpdo1.cob_id:  # a reply that came after its cycle gave up waiting
             self.counters["stale_encoder"] += 1
+            self._unanswered = max(self._unanswered - 1, 0)
 
     def sync(self, counter: int, timeout_s: float | None = None):
         try:
-            return self._sync(self.enc_timeout if timeout_s is None else timeout_s)
+            return self._sync(counter, self.enc_timeout if timeout_s is None else timeout_s)
         except (can.CanError, OSError) as exc:
             raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
 
-    def _sync(self, timeout_s: float):
+    def _sync(self, counter: int, timeout_s: float):
+        if self._last_counter is not None:  # the loop's slots (strict real time skips the ones it missed)
+            self.k += (counter - self._last_counter) % 256 or 1
+        self._last_counter = counter
         self.sync_msg.data[0] = self.k % o.SYNC_OVERFLOW + 1
-        self.k += 1
         self._sent_at = time.time()
         self.bus.send(self.sync_msg)
+        self._unanswered = min(self._unanswered + 1, MAX_UNANSWERED)
+        self._candidate = None
         reply = receive_reply(self.bus.recv, timeout_s, self.spin, self._take)
+        if reply is None and self._candidate is not None:  # no second reply came: the one we had was ours
+            reply, self._unanswered = self._candidate, 0
         if reply is None:
             self.counters["encoder_timeouts"] += 1
         return reply
 
     def _positions(self, msg: can.Message):
-        """Both positions if ``msg`` is the TPDO1 answering this SYNC; any other frame is handled and None."""
+        """Both positions if ``msg`` is the TPDO1 answering this SYNC; any other frame is handled and None.
+
+        A TPDO1 has no cycle counter. The drive answers every SYNC with one TPDO1, in order, so the link
+        counts the SYNCs still unanswered. After a drive stalled past a timeout, the late reply to the
+        older SYNC comes first: it is set aside, and the next TPDO1 is this SYNC's. If no second one comes
+        (the older SYNC was lost), the one set aside was this SYNC's after all. A TPDO1 received before
+        this SYNC went out (kernel timestamp) is an old reply in any case."""
         tpdo = self.tpdo1
         if msg.arbitration_id == tpdo.cob_id and msg.dlc == tpdo.length and not msg.is_extended_id:
             self.last_drive_frame = time.perf_counter()
             if msg.timestamp and msg.timestamp < self._sent_at - STALE_SLACK_S:
                 self.counters["stale_encoder"] += 1  # received before this SYNC went out: an old reply
+                self._unanswered = max(self._unanswered - 1, 1)
                 return None
             values = tpdo.codec.unpack_from(msg.data)
+            if self._candidate is not None:
+                self.counters["stale_encoder"] += 1  # the one set aside answered an older SYNC
+            if self._unanswered > 1:
+                self._unanswered -= 1
+                self._candidate = (values[self._x_at], values[self._y_at])
+                return None
+            self._unanswered = 0
             return values[self._x_at], values[self._y_at]
         self._other(msg)
         return None
