@@ -17,7 +17,7 @@ from firmware_sim.scenario import builtin_scenario_path, experiment_scenario, lo
 from firmware_sim.truth import TruthWriter
 from hilservo import realtime
 from hilservo.configcheck import load_toml
-from hilservo.cliutil import UsageError, add_bus_arguments, bus_spec, run_main
+from hilservo.cliutil import UsageError, add_bus_arguments, add_profile_arguments, bus_spec, profile_of, run_main
 from hilservo.protocol import default_protocol
 from hilservo.transport import BusError, open_bus
 
@@ -42,13 +42,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--sync-timeout-ms", type=float, default=None,
                     help="paced clock: fault when the drive ran this long without a SYNC (override the "
                          "scenario's drive.paced_sync_timeout_s; default 500 ms)")
-    ap.add_argument("--profile", choices=("dbc", "cia402"), default="dbc",
-                    help="dbc (default): the frames of dbc/hilservo.dbc; cia402: a CANopen CiA 402 device in "
-                         "cyclic synchronous torque (EDS dbc/hilservo_cia402.eds, README: CiA 402)")
-    ap.add_argument("--node-id", type=int, default=1, help="cia402: the CANopen node ID (1-127, default 1)")
-    ap.add_argument("--torque-scale-v", type=float, default=10.0,
-                    help="cia402: amplifier volts at 1000 per mille of rated torque (default 10; also object "
-                         "0x2000 in mV)")
+    add_profile_arguments(ap)  # the same options, help and checks as hilservo's
     ap.add_argument("--truth", help="write the ground-truth CSV here (one row per period)")
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds")
     ap.add_argument("--rt-priority", type=int, default=0,
@@ -91,10 +85,7 @@ def _serve(args) -> int:
         if not 1 <= args.sync_timeout_ms <= 3_600_000:
             raise UsageError(f"--sync-timeout-ms {args.sync_timeout_ms:g}: must be in [1, 3600000]")
         sc = dataclasses.replace(sc, paced_sync_timeout_s=args.sync_timeout_ms * 1e-3)
-    if not 1 <= args.node_id <= 127:
-        raise UsageError(f"--node-id {args.node_id}: must be in [1, 127]")
-    if not 0.1 <= args.torque_scale_v <= 65.0:
-        raise UsageError(f"--torque-scale-v {args.torque_scale_v:g}: must be in [0.1, 65]")
+    profile = profile_of(args)
     protocol = default_protocol()
     spec = bus_spec(args)
     bus = open_bus(spec)
@@ -104,7 +95,7 @@ def _serve(args) -> int:
         from hilservo.cia402.objects import SYNC_OVERFLOW
 
         drive = Drive(sc, truth.defer if truth else None, SYNC_OVERFLOW)
-        node = Cia402Node(bus, protocol, drive, clock, args.node_id, volts_at_rated=args.torque_scale_v)
+        node = Cia402Node(bus, protocol, drive, clock, profile.node_id, volts_at_rated=profile.volts_at_rated)
     else:
         drive = Drive(sc, truth.defer if truth else None, protocol.counter_modulo)
         node = DriveNode(bus, protocol, drive, clock)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -40,8 +41,7 @@ def cmd_robustness(args) -> int:
     base_runs = {}  # the paper_xy profile itself: every factor 1
     for point in plan.points:
         if point.sample == 0:
-            base_point = point.__class__(point.run, point.key, 0, ones, point.base, point.controller)
-            row, _ = run_point(base_point, plan.params, plan.identify)
+            row, _ = run_point(dataclasses.replace(point, values=ones), plan.params, plan.identify)
             base_runs.setdefault(point.base.set, {})[point.controller] = row
     result = robustness.analyse(record["rows"], names, base_runs)
     text = robustness.format_markdown(result, result[0]["profiles"] if result else 0)
