@@ -15,11 +15,11 @@ from firmware_sim.drive import FAULT, Drive
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import builtin_scenario_path, experiment_scenario, load_scenario
 from firmware_sim.truth import TruthWriter
-from hilservo import realtime
-from hilservo.configcheck import load_toml
-from hilservo.cliutil import UsageError, add_bus_arguments, add_profile_arguments, bus_spec, profile_of, run_main
-from hilservo.protocol import default_protocol
-from hilservo.transport import BusError, open_bus
+from hilservo.rt import scheduling as realtime
+from hilservo.config import load_toml
+from hilservo.cli.args import UsageError, add_bus_arguments, add_profile_arguments, bus_spec, profile_of, run_main
+from hilservo.bus.protocol import default_protocol
+from hilservo.bus.transport import BusError, open_bus
 
 
 def parser() -> argparse.ArgumentParser:
@@ -105,7 +105,7 @@ def _serve(args) -> int:
         node.on_state_change = lambda: truth.flush_now() if drive.state == FAULT else None
     signal.signal(signal.SIGTERM, lambda *_: node.stop())
     signal.signal(signal.SIGINT, lambda *_: node.stop())
-    # a child of hilservo demo/run gets SIGHUP when its parent dies (PR_SET_PDEATHSIG, hilservo.processes)
+    # a child of hilservo demo/run gets SIGHUP when its parent dies (PR_SET_PDEATHSIG, hilservo.rig.processes)
     signal.signal(signal.SIGHUP, lambda *_: node.lose_master())
     rt = realtime.enter(args.rt_priority, None if args.cpu < 0 else args.cpu)
     print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}, "

@@ -30,8 +30,8 @@ import can
 
 from firmware_sim.drive import ENABLED, FAULT, INTERNAL, WATCHDOG, Drive
 from firmware_sim.syncclock import SyncClock
-from hilservo.pacing import PauseMeter
-from hilservo.protocol import Protocol
+from hilservo.rt.pacing import PauseMeter
+from hilservo.bus.protocol import Protocol
 
 HEARTBEAT_S = 0.1
 SERVICE_BUDGET_S = 0.0001  # paced: a SYNC served later than this after its receipt was the emulator's stall

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from firmware_sim.plant import AxisParams
-from hilservo.configcheck import ConfigError, Field, check_table, load_toml
+from hilservo.config import ConfigError, Field, check_table, load_toml
 
 SCHEMA = "hilservo-scenario/1"
 

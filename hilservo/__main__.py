@@ -1,5 +1,5 @@
 import sys
 
-from hilservo.cli import main
+from hilservo.cli.main import main
 
 sys.exit(main())

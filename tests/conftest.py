@@ -3,7 +3,7 @@ import random
 
 import pytest
 
-from hilservo.transport import LOCAL_GROUP, BusSpec
+from hilservo.bus.transport import LOCAL_GROUP, BusSpec
 
 
 @pytest.fixture

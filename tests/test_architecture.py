@@ -21,7 +21,7 @@ def test_controllers_are_transport_free():
         for name in imports(path):
             assert not (name == "can" or name.startswith("can.") or "transport" in name or "links" in name
                         or name.startswith("firmware_sim")), f"{path.name} imports {name}"
-    for module in ("zpetc", "trajectory", "indexes"):
+    for module in ("controllers/zpetc", "motion/trajectory", "analysis/indexes"):
         for name in imports(ROOT / "hilservo" / f"{module}.py"):
             assert name != "can" and not name.startswith("firmware_sim"), f"{module} imports {name}"
 
@@ -33,8 +33,8 @@ def test_plant_and_drive_are_pure():
 
 
 def test_firmware_sim_never_imports_the_controller():
-    controller_side = ("hilservo.controllers", "hilservo.runner", "hilservo.zpetc", "hilservo.trajectory",
-                       "hilservo.session", "hilservo.experiment", "hilservo.links", "hilservo.bench")
+    controller_side = ("hilservo.controllers", "hilservo.loop.cycle", "hilservo.controllers.zpetc", "hilservo.motion.trajectory",
+                       "hilservo.rig.runs", "hilservo.rig.experiment", "hilservo.loop.links", "hilservo.verify.bench_cycle")
     for path in (ROOT / "firmware_sim").glob("*.py"):
         for name in imports(path):
             assert not name.startswith(controller_side), f"{path.name} imports {name}"

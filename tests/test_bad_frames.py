@@ -7,8 +7,8 @@ from hypothesis import strategies as st
 from firmware_sim.drive import ENABLED, Drive
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import default_scenario
-from hilservo.links import BusLink
-from hilservo.protocol import default_protocol
+from hilservo.loop.links import BusLink
+from hilservo.bus.protocol import default_protocol
 
 P = default_protocol()
 

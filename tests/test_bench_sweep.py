@@ -1,6 +1,6 @@
 """hilservo bench --sweep: its figures are computed from the runs it made (speed goals live in the README)."""
 
-from hilservo.sweep.bench import bench_sweep, format_bench_sweep
+from hilservo.verify.bench_sweep import bench_sweep, format_bench_sweep
 
 
 def test_bench_sweep_reports_both_worker_counts_and_the_per_run_overhead():

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hilservo.cia402 import codec, dbcgen
-from hilservo.cia402.bench import bench_codec
+from hilservo.verify.bench_cia402 import bench_codec
 from hilservo.cia402.eds import eds_path
 
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from hilservo import faults_cia402
+from hilservo.verify import faults_cia402
 
 
 @pytest.mark.slow

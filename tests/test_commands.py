@@ -5,10 +5,10 @@ import sys
 
 import pytest
 
-from hilservo.links import STATE_DISABLED, STATE_ENABLED, STATE_FAULT, BusLink, DriveFault
-from hilservo.processes import start_drive
-from hilservo.protocol import default_protocol
-from hilservo.transport import open_bus
+from hilservo.loop.links import STATE_DISABLED, STATE_ENABLED, STATE_FAULT, BusLink, DriveFault
+from hilservo.rig.processes import start_drive
+from hilservo.bus.protocol import default_protocol
+from hilservo.bus.transport import open_bus
 
 
 def cli(spec, *args):

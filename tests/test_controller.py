@@ -8,7 +8,7 @@ from scipy import signal
 
 from hilservo.controllers import AxisNominal, PdZpetcAxis, VelocityEstimator, XYController
 from hilservo.controllers.base import PAPER_NOMINAL
-from hilservo.trajectory import circle
+from hilservo.motion.trajectory import circle
 
 T = 0.0004
 

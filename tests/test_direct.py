@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from firmware_sim.scenario import default_scenario
-from hilservo.experiment import ControllerConfig
-from hilservo.session import run_direct
+from hilservo.rig.experiment import ControllerConfig
+from hilservo.rig.runs import run_direct
 
 
 @pytest.fixture(scope="module")
@@ -70,11 +70,11 @@ def test_direct_runs_are_deterministic():
 def test_a_non_finite_command_is_never_sent(tmp_path):
     """A control law that returns NaN stops the run at that cycle with the reason; the drive never sees
     the value (no BAD_COMMAND), ends DISABLED, and the log keeps every cycle before it."""
-    from hilservo.experiment import build_controller, paper_circle
-    from hilservo.links import DirectLink
-    from hilservo.protocol import default_protocol
-    from hilservo.runner import run_cycles
-    from hilservo.signal_log import SignalLog
+    from hilservo.rig.experiment import build_controller, paper_circle
+    from hilservo.loop.links import DirectLink
+    from hilservo.bus.protocol import default_protocol
+    from hilservo.loop.cycle import run_cycles
+    from hilservo.loop.signal_log import SignalLog
     from firmware_sim.drive import DISABLED, Drive
 
     traj = paper_circle()
@@ -96,11 +96,11 @@ def test_ctrl_c_is_a_controlled_stop():
     import signal as sig
 
     from firmware_sim.drive import DISABLED, Drive
-    from hilservo.experiment import build_controller, paper_circle
-    from hilservo.links import DirectLink
-    from hilservo.protocol import default_protocol
-    from hilservo.runner import STOP_S, STOP_SETTLE_CYCLES, run_cycles
-    from hilservo.signal_log import INDEX, SignalLog
+    from hilservo.rig.experiment import build_controller, paper_circle
+    from hilservo.loop.links import DirectLink
+    from hilservo.bus.protocol import default_protocol
+    from hilservo.loop.cycle import STOP_S, STOP_SETTLE_CYCLES, run_cycles
+    from hilservo.loop.signal_log import INDEX, SignalLog
 
     traj = paper_circle()
     ctl = build_controller(ControllerConfig(name="arc"), traj)

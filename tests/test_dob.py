@@ -11,10 +11,10 @@ from hilservo.controllers import AxisNominal
 from hilservo.controllers.base import PAPER_NOMINAL
 from hilservo.controllers.dob import DobAxis, q_filter
 from hilservo.controllers.pd import PdZpetcAxis
-from hilservo.experiment import ControllerConfig
-from hilservo.session import run_direct
-from hilservo.stability import dob_closed_loop_poles, dob_condition5_margin, dob_condition6_holds
-from hilservo.trajectory import circle
+from hilservo.rig.experiment import ControllerConfig
+from hilservo.rig.runs import run_direct
+from hilservo.paper.stability import dob_closed_loop_poles, dob_condition5_margin, dob_condition6_holds
+from hilservo.motion.trajectory import circle
 
 T = 0.0004
 J, B = PAPER_NOMINAL["x"]
@@ -61,7 +61,7 @@ def test_dob_estimates_a_constant_disturbance(tmp_path):
     """With Q(0) = 1 a constant force is estimated exactly once the table is at rest: d_hat -> d (and
     u = mu - d_hat cancels it), on a frictionless axis."""
     from firmware_sim.scenario import Event
-    from hilservo.signal_log import INDEX, SignalLog
+    from hilservo.loop.signal_log import INDEX, SignalLog
 
     sc = dataclasses.replace(_ideal(), events=(Event(0.0, 0, "disturbance", 1.5), Event(0.0, 1, "disturbance", -1.0)))
     s = run_direct(ControllerConfig(name="dob", friction_compensation=False), sc, circle(T, dwell_s=0.6), tmp_path)

@@ -9,11 +9,11 @@ import time
 
 import numpy as np
 
-from hilservo.signal_log import SignalLog
+from hilservo.loop.signal_log import SignalLog
 
 CHILD = textwrap.dedent("""
     import sys, time
-    from hilservo.signal_log import SignalLog
+    from hilservo.loop.signal_log import SignalLog
     log = SignalLog(10000, sys.argv[1])
     for k in range(10000):
         log.data[k] = (k,) + (float(k),) * (log.data.shape[1] - 1)
@@ -43,9 +43,9 @@ def test_truth_file_is_flushed_while_running(tmp_path, local_bus):
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
     try:
         assert "ready" in proc.stdout.readline()
-        from hilservo.links import BusLink
-        from hilservo.protocol import default_protocol
-        from hilservo.transport import open_bus
+        from hilservo.loop.links import BusLink
+        from hilservo.bus.protocol import default_protocol
+        from hilservo.bus.transport import open_bus
         bus = open_bus(local_bus)
         link = BusLink(bus, default_protocol(), 2.0)
         link.start()
@@ -65,7 +65,7 @@ def test_truth_file_is_flushed_while_running(tmp_path, local_bus):
 
 
 def test_a_truth_file_cut_mid_line_by_a_kill_reads_up_to_its_last_whole_row(tmp_path):
-    from hilservo.summary import read_truth
+    from hilservo.analysis.summary import read_truth
 
     path = tmp_path / "truth.csv"
     for cut in ("2,1,0.00", "2,1,0.0008,ENAB"):  # killed mid-row: a field short, or a field cut

@@ -9,13 +9,13 @@ import pytest
 
 from firmware_sim.milling import EndMill, MillingForce
 from firmware_sim.scenario import default_scenario
-from hilservo import paper
-from hilservo.claims import check
-from hilservo.configcheck import ConfigError
-from hilservo.experiment import SETS, builtin_experiment, builtin_experiment_path, load_experiment
-from hilservo.signal_log import SignalLog
-from hilservo.table import run_experiment, run_table
-from hilservo.trajectory import tangent_circle
+from hilservo.paper import results as paper
+from hilservo.paper.claims import check
+from hilservo.config import ConfigError
+from hilservo.rig.experiment import SETS, builtin_experiment, builtin_experiment_path, load_experiment
+from hilservo.loop.signal_log import SignalLog
+from hilservo.paper.tables import run_experiment, run_table
+from hilservo.motion.trajectory import tangent_circle
 
 
 @pytest.fixture(scope="module")

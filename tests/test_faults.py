@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from hilservo import faults
+from hilservo.verify import faults
 
 
 MODES = ["paced", "realtime"]  # paced: the fault logic decides; realtime: strict wall clock, wide margins
@@ -74,7 +74,7 @@ def test_estop_from_another_process_disables_the_drive_at_once(local_bus, tmp_pa
 def _frame_fault_spec(local_bus):
     import random
 
-    from hilservo.transport import LOCAL_GROUP, BusSpec
+    from hilservo.bus.transport import LOCAL_GROUP, BusSpec
 
     port = local_bus.options["port"]
     return lambda: BusSpec("udp_multicast", LOCAL_GROUP, {"port": port + random.randint(1, 50)}, "test")
@@ -95,7 +95,7 @@ def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, 
     assert counts["dropped"] + counts["late"] + counts["duplicated"] > 50
     assert bad["commands"] == {**bad["commands"], "not_the_controllers": 0, "unmatched": 0,
                                "changed_without_command": 0}
-    from hilservo.protocol import default_protocol
+    from hilservo.bus.protocol import default_protocol
 
     p = default_protocol()
     none = {"dropped": 0, "late": 0, "duplicated": 0}
@@ -145,7 +145,7 @@ def test_soft_travel_limit_with_the_processes(local_bus, tmp_path):
     first SYNC past it and zeroes its outputs."""
     import json
 
-    from hilservo.summary import read_truth
+    from hilservo.analysis.summary import read_truth
 
     scenario = _scenario_file(tmp_path)
     text = open(scenario).read().replace("travel_min_m = -0.25", "travel_min_m = -0.005", 1)
@@ -170,13 +170,13 @@ def test_ctrl_c_with_the_processes_is_a_controlled_stop_with_complete_results(lo
     import sys
     import time
 
-    from hilservo.summary import read_truth
+    from hilservo.analysis.summary import read_truth
 
     margins = faults.STRICT_CONTROLLER_ARGS if mode == "realtime" else []
     proc = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--mode", mode, "--seconds", "10",
                              "--out", str(tmp_path / "ctl"), *local_bus.cli_args(), *margins],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    from hilservo.processes import start_drive
+    from hilservo.rig.processes import start_drive
 
     drive = start_drive(local_bus, None, mode, tmp_path / "truth.csv", None,
                         faults.STRICT_DRIVE_ARGS if mode == "realtime" else [])
@@ -187,7 +187,7 @@ def test_ctrl_c_with_the_processes_is_a_controlled_stop_with_complete_results(lo
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         _, drive_out, _ = drive.stop()
-    from hilservo.processes import drive_report
+    from hilservo.rig.processes import drive_report
     assert proc.returncode == 1 and "Traceback" not in stderr
     assert "controlled stop" in stdout
     s = json.loads((tmp_path / "ctl" / "summary.json").read_text())
@@ -208,10 +208,10 @@ def test_commands_move_the_table_only_when_enabled(local_bus):
     fault ENABLE is refused until FAULT_RESET (tests/test_commands.py has the e-stop half)."""
     import can
 
-    from hilservo.links import STATE_DISABLED, BusLink
-    from hilservo.processes import drive_report, start_drive
-    from hilservo.protocol import default_protocol
-    from hilservo.transport import open_bus
+    from hilservo.loop.links import STATE_DISABLED, BusLink
+    from hilservo.rig.processes import drive_report, start_drive
+    from hilservo.bus.protocol import default_protocol
+    from hilservo.bus.transport import open_bus
 
     p = default_protocol()
     drive = start_drive(local_bus, None, "realtime", None)
@@ -241,11 +241,11 @@ def test_garbage_frames_on_the_bus_do_not_change_the_control(local_bus, tmp_path
 
     import can
 
-    from hilservo.experiment import ControllerConfig
-    from hilservo.protocol import default_protocol
-    from hilservo.session import demo, run_direct
-    from hilservo.signal_log import SignalLog
-    from hilservo.transport import open_bus
+    from hilservo.rig.experiment import ControllerConfig
+    from hilservo.bus.protocol import default_protocol
+    from hilservo.rig.runs import demo, run_direct
+    from hilservo.loop.signal_log import SignalLog
+    from hilservo.bus.transport import open_bus
 
     p = default_protocol()
     direct_dir = tmp_path / "direct"

@@ -15,8 +15,8 @@ import time
 import numpy as np
 import pytest
 
-from hilservo import faults
-from hilservo.summary import read_truth
+from hilservo.verify import faults
+from hilservo.analysis.summary import read_truth
 
 T = 0.0004
 

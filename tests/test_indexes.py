@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from hilservo.indexes import indexes
+from hilservo.analysis.indexes import indexes
 
 
 def test_sine_error_and_alternating_command():
@@ -30,7 +30,7 @@ def test_cu_uses_increments_over_n():
 def _log(e_x):
     import numpy as np
 
-    from hilservo.signal_log import COLUMNS, INDEX
+    from hilservo.loop.signal_log import COLUMNS, INDEX
 
     n = e_x.size
     data = np.zeros((n, len(COLUMNS)))
@@ -46,7 +46,7 @@ def _log(e_x):
 def test_stability_sees_a_growing_oscillation_and_not_a_decaying_transient():
     import numpy as np
 
-    from hilservo.summary import axis_indexes, stability
+    from hilservo.analysis.summary import axis_indexes, stability
 
     t = np.arange(3750) * 0.0004
     growing = 3e-6 * np.exp(2.8 * t) * np.sin(2 * np.pi * 19 * t)  # 3 -> 200 um in 1.5 s

@@ -13,11 +13,11 @@ import pytest
 from firmware_sim import drive as D
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import default_scenario
-from hilservo.experiment import ControllerConfig, build_controller, paper_circle
-from hilservo.links import DirectLink
-from hilservo.protocol import default_protocol
-from hilservo.runner import run_cycles
-from hilservo.signal_log import INDEX, SignalLog
+from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.loop.links import DirectLink
+from hilservo.bus.protocol import default_protocol
+from hilservo.loop.cycle import run_cycles
+from hilservo.loop.signal_log import INDEX, SignalLog
 
 T = 0.0004
 P = default_protocol()
@@ -218,8 +218,8 @@ def test_controller_loop_re_anchors_after_a_pause_when_paced_and_skips_slots_whe
 def test_the_applied_commands_check_tells_a_coast_from_a_wrong_command():
     """tools/fault-matrix's check (faults.applied_commands_check) on made-up records: it must catch a stale
     command and an output that changed without one, and accept the hold's expiry in a long cycle."""
-    from hilservo import faults
-    from hilservo.signal_log import COLUMNS
+    from hilservo.verify import faults
+    from hilservo.loop.signal_log import COLUMNS
 
     n = 8
     sig = np.zeros((n, len(COLUMNS)))

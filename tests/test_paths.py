@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hilservo.configcheck import ConfigError
-from hilservo.experiment import builtin_experiment_path, load_experiment
-from hilservo.paths import ProfileLimits, load_path
-from hilservo.paths.gcode import load_gcode
-from hilservo.table import run_experiment
+from hilservo.config import ConfigError
+from hilservo.rig.experiment import builtin_experiment_path, load_experiment
+from hilservo.motion import ProfileLimits, load_path
+from hilservo.motion.gcode import load_gcode
+from hilservo.paper.tables import run_experiment
 
 ROOT = Path(__file__).resolve().parent.parent
 POCKET = ROOT / "examples" / "pocket.nc"
@@ -130,7 +130,7 @@ def test_an_experiment_file_reads_its_path_relative_to_itself(tmp_path):
 
 @pytest.mark.parametrize("controller", ["pd", "dob", "arc"])
 def test_the_shipped_part_runs_with_each_controller(controller):
-    from hilservo.experiment import builtin_experiment
+    from hilservo.rig.experiment import builtin_experiment
 
     s = run_experiment(builtin_experiment(2), controller, "direct", traj=load_path(POCKET))
     assert s["completed"] and s["stable"], s["stability"]
@@ -143,7 +143,7 @@ def test_a_part_program_through_the_processes_is_bit_identical_to_direct(local_b
     in-process run does."""
     import json
 
-    from hilservo.signal_log import INDEX, SignalLog
+    from hilservo.loop.signal_log import INDEX, SignalLog
 
     part = tmp_path / "small.nc"
     part.write_text("G21 G90\nG1 X5 F3000\nG3 X5 Y5 R2.5\nG2 X0 Y0 I-2.5 J-2.5\n")

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hilservo import plugins
-from hilservo.experiment import ControllerConfig, build_controller, paper_circle
-from hilservo.plugins import PluginError
-from hilservo.session import demo, run_direct
-from hilservo.signal_log import INDEX, SignalLog
+from hilservo.controllers import plugins
+from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.controllers.plugins import PluginError
+from hilservo.rig.runs import demo, run_direct
+from hilservo.loop.signal_log import INDEX, SignalLog
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "pd_feedforward.py"
@@ -34,10 +34,10 @@ class Law(PdFeedforward):
 
 def test_the_built_ins_are_registered_as_entry_points_and_build_as_before():
     names = {ep.name: ep.value for ep in importlib.metadata.entry_points(group=plugins.ENTRY_POINT_GROUP)}
-    assert names == {**names, "pd": "hilservo.plugins:pd", "dob": "hilservo.plugins:dob", "arc": "hilservo.plugins:arc"}
+    assert names == {**names, "pd": "hilservo.controllers.plugins:pd", "dob": "hilservo.controllers.plugins:dob", "arc": "hilservo.controllers.plugins:arc"}
     for name in ("pd", "dob", "arc"):  # by name, and by module:NAME, the very same run
         a = run_direct(ControllerConfig(name=name))
-        b = run_direct(ControllerConfig(name=f"hilservo.plugins:{name}"))
+        b = run_direct(ControllerConfig(name=f"hilservo.controllers.plugins:{name}"))
         assert a["axes"] == b["axes"]
 
 

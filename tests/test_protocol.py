@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_sim import drive
-from hilservo.protocol import DBC_PATH, Protocol, ProtocolError, default_protocol
+from hilservo.bus.protocol import DBC_PATH, Protocol, ProtocolError, default_protocol
 
 DB = cantools.database.load_file(str(DBC_PATH))
 P = default_protocol()

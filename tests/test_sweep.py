@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hilservo.configcheck import ConfigError
-from hilservo.sweep import paths
+from hilservo.config import ConfigError
+from hilservo.sweep import params as paths
 from hilservo.sweep.spec import Base, Param, parse_spec
 
 WN = [100, 200, 300, 400, 500, 700, 900]

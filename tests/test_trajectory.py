@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.integrate import cumulative_trapezoid
 
-from hilservo.trajectory import _smoothstep7, circle, repeated, velocity_reversals
+from hilservo.motion.trajectory import _smoothstep7, circle, repeated, velocity_reversals
 
 
 def test_circle_matches_the_papers_figure_5():

@@ -14,12 +14,12 @@ import cantools
 import numpy as np
 import pytest
 
-from hilservo.experiment import ControllerConfig
-from hilservo.processes import start_drive
-from hilservo.protocol import DBC_PATH, default_protocol
-from hilservo.session import demo, run_direct, run_on_bus
-from hilservo.signal_log import INDEX, SignalLog
-from hilservo.transport import BusSpec, interface_is_up
+from hilservo.rig.experiment import ControllerConfig
+from hilservo.rig.processes import start_drive
+from hilservo.bus.protocol import DBC_PATH, default_protocol
+from hilservo.rig.runs import demo, run_direct, run_on_bus
+from hilservo.loop.signal_log import INDEX, SignalLog
+from hilservo.bus.transport import BusSpec, interface_is_up
 
 pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not interface_is_up("vcan0"), reason="needs vcan0 up (tools/setup-vcan or "
@@ -161,8 +161,8 @@ def test_a_cia402_run_over_vcan0_decodes_with_the_generated_dbc(tmp_path):
     from hilservo import PERIOD_S
     from hilservo.cia402 import dbcgen
     from hilservo.cia402.eds import eds_path
-    from hilservo.profiles import Profile
-    from hilservo.trajectory import circle
+    from hilservo.loop.profiles import Profile
+    from hilservo.motion.trajectory import circle
 
     if shutil.which("candump") is None:
         pytest.skip("candump (can-utils) not installed")

@@ -7,8 +7,8 @@ from scipy import signal
 from hilservo.controllers.base import PAPER_NOMINAL
 from hilservo.controllers.pd import pd_gains
 from hilservo.controllers import AxisNominal
-from hilservo.trajectory import circle
-from hilservo.zpetc import design_for_pd, plant_zoh
+from hilservo.motion.trajectory import circle
+from hilservo.controllers.zpetc import design_for_pd, plant_zoh
 
 T = 0.0004
 

@@ -27,7 +27,7 @@ import canopen
 from hilservo.cia402 import codec
 from hilservo.cia402 import objects as o
 from hilservo.cia402.eds import eds_path
-from hilservo.links import (CLAMP_V, DISABLE, ESTOP, FAULT_RESET, FOLLOWING_ERROR, DriveFault, LinkError,
+from hilservo.loop.links import (CLAMP_V, DISABLE, ESTOP, FAULT_RESET, FOLLOWING_ERROR, DriveFault, LinkError,
                             receive_reply)
 
 STALE_SLACK_S = 20e-6

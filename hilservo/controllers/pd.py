@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from hilservo.controllers.base import AxisNominal
-from hilservo.zpetc import Zpetc, design_for_pd, pd_discrete
+from hilservo.controllers.zpetc import Zpetc, design_for_pd, pd_discrete
 
 
 def pd_gains(nominal: AxisNominal, wn: float) -> tuple[float, float]:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hilservo.plots import _pyplot
+from hilservo.analysis.plots import _pyplot
 
 INDEXES = (("e_max_um", "e_M (um)"), ("l2_e_um", "L2[e] (um)"), ("l2_u_v", "L2[u] (V)"), ("c_u", "c_u"))
 

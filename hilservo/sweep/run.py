@@ -36,8 +36,8 @@ class SweepError(Exception):
 def _init_worker() -> None:
     """A pool process: Ctrl-C is the parent's to handle; die with the parent; kernels loaded now."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from hilservo import runner
-    from hilservo.processes import _LIBC, PR_SET_PDEATHSIG
+    from hilservo.loop import cycle as runner
+    from hilservo.rig.processes import _LIBC, PR_SET_PDEATHSIG
 
     runner.CATCH_SIGINT = False
 

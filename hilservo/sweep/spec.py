@@ -20,7 +20,7 @@
     friction = { factor = [0.7, 1.3], paths = ["scenario.axes.both.coulomb_friction_v",
                                                 "scenario.axes.both.stiction_v"] }
 
-A parameter's name is its dotted path (``hilservo.sweep.paths``) or, with ``paths``, a column name for
+A parameter's name is its dotted path (``hilservo.sweep.params``) or, with ``paths``, a column name for
 several paths set together. ``factor`` values multiply the base experiment's own value (on ``both``, each
 axis's own); the column then holds the factor. Every point of the grid runs with every draw of the sample.
 """
@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from hilservo import __version__
-from hilservo.configcheck import ConfigError, Field, check_table, load_toml
-from hilservo.sweep import paths
+from hilservo.config import ConfigError, Field, check_table, load_toml
+from hilservo.sweep import params as paths
 
 SCHEMA = "hilservo-sweep/1"
 TOP_FIELDS = {
@@ -214,7 +214,7 @@ def parse_spec(data: dict, src: str = "<sweep>", spec_dir: Path = Path(".")) -> 
                                                                         "controllers")}, TOP_FIELDS, top=True)
     bases = _bases(src, data, top, spec_dir)
     controllers = _controllers(src, data)
-    from hilservo.plugins import PluginError
+    from hilservo.controllers.plugins import PluginError
 
     for base in bases:
         for ctl in controllers:

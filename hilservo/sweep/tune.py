@@ -19,8 +19,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from hilservo import paper
-from hilservo.configcheck import ConfigError
+from hilservo.paper import results as paper
+from hilservo.config import ConfigError
 from hilservo.sweep.spec import Base, Param, Point
 from hilservo.sweep.worker import run_point
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 import os
 import time
 
-from hilservo.session import run_direct_signals
-from hilservo.sweep import paths
+from hilservo.rig.runs import run_direct_signals
+from hilservo.sweep import params as paths
 
 AXIS_KEYS = (("e_max_um", "e_max_um"), ("l2_e_um", "l2_e_um"), ("l2_u_v", "l2_u_v"), ("c_u", "c_u"))
 
@@ -65,7 +65,7 @@ def warm() -> int:
     """Load the compiled plant kernel, the imports and the ZPETC design's code paths once (a worker's
     first run would pay 40 ms for them)."""
     from firmware_sim.plant import AxisParams, AxisPlant
-    from hilservo.experiment import ControllerConfig, build_controller, paper_circle
+    from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 
     AxisPlant(AxisParams(1.0, 1.0, 0.0, 0.0))
     for name in ("pd", "dob", "arc"):

@@ -1,0 +1,219 @@
+"""``summary.json``: per-axis indexes, timing and provenance of one run (keys stable from v0.1)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from hilservo.analysis.indexes import indexes
+from hilservo.loop.signal_log import INDEX
+
+SATURATION_V = 9.99
+STABLE_E_MAX_UM = 1000.0
+STABLE_SATURATED_FRACTION = 0.01
+# The growth test (``stability``): the peak |e| in windows of ENVELOPE_WINDOW_S, floored at ENVELOPE_FLOOR_UM
+# (the limit cycles of 1 um quantisation and stick-slip live below it), fitted as exp(g t) over the last
+# MOTION_SPAN_S of the motion and over the rest after it. g > GROWTH_LIMIT_PER_S, with the envelope at least
+# doubled over the span and rising from window to window (GROWTH_STEADY_SHARE of the steps: a transient, such
+# as a disturbance switched off, jumps once and then decays), is a growing oscillation: the run diverges,
+# whatever its errors so far.
+ENVELOPE_WINDOW_S = 0.05
+ENVELOPE_FLOOR_UM = 5.0
+MOTION_SPAN_S = 0.5
+GROWTH_LIMIT_PER_S = 1.0
+GROWTH_MIN_RATIO = 2.0
+GROWTH_STEADY_SHARE = 0.7
+
+
+PAUSE_HANDLING = {
+    "paced": "absorbed: the schedule re-anchored after each, the table advanced one period per SYNC",
+    "realtime": "not absorbed (strict real time): the slots were skipped while the table moved in wall time",
+    "lockstep": "none measured (lockstep: the table advances one period per SYNC)",
+    "direct": "none (in-process, no wall clock)",
+}
+
+
+def percentiles(values) -> dict:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(v, [50, 99])
+    return {"p50": round(float(p50), 2), "p99": round(float(p99), 2), "max": round(float(v.max()), 2)}
+
+
+def read_truth(path: Path | str, session: int | None = None) -> dict[str, np.ndarray]:
+    """The drive's truth CSV as columns (``state`` stays text); only ``session`` if given."""
+    with open(path, newline="") as fh:
+        text = fh.read()
+    if text and not text.endswith("\n"):  # a drive killed while writing leaves its last line cut short
+        text = text[: text.rfind("\n") + 1]
+    rows = list(csv.DictReader(io.StringIO(text)))
+    if session is not None:
+        rows = [r for r in rows if r["session"] == str(session)]
+    out: dict[str, np.ndarray] = {}
+    if not rows:
+        return out
+    for key in rows[0]:
+        if key == "state":
+            out[key] = np.array([r[key] for r in rows])
+        else:
+            out[key] = np.array([float(r[key]) if r[key] != "" else math.nan for r in rows])
+    return out
+
+
+def axis_indexes(data: np.ndarray) -> dict:
+    """Indexes per axis from the signal log rows: errors where the encoder was read, commands held
+    (zero-order) through cycles without a command, as the drive held them."""
+    ok = data[:, INDEX["enc_ok"]] == 1.0
+    out = {}
+    for axis in ("x", "y"):
+        e = data[ok, INDEX[f"e_{axis}_m"]]
+        u = data[:, INDEX[f"u_{axis}_v"]].copy()
+        if not np.isfinite(u).all():  # forward fill (rare gaps only)
+            for i in range(u.size):
+                if not math.isfinite(u[i]):
+                    u[i] = u[i - 1] if i else 0.0
+        out[axis] = {k: round(v, 4) for k, v in indexes(e, u).items()} if e.size else \
+            {"e_max_um": None, "l2_e_um": None, "l2_u_v": None, "c_u": None}
+    return out
+
+
+def envelope_growth(t: np.ndarray, e_um: np.ndarray, start: float, end: float) -> tuple[float, float, float, float]:
+    """(growth per second, first and last window's envelope in um, share of rising steps) of |e| between
+    ``start`` and ``end``: the least-squares slope of log(peak |e| per window), every peak floored at
+    ``ENVELOPE_FLOOR_UM``; the share counts the steps between windows not both at the floor."""
+    edges = np.arange(start, end - 0.5 * ENVELOPE_WINDOW_S, ENVELOPE_WINDOW_S)
+    centres, logs = [], []
+    for a in edges:
+        inside = (t >= a) & (t < a + ENVELOPE_WINDOW_S)
+        if np.any(inside):
+            centres.append(a + 0.5 * ENVELOPE_WINDOW_S)
+            logs.append(math.log(max(float(np.max(np.abs(e_um[inside]))), ENVELOPE_FLOOR_UM)))
+    if len(centres) < 3:
+        return 0.0, math.nan, math.nan, 0.0
+    slope = float(np.polyfit(centres, logs, 1)[0])
+    floor = math.log(ENVELOPE_FLOOR_UM)
+    steps = [b - a for a, b in zip(logs, logs[1:]) if max(a, b) > floor]
+    rising = sum(1 for d in steps if d > 0) / len(steps) if steps else 0.0
+    return slope, math.exp(logs[0]), math.exp(logs[-1]), rising
+
+
+def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "") -> dict:
+    """The run's verdict, and which test decided it: ``unstable`` (it did not complete, |e| reached 1 mm,
+    or a command sat at the +-10 V limit for over 1 % of the cycles), ``diverging`` (the error envelope
+    grows, over the last part of the motion or over the rest: see ``envelope_growth``), else ``stable``."""
+    out = {"verdict": "stable", "reason": "", "growth_per_s": None}
+    if not completed:
+        return {**out, "verdict": "unstable", "reason": f"did not complete: {reason}" if reason else "did not complete"}
+    for axis in ("x", "y"):
+        e_max = axes[axis]["e_max_um"]
+        if e_max is None or not e_max < STABLE_E_MAX_UM:
+            return {**out, "verdict": "unstable", "reason": f"{axis}: |e| reached {STABLE_E_MAX_UM:g} um"}
+        u = data[:, INDEX[f"u_{axis}_v"]]
+        share = float(np.mean(np.abs(u[np.isfinite(u)]) >= SATURATION_V))
+        if share > STABLE_SATURATED_FRACTION:
+            return {**out, "verdict": "unstable", "reason": f"{axis}: command saturated in {share:.1%} of the cycles"}
+    ok = data[:, INDEX["enc_ok"]] == 1.0
+    t = data[ok, INDEX["t_s"]]
+    moving = np.flatnonzero(np.diff(data[:, INDEX["yd_x_m"]]) != 0) if data.shape[0] > 1 else np.array([])
+    moving_y = np.flatnonzero(np.diff(data[:, INDEX["yd_y_m"]]) != 0) if data.shape[0] > 1 else np.array([])
+    last_move = max(moving.max(initial=-1), moving_y.max(initial=-1))
+    if t.size == 0 or last_move < 0:
+        return {**out, "reason": "no motion to judge"}
+    motion_end = float(data[last_move + 1, INDEX["t_s"]])
+    worst, judged = -math.inf, []
+    for axis in ("x", "y"):
+        e_um = data[ok, INDEX[f"e_{axis}_m"]] * 1e6
+        for span, a, b in (("the last part of the motion", max(motion_end - MOTION_SPAN_S, 0.0), motion_end),
+                           ("the rest", motion_end, float(t[-1]) + 1e-9)):
+            g, first, last, rising = envelope_growth(t, e_um, a, b)
+            worst = max(worst, g)
+            judged.append(f"{axis} {span} {g:+.2f}/s")
+            if g > GROWTH_LIMIT_PER_S and last >= GROWTH_MIN_RATIO * first and rising >= GROWTH_STEADY_SHARE:
+                return {"verdict": "diverging", "growth_per_s": round(g, 3),
+                        "reason": f"{axis}: the error envelope grows {g:.2f}/s over {span} "
+                                  f"({first:.1f} -> {last:.1f} um in {b - a:.2f} s)"}
+    return {**out, "growth_per_s": round(worst, 3), "reason": "no growing error envelope (" + ", ".join(judged) + ")"}
+
+
+
+def build(mode: str, controller: dict, transport: dict, data: np.ndarray, result, truth: dict | None = None,
+          realtime_report: dict | None = None, drive_report: dict | None = None) -> dict:
+    axes = axis_indexes(data)
+    col = lambda name: data[:, INDEX[name]]  # noqa: E731
+    timing = {
+        "cycles": int(data.shape[0]),
+        "cycles_with_encoder": int(np.sum(col("enc_ok") == 1.0)),
+        "period_error_us": percentiles(col("period_error_us")),
+        "enc_wait_us": percentiles(col("enc_wait_us")),
+        "compute_us": percentiles(col("compute_us")),
+        "overruns": int(result.link_counters.get("overruns", 0)),
+        "host_pauses": 0, "host_pause_max_ms": 0.0, "host_pause_total_ms": 0.0,
+        **(result.pauses or {}),
+        "realtime_factor": result.realtime_factor,
+        "pauses": PAUSE_HANDLING.get(mode, PAUSE_HANDLING["direct"]),
+    }
+    if truth:
+        on_time = truth["on_time"]
+        enabled = truth["state"] == "ENABLED"
+        drive_misses = int(np.sum((on_time == 0) & enabled))
+        timing["rtt_us"] = percentiles(truth["rtt_us"])
+        timing["rtt_source"] = "drive: SYNC received to DAC_COMMAND received, every cycle (truth.csv)"
+    else:
+        drive_misses = int((result.drive or {}).get("deadline_misses_mod_65536", 0))
+        hb = (result.drive or {}).get("heartbeat_rtt_max_us")
+        timing["rtt_us"] = {"p50": None, "p99": None, "max": hb}
+        timing["rtt_source"] = "drive heartbeats: window maxima only (no truth file)"
+    if mode in ("direct", "lockstep"):
+        timing["rtt_source"] += "; lockstep: the plant sees the fixed command delay, not this"
+    timing["deadline_misses"] = drive_misses + timing["overruns"]
+    verdict = stability(axes, data, result.completed, result.reason)
+    return {
+        "mode": mode,
+        "controller": controller,
+        "transport": transport,
+        "stable": verdict["verdict"] == "stable",
+        "stability": verdict,
+        "completed": result.completed,
+        "stop_reason": result.reason,
+        "axes": axes,
+        "timing": timing,
+        "counters": result.link_counters,
+        "drive": drive_report if drive_report is not None else result.drive,
+        "realtime": realtime_report or {},
+    }
+
+
+def write(summary: dict, path: Path | str) -> None:
+    Path(path).write_text(json.dumps(summary, indent=2, default=float) + "\n")
+
+
+def format_summary(s: dict) -> str:
+    t = s["timing"]
+    lines = [f"mode {s['mode']}, controller {s['controller'].get('name')}, bus {s['transport'].get('interface')} "
+             f"{s['transport'].get('channel')}: {'stable' if s['stable'] else 'NOT STABLE'}"
+             + (f" ({s['stop_reason']})" if s["stop_reason"] else "")
+             + (f" (diverging: {s['stability']['reason']})" if s.get("stability", {}).get("verdict") == "diverging"
+                else "")]
+    lines.append(f"{'axis':<5}{'e_M um':>9}{'L2[e] um':>10}{'L2[u] V':>9}{'c_u':>7}")
+    for axis in ("x", "y"):
+        a = s["axes"][axis]
+        fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+        lines.append(f"{axis:<5}{fmt(a['e_max_um'], '9.2f')}{fmt(a['l2_e_um'], '10.2f')}"
+                     f"{fmt(a['l2_u_v'], '9.2f')}{fmt(a['c_u'], '7.3f')}")
+    pct = lambda d: "  ".join(f"{k} {'-' if v is None else v}" for k, v in d.items())  # noqa: E731
+    lines.append(f"cycles {t['cycles']}, deadline misses {t['deadline_misses']}, overruns {t['overruns']}")
+    if t.get("realtime_factor") is not None:
+        lines.append(f"host pauses {t['host_pauses']} (max {t['host_pause_max_ms']:g} ms, total "
+                     f"{t['host_pause_total_ms']:g} ms), realtime factor {t['realtime_factor']:g}")
+    lines.append(f"round trip us      {pct(t['rtt_us'])}")
+    lines.append(f"period error us    {pct(t['period_error_us'])}")
+    lines.append(f"SYNC->ENCODER us   {pct(t['enc_wait_us'])}")
+    lines.append(f"compute+send us    {pct(t['compute_us'])}")
+    return "\n".join(lines)

@@ -1,0 +1,86 @@
+"""A bus recorder process: every frame into a candump-format log with python-can's ``CanutilsLogWriter``.
+
+``python -m hilservo.bus.recorder --out bus.log [bus arguments]`` prints ``ready`` once listening, flushes every
+100 ms (a killed recorder loses at most that), and stops on SIGTERM/SIGINT. The log's channel name is the
+SocketCAN interface, or ``udp0`` for the udp_multicast bus (candump format has no room for an IPv6 group).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import sys
+import time
+
+import can
+
+from hilservo.cli.args import add_bus_arguments, bus_spec, run_main
+from hilservo.bus.transport import open_bus
+
+
+def log_channel_name(interface: str, channel: str) -> str:
+    return channel if interface == "socketcan" else "udp0"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="hilservo-recorder", description="Record the bus to a candump log.")
+    add_bus_arguments(ap)
+    ap.add_argument("--out", required=True, help="candump-format log file to write")
+    args = ap.parse_args(argv)
+    return run_main("hilservo-recorder", lambda: record(args))
+
+
+RECEIVE_BUFFER_BYTES = 16 << 20
+
+
+def enlarge_receive_buffer(bus, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
+    """Give the bus's socket a large receive buffer, so that a recorder that falls behind for a while (a
+    slow machine, a VM) catches up instead of the kernel dropping frames. Returns the size in effect."""
+    try:
+        sock = socket.socket(fileno=os.dup(bus.fileno()))
+    except (AttributeError, NotImplementedError, OSError, ValueError):
+        return None
+    with sock:
+        for option in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, option, size)
+                break
+            except OSError:
+                continue
+        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
+def record(args) -> int:
+    spec = bus_spec(args)
+    bus = open_bus(spec)
+    rcvbuf = enlarge_receive_buffer(bus)
+    running = [True]
+    signal.signal(signal.SIGTERM, lambda *_: running.clear())
+    signal.signal(signal.SIGINT, lambda *_: running.clear())
+    signal.signal(signal.SIGHUP, lambda *_: running.clear())  # the parent died (hilservo.rig.processes)
+    writer = can.CanutilsLogWriter(args.out, channel=log_channel_name(spec.interface, spec.channel))
+    frames = 0
+    print(f"hilservo-recorder: ready on {spec.describe()}, receive buffer {rcvbuf} bytes", flush=True)
+    next_flush = time.monotonic() + 0.1
+    try:
+        while running:
+            msg = bus.recv(0.05)
+            if msg is not None:
+                msg.channel = None  # let the writer name the channel
+                writer.on_message_received(msg)
+                frames += 1
+            now = time.monotonic()
+            if now >= next_flush:
+                writer.file.flush()
+                next_flush = now + 0.1
+    finally:
+        writer.stop()
+        bus.shutdown()
+    print(f"hilservo-recorder: stopped, {frames} frames", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

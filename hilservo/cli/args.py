@@ -1,0 +1,65 @@
+"""Shared command-line plumbing: bus arguments and one-line errors instead of tracebacks."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Callable
+
+from hilservo.config import ConfigError
+from hilservo.bus.protocol import ProtocolError
+from hilservo.bus.transport import BusError, BusSpec, resolve
+
+
+class UsageError(Exception):
+    """A command-line value is not acceptable."""
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("bus (default: socketcan vcan0 if up, else udp_multicast on ff01::4853:5256)")
+    g.add_argument("--interface", "-i", help="python-can interface (socketcan, udp_multicast, virtual, ...)")
+    g.add_argument("--channel", "-c", help="python-can channel (vcan0, can0, an ff01:: group, ...)")
+    g.add_argument("--port", type=int, help="UDP port for udp_multicast (default 43131)")
+
+
+def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("protocol profile (README: CiA 402)")
+    g.add_argument("--profile", choices=("dbc", "cia402"), default="dbc",
+                   help="dbc (default): the frames of dbc/hilservo.dbc; cia402: a CANopen CiA 402 drive in cyclic "
+                        "synchronous torque (the emulator with the same profile, or an off-the-shelf servo drive)")
+    g.add_argument("--node-id", type=int, default=1, help="cia402: the drive's CANopen node ID (default 1)")
+    g.add_argument("--torque-scale-v", type=float, default=10.0,
+                   help="cia402: amplifier volts at 1000 per mille of rated torque (default 10)")
+
+
+def profile_of(args: argparse.Namespace):
+    from hilservo.loop.profiles import Profile
+
+    if not 1 <= args.node_id <= 127:
+        raise UsageError(f"--node-id {args.node_id}: must be in [1, 127]")
+    if not 0.1 <= args.torque_scale_v <= 65.0:
+        raise UsageError(f"--torque-scale-v {args.torque_scale_v:g}: must be in [0.1, 65]")
+    return Profile(args.profile, args.node_id, args.torque_scale_v)
+
+
+def bus_spec(args: argparse.Namespace) -> BusSpec:
+    if args.port is not None and not 1 <= args.port <= 65535:
+        raise UsageError(f"--port {args.port}: must be in [1, 65535]")
+    return resolve(args.interface, args.channel, args.port)
+
+
+def run_main(prog: str, body: Callable[[], int], expected: tuple = ()) -> int:
+    """Run ``body``; print known errors as one line ``prog: error: ...`` and return 2."""
+    known = (BusError, ConfigError, ProtocolError, UsageError) + tuple(expected)
+    try:
+        return body()
+    except known as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # output piped into head and the like: stop quietly, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141

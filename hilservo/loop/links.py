@@ -1,0 +1,264 @@
+"""How the controller reaches the drive each cycle: in-process (``DirectLink``) or over CAN (``BusLink``).
+
+Both expose ``start()``, ``sync(counter) -> (x_count, y_count) | None``, ``command(counter, ux, uy) ->
+(ux_sent, uy_sent)`` and ``stop()``. The DAC values always pass through the compiled DBC codec, so
+direct and bus runs apply bit-identical commands.
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+
+from hilservo.rt.pacing import PAUSE_S
+from hilservo.bus.protocol import Protocol
+
+ENABLE, DISABLE, FAULT_RESET, ESTOP, FOLLOWING_ERROR = 1, 2, 3, 4, 5
+CLAMP_V = 10.0  # the DAC's range (DBC: DAC_COMMAND, +-10 V)
+STATE_FAULT, STATE_ENABLED, STATE_DISABLED = 2, 1, 0
+
+
+class DriveFault(Exception):
+    """The drive reported FAULT (or stopped answering) during a run."""
+
+
+class LinkError(Exception):
+    """The bus failed under the link (interface down, socket error); the message is one line."""
+
+
+def receive_reply(recv, timeout_s: float, spin: bool, take):
+    """Receive frames until ``take(msg)`` returns a value (returned), for up to ``timeout_s``; None after.
+    Polling (``spin``), the wait counts this process's running time: a pause of the process between two
+    polls extends it. Either way a frame that arrived by the end is still taken."""
+    perf = time.perf_counter
+    last = perf()
+    end = last + timeout_s
+    while True:
+        now = perf()
+        if spin and now - last > PAUSE_S:  # between two polls: this process did not run meanwhile
+            end += now - last
+        remaining = end - now
+        last = now
+        msg = recv(0.0 if spin or remaining <= 0.0 else remaining)
+        if msg is None:
+            if remaining > 0.0:
+                continue
+            return None
+        value = take(msg)
+        if value is not None:
+            return value
+
+
+class DirectLink:
+    """The drive model called in-process at lockstep times k*T (no bus, no wall clock)."""
+
+    def __init__(self, drive, protocol: Protocol, period_s: float, command_delay_s: float, quantise=None):
+        """``quantise(ux, uy) -> (ux, uy)``: another profile's command resolution (CiA 402: 1 per mille of
+        rated torque) instead of the DBC's 16-bit DAC."""
+        self.drive, self.p = drive, protocol
+        self.quantise = quantise
+        self.period, self.delay = period_s, command_delay_s
+        self.buf = bytearray(protocol.dac.length)
+        self.k = 0
+        self.counters = {}
+
+    def start(self) -> None:
+        self.drive.on_command(ENABLE, 0.0)
+
+    def silent_for(self) -> float:
+        return 0.0
+
+    def sync(self, counter: int, timeout_s: float | None = None):
+        self.t = self.k * self.period
+        self.k += 1
+        if self.drive.state == STATE_FAULT:
+            raise DriveFault(f"drive fault: {self.p.reason_name(self.drive.reason)}")
+        return self.drive.on_sync(counter, self.t)
+
+    def command(self, counter: int, ux: float, uy: float):
+        if not (-CLAMP_V <= ux <= CLAMP_V and -CLAMP_V <= uy <= CLAMP_V):
+            self.counters["clamped_commands"] = self.counters.get("clamped_commands", 0) + 1
+        if self.quantise is not None:
+            qx, qy = self.quantise(ux, uy)
+        else:
+            _, qx, qy = self.p.dac.decode(self.p.dac.encode_into(self.buf, counter, ux, uy))
+        self.drive.on_dac(counter, qx, qy, self.t + self.delay, self.delay)
+        return qx, qy
+
+    def send_command(self, command: int) -> None:
+        self.drive.on_command(command, self.t)
+
+    def stop(self) -> None:
+        self.drive.finish(self.k * self.period)
+        self.drive.on_command(DISABLE, self.k * self.period)
+
+    def drive_report(self) -> dict:
+        return dict(self.drive.counters)
+
+
+class BusLink:
+    """SYNC / ENCODER / DAC_COMMAND over a python-can bus with the compiled codec and reused messages."""
+
+    def __init__(self, bus: can.BusABC, protocol: Protocol, enc_timeout_s: float, spin: bool = False):
+        """``spin``: poll for the ENCODER frame without blocking. On a virtual machine a blocked process
+        takes tens of microseconds to wake up; polling takes that out of the round trip."""
+        self.bus, self.p = bus, protocol
+        self.enc_timeout = enc_timeout_s
+        self.spin = spin
+        self.sync_msg = can.Message(arbitration_id=protocol.sync.frame_id, is_extended_id=False,
+                                    data=bytearray(protocol.sync.length))
+        self.dac_msg = can.Message(arbitration_id=protocol.dac.frame_id, is_extended_id=False,
+                                   data=bytearray(protocol.dac.length))
+        self.enc_id, self.enc_len = protocol.encoder.frame_id, protocol.encoder.length
+        self.state_id = protocol.drive_state.frame_id
+        self.emcy_id = protocol.emergency.frame_id
+        self.own_ids = {protocol.sync.frame_id, protocol.dac.frame_id, protocol.control_command.frame_id}
+        self.known_lengths = {m.frame_id: m.length for m in protocol.messages.values()}
+        self.valid_states = set(protocol.states.values())
+        self.valid_reasons = set(protocol.fault_reasons.values())
+        self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "bad_payloads": 0, "clamped_commands": 0,
+                         "stale_encoder": 0, "encoder_timeouts": 0,
+                         "echoes": 0}
+        self.drive_state = None  # (state, reason, deadline_misses, rtt_max_us) from the last heartbeat
+        self.emergency = None
+        self.heartbeat_rtt_max_us = 0.0
+        self.last_drive_frame = time.perf_counter()
+        self.drive_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
+        self._counter = 0
+        self._take = self._encoder  # bound once: the cycle allocates no method object
+
+    def silent_for(self) -> float:
+        """Seconds since the last frame of any kind from the drive."""
+        return time.perf_counter() - self.last_drive_frame
+
+    # -- frames --------------------------------------------------------------------------------------
+    def _other(self, msg: can.Message) -> None:
+        fid = msg.arbitration_id
+        if fid in self.drive_ids:
+            self.last_drive_frame = time.perf_counter()
+        want = self.known_lengths.get(fid)
+        if want is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            self.counters["unknown_ids"] += 1
+        elif msg.dlc != want:
+            self.counters["wrong_lengths"] += 1
+        elif fid == self.state_id:
+            state = self.p.drive_state.decode(msg.data)
+            if state[0] not in self.valid_states or state[1] not in self.valid_reasons:
+                self.counters["bad_payloads"] += 1  # values outside the DBC's tables: not a drive's frame
+                return
+            self.drive_state = state
+            if self.drive_state[0] == STATE_FAULT:
+                raise DriveFault(f"drive fault: {self.p.reason_name(self.drive_state[1])}")
+            rtt = self.drive_state[3]
+            if rtt < 1020 and rtt > self.heartbeat_rtt_max_us:
+                self.heartbeat_rtt_max_us = rtt
+        elif fid == self.emcy_id:
+            emcy = self.p.emergency.decode(msg.data)
+            if emcy[0] not in self.valid_reasons or emcy[0] == 0 or emcy[1] != STATE_FAULT:
+                self.counters["bad_payloads"] += 1
+                return
+            self.emergency = emcy
+            raise DriveFault(f"drive emergency: {self.p.reason_name(self.emergency[0])}")
+        elif fid in self.own_ids:
+            self.counters["echoes"] += 1
+        else:
+            self.counters["stale_encoder"] += 1
+
+    def sync(self, counter: int, timeout_s: float | None = None):
+        """Send SYNC ``counter`` and wait for its ENCODER frame up to ``timeout_s`` (default: the link's).
+        Polling (``spin``), the wait counts this process's running time: a pause of the process between
+        two polls extends it. Either way a frame that arrived by the end is still taken."""
+        try:
+            return self._sync(counter, self.enc_timeout if timeout_s is None else timeout_s)
+        except (can.CanError, OSError) as exc:
+            raise self._bus_error(exc) from None
+
+    def _bus_error(self, exc: Exception) -> LinkError:
+        return LinkError(f"bus error on {self.bus.channel_info}: {exc}")
+
+    def _sync(self, counter: int, timeout_s: float):
+        self.sync_msg.data[0] = counter
+        self._counter = counter
+        self.bus.send(self.sync_msg)
+        reply = receive_reply(self.bus.recv, timeout_s, self.spin, self._take)
+        if reply is None:
+            self.counters["encoder_timeouts"] += 1
+        return reply
+
+    def _encoder(self, msg: can.Message):
+        """The positions if ``msg`` is this cycle's ENCODER frame; any other frame is handled and None."""
+        if msg.arbitration_id == self.enc_id and msg.dlc == self.enc_len and not msg.is_extended_id:
+            self.last_drive_frame = time.perf_counter()
+            c, x, y = self.p.encoder.decode(msg.data)
+            if c == self._counter:
+                return x, y
+            self.counters["stale_encoder"] += 1
+        else:
+            self._other(msg)
+        return None
+
+    def command(self, counter: int, ux: float, uy: float):
+        """Send cycle ``counter``'s command; values beyond the DAC's +-10 V are clamped by the codec and
+        counted (``clamped_commands``); the returned values are what the drive receives."""
+        if not (-CLAMP_V <= ux <= CLAMP_V and -CLAMP_V <= uy <= CLAMP_V):
+            self.counters["clamped_commands"] += 1
+        data = self.p.dac.encode_into(self.dac_msg.data, counter, ux, uy)
+        try:
+            self.bus.send(self.dac_msg)
+        except (can.CanError, OSError) as exc:
+            raise self._bus_error(exc) from None
+        _, qx, qy = self.p.dac.decode(data)
+        return qx, qy
+
+    # -- session -------------------------------------------------------------------------------------
+    def send_command(self, command: int) -> None:
+        msg = can.Message(arbitration_id=self.p.control_command.frame_id, is_extended_id=False,
+                          data=self.p.control_command.encode(command))
+        self.bus.send(msg)
+
+    def wait_state(self, want: int, timeout_s: float, resend: int | None = None) -> bool:
+        """Wait for a heartbeat in state ``want``, re-sending ``resend`` every 100 ms."""
+        end = time.perf_counter() + timeout_s
+        next_send = 0.0
+        while time.perf_counter() < end:
+            now = time.perf_counter()
+            if resend is not None and now >= next_send:
+                self.send_command(resend)
+                next_send = now + 0.1
+            msg = self.bus.recv(0.02)
+            if msg is None or msg.arbitration_id != self.state_id or msg.dlc != self.p.drive_state.length:
+                continue
+            self.drive_state = self.p.drive_state.decode(msg.data)
+            if self.drive_state[0] == want:
+                return True
+            if self.drive_state[0] == STATE_FAULT and want == STATE_ENABLED:
+                raise DriveFault(f"drive is in FAULT ({self.p.reason_name(self.drive_state[1])}); "
+                                 f"clear it with 'hilservo reset'")
+        return False
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        if not self.wait_state(STATE_ENABLED, timeout_s, resend=ENABLE):
+            raise DriveFault(f"no drive answered ENABLE within {timeout_s:g} s "
+                             f"(is firmware-sim running on this bus?)")
+        self._drain()
+        self.last_drive_frame = time.perf_counter()
+
+    def stop(self) -> None:
+        try:
+            self.wait_state(STATE_DISABLED, 2.0, resend=DISABLE)
+        except DriveFault:
+            pass
+
+    def _drain(self) -> None:
+        while self.bus.recv(0.0) is not None:
+            pass
+
+    def drive_report(self) -> dict:
+        report = {}
+        if self.drive_state is not None:
+            report = {"state": self.p.state_name(self.drive_state[0]),
+                      "fault_reason": self.p.reason_name(self.drive_state[1]),
+                      "deadline_misses_mod_65536": self.drive_state[2]}
+        report["heartbeat_rtt_max_us"] = self.heartbeat_rtt_max_us
+        return report

@@ -1,0 +1,123 @@
+"""Child processes of a run: the emulated drive and the bus recorder, started and stopped cleanly.
+
+A child dies with its parent, also when the parent is SIGKILLed: it asks the kernel for SIGHUP at its
+parent's death (``PR_SET_PDEATHSIG``), and firmware-sim answers that signal as a drive answers a lost
+master (outputs zeroed, FAULT, the truth row written, exit); the recorder flushes its log and exits.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import ctypes
+import ctypes.util
+import time
+from pathlib import Path
+
+from hilservo.bus.transport import BusSpec
+
+
+PR_SET_PDEATHSIG = 1
+try:
+    _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+except OSError:  # not Linux: no parent-death signal; stop() still ends the children
+    _LIBC = None
+
+
+def _die_with(parent: int, cpu: int | None):
+    """The child's first act (between fork and exec): SIGHUP when ``parent`` dies, pinned to ``cpu``."""
+    def setup() -> None:
+        if _LIBC is not None and hasattr(_LIBC, "prctl"):
+            _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGHUP)
+            if os.getppid() != parent:  # the parent died before the request took effect
+                os.kill(os.getpid(), signal.SIGHUP)
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})
+    return setup
+
+
+class ChildError(Exception):
+    """A child process did not start or stopped with an error; the message is one line."""
+
+
+class Child:
+    """A Python module run as a child process that prints one line containing ``ready`` when listening."""
+
+    def __init__(self, name: str, module: str, args: list[str], ready_timeout_s: float = 120.0,
+                 cpu: int | None = None):
+        self.name = name
+        self.proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True, bufsize=1,
+                                     preexec_fn=_die_with(os.getpid(), cpu))
+        self._wait_ready(ready_timeout_s)
+
+    def _wait_ready(self, timeout_s: float) -> None:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            ready, _, _ = select.select([self.proc.stdout], [], [], 0.1)
+            if ready:
+                line = self.proc.stdout.readline()
+                if "ready" in line:
+                    self.ready_line = line.strip()
+                    return
+            if self.proc.poll() is not None:
+                err = self.proc.stderr.read().strip().splitlines()
+                raise ChildError(f"{self.name} exited with code {self.proc.returncode}: "
+                                 f"{err[-1] if err else 'no message'}")
+        self.proc.kill()
+        raise ChildError(f"{self.name} did not get ready within {timeout_s:g} s")
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 10.0) -> tuple[int, str, str]:
+        """SIGTERM, wait, collect output; SIGKILL if it does not stop."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            out, err = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, err = self.proc.communicate()
+        return self.proc.returncode, out, err
+
+
+def start_drive(spec: BusSpec, scenario: str | None, clock: str, truth: Path | None,
+                cpu: int | None = None, extra: list[str] | None = None) -> Child:
+    args = spec.cli_args() + ["--clock", clock]
+    if scenario:
+        args += ["--scenario", scenario]
+    if truth is not None:
+        args += ["--truth", str(truth)]
+    args += ["--cpu", str(-1 if cpu is None else cpu)]
+    return Child("firmware-sim", "firmware_sim", args + (extra or []))
+
+
+def start_recorder(spec: BusSpec, out: Path, cpu: int | None = None) -> Child:
+    """The recorder shares the controller's CPU, where it runs whenever the (SCHED_FIFO) controller sleeps,
+    and stays off the drive's CPU, where it would take CFS time slices from a polling drive."""
+    return Child("bus recorder", "hilservo.bus.recorder", spec.cli_args() + ["--out", str(out)], cpu=cpu)
+
+
+def drive_report(stdout: str) -> dict:
+    """The JSON report firmware-sim prints when it stops."""
+    for line in reversed(stdout.splitlines()):
+        if line.startswith("firmware-sim: stopped "):
+            try:
+                return json.loads(line.split("stopped ", 1)[1])
+            except json.JSONDecodeError:
+                break
+    return {}
+
+
+def cpu_plan() -> tuple[int | None, int | None]:
+    """(drive CPU, controller CPU): separate CPUs when there are two or more, else no pinning."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        return None, None
+    return (cpus[0], cpus[-1]) if len(cpus) >= 2 else (None, None)

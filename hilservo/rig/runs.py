@@ -1,0 +1,243 @@
+"""Runs as a user starts them: direct (in-process), the controller alone on a bus, and the full demo.
+
+Every run writes its folder as it goes: ``signals.npy`` (memory-mapped, incremental), then
+``signals.csv``, ``summary.json`` and ``errors.png``; the demo adds the drive's ``truth.csv`` and the
+recorder's candump-format ``bus.log``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from pathlib import Path
+
+import numpy as np
+
+from firmware_sim.drive import Drive
+from firmware_sim.scenario import Scenario, default_scenario, load_scenario
+from hilservo.analysis import plots, summary
+from hilservo.rt import scheduling as realtime
+from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.loop.links import BusLink, DirectLink
+from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
+from hilservo.loop.profiles import DBC, Profile
+from hilservo.bus.protocol import default_protocol
+from hilservo.loop.cycle import DRIVE_TIMEOUT_S, FOLLOWING_ERROR_M, PACED_DRIVE_TIMEOUT_S, run_cycles
+from hilservo.loop.signal_log import SignalLog
+from hilservo.motion.trajectory import Trajectory
+from hilservo.bus.transport import BusSpec, open_bus
+
+ENC_TIMEOUT_REALTIME_S = 0.0003
+ENC_TIMEOUT_LOCKSTEP_S = 2.0
+BUS_MODES = ("realtime", "paced", "lockstep")  # the controller's pacing = the emulated drive's clock
+PROBE_S = 0.5  # the demo's host probe before it chooses a mode
+
+
+def default_drive_timeout(mode: str) -> float:
+    """No frame from the drive for this long ends the run: 20 ms in real time; in the paced clock a silent
+    drive costs only waiting (the table does not move), so 1 s of this process's running time (a drive
+    process alone stalled 262 ms once here, its write of truth.csv held up by the kernel's writeback)."""
+    return PACED_DRIVE_TIMEOUT_S if mode == "paced" else DRIVE_TIMEOUT_S
+
+
+def choose_mode(probe_s: float = PROBE_S) -> tuple[str, dict]:
+    """The demo's ``auto``: a short host probe (``hilservo latency``); strict real time where the host holds
+    the period, else paced. Returns the mode and the probe's report (with its verdict line)."""
+    from hilservo.rt import hostprobe
+
+    host = hostprobe.measure(probe_s)
+    mode = "realtime" if host["holds_period"] else "paced"
+    host["chosen_mode"] = mode
+    host["verdict"] += ": running " + ("in strict real time" if mode == "realtime" else "paced")
+    return mode, host
+
+
+def default_out_dir() -> Path:
+    return Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+
+
+def _finish(out: Path, s: dict, log: SignalLog, title: str) -> dict:
+    data = log.data[: log.rows_written]
+    s["signal_log"] = log.storage
+    log.to_csv(out / "signals.csv")
+    summary.write(s, out / "summary.json")
+    if data.shape[0]:
+        plots.tracking_errors(data, out / "errors.png", title)
+    return s
+
+
+def controller_description(cfg: ControllerConfig, ctl) -> dict:
+    d = cfg.describe()
+    d["law"] = ctl.name
+    z = ctl.laws[0].zpetc
+    if z is None:  # a plug-in: its own feedforward, no ZPETC of ours
+        d["plugin"] = True
+        return d
+    d["zpetc_preview_samples"] = int(z.preview)
+    d["nominal_closed_loop_stable"] = bool(all(np.all(np.abs(np.roots(law.zpetc.closed_den)) < 1)
+                                               for law in ctl.laws))
+    return d
+
+
+def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
+               out: Path | None = None, profile: Profile = DBC) -> dict:
+    """Controller and drive model in one process, lockstep, no bus: the reference for bus runs (with the
+    command resolution of ``profile``: a CiA 402 lockstep run is this, bit for bit)."""
+    return run_direct_signals(cfg, scenario, traj, out, profile=profile)[0]
+
+
+def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
+                       out: Path | None = None, timings: dict | None = None,
+                       profile: Profile = DBC) -> tuple[dict, np.ndarray]:
+    """``run_direct``, returning the signal log's rows too (in memory without ``out``). ``timings`` gets
+    the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``."""
+    import time
+
+    t0 = time.perf_counter()
+    scenario = scenario or default_scenario()
+    traj = traj or paper_circle()
+    ctl = build_controller(cfg, traj)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    log = SignalLog(traj.cycles, out / "signals.npy" if out else None)
+    drive = Drive(scenario)
+    link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
+                      profile.quantiser())
+    t1 = time.perf_counter()
+    result = run_cycles(ctl, traj, link, log, "lockstep")
+    t2 = time.perf_counter()
+    data = log.data[: log.rows_written]
+    s = summary.build("direct", controller_description(cfg, ctl), {"interface": None, "channel": None},
+                      data, result)
+    s["scenario"] = scenario.name
+    if timings is not None:
+        timings.update(build_s=t1 - t0, cycles_s=t2 - t1, summary_s=time.perf_counter() - t2)
+    return (_finish(out, s, log, f"direct, {cfg.name}") if out is not None else s), data
+
+
+def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj: Trajectory | None = None,
+               truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
+               drive_stopper=None, drive_timeout_s: float | None = None, inject: dict | None = None,
+               following_error_m: float = FOLLOWING_ERROR_M, host: dict | None = None,
+               profile: Profile = DBC) -> dict:
+    """The controller alone against whatever drive answers on the bus (emulator or real drives), paced as
+    ``mode`` (``BUS_MODES``; a real drive runs in wall time: ``realtime``). ``inject``: the controller's
+    sent frames go through a ``FaultInjectingBus`` with these settings. ``host``: a host probe's report,
+    kept under ``host`` in the summary."""
+    if drive_timeout_s is None:
+        drive_timeout_s = default_drive_timeout(mode)
+    traj = traj or paper_circle()
+    ctl = build_controller(cfg, traj)
+    out.mkdir(parents=True, exist_ok=True)
+    log = SignalLog(traj.cycles, out / "signals.npy")
+    bus = open_bus(spec)
+    if inject:
+        from hilservo.bus.faultbus import FaultInjectingBus
+
+        bus = FaultInjectingBus(bus, **inject)
+    rt_report = {}
+    try:
+        realtime_mode = mode in ("realtime", "paced")  # scheduled on the wall clock, with the RT settings
+        link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if realtime_mode else ENC_TIMEOUT_LOCKSTEP_S, realtime_mode)
+        with realtime.IdlePoller(realtime_mode and idle_poll, None if cpu is None else [cpu]) as poller:
+            if realtime_mode:
+                rt_report = realtime.enter(80, cpu)
+                rt_report["idle_poller"] = bool(poller.procs)
+            try:
+                result = run_cycles(ctl, traj, link, log, mode, drive_timeout_s=drive_timeout_s,
+                                    following_error_m=following_error_m)
+            finally:
+                if realtime_mode:
+                    realtime.leave()
+    finally:
+        bus.shutdown()
+    drive = drive_stopper() if drive_stopper is not None else None
+    truth_cols = summary.read_truth(truth, session=None) if truth is not None and truth.exists() else None
+    transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source,
+                 "profile": profile.describe()}
+    s = summary.build(mode, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
+                      truth_cols, rt_report, drive)
+    if profile.name != "dbc":  # the master's view: NMT, both axes' states, the last EMCY
+        s[profile.name] = result.drive
+    if inject:
+        s["injected"] = {"settings": inject, **bus.counters, "by_id": bus.by_id}
+    if host is not None:
+        s["host"] = host
+    return _finish(out, s, log, f"{mode} over {spec.interface}, {cfg.name}")
+
+
+def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "auto", scenario: str | None = None,
+         idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
+         traj: Trajectory | None = None, drive_timeout_s: float | None = None,
+         drive_args: list[str] | None = None, following_error_m: float = FOLLOWING_ERROR_M,
+         host: dict | None = None, announce=None, profile: Profile = DBC) -> dict:
+    """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
+    merge. ``experiment``: the drive runs that experiment file's scenario and events. ``mode`` ``auto``:
+    probe the host first (``choose_mode``) and ``announce`` its verdict line."""
+    if scenario is not None:
+        load_scenario(scenario)  # validate here, for a one-line error before anything starts
+    if mode == "auto":
+        mode, host = choose_mode()
+        if announce is not None:
+            announce(host["verdict"])
+    out.mkdir(parents=True, exist_ok=True)
+    drive_cpu, ctl_cpu = cpu_plan()
+    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    drive = None
+    try:
+        extra = [] if drive_spin_us is None else ["--spin-us", str(drive_spin_us)]
+        if experiment is not None:
+            extra += ["--experiment", str(experiment)]
+        extra += profile.drive_args() + (drive_args or [])
+        drive = start_drive(spec, scenario, mode, out / "truth.csv", drive_cpu, extra)
+
+        def stop_drive() -> dict:
+            code, stdout, _ = drive.stop()
+            report = drive_report(stdout)
+            report["exit_code"] = code
+            return report
+
+        s = run_on_bus(spec, cfg, mode, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
+                       drive_stopper=stop_drive, drive_timeout_s=drive_timeout_s,
+                       following_error_m=following_error_m, host=host, profile=profile)
+    finally:
+        if drive is not None and drive.alive():
+            drive.stop()
+        recorder.stop()
+    return s
+
+
+def run_virtual(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
+                out: Path | None = None, channel: str | None = None) -> dict:
+    """Controller and drive node in one process, over python-can's ``virtual`` bus (the drive in a thread),
+    in lockstep: the whole CAN path, frames and codec included, without processes or a kernel."""
+    import threading
+    import uuid
+
+    from firmware_sim.node import DriveNode
+
+    scenario = scenario or default_scenario()
+    traj = traj or paper_circle()
+    channel = channel or f"hilservo-{uuid.uuid4().hex[:8]}"
+    spec = BusSpec("virtual", channel, {}, "in-process")
+    protocol = default_protocol()
+    drive_bus = open_bus(spec)
+    node = DriveNode(drive_bus, protocol, Drive(scenario), "lockstep")
+    thread = threading.Thread(target=node.serve, name="drive", daemon=True)
+    thread.start()
+    ctl = build_controller(cfg, traj)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    log = SignalLog(traj.cycles, out / "signals.npy" if out else None)
+    bus = open_bus(spec)
+    try:
+        result = run_cycles(ctl, traj, BusLink(bus, protocol, ENC_TIMEOUT_LOCKSTEP_S), log, "lockstep")
+    finally:
+        node.stop()
+        thread.join(5)
+        bus.shutdown()
+        drive_bus.shutdown()
+    s = summary.build("lockstep", controller_description(cfg, ctl), {"interface": "virtual", "channel": channel},
+                      log.data[: log.rows_written], result, drive_report={"node": node.counters,
+                                                                         "drive": node.drive.counters})
+    s["scenario"] = scenario.name
+    return _finish(out, s, log, f"virtual bus, {cfg.name}") if out is not None else s

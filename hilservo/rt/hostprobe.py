@@ -1,0 +1,148 @@
+"""``hilservo latency``: how late this host wakes the rig's 0.4 ms loop, as cyclictest measures it.
+
+One probe process per CPU, each pinned there with the controller's own settings (SCHED_FIFO 80,
+mlockall, garbage collector off) and the controller's own wait (``pacing.wait_until``: sleep, then spin),
+to absolute deadlines ``t0 + k T`` on the shared monotonic clock. A probe records how late it woke for
+every deadline; a stall is a run of wake-ups later than ``STALL_S``, and the report says which share of
+the stalls on one CPU overlap a stall on the other (a pause of the whole virtual machine, which no
+scheduling inside it can avoid).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+PERIOD_S = 0.0004
+STALL_S = 0.002
+# The host holds the period when no wake-up is more than a quarter period late: the rest of the period is
+# the round trip's (SYNC -> ENCODER -> compute -> DAC_COMMAND, p99 about 300 us on the node-local bus).
+HOLDS_MAX_LATE_S = PERIOD_S / 4
+
+
+def probe_cpu(seconds: float, start_at: float, out: Path, cpu: int | None, period_s: float = PERIOD_S) -> None:
+    """The probe loop, in this process: lateness of every wake-up, saved to ``out`` (.npy, seconds)."""
+    from hilservo.rt import pacing, scheduling as realtime
+
+    realtime.enter(80, cpu)
+    n = max(1, int(round(seconds / period_s)))
+    late = np.empty(n)
+    wait = pacing.wait_until
+    try:
+        for k in range(n):
+            deadline = start_at + k * period_s
+            late[k] = wait(deadline) - deadline
+    finally:
+        realtime.leave()
+    np.save(out, late)
+
+
+def stalls(late: np.ndarray, start_at: float, period_s: float, threshold_s: float = STALL_S) -> list[tuple]:
+    """Merged intervals ``(begin, end)`` (monotonic seconds) in which this probe was stalled: every
+    deadline missed by more than ``threshold_s``, from the deadline to the wake-up."""
+    idx = np.flatnonzero(late > threshold_s)
+    intervals: list[list[float]] = []
+    for k in idx:
+        begin = start_at + k * period_s
+        end = begin + late[k]
+        if intervals and begin <= intervals[-1][1]:
+            intervals[-1][1] = max(intervals[-1][1], end)
+        else:
+            intervals.append([begin, end])
+    return [tuple(i) for i in intervals]
+
+
+def overlap_share(a: list[tuple], b: list[tuple]) -> float | None:
+    """The share of the stalls of both lists that overlap a stall of the other list."""
+    def hits(xs, ys):
+        return sum(1 for x0, x1 in xs if any(y0 < x1 and x0 < y1 for y0, y1 in ys))
+
+    total = len(a) + len(b)
+    return None if total == 0 else round((hits(a, b) + hits(b, a)) / total, 4)
+
+
+def summarise(lates: list[np.ndarray], period_s: float = PERIOD_S, start_at: float = 0.0) -> dict:
+    """The report of ``hilservo latency`` (and the demo's ``host``) from the probes' lateness arrays."""
+    all_late = np.concatenate(lates)
+    us = all_late * 1e6
+    p50, p99, p999 = np.percentile(us, [50, 99, 99.9])
+    per_cpu = [stalls(x, start_at, period_s) for x in lates]
+    report = {
+        "period_us": round(period_s * 1e6, 1),
+        "cpus": len(lates),
+        "periods": int(all_late.size),
+        "late_us": {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "p99.9": round(float(p999), 1),
+                    "max": round(float(us.max()), 1)},
+        "late_over_period": int(np.sum(all_late > period_s)),
+        "late_over_10ms": int(np.sum(all_late > 0.010)),
+        "late_over_period_share": round(float(np.mean(all_late > period_s)), 5),
+        "stalls_over_2ms": sum(len(s) for s in per_cpu),
+        "stalls_on_both_cpus_share": overlap_share(per_cpu[0], per_cpu[1]) if len(per_cpu) == 2 else None,
+    }
+    report["holds_period"] = bool(all_late.max() <= HOLDS_MAX_LATE_S * period_s / PERIOD_S)
+    return report
+
+
+def verdict(report: dict) -> str:
+    late = report["late_us"]
+    if report["holds_period"]:
+        return f"this host holds {report['period_us'] / 1e3:g} ms (max {late['max']:.0f} us late)"
+    if late["max"] < report["period_us"]:  # late, but never by a whole period
+        return (f"this host wakes up to {late['max']:.0f} us late (p99 {late['p99']:.0f} us), more than the "
+                f"{report['period_us'] / 4:.0f} us the round trip leaves of a period")
+    return f"this host pauses (p99 {late['p99'] / 1e3:.1f} ms, max {late['max'] / 1e3:.1f} ms late)"
+
+
+def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: float = PERIOD_S) -> dict:
+    """Run one probe per CPU at once (children, so that each has its own interpreter and CPU)."""
+    if cpus is None:
+        try:
+            cpus = sorted(os.sched_getaffinity(0))[:2]
+        except AttributeError:
+            cpus = [None]
+    start_at = time.perf_counter() + 0.3 + 0.1 * len(cpus)  # every child has started by then
+    with tempfile.TemporaryDirectory(prefix="hilservo-latency-") as tmp:
+        outs = [Path(tmp) / f"cpu{i}.npy" for i in range(len(cpus))]
+        procs = [subprocess.Popen([sys.executable, "-m", "hilservo.rt.hostprobe", str(seconds), repr(start_at),
+                                   str(out), "-1" if cpu is None else str(cpu), repr(period_s)])
+                 for cpu, out in zip(cpus, outs)]
+        codes = [p.wait() for p in procs]
+        if any(codes):
+            raise RuntimeError(f"latency probe failed (exit codes {codes})")
+        lates = [np.load(out) for out in outs]
+    report = summarise(lates, period_s, start_at)
+    report["seconds"] = seconds
+    report["cpu_ids"] = cpus
+    report["verdict"] = verdict(report)
+    return report
+
+
+def format_report(r: dict) -> str:
+    late = r["late_us"]
+    both = r["stalls_on_both_cpus_share"]
+    return "\n".join([
+        f"hilservo latency: {r['periods']} wake-ups at {r['period_us']:g} us on {r['cpus']} CPU(s) "
+        f"{r['cpu_ids']}, {r['seconds']:g} s",
+        f"late us   p50 {late['p50']}  p99 {late['p99']}  p99.9 {late['p99.9']}  max {late['max']}",
+        f"late by more than one period: {r['late_over_period']} ({100 * r['late_over_period_share']:.2f} %); "
+        f"by more than 10 ms: {r['late_over_10ms']}",
+        f"stalls over 2 ms: {r['stalls_over_2ms']}; on both CPUs at once: "
+        + ("-" if both is None else f"{100 * both:.0f} %"),
+        r["verdict"],
+    ])
+
+
+def main(argv: list[str]) -> int:
+    seconds, start_at, out, cpu, period = argv
+    probe_cpu(float(seconds), float(start_at), Path(out), None if cpu == "-1" else int(cpu), float(period))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
