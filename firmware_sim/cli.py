@@ -15,7 +15,7 @@ from firmware_sim.drive import FAULT, Drive
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import builtin_scenario_path, experiment_scenario, load_scenario
 from firmware_sim.truth import TruthWriter
-from hilservo.rt import scheduling as realtime
+from hilservo.rt import scheduling
 from hilservo.config import load_toml
 from hilservo.cli.args import UsageError, add_bus_arguments, add_profile_arguments, bus_spec, profile_of, run_main
 from hilservo.bus.protocol import default_protocol
@@ -107,7 +107,7 @@ def _serve(args) -> int:
     signal.signal(signal.SIGINT, lambda *_: node.stop())
     # a child of hilservo demo/run gets SIGHUP when its parent dies (PR_SET_PDEATHSIG, hilservo.rig.processes)
     signal.signal(signal.SIGHUP, lambda *_: node.lose_master())
-    rt = realtime.enter(args.rt_priority, None if args.cpu < 0 else args.cpu)
+    rt = scheduling.enter(args.rt_priority, None if args.cpu < 0 else args.cpu)
     print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}, "
           f"profile {args.profile}" + (f" node {args.node_id}" if args.profile == "cia402" else ""), flush=True)
     until = time.perf_counter() + args.duration_s if args.duration_s else float("inf")
@@ -117,7 +117,7 @@ def _serve(args) -> int:
         if truth:
             truth.close()
         bus.shutdown()
-        realtime.leave()
+        scheduling.leave()
     report = {"cycles": drive.cycles, "state": protocol.state_name(drive.state),
               "fault_reason": protocol.reason_name(drive.reason), "drive": drive.counters,
               "node": node.counters, "realtime": rt,

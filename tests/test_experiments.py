@@ -9,7 +9,7 @@ import pytest
 
 from firmware_sim.milling import EndMill, MillingForce
 from firmware_sim.scenario import default_scenario
-from hilservo.paper import results as paper
+from hilservo.paper import published
 from hilservo.paper.claims import check
 from hilservo.config import ConfigError
 from hilservo.rig.experiment import SETS, builtin_experiment, builtin_experiment_path, load_experiment
@@ -39,7 +39,7 @@ def test_set3_disturbance_follows_from_the_papers_pd_row():
     events = {ev.axis: ev.value for ev in builtin_experiment(3).scenario().events}
     for i, a in enumerate("xy"):
         kp = (0.58522, 0.7216)[i] * 200**2
-        expect = (paper.TABLE_I[3]["pd"][f"e_{a}_max_um"] - paper.TABLE_I[2]["pd"][f"e_{a}_max_um"]) * 1e-6 * kp
+        expect = (published.TABLE_I[3]["pd"][f"e_{a}_max_um"] - published.TABLE_I[2]["pd"][f"e_{a}_max_um"]) * 1e-6 * kp
         assert events[i] == pytest.approx(expect, abs=0.01)
 
 

@@ -120,17 +120,17 @@ def test_leaving_a_real_time_loop_restores_the_process():
     drive there (seen: 950 ms of every second, the kernel's real-time throttle)."""
     import os
 
-    from hilservo.rt import scheduling as realtime
+    from hilservo.rt import scheduling
 
     before = (os.sched_getaffinity(0), os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))
     cpu = sorted(before[0])[-1]
-    report = realtime.enter(80, cpu)
+    report = scheduling.enter(80, cpu)
     try:
         if len(before[0]) > 1:
             assert report["cpus"] == [cpu]
     finally:
-        realtime.leave()
+        scheduling.leave()
     assert (os.sched_getaffinity(0), os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0)) == before
-    realtime.enter(0, cpu)  # the drive's way: SCHED_OTHER at nice -20
-    realtime.leave()
+    scheduling.enter(0, cpu)  # the drive's way: SCHED_OTHER at nice -20
+    scheduling.leave()
     assert (os.sched_getaffinity(0), os.getpriority(os.PRIO_PROCESS, 0)) == (before[0], before[2])

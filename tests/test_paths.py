@@ -11,7 +11,7 @@ import pytest
 
 from hilservo.config import ConfigError
 from hilservo.rig.experiment import builtin_experiment_path, load_experiment
-from hilservo.motion import ProfileLimits, load_path
+from hilservo.motion import FeedLimits, load_path
 from hilservo.motion.gcode import load_gcode
 from hilservo.paper.tables import run_experiment
 
@@ -23,7 +23,7 @@ T = 0.0004
 def gcode(tmp_path, text, **kw):
     path = tmp_path / "part.nc"
     path.write_text(text)
-    return load_gcode(path, T, ProfileLimits(**kw) if kw else None)
+    return load_gcode(path, T, FeedLimits(**kw) if kw else None)
 
 
 def derivatives(traj):

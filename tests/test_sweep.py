@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from hilservo.config import ConfigError
-from hilservo.sweep import params as paths
+from hilservo.sweep import dotted
 from hilservo.sweep.spec import Base, Param, parse_spec
 
 WN = [100, 200, 300, 400, 500, 700, 900]
@@ -85,24 +85,24 @@ def test_bad_specs_are_one_line_errors_naming_the_parameter(tmp_path, body, word
 
 def test_dotted_paths_land_where_they_name():
     both = Param("scenario.axes.both.resonance_hz", ("scenario.axes.both.resonance_hz",), factor=True)
-    exp = paths.experiment(Base(set=2), {both.name: 1.25}, (both,))
+    exp = dotted.experiment(Base(set=2), {both.name: 1.25}, (both,))
     assert [a.resonance_hz for a in exp.scenario().axes] == [50.0, 50.0]
     force = Param("events.0.signal_v", ("events.0.signal_v",))
-    sc = paths.experiment(Base(set=3), {force.name: 1.5}, (force,)).scenario()
+    sc = dotted.experiment(Base(set=3), {force.name: 1.5}, (force,)).scenario()
     assert [ev.value for ev in sc.events if ev.kind == "amplifier_input"][0] == 1.5
     tau = Param("controller.tau_s", ("controller.tau_s",))
-    assert paths.experiment(Base(set=2), {tau.name: 0.01}, (tau,)).controller_config("dob").tau_s == 0.01
+    assert dotted.experiment(Base(set=2), {tau.name: 0.01}, (tau,)).controller_config("dob").tau_s == 0.01
     feed = Param("trajectory.feed_m_per_min", ("trajectory.feed_m_per_min",))
-    t7 = paths.experiment(Base(set=2), {feed.name: 3.5}, (feed,)).trajectory_()
-    assert t7.cycles > paths.experiment(Base(set=2), {}, ()).trajectory_().cycles  # half the feed: longer
+    t7 = dotted.experiment(Base(set=2), {feed.name: 3.5}, (feed,)).trajectory_()
+    assert t7.cycles > dotted.experiment(Base(set=2), {}, ()).trajectory_().cycles  # half the feed: longer
     plug = Param("controller.params.gain", ("controller.params.gain",))
-    assert paths.experiment(Base(set=2), {plug.name: 3}, (plug,)).controller_config("pd").params == (("gain", 3),)
+    assert dotted.experiment(Base(set=2), {plug.name: 3}, (plug,)).controller_config("pd").params == (("gain", 3),)
 
 
 def test_identify_makes_the_controllers_model_the_swept_machine():
     j = Param("j", ("scenario.axes.both.inertia_v_per_m_s2", "scenario.axes.both.stiction_v"), factor=True)
-    exp = paths.experiment(Base(set=2), {"j": 1.2}, (j,))
-    base = paths.experiment(Base(set=2), {}, ())
+    exp = dotted.experiment(Base(set=2), {"j": 1.2}, (j,))
+    base = dotted.experiment(Base(set=2), {}, ())
     machine = exp.scenario().axes
     ident = exp.controller_config("arc", identify=True)
     assert ident.nominal[0][0] == machine[0].inertia == pytest.approx(1.2 * base.scenario().axes[0].inertia)
@@ -222,7 +222,7 @@ def test_check_path_rejects_malformed_paths():
     for bad in ("scenario.axes.z.inertia_v_per_m_s2", "scenario.inertia", "events.x.force_v", "controller",
                 "trajectory.a.b"):
         with pytest.raises(ConfigError, match="unknown parameter path"):
-            paths.check_path("spec", bad)
+            dotted.check_path("spec", bad)
 
 
 @pytest.mark.parametrize("spec", sorted((Path(__file__).resolve().parents[1] / "examples" / "sweeps").glob("*.toml"))

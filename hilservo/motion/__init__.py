@@ -5,10 +5,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hilservo.motion.feed import ProfileLimits
+from hilservo.motion.feed import FeedLimits
 
 
-def load_path(path: Path | str, period_s: float = 0.0004, limits: ProfileLimits | None = None,
+def load_path(path: Path | str, period_s: float = 0.0004, limits: FeedLimits | None = None,
               dwell_s: float = 0.1):
     from hilservo.motion.csvpath import load_csv
     from hilservo.motion.gcode import load_gcode
@@ -16,7 +16,7 @@ def load_path(path: Path | str, period_s: float = 0.0004, limits: ProfileLimits 
     path = Path(path)
     if path.suffix.lower() == ".csv":
         return load_csv(path, period_s, dwell_s)
-    return load_gcode(path, period_s, limits or ProfileLimits(), dwell_s)
+    return load_gcode(path, period_s, limits or FeedLimits(), dwell_s)
 
 
-__all__ = ["ProfileLimits", "load_path"]
+__all__ = ["FeedLimits", "load_path"]

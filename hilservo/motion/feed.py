@@ -23,7 +23,7 @@ S2_MAX = 7.513188403792246  # max |s''(tau)|
 
 
 @dataclass(frozen=True)
-class ProfileLimits:
+class FeedLimits:
     rapid_m_s: float = 10.0 / 60.0  # G0's feed
     max_acc_m_s2: float = 1.5
     max_jerk_m_s3: float = 30.0
@@ -64,11 +64,11 @@ class Segment:
         return self.start[0] + ux * s, self.start[1] + uy * s, np.full_like(s, ux), np.full_like(s, uy)
 
 
-def ramp_time(v: float, limits: ProfileLimits) -> float:
+def ramp_time(v: float, limits: FeedLimits) -> float:
     return max(S1_MAX * v / limits.max_acc_m_s2, math.sqrt(S2_MAX * v / limits.max_jerk_m_s3))
 
 
-def block_speed(seg: Segment, limits: ProfileLimits) -> float:
+def block_speed(seg: Segment, limits: FeedLimits) -> float:
     """The block's top speed: its feed, capped on an arc, lowered until both ramps fit in its length."""
     v = seg.feed
     if seg.radius:
@@ -86,7 +86,7 @@ def block_speed(seg: Segment, limits: ProfileLimits) -> float:
     return lo
 
 
-def sample(segments: list[Segment], period_s: float, limits: ProfileLimits, dwell_s: float,
+def sample(segments: list[Segment], period_s: float, limits: FeedLimits, dwell_s: float,
            name: str) -> Trajectory:
     """The motion along ``segments``, then ``dwell_s`` at rest, at the period, relative to the start."""
     plans = []

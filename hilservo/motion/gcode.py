@@ -1,6 +1,6 @@
 """The X-Y subset of G-code a 3-axis mill's contour uses, read into lines and arcs (then ``profile``).
 
-Words: G0 (rapid, at ``ProfileLimits.rapid_m_s``), G1 (feed), G2 / G3 (clockwise / counter-clockwise arcs,
+Words: G0 (rapid, at ``FeedLimits.rapid_m_s``), G1 (feed), G2 / G3 (clockwise / counter-clockwise arcs,
 centre by I and J, incremental from the start, or by R: R > 0 the short arc, R < 0 the long one), G4 P
 (dwell, seconds), G17 (the XY plane: the only one), G20 / G21 (inch / mm), G90 / G91 (absolute /
 incremental X and Y), G94 (feed per minute: the only mode), F (feed, per minute), N (line numbers), M2 /
@@ -16,7 +16,7 @@ import re
 from pathlib import Path
 
 from hilservo.config import ConfigError
-from hilservo.motion.feed import ProfileLimits, Segment, sample
+from hilservo.motion.feed import FeedLimits, Segment, sample
 from hilservo.motion.trajectory import Trajectory
 
 WORD = re.compile(r"([A-Za-z])\s*([-+]?(?:\d+\.?\d*|\.\d+))")
@@ -31,7 +31,7 @@ def _strip(line: str) -> str:
     return line.split(";", 1)[0].strip()
 
 
-def parse(text: str, source: str, limits: ProfileLimits) -> list[Segment]:
+def parse(text: str, source: str, limits: FeedLimits) -> list[Segment]:
     """The program's moves as segments, in metres, from the start point (0, 0)."""
     scale, absolute = 1e-3, True
     feed = None
@@ -159,7 +159,7 @@ def _arc(start, end, words, scale, clockwise, feed, source, line_no) -> Segment:
     return Segment(start, end, feed, center, r0, sweep, line_no=line_no)
 
 
-def load_gcode(path: Path | str, period_s: float = 0.0004, limits: ProfileLimits | None = None,
+def load_gcode(path: Path | str, period_s: float = 0.0004, limits: FeedLimits | None = None,
                dwell_s: float = 0.1) -> Trajectory:
     path = Path(path)
     try:
@@ -168,7 +168,7 @@ def load_gcode(path: Path | str, period_s: float = 0.0004, limits: ProfileLimits
         raise ConfigError(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read: {exc}") from None
-    limits = limits or ProfileLimits()
+    limits = limits or FeedLimits()
     segments = parse(text, str(path), limits)
     if not any(s.length > 0 for s in segments):
         raise ConfigError(f"{path}: no X/Y motion in the program")

@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from hilservo.paper import results as paper
+from hilservo.paper import published
 
 TOLERANCE = {"c_u": 0.30, "l2_u": 0.25, "e_max": 2.0}
 
@@ -58,7 +58,7 @@ def check(tables: dict) -> list[dict]:
                   and max(ratios.values()) <= 1.5, ", ".join(f"{k} {v:.2f}x" for k, v in ratios.items()))
     for n, by_ctl in sorted(runs.items()):
         for c, s in by_ctl.items():
-            ref = paper.paper_cells(n)[c]
+            ref = published.paper_cells(n)[c]
             if ref["c_u_x"] is None or not s["stable"]:
                 continue
             amp = s.get("axes_amplifier_input")

@@ -12,7 +12,7 @@ import json
 import time
 from pathlib import Path
 
-from hilservo.paper import results as paper
+from hilservo.paper import published
 
 from hilservo.analysis import plots
 from hilservo.rig.experiment import Experiment, builtin_experiment
@@ -120,12 +120,12 @@ def format_table(result: dict) -> str:
                                           for i, (n, _) in enumerate(cols))
     lines.append(head.rstrip())
     lines.append(f"{'':<14}" + "".join(f"{c.upper():<{width}}" for _, c in cols).rstrip())
-    for row, label in zip(paper.ROWS, paper.ROW_LABELS):
+    for row, label in zip(published.ROWS, published.ROW_LABELS):
         cells = []
         for n, c in cols:
             s = result["sets"][str(n)][c]
             diverging = s.get("stability", {}).get("verdict") == "diverging"
-            cells.append(f"{_cell(paper.our_cells(s)[row], paper.paper_cells(n)[c][row], row, diverging):<{width}}")
+            cells.append(f"{_cell(published.our_cells(s)[row], published.paper_cells(n)[c][row], row, diverging):<{width}}")
         lines.append(f"{label:<14}" + "".join(cells).rstrip())
     for n, c in cols:
         st = result["sets"][str(n)][c].get("stability", {})
@@ -147,6 +147,6 @@ def table_json(result: dict) -> dict:
     for n, runs in result["sets"].items():
         out["sets"][n] = {}
         for c, s in runs.items():
-            out["sets"][n][c] = dict(s, paper=paper.paper_cells(int(n))[c])
+            out["sets"][n][c] = dict(s, paper=published.paper_cells(int(n))[c])
     return out
 

@@ -198,10 +198,10 @@ class Experiment:
 
 def path_trajectory(path: Path, t: dict | None = None) -> Trajectory:
     """A user's path (G-code, or CSV by the ending .csv) with a trajectory table's limits."""
-    from hilservo.motion import ProfileLimits, load_path
+    from hilservo.motion import FeedLimits, load_path
 
     t = t or {k: f.default for k, f in TRAJECTORY_FIELDS.items()}
-    limits = ProfileLimits(t["rapid_m_per_min"] / 60.0, t["max_acc_m_s2"], t["max_jerk_m_s3"])
+    limits = FeedLimits(t["rapid_m_per_min"] / 60.0, t["max_acc_m_s2"], t["max_jerk_m_s3"])
     return load_path(path, PERIOD_S, limits, 0.1 if t["dwell_s"] < 0 else t["dwell_s"])
 
 

@@ -15,7 +15,7 @@ import numpy as np
 from firmware_sim.drive import Drive
 from firmware_sim.scenario import Scenario, default_scenario, load_scenario
 from hilservo.analysis import plots, summary
-from hilservo.rt import scheduling as realtime
+from hilservo.rt import scheduling
 from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.loop.links import BusLink, DirectLink
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
@@ -138,16 +138,16 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
     try:
         realtime_mode = mode in ("realtime", "paced")  # scheduled on the wall clock, with the RT settings
         link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if realtime_mode else ENC_TIMEOUT_LOCKSTEP_S, realtime_mode)
-        with realtime.IdlePoller(realtime_mode and idle_poll, None if cpu is None else [cpu]) as poller:
+        with scheduling.IdlePoller(realtime_mode and idle_poll, None if cpu is None else [cpu]) as poller:
             if realtime_mode:
-                rt_report = realtime.enter(80, cpu)
+                rt_report = scheduling.enter(80, cpu)
                 rt_report["idle_poller"] = bool(poller.procs)
             try:
                 result = run_cycles(ctl, traj, link, log, mode, drive_timeout_s=drive_timeout_s,
                                     following_error_m=following_error_m)
             finally:
                 if realtime_mode:
-                    realtime.leave()
+                    scheduling.leave()
     finally:
         bus.shutdown()
     drive = drive_stopper() if drive_stopper is not None else None

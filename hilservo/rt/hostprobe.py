@@ -28,9 +28,9 @@ HOLDS_MAX_LATE_S = PERIOD_S / 4
 
 def probe_cpu(seconds: float, start_at: float, out: Path, cpu: int | None, period_s: float = PERIOD_S) -> None:
     """The probe loop, in this process: lateness of every wake-up, saved to ``out`` (.npy, seconds)."""
-    from hilservo.rt import pacing, scheduling as realtime
+    from hilservo.rt import pacing, scheduling
 
-    realtime.enter(80, cpu)
+    scheduling.enter(80, cpu)
     n = max(1, int(round(seconds / period_s)))
     late = np.empty(n)
     wait = pacing.wait_until
@@ -39,7 +39,7 @@ def probe_cpu(seconds: float, start_at: float, out: Path, cpu: int | None, perio
             deadline = start_at + k * period_s
             late[k] = wait(deadline) - deadline
     finally:
-        realtime.leave()
+        scheduling.leave()
     np.save(out, late)
 
 

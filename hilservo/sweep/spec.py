@@ -20,7 +20,7 @@
     friction = { factor = [0.7, 1.3], paths = ["scenario.axes.both.coulomb_friction_v",
                                                 "scenario.axes.both.stiction_v"] }
 
-A parameter's name is its dotted path (``hilservo.sweep.params``) or, with ``paths``, a column name for
+A parameter's name is its dotted path (``hilservo.sweep.dotted``) or, with ``paths``, a column name for
 several paths set together. ``factor`` values multiply the base experiment's own value (on ``both``, each
 axis's own); the column then holds the factor. Every point of the grid runs with every draw of the sample.
 """
@@ -38,7 +38,7 @@ import numpy as np
 
 from hilservo import __version__
 from hilservo.config import ConfigError, Field, check_table, load_toml
-from hilservo.sweep import params as paths
+from hilservo.sweep import dotted
 
 SCHEMA = "hilservo-sweep/1"
 TOP_FIELDS = {
@@ -116,7 +116,7 @@ def _param(where: str, name: str, raw: dict, factor: bool) -> Param:
     if not isinstance(targets, list) or not targets or not all(isinstance(t, str) for t in targets):
         raise ConfigError(f"{where}.paths = {targets!r}: must be a list of dotted paths")
     for t in targets:
-        paths.check_path(f"{where}", t)
+        dotted.check_path(f"{where}", t)
     return Param(name, tuple(targets), factor)
 
 
@@ -219,7 +219,7 @@ def parse_spec(data: dict, src: str = "<sweep>", spec_dir: Path = Path(".")) -> 
     for base in bases:
         for ctl in controllers:
             try:
-                paths.check_controller(src, base, ctl)
+                dotted.check_controller(src, base, ctl)
             except PluginError as exc:
                 raise ConfigError(f"{src}: controller {ctl!r}: {exc}") from None
     grid = _grid(src, data.get("grid", {}))
@@ -234,10 +234,10 @@ def parse_spec(data: dict, src: str = "<sweep>", spec_dir: Path = Path(".")) -> 
     for base in bases:
         for p, values in grid:
             for v in values:
-                paths.check_value(src, base, p, v, top["identify"], controllers)
+                dotted.check_value(src, base, p, v, top["identify"], controllers)
         for p, draws in sample:
             for v in (float(draws.min()), float(draws.max())):
-                paths.check_value(src, base, p, v, top["identify"], controllers)
+                dotted.check_value(src, base, p, v, top["identify"], controllers)
     points = []
     draws = range(n) if sample else [None]
     for i in draws:
@@ -245,7 +245,7 @@ def parse_spec(data: dict, src: str = "<sweep>", spec_dir: Path = Path(".")) -> 
         for combo in itertools.product(*(values for _, values in grid)):
             values = tuple((p.name, v) for (p, _), v in zip(grid, combo)) + sampled
             for base in bases:
-                for ctl in controllers or paths.base_controllers(base):
+                for ctl in controllers or dotted.base_controllers(base):
                     points.append(Point(len(points), run_key(base, ctl, values, top["identify"]), i, values, base,
                                         ctl))
     return Plan(top["name"] or Path(src).stem, src, params, top["identify"], bool(sample), len(bases) > 1,

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from hilservo.paper import results as paper
+from hilservo.paper import published
 from hilservo.config import ConfigError
 from hilservo.sweep.spec import Base, Param, Point
 from hilservo.sweep.worker import run_point
@@ -44,7 +44,7 @@ KNOBS = {
 def chatter_limits(set_number: int, controller: str, max_chatter: float | None) -> tuple[float, float]:
     if max_chatter is not None:
         return (max_chatter, max_chatter)
-    ref = paper.paper_cells(set_number)[controller]
+    ref = published.paper_cells(set_number)[controller]
     if ref["c_u_x"] is None:
         raise ConfigError(f"the paper has no c_u for set {set_number} {controller} (unstable there): give "
                           "--max-chatter")

@@ -10,7 +10,7 @@ import os
 import time
 
 from hilservo.rig.runs import run_direct_signals
-from hilservo.sweep import params as paths
+from hilservo.sweep import dotted
 
 AXIS_KEYS = (("e_max_um", "e_max_um"), ("l2_e_um", "l2_e_um"), ("l2_u_v", "l2_u_v"), ("c_u", "c_u"))
 
@@ -18,7 +18,7 @@ AXIS_KEYS = (("e_max_um", "e_max_um"), ("l2_e_um", "l2_e_um"), ("l2_u_v", "l2_u_
 def run_point(point, params, identify: bool) -> tuple[dict, dict]:
     """The point's run: (row of results, timings in seconds)."""
     t0 = time.perf_counter()
-    exp = paths.experiment(point.base, dict(point.values), params, identify)
+    exp = dotted.experiment(point.base, dict(point.values), params, identify)
     cfg = exp.controller_config(point.controller, identify=identify)
     traj = exp.trajectory_()
     scenario = exp.scenario()

@@ -25,7 +25,7 @@ import can
 import cantools
 import numpy as np
 
-from hilservo.rt import scheduling as realtime
+from hilservo.rt import scheduling
 from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.loop.links import BusLink
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive
@@ -136,8 +136,8 @@ def bench(spec: BusSpec, seconds: float = 10.0, idle_poll: bool = False) -> dict
         bus = None
         try:
             bus = open_bus(spec)
-            with realtime.IdlePoller(idle_poll, None if ctl_cpu is None else [ctl_cpu]) as poller:
-                rt = realtime.enter(80, ctl_cpu)
+            with scheduling.IdlePoller(idle_poll, None if ctl_cpu is None else [ctl_cpu]) as poller:
+                rt = scheduling.enter(80, ctl_cpu)
                 rt["idle_poller"] = bool(poller.procs)
                 try:
                     link = BusLink(bus, default_protocol(), ENC_TIMEOUT_REALTIME_S, spin=True)
@@ -146,7 +146,7 @@ def bench(spec: BusSpec, seconds: float = 10.0, idle_poll: bool = False) -> dict
                     results["naive_rt"] = naive_loop(bus, build_controller(ControllerConfig(), traj), traj,
                                                      logs["naive_rt"])
                 finally:
-                    realtime.leave()
+                    scheduling.leave()
             os.sched_setaffinity(0, all_cpus)
             results["naive"] = naive_loop(bus, build_controller(ControllerConfig(), traj), traj, logs["naive"])
         finally:
