@@ -1,11 +1,13 @@
-"""One module per ``hilservo`` subcommand (as cantools keeps its CLI), so ``cli.py`` does not grow with
-each: a module here has ``register(subparsers)``, which adds its parser and sets ``func``."""
+"""The command line: one module per ``hilservo`` subcommand (as cantools keeps its ``subparsers/``), each with
+``register(subparsers)``, which adds its parser and sets ``func``; ``main`` composes them, ``args`` holds the
+options every process shares (firmware-sim's too), ``runargs`` those of the commands that run the rig."""
 
 from __future__ import annotations
 
 import importlib
 
-MODULES = ("sweep", "tune", "robustness")
+MODULES = ("demo", "run", "direct", "experiment", "table", "claims", "latency", "busload", "bench", "sweep", "tune",
+           "robustness", "drive_state")
 
 
 def register_all(subparsers) -> None:

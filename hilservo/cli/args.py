@@ -7,9 +7,9 @@ import os
 import sys
 from typing import Callable
 
-from hilservo.config import ConfigError
 from hilservo.bus.protocol import ProtocolError
 from hilservo.bus.transport import BusError, BusSpec, resolve
+from hilservo.config import ConfigError
 
 
 class UsageError(Exception):

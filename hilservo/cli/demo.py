@@ -1,0 +1,65 @@
+"""``hilservo demo``: the main job, emulator and controller on one bus, the paper's circle."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from hilservo.analysis import summary
+from hilservo.cli.args import (
+    add_bus_arguments,
+    add_profile_arguments,
+    bus_spec,
+    profile_of,
+)
+from hilservo.cli.runargs import (
+    MODE_HELP,
+    MODES,
+    add_controller_arguments,
+    controller_config,
+    drive_timeout,
+    following_error,
+    out_dir,
+    trajectory_of,
+)
+
+
+def cmd_demo(args) -> int:
+    from hilservo.rig.runs import demo
+
+    spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
+    traj = trajectory_of(args)
+    out = out_dir(args)
+    print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
+    t = time.monotonic()
+    s = demo(spec, cfg, out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us, traj=traj,
+             drive_timeout_s=timeout, following_error_m=ferror,
+             announce=lambda line: print(f"hilservo demo: {line}", flush=True), profile=profile_of(args))
+    print(summary.format_summary(s))
+    print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
+    return 0 if s["completed"] else 1
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="THE main job: emulator + controller, the paper's circle, in real time "
+                                    "(paced where the host pauses)")
+    add_bus_arguments(p)
+    add_controller_arguments(p)
+    p.add_argument("--out", help="results folder (default runs/<timestamp>)")
+    p.add_argument("--mode", choices=("auto", *MODES), default="auto",
+                   help="auto (default): a 0.5 s host probe, then realtime where the host holds 0.4 ms, else "
+                        "paced. " + MODE_HELP)
+    p.add_argument("--scenario", help="emulator scenario TOML (default: the paper's X-Y table)")
+    p.add_argument("--idle-poll", action="store_true",
+                   help="keep the controller's CPU from halting with a SCHED_IDLE poller (see README, timing)")
+    p.add_argument("--drive-spin-us", type=float, default=None,
+                   help="passed to firmware-sim --spin-us (how the emulated drive waits for frames)")
+    p.add_argument("--drive-timeout-ms", type=float, default=None,
+                   help="stop when nothing came from the drive for this long (default 20 in real time, 1000 "
+                        "paced, of the controller's running time; 1.2 = 3 periods)")
+    p.add_argument("--following-error-mm", type=float, default=1.0,
+                   help="fault the drive when the tracking error exceeds this (default 1 mm)")
+    p.add_argument("--path", help="a part program (G-code) or a CSV path (t_s,x_m,y_m) instead of the circle")
+    p.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
+    add_profile_arguments(p)
+    p.set_defaults(func=cmd_demo)

@@ -1,0 +1,34 @@
+"""``hilservo direct``: controller and drive model in one process, no bus: the deterministic reference."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hilservo.analysis import summary
+from hilservo.cli.runargs import (
+    add_controller_arguments,
+    controller_config,
+    trajectory_of,
+)
+
+
+def cmd_direct(args) -> int:
+    from firmware_sim.scenario import load_scenario
+    from hilservo.rig.runs import run_direct
+
+    sc = load_scenario(args.scenario) if args.scenario else None
+    out = Path(args.out) if args.out else None
+    s = run_direct(controller_config(args), sc, trajectory_of(args), out=out)
+    print(summary.format_summary(s))
+    return 0 if s["completed"] else 1
+
+
+def register(sub) -> None:
+    p = sub.add_parser("direct", help="controller and drive model in one process, no bus (lockstep)")
+    add_controller_arguments(p)
+    p.add_argument("--out", help="results folder (default: print only)")
+    p.add_argument("--scenario", help="emulator scenario TOML")
+    p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the circle")
+    p.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_direct)

@@ -1,0 +1,59 @@
+"""``hilservo experiment --set N --controller NAME``: one of the paper's experiments."""
+
+from __future__ import annotations
+
+from hilservo.analysis import summary
+from hilservo.cli.args import (
+    add_bus_arguments,
+    add_profile_arguments,
+    bus_spec,
+    profile_of,
+)
+from hilservo.cli.runargs import (
+    MODE_HELP,
+    MODES,
+    out_dir,
+    params_of,
+    trajectory_of,
+)
+
+
+def cmd_experiment(args) -> int:
+    from hilservo.paper.tables import run_experiment
+    from hilservo.rig.experiment import (
+        build_controller,
+        builtin_experiment,
+        load_experiment,
+    )
+
+    exp = load_experiment(args.file) if args.file else builtin_experiment(args.set)
+    if args.controller in ("pd", "dob", "arc") and args.controller not in exp.controllers:
+        print(f"hilservo experiment: note: the paper ran set {exp.set} with {', '.join(exp.controllers)} only")
+    params = params_of(args)
+    traj = trajectory_of(args) if args.path else None
+    build_controller(exp.controller_config(args.controller, params), traj or exp.trajectory_())  # fail early
+    out = out_dir(args)
+    spec = bus_spec(args) if args.mode != "direct" else None
+    print(f"hilservo experiment: {exp.title}, {args.controller}, mode {args.mode}; results in {out}/", flush=True)
+    s = run_experiment(exp, args.controller, args.mode, out, spec, params, traj, profile=profile_of(args))
+    print(summary.format_summary(s))
+    print(f"wrote {out}/summary.json, signals.csv, errors.png")
+    return 0 if s["completed"] else 1
+
+
+def register(sub) -> None:
+    p = sub.add_parser("experiment", help="one of the paper's experiments (Sets 1-8) with one controller")
+    add_bus_arguments(p)
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--set", type=int, choices=range(1, 9), metavar="N", help="the paper's set, 1-8")
+    which.add_argument("--file", help="an experiment TOML (hilservo-experiment/1) of your own")
+    p.add_argument("--controller", required=True, metavar="NAME",
+                   help="pd, dob, arc, or a plug-in (as for demo)")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="a parameter for the controller, over the file's [controller.params] (repeatable)")
+    p.add_argument("--mode", choices=("direct", *MODES), default="direct",
+                   help="direct (default: in-process, no bus), or firmware-sim over the bus: " + MODE_HELP)
+    p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the file's trajectory")
+    p.add_argument("--out", help="results folder (default runs/<timestamp>)")
+    add_profile_arguments(p)
+    p.set_defaults(func=cmd_experiment)

@@ -1,0 +1,66 @@
+"""``hilservo run``: the controller alone against a drive already on the bus (the emulator or real drives)."""
+
+from __future__ import annotations
+
+from hilservo.analysis import summary
+from hilservo.cli.args import (
+    add_bus_arguments,
+    add_profile_arguments,
+    bus_spec,
+    profile_of,
+)
+from hilservo.cli.runargs import (
+    MODE_HELP,
+    MODES,
+    add_controller_arguments,
+    controller_config,
+    drive_timeout,
+    following_error,
+    inject_of,
+    out_dir,
+    trajectory_of,
+)
+
+
+def cmd_run(args) -> int:
+    from hilservo.rig.processes import cpu_plan, start_recorder
+    from hilservo.rig.runs import run_on_bus
+
+    spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
+    traj, inject = trajectory_of(args), inject_of(args)
+    out = out_dir(args)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
+    _, ctl_cpu = cpu_plan()
+    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    try:
+        s = run_on_bus(spec, cfg, args.mode, out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
+                       drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile_of(args))
+    finally:
+        recorder.stop()
+    print(summary.format_summary(s))
+    print(f"wrote {out}/summary.json, signals.csv, bus.log, errors.png")
+    return 0 if s["completed"] else 1
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="the controller alone against a running drive (emulator or real)")
+    add_bus_arguments(p)
+    add_controller_arguments(p)
+    p.add_argument("--out", help="results folder (default runs/<timestamp>)")
+    p.add_argument("--mode", choices=MODES, default="realtime",
+                   help="realtime (default; what real drives need). paced and lockstep need firmware-sim "
+                        "with the same --clock. " + MODE_HELP)
+    p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
+    p.add_argument("--drive-timeout-ms", type=float, default=None,
+                   help="stop when nothing came from the drive for this long (default 20 in real time, 1000 "
+                        "paced, of the controller's running time; 1.2 = 3 periods)")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="repeat the circle back to back, whole circles, for at least this long (default: "
+                        "one circle, 1.5 s)")
+    p.add_argument("--inject", help="fault injection on the frames this controller sends, e.g. "
+                                     "drop=0.01,late=0.01,dup=0.01,seed=1 (probabilities per frame)")
+    p.add_argument("--following-error-mm", type=float, default=1.0,
+                   help="fault the drive when the tracking error exceeds this (default 1 mm)")
+    add_profile_arguments(p)
+    p.set_defaults(func=cmd_run)

@@ -1,0 +1,93 @@
+"""The options of the commands that run the rig: the controller, the clock, limits, the path, the folder."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hilservo.cli.args import UsageError
+from hilservo.rig.experiment import ControllerConfig
+
+MODES = ("realtime", "paced", "lockstep")
+MODE_HELP = ("realtime: strict wall clock, for a real-time host; paced: SYNC on wall-clock deadlines, the table "
+             "one period per SYNC, so a pause of the host costs at most a missed cycle; lockstep: one period per "
+             "SYNC as fast as the round trip allows")
+
+
+def add_controller_arguments(ap: argparse.ArgumentParser) -> None:
+    g = ap.add_argument_group("controller (PD + ZPETC of Section V-C-1; DOB and ARC on top of it; or your own)")
+    g.add_argument("--controller", default="pd", metavar="NAME",
+                   help="pd (default), dob (Section II, tau = 0.006 s), arc (Section III, K = 350 J_id), a name "
+                        "registered under the entry-point group hilservo.controllers, package.module:NAME or "
+                        "path/to/file.py:NAME (see README, plug-ins)")
+    g.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="a parameter for the controller (repeatable; numbers are parsed as numbers)")
+    g.add_argument("--wn", type=float, default=200.0, help="PD corner frequency, rad/s (default 200)")
+    g.add_argument("--pd-discretisation", choices=("backward", "bilinear"), default="backward",
+                   help="derivative as backward difference (default) or bilinear (pole at z = -1)")
+    g.add_argument("--no-friction-compensation", action="store_true",
+                   help="Set 1: no Coulomb friction compensation (default: Set 2, eq. 29)")
+
+
+def params_of(args) -> dict:
+    from hilservo.controllers.plugins import parse_param
+
+    return dict(parse_param(p) for p in args.param)
+
+
+def controller_config(args) -> ControllerConfig:
+    """The controller the arguments name, checked by building it once on the circle: a plug-in that does
+    not import, or whose law lacks step(), is one line and exit 2 before any process starts."""
+    from hilservo.rig.experiment import build_controller, paper_circle
+
+    if not 1.0 <= args.wn <= 20000.0:
+        raise UsageError(f"--wn {args.wn:g}: must be in [1, 20000] rad/s")
+    cfg = ControllerConfig(name=args.controller, wn=args.wn, discretisation=args.pd_discretisation,
+                           friction_compensation=not args.no_friction_compensation,
+                           params=tuple(sorted(params_of(args).items())))
+    build_controller(cfg, paper_circle())
+    return cfg
+
+
+def following_error(args) -> float:
+    if not 0.001 <= args.following_error_mm <= 1000:
+        raise UsageError(f"--following-error-mm {args.following_error_mm:g}: must be in [0.001, 1000]")
+    return args.following_error_mm * 1e-3
+
+
+def drive_timeout(args) -> float | None:
+    if args.drive_timeout_ms is None:
+        return None  # the mode's default (session.default_drive_timeout)
+    if not 0.4 <= args.drive_timeout_ms <= 10000:
+        raise UsageError(f"--drive-timeout-ms {args.drive_timeout_ms:g}: must be in [0.4, 10000]")
+    return args.drive_timeout_ms * 1e-3
+
+
+def inject_of(args) -> dict | None:
+    from hilservo.bus.faultbus import parse_inject
+
+    if not args.inject:
+        return None
+    try:
+        return parse_inject(args.inject)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def trajectory_of(args):
+    from hilservo.motion.trajectory import repeated
+    from hilservo.rig.experiment import paper_circle, path_trajectory
+
+    if getattr(args, "path", None):
+        return path_trajectory(Path(args.path))
+    if args.seconds is None:
+        return None
+    if not 0.1 <= args.seconds <= 3600:
+        raise UsageError(f"--seconds {args.seconds:g}: must be in [0.1, 3600]")
+    return repeated(paper_circle(), args.seconds)
+
+
+def out_dir(args) -> Path:
+    from hilservo.rig.runs import default_out_dir
+
+    return Path(args.out) if args.out else default_out_dir()

@@ -1,0 +1,46 @@
+"""``hilservo table 1|2``: rerun Table I or II and print it beside the paper's."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from hilservo.cli.args import (
+    add_bus_arguments,
+    add_profile_arguments,
+    bus_spec,
+    profile_of,
+)
+from hilservo.cli.runargs import (
+    MODES,
+    out_dir,
+)
+
+
+def cmd_table(args) -> int:
+    from hilservo.paper.tables import format_table, run_table, table_json
+
+    out = Path(args.out) if args.out else None
+    if out is None and args.mode != "direct":
+        out = out_dir(args)
+    spec = bus_spec(args) if args.mode != "direct" else None
+    result = run_table(args.number, args.mode, out, spec, progress=not args.no_progress, profile=profile_of(args))
+    print(format_table(result))
+    print(f"{sum(len(r) for r in result['sets'].values())} runs in {result['seconds']:.1f} s"
+          + (f"; runs and figures in {out}/" if out else ""))
+    if args.json:
+        Path(args.json).write_text(json.dumps(table_json(result), indent=2, default=float) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("table", help="rerun Table I or II of the paper and print it beside the paper's")
+    add_bus_arguments(p)
+    p.add_argument("number", type=int, choices=(1, 2))
+    p.add_argument("--mode", choices=("direct", *MODES), default="direct")
+    p.add_argument("--json", help="write sets.<set>.<controller> -> summary here")
+    p.add_argument("--out", help="write every run and the figures here (default for bus modes: runs/<timestamp>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_profile_arguments(p)
+    p.set_defaults(func=cmd_table)
