@@ -3,8 +3,16 @@ statusword out. The device (``firmware_sim.cia402_node``) runs one per axis."""
 
 from __future__ import annotations
 
-from hilservo.cia402.objects import (FAULT, FAULT_REACTION_ACTIVE, OPERATION_ENABLED, QUICK_STOP_ACTIVE,
-                                     READY_TO_SWITCH_ON, SWITCH_ON_DISABLED, SWITCHED_ON, statusword)
+from hilservo.cia402.objects import (
+    FAULT,
+    FAULT_REACTION_ACTIVE,
+    OPERATION_ENABLED,
+    QUICK_STOP_ACTIVE,
+    READY_TO_SWITCH_ON,
+    SWITCH_ON_DISABLED,
+    SWITCHED_ON,
+    statusword,
+)
 
 SHUTDOWN, SWITCH_ON, ENABLE_OPERATION, DISABLE_VOLTAGE, QUICK_STOP, FAULT_RESET = (
     "shutdown", "switch_on", "enable_operation", "disable_voltage", "quick_stop", "fault_reset")

@@ -20,25 +20,38 @@ from __future__ import annotations
 
 import math
 import struct
+from typing import Any
 
 import can
 import canopen
 from canopen.sdo import SdoAbortedError
 
 from firmware_sim.axis402 import Axis402
-from firmware_sim.drive import DISABLED, ENABLED, FAULT
 from firmware_sim.node import DriveNode
+from hilservo.bus.codes import (
+    CMD_DISABLE,
+    CMD_ENABLE,
+    CMD_FAULT_RESET,
+    DISABLED,
+    ENABLED,
+    FAULT,
+)
 from hilservo.cia402 import codec
 from hilservo.cia402 import objects as o
 from hilservo.cia402.eds import eds_path
+from hilservo.rt.clock import Pacing
 
-CMD_ENABLE, CMD_DISABLE, CMD_FAULT_RESET = 1, 2, 3  # the Drive's commands (the DBC's CONTROL_COMMAND)
 ABORT_STATE = 0x08000022  # "data cannot be transferred or stored because of the present device state"
 ABORT_RANGE = 0x06090030  # "value range of parameter exceeded"
 
 
 class Cia402Node(DriveNode):
-    def __init__(self, bus: can.BusABC, protocol, drive, clock: str, node_id: int = o.DEFAULT_NODE_ID,
+    tpdo1: codec.PdoCodec  # the PDOs as the master mapped them (_read_mapping)
+    tpdo2: codec.PdoCodec
+    rpdo1: codec.PdoCodec
+    rpdo2: codec.PdoCodec
+
+    def __init__(self, bus: can.BusABC, protocol, drive, clock: Pacing, node_id: int = o.DEFAULT_NODE_ID,
                  eds: str | None = None, volts_at_rated: float = o.DEFAULT_VOLTS_AT_RATED):
         super().__init__(bus, protocol, drive, clock)
         if drive.counter_modulo != o.SYNC_OVERFLOW:
@@ -56,16 +69,25 @@ class Cia402Node(DriveNode):
         self.error_code = 0
         self.mode = [0, 0]
         self.nmt = o.BOOTUP
-        self.sent_status = None
+        self.sent_status: tuple | None = None
         self.status_due = 0.0
         self.status_inhibit_s, self.status_event_s = 0.001, 0.1
         self.heartbeat_s = o.HEARTBEAT_MS * 1e-3
-        self.tpdo1 = self.rpdo1 = self.rpdo2 = self.tpdo2 = None
+        self._mapped = False  # the PDOs below exist once the mapping was read (NMT start)
         self.sync_len = 1
         self.emcy_frame = can.Message(arbitration_id=o.EMCY_BASE + node_id, is_extended_id=False, data=bytearray(8))
         self.hb_frame = can.Message(arbitration_id=o.HEARTBEAT + node_id, is_extended_id=False, data=bytearray(1))
         self.counters.update({"nmt_commands": 0, "sdo_requests": 0, "pdos_outside_operational": 0})
         self.reset_communication()
+
+    @staticmethod
+    def sync_modulo(protocol) -> int:
+        return o.SYNC_OVERFLOW
+
+    def profile_report(self) -> dict:
+        return {"cia402": {"node_id": self.node_id, "nmt": self.nmt,
+                           "axes": [o.state_of(ax.statusword) for ax in self.axes],
+                           "error_code": f"0x{self.error_code:04X}"}}
 
     # -- NMT -----------------------------------------------------------------------------------------
     def reset_communication(self, node: bool = False) -> None:
@@ -96,7 +118,7 @@ class Cia402Node(DriveNode):
             self.handlers[self.rpdo2.cob_id] = (self.rpdo2.length, self._on_controlwords)
         self.own_ids = {o.EMCY_BASE + self.node_id, o.HEARTBEAT + self.node_id, o.SDO_TX + self.node_id,
                         o.TPDO1 + self.node_id, o.TPDO2 + self.node_id}
-        if self.tpdo1 is not None:
+        if self._mapped:
             self.own_ids |= {self.tpdo1.cob_id, self.tpdo2.cob_id}
 
     def _on_nmt(self, data, wall: float) -> None:
@@ -133,7 +155,7 @@ class Cia402Node(DriveNode):
                 ax.quick_stop_done()
 
     def _raw(self, index: int, sub: int | None = None) -> int:
-        obj = self.od.sdo[index]
+        obj: Any = self.od.sdo[index]
         return (obj if sub is None else obj[sub]).raw
 
     def _mapping(self, comm: int, mapping: int) -> codec.PdoCodec:
@@ -144,6 +166,7 @@ class Cia402Node(DriveNode):
     def _read_mapping(self) -> None:
         self.rpdo1, self.rpdo2 = self._mapping(0x1400, 0x1600), self._mapping(0x1401, 0x1601)
         self.tpdo1, self.tpdo2 = self._mapping(0x1800, 0x1A00), self._mapping(0x1801, 0x1A01)
+        self._mapped = True
         self.status_inhibit_s = self._raw(0x1801, 3) * 1e-4
         self.status_event_s = self._raw(0x1801, 5) * 1e-3
         self.sync_len = 1 if self._raw(0x1019) else 0
@@ -155,7 +178,8 @@ class Cia402Node(DriveNode):
             if pdo.length == 0:
                 raise codec.MappingError(f"{name} maps nothing")
         x, y = (o.POSITION_ACTUAL, 0), (o.POSITION_ACTUAL + o.AXIS_OFFSET, 0)
-        self._tpdo1_positions = {(x, y): "xy", (y, x): "yx"}.get(self.tpdo1.objects)
+        layouts: dict[tuple, str] = {(x, y): "xy", (y, x): "yx"}
+        self._tpdo1_positions = layouts.get(self.tpdo1.objects)
         self._torque_at = [self.rpdo1.objects.index((o.axis_index(o.TARGET_TORQUE, a), 0)) for a in (0, 1)]
         self._cw_at = [self.rpdo2.objects.index((o.axis_index(o.CONTROLWORD, a), 0)) for a in (0, 1)]
 
@@ -306,7 +330,7 @@ class Cia402Node(DriveNode):
 
     def _statuswords(self, wall: float) -> None:
         """TPDO2 on change (not within the inhibit time of the last) and at least every event timer."""
-        if self.nmt != o.OPERATIONAL or self.tpdo2 is None:
+        if self.nmt != o.OPERATIONAL or not self._mapped:
             return
         status = tuple(self._tpdo_value(index, 0, 0) for index, _ in self.tpdo2.objects)
         self.wake_at = self.status_due if status != self.sent_status or any(
@@ -326,5 +350,5 @@ class Cia402Node(DriveNode):
             self.counters["frames"] += 1
             return
         super().handle(msg, wall)
-        if self.rpdo2 is not None and msg.arbitration_id == self.rpdo2.cob_id:
+        if self._mapped and msg.arbitration_id == self.rpdo2.cob_id:
             self._statuswords(wall)  # a transition shows at once (within the inhibit time)

@@ -11,15 +11,27 @@ import sys
 import time
 from pathlib import Path
 
-from firmware_sim.drive import FAULT, Drive
-from firmware_sim.node import DriveNode
-from firmware_sim.scenario import builtin_scenario_path, experiment_scenario, load_scenario
+from firmware_sim.drive import Drive
+from firmware_sim.scenario import (
+    builtin_scenario_path,
+    experiment_scenario,
+    load_scenario,
+)
 from firmware_sim.truth import TruthWriter
-from hilservo.rt import scheduling
-from hilservo.config import load_toml
-from hilservo.cli.args import UsageError, add_bus_arguments, add_profile_arguments, bus_spec, profile_of, run_main
+from hilservo.bus.codes import FAULT
 from hilservo.bus.protocol import default_protocol
 from hilservo.bus.transport import BusError, open_bus
+from hilservo.cli.args import (
+    UsageError,
+    add_bus_arguments,
+    add_profile_arguments,
+    bus_spec,
+    profile_of,
+    run_main,
+)
+from hilservo.config import load_toml
+from hilservo.rt import scheduling
+from hilservo.rt.clock import Pacing
 
 
 def parser() -> argparse.ArgumentParser:
@@ -29,7 +41,7 @@ def parser() -> argparse.ArgumentParser:
                     help="scenario TOML (default: the paper's X-Y table, %(default)s)")
     ap.add_argument("--experiment", help="an experiment TOML (hilservo-experiment/1): its scenario plus its "
                                          "[[events]]; the controller's parts of the file are not read here")
-    ap.add_argument("--clock", choices=("realtime", "paced", "lockstep"),
+    ap.add_argument("--clock", choices=tuple(p.value for p in Pacing),
                     help="override the scenario's drive.clock: realtime (wall time), paced (one period per SYNC, "
                          "commands at their measured latency) or lockstep (one period per SYNC, fixed delay)")
     ap.add_argument("--apply", choices=("on_receipt", "next_sync"), help="override the scenario's drive.apply")
@@ -70,7 +82,7 @@ def _serve(args) -> int:
         sc = experiment_scenario(load_toml(path), str(path), path.parent)
     else:
         sc = load_scenario(args.scenario)
-    clock = args.clock or sc.clock
+    clock = Pacing.parse(args.clock or sc.clock)
     if args.apply:
         sc = dataclasses.replace(sc, apply=args.apply)
     if args.watchdog_periods is not None:
@@ -90,15 +102,8 @@ def _serve(args) -> int:
     spec = bus_spec(args)
     bus = open_bus(spec)
     truth = TruthWriter(args.truth, protocol.state_name) if args.truth else None
-    if args.profile == "cia402":
-        from firmware_sim.cia402_node import Cia402Node
-        from hilservo.cia402.objects import SYNC_OVERFLOW
-
-        drive = Drive(sc, truth.defer if truth else None, SYNC_OVERFLOW)
-        node = Cia402Node(bus, protocol, drive, clock, profile.node_id, volts_at_rated=profile.volts_at_rated)
-    else:
-        drive = Drive(sc, truth.defer if truth else None, protocol.counter_modulo)
-        node = DriveNode(bus, protocol, drive, clock)
+    drive = Drive(sc, truth.defer if truth else None, profile.node_type().sync_modulo(protocol))
+    node = profile.node(bus, protocol, drive, clock)
     if truth:
         node.after_reply = truth.write_deferred
         node.on_idle = truth.idle
@@ -109,7 +114,7 @@ def _serve(args) -> int:
     signal.signal(signal.SIGHUP, lambda *_: node.lose_master())
     rt = scheduling.enter(args.rt_priority, None if args.cpu < 0 else args.cpu)
     print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}, "
-          f"profile {args.profile}" + (f" node {args.node_id}" if args.profile == "cia402" else ""), flush=True)
+          f"profile {profile.label}", flush=True)
     until = time.perf_counter() + args.duration_s if args.duration_s else float("inf")
     try:
         node.serve(until, math.inf if args.spin_us < 0 else args.spin_us * 1e-6)
@@ -133,11 +138,7 @@ def _serve(args) -> int:
               "worst_stalls": [{"t_s": t, "gap_us": gap, "after_frame": None if fid is None else hex(fid),
                                 "recv_timeout_us": tmo}
                                for t, gap, fid, tmo in sorted(node.stalls, key=lambda x: -x[1])[:5]]}
-    if args.profile == "cia402":
-        from hilservo.cia402.objects import state_of
-
-        report["cia402"] = {"node_id": node.node_id, "nmt": node.nmt, "axes": [state_of(ax.statusword) for ax in node.axes],
-                            "error_code": f"0x{node.error_code:04X}"}
+    report.update(node.profile_report())
     if node.bus_error:
         report["bus_error"] = node.bus_error
     print("firmware-sim: stopped " + json.dumps(report), flush=True)

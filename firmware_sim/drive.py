@@ -16,15 +16,26 @@ outputs are zero and the table coasts, until a new command or the watchdog's fau
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 from firmware_sim.plant import AxisPlant
 from firmware_sim.scenario import Scenario
-
-# State and reason codes as in the DBC's value tables (checked against the DBC by tests/test_protocol.py).
-DISABLED, ENABLED, FAULT = 0, 1, 2
-NONE, WATCHDOG, ESTOP, FOLLOWING_ERROR, TRAVEL_LIMIT, BAD_COMMAND, INTERNAL = range(7)
-CMD_NOP, CMD_ENABLE, CMD_DISABLE, CMD_FAULT_RESET, CMD_ESTOP, CMD_FOLLOWING_ERROR = range(6)
+from hilservo.bus.codes import (
+    BAD_COMMAND,
+    CMD_DISABLE,
+    CMD_ENABLE,
+    CMD_ESTOP,
+    CMD_FAULT_RESET,
+    CMD_FOLLOWING_ERROR,
+    DISABLED,
+    ENABLED,
+    ESTOP,
+    FAULT,
+    FOLLOWING_ERROR,
+    NONE,
+    TRAVEL_LIMIT,
+    WATCHDOG,
+)
 
 # What on_dac says about a command.
 APPLIED, STALE, NOT_ENABLED, REJECTED = "applied", "stale", "not_enabled", "rejected"
@@ -137,7 +148,8 @@ class Drive:
         self.counters["stale_syncs"] += 1
         return False
 
-    def on_sync(self, counter: int, t: float, served_late: bool = False, arrival_t: float = math.nan) -> tuple[int, int]:
+    def on_sync(self, counter: int, t: float, served_late: bool = False,
+                arrival_t: float = math.nan) -> tuple[int, int]:
         """Close the previous cycle, advance the table to ``t``, latch and return both encoder counts.
 
         ``served_late``: the node handles this SYNC long after it arrived (the drive itself was stalled),

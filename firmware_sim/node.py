@@ -1,20 +1,6 @@
 """The drive on the bus: frames in, ``Drive`` calls, frames out; heartbeat, watchdog, counters.
 
-The clock decides what plant time a frame happens at:
-
-- ``realtime`` (strict): wall time. The encoders are sampled at the instants of a SYNC-locked clock
-  (``SyncClock``), not at each SYNC's arrival; a command acts when it is received, and one received after
-  its cycle's end (the next sampling instant) is a miss.
-- ``paced``: the table advances exactly one period per SYNC slot (the counter's step), whatever the wall
-  clock did meanwhile, and a command acts at its measured latency within the period (kernel receive
-  timestamps: SYNC received -> DAC_COMMAND received, less any delay of this process in serving the SYNC
-  beyond ``SERVICE_BUDGET_S``: the emulator's own stall is not the controller's lateness). A command later
-  than the period is a miss: the previous one is held. A pause of the whole host thus costs at most a
-  missed cycle. The SYNC watchdog reads the drive's own running clock (``PauseMeter``): a master silent
-  for ``paced_sync_timeout_s`` while this process ran is lost; a pause of this process is not held
-  against the master.
-- ``lockstep``: one period per SYNC, every command at the fixed ``lockstep_command_delay_s``.
-
+What plant time a frame acts at is the node's clock's (``firmware_sim.clocks``, one per ``Pacing``).
 Frames with unknown IDs, wrong lengths, extended IDs or RTR/error flags are counted and ignored; our own
 frames echoed back by the bus (udp_multicast loops them back) are skipped. Nothing a frame carries can
 raise out of the loop.
@@ -28,13 +14,15 @@ import time
 
 import can
 
-from firmware_sim.drive import ENABLED, FAULT, INTERNAL, WATCHDOG, Drive
+from firmware_sim.clocks import CLOCKS
+from firmware_sim.drive import Drive
 from firmware_sim.syncclock import SyncClock
-from hilservo.rt.pacing import PauseMeter
+from hilservo.bus.codes import ENABLED, FAULT, INTERNAL, WATCHDOG
 from hilservo.bus.protocol import Protocol
+from hilservo.rt.clock import Pacing
+from hilservo.rt.pacing import PauseMeter
 
 HEARTBEAT_S = 0.1
-SERVICE_BUDGET_S = 0.0001  # paced: a SYNC served later than this after its receipt was the emulator's stall
 STALL_S = 0.0003
 BUSY_HOUSEKEEPING_S = 0.01
 SEND_ERRORS_TO_GIVE_UP = 20  # sends failing in a row: the bus is gone, not congested
@@ -42,12 +30,11 @@ BUS_GONE_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)  # at once (a full
 
 
 class DriveNode:
-    def __init__(self, bus: can.BusABC, protocol: Protocol, drive: Drive, clock: str):
+    def __init__(self, bus: can.BusABC, protocol: Protocol, drive: Drive, pacing: Pacing):
         self.bus, self.p, self.drive = bus, protocol, drive
-        self.clock = clock
-        self.lockstep = clock == "lockstep"
-        self.paced = clock == "paced"
         self.period = drive.period
+        self.pacing = pacing
+        self.clock = CLOCKS[pacing](self)
         self.sync_clock = SyncClock(drive.period, drive.counter_modulo)
         self.pauses = PauseMeter()  # intervals in which this process did not run
         self.running_at_sync = 0.0  # the running clock at the latest SYNC (paced watchdog)
@@ -83,19 +70,22 @@ class DriveNode:
         self.wake_at = math.inf  # a profile's housekeeping due before the next heartbeat (CiA 402: a statusword)
         self.stalls: list[tuple] = []  # (t_s, gap_us, frame id or None if idle, recv timeout us)
 
+    @staticmethod
+    def sync_modulo(protocol: Protocol) -> int:
+        """The modulo of the SYNC counter this node's drive counts slots by."""
+        return protocol.counter_modulo
+
+    def profile_report(self) -> dict:
+        """The profile's own part of firmware-sim's final report."""
+        return {}
+
     # -- time ----------------------------------------------------------------------------------------
     def plant_time(self, wall: float) -> float:
         return 0.0 if self.t0 is None else wall - self.t0
 
     def frame_time(self, wall: float) -> float:
-        """The plant time at which a frame received at ``wall`` acts (CONTROL_COMMAND, a lost master): wall
-        time in real time; paced, at its latency within the period; lockstep, at the latest SYNC."""
-        d = self.drive
-        if self.clock == "realtime":
-            return self.plant_time(wall)
-        if self.paced and d.cycles:
-            return d.sync_t + min(max(wall - self.sync_wall, 0.0), self.period)
-        return d.sync_t
+        """The plant time at which a frame received at ``wall`` acts (CONTROL_COMMAND, a lost master)."""
+        return self.clock.frame_time(wall)
 
     def sync_silence(self, wall: float) -> float:
         """Seconds of this process's running time since the latest SYNC (or command)."""
@@ -131,24 +121,13 @@ class DriveNode:
             return
         if self.t0_arrival is None:
             self.t0_arrival = wall
-        served_late = False
-        if self.lockstep:
-            t = d.sync_t + self.period if d.cycles else 0.0
-        elif self.paced:
-            slots = (counter - d.sync_counter) % d.counter_modulo if d.sync_counter >= 0 else 1
-            t = d.sync_t + max(slots, 1) * self.period if d.cycles else 0.0
-        else:
-            instant = self.sync_clock.sample(counter, wall)
-            if self.t0 is None:
-                self.t0 = instant
-            t = instant - self.t0
-            served_late = self.now() - wall > self.period / 2
+        t, served_late = self.clock.sync_time(counter, wall)
         cx, cy = d.on_sync(counter, t, served_late, wall - self.t0_arrival)
         self._reply_positions(counter, cx, cy)
         self.sync_wall = self.last_sync_wall = wall
         # paced: the part of this node's own delay in serving the SYNC that no drive would have; a command
         # is not held late for it (the controller's latency starts when the drive answered, less the budget)
-        self.service_excess = max(0.0, self.now() - wall - SERVICE_BUDGET_S) if self.paced else 0.0
+        self.service_excess = self.clock.service_excess(wall)
         self.running_at_sync = self.pauses.running(wall)
         if self.after_reply is not None:
             self.after_reply()
@@ -157,19 +136,11 @@ class DriveNode:
         counter, ux, uy = self._command_values(data)
         d = self.drive
         rtt = wall - self.sync_wall - self.service_excess
-        if self.lockstep:
-            t_apply = d.sync_t + d.sc.lockstep_command_delay_s
-        elif self.paced:
-            if rtt >= self.period and d.refuse_late(counter):  # later than its period: a miss, the previous holds
-                return
-            t_apply = d.sync_t + rtt
-        else:
-            if wall > self.sync_clock.next_sample and d.refuse_late(counter):  # after its cycle's end: a miss
-                return
-            t_apply = self.plant_time(wall)
-        if d.on_dac(counter, ux, uy, t_apply, rtt) == "applied":
-            if not rtt <= self.rtt_window_max:
-                self.rtt_window_max = rtt
+        t_apply = self.clock.command_time(counter, wall, rtt)
+        if t_apply is None:  # after its cycle: a miss, the previous command holds
+            return
+        if d.on_dac(counter, ux, uy, t_apply, rtt) == "applied" and not rtt <= self.rtt_window_max:
+            self.rtt_window_max = rtt
 
     def _on_command(self, data, wall: float) -> None:
         (command,) = self.p.control_command.decode(data)
@@ -213,17 +184,8 @@ class DriveNode:
         if self.on_idle is not None:
             self.on_idle()
         d = self.drive
-        if d.state == ENABLED and idle:  # watchdogs
-            if self.lockstep:
-                if wall - self.last_sync_wall > d.sc.lockstep_watchdog_s:
-                    d.fault(WATCHDOG)
-            elif self.paced:
-                silence = self.sync_silence(wall)
-                if silence > d.sc.paced_sync_timeout_s:
-                    self.watchdog_silence_s = silence
-                    d.fault(WATCHDOG, d.sync_t)
-            elif self.t0 is not None:
-                d.poll(wall - self.t0)
+        if d.state == ENABLED and idle:
+            self.clock.watchdog(wall)
         if d.state_changed:
             d.state_changed = False
             if d.state == FAULT:
@@ -261,7 +223,7 @@ class DriveNode:
         """
         recv, perf, wall_clock = self.bus.recv, time.perf_counter, time.time
         poll_s = self.period / 2
-        spin = spin_s > 0 and not self.lockstep
+        spin = spin_s > 0 and self.clock.polls
         last = handled = busy_housekeeping = perf()
         stalls = self.stalls
         pauses = self.pauses
@@ -309,12 +271,10 @@ class DriveNode:
                     busy_housekeeping = now + BUSY_HOUSEKEEPING_S
                     self.housekeeping(now, idle=False)
                 continue  # drain queued frames before judging the watchdog
-            if self.clock == "realtime" and self.t0 is not None:
-                # idle: keep the table moving with the wall clock, up to the next sampling instant
-                d.advance_to(min(wall, self.sync_clock.next_sample) - self.t0)
+            self.clock.idle(wall)
             self.housekeeping(now)
             last_id, last_timeout = None, timeout
-        self.drive.finish(self.plant_time(perf()) if self.clock == "realtime" else self.drive.t)
+        self.drive.finish(self.clock.end_time(perf()))
 
     def stop(self) -> None:
         self.running = False

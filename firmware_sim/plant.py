@@ -18,10 +18,12 @@ near and above it the encoder sees the rotor alone: the "neglected high-frequenc
 Section V-C that bound tau of the DOB.
 
 Integration, per substep h (at most ``max_substep_s``): the lag output is held at its exact average over
-the substep, the velocity-strengthening friction at its value at the substep's start; the motor body moves exactly under that force plus the coupling force, which is held at its
-value predicted for the middle of the substep (stick-slip resolved at the instant the velocity reaches
-zero); the table moves under the opposite coupling force, so momentum passes between the bodies exactly. The kernel is compiled by numba (``advance_axis``);
-``advance_axis.py_func`` is the same code in plain Python, which the tests compare it with.
+the substep, the velocity-strengthening friction at its value at the substep's start; the motor body
+moves exactly under that force plus the coupling force, which is held at its value predicted for the
+middle of the substep (stick-slip resolved at the instant the velocity reaches zero); the table moves
+under the opposite coupling force, so momentum passes between the bodies exactly. The kernel is compiled
+by numba (``advance_axis``); ``advance_axis.py_func`` is the same code in plain Python, which the tests
+compare it with.
 """
 
 from __future__ import annotations
@@ -156,7 +158,7 @@ class AxisPlant:
     """State: motor (encoder) position ``x`` (m) and velocity ``v`` (m/s), amplifier output ``f`` (V);
     the table's ``table_x`` and ``table_v`` (equal to the motor's on a rigid axis)."""
 
-    __slots__ = ("p", "s", "vec", "_inertia")
+    __slots__ = ("_inertia", "p", "s", "vec")
 
     def __init__(self, params: AxisParams, x0: float = 0.0):
         self.p = params

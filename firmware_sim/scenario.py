@@ -20,20 +20,21 @@ Schema ``hilservo-scenario/1``::
 
 from __future__ import annotations
 
-import importlib.resources
 import dataclasses
+import importlib.resources
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 from firmware_sim.plant import AxisParams
 from hilservo.config import ConfigError, Field, check_table, load_toml
+from hilservo.rt.clock import Pacing
 
 SCHEMA = "hilservo-scenario/1"
 
 DRIVE_FIELDS = {
     "period_s": Field(float, 0.0004, 5e-5, 0.1, "control period the drive expects"),
-    "clock": Field(("realtime", "paced", "lockstep"), "realtime"),
+    "clock": Field(tuple(p.value for p in Pacing), Pacing.REALTIME.value),
     "apply": Field(("on_receipt", "next_sync"), "on_receipt"),
     "lockstep_command_delay_s": Field(float, 0.0001, 0.0, 0.1),
     "watchdog_periods": Field(int, 50, 1, 10000),
@@ -175,7 +176,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     events = parse_events(data.get("events", []), params, kf, source)
     return Scenario(top["name"], top["description"], drive["period_s"], drive["clock"], drive["apply"],
                     drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
-                    tuple(params), tuple(res), tuple(kf), tuple(x0), tuple(travel), tuple(events), source,
+                    (params[0], params[1]), tuple(res), tuple(kf), tuple(x0), (travel[0], travel[1]), tuple(events),
+                    source,
                     hold_periods=drive["hold_periods"], paced_sync_timeout_s=drive["paced_sync_timeout_s"])
 
 

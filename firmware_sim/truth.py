@@ -14,8 +14,8 @@ from __future__ import annotations
 import collections
 import math
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 HEADER = ("cycle", "session", "t_s", "x_pos_m", "y_pos_m", "x_count", "y_count", "x_u_v", "y_u_v", "state",
           "rtt_us", "on_time", "sync_counter", "sync_arrival_s")

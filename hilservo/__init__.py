@@ -5,7 +5,12 @@ tools: an adaptive robust control approach and comparative experiments" (IEEE/AS
 1997): a DSP servo loop at 0.4 ms on an X-Y table, here with a CAN bus between controller and drive.
 """
 
-__version__ = "0.1.0"
+import importlib.metadata
+
+try:
+    __version__ = importlib.metadata.version("hilservo")  # from the git tag it was built at (setuptools-scm)
+except importlib.metadata.PackageNotFoundError:  # a source tree that was never installed
+    __version__ = "0+unknown"
 
 PERIOD_S = 0.0004
 """The paper's sampling period Delta T (Section V-A)."""

@@ -44,6 +44,8 @@ class Field:
         elif self.kind is int:
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ConfigError(f"{where} = {value!r}: must be an integer{self._range()}")
+        elif not isinstance(self.kind, type):
+            raise TypeError(f"{where}: the schema's kind {self.kind!r} is not a type")
         elif not isinstance(value, self.kind):
             raise ConfigError(f"{where} = {value!r}: must be a {self.kind.__name__}")
         if (self.lo is not None and value < self.lo) or (self.hi is not None and value > self.hi):

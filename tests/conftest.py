@@ -17,3 +17,19 @@ def _no_python_can_config(monkeypatch):
     monkeypatch.delenv("CAN_INTERFACE", raising=False)
     monkeypatch.delenv("CAN_CHANNEL", raising=False)
     monkeypatch.setenv("HOME", os.environ.get("HOME", "/root"))
+
+
+class FakeTime:
+    """A time source for the clocks (``now``, ``sleep``): every reading costs 2 us, a sleep advances it."""
+
+    def __init__(self, t: float = 100.0, tick_s: float = 2e-6):
+        self.t, self.tick = t, tick_s
+        self.slept: list[float] = []
+
+    def now(self) -> float:
+        self.t += self.tick
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.slept.append(s)
+        self.t += max(s, 0.0)

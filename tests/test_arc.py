@@ -10,11 +10,11 @@ from firmware_sim.scenario import Event, default_scenario
 from hilservo.controllers import AxisNominal
 from hilservo.controllers.arc import ArcAxis, GeneralArcAxis, project
 from hilservo.controllers.base import PAPER_NOMINAL
+from hilservo.loop.signal_log import INDEX, SignalLog
+from hilservo.motion.trajectory import circle
+from hilservo.paper.stability import arc_closed_loop_poles, arc_condition21_bound
 from hilservo.rig.experiment import ControllerConfig
 from hilservo.rig.runs import run_direct
-from hilservo.loop.signal_log import INDEX, SignalLog
-from hilservo.paper.stability import arc_closed_loop_poles, arc_condition21_bound
-from hilservo.motion.trajectory import circle
 
 T = 0.0004
 J, B = PAPER_NOMINAL["x"]

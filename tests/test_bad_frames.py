@@ -7,8 +7,9 @@ from hypothesis import strategies as st
 from firmware_sim.drive import ENABLED, Drive
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import default_scenario
-from hilservo.loop.links import BusLink
 from hilservo.bus.protocol import default_protocol
+from hilservo.loop.dbc_link import DbcLink
+from hilservo.rt.clock import Pacing
 
 P = default_protocol()
 
@@ -22,7 +23,7 @@ class NullBus:
 
 
 def node():
-    n = DriveNode(NullBus(), P, Drive(default_scenario()), "lockstep")
+    n = DriveNode(NullBus(), P, Drive(default_scenario()), Pacing.LOCKSTEP)
     n.drive.on_command(1, 0.0)
     return n
 
@@ -88,7 +89,7 @@ def test_controller_link_skips_garbage_and_stale_encoders():
               msg(P.encoder.frame_id, P.encoder.encode(2, 1, 1)),  # stale counter
               msg(P.sync.frame_id, b"\x03"),  # own echo
               good]
-    link = BusLink(ListBus(frames), P, 0.5)
+    link = DbcLink(ListBus(frames), P, 0.5)
     assert link.sync(3) == (10, -20)
     assert link.counters["unknown_ids"] == 1
     assert link.counters["wrong_lengths"] == 1

@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hilservo.cia402 import codec, dbcgen
-from hilservo.verify.bench_cia402 import bench_codec
 from hilservo.cia402.eds import eds_path
+from hilservo.verify.bench_cia402 import bench_codec
 
 
 @pytest.fixture(scope="module")

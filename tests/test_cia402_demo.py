@@ -31,11 +31,11 @@ def test_cia402_lockstep_demo_is_the_dbc_demo_within_the_torque_quantisation(tmp
             a, b = dbc["axes"][axis][key], c4["axes"][axis][key]
             assert abs(b / a - 1) < 0.05, (axis, key, a, b)  # 1 per mille = 10 mV against the DAC's 0.3 mV
     # the whole difference is the torque's resolution: a direct run quantised to 1 per mille is the same run
+    from hilservo.bus.profiles import Profile
     from hilservo.rig.experiment import ControllerConfig
-    from hilservo.loop.profiles import Profile
     from hilservo.rig.runs import run_direct
 
-    assert run_direct(ControllerConfig(), profile=Profile("cia402"))["axes"] == c4["axes"]
+    assert run_direct(ControllerConfig(), profile=Profile.parse("cia402"))["axes"] == c4["axes"]
     assert run_direct(ControllerConfig())["axes"] == dbc["axes"]
     assert c4["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2 and c4["cia402"]["nmt"] == "PRE-OPERATIONAL"
     assert c4["drive"]["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2  # the device's own view agrees

@@ -5,10 +5,13 @@ import sys
 
 import pytest
 
-from hilservo.loop.links import STATE_DISABLED, STATE_ENABLED, STATE_FAULT, BusLink, DriveFault
-from hilservo.rig.processes import start_drive
+from hilservo.bus import codes
 from hilservo.bus.protocol import default_protocol
 from hilservo.bus.transport import open_bus
+from hilservo.loop.dbc_link import DbcLink
+from hilservo.loop.link import DriveFault
+from hilservo.rig.processes import start_drive
+from hilservo.rt.clock import Pacing
 
 
 def cli(spec, *args):
@@ -19,20 +22,20 @@ def cli(spec, *args):
 
 @pytest.mark.slow
 def test_estop_then_reset(local_bus):
-    drive = start_drive(local_bus, None, "realtime", None)
+    drive = start_drive(local_bus, None, Pacing.REALTIME, None)
     bus = open_bus(local_bus)
     try:
-        link = BusLink(bus, default_protocol(), 0.1)
-        assert link.wait_state(STATE_ENABLED, 5.0, resend=1)
+        link = DbcLink(bus, default_protocol(), 0.1)
+        assert link.wait_state(codes.ENABLED, 5.0, resend=1)
         out = cli(local_bus, "estop")
         assert out.returncode == 0 and "confirmed" in out.stdout, out.stderr
-        assert link.wait_state(STATE_FAULT, 2.0)
+        assert link.wait_state(codes.FAULT, 2.0)
         assert default_protocol().reason_name(link.drive_state[1]) == "ESTOP"
         with pytest.raises(DriveFault, match="FAULT"):  # ENABLE is refused until a reset
-            link.wait_state(STATE_ENABLED, 0.5, resend=1)
+            link.wait_state(codes.ENABLED, 0.5, resend=1)
         out = cli(local_bus, "reset")
         assert out.returncode == 0 and "confirmed" in out.stdout
-        assert link.wait_state(STATE_DISABLED, 2.0)
+        assert link.wait_state(codes.DISABLED, 2.0)
     finally:
         bus.shutdown()
         code, stdout, _ = drive.stop()

@@ -53,7 +53,7 @@ def test_it_is_the_unmodelled_dynamics_that_set_the_limit():
     """Controls for the test above: wn = 600 rad/s holds without the amplifier lag, not with it; 800 holds
     on a rigid axis, not with the two-mass mode."""
     sc = default_scenario()
-    without = lambda **change: dataclasses.replace(  # noqa: E731
+    without = lambda **change: dataclasses.replace(
         sc, axes=tuple(dataclasses.replace(a, **change) for a in sc.axes))
     assert run_direct(ControllerConfig(wn=600.0), without(amplifier_lag_s=0.0))["stable"]
     assert not run_direct(ControllerConfig(wn=600.0), sc)["stable"]
@@ -70,12 +70,12 @@ def test_direct_runs_are_deterministic():
 def test_a_non_finite_command_is_never_sent(tmp_path):
     """A control law that returns NaN stops the run at that cycle with the reason; the drive never sees
     the value (no BAD_COMMAND), ends DISABLED, and the log keeps every cycle before it."""
-    from hilservo.rig.experiment import build_controller, paper_circle
-    from hilservo.loop.links import DirectLink
+    from firmware_sim.drive import DISABLED, Drive
     from hilservo.bus.protocol import default_protocol
     from hilservo.loop.cycle import run_cycles
+    from hilservo.loop.direct_link import DirectLink
     from hilservo.loop.signal_log import SignalLog
-    from firmware_sim.drive import DISABLED, Drive
+    from hilservo.rig.experiment import build_controller, paper_circle
 
     traj = paper_circle()
     ctl = build_controller(ControllerConfig(name="arc"), traj)
@@ -96,11 +96,11 @@ def test_ctrl_c_is_a_controlled_stop():
     import signal as sig
 
     from firmware_sim.drive import DISABLED, Drive
-    from hilservo.rig.experiment import build_controller, paper_circle
-    from hilservo.loop.links import DirectLink
     from hilservo.bus.protocol import default_protocol
     from hilservo.loop.cycle import STOP_S, STOP_SETTLE_CYCLES, run_cycles
+    from hilservo.loop.direct_link import DirectLink
     from hilservo.loop.signal_log import INDEX, SignalLog
+    from hilservo.rig.experiment import build_controller, paper_circle
 
     traj = paper_circle()
     ctl = build_controller(ControllerConfig(name="arc"), traj)

@@ -11,10 +11,10 @@ from hilservo.controllers import AxisNominal
 from hilservo.controllers.base import PAPER_NOMINAL
 from hilservo.controllers.dob import DobAxis, q_filter
 from hilservo.controllers.pd import PdZpetcAxis
+from hilservo.motion.trajectory import circle
+from hilservo.paper.stability import dob_closed_loop_poles, dob_condition5_margin, dob_condition6_holds
 from hilservo.rig.experiment import ControllerConfig
 from hilservo.rig.runs import run_direct
-from hilservo.paper.stability import dob_closed_loop_poles, dob_condition5_margin, dob_condition6_holds
-from hilservo.motion.trajectory import circle
 
 T = 0.0004
 J, B = PAPER_NOMINAL["x"]

@@ -7,6 +7,7 @@ import pytest
 
 from firmware_sim import drive as D
 from firmware_sim.scenario import Event, default_scenario
+from hilservo.bus import codes
 
 T = 0.0004
 
@@ -20,7 +21,7 @@ def make(**changes):
 
 def enabled(**changes):
     d, rows = make(**changes)
-    d.on_command(D.CMD_ENABLE, 0.0)
+    d.on_command(codes.CMD_ENABLE, 0.0)
     return d, rows
 
 
@@ -83,9 +84,9 @@ def test_missing_commands_are_deadline_misses_then_a_watchdog_fault():
     d.on_dac(0, 1.0, 1.0, 1e-4, 1e-4)
     for k in range(1, 4):
         d.on_sync(k, k * T)
-    assert d.counters["deadline_misses"] == 2 and d.state == D.ENABLED
+    assert d.counters["deadline_misses"] == 2 and d.state == codes.ENABLED
     d.on_sync(4, 4 * T)
-    assert d.state == D.FAULT and d.reason == D.WATCHDOG
+    assert d.state == codes.FAULT and d.reason == codes.WATCHDOG
     assert d.u == [0.0, 0.0]
     assert [r[11] for r in rows] == [1, 0, 0, 0]  # on_time column of the truth rows
 
@@ -94,7 +95,7 @@ def test_cycles_the_drive_served_late_do_not_count_against_the_controller():
     d, _ = enabled(watchdog_periods=3)
     for k in range(10):
         d.on_sync(k, k * T, served_late=True)
-    assert d.state == D.ENABLED
+    assert d.state == codes.ENABLED
     assert d.counters["deadline_misses"] == 9 and d.counters["served_late"] == 9
 
 
@@ -103,24 +104,24 @@ def test_wall_clock_watchdog():
     d.on_sync(0, 0.0)
     d.on_dac(0, 1.0, 1.0, 1e-4, 1e-4)
     d.poll(1e-4 + 3 * T - 1e-6)
-    assert d.state == D.ENABLED
+    assert d.state == codes.ENABLED
     d.poll(1e-4 + 3 * T + 1e-6)
-    assert d.state == D.FAULT and d.reason == D.WATCHDOG
+    assert d.state == codes.FAULT and d.reason == codes.WATCHDOG
 
 
 def test_state_machine():
     d, _ = make()
-    d.on_command(D.CMD_FAULT_RESET, 0.0)
-    assert d.state == D.DISABLED
-    d.on_command(D.CMD_ENABLE, 0.0)
-    assert d.state == D.ENABLED and d.session == 1
-    d.on_command(D.CMD_ESTOP, 0.0)
-    assert (d.state, d.reason) == (D.FAULT, D.ESTOP)
-    d.on_command(D.CMD_ENABLE, 0.0)
-    assert d.state == D.FAULT  # a fault needs a reset first
-    d.on_command(D.CMD_FAULT_RESET, 0.0)
-    assert (d.state, d.reason) == (D.DISABLED, D.NONE)
-    d.on_command(D.CMD_ENABLE, 0.0)
+    d.on_command(codes.CMD_FAULT_RESET, 0.0)
+    assert d.state == codes.DISABLED
+    d.on_command(codes.CMD_ENABLE, 0.0)
+    assert d.state == codes.ENABLED and d.session == 1
+    d.on_command(codes.CMD_ESTOP, 0.0)
+    assert (d.state, d.reason) == (codes.FAULT, codes.ESTOP)
+    d.on_command(codes.CMD_ENABLE, 0.0)
+    assert d.state == codes.FAULT  # a fault needs a reset first
+    d.on_command(codes.CMD_FAULT_RESET, 0.0)
+    assert (d.state, d.reason) == (codes.DISABLED, codes.NONE)
+    d.on_command(codes.CMD_ENABLE, 0.0)
     assert d.session == 2
 
 
@@ -128,7 +129,7 @@ def test_non_finite_command_faults_instead_of_moving():
     d, _ = enabled()
     d.on_sync(0, 0.0)
     assert d.on_dac(0, math.nan, 0.0, 1e-4, 1e-4) == D.REJECTED
-    assert (d.state, d.reason) == (D.FAULT, D.BAD_COMMAND)
+    assert (d.state, d.reason) == (codes.FAULT, codes.BAD_COMMAND)
 
 
 def test_disturbance_event_switches_at_its_exact_time():

@@ -43,11 +43,11 @@ def test_truth_file_is_flushed_while_running(tmp_path, local_bus):
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
     try:
         assert "ready" in proc.stdout.readline()
-        from hilservo.loop.links import BusLink
         from hilservo.bus.protocol import default_protocol
         from hilservo.bus.transport import open_bus
+        from hilservo.loop.dbc_link import DbcLink
         bus = open_bus(local_bus)
-        link = BusLink(bus, default_protocol(), 2.0)
+        link = DbcLink(bus, default_protocol(), 2.0)
         link.start()
         for k in range(500):
             assert link.sync(k % 256) is not None

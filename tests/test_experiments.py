@@ -9,13 +9,14 @@ import pytest
 
 from firmware_sim.milling import EndMill, MillingForce
 from firmware_sim.scenario import default_scenario
+from hilservo.config import ConfigError
+from hilservo.loop.signal_log import SignalLog
+from hilservo.motion.trajectory import tangent_circle
 from hilservo.paper import published
 from hilservo.paper.claims import check
-from hilservo.config import ConfigError
-from hilservo.rig.experiment import SETS, builtin_experiment, builtin_experiment_path, load_experiment
-from hilservo.loop.signal_log import SignalLog
 from hilservo.paper.tables import run_experiment, run_table
-from hilservo.motion.trajectory import tangent_circle
+from hilservo.rig.experiment import SETS, builtin_experiment, builtin_experiment_path, load_experiment
+from hilservo.rt.clock import Pacing
 
 
 @pytest.fixture(scope="module")
@@ -69,11 +70,11 @@ def test_a_growing_oscillation_is_diverging_although_it_is_still_under_1_mm(tmp_
     completes under 1 mm and used to be called stable; the envelope's growth says it diverges."""
     path = tmp_path / "set5_300kg.toml"
     path.write_text(builtin_experiment_path(5).read_text().replace("mass_kg = 120.0", "mass_kg = 300.0"))
-    s = run_experiment(load_experiment(path), "dob", "direct")
+    s = run_experiment(load_experiment(path), "dob")
     assert s["completed"] and max(s["axes"][a]["e_max_um"] for a in "xy") < 1000.0
     assert s["stable"] is False and s["stability"]["verdict"] == "diverging"
     assert s["stability"]["growth_per_s"] > 2.0
-    assert run_experiment(load_experiment(path), "arc", "direct")["stability"]["verdict"] == "stable"
+    assert run_experiment(load_experiment(path), "arc")["stability"]["verdict"] == "stable"
 
 
 def test_tolerance_claims_are_as_the_readme_reports(tables):
@@ -112,8 +113,8 @@ def test_table_layout_and_json(tmp_path):
 def test_direct_and_lockstep_give_bit_identical_logs(tmp_path, local_bus):
     """Set 6 (milling forces, Fig. 9 path) with ARC, in-process and through firmware-sim over the bus."""
     exp = builtin_experiment(6)
-    direct = run_experiment(exp, "arc", "direct", tmp_path / "direct")
-    bus = run_experiment(exp, "arc", "lockstep", tmp_path / "lockstep", local_bus)
+    direct = run_experiment(exp, "arc", None, tmp_path / "direct")
+    bus = run_experiment(exp, "arc", Pacing.LOCKSTEP, tmp_path / "lockstep", local_bus)
     assert bus["completed"] and bus["timing"]["deadline_misses"] == 0
     a = SignalLog.load(tmp_path / "direct" / "signals.npy")
     b = SignalLog.load(tmp_path / "lockstep" / "signals.npy")

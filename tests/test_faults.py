@@ -9,10 +9,11 @@ import time
 import numpy as np
 import pytest
 
+from hilservo.bus import codes
+from hilservo.rt.clock import Pacing
 from hilservo.verify import faults
 
-
-MODES = ["paced", "realtime"]  # paced: the fault logic decides; realtime: strict wall clock, wide margins
+MODES = [Pacing.PACED, Pacing.REALTIME]  # paced: the fault logic decides; realtime: strict wall clock, wide margins
 
 
 def strict_margin_guard(r: dict, prefix: str, limit_ms: float) -> None:
@@ -32,7 +33,7 @@ def test_controller_killed_mid_motion_trips_the_drive_watchdog(local_bus, tmp_pa
     assert r["fault_reason"] == "WATCHDOG"
     # paced: the drive's own running time without SYNC, so its pauses are already left out; strict: wall
     # time since the last command, which the drive's pauses (measured) may lengthen
-    slack_ms = 5.0 + (r["drive_pause_total_ms"] if mode == "realtime" else 0.0)
+    slack_ms = 5.0 + (r["drive_pause_total_ms"] if mode is Pacing.REALTIME else 0.0)
     assert r["limit_ms"] - 1e-3 <= r["reaction_ms"] <= r["limit_ms"] + slack_ms, r
     assert r["bus_reaction_ms"] is not None and r["state_frame_after_ms"] is not None  # EMCY and FAULT state
     assert r["truth_last_state"] == "FAULT" and r["truth_last_u_v"] == (0.0, 0.0)  # outputs zeroed
@@ -81,8 +82,9 @@ def _frame_fault_spec(local_bus):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("inject,mode", [("drop=0.05,seed=2", "paced"), ("late=0.02,dup=0.02,seed=3", "paced"),
-                                         ("late=0.02,dup=0.02,seed=4", "realtime")])
+@pytest.mark.parametrize("inject,mode", [("drop=0.05,seed=2", Pacing.PACED),
+                                         ("late=0.02,dup=0.02,seed=3", Pacing.PACED),
+                                         ("late=0.02,dup=0.02,seed=4", Pacing.REALTIME)], ids=str)
 def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, tmp_path, inject, mode):
     """The controller's frames lost, delayed past the next SYNC or duplicated: the run completes, the
     damage is counted on both sides, and every command the drive applied is the one the controller
@@ -172,14 +174,14 @@ def test_ctrl_c_with_the_processes_is_a_controlled_stop_with_complete_results(lo
 
     from hilservo.analysis.summary import read_truth
 
-    margins = faults.STRICT_CONTROLLER_ARGS if mode == "realtime" else []
-    proc = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--mode", mode, "--seconds", "10",
+    margins = faults.STRICT_CONTROLLER_ARGS if mode is Pacing.REALTIME else []
+    proc = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--mode", mode.value, "--seconds", "10",
                              "--out", str(tmp_path / "ctl"), *local_bus.cli_args(), *margins],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     from hilservo.rig.processes import start_drive
 
     drive = start_drive(local_bus, None, mode, tmp_path / "truth.csv", None,
-                        faults.STRICT_DRIVE_ARGS if mode == "realtime" else [])
+                        faults.STRICT_DRIVE_ARGS if mode is Pacing.REALTIME else [])
     try:
         proc.stdout.readline()
         time.sleep(1.0)
@@ -208,17 +210,17 @@ def test_commands_move_the_table_only_when_enabled(local_bus):
     fault ENABLE is refused until FAULT_RESET (tests/test_commands.py has the e-stop half)."""
     import can
 
-    from hilservo.loop.links import STATE_DISABLED, BusLink
-    from hilservo.rig.processes import drive_report, start_drive
     from hilservo.bus.protocol import default_protocol
     from hilservo.bus.transport import open_bus
+    from hilservo.loop.dbc_link import DbcLink
+    from hilservo.rig.processes import drive_report, start_drive
 
     p = default_protocol()
-    drive = start_drive(local_bus, None, "realtime", None)
+    drive = start_drive(local_bus, None, Pacing.REALTIME, None)
     bus = open_bus(local_bus)
     try:
-        link = BusLink(bus, p, 0.1)
-        assert link.wait_state(STATE_DISABLED, 5.0)
+        link = DbcLink(bus, p, 0.1)
+        assert link.wait_state(codes.DISABLED, 5.0)
         for k in range(50):
             bus.send(can.Message(arbitration_id=p.sync.frame_id, data=p.sync.encode(k), is_extended_id=False))
             bus.send(can.Message(arbitration_id=p.dac.frame_id, data=p.dac.encode(k, 5.0, -5.0), is_extended_id=False))
@@ -241,11 +243,11 @@ def test_garbage_frames_on_the_bus_do_not_change_the_control(local_bus, tmp_path
 
     import can
 
-    from hilservo.rig.experiment import ControllerConfig
     from hilservo.bus.protocol import default_protocol
-    from hilservo.rig.runs import demo, run_direct
-    from hilservo.loop.signal_log import SignalLog
     from hilservo.bus.transport import open_bus
+    from hilservo.loop.signal_log import SignalLog
+    from hilservo.rig.experiment import ControllerConfig
+    from hilservo.rig.runs import demo, run_direct
 
     p = default_protocol()
     direct_dir = tmp_path / "direct"
@@ -287,7 +289,7 @@ def test_garbage_frames_on_the_bus_do_not_change_the_control(local_bus, tmp_path
     thread = threading.Thread(target=noise, daemon=True)
     thread.start()
     try:
-        s = demo(local_bus, ControllerConfig(), tmp_path / "bus", mode="lockstep")
+        s = demo(local_bus, ControllerConfig(), tmp_path / "bus", Pacing.LOCKSTEP)
     finally:
         stop.set()
         thread.join(5)

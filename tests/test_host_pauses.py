@@ -15,8 +15,9 @@ import time
 import numpy as np
 import pytest
 
-from hilservo.verify import faults
 from hilservo.analysis.summary import read_truth
+from hilservo.rt.clock import Pacing
+from hilservo.verify import faults
 
 T = 0.0004
 
@@ -43,7 +44,7 @@ def run_with_pauses(local_bus, out, mode, pauses_s, frozen=("controller", "drive
 
 @pytest.mark.slow
 def test_paced_rig_absorbs_pauses_of_the_whole_host(local_bus, tmp_path):
-    code, stdout, s, truth, _ = run_with_pauses(local_bus, tmp_path, "paced", [0.06, 0.06, 0.06])
+    code, stdout, s, truth, _ = run_with_pauses(local_bus, tmp_path, Pacing.PACED, [0.06, 0.06, 0.06])
     assert code == 0 and s["completed"] and s["stable"], stdout
     t = s["timing"]
     assert t["host_pauses"] >= 3 and t["host_pause_max_ms"] >= 50.0 and t["host_pause_total_ms"] >= 150.0
@@ -64,7 +65,7 @@ def test_paced_rig_absorbs_pauses_of_the_whole_host(local_bus, tmp_path):
 def test_strict_real_time_is_strict_a_pause_of_the_host_trips_the_watchdog(local_bus, tmp_path):
     """The same pause, strict: the table moved in wall time without commands (held 3 periods, then coasting)
     and the drive's 20 ms watchdog faulted it; the controller stops on the EMCY."""
-    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, "realtime", [0.06],
+    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, Pacing.REALTIME, [0.06],
                                                   drive_args=["--watchdog-periods", "50"])
     report = faults.drive_report(rig.drive_stdout)
     assert code == 1 and not s["completed"]
@@ -77,7 +78,7 @@ def test_strict_real_time_is_strict_a_pause_of_the_host_trips_the_watchdog(local
 def test_paced_controller_frozen_alone_is_a_watchdog_trip_of_its_drive(local_bus, tmp_path):
     """The controller alone stops for 0.8 s while its drive runs: past the drive's 500 ms of running time
     without SYNC, the drive faults on its watchdog (the table, paced, waited meanwhile)."""
-    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, "paced", [0.8], frozen=("controller",))
+    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, Pacing.PACED, [0.8], frozen=("controller",))
     report = faults.drive_report(rig.drive_stdout)
     assert code == 1 and "WATCHDOG" in s["stop_reason"]
     assert report["fault"]["reason"] == "WATCHDOG"

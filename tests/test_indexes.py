@@ -12,7 +12,8 @@ def test_sine_error_and_alternating_command():
     assert r["e_max_um"] == pytest.approx(2.0, rel=1e-3)
     assert r["l2_e_um"] == pytest.approx(2.0 / np.sqrt(2), rel=1e-6)
     assert r["l2_u_v"] == pytest.approx(1.0)
-    assert r["c_u"] == pytest.approx(2.0 * np.sqrt((t.size - 1) / t.size) / 1.0 * np.sqrt(t.size / (t.size - 1)), rel=1e-9)
+    n = t.size
+    assert r["c_u"] == pytest.approx(2.0 * np.sqrt((n - 1) / n) / 1.0 * np.sqrt(n / (n - 1)), rel=1e-9)
 
 
 def test_constant_command_has_no_chatter():

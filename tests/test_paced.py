@@ -9,15 +9,18 @@ import time
 import can
 import numpy as np
 import pytest
+from conftest import FakeTime
 
 from firmware_sim import drive as D
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import default_scenario
-from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
-from hilservo.loop.links import DirectLink
+from hilservo.bus import codes
 from hilservo.bus.protocol import default_protocol
 from hilservo.loop.cycle import run_cycles
+from hilservo.loop.direct_link import DirectLink
 from hilservo.loop.signal_log import INDEX, SignalLog
+from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.rt.clock import Pacing, cycle_clock
 
 T = 0.0004
 P = default_protocol()
@@ -52,8 +55,8 @@ class FedNode(DriveNode):
 def paced_node(**changes):
     rows = []
     sc = dataclasses.replace(default_scenario(), **changes)
-    node = FedNode(SentFrames(), P, D.Drive(sc, lambda *r: rows.append(r)), "paced")
-    node.handle(frame(P.control_command, D.CMD_ENABLE), 0.0)
+    node = FedNode(SentFrames(), P, D.Drive(sc, lambda *r: rows.append(r)), Pacing.PACED)
+    node.handle(frame(P.control_command, codes.CMD_ENABLE), 0.0)
     return node, rows
 
 
@@ -105,13 +108,13 @@ def test_paced_sync_watchdog_counts_only_the_time_the_drive_ran():
     node.handle(frame(P.dac, 0, 1.0, 1.0), 1.0001)
     node.pauses.gap(0.0002, 0.5)  # the drive itself did not run for 0.5 s
     node.housekeeping(1.45)
-    assert d.state == D.ENABLED  # 0.45 s of wall time, but under 0.1 s of running time without SYNC
+    assert d.state == codes.ENABLED  # 0.45 s of wall time, but under 0.1 s of running time without SYNC
     node.housekeeping(1.0 + 0.5 + 0.11)
-    assert d.state == D.FAULT and d.reason == D.WATCHDOG
+    assert d.state == codes.FAULT and d.reason == codes.WATCHDOG
     assert node.watchdog_silence_s == pytest.approx(0.11 + 0.0002, abs=1e-6)  # the 0.2 ms wait did run
     assert d.u == [0.0, 0.0]
     emcy = [data for fid, data in node.bus.sent if fid == P.emergency.frame_id]
-    assert emcy and P.emergency.decode(emcy[0])[0] == D.WATCHDOG
+    assert emcy and P.emergency.decode(emcy[0])[0] == codes.WATCHDOG
 
 
 def test_a_lost_master_faults_the_drive_at_once():
@@ -120,8 +123,8 @@ def test_a_lost_master_faults_the_drive_at_once():
     node.handle(frame(P.dac, 0, -8.7, 3.0), 1.0001)
     node.lose_master()
     node.serve(until=time.perf_counter() + 1.0)  # returns at once: the master is gone
-    assert node.drive.state == D.FAULT and node.drive.reason == D.WATCHDOG
-    assert rows[-1][9] == D.FAULT and rows[-1][7:9] == (0.0, 0.0)  # truth's last row: FAULT, outputs zero
+    assert node.drive.state == codes.FAULT and node.drive.reason == codes.WATCHDOG
+    assert rows[-1][9] == codes.FAULT and rows[-1][7:9] == (0.0, 0.0)  # truth's last row: FAULT, outputs zero
 
 
 # -- hold, then coast --------------------------------------------------------------------------------
@@ -130,7 +133,7 @@ def test_a_command_is_held_for_hold_periods_then_the_table_coasts():
     """A -8.7 V chatter spike, then the commands stop for 33 ms (a host pause, seen before): the spike is
     held for its period and 3 missed ones, then both outputs are zero; the watchdog faults at 20 ms."""
     d = D.Drive(default_scenario())
-    d.on_command(D.CMD_ENABLE, 0.0)
+    d.on_command(codes.CMD_ENABLE, 0.0)
     d.on_sync(0, 0.0)
     d.on_dac(0, -8.7, 1.0, 1e-4, 1e-4)
     d.advance_to(1e-4 + 4 * T - 1e-9)
@@ -138,7 +141,7 @@ def test_a_command_is_held_for_hold_periods_then_the_table_coasts():
     d.advance_to(1e-4 + 4 * T)
     assert d.u == [0.0, 0.0] and d.counters["coasts"] == 1
     d.poll(0.0331)  # the drive looks only after the gap: its watchdog fired 20 ms after the command
-    assert d.state == D.FAULT and d.reason == D.WATCHDOG
+    assert d.state == codes.FAULT and d.reason == codes.WATCHDOG
     assert d.fault_t == pytest.approx(1e-4 + 0.020) and d.fault_after_command_s == pytest.approx(0.020)
     assert d.t == pytest.approx(1e-4 + 0.020)  # the table moved to the fault under hold, then coasting
 
@@ -151,7 +154,7 @@ def test_coasting_is_the_unforced_motion_of_the_axis():
                                       strengthening_v=0.0) for a in sc.axes)
     sc = dataclasses.replace(sc, axes=axes, hold_periods=0)
     d = D.Drive(sc)
-    d.on_command(D.CMD_ENABLE, 0.0)
+    d.on_command(codes.CMD_ENABLE, 0.0)
     ax = d.axes[0]
     ax.v = v0 = 0.1
     for a in d.axes:
@@ -164,18 +167,6 @@ def test_coasting_is_the_unforced_motion_of_the_axis():
 
 
 # -- the controller loop on an injected clock ----------------------------------------------------------
-
-class FakeClock:
-    def __init__(self):
-        self.t = 100.0
-
-    def perf_counter(self):
-        self.t += 2e-6
-        return self.t
-
-    def sleep(self, s):
-        self.t += max(s, 0.0)
-
 
 class PausingLink(DirectLink):
     """The in-process drive, with the whole rig stopped for ``pause_s`` before the SYNC of ``at``."""
@@ -191,22 +182,19 @@ class PausingLink(DirectLink):
         return super().sync(counter, timeout_s)
 
 
-@pytest.mark.parametrize("pacing", ["paced", "realtime"])
-def test_controller_loop_re_anchors_after_a_pause_when_paced_and_skips_slots_when_strict(monkeypatch, pacing):
-    clock = FakeClock()
-    monkeypatch.setattr(time, "perf_counter", clock.perf_counter)
-    monkeypatch.setattr(time, "sleep", clock.sleep)
+@pytest.mark.parametrize("pacing", [Pacing.PACED, Pacing.REALTIME])
+def test_controller_loop_re_anchors_after_a_pause_when_paced_and_skips_slots_when_strict(pacing):
+    fake = FakeTime()
     traj = paper_circle()
     ctl = build_controller(ControllerConfig(), traj)
     log = SignalLog(traj.cycles)
-    link = PausingLink(clock, 1000, 0.030)
+    link = PausingLink(fake, 1000, 0.030)
     # strict: the table coasted through the pause, 3.4 mm off the path: a wide following-error limit
-    result = run_cycles(ctl, traj, link, log, pacing, following_error_m=0.05)
-    monkeypatch.undo()
+    result = run_cycles(ctl, traj, link, log, cycle_clock(pacing, T, fake), following_error_m=0.05)
     assert result.completed
     assert result.pauses["host_pauses"] == 1 and result.pauses["host_pause_max_ms"] == pytest.approx(30, abs=0.5)
     enc_ok = log.data[:, INDEX["enc_ok"]]
-    if pacing == "paced":  # every slot served; 30 ms more wall time than plant time
+    if pacing is Pacing.PACED:  # every slot served; 30 ms more wall time than plant time
         assert result.link_counters["overruns"] == 0 and np.all(enc_ok == 1.0)
         assert result.realtime_factor == pytest.approx(traj.cycles * T / (traj.cycles * T + 0.030), rel=1e-3)
     else:  # the slots that passed during the pause (29.6 ms of it fell past the deadline) were skipped
@@ -218,8 +206,8 @@ def test_controller_loop_re_anchors_after_a_pause_when_paced_and_skips_slots_whe
 def test_the_applied_commands_check_tells_a_coast_from_a_wrong_command():
     """tools/fault-matrix's check (faults.applied_commands_check) on made-up records: it must catch a stale
     command and an output that changed without one, and accept the hold's expiry in a long cycle."""
-    from hilservo.verify import faults
     from hilservo.loop.signal_log import COLUMNS
+    from hilservo.verify import faults
 
     n = 8
     sig = np.zeros((n, len(COLUMNS)))

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from hilservo.config import ConfigError
-from hilservo.rig.experiment import builtin_experiment_path, load_experiment
 from hilservo.motion import FeedLimits, load_path
 from hilservo.motion.gcode import load_gcode
 from hilservo.paper.tables import run_experiment
+from hilservo.rig.experiment import builtin_experiment_path, load_experiment
 
 ROOT = Path(__file__).resolve().parent.parent
 POCKET = ROOT / "examples" / "pocket.nc"
@@ -124,7 +124,7 @@ def test_an_experiment_file_reads_its_path_relative_to_itself(tmp_path):
     exp = load_experiment(tmp_path / "exp.toml")
     assert exp.trajectory_().name == "G-code part.nc" and derivatives(exp.trajectory_())[1].max() <= 1.001
     (tmp_path / "part.nc").unlink()
-    with pytest.raises(ConfigError, match="part.nc: no such file"):
+    with pytest.raises(ConfigError, match=r"part\.nc: no such file"):
         load_experiment(tmp_path / "exp.toml")
 
 
@@ -132,7 +132,7 @@ def test_an_experiment_file_reads_its_path_relative_to_itself(tmp_path):
 def test_the_shipped_part_runs_with_each_controller(controller):
     from hilservo.rig.experiment import builtin_experiment
 
-    s = run_experiment(builtin_experiment(2), controller, "direct", traj=load_path(POCKET))
+    s = run_experiment(builtin_experiment(2), controller, traj=load_path(POCKET))
     assert s["completed"] and s["stable"], s["stability"]
     assert max(s["axes"][a]["e_max_um"] for a in "xy") < 15.0
 

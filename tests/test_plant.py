@@ -28,7 +28,7 @@ def test_free_response_is_exponential():
 def test_forced_step_response():
     p = plant()
     u = 2.0
-    for k in range(1, 1001):
+    for _k in range(1, 1001):
         p.advance(4e-4, u, 0.0)
     t = 1000 * 4e-4
     assert p.x == pytest.approx(u / B * (t - (1 - math.exp(-A * t)) / A), rel=1e-10)
@@ -124,7 +124,8 @@ def _two_mass_exact(u, t, fraction=0.6, f_r=40.0, zeta=0.05):
     w = 2 * math.pi * f_r
     m = j1 * j2 / J
     k, c = w * w * m, 2 * zeta * w * m
-    a = np.array([[0, 1, 0, 0], [-k / j1, -(B + c) / j1, k / j1, c / j1], [0, 0, 0, 1], [k / j2, c / j2, -k / j2, -c / j2]])
+    a = np.array([[0, 1, 0, 0], [-k / j1, -(B + c) / j1, k / j1, c / j1], [0, 0, 0, 1],
+                  [k / j2, c / j2, -k / j2, -c / j2]])
     aug = np.zeros((5, 5))
     aug[:4, :4] = a
     aug[1, 4] = u / j1

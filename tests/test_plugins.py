@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 from hilservo.controllers import plugins
-from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.controllers.plugins import PluginError
-from hilservo.rig.runs import demo, run_direct
 from hilservo.loop.signal_log import INDEX, SignalLog
+from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.rig.runs import demo, run_direct
+from hilservo.rt.clock import Pacing
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "pd_feedforward.py"
@@ -34,7 +35,8 @@ class Law(PdFeedforward):
 
 def test_the_built_ins_are_registered_as_entry_points_and_build_as_before():
     names = {ep.name: ep.value for ep in importlib.metadata.entry_points(group=plugins.ENTRY_POINT_GROUP)}
-    assert names == {**names, "pd": "hilservo.controllers.plugins:pd", "dob": "hilservo.controllers.plugins:dob", "arc": "hilservo.controllers.plugins:arc"}
+    assert names == {**names, "pd": "hilservo.controllers.plugins:pd", "dob": "hilservo.controllers.plugins:dob",
+            "arc": "hilservo.controllers.plugins:arc"}
     for name in ("pd", "dob", "arc"):  # by name, and by module:NAME, the very same run
         a = run_direct(ControllerConfig(name=name))
         b = run_direct(ControllerConfig(name=f"hilservo.controllers.plugins:{name}"))
@@ -89,31 +91,31 @@ def test_a_plugin_that_raises_stops_the_run_at_that_cycle(tmp_path):
 def test_a_plugin_that_raises_with_the_processes_disables_the_drive(local_bus, tmp_path):
     path = tmp_path / "bad.py"
     path.write_text(RAISES_AT_1000)
-    s = demo(local_bus, ControllerConfig(name=f"{path}:Law"), tmp_path / "run", mode="lockstep")
+    s = demo(local_bus, ControllerConfig(name=f"{path}:Law"), tmp_path / "run", Pacing.LOCKSTEP)
     assert not s["completed"] and "at cycle 1000" in s["stop_reason"]
     assert s["drive"]["state"] == "DISABLED"  # the drive was disabled, not left enabled or faulted
     for name in ("summary.json", "signals.csv", "truth.csv", "bus.log"):
         assert (tmp_path / "run" / name).stat().st_size > 0
 
 
-def test_the_readme_example_is_the_shipped_file():
-    readme = (ROOT / "README.md").read_text()
+def test_the_documented_example_is_the_shipped_file():
+    readme = (ROOT / "docs" / "plugins-and-paths.md").read_text()
     block = re.search(r"<!-- example plug-in: examples/pd_feedforward.py -->\n```python\n(.*?)```", readme, re.S)
     assert block and block.group(1) == EXAMPLE.read_text()
     assert 20 <= len(EXAMPLE.read_text().splitlines()) <= 40
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["lockstep", "paced"])
-def test_the_readme_example_runs_on_the_bus(local_bus, tmp_path, mode):
+@pytest.mark.parametrize("mode", [Pacing.LOCKSTEP, Pacing.PACED], ids=str)
+def test_the_documented_example_runs_on_the_bus(local_bus, tmp_path, mode):
     """Lockstep: bit-identical signals to the in-process run. Paced (the real-time path that this host
     can hold): it completes, stable, close to it."""
     cfg = ControllerConfig(name=EXAMPLE_SPEC)
     direct = run_direct(cfg, out=tmp_path / "direct")
-    s = demo(local_bus, cfg, tmp_path / mode, mode=mode)
+    s = demo(local_bus, cfg, tmp_path / mode.value, mode)
     assert s["completed"] and s["stable"], s["stop_reason"]
-    a, b = SignalLog.load(tmp_path / "direct" / "signals.npy"), SignalLog.load(tmp_path / mode / "signals.npy")
-    if mode == "lockstep":
+    a, b = SignalLog.load(tmp_path / "direct" / "signals.npy"), SignalLog.load(tmp_path / mode.value / "signals.npy")
+    if mode is Pacing.LOCKSTEP:
         for col in ("x_count", "y_count", "u_x_v", "u_y_v", "v_x_m_s", "v_y_m_s"):
             np.testing.assert_array_equal(a[:, INDEX[col]], b[:, INDEX[col]], err_msg=col)
     else:

@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_sim import drive
+from hilservo.bus import codes
 from hilservo.bus.protocol import DBC_PATH, Protocol, ProtocolError, default_protocol
 
 DB = cantools.database.load_file(str(DBC_PATH))
@@ -62,14 +63,26 @@ def test_encode_into_reuses_the_buffer():
     assert P.encoder.decode(buf) == (7, -5, 1 << 22)
 
 
-def test_value_tables_match_the_drive_codes():
-    assert P.states == {"DISABLED": drive.DISABLED, "ENABLED": drive.ENABLED, "FAULT": drive.FAULT}
-    assert P.fault_reasons["WATCHDOG"] == drive.WATCHDOG
-    assert P.fault_reasons["ESTOP"] == drive.ESTOP
-    assert P.fault_reasons["BAD_COMMAND"] == drive.BAD_COMMAND
-    assert P.commands == {"NOP": 0, "ENABLE": drive.CMD_ENABLE, "DISABLE": drive.CMD_DISABLE,
-                          "FAULT_RESET": drive.CMD_FAULT_RESET, "ESTOP": drive.CMD_ESTOP,
-                          "FOLLOWING_ERROR": drive.CMD_FOLLOWING_ERROR}
+def test_the_codes_are_the_dbc_value_tables_as_cantools_reads_them():
+    """hilservo.bus.codes against cantools' own reading of the DBC, and the drive uses those very codes."""
+    import cantools
+
+    db = cantools.database.load_file(str(DBC_PATH))
+
+    def table(frame: str, signal: str) -> dict:
+        choices = db.get_message_by_name(frame).get_signal_by_name(signal).choices
+        return {str(name): int(value) for value, name in choices.items()}
+
+    assert table("DRIVE_STATE", "state") == {"DISABLED": codes.DISABLED, "ENABLED": codes.ENABLED, "FAULT": codes.FAULT}
+    assert table("EMERGENCY", "state") == table("DRIVE_STATE", "state")
+    assert table("DRIVE_STATE", "fault_reason") == table("EMERGENCY", "fault_reason") == {
+        "NONE": codes.NONE, "WATCHDOG": codes.WATCHDOG, "ESTOP": codes.ESTOP, "FOLLOWING_ERROR": codes.FOLLOWING_ERROR,
+        "TRAVEL_LIMIT": codes.TRAVEL_LIMIT, "BAD_COMMAND": codes.BAD_COMMAND, "INTERNAL": codes.INTERNAL}
+    assert table("CONTROL_COMMAND", "command") == {
+        "NOP": codes.CMD_NOP, "ENABLE": codes.CMD_ENABLE, "DISABLE": codes.CMD_DISABLE,
+        "FAULT_RESET": codes.CMD_FAULT_RESET, "ESTOP": codes.CMD_ESTOP, "FOLLOWING_ERROR": codes.CMD_FOLLOWING_ERROR}
+    assert (drive.ENABLED, drive.FAULT, drive.CMD_ESTOP) == (codes.ENABLED, codes.FAULT, codes.CMD_ESTOP)
+    assert codes.DAC_LIMIT_V == 10.0  # DAC_COMMAND's 16 bits at 20 V / 65536
 
 
 def test_counters_agree_across_cyclic_frames():

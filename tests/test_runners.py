@@ -9,10 +9,11 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from hilservo.rig.experiment import ControllerConfig
 from hilservo.bus.protocol import DBC_PATH, default_protocol
-from hilservo.rig.runs import demo, run_direct, run_virtual
 from hilservo.loop.signal_log import INDEX, SignalLog
+from hilservo.rig.experiment import ControllerConfig
+from hilservo.rig.runs import demo, run_direct, run_virtual
+from hilservo.rt.clock import Pacing
 
 COMPARED = ("x_count", "y_count", "u_x_v", "u_y_v", "r_x_m", "r_y_m", "v_x_m_s", "v_y_m_s")
 
@@ -39,7 +40,7 @@ def test_virtual_bus_is_bit_identical_to_direct(direct_run, tmp_path):
 @pytest.mark.slow
 def test_two_processes_in_lockstep_over_the_node_local_bus(direct_run, local_bus, tmp_path):
     """firmware-sim and a bus recorder as processes, the controller here; then the candump log."""
-    s = demo(local_bus, ControllerConfig(), tmp_path, mode="lockstep")
+    s = demo(local_bus, ControllerConfig(), tmp_path, Pacing.LOCKSTEP)
     assert s["completed"] and s["stable"]
     # PD + ZPETC on the paper's circle within the bound of test_direct
     assert s["axes"]["x"]["e_max_um"] < 15.0 and s["axes"]["y"]["e_max_um"] < 15.0

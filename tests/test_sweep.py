@@ -58,7 +58,7 @@ def test_pd_wn_sweep_row_at_200_is_the_experiment_command_and_shows_where_stabil
     assert float(row["seconds"]) == pytest.approx(s["timing"]["cycles"] * 0.0004)
     stable = [r["stable"] == "true" for r in got]
     lost = stable.index(False)  # stable up to a gain, then never again: the rows show where it is lost
-    assert 0 < lost and not any(stable[lost:]), stable
+    assert lost > 0 and not any(stable[lost:]), stable
     assert (tmp_path / "sweep" / "figures" / "controller.wn.png").stat().st_size > 10_000
 
 
@@ -89,7 +89,7 @@ def test_dotted_paths_land_where_they_name():
     assert [a.resonance_hz for a in exp.scenario().axes] == [50.0, 50.0]
     force = Param("events.0.signal_v", ("events.0.signal_v",))
     sc = dotted.experiment(Base(set=3), {force.name: 1.5}, (force,)).scenario()
-    assert [ev.value for ev in sc.events if ev.kind == "amplifier_input"][0] == 1.5
+    assert next(ev.value for ev in sc.events if ev.kind == "amplifier_input") == 1.5
     tau = Param("controller.tau_s", ("controller.tau_s",))
     assert dotted.experiment(Base(set=2), {tau.name: 0.01}, (tau,)).controller_config("dob").tau_s == 0.01
     feed = Param("trajectory.feed_m_per_min", ("trajectory.feed_m_per_min",))

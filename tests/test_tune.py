@@ -20,7 +20,7 @@ def test_pd_tuning_stops_at_the_chatter_limit_and_its_answer_obeys_the_rule():
     assert all(p["e_max_um"] * 0.95 > min(q["e_max_um"] for q in ok) for p in ok if p["value"] < r["answer"])
     # the next value tried above the answer is over the chatter limit or not stable
     above = [p for p in r["path"] if p["value"] > r["answer"]]
-    assert above and not min(above, key=lambda p: p["value"])["ok"] or \
+    assert (above and not min(above, key=lambda p: p["value"])["ok"]) or \
         all(p["e_max_um"] >= 0.95 * answer["e_max_um"] for p in above)
     assert 100 < r["answer"] < 400  # the paper ran wn = 200
 

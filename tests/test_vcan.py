@@ -14,12 +14,13 @@ import cantools
 import numpy as np
 import pytest
 
+from hilservo.bus.protocol import DBC_PATH, default_protocol
+from hilservo.bus.transport import BusSpec, interface_is_up
+from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.rig.experiment import ControllerConfig
 from hilservo.rig.processes import start_drive
-from hilservo.bus.protocol import DBC_PATH, default_protocol
 from hilservo.rig.runs import demo, run_direct, run_on_bus
-from hilservo.loop.signal_log import INDEX, SignalLog
-from hilservo.bus.transport import BusSpec, interface_is_up
+from hilservo.rt.clock import Pacing
 
 pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not interface_is_up("vcan0"), reason="needs vcan0 up (tools/setup-vcan or "
@@ -48,7 +49,7 @@ def circle_on_vcan0(tmp_path_factory):
     candump = subprocess.Popen(["candump", "-l", "vcan0"], cwd=dump_dir)  # writes candump-<date>.log
     time.sleep(0.5)
     try:
-        s = demo(VCAN, ControllerConfig(), out / "run", mode="lockstep")
+        s = demo(VCAN, ControllerConfig(), out / "run", Pacing.LOCKSTEP)
     finally:
         time.sleep(0.5)
         candump.terminate()
@@ -129,12 +130,12 @@ def test_results_equal_direct_mode(circle_on_vcan0, tmp_path):
 def test_vcan0_going_down_mid_run_stops_cleanly(tmp_path):
     """Both processes: the controller stops with a one-line bus error and its results; firmware-sim zeroes
     its outputs, faults, writes its truth and exits non-zero with one line on stderr. No hang."""
-    drive = start_drive(VCAN, None, "lockstep", tmp_path / "truth.csv")
+    drive = start_drive(VCAN, None, Pacing.LOCKSTEP, tmp_path / "truth.csv")
     started = time.monotonic()
     timer = threading.Timer(4.0, lambda: subprocess.run(["ip", "link", "set", "down", "vcan0"], check=True))
     try:
         timer.start()
-        s = run_on_bus(VCAN, ControllerConfig(), "lockstep", tmp_path)
+        s = run_on_bus(VCAN, ControllerConfig(), Pacing.LOCKSTEP, tmp_path)
         try:
             drive_code = drive.proc.wait(timeout=30)  # on its own: its bus is gone
         except subprocess.TimeoutExpired:
@@ -159,9 +160,9 @@ def test_a_cia402_run_over_vcan0_decodes_with_the_generated_dbc(tmp_path):
     """The CiA 402 profile end to end on SocketCAN: firmware-sim --profile cia402 and the NMT master,
     candump -l of every frame, decoded by dbc/hilservo_cia402.dbc with no unknown frame."""
     from hilservo import PERIOD_S
+    from hilservo.bus.profiles import Profile
     from hilservo.cia402 import dbcgen
     from hilservo.cia402.eds import eds_path
-    from hilservo.loop.profiles import Profile
     from hilservo.motion.trajectory import circle
 
     if shutil.which("candump") is None:
@@ -170,12 +171,12 @@ def test_a_cia402_run_over_vcan0_decodes_with_the_generated_dbc(tmp_path):
     dump_dir.mkdir()
     candump = subprocess.Popen(["candump", "-l", "vcan0"], cwd=dump_dir)
     time.sleep(0.5)
-    profile = Profile("cia402")
+    profile = Profile.parse("cia402")
     drive = None
     try:  # a 2 mm circle with short ramps (445 cycles, 0.18 s), and no recorder (candump records): the VM
         # runs Python ~45x slower, and each process start costs it tens of seconds
-        drive = start_drive(VCAN, None, "lockstep", None, None, profile.drive_args())
-        s = run_on_bus(VCAN, ControllerConfig(), "lockstep", tmp_path / "run",
+        drive = start_drive(VCAN, None, Pacing.LOCKSTEP, None, None, profile.drive_args())
+        s = run_on_bus(VCAN, ControllerConfig(), Pacing.LOCKSTEP, tmp_path / "run",
                        circle(PERIOD_S, 0.002, ramp_s=0.05, dwell_s=0.02), profile=profile)
     finally:
         if drive is not None:

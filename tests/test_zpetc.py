@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from hilservo.controllers import AxisNominal
 from hilservo.controllers.base import PAPER_NOMINAL
 from hilservo.controllers.pd import pd_gains
-from hilservo.controllers import AxisNominal
-from hilservo.motion.trajectory import circle
 from hilservo.controllers.zpetc import design_for_pd, plant_zoh
+from hilservo.motion.trajectory import circle
 
 T = 0.0004
 

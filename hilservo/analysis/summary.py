@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from hilservo import __version__
 from hilservo.analysis.indexes import indexes
 from hilservo.loop.signal_log import INDEX
+from hilservo.rig.provenance import model_fingerprint
+from hilservo.rt.clock import NO_CLOCK_PAUSE_HANDLING, Pacing, mode_label
 
 SATURATION_V = 9.99
 STABLE_E_MAX_UM = 1000.0
@@ -22,6 +26,7 @@ STABLE_SATURATED_FRACTION = 0.01
 # doubled over the span and rising from window to window (GROWTH_STEADY_SHARE of the steps: a transient, such
 # as a disturbance switched off, jumps once and then decays), is a growing oscillation: the run diverges,
 # whatever its errors so far.
+SCHEMA = "hilservo-summary/1"  # keys are only added within a schema; a removed or changed key is a new one
 ENVELOPE_WINDOW_S = 0.05
 ENVELOPE_FLOOR_UM = 5.0
 MOTION_SPAN_S = 0.5
@@ -30,12 +35,6 @@ GROWTH_MIN_RATIO = 2.0
 GROWTH_STEADY_SHARE = 0.7
 
 
-PAUSE_HANDLING = {
-    "paced": "absorbed: the schedule re-anchored after each, the table advanced one period per SYNC",
-    "realtime": "not absorbed (strict real time): the slots were skipped while the table moved in wall time",
-    "lockstep": "none measured (lockstep: the table advances one period per SYNC)",
-    "direct": "none (in-process, no wall clock)",
-}
 
 
 def percentiles(values) -> dict:
@@ -99,7 +98,7 @@ def envelope_growth(t: np.ndarray, e_um: np.ndarray, start: float, end: float) -
         return 0.0, math.nan, math.nan, 0.0
     slope = float(np.polyfit(centres, logs, 1)[0])
     floor = math.log(ENVELOPE_FLOOR_UM)
-    steps = [b - a for a, b in zip(logs, logs[1:]) if max(a, b) > floor]
+    steps = [b - a for a, b in itertools.pairwise(logs) if max(a, b) > floor]
     rising = sum(1 for d in steps if d > 0) / len(steps) if steps else 0.0
     return slope, math.exp(logs[0]), math.exp(logs[-1]), rising
 
@@ -143,10 +142,10 @@ def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "") -
 
 
 
-def build(mode: str, controller: dict, transport: dict, data: np.ndarray, result, truth: dict | None = None,
+def build(pacing: Pacing | None, controller: dict, transport: dict, data: np.ndarray, result, truth: dict | None = None,
           realtime_report: dict | None = None, drive_report: dict | None = None) -> dict:
     axes = axis_indexes(data)
-    col = lambda name: data[:, INDEX[name]]  # noqa: E731
+    col = lambda name: data[:, INDEX[name]]
     timing = {
         "cycles": int(data.shape[0]),
         "cycles_with_encoder": int(np.sum(col("enc_ok") == 1.0)),
@@ -157,7 +156,7 @@ def build(mode: str, controller: dict, transport: dict, data: np.ndarray, result
         "host_pauses": 0, "host_pause_max_ms": 0.0, "host_pause_total_ms": 0.0,
         **(result.pauses or {}),
         "realtime_factor": result.realtime_factor,
-        "pauses": PAUSE_HANDLING.get(mode, PAUSE_HANDLING["direct"]),
+        "pauses": NO_CLOCK_PAUSE_HANDLING if pacing is None else pacing.pause_handling,
     }
     if truth:
         on_time = truth["on_time"]
@@ -170,12 +169,14 @@ def build(mode: str, controller: dict, transport: dict, data: np.ndarray, result
         hb = (result.drive or {}).get("heartbeat_rtt_max_us")
         timing["rtt_us"] = {"p50": None, "p99": None, "max": hb}
         timing["rtt_source"] = "drive heartbeats: window maxima only (no truth file)"
-    if mode in ("direct", "lockstep"):
+    if pacing is None or pacing is Pacing.LOCKSTEP:
         timing["rtt_source"] += "; lockstep: the plant sees the fixed command delay, not this"
     timing["deadline_misses"] = drive_misses + timing["overruns"]
     verdict = stability(axes, data, result.completed, result.reason)
     return {
-        "mode": mode,
+        "schema": SCHEMA,
+        "hilservo": {"version": __version__, "model": model_fingerprint()},
+        "mode": mode_label(pacing),
         "controller": controller,
         "transport": transport,
         "stable": verdict["verdict"] == "stable",
@@ -204,10 +205,10 @@ def format_summary(s: dict) -> str:
     lines.append(f"{'axis':<5}{'e_M um':>9}{'L2[e] um':>10}{'L2[u] V':>9}{'c_u':>7}")
     for axis in ("x", "y"):
         a = s["axes"][axis]
-        fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+        fmt = lambda v, f: "-" if v is None else format(v, f)
         lines.append(f"{axis:<5}{fmt(a['e_max_um'], '9.2f')}{fmt(a['l2_e_um'], '10.2f')}"
                      f"{fmt(a['l2_u_v'], '9.2f')}{fmt(a['c_u'], '7.3f')}")
-    pct = lambda d: "  ".join(f"{k} {'-' if v is None else v}" for k, v in d.items())  # noqa: E731
+    pct = lambda d: "  ".join(f"{k} {'-' if v is None else v}" for k, v in d.items())
     lines.append(f"cycles {t['cycles']}, deadline misses {t['deadline_misses']}, overruns {t['overruns']}")
     if t.get("realtime_factor") is not None:
         lines.append(f"host pauses {t['host_pauses']} (max {t['host_pause_max_ms']:g} ms, total "

@@ -22,7 +22,7 @@ KINDS = ("drop", "late", "dup")
 
 def parse_inject(text: str) -> dict:
     """``"drop=0.01,late=0.005,seed=3"`` -> probabilities and a seed; one-line ValueError on bad input."""
-    out = {k: 0.0 for k in KINDS}
+    out = dict.fromkeys(KINDS, 0.0)
     out["seed"] = 1
     for part in filter(None, (p.strip() for p in text.split(","))):
         key, _, value = part.partition("=")

@@ -8,9 +8,9 @@ the generated codec byte for byte against cantools.
 from __future__ import annotations
 
 import importlib.resources
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import cantools
 
@@ -69,7 +69,7 @@ class CompiledMessage:
         self.length = length
         self.signals = tuple(signals)
         self.signal_names = tuple(s.name for s in signals)
-        self.decode: Callable[[bytes], tuple] = self._generate_decoder()
+        self.decode: Callable[[bytes | bytearray], tuple] = self._generate_decoder()
         self.encode_into: Callable[..., bytearray] = self._generate_encoder()
 
     def encode(self, *values) -> bytes:
@@ -128,7 +128,7 @@ class Protocol:
             raise ProtocolError(f"cannot load DBC {dbc_path}: {exc}") from None
         self.dbc_path = Path(dbc_path)
         self.messages: dict[str, CompiledMessage] = {}
-        for m in self.db.messages:
+        for m in self.db.messages:  # type: ignore[union-attr]  # a .dbc loads as a CAN database
             if m.is_extended_frame or m.is_fd:
                 raise ProtocolError(f"message {m.name}: only classic CAN with 11-bit IDs is supported")
             self.messages[m.name] = CompiledMessage(

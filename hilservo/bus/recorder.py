@@ -16,8 +16,8 @@ import time
 
 import can
 
-from hilservo.cli.args import add_bus_arguments, bus_spec, run_main
 from hilservo.bus.transport import open_bus
+from hilservo.cli.args import add_bus_arguments, bus_spec, run_main
 
 
 def log_channel_name(interface: str, channel: str) -> str:

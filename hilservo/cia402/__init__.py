@@ -4,5 +4,5 @@ The drive is the paper's amplifier in current (torque) mode plus the encoder; th
 master. ``objects`` holds the profile's numbers (object indices, controlword and statusword, COB-IDs,
 error codes, the torque scale), ``eds`` writes the device's EDS (``dbc/hilservo_cia402.eds``), ``codec``
 the precompiled struct codec of the cyclic PDOs, ``dbcgen`` the inspection DBC, and ``link`` the master
-(NMT master and SYNC producer) behind the same interface as the DBC profile's ``BusLink``.
+(NMT master and SYNC producer) behind the same interface as the DBC profile's ``DbcLink``.
 """

@@ -18,8 +18,8 @@ ALTERNATIVES = {
 
 def cycle_load(bitrate: int = 1_000_000, period_s: float = PERIOD_S) -> dict:
     capacity = bitrate * period_s
-    frames = [{"name": n, "frame_id": fid, "dlc": dlc, "bits": worst_case_bits(dlc), "per_cycle": 1.0}
-              for n, fid, dlc in CHOSEN]
+    frames: list[dict] = [{"name": n, "frame_id": fid, "dlc": dlc, "bits": worst_case_bits(dlc), "per_cycle": 1.0}
+                          for n, fid, dlc in CHOSEN]
     cyclic = sum(f["bits"] for f in frames)
     heartbeat = worst_case_bits(1) * period_s / (o.HEARTBEAT_MS * 1e-3)
     status_events = 2 * worst_case_bits(4) * period_s / 0.1  # TPDO2 and RPDO2 at their 100 ms event timer

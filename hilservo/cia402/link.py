@@ -1,8 +1,7 @@
 """The controller as CANopen NMT master and SYNC producer for a CiA 402 drive in cyclic synchronous torque.
 
-The same interface as the DBC profile's ``BusLink`` (``start``, ``sync``, ``command``, ``send_command``,
-``stop``, ``silent_for``, ``drive_report``, ``counters``), so the cycle loop and the controllers do not
-change. The split the feasibility study found best:
+A ``hilservo.loop.link.Link`` as the DBC profile's ``DbcLink`` is, so the cycle loop and the controllers do
+not change. The split the feasibility study found best:
 
 - acyclic, with the ``canopen`` library: NMT (reset communication, boot-up, operational), SDO checks and
   settings (0x1000, 0x6502, 0x1006, 0x1019, 0x6060), the PDO layout written by SDO in pre-operational
@@ -24,11 +23,11 @@ import time
 import can
 import canopen
 
+from hilservo.bus.codes import CMD_DISABLE, CMD_ESTOP, CMD_FAULT_RESET, CMD_FOLLOWING_ERROR, DAC_LIMIT_V
 from hilservo.cia402 import codec
 from hilservo.cia402 import objects as o
 from hilservo.cia402.eds import eds_path
-from hilservo.loop.links import (CLAMP_V, DISABLE, ESTOP, FAULT_RESET, FOLLOWING_ERROR, DriveFault, LinkError,
-                            receive_reply)
+from hilservo.loop.link import DriveFault, Link, LinkError, receive_reply
 
 STALE_SLACK_S = 20e-6
 MAX_UNANSWERED = 4  # a drive that misses more SYNCs than this in a row has lost them, not delayed them
@@ -36,7 +35,12 @@ WALK_STEP_TIMEOUT_S = 2.0
 SDO_TIMEOUT_S = 1.0  # the library's 0.3 s is short for a paused host or an emulated CPU (the vcan VM)
 
 
-class Cia402Link:
+class Cia402Link(Link):
+    tpdo1: codec.PdoCodec  # the cyclic codecs of the layout this link wrote (_layout)
+    tpdo2: codec.PdoCodec
+    rpdo1: codec.PdoCodec
+    rpdo2: codec.PdoCodec
+
     def __init__(self, bus: can.BusABC, node_id: int = o.DEFAULT_NODE_ID, enc_timeout_s: float = 0.0003,
                  spin: bool = False, volts_at_rated: float = o.DEFAULT_VOLTS_AT_RATED, eds: str | None = None):
         self.bus, self.node_id = bus, node_id
@@ -49,17 +53,16 @@ class Cia402Link:
         self.sync_msg = can.Message(arbitration_id=o.SYNC_ID, is_extended_id=False, data=bytearray(1))
         self.k = 0
         self.statuswords = [0, 0]
-        self.emergency = None
-        self.nmt_state = None
+        self.emergency: int | None = None
+        self.nmt_state: str | None = None
         self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "bad_payloads": 0, "clamped_commands": 0,
                          "stale_encoder": 0, "encoder_timeouts": 0, "echoes": 0}
         self.last_drive_frame = time.perf_counter()
-        self.tpdo1 = self.tpdo2 = self.rpdo1 = self.rpdo2 = None
         self.cycling = False  # between the walk up and stop(): an axis leaving Operation enabled ends the run
         self._sent_at = 0.0
-        self._last_counter = None
+        self._last_counter: int | None = None
         self._unanswered = 0  # SYNCs sent whose TPDO1 has not come (capped)
-        self._candidate = None  # a TPDO1 set aside: perhaps an older SYNC's late reply
+        self._candidate: tuple[int, int] | None = None  # a TPDO1 set aside: perhaps an older SYNC's late reply
         self._take = self._positions  # bound once: the cycle allocates no method object
 
     def silent_for(self) -> float:
@@ -170,7 +173,7 @@ class Cia402Link:
                 resend = now + 0.1
             if listen is None:  # the notifier runs: read the library's copy of TPDO2
                 time.sleep(0.005)
-                sw = (self.node.tpdo[2].map[0].raw, self.node.tpdo[2].map[1].raw)
+                sw: tuple = (self.node.tpdo[2].map[0].raw, self.node.tpdo[2].map[1].raw)
             else:
                 listen(0.005)
                 sw = tuple(self.statuswords)
@@ -274,7 +277,7 @@ class Cia402Link:
     def command(self, counter: int, ux: float, uy: float):
         """Target torques in per mille of rated (1 per mille = 10 mV at the default scale); the returned
         values are the volts the drive applies."""
-        if not (-CLAMP_V <= ux <= CLAMP_V and -CLAMP_V <= uy <= CLAMP_V):
+        if not (-DAC_LIMIT_V <= ux <= DAC_LIMIT_V and -DAC_LIMIT_V <= uy <= DAC_LIMIT_V):
             self.counters["clamped_commands"] += 1
         tx = o.volts_to_per_mille(ux, self.volts_at_rated)
         ty = o.volts_to_per_mille(uy, self.volts_at_rated)
@@ -291,8 +294,8 @@ class Cia402Link:
     # -- session ---------------------------------------------------------------------------------------
     def send_command(self, command: int) -> None:
         """The DBC profile's commands as controlwords: e-stop and a following error are a quick stop."""
-        word = {ESTOP: o.CW_QUICK_STOP, FOLLOWING_ERROR: o.CW_QUICK_STOP, DISABLE: o.CW_DISABLE_VOLTAGE,
-                FAULT_RESET: o.CW_FAULT_RESET}.get(command)
+        word = {CMD_ESTOP: o.CW_QUICK_STOP, CMD_FOLLOWING_ERROR: o.CW_QUICK_STOP, CMD_DISABLE: o.CW_DISABLE_VOLTAGE,
+                CMD_FAULT_RESET: o.CW_FAULT_RESET}.get(command)
         if word is not None:
             self._send_controlwords(word)
 

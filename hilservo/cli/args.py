@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from typing import Callable
+from collections.abc import Callable
 
+from hilservo.bus.profiles import PROFILES, Profile
 from hilservo.bus.protocol import ProtocolError
 from hilservo.bus.transport import BusError, BusSpec, resolve
 from hilservo.config import ConfigError
@@ -25,7 +26,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("protocol profile (README: CiA 402)")
-    g.add_argument("--profile", choices=("dbc", "cia402"), default="dbc",
+    g.add_argument("--profile", choices=tuple(PROFILES), default="dbc",
                    help="dbc (default): the frames of dbc/hilservo.dbc; cia402: a CANopen CiA 402 drive in cyclic "
                         "synchronous torque (the emulator with the same profile, or an off-the-shelf servo drive)")
     g.add_argument("--node-id", type=int, default=1, help="cia402: the drive's CANopen node ID (default 1)")
@@ -33,14 +34,12 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
                    help="cia402: amplifier volts at 1000 per mille of rated torque (default 10)")
 
 
-def profile_of(args: argparse.Namespace):
-    from hilservo.loop.profiles import Profile
-
+def profile_of(args: argparse.Namespace) -> Profile:
     if not 1 <= args.node_id <= 127:
         raise UsageError(f"--node-id {args.node_id}: must be in [1, 127]")
     if not 0.1 <= args.torque_scale_v <= 65.0:
         raise UsageError(f"--torque-scale-v {args.torque_scale_v:g}: must be in [0.1, 65]")
-    return Profile(args.profile, args.node_id, args.torque_scale_v)
+    return Profile.parse(args.profile, args.node_id, args.torque_scale_v)
 
 
 def bus_spec(args: argparse.Namespace) -> BusSpec:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from hilservo.bus.profiles import PROFILES, Cia402Profile, Profile
 from hilservo.cli.args import (
     UsageError,
     add_bus_arguments,
@@ -20,7 +21,7 @@ def cmd_bench(args) -> int:
         result = bench_sweep(args.runs)
         print(json.dumps(result, indent=2) if args.json else format_bench_sweep(result))
         return 0
-    if args.profile == "cia402":
+    if isinstance(Profile.parse(args.profile), Cia402Profile):
         from hilservo.verify.bench_cia402 import bench_codec, format_bench_codec
 
         result = bench_codec()
@@ -53,6 +54,6 @@ def register(sub) -> None:
     p.add_argument("--sweep", action="store_true",
                    help="instead: sweep throughput, runs per minute with 1 and 2 workers in one run")
     p.add_argument("--runs", type=int, default=150, help="--sweep: runs per sweep (default 150)")
-    p.add_argument("--profile", choices=("dbc", "cia402"), default="dbc",
+    p.add_argument("--profile", choices=tuple(PROFILES), default="dbc",
                    help="cia402: the cyclic PDOs' cost per cycle, the canopen library's path against ours")
     p.set_defaults(func=cmd_bench)

@@ -22,6 +22,7 @@ from hilservo.cli.runargs import (
     out_dir,
     trajectory_of,
 )
+from hilservo.rt.clock import AUTO, pacing_or_none
 
 
 def cmd_demo(args) -> int:
@@ -32,7 +33,8 @@ def cmd_demo(args) -> int:
     out = out_dir(args)
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
     t = time.monotonic()
-    s = demo(spec, cfg, out, args.mode, args.scenario, args.idle_poll, args.drive_spin_us, traj=traj,
+    s = demo(spec, cfg, out, pacing_or_none(args.mode, AUTO), args.scenario, args.idle_poll, args.drive_spin_us,
+             traj=traj,
              drive_timeout_s=timeout, following_error_m=ferror,
              announce=lambda line: print(f"hilservo demo: {line}", flush=True), profile=profile_of(args))
     print(summary.format_summary(s))
@@ -46,7 +48,7 @@ def register(sub) -> None:
     add_bus_arguments(p)
     add_controller_arguments(p)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
-    p.add_argument("--mode", choices=("auto", *MODES), default="auto",
+    p.add_argument("--mode", choices=(AUTO, *MODES), default=AUTO,
                    help="auto (default): a 0.5 s host probe, then realtime where the host holds 0.4 ms, else "
                         "paced. " + MODE_HELP)
     p.add_argument("--scenario", help="emulator scenario TOML (default: the paper's X-Y table)")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from hilservo.bus.protocol import default_protocol
 from hilservo.cli.args import (
     add_bus_arguments,
     add_profile_arguments,
@@ -13,31 +12,11 @@ from hilservo.cli.args import (
 
 def cmd_state_command(args) -> int:
     from hilservo.bus.transport import open_bus
-    from hilservo.loop.links import (
-        DISABLE,
-        ESTOP,
-        FAULT_RESET,
-        STATE_DISABLED,
-        STATE_FAULT,
-        BusLink,
-    )
 
-    codes = {"estop": ESTOP, "reset": FAULT_RESET, "disable": DISABLE}
     profile = profile_of(args)
     bus = open_bus(bus_spec(args))
-    if profile.name == "cia402":
-        from hilservo.cia402.controlwords import state_command
-
-        try:
-            ok = state_command(bus, profile.node_id, args.command)
-        finally:
-            bus.shutdown()
-        print(f"hilservo {args.command}: {'confirmed by the drive' if ok else 'sent; no drive confirmed it'}")
-        return 0 if ok else 1
     try:
-        link = BusLink(bus, default_protocol(), 0.1)
-        want = {"estop": STATE_FAULT, "reset": STATE_DISABLED, "disable": STATE_DISABLED}[args.command]
-        ok = link.wait_state(want, 1.0, resend=codes[args.command])
+        ok = profile.state_command(bus, args.command)
     finally:
         bus.shutdown()
     print(f"hilservo {args.command}: {'confirmed by the drive' if ok else 'sent; no drive confirmed it'}")

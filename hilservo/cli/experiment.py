@@ -16,6 +16,7 @@ from hilservo.cli.runargs import (
     params_of,
     trajectory_of,
 )
+from hilservo.rt.clock import DIRECT, pacing_or_none
 
 
 def cmd_experiment(args) -> int:
@@ -33,9 +34,10 @@ def cmd_experiment(args) -> int:
     traj = trajectory_of(args) if args.path else None
     build_controller(exp.controller_config(args.controller, params), traj or exp.trajectory_())  # fail early
     out = out_dir(args)
-    spec = bus_spec(args) if args.mode != "direct" else None
+    pacing = pacing_or_none(args.mode, DIRECT)
+    spec = bus_spec(args) if pacing is not None else None
     print(f"hilservo experiment: {exp.title}, {args.controller}, mode {args.mode}; results in {out}/", flush=True)
-    s = run_experiment(exp, args.controller, args.mode, out, spec, params, traj, profile=profile_of(args))
+    s = run_experiment(exp, args.controller, pacing, out, spec, params, traj, profile=profile_of(args))
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, errors.png")
     return 0 if s["completed"] else 1
@@ -51,7 +53,7 @@ def register(sub) -> None:
                    help="pd, dob, arc, or a plug-in (as for demo)")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="a parameter for the controller, over the file's [controller.params] (repeatable)")
-    p.add_argument("--mode", choices=("direct", *MODES), default="direct",
+    p.add_argument("--mode", choices=(DIRECT, *MODES), default=DIRECT,
                    help="direct (default: in-process, no bus), or firmware-sim over the bus: " + MODE_HELP)
     p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the file's trajectory")
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")

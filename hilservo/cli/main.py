@@ -9,12 +9,13 @@ import sys
 
 from hilservo.cli import register_all
 from hilservo.cli.args import run_main
-from hilservo.loop.links import DriveFault
+from hilservo.loop.link import DriveFault
 from hilservo.rig.processes import ChildError
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hilservo", description="hilservo: the controller side of the rig (the DSP's role) and the user's commands.")
+    ap = argparse.ArgumentParser(prog="hilservo", description="hilservo: the controller side of the rig (the DSP's "
+                                                              "role) and the user's commands.")
     sub = ap.add_subparsers(dest="command", required=True)
     register_all(sub)
     return ap

@@ -38,7 +38,7 @@ def cmd_robustness(args) -> int:
         ex.close()
     names = [p.name for p in plan.params]
     ones = tuple((n, 1.0) for n in names)
-    base_runs = {}  # the paper_xy profile itself: every factor 1
+    base_runs: dict = {}  # the paper_xy profile itself: every factor 1
     for point in plan.points:
         if point.sample == 0:
             row, _ = run_point(dataclasses.replace(point, values=ones), plan.params, plan.identify)

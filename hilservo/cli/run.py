@@ -20,6 +20,7 @@ from hilservo.cli.runargs import (
     out_dir,
     trajectory_of,
 )
+from hilservo.rt.clock import Pacing
 
 
 def cmd_run(args) -> int:
@@ -34,7 +35,7 @@ def cmd_run(args) -> int:
     _, ctl_cpu = cpu_plan()
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     try:
-        s = run_on_bus(spec, cfg, args.mode, out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
+        s = run_on_bus(spec, cfg, Pacing.parse(args.mode), out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
                        drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile_of(args))
     finally:
         recorder.stop()

@@ -7,8 +7,9 @@ from pathlib import Path
 
 from hilservo.cli.args import UsageError
 from hilservo.rig.experiment import ControllerConfig
+from hilservo.rt.clock import Pacing
 
-MODES = ("realtime", "paced", "lockstep")
+MODES = tuple(p.value for p in Pacing)
 MODE_HELP = ("realtime: strict wall clock, for a real-time host; paced: SYNC on wall-clock deadlines, the table "
              "one period per SYNC, so a pause of the host costs at most a missed cycle; lockstep: one period per "
              "SYNC as fast as the round trip allows")

@@ -15,16 +15,18 @@ from hilservo.cli.runargs import (
     MODES,
     out_dir,
 )
+from hilservo.rt.clock import DIRECT, pacing_or_none
 
 
 def cmd_table(args) -> int:
     from hilservo.paper.tables import format_table, run_table, table_json
 
     out = Path(args.out) if args.out else None
-    if out is None and args.mode != "direct":
+    pacing = pacing_or_none(args.mode, DIRECT)
+    if out is None and pacing is not None:
         out = out_dir(args)
-    spec = bus_spec(args) if args.mode != "direct" else None
-    result = run_table(args.number, args.mode, out, spec, progress=not args.no_progress, profile=profile_of(args))
+    spec = bus_spec(args) if pacing is not None else None
+    result = run_table(args.number, pacing, out, spec, progress=not args.no_progress, profile=profile_of(args))
     print(format_table(result))
     print(f"{sum(len(r) for r in result['sets'].values())} runs in {result['seconds']:.1f} s"
           + (f"; runs and figures in {out}/" if out else ""))
@@ -38,7 +40,7 @@ def register(sub) -> None:
     p = sub.add_parser("table", help="rerun Table I or II of the paper and print it beside the paper's")
     add_bus_arguments(p)
     p.add_argument("number", type=int, choices=(1, 2))
-    p.add_argument("--mode", choices=("direct", *MODES), default="direct")
+    p.add_argument("--mode", choices=(DIRECT, *MODES), default=DIRECT)
     p.add_argument("--json", help="write sets.<set>.<controller> -> summary here")
     p.add_argument("--out", help="write every run and the figures here (default for bus modes: runs/<timestamp>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -8,4 +8,4 @@ DSP would hold them), then ``step(k, y, v)`` maps the measured position y (m) an
 from hilservo.controllers.base import AxisNominal, VelocityEstimator, XYController
 from hilservo.controllers.pd import PdZpetcAxis
 
-__all__ = ["AxisNominal", "VelocityEstimator", "XYController", "PdZpetcAxis"]
+__all__ = ["AxisNominal", "PdZpetcAxis", "VelocityEstimator", "XYController"]

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
 from scipy import signal
@@ -33,7 +35,7 @@ class VelocityEstimator:
     (Section V-A: 3750 rad/s), discretised ``zoh`` (v(k) = a v(k-1) + (1 - a) raw(k), a = e^{-w T}: the
     recursive filter a DSP runs) or ``bilinear`` (a zero at z = -1 that also removes the Nyquist part)."""
 
-    __slots__ = ("b0", "b1", "a1", "period", "y_prev", "raw_prev", "v")
+    __slots__ = ("a1", "b0", "b1", "period", "raw_prev", "v", "y_prev")
 
     def __init__(self, period_s: float, corner_rad_s: float = 3750.0, method: str = "zoh"):
         if method not in ("zoh", "bilinear"):
@@ -59,12 +61,29 @@ class VelocityEstimator:
         return self.v
 
 
+def cosine_stop(p0: float, v0: float, t: float, stop_s: float) -> tuple[float, float, float]:
+    """Position, velocity and acceleration ``t`` into a stop from (``p0``, ``v0``): the velocity ramps to
+    zero as (1 + cos(pi t / stop_s)) / 2 (no jerk step at the end), then the position holds."""
+    t = min(t, stop_s)
+    pos = p0 + v0 / 2 * (t + stop_s / math.pi * math.sin(math.pi * t / stop_s))
+    vel = v0 * (1 + math.cos(math.pi * t / stop_s)) / 2
+    acc = -v0 * math.pi / (2 * stop_s) * math.sin(math.pi * t / stop_s) if t < stop_s else 0.0
+    return pos, vel, acc
+
+
 class AxisLaw(Protocol):
     name: str
+    r: list  # the reference the law tracks (logged)
+    d_hat: float
+    j_hat: float
 
     def reset(self) -> None: ...
 
     def step(self, k: int, y: float, v: float) -> float: ...
+
+    def plan_stop(self, k: int, end: int, stop_s: float, desired: list) -> None:
+        """From cycle ``k``, come to rest in ``stop_s`` (``cosine_stop``) and hold to ``end``; ``desired``,
+        the loop's desired positions of this axis, is rewritten with the law's own."""
 
 
 class XYController:
@@ -79,6 +98,7 @@ class XYController:
         self.name = self.laws[0].name
         self.resolution = tuple(float(r) for r in resolution_m)
         self.estimators = tuple(VelocityEstimator(period_s, velocity_corner_rad_s, velocity_filter) for _ in self.laws)
+        self.period = period_s
         self.v = [0.0, 0.0]
         self.k_prev = -1
 
@@ -87,6 +107,16 @@ class XYController:
         for law, est, c, res in zip(self.laws, self.estimators, counts, self.resolution):
             law.reset()
             est.reset(c * res)
+
+    def plan_stop(self, k: int, desired: Sequence[list], stop_s: float, settle_cycles: int) -> int:
+        """Replace the run from cycle ``k`` by a controlled stop: each axis comes to rest in ``stop_s`` and
+        holds for ``settle_cycles``; each law plans its own (``AxisLaw.plan_stop``) and rewrites ``desired``.
+        Returns the cycle at which the run ends."""
+        n = len(desired[0])
+        end = min(n, k + max(1, int(round(stop_s / self.period))) + settle_cycles)
+        for law, d in zip(self.laws, desired):
+            law.plan_stop(k, end, stop_s, d)
+        return end
 
     def step(self, k: int, cx: int, cy: int) -> tuple[float, float]:
         lx, ly = self.laws

@@ -30,7 +30,7 @@ def q_filter(tau: float) -> tuple[np.ndarray, np.ndarray]:
 class Iir:
     """A discrete filter in transposed direct form II with preallocated state (one float per order)."""
 
-    __slots__ = ("b", "a", "z", "order")
+    __slots__ = ("a", "b", "order", "z")
 
     def __init__(self, num: np.ndarray, den: np.ndarray):
         num, den = np.ravel(num).astype(float), np.ravel(den).astype(float)

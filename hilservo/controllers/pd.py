@@ -13,8 +13,9 @@ nominal loop unstable outright (a closed-loop pole at |z| = 1.0005 near z = -1).
 from __future__ import annotations
 
 import numpy as np
+from scipy import signal as scipy_signal
 
-from hilservo.controllers.base import AxisNominal
+from hilservo.controllers.base import AxisNominal, cosine_stop
 from hilservo.controllers.zpetc import Zpetc, design_for_pd, pd_discrete
 
 
@@ -38,6 +39,7 @@ class PdZpetcAxis:
         self.period = period_s
         self.backward = discretisation == "backward"
         self.zpetc: Zpetc = design_for_pd(nominal.jn, nominal.bn, self.kp, self.kd, period_s, discretisation)
+        self.desired_vel = desired_vel
         self.r = self.zpetc.apply(desired_pos).tolist()
         self.friction_ff = (friction_v * np.sign(desired_vel)).tolist()  # -F_f of eq. (29)
         self.reset()
@@ -60,3 +62,22 @@ class PdZpetcAxis:
 
     def step(self, k: int, y: float, v: float) -> float:
         return self.position_loop(k, y) + self.friction_ff[k]
+
+    def plan_stop(self, k: int, end: int, stop_s: float, desired: list) -> None:
+        """The stop as a change of the desired motion from ``k``: the ZPETC is linear, so the new reference
+        is the old one plus the ZPETC of the change, which is zero before ``k`` (filtered over the stop's
+        window only, so planning takes well under a period); the friction feedforward follows the new
+        velocity's sign."""
+        z, period, n = self.zpetc, self.period, len(desired)
+        window = min(n, end + z.preview + 1)
+        p0, v0 = desired[k], float(self.desired_vel[k])
+        change = np.zeros(window - k)
+        for j in range(k, window):
+            pos, vel, _ = cosine_stop(p0, v0, (j - k) * period, stop_s)
+            change[j - k] = pos - desired[j]
+            desired[j] = pos
+            if self.friction_ff[j]:
+                self.friction_ff[j] = abs(self.friction_ff[j]) * (1.0 if vel > 0 else -1.0 if vel < 0 else 0.0)
+        shifted = scipy_signal.lfilter(z.fir, z.ba, change)  # (h * change)[j - k]; r[j] takes it at j + preview
+        for j in range(k, min(end, window - z.preview)):
+            self.r[j] += float(shifted[j - k + z.preview])

@@ -21,11 +21,14 @@ import importlib.metadata
 import importlib.util
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+
+from hilservo.controllers.base import AxisNominal, cosine_stop
 
 ENTRY_POINT_GROUP = "hilservo.controllers"
 
@@ -35,19 +38,11 @@ class PluginError(Exception):
 
 
 @dataclass(frozen=True)
-class Nominal:
-    """The nominal model J_n y'' + B_n y' = u of eq. (8): ``jn`` in V/(m/s^2), ``bn`` in V/(m/s)."""
-
-    jn: float
-    bn: float
-
-
-@dataclass(frozen=True)
 class LawContext:
     """What a law is built from, for one axis."""
 
     axis: str  # "x" or "y"
-    nominal: Nominal
+    nominal: AxisNominal  # J_n, B_n of eq. (8): ``jn`` in V/(m/s^2), ``bn`` in V/(m/s)
     period_s: float
     desired_pos: np.ndarray  # m, one sample per cycle, relative to the start
     desired_vel: np.ndarray  # m/s
@@ -118,6 +113,8 @@ def _load_module(spec: str, target: str):
                 raise PluginError(f"controller {spec!r}: no such file {target}")
             mod_name = f"hilservo_plugin_{abs(hash(str(path.resolve())))}"
             loader_spec = importlib.util.spec_from_file_location(mod_name, path)
+            if loader_spec is None or loader_spec.loader is None:
+                raise PluginError(f"controller {spec!r}: {target} cannot be loaded as a Python module")
             module = importlib.util.module_from_spec(loader_spec)
             sys.modules[mod_name] = module
             loader_spec.loader.exec_module(module)
@@ -162,6 +159,14 @@ class PluginAxis:
     def step(self, k: int, y: float, v: float) -> float:
         return float(self._step(k, y, v))
 
+    def plan_stop(self, k: int, end: int, stop_s: float, desired: list) -> None:
+        """The same stop, written into the desired position, velocity and acceleration the law reads."""
+        ctx = self.ctx
+        p0, v0 = desired[k], float(ctx.desired_vel[k])
+        for j in range(k, len(desired)):
+            pos, ctx.desired_vel[j], ctx.desired_acc[j] = cosine_stop(p0, v0, (j - k) * ctx.period_s, stop_s)
+            desired[j] = ctx.desired_pos[j] = pos
+
 
 def build(spec: str, ctx: LawContext):
     """One axis's law from ``spec``: a built-in comes back as it is, a user's law wrapped in PluginAxis."""
@@ -186,22 +191,20 @@ def _builtin(fn):
 @_builtin
 def pd(ctx: LawContext):
     """PD + ZPETC (+ eq. 29's friction feedforward): params ``wn`` (rad/s), ``discretisation``."""
-    from hilservo.controllers.base import AxisNominal
     from hilservo.controllers.pd import PdZpetcAxis
 
     p = ctx.params
-    return PdZpetcAxis(AxisNominal(ctx.nominal.jn, ctx.nominal.bn), ctx.desired_pos, ctx.desired_vel, ctx.period_s,
+    return PdZpetcAxis(ctx.nominal, ctx.desired_pos, ctx.desired_vel, ctx.period_s,
                        p.get("wn", 200.0), p.get("discretisation", "backward"), ctx.friction_v)
 
 
 @_builtin
 def dob(ctx: LawContext):
     """DOB of Figs. 1-2 on top of PD: params as pd, plus ``tau_s``."""
-    from hilservo.controllers.base import AxisNominal
     from hilservo.controllers.dob import PAPER_TAU_S, DobAxis
 
     p = ctx.params
-    return DobAxis(AxisNominal(ctx.nominal.jn, ctx.nominal.bn), ctx.desired_pos, ctx.desired_vel, ctx.period_s,
+    return DobAxis(ctx.nominal, ctx.desired_pos, ctx.desired_vel, ctx.period_s,
                    p.get("wn", 200.0), p.get("discretisation", "backward"), ctx.friction_v,
                    tau=p.get("tau_s", PAPER_TAU_S))
 
@@ -212,11 +215,10 @@ def arc(ctx: LawContext):
     ``gamma_per_j`` times ``gain_reference_j``), ``d_bounds_v``, ``k1``, ``p1``, ``j_bounds``, ``gamma_j``,
     ``robust``, ``k_s``, ``eps``."""
     from hilservo.controllers.arc import GeneralArcAxis
-    from hilservo.controllers.base import AxisNominal
 
     p = ctx.params
     jref = p.get("gain_reference_j", ctx.nominal.jn)
-    return GeneralArcAxis(AxisNominal(ctx.nominal.jn, ctx.nominal.bn), ctx.desired_pos, ctx.desired_vel,
+    return GeneralArcAxis(ctx.nominal, ctx.desired_pos, ctx.desired_vel,
                           ctx.period_s, p.get("wn", 200.0), p.get("discretisation", "backward"), ctx.friction_v,
                           k=p.get("k", p.get("k_per_j", 350.0) * jref),
                           gamma=p.get("gamma", p.get("gamma_per_j", 5000.0) * jref),

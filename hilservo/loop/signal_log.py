@@ -24,15 +24,14 @@ class SignalLog:
         self.path = Path(path) if path is not None else None
         shape = (rows, len(COLUMNS))
         self.storage = "memory"
-        self.data = None
+        data: np.ndarray | None = None
         if self.path is not None:
             try:
-                self.data = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.float64, shape=shape)
+                data = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.float64, shape=shape)
                 self.storage = "memory-mapped file, written as the loop runs"
             except OSError:  # some filesystems (9p, some network mounts) cannot map files shared
                 self.storage = "memory, saved at the end (this filesystem cannot memory-map)"
-        if self.data is None:
-            self.data = np.empty(shape)
+        self.data: np.ndarray = np.empty(shape) if data is None else data
         self.data[:] = np.nan
         self.data[:, 0] = -1.0
         self.rows_written = 0

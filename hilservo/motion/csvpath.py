@@ -32,19 +32,19 @@ def load_csv(path: Path | str, period_s: float = 0.0004, dwell_s: float = 0.1) -
         raise ConfigError(f"{path}: cannot read: {exc}") from None
     if not rows or tuple(c.strip() for c in rows[0]) != COLUMNS:
         raise ConfigError(f"{path}: row 1: the header must be {','.join(COLUMNS)}")
-    data = []
+    data: list[tuple[int, float, float, float]] = []
     for i, row in enumerate(rows[1:], 2):
         if not row or not "".join(row).strip():
             continue
         try:
-            t, x, y = (float(v) for v in row)
+            ti, xi, yi = (float(v) for v in row)
         except ValueError:
             raise ConfigError(f"{path}: row {i}: need three numbers t_s, x_m, y_m, got {','.join(row)!r}") from None
-        if not all(np.isfinite((t, x, y))):
+        if not all(np.isfinite((ti, xi, yi))):
             raise ConfigError(f"{path}: row {i}: not a finite number")
-        if data and t <= data[-1][1]:
-            raise ConfigError(f"{path}: row {i}: t_s = {t:g} does not increase (the row before: {data[-1][1]:g})")
-        data.append((i, t, x, y))
+        if data and ti <= data[-1][1]:
+            raise ConfigError(f"{path}: row {i}: t_s = {ti:g} does not increase (the row before: {data[-1][1]:g})")
+        data.append((i, ti, xi, yi))
     if len(data) < 4:
         raise ConfigError(f"{path}: need at least 4 rows of points")
     line_of = np.array([d[0] for d in data])

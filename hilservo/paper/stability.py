@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from hilservo.controllers.base import AxisNominal
 from hilservo.controllers.dob import q_filter
+from hilservo.controllers.pd import pd_gains
 
 
 def pd_for(jn: float, bn: float, wn: float) -> tuple[float, float]:
-    return jn * wn**2, 2.0 * jn * wn - bn
+    return pd_gains(AxisNominal(jn, bn), wn)
 
 
 def dob_condition5_margin(j: float, b: float, jn: float, bn: float, wn: float, tau: float,

@@ -12,36 +12,37 @@ import json
 import time
 from pathlib import Path
 
-from hilservo.paper import published
-
 from hilservo.analysis import plots
+from hilservo.loop.signal_log import SignalLog
+from hilservo.paper import published
 from hilservo.rig.experiment import Experiment, builtin_experiment
 from hilservo.rig.runs import demo, run_direct_signals
-from hilservo.loop.signal_log import SignalLog
+from hilservo.rt.clock import Pacing, mode_label
 
-MODES = ("direct", "lockstep", "paced", "realtime")
 TABLE_SETS = {1: (1, 2, 3), 2: (4, 5, 6, 7, 8)}
 
 
-def run_experiment(exp: Experiment, controller: str, mode: str = "direct", out: Path | None = None,
+def run_experiment(exp: Experiment, controller: str, pacing: Pacing | None = None, out: Path | None = None,
                    bus=None, params: dict | None = None, traj=None, profile=None) -> dict:
-    """One run; ``out`` gets summary.json, the signals and errors.png (direct mode without ``out``: none).
+    """One run: direct (``pacing`` None: in-process, no bus) or over ``bus`` with firmware-sim on that clock;
+    ``out`` gets summary.json, the signals and errors.png (direct without ``out``: none).
     ``controller``: a built-in or a plug-in; ``params`` over the file's ``[controller.params]``."""
     cfg = exp.controller_config(controller, params)
     traj = traj or exp.trajectory_()
     scenario = exp.scenario()
     injected = [ev for ev in scenario.events if ev.kind == "amplifier_input"]
     data = None
-    if mode == "direct":
+    if pacing is not None and not isinstance(pacing, Pacing):
+        raise TypeError(f"pacing {pacing!r}: a Pacing, or None for a direct run")
+    if pacing is None:
         s, data = run_direct_signals(cfg, scenario, traj, out)
-    elif mode in ("lockstep", "paced", "realtime"):
+    else:
         if out is None or bus is None:
             raise ValueError("bus runs need an output folder and a bus")
-        s = demo(bus, cfg, out, mode, experiment=exp.path, traj=traj, **({"profile": profile} if profile else {}))
-    else:
-        raise ValueError(f"unknown mode {mode!r} ({', '.join(MODES)})")
+        s = demo(bus, cfg, out, pacing, experiment=exp.path, traj=traj, **({"profile": profile} if profile else {}))
     if injected:
         if data is None:
+            assert out is not None  # a bus run always has its folder
             data = SignalLog.load(out / "signals.npy")
         s["axes_amplifier_input"] = amplifier_input_indexes(data, injected)
     s["experiment"] = {"set": exp.set, "name": exp.name, "title": exp.title, "file": str(exp.path),
@@ -72,20 +73,21 @@ def amplifier_input_indexes(data, events) -> dict:
     return out
 
 
-def run_table(number: int, mode: str = "direct", out: Path | None = None, bus=None, progress: bool = True,
+def run_table(number: int, pacing: Pacing | None = None, out: Path | None = None, bus=None, progress: bool = True,
               figures: bool = True, profile=None) -> dict:
     """Every set x controller of Table ``number``: ``{"table": n, "mode": ..., "sets": {set: {ctl: summary}}}``."""
     from tqdm import tqdm
 
     experiments = [builtin_experiment(n) for n in TABLE_SETS[number]]
     jobs = [(exp, c) for exp in experiments for c in exp.controllers]
-    result = {"table": number, "mode": mode, "sets": {}}
+    result: dict = {"table": number, "mode": mode_label(pacing), "sets": {}}
     t0 = time.perf_counter()
     bar = tqdm(jobs, desc=f"table {number}", unit="run", disable=not progress, leave=False)
     for exp, ctl in bar:
         bar.set_postfix_str(f"set {exp.set} {ctl}")
         run_out = out / f"set{exp.set}" / ctl if out is not None else None
-        result["sets"].setdefault(str(exp.set), {})[ctl] = run_experiment(exp, ctl, mode, run_out, bus, profile=profile)
+        result["sets"].setdefault(str(exp.set), {})[ctl] = run_experiment(exp, ctl, pacing, run_out, bus,
+                                                                          profile=profile)
     bar.close()
     result["seconds"] = round(time.perf_counter() - t0, 2)
     if out is not None and figures:
@@ -125,7 +127,8 @@ def format_table(result: dict) -> str:
         for n, c in cols:
             s = result["sets"][str(n)][c]
             diverging = s.get("stability", {}).get("verdict") == "diverging"
-            cells.append(f"{_cell(published.our_cells(s)[row], published.paper_cells(n)[c][row], row, diverging):<{width}}")
+            cell = _cell(published.our_cells(s)[row], published.paper_cells(n)[c][row], row, diverging)
+            cells.append(f"{cell:<{width}}")
         lines.append(f"{label:<14}" + "".join(cells).rstrip())
     for n, c in cols:
         st = result["sets"][str(n)][c].get("stability", {})

@@ -4,17 +4,16 @@ from __future__ import annotations
 
 import importlib.resources
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from firmware_sim.scenario import Scenario, experiment_scenario
 from hilservo import PERIOD_S
 from hilservo.config import ConfigError, Field, check_table, load_toml
-import numpy as np
-
-from hilservo.controllers import plugins
-from hilservo.controllers import XYController
-from hilservo.controllers.base import PAPER_FRICTION_V, PAPER_NOMINAL
+from hilservo.controllers import XYController, plugins
+from hilservo.controllers.base import PAPER_FRICTION_V, PAPER_NOMINAL, AxisNominal
 from hilservo.controllers.dob import PAPER_TAU_S
 from hilservo.motion.trajectory import Trajectory, circle, tangent_circle
 
@@ -73,13 +72,13 @@ def axis_context(cfg: ControllerConfig, i: int, traj: Trajectory) -> plugins.Law
               "eps": cfg.eps}
     params.update(dict(cfg.params))
     vel = np.array(traj.vel[i])
-    return plugins.LawContext("xy"[i], plugins.Nominal(*cfg.nominal[i]), traj.period_s, np.array(traj.pos[i]),
+    return plugins.LawContext("xy"[i], AxisNominal(*cfg.nominal[i]), traj.period_s, np.array(traj.pos[i]),
                               vel, np.gradient(vel, traj.period_s),
                               cfg.friction_v[i] if cfg.friction_compensation else 0.0, params)
 
 
 def build_axis(cfg: ControllerConfig, i: int, traj: Trajectory):
-    """Axis ``i``'s law, from the registry (``hilservo.controllers.plugins``): the built-ins the same way as plug-ins."""
+    """Axis ``i``'s law, from the registry (``hilservo.controllers.plugins``): the built-ins as plug-ins are."""
     return plugins.build(cfg.name, axis_context(cfg, i, traj))
 
 
@@ -151,7 +150,7 @@ class Experiment:
     arc: dict
     path: Path
     data: dict  # the raw file, for the emulator's part (scenario and events)
-    params: dict = None  # [controller.params]: for plug-ins (and over the built-ins' fields)
+    params: dict = field(default_factory=dict)  # [controller.params]: plug-ins' (and over the built-ins' fields)
     scenario_data: dict | None = None  # the machine's TOML as changed by a sweep (None: the named file)
 
     def scenario(self) -> Scenario:
@@ -183,7 +182,8 @@ class Experiment:
             jid = (PAPER_NOMINAL["x"][0], PAPER_NOMINAL["y"][0])
             bid = (PAPER_NOMINAL["x"][1], PAPER_NOMINAL["y"][1])
             friction = (PAPER_FRICTION_V["x"], PAPER_FRICTION_V["y"])
-        nominal = tuple((jid[i] * c["nominal_inertia_ratio"][i], bid[i]) for i in range(2))
+        ratio = c["nominal_inertia_ratio"]
+        nominal = ((jid[0] * ratio[0], bid[0]), (jid[1] * ratio[1], bid[1]))
         adapt = name == "arc" and arc["inertia_adaptation"]
         return ControllerConfig(
             name=name, wn=c["wn_rad_s"], discretisation=c["discretisation"],
@@ -191,8 +191,8 @@ class Experiment:
             velocity_filter=c["velocity_filter"], tau_s=self.dob["tau_s"], gain_reference_j=jid,
             k_per_j=arc["k_per_j"], gamma_per_j=arc["gamma_per_j"], d_bounds_v=arc["d_bounds_v"],
             gamma_j=arc["gamma_j"] if adapt else (0.0, 0.0),
-            j_bounds=tuple((jid[i] * arc["j_bounds_ratio"][0], jid[i] * arc["j_bounds_ratio"][1])
-                           for i in range(2)) if adapt else None,
+            j_bounds=((jid[0] * arc["j_bounds_ratio"][0], jid[0] * arc["j_bounds_ratio"][1]),
+                      (jid[1] * arc["j_bounds_ratio"][0], jid[1] * arc["j_bounds_ratio"][1])) if adapt else None,
             params=tuple(sorted({**self.params, **(params or {})}.items())))
 
 

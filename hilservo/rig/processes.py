@@ -7,21 +7,22 @@ master (outputs zeroed, FAULT, the truth row written, exit); the recorder flushe
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import os
 import select
 import signal
 import subprocess
 import sys
-import ctypes
-import ctypes.util
 import time
 from pathlib import Path
 
 from hilservo.bus.transport import BusSpec
-
+from hilservo.rt.clock import Pacing
 
 PR_SET_PDEATHSIG = 1
+_LIBC: ctypes.CDLL | None
 try:
     _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 except OSError:  # not Linux: no parent-death signal; stop() still ends the children
@@ -52,20 +53,22 @@ class Child:
         self.name = name
         self.proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True, bufsize=1,
-                                     preexec_fn=_die_with(os.getpid(), cpu))
+                                     preexec_fn=_die_with(os.getpid(), cpu))  # noqa: PLW1509 (prctl, affinity)
         self._wait_ready(ready_timeout_s)
 
     def _wait_ready(self, timeout_s: float) -> None:
         end = time.monotonic() + timeout_s
+        stdout, stderr = self.proc.stdout, self.proc.stderr
+        assert stdout is not None and stderr is not None  # both are pipes (__init__)
         while time.monotonic() < end:
-            ready, _, _ = select.select([self.proc.stdout], [], [], 0.1)
+            ready, _, _ = select.select([stdout], [], [], 0.1)
             if ready:
-                line = self.proc.stdout.readline()
+                line = stdout.readline()
                 if "ready" in line:
                     self.ready_line = line.strip()
                     return
             if self.proc.poll() is not None:
-                err = self.proc.stderr.read().strip().splitlines()
+                err = stderr.read().strip().splitlines()
                 raise ChildError(f"{self.name} exited with code {self.proc.returncode}: "
                                  f"{err[-1] if err else 'no message'}")
         self.proc.kill()
@@ -86,9 +89,9 @@ class Child:
         return self.proc.returncode, out, err
 
 
-def start_drive(spec: BusSpec, scenario: str | None, clock: str, truth: Path | None,
+def start_drive(spec: BusSpec, scenario: str | None, clock: Pacing, truth: Path | None,
                 cpu: int | None = None, extra: list[str] | None = None) -> Child:
-    args = spec.cli_args() + ["--clock", clock]
+    args = spec.cli_args() + ["--clock", clock.value]
     if scenario:
         args += ["--scenario", scenario]
     if truth is not None:

@@ -9,46 +9,53 @@ from __future__ import annotations
 
 import datetime as _dt
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from firmware_sim.drive import Drive
 from firmware_sim.scenario import Scenario, default_scenario, load_scenario
 from hilservo.analysis import plots, summary
-from hilservo.rt import scheduling
-from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
-from hilservo.loop.links import BusLink, DirectLink
-from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
-from hilservo.loop.profiles import DBC, Profile
+from hilservo.bus.profiles import DBC, Profile
 from hilservo.bus.protocol import default_protocol
-from hilservo.loop.cycle import DRIVE_TIMEOUT_S, FOLLOWING_ERROR_M, PACED_DRIVE_TIMEOUT_S, run_cycles
+from hilservo.bus.transport import BusSpec, open_bus
+from hilservo.loop.cycle import (
+    DRIVE_TIMEOUT_S,
+    FOLLOWING_ERROR_M,
+    PACED_DRIVE_TIMEOUT_S,
+    run_cycles,
+)
+from hilservo.loop.dbc_link import DbcLink
+from hilservo.loop.direct_link import DirectLink
 from hilservo.loop.signal_log import SignalLog
 from hilservo.motion.trajectory import Trajectory
-from hilservo.bus.transport import BusSpec, open_bus
+from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
+from hilservo.rt import scheduling
+from hilservo.rt.clock import Pacing, cycle_clock
 
 ENC_TIMEOUT_REALTIME_S = 0.0003
 ENC_TIMEOUT_LOCKSTEP_S = 2.0
-BUS_MODES = ("realtime", "paced", "lockstep")  # the controller's pacing = the emulated drive's clock
 PROBE_S = 0.5  # the demo's host probe before it chooses a mode
 
 
-def default_drive_timeout(mode: str) -> float:
+def default_drive_timeout(pacing: Pacing) -> float:
     """No frame from the drive for this long ends the run: 20 ms in real time; in the paced clock a silent
     drive costs only waiting (the table does not move), so 1 s of this process's running time (a drive
     process alone stalled 262 ms once here, its write of truth.csv held up by the kernel's writeback)."""
-    return PACED_DRIVE_TIMEOUT_S if mode == "paced" else DRIVE_TIMEOUT_S
+    return PACED_DRIVE_TIMEOUT_S if pacing is Pacing.PACED else DRIVE_TIMEOUT_S
 
 
-def choose_mode(probe_s: float = PROBE_S) -> tuple[str, dict]:
+def choose_mode(probe_s: float = PROBE_S) -> tuple[Pacing, dict]:
     """The demo's ``auto``: a short host probe (``hilservo latency``); strict real time where the host holds
     the period, else paced. Returns the mode and the probe's report (with its verdict line)."""
     from hilservo.rt import hostprobe
 
     host = hostprobe.measure(probe_s)
-    mode = "realtime" if host["holds_period"] else "paced"
-    host["chosen_mode"] = mode
-    host["verdict"] += ": running " + ("in strict real time" if mode == "realtime" else "paced")
-    return mode, host
+    pacing = Pacing.REALTIME if host["holds_period"] else Pacing.PACED
+    host["chosen_mode"] = pacing.value
+    host["verdict"] += ": running " + ("in strict real time" if pacing is Pacing.REALTIME else "paced")
+    return pacing, host
 
 
 def default_out_dir() -> Path:
@@ -87,7 +94,7 @@ def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Tr
 
 def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
                        out: Path | None = None, timings: dict | None = None,
-                       profile: Profile = DBC) -> tuple[dict, np.ndarray]:
+                       profile: Profile = DBC, ctrl_c: bool = True) -> tuple[dict, np.ndarray]:
     """``run_direct``, returning the signal log's rows too (in memory without ``out``). ``timings`` gets
     the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``."""
     import time
@@ -103,10 +110,10 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
                       profile.quantiser())
     t1 = time.perf_counter()
-    result = run_cycles(ctl, traj, link, log, "lockstep")
+    result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c)
     t2 = time.perf_counter()
     data = log.data[: log.rows_written]
-    s = summary.build("direct", controller_description(cfg, ctl), {"interface": None, "channel": None},
+    s = summary.build(None, controller_description(cfg, ctl), {"interface": None, "channel": None},
                       data, result)
     s["scenario"] = scenario.name
     if timings is not None:
@@ -114,39 +121,40 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     return (_finish(out, s, log, f"direct, {cfg.name}") if out is not None else s), data
 
 
-def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj: Trajectory | None = None,
+def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, traj: Trajectory | None = None,
                truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
                drive_stopper=None, drive_timeout_s: float | None = None, inject: dict | None = None,
                following_error_m: float = FOLLOWING_ERROR_M, host: dict | None = None,
                profile: Profile = DBC) -> dict:
-    """The controller alone against whatever drive answers on the bus (emulator or real drives), paced as
-    ``mode`` (``BUS_MODES``; a real drive runs in wall time: ``realtime``). ``inject``: the controller's
+    """The controller alone against whatever drive answers on the bus (emulator or real drives), on the clock
+    ``pacing`` (a real drive runs in wall time: ``Pacing.REALTIME``). ``inject``: the controller's
     sent frames go through a ``FaultInjectingBus`` with these settings. ``host``: a host probe's report,
     kept under ``host`` in the summary."""
     if drive_timeout_s is None:
-        drive_timeout_s = default_drive_timeout(mode)
+        drive_timeout_s = default_drive_timeout(pacing)
     traj = traj or paper_circle()
     ctl = build_controller(cfg, traj)
     out.mkdir(parents=True, exist_ok=True)
     log = SignalLog(traj.cycles, out / "signals.npy")
-    bus = open_bus(spec)
+    bus: Any = open_bus(spec)
     if inject:
         from hilservo.bus.faultbus import FaultInjectingBus
 
-        bus = FaultInjectingBus(bus, **inject)
+        bus = FaultInjectingBus(bus, **inject)  # python-can's interface, each sent frame through the faults
     rt_report = {}
     try:
-        realtime_mode = mode in ("realtime", "paced")  # scheduled on the wall clock, with the RT settings
-        link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if realtime_mode else ENC_TIMEOUT_LOCKSTEP_S, realtime_mode)
-        with scheduling.IdlePoller(realtime_mode and idle_poll, None if cpu is None else [cpu]) as poller:
-            if realtime_mode:
+        wall = pacing.on_wall_clock  # scheduled on the wall clock, with the real-time settings
+        link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if wall else ENC_TIMEOUT_LOCKSTEP_S, wall)
+        clock = cycle_clock(pacing, traj.period_s)
+        with scheduling.IdlePoller(wall and idle_poll, None if cpu is None else [cpu]) as poller:
+            if wall:
                 rt_report = scheduling.enter(80, cpu)
                 rt_report["idle_poller"] = bool(poller.procs)
             try:
-                result = run_cycles(ctl, traj, link, log, mode, drive_timeout_s=drive_timeout_s,
+                result = run_cycles(ctl, traj, link, log, clock, drive_timeout_s=drive_timeout_s,
                                     following_error_m=following_error_m)
             finally:
-                if realtime_mode:
+                if wall:
                     scheduling.leave()
     finally:
         bus.shutdown()
@@ -154,29 +162,29 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, mode: str, out: Path, traj:
     truth_cols = summary.read_truth(truth, session=None) if truth is not None and truth.exists() else None
     transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source,
                  "profile": profile.describe()}
-    s = summary.build(mode, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
+    s = summary.build(pacing, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
                       truth_cols, rt_report, drive)
-    if profile.name != "dbc":  # the master's view: NMT, both axes' states, the last EMCY
+    if profile.master_view:
         s[profile.name] = result.drive
     if inject:
         s["injected"] = {"settings": inject, **bus.counters, "by_id": bus.by_id}
     if host is not None:
         s["host"] = host
-    return _finish(out, s, log, f"{mode} over {spec.interface}, {cfg.name}")
+    return _finish(out, s, log, f"{pacing} over {spec.interface}, {cfg.name}")
 
 
-def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "auto", scenario: str | None = None,
+def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None = None, scenario: str | None = None,
          idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
          traj: Trajectory | None = None, drive_timeout_s: float | None = None,
          drive_args: list[str] | None = None, following_error_m: float = FOLLOWING_ERROR_M,
          host: dict | None = None, announce=None, profile: Profile = DBC) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
-    merge. ``experiment``: the drive runs that experiment file's scenario and events. ``mode`` ``auto``:
-    probe the host first (``choose_mode``) and ``announce`` its verdict line."""
+    merge. ``experiment``: the drive runs that experiment file's scenario and events. ``pacing`` None
+    (``auto``): probe the host first (``choose_mode``) and ``announce`` its verdict line."""
     if scenario is not None:
         load_scenario(scenario)  # validate here, for a one-line error before anything starts
-    if mode == "auto":
-        mode, host = choose_mode()
+    if pacing is None:
+        pacing, host = choose_mode()
         if announce is not None:
             announce(host["verdict"])
     out.mkdir(parents=True, exist_ok=True)
@@ -188,7 +196,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "auto", sc
         if experiment is not None:
             extra += ["--experiment", str(experiment)]
         extra += profile.drive_args() + (drive_args or [])
-        drive = start_drive(spec, scenario, mode, out / "truth.csv", drive_cpu, extra)
+        drive = start_drive(spec, scenario, pacing, out / "truth.csv", drive_cpu, extra)
 
         def stop_drive() -> dict:
             code, stdout, _ = drive.stop()
@@ -196,7 +204,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, mode: str = "auto", sc
             report["exit_code"] = code
             return report
 
-        s = run_on_bus(spec, cfg, mode, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
+        s = run_on_bus(spec, cfg, pacing, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
                        drive_stopper=stop_drive, drive_timeout_s=drive_timeout_s,
                        following_error_m=following_error_m, host=host, profile=profile)
     finally:
@@ -221,7 +229,7 @@ def run_virtual(cfg: ControllerConfig, scenario: Scenario | None = None, traj: T
     spec = BusSpec("virtual", channel, {}, "in-process")
     protocol = default_protocol()
     drive_bus = open_bus(spec)
-    node = DriveNode(drive_bus, protocol, Drive(scenario), "lockstep")
+    node = DriveNode(drive_bus, protocol, Drive(scenario), Pacing.LOCKSTEP)
     thread = threading.Thread(target=node.serve, name="drive", daemon=True)
     thread.start()
     ctl = build_controller(cfg, traj)
@@ -230,13 +238,13 @@ def run_virtual(cfg: ControllerConfig, scenario: Scenario | None = None, traj: T
     log = SignalLog(traj.cycles, out / "signals.npy" if out else None)
     bus = open_bus(spec)
     try:
-        result = run_cycles(ctl, traj, BusLink(bus, protocol, ENC_TIMEOUT_LOCKSTEP_S), log, "lockstep")
+        result = run_cycles(ctl, traj, DbcLink(bus, protocol, ENC_TIMEOUT_LOCKSTEP_S), log)
     finally:
         node.stop()
         thread.join(5)
         bus.shutdown()
         drive_bus.shutdown()
-    s = summary.build("lockstep", controller_description(cfg, ctl), {"interface": "virtual", "channel": channel},
+    s = summary.build(Pacing.LOCKSTEP, controller_description(cfg, ctl), {"interface": "virtual", "channel": channel},
                       log.data[: log.rows_written], result, drive_report={"node": node.counters,
                                                                          "drive": node.drive.counters})
     s["scenario"] = scenario.name

@@ -105,7 +105,7 @@ def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: floa
         try:
             cpus = sorted(os.sched_getaffinity(0))[:2]
         except AttributeError:
-            cpus = [None]
+            cpus = [None]  # type: ignore[list-item]  # no affinity on this OS: one probe, unpinned
     start_at = time.perf_counter() + 0.3 + 0.1 * len(cpus)  # every child has started by then
     with tempfile.TemporaryDirectory(prefix="hilservo-latency-") as tmp:
         outs = [Path(tmp) / f"cpu{i}.npy" for i in range(len(cpus))]

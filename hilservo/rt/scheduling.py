@@ -53,7 +53,8 @@ def enter(priority: int = 80, cpu: int | None = None, lock_memory: bool = True) 
 
 def _current() -> dict:
     state = {}
-    for key, get in (("affinity", lambda: os.sched_getaffinity(0)), ("nice", lambda: os.getpriority(os.PRIO_PROCESS, 0)),
+    for key, get in (("affinity", lambda: os.sched_getaffinity(0)),
+                     ("nice", lambda: os.getpriority(os.PRIO_PROCESS, 0)),
                      ("policy", lambda: os.sched_getscheduler(0)), ("param", lambda: os.sched_getparam(0))):
         try:
             state[key] = get()
@@ -129,7 +130,7 @@ class IdlePoller:
         self.cpus = cpus
         self.procs: list = []
 
-    def __enter__(self) -> "IdlePoller":
+    def __enter__(self) -> IdlePoller:
         if self.enabled:
             import subprocess
             import sys

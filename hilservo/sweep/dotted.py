@@ -20,8 +20,16 @@ from pathlib import Path
 
 from firmware_sim.scenario import AXIS_FIELDS, DRIVE_FIELDS, EVENT_FIELDS, resolve_scenario
 from hilservo.config import ConfigError, load_toml
-from hilservo.rig.experiment import (ARC_FIELDS, CONTROLLER_FIELDS, DOB_FIELDS, TRAJECTORY_FIELDS, Experiment,
-                                 build_controller, builtin_experiment_path, parse_experiment)
+from hilservo.rig.experiment import (
+    ARC_FIELDS,
+    CONTROLLER_FIELDS,
+    DOB_FIELDS,
+    TRAJECTORY_FIELDS,
+    Experiment,
+    build_controller,
+    builtin_experiment_path,
+    parse_experiment,
+)
 
 HEADS = ("scenario", "trajectory", "events", "controller")
 CONTROLLER_ALIASES = {"wn": "wn_rad_s", "tau_s": "dob.tau_s", "k_per_j": "arc.k_per_j",
@@ -57,7 +65,7 @@ def _documents(base) -> tuple[Path, dict, dict]:
 
 
 def base_controllers(base) -> tuple[str, ...]:
-    path, data, _ = _documents(base)
+    _path, data, _ = _documents(base)
     return tuple(data.get("controllers", ("pd", "dob", "arc")))
 
 

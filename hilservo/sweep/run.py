@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 from hilservo import __version__
+from hilservo.rig.provenance import model_fingerprint
 from hilservo.sweep import worker
 from hilservo.sweep.spec import Plan
 
@@ -36,10 +37,7 @@ class SweepError(Exception):
 def _init_worker() -> None:
     """A pool process: Ctrl-C is the parent's to handle; die with the parent; kernels loaded now."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from hilservo.loop import cycle as runner
     from hilservo.rig.processes import _LIBC, PR_SET_PDEATHSIG
-
-    runner.CATCH_SIGINT = False
 
     if _LIBC is not None and hasattr(_LIBC, "prctl"):
         _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
@@ -131,8 +129,8 @@ def read_finished(path: Path, columns: list[str], keys: set[str]) -> dict[str, d
             rows[row["key"]] = row
     stale = [k for k in rows if k not in keys]
     if stale:
-        raise SweepError(f"{path}: {len(stale)} finished run(s) are not in this sweep (another spec, or another "
-                         f"hilservo version than {__version__}); give another --out")
+        raise SweepError(f"{path}: {len(stale)} finished run(s) are not in this sweep (another spec, or "
+                         f"another model's code than {model_fingerprint()}); give another --out")
     return rows
 
 
@@ -169,8 +167,10 @@ def run_sweep(plan: Plan, out: Path, workers: int | None = None, scheduler: str 
         bar = tqdm(total=len(todo), unit="run", desc=plan.name, disable=not progress or not todo, smoothing=0.1)
         futures = []
         try:
-            futures = [ex.pool.submit(worker.run_chunk, chunk, plan.params, plan.identify)
-                       for chunk in _chunks(todo, ex.workers)] if todo else []
+            if todo:
+                assert ex is not None  # made above whenever there is something to run
+                futures = [ex.pool.submit(worker.run_chunk, chunk, plan.params, plan.identify)
+                           for chunk in _chunks(todo, ex.workers)]
             for fut in cf.as_completed(futures):
                 try:
                     done = fut.result()
@@ -202,7 +202,8 @@ def run_sweep(plan: Plan, out: Path, workers: int | None = None, scheduler: str 
         writer.writeheader()
         writer.writerows(rows)
     os.replace(tmp, results)
-    record = {"name": plan.name, "spec": plan.source, "hilservo_version": __version__, "runs": len(plan.points),
+    record = {"name": plan.name, "spec": plan.source, "hilservo_version": __version__, "model": model_fingerprint(),
+              "runs": len(plan.points),
               "finished_before": len(plan.points) - len(todo), "ran": len(todo),
               "executor": ex.description if ex else None, "seconds": round(seconds, 3),
               "runs_per_minute": round(60 * len(todo) / seconds, 1) if todo and seconds > 0 else None,

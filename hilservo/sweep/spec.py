@@ -36,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hilservo import __version__
 from hilservo.config import ConfigError, Field, check_table, load_toml
+from hilservo.rig.provenance import model_fingerprint
 from hilservo.sweep import dotted
 
 SCHEMA = "hilservo-sweep/1"
@@ -105,9 +105,10 @@ RESULT_COLUMNS = ["stable", "verdict", "x_e_max_um", "y_e_max_um", "x_l2_e_um", 
 
 
 def run_key(base: Base, controller: str, values: tuple, identify: bool) -> str:
-    """The run's identity: its base, controller, parameter values and the project's version."""
+    """The run's identity: its base, controller, parameter values and the model's code (its fingerprint:
+    a change to any file that decides a run's results makes every key new)."""
     text = json.dumps({"base": base.ident(), "controller": controller, "values": [list(v) for v in values],
-                       "identify": identify, "version": __version__}, sort_keys=True)
+                       "identify": identify, "model": model_fingerprint()}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -235,18 +236,18 @@ def parse_spec(data: dict, src: str = "<sweep>", spec_dir: Path = Path(".")) -> 
         for p, values in grid:
             for v in values:
                 dotted.check_value(src, base, p, v, top["identify"], controllers)
-        for p, draws in sample:
-            for v in (float(draws.min()), float(draws.max())):
+        for p, drawn in sample:
+            for v in (float(drawn.min()), float(drawn.max())):
                 dotted.check_value(src, base, p, v, top["identify"], controllers)
-    points = []
-    draws = range(n) if sample else [None]
+    points: list[Point] = []
+    draws: list[int | None] = list(range(n)) if sample else [None]
     for i in draws:
         sampled = tuple((p.name, float(d[i])) for p, d in sample) if i is not None else ()
         for combo in itertools.product(*(values for _, values in grid)):
-            values = tuple((p.name, v) for (p, _), v in zip(grid, combo)) + sampled
+            chosen = tuple((p.name, v) for (p, _), v in zip(grid, combo)) + sampled
             for base in bases:
                 for ctl in controllers or dotted.base_controllers(base):
-                    points.append(Point(len(points), run_key(base, ctl, values, top["identify"]), i, values, base,
+                    points.append(Point(len(points), run_key(base, ctl, chosen, top["identify"]), i, chosen, base,
                                         ctl))
     return Plan(top["name"] or Path(src).stem, src, params, top["identify"], bool(sample), len(bases) > 1,
                 tuple(p.name for p, _ in grid), tuple(points))

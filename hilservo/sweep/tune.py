@@ -19,8 +19,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from hilservo.paper import published
 from hilservo.config import ConfigError
+from hilservo.paper import published
 from hilservo.sweep.spec import Base, Param, Point
 from hilservo.sweep.worker import run_point
 
@@ -126,7 +126,7 @@ def format_tune(r: dict) -> str:
     lines = [f"tune set {r['set']} {r['controller']}: {r['parameter']} ({r['label']}), chatter limit c_u <= "
              f"{r['chatter_limit']['x']:g} / {r['chatter_limit']['y']:g} (x / y), step x{r['step']:.3g}",
              f"{'phase':<8}{'value':>10}{'stable':>8}{'c_xu':>8}{'c_yu':>8}{'e_xM um':>9}{'e_yM um':>9}  verdict"]
-    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    fmt = lambda v, f: "-" if v is None else format(v, f)
     for p in r["path"]:
         lines.append(f"{p['phase']:<8}{p['value']:>10.4g}{'yes' if p['stable'] else 'no':>8}{fmt(p['x_c_u'], '8.3f')}"
                      f"{fmt(p['y_c_u'], '8.3f')}{fmt(p['x_e_max_um'], '9.2f')}{fmt(p['y_e_max_um'], '9.2f')}  "

@@ -15,16 +15,17 @@ from hilservo.sweep import dotted
 AXIS_KEYS = (("e_max_um", "e_max_um"), ("l2_e_um", "l2_e_um"), ("l2_u_v", "l2_u_v"), ("c_u", "c_u"))
 
 
-def run_point(point, params, identify: bool) -> tuple[dict, dict]:
-    """The point's run: (row of results, timings in seconds)."""
+def run_point(point, params, identify: bool, ctrl_c: bool = True) -> tuple[dict, dict]:
+    """The point's run: (row of results, timings in seconds). ``ctrl_c``: the run takes Ctrl-C as a controlled
+    stop (in the user's process); a pool's worker passes False, the sweep handles Ctrl-C there."""
     t0 = time.perf_counter()
     exp = dotted.experiment(point.base, dict(point.values), params, identify)
     cfg = exp.controller_config(point.controller, identify=identify)
     traj = exp.trajectory_()
     scenario = exp.scenario()
     t1 = time.perf_counter()
-    timings = {}
-    s, _ = run_direct_signals(cfg, scenario, traj, timings=timings)
+    timings: dict = {}
+    s, _ = run_direct_signals(cfg, scenario, traj, timings=timings, ctrl_c=ctrl_c)
     row = {"run": point.run, "key": point.key}
     if point.sample is not None:
         row["sample"] = point.sample
@@ -44,9 +45,10 @@ def run_point(point, params, identify: bool) -> tuple[dict, dict]:
 
 
 def run_chunk(points, params, identify: bool) -> list[tuple[dict, dict]]:
+    """A pool's task (a local process or a Dask worker): the sweep's process handles Ctrl-C, not the run."""
     if _limits is None:  # a Dask worker, which no initializer of ours started
         one_blas_thread()
-    return [run_point(p, params, identify) for p in points]
+    return [run_point(p, params, identify, ctrl_c=False) for p in points]
 
 
 _limits = None

@@ -46,7 +46,7 @@ def bench_codec(cycles: int = 20000, rounds: int = 5) -> dict:
             pack(buf, 0, k % 1000, -(k % 1000))
             unpack(frame)
 
-    times = {"canopen": [], "struct": []}
+    times: dict[str, list[float]] = {"canopen": [], "struct": []}
     for _ in range(rounds):
         for name, fn in (("canopen", library), ("struct", ours)):
             t = time.perf_counter()

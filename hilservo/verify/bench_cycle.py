@@ -20,27 +20,29 @@ import os
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 import cantools
 import numpy as np
 
-from hilservo.rt import scheduling
-from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
-from hilservo.loop.links import BusLink
-from hilservo.rig.processes import cpu_plan, drive_report, start_drive
-from hilservo.bus.protocol import DBC_PATH, default_protocol
-from hilservo.loop.cycle import RunResult, run_cycles
-from hilservo.rig.runs import ENC_TIMEOUT_REALTIME_S
-from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.analysis.summary import percentiles, read_truth
-from hilservo.motion.trajectory import Trajectory, repeated
+from hilservo.bus.protocol import DBC_PATH, default_protocol
 from hilservo.bus.transport import BusSpec, open_bus
+from hilservo.loop.cycle import RunResult, run_cycles
+from hilservo.loop.dbc_link import DbcLink
+from hilservo.loop.signal_log import INDEX, SignalLog
+from hilservo.motion.trajectory import Trajectory, repeated
+from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.rig.processes import cpu_plan, drive_report, start_drive
+from hilservo.rig.runs import ENC_TIMEOUT_REALTIME_S
+from hilservo.rt import scheduling
+from hilservo.rt.clock import Pacing, StrictClock
 
 
 def naive_loop(bus: can.BusABC, controller, traj: Trajectory, log: SignalLog) -> RunResult:
     """What a first python-can + cantools servo loop looks like (see the module docstring)."""
-    db = cantools.database.load_file(str(DBC_PATH))
+    db: Any = cantools.database.load_file(str(DBC_PATH))  # a CAN database, used as a first loop uses it
     sync, enc, dac, cmd = (db.get_message_by_name(n) for n in ("SYNC", "ENCODER", "DAC_COMMAND", "CONTROL_COMMAND"))
     state = db.get_message_by_name("DRIVE_STATE")
     vmin, vmax = dac.get_signal_by_name("x_voltage").minimum, dac.get_signal_by_name("x_voltage").maximum
@@ -71,7 +73,7 @@ def naive_loop(bus: can.BusABC, controller, traj: Trajectory, log: SignalLog) ->
             if msg is None:
                 break
             try:
-                decoded = db.decode_message(msg.arbitration_id, msg.data)
+                decoded: Any = db.decode_message(msg.arbitration_id, msg.data)
             except (KeyError, ValueError, cantools.database.DecodeError):
                 continue
             if msg.arbitration_id == enc.frame_id and decoded["cycle_counter"] == k % 256:
@@ -111,7 +113,7 @@ def _session_stats(truth: dict, log: SignalLog, result: RunResult) -> dict:
         "cycles": log.rows_written,
         "drive_cycles": cycles,
         "deadline_misses": misses,
-        "deadline_miss_fraction": (misses / cycles) if truth and cycles else None,
+        "deadline_miss_fraction": (misses / cycles) if misses is not None and cycles else None,
         "rtt_us": percentiles(truth["rtt_us"]) if truth else None,
         "period_error_us": percentiles(log.column("period_error_us")),
         "enc_wait_us": percentiles(log.column("enc_wait_us")),
@@ -132,7 +134,10 @@ def bench(spec: BusSpec, seconds: float = 10.0, idle_poll: bool = False) -> dict
     results: dict[str, RunResult] = {}
     with tempfile.TemporaryDirectory(prefix="hilservo-bench-") as tmp:
         truth_path = Path(tmp) / "truth.csv"
-        drive = start_drive(spec, None, "realtime", truth_path, drive_cpu)
+        drive = start_drive(spec, None, Pacing.REALTIME, truth_path, drive_cpu)
+        # built before the loop enters real time: the ZPETC's design (scipy's expm) waits on BLAS threads,
+        # which cannot run beside a SCHED_FIFO loop on its one CPU
+        controllers = {name: build_controller(ControllerConfig(), traj) for name in SESSIONS}
         bus = None
         try:
             bus = open_bus(spec)
@@ -140,22 +145,21 @@ def bench(spec: BusSpec, seconds: float = 10.0, idle_poll: bool = False) -> dict
                 rt = scheduling.enter(80, ctl_cpu)
                 rt["idle_poller"] = bool(poller.procs)
                 try:
-                    link = BusLink(bus, default_protocol(), ENC_TIMEOUT_REALTIME_S, spin=True)
-                    results["hilservo"] = run_cycles(build_controller(ControllerConfig(), traj), traj, link,
-                                                     logs["hilservo"], "realtime")
-                    results["naive_rt"] = naive_loop(bus, build_controller(ControllerConfig(), traj), traj,
-                                                     logs["naive_rt"])
+                    link = DbcLink(bus, default_protocol(), ENC_TIMEOUT_REALTIME_S, spin=True)
+                    results["hilservo"] = run_cycles(controllers["hilservo"], traj, link, logs["hilservo"],
+                                                     StrictClock(traj.period_s))
+                    results["naive_rt"] = naive_loop(bus, controllers["naive_rt"], traj, logs["naive_rt"])
                 finally:
                     scheduling.leave()
             os.sched_setaffinity(0, all_cpus)
-            results["naive"] = naive_loop(bus, build_controller(ControllerConfig(), traj), traj, logs["naive"])
+            results["naive"] = naive_loop(bus, controllers["naive"], traj, logs["naive"])
         finally:
             if bus is not None:
                 bus.shutdown()
             code, stdout, _ = drive.stop()
         report = drive_report(stdout)
         truth = {name: read_truth(truth_path, session=i + 1) for i, name in enumerate(SESSIONS)}
-    result = {
+    result: dict = {
         "seconds": seconds,
         "transport": {"interface": spec.interface, "channel": spec.channel, **spec.options},
         "realtime": rt,

@@ -35,7 +35,7 @@ def bench_direct(repeats: int = 5) -> dict:
     exp = builtin_experiment(2)
     machine_s = exp.trajectory_().cycles * 0.0004
     run_experiment(exp, "arc")  # warm: kernels loaded, imports done
-    result = {"machine_seconds": machine_s, "repeats": repeats, "controllers": {}}
+    result: dict = {"machine_seconds": machine_s, "repeats": repeats, "controllers": {}}
     for ctl in ("pd", "dob", "arc"):
         fast, slow = [], []
         for _ in range(repeats):

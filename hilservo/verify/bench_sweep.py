@@ -29,10 +29,10 @@ def bench_plan(runs: int):
 
 def bench_sweep(runs: int = 150, worker_counts: tuple[int, ...] = (1, 2), rounds: int = 3) -> dict:
     plan = bench_plan(runs)
-    rates = {w: [] for w in worker_counts}
-    startup = {w: [] for w in worker_counts}
-    parts = {"setup_s": [], "build_s": [], "cycles_s": [], "summary_s": [], "total_s": []}
-    run_time = {w: [] for w in worker_counts}
+    rates: dict[int, list[float]] = {w: [] for w in worker_counts}
+    startup: dict[int, list[float]] = {w: [] for w in worker_counts}
+    parts: dict[str, list[float]] = {"setup_s": [], "build_s": [], "cycles_s": [], "summary_s": [], "total_s": []}
+    run_time: dict[int, list[float]] = {w: [] for w in worker_counts}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
             for w in worker_counts:
@@ -72,7 +72,8 @@ def format_bench_sweep(r: dict) -> str:
         lines.append(f"  {w} worker(s): {rate:8.1f} runs/min  ({r['speedup'][w]:.2f}x; pool start-up "
                      f"{r['pool_startup_s'][w]:.2f} s, not counted; a run takes {r['run_ms'][w]:.1f} ms)")
     p = r["per_run_ms"]
-    lines.append(f"per run with 1 worker (median ms): documents + trajectory {p['setup_s']:.2f}, laws + ZPETC {p['build_s']:.2f}, "
+    lines.append(f"per run with 1 worker (median ms): documents + trajectory {p['setup_s']:.2f}, "
+                 f"laws + ZPETC {p['build_s']:.2f}, "
                  f"cycle loop {p['cycles_s']:.2f}, summary {p['summary_s']:.2f}; overhead "
                  f"{r['overhead_ms']:.2f} ms = {r['overhead_share_of_cycles']:.1%} of the cycle loop")
     return "\n".join(lines)

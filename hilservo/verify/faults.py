@@ -29,19 +29,20 @@ from pathlib import Path
 
 import can
 
-from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
-from hilservo.bus.protocol import default_protocol
 from hilservo.analysis.summary import read_truth
+from hilservo.bus.protocol import default_protocol
 from hilservo.bus.transport import BusSpec
+from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
+from hilservo.rt.clock import Pacing
 
 STRICT_WATCHDOG_PERIODS = 250  # 100 ms
 STRICT_DRIVE_ARGS = ["--watchdog-periods", str(STRICT_WATCHDOG_PERIODS)]
 STRICT_CONTROLLER_ARGS = ["--drive-timeout-ms", "250", "--following-error-mm", "50"]
 
 
-def _controller(spec: BusSpec, out: Path, extra: list[str], mode: str = "paced") -> subprocess.Popen:
-    margins = STRICT_CONTROLLER_ARGS if mode == "realtime" else []
-    args = [sys.executable, "-m", "hilservo", "run", "--mode", mode, "--out", str(out), *spec.cli_args(),
+def _controller(spec: BusSpec, out: Path, extra: list[str], mode: Pacing = Pacing.PACED) -> subprocess.Popen:
+    margins = STRICT_CONTROLLER_ARGS if mode is Pacing.REALTIME else []
+    args = [sys.executable, "-m", "hilservo", "run", "--mode", mode.value, "--out", str(out), *spec.cli_args(),
             *margins, *extra]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     return proc
@@ -49,6 +50,7 @@ def _controller(spec: BusSpec, out: Path, extra: list[str], mode: str = "paced")
 
 def _wait_started(proc: subprocess.Popen) -> None:
     """Until the controller has announced its run (then it enables the drive and starts cycling)."""
+    assert proc.stdout is not None and proc.stderr is not None  # both are pipes (_controller)
     line = proc.stdout.readline()
     if "results in" not in line:
         raise RuntimeError(f"controller did not start: {line.strip() or proc.stderr.read().strip()}")
@@ -59,12 +61,12 @@ class _Rig:
     starts ``hilservo run`` in the same mode as a third process. After the ``with`` block, ``drive_code``
     and ``drive_stdout`` hold what firmware-sim said when it stopped (or had said when it was killed)."""
 
-    def __init__(self, spec: BusSpec, out: Path, drive_args: list[str], mode: str = "paced"):
-        margins = STRICT_DRIVE_ARGS if mode == "realtime" else []
+    def __init__(self, spec: BusSpec, out: Path, drive_args: list[str], mode: Pacing = Pacing.PACED):
+        margins = STRICT_DRIVE_ARGS if mode is Pacing.REALTIME else []
         self.spec, self.out, self.drive_args, self.mode = spec, out, margins + drive_args, mode
         self.truth = out / "truth.csv"
 
-    def __enter__(self) -> "_Rig":
+    def __enter__(self) -> _Rig:
         self.out.mkdir(parents=True, exist_ok=True)
         drive_cpu, self.ctl_cpu = cpu_plan()
         self.recorder = start_recorder(self.spec, self.out / "bus.log", self.ctl_cpu)
@@ -127,14 +129,14 @@ def _pauses(report: dict, prefix: str) -> dict:
             f"{prefix}_pause_total_ms": report.get("host_pause_total_ms")}
 
 
-def controller_killed(spec: BusSpec, out: Path, mode: str = "paced", kill_after_s: float = 0.4,
+def controller_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, kill_after_s: float = 0.4,
                       sync_timeout_ms: float = 500.0) -> dict:
     """SIGKILL the controller while the table moves; the drive must fault on its watchdog: paced, after
     ``sync_timeout_ms`` of its own running time without SYNC; strict, ``STRICT_WATCHDOG_PERIODS`` after
     the last command (wall time)."""
     p = default_protocol()
-    drive_args = ["--sync-timeout-ms", str(sync_timeout_ms)] if mode == "paced" else []
-    limit_ms = sync_timeout_ms if mode == "paced" else STRICT_WATCHDOG_PERIODS * 0.4
+    drive_args = ["--sync-timeout-ms", str(sync_timeout_ms)] if mode is Pacing.PACED else []
+    limit_ms = sync_timeout_ms if mode is Pacing.PACED else STRICT_WATCHDOG_PERIODS * 0.4
     with _Rig(spec, out, drive_args, mode) as rig:
         ctl = rig.controller([])
         time.sleep(kill_after_s)
@@ -158,10 +160,10 @@ def controller_killed(spec: BusSpec, out: Path, mode: str = "paced", kill_after_
     return {
         "killed_signal_rows": rows, "syncs_on_bus": syncs,
         "killed_mid_motion": killed,
-        "mode": mode,
+        "mode": mode.value,
         "fault_reason": fault.get("reason"),
         # paced: the drive's running time without SYNC; strict: last command -> fault (wall time)
-        "reaction_ms": fault.get("sync_silence_ms") if mode == "paced" else fault.get("after_last_command_ms"),
+        "reaction_ms": fault.get("sync_silence_ms") if mode is Pacing.PACED else fault.get("after_last_command_ms"),
         "limit_ms": limit_ms,
         **_pauses(report.get("pauses", {}), "drive"),
         "bus_reaction_ms": None if None in (t_dac, t_emcy) else round((t_emcy - t_dac) * 1e3, 3),
@@ -172,12 +174,12 @@ def controller_killed(spec: BusSpec, out: Path, mode: str = "paced", kill_after_
     }
 
 
-def emulator_killed(spec: BusSpec, out: Path, mode: str = "paced", drive_timeout_ms: float | None = None,
+def emulator_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, drive_timeout_ms: float | None = None,
                     kill_after_s: float = 0.4) -> dict:
     """SIGKILL firmware-sim mid-run; the controller must stop, save its results and exit non-zero
     (after ``drive_timeout_ms`` without a frame: paced 1000, of its own running time; strict 250)."""
     if drive_timeout_ms is None:
-        drive_timeout_ms = 1000.0 if mode == "paced" else 250.0
+        drive_timeout_ms = 1000.0 if mode is Pacing.PACED else 250.0
     p = default_protocol()
     with _Rig(spec, out, [], mode) as rig:
         ctl = rig.controller(["--drive-timeout-ms", str(drive_timeout_ms)])
@@ -212,24 +214,25 @@ def emulator_killed(spec: BusSpec, out: Path, mode: str = "paced", drive_timeout
         "files": sorted(f.name for f in (out / "controller").iterdir()),
         "kill_to_exit_s": round(time.time() - t_kill, 2),
         "drive_timeout_ms": drive_timeout_ms,
-        "mode": mode,
+        "mode": mode.value,
         **_pauses(s.get("timing", {}), "controller"),
     }
 
 
 def send_estop(spec: BusSpec) -> bool:
     """ESTOP on the bus from this process, as ``hilservo estop`` sends it; True once the drive says FAULT."""
-    from hilservo.loop.links import ESTOP, STATE_FAULT, BusLink
+    from hilservo.bus.codes import CMD_ESTOP, FAULT
     from hilservo.bus.transport import open_bus
+    from hilservo.loop.dbc_link import DbcLink
 
     bus = open_bus(spec)
     try:
-        return BusLink(bus, default_protocol(), 0.1).wait_state(STATE_FAULT, 2.0, resend=ESTOP)
+        return DbcLink(bus, default_protocol(), 0.1).wait_state(FAULT, 2.0, resend=CMD_ESTOP)
     finally:
         bus.shutdown()
 
 
-def estop_during_motion(spec: BusSpec, out: Path, mode: str = "paced", after_s: float = 0.4) -> dict:
+def estop_during_motion(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, after_s: float = 0.4) -> dict:
     """An ESTOP from a third process (this one: the bus open before, so the command goes out at a chosen
     moment, ``after_s`` into the circle's motion) while the table moves; the drive must disable at once.
     (``hilservo estop`` is the same frame from the command line: tests/test_commands.py.)"""
@@ -244,7 +247,7 @@ def estop_during_motion(spec: BusSpec, out: Path, mode: str = "paced", after_s: 
     t_emcy = _first(frames, p.emergency.frame_id, after=t_cmd or 0)
     truth = read_truth(out / "truth.csv")
     report = drive_report(rig.drive_stdout)
-    applied_after = 0
+    applied_after: int | None = 0
     if t_cmd is not None:  # DAC commands the drive took after the e-stop: truth rows with a command on time
         fault_rows = [i for i, st in enumerate(truth.get("state", [])) if st == "FAULT"]
         applied_after = int(sum(truth["on_time"][fault_rows[0] + 1:])) if fault_rows else None
@@ -256,7 +259,7 @@ def estop_during_motion(spec: BusSpec, out: Path, mode: str = "paced", after_s: 
         moving = any(float(truth[k][span].max() - truth[k][span].min()) > 2e-6 for k in ("x_pos_m", "y_pos_m"))
     return {
         "moving": moving,
-        "mode": mode,
+        "mode": mode.value,
         "estop_confirmed": confirmed,
         "fault_reason": (report.get("fault") or {}).get("reason"),
         "bus_reaction_ms": None if None in (t_cmd, t_emcy) else round((t_emcy - t_cmd) * 1e3, 3),
@@ -266,7 +269,8 @@ def estop_during_motion(spec: BusSpec, out: Path, mode: str = "paced", after_s: 
     }
 
 
-def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str], mode: str = "paced") -> tuple[dict, dict, dict]:
+def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str],
+                    mode: Pacing = Pacing.PACED) -> tuple[dict, dict, dict]:
     """Drive, recorder and ``hilservo run`` to the end; (controller summary, drive report, truth)."""
     with _Rig(spec, out, [], mode) as rig:
         rig.controller(controller_args, wait=False).communicate(timeout=120)
@@ -319,12 +323,12 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
             "unmatched": unmatched, "changed_without_command": changed_without_command, "coasts": coasts}
 
 
-def frame_faults(spec_factory, out: Path, inject: str, seconds: float = 3.0, mode: str = "paced") -> dict:
+def frame_faults(spec_factory, out: Path, inject: str, seconds: float = 3.0, mode: Pacing = Pacing.PACED) -> dict:
     """A clean run and one with ``--inject`` on the controller's frames, side by side: what the drive
     did with the damaged stream and what it cost in tracking."""
     from hilservo.loop.signal_log import SignalLog
 
-    result = {"inject": inject, "mode": mode}
+    result: dict = {"inject": inject, "mode": mode.value}
     for name, extra in (("clean", []), ("injected", ["--inject", inject])):
         s, report, truth = _run_with_drive(spec_factory(), out / name, ["--seconds", str(seconds), *extra], mode)
         check = applied_commands_check(SignalLog.load(out / name / "controller" / "signals.npy"), truth)

@@ -17,11 +17,12 @@ import struct
 import time
 from pathlib import Path
 
-from hilservo.cia402 import objects as o
-from hilservo.verify.faults import _Rig, _first, _last, bus_frames
-from hilservo.rig.processes import drive_report
 from hilservo.analysis.summary import read_truth
 from hilservo.bus.transport import BusSpec, open_bus
+from hilservo.cia402 import objects as o
+from hilservo.rig.processes import drive_report
+from hilservo.rt.clock import Pacing
+from hilservo.verify.faults import _first, _last, _Rig, bus_frames
 
 PROFILE = ["--profile", "cia402"]
 N = o.DEFAULT_NODE_ID
@@ -39,8 +40,8 @@ def _ms(a, b):
     return None if None in (a, b) else round((b - a) * 1e3, 3)
 
 
-def master_killed(spec: BusSpec, out: Path, mode: str = "paced", kill_after_s: float = 0.4) -> dict:
-    limit_ms = 500.0 if mode == "paced" else 100.0
+def master_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, kill_after_s: float = 0.4) -> dict:
+    limit_ms = 500.0 if mode is Pacing.PACED else 100.0
     with _Rig(spec, out, PROFILE, mode) as rig:
         ctl = rig.controller(PROFILE)
         time.sleep(kill_after_s)
@@ -56,18 +57,18 @@ def master_killed(spec: BusSpec, out: Path, mode: str = "paced", kill_after_s: f
     report = drive_report(rig.drive_stdout)
     truth = read_truth(out / "truth.csv")
     fault = report.get("fault") or {}
-    return {"mode": mode, "killed_mid_run": killed_mid_run, "limit_ms": limit_ms,
+    return {"mode": mode.value, "killed_mid_run": killed_mid_run, "limit_ms": limit_ms,
             "emcy_codes": [f"0x{c:04X}" for c in emcy], "fault_reason": fault.get("reason"),
-            "reaction_ms": fault.get("sync_silence_ms") if mode == "paced" else fault.get("after_last_command_ms"),
+            "reaction_ms": fault.get("sync_silence_ms") if mode is Pacing.PACED else fault.get("after_last_command_ms"),
             "bus_rpdo_to_emcy_ms": _ms(t_cmd, t_emcy), "bus_rpdo_to_fault_status_ms": _ms(t_cmd, t_fault),
             "device": report.get("cia402"),
             "truth_last_u_v": (truth["x_u_v"][-1], truth["y_u_v"][-1]) if truth else None}
 
 
-def sync_lost(spec: BusSpec, out: Path, mode: str = "paced", cycles: int = 500) -> dict:
+def sync_lost(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, cycles: int = 500) -> dict:
     """A master in this process: up, ``cycles`` cycles, then silent while the bus stays open; then reset."""
     from hilservo.cia402.link import Cia402Link
-    from hilservo.loop.links import DriveFault
+    from hilservo.loop.link import DriveFault
 
     with _Rig(spec, out, PROFILE, mode) as rig:
         bus = open_bus(spec)
@@ -109,15 +110,16 @@ def sync_lost(spec: BusSpec, out: Path, mode: str = "paced", cycles: int = 500) 
     t_emcy0 = _first(frames, o.EMCY_BASE + N, after=t_reset or 0, where=lambda m: _code(m) == 0)
     report = drive_report(rig.drive_stdout)
     fault = report.get("fault") or {}
-    return {"mode": mode, "cycles_before": cycles, "emcy_code": None if emcy is None else f"0x{emcy:04X}",
+    return {"mode": mode.value, "cycles_before": cycles, "emcy_code": None if emcy is None else f"0x{emcy:04X}",
             "fault_status": fault_status,
-            "reaction_ms": fault.get("sync_silence_ms") if mode == "paced" else fault.get("after_last_command_ms"),
+            "reaction_ms": fault.get("sync_silence_ms") if mode is Pacing.PACED else fault.get("after_last_command_ms"),
             "bus_sync_to_emcy_ms": _ms(t_sync, t_emcy),
-            "reset_confirmed": reset_ok, "reset_ms": reset_ms, "bus_reset_to_switch_on_disabled_ms": _ms(t_reset, t_sod),
+            "reset_confirmed": reset_ok, "reset_ms": reset_ms,
+            "bus_reset_to_switch_on_disabled_ms": _ms(t_reset, t_sod),
             "emcy_error_reset_seen": t_emcy0 is not None, "device": report.get("cia402")}
 
 
-def quick_stop(spec: BusSpec, out: Path, mode: str = "paced", after_s: float = 0.4) -> dict:
+def quick_stop(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, after_s: float = 0.4) -> dict:
     from hilservo.cia402.controlwords import state_command
 
     with _Rig(spec, out, PROFILE, mode) as rig:
@@ -141,7 +143,7 @@ def quick_stop(spec: BusSpec, out: Path, mode: str = "paced", after_s: float = 0
         stop_row = next((i for i, s in enumerate(states) if i and states[i - 1] == "ENABLED" and s != "ENABLED"), None)
         applied_after = int(sum(truth["on_time"][stop_row + 1:])) if stop_row is not None else None
     report = drive_report(rig.drive_stdout)
-    return {"mode": mode, "confirmed": confirmed, "bus_quick_stop_to_status_ms": _ms(t_cmd, t_qs),
+    return {"mode": mode.value, "confirmed": confirmed, "bus_quick_stop_to_status_ms": _ms(t_cmd, t_qs),
             "bus_quick_stop_to_switch_on_disabled_ms": _ms(t_cmd, t_sod),
             "commands_applied_after": applied_after, "controller_exit_code": ctl.returncode,
             "controller_message": (stdout.strip().splitlines() or [""])[0], "device": report.get("cia402"),

@@ -1,9 +1,5 @@
-"""How the controller reaches the drive each cycle: in-process (``DirectLink``) or over CAN (``BusLink``).
-
-Both expose ``start()``, ``sync(counter) -> (x_count, y_count) | None``, ``command(counter, ux, uy) ->
-(ux_sent, uy_sent)`` and ``stop()``. The DAC values always pass through the compiled DBC codec, so
-direct and bus runs apply bit-identical commands.
-"""
+"""The DBC profile's link: SYNC / ENCODER / DAC_COMMAND over a python-can bus, with the compiled codec of
+``dbc/hilservo.dbc`` and reused messages (the cycle allocates no frame)."""
 
 from __future__ import annotations
 
@@ -11,93 +7,12 @@ import time
 
 import can
 
-from hilservo.rt.pacing import PAUSE_S
+from hilservo.bus.codes import CMD_DISABLE, CMD_ENABLE, DAC_LIMIT_V, DISABLED, ENABLED, FAULT
 from hilservo.bus.protocol import Protocol
-
-ENABLE, DISABLE, FAULT_RESET, ESTOP, FOLLOWING_ERROR = 1, 2, 3, 4, 5
-CLAMP_V = 10.0  # the DAC's range (DBC: DAC_COMMAND, +-10 V)
-STATE_FAULT, STATE_ENABLED, STATE_DISABLED = 2, 1, 0
+from hilservo.loop.link import DriveFault, Link, LinkError, receive_reply
 
 
-class DriveFault(Exception):
-    """The drive reported FAULT (or stopped answering) during a run."""
-
-
-class LinkError(Exception):
-    """The bus failed under the link (interface down, socket error); the message is one line."""
-
-
-def receive_reply(recv, timeout_s: float, spin: bool, take):
-    """Receive frames until ``take(msg)`` returns a value (returned), for up to ``timeout_s``; None after.
-    Polling (``spin``), the wait counts this process's running time: a pause of the process between two
-    polls extends it. Either way a frame that arrived by the end is still taken."""
-    perf = time.perf_counter
-    last = perf()
-    end = last + timeout_s
-    while True:
-        now = perf()
-        if spin and now - last > PAUSE_S:  # between two polls: this process did not run meanwhile
-            end += now - last
-        remaining = end - now
-        last = now
-        msg = recv(0.0 if spin or remaining <= 0.0 else remaining)
-        if msg is None:
-            if remaining > 0.0:
-                continue
-            return None
-        value = take(msg)
-        if value is not None:
-            return value
-
-
-class DirectLink:
-    """The drive model called in-process at lockstep times k*T (no bus, no wall clock)."""
-
-    def __init__(self, drive, protocol: Protocol, period_s: float, command_delay_s: float, quantise=None):
-        """``quantise(ux, uy) -> (ux, uy)``: another profile's command resolution (CiA 402: 1 per mille of
-        rated torque) instead of the DBC's 16-bit DAC."""
-        self.drive, self.p = drive, protocol
-        self.quantise = quantise
-        self.period, self.delay = period_s, command_delay_s
-        self.buf = bytearray(protocol.dac.length)
-        self.k = 0
-        self.counters = {}
-
-    def start(self) -> None:
-        self.drive.on_command(ENABLE, 0.0)
-
-    def silent_for(self) -> float:
-        return 0.0
-
-    def sync(self, counter: int, timeout_s: float | None = None):
-        self.t = self.k * self.period
-        self.k += 1
-        if self.drive.state == STATE_FAULT:
-            raise DriveFault(f"drive fault: {self.p.reason_name(self.drive.reason)}")
-        return self.drive.on_sync(counter, self.t)
-
-    def command(self, counter: int, ux: float, uy: float):
-        if not (-CLAMP_V <= ux <= CLAMP_V and -CLAMP_V <= uy <= CLAMP_V):
-            self.counters["clamped_commands"] = self.counters.get("clamped_commands", 0) + 1
-        if self.quantise is not None:
-            qx, qy = self.quantise(ux, uy)
-        else:
-            _, qx, qy = self.p.dac.decode(self.p.dac.encode_into(self.buf, counter, ux, uy))
-        self.drive.on_dac(counter, qx, qy, self.t + self.delay, self.delay)
-        return qx, qy
-
-    def send_command(self, command: int) -> None:
-        self.drive.on_command(command, self.t)
-
-    def stop(self) -> None:
-        self.drive.finish(self.k * self.period)
-        self.drive.on_command(DISABLE, self.k * self.period)
-
-    def drive_report(self) -> dict:
-        return dict(self.drive.counters)
-
-
-class BusLink:
+class DbcLink(Link):
     """SYNC / ENCODER / DAC_COMMAND over a python-can bus with the compiled codec and reused messages."""
 
     def __init__(self, bus: can.BusABC, protocol: Protocol, enc_timeout_s: float, spin: bool = False):
@@ -120,8 +35,8 @@ class BusLink:
         self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "bad_payloads": 0, "clamped_commands": 0,
                          "stale_encoder": 0, "encoder_timeouts": 0,
                          "echoes": 0}
-        self.drive_state = None  # (state, reason, deadline_misses, rtt_max_us) from the last heartbeat
-        self.emergency = None
+        self.drive_state: tuple | None = None  # (state, reason, deadline_misses, rtt_max_us): the last heartbeat
+        self.emergency: tuple | None = None
         self.heartbeat_rtt_max_us = 0.0
         self.last_drive_frame = time.perf_counter()
         self.drive_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
@@ -148,14 +63,14 @@ class BusLink:
                 self.counters["bad_payloads"] += 1  # values outside the DBC's tables: not a drive's frame
                 return
             self.drive_state = state
-            if self.drive_state[0] == STATE_FAULT:
+            if self.drive_state[0] == FAULT:
                 raise DriveFault(f"drive fault: {self.p.reason_name(self.drive_state[1])}")
             rtt = self.drive_state[3]
             if rtt < 1020 and rtt > self.heartbeat_rtt_max_us:
                 self.heartbeat_rtt_max_us = rtt
         elif fid == self.emcy_id:
             emcy = self.p.emergency.decode(msg.data)
-            if emcy[0] not in self.valid_reasons or emcy[0] == 0 or emcy[1] != STATE_FAULT:
+            if emcy[0] not in self.valid_reasons or emcy[0] == 0 or emcy[1] != FAULT:
                 self.counters["bad_payloads"] += 1
                 return
             self.emergency = emcy
@@ -201,7 +116,7 @@ class BusLink:
     def command(self, counter: int, ux: float, uy: float):
         """Send cycle ``counter``'s command; values beyond the DAC's +-10 V are clamped by the codec and
         counted (``clamped_commands``); the returned values are what the drive receives."""
-        if not (-CLAMP_V <= ux <= CLAMP_V and -CLAMP_V <= uy <= CLAMP_V):
+        if not (-DAC_LIMIT_V <= ux <= DAC_LIMIT_V and -DAC_LIMIT_V <= uy <= DAC_LIMIT_V):
             self.counters["clamped_commands"] += 1
         data = self.p.dac.encode_into(self.dac_msg.data, counter, ux, uy)
         try:
@@ -232,13 +147,13 @@ class BusLink:
             self.drive_state = self.p.drive_state.decode(msg.data)
             if self.drive_state[0] == want:
                 return True
-            if self.drive_state[0] == STATE_FAULT and want == STATE_ENABLED:
+            if self.drive_state[0] == FAULT and want == ENABLED:
                 raise DriveFault(f"drive is in FAULT ({self.p.reason_name(self.drive_state[1])}); "
                                  f"clear it with 'hilservo reset'")
         return False
 
     def start(self, timeout_s: float = 10.0) -> None:
-        if not self.wait_state(STATE_ENABLED, timeout_s, resend=ENABLE):
+        if not self.wait_state(ENABLED, timeout_s, resend=CMD_ENABLE):
             raise DriveFault(f"no drive answered ENABLE within {timeout_s:g} s "
                              f"(is firmware-sim running on this bus?)")
         self._drain()
@@ -246,7 +161,7 @@ class BusLink:
 
     def stop(self) -> None:
         try:
-            self.wait_state(STATE_DISABLED, 2.0, resend=DISABLE)
+            self.wait_state(DISABLED, 2.0, resend=CMD_DISABLE)
         except DriveFault:
             pass
 

@@ -1,0 +1,56 @@
+"""The drive model called in-process at lockstep times k*T: the link of ``hilservo direct`` and of every
+sweep. The DAC values pass through the compiled DBC codec (or another profile's resolution), so direct and
+bus runs apply bit-identical commands."""
+
+from __future__ import annotations
+
+from hilservo.bus.codes import CMD_DISABLE, CMD_ENABLE, DAC_LIMIT_V, FAULT
+from hilservo.bus.protocol import Protocol
+from hilservo.loop.link import DriveFault, Link
+
+
+class DirectLink(Link):
+    """The drive model called in-process at lockstep times k*T (no bus, no wall clock)."""
+
+    def __init__(self, drive, protocol: Protocol, period_s: float, command_delay_s: float, quantise=None):
+        """``quantise(ux, uy) -> (ux, uy)``: another profile's command resolution (CiA 402: 1 per mille of
+        rated torque) instead of the DBC's 16-bit DAC."""
+        self.drive, self.p = drive, protocol
+        self.quantise = quantise
+        self.period, self.delay = period_s, command_delay_s
+        self.buf = bytearray(protocol.dac.length)
+        self.k = 0
+        self.counters = {}
+
+    def start(self) -> None:
+        self.drive.on_command(CMD_ENABLE, 0.0)
+
+    def silent_for(self) -> float:
+        return 0.0
+
+    def sync(self, counter: int, timeout_s: float | None = None):
+        self.t = self.k * self.period
+        self.k += 1
+        if self.drive.state == FAULT:
+            raise DriveFault(f"drive fault: {self.p.reason_name(self.drive.reason)}")
+        return self.drive.on_sync(counter, self.t)
+
+    def command(self, counter: int, ux: float, uy: float):
+        if not (-DAC_LIMIT_V <= ux <= DAC_LIMIT_V and -DAC_LIMIT_V <= uy <= DAC_LIMIT_V):
+            self.counters["clamped_commands"] = self.counters.get("clamped_commands", 0) + 1
+        if self.quantise is not None:
+            qx, qy = self.quantise(ux, uy)
+        else:
+            _, qx, qy = self.p.dac.decode(self.p.dac.encode_into(self.buf, counter, ux, uy))
+        self.drive.on_dac(counter, qx, qy, self.t + self.delay, self.delay)
+        return qx, qy
+
+    def send_command(self, command: int) -> None:
+        self.drive.on_command(command, self.t)
+
+    def stop(self) -> None:
+        self.drive.finish(self.k * self.period)
+        self.drive.on_command(CMD_DISABLE, self.k * self.period)
+
+    def drive_report(self) -> dict:
+        return dict(self.drive.counters)

@@ -1,0 +1,200 @@
+"""The clock of a run: ``Pacing`` (a value, parsed once at the edge) and the controller's clock policies.
+
+Each policy is an object of its own, tested alone (as ros2_control names each sleeping policy):
+
+- ``LockstepClock``: SYNC k goes out as soon as command k-1 was sent; no deadlines, no wall clock.
+- ``StrictClock`` (``realtime``): SYNC k at the absolute deadline t0 + k T (``wait_until``: sleep, then
+  spin). A loop that wakes a period late or more skips the slots that passed: the table, in wall time,
+  has moved on without commands, as under a time master that lost its slots.
+- ``PacedClock``: the same deadlines, but after a pause the schedule re-anchors at the current slot.
+  Nothing is skipped; the drive's paced clock advances one period per SYNC, so a pause costs the rig wall
+  time, not motion. It waits ``enc_wait_periods`` for an ENCODER after a cycle that had one (a lost frame
+  costs a cycle and a millisecond), ``miss_wait_s`` after one that had none (a drive stalled alone is
+  waited for, not flooded with SYNCs that would each cost it a period), then re-anchors: that wait is
+  the rig's, not a pause of the host.
+
+Time comes from a ``TimeSource`` (``now()``, ``sleep(s)``): the system's by default, a fake one in tests.
+Every scheduled clock counts the pauses it met (``PauseMeter``) for ``timing.host_pause*``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from typing import Protocol
+
+from hilservo.rt.pacing import SPIN_S, PauseMeter, wait_until
+
+PACED_ENC_WAIT_PERIODS = 2.5
+PACED_MISS_WAIT_S = 0.02
+
+
+class Pacing(enum.Enum):
+    """How the rig's time relates to the wall clock (the controller's pacing = the emulated drive's clock)."""
+
+    REALTIME = "realtime"  # strict: the table moves in wall time
+    PACED = "paced"  # wall-clock deadlines, the table one period per SYNC
+    LOCKSTEP = "lockstep"  # one period per SYNC, as fast as the round trip allows
+
+    @classmethod
+    def parse(cls, text: str) -> Pacing:
+        """The pacing named ``text``; anything else is a ``ValueError`` naming the choices."""
+        try:
+            return cls(text)
+        except ValueError:
+            raise ValueError(f"unknown pacing {text!r} (choose {', '.join(p.value for p in cls)})") from None
+
+    @property
+    def on_wall_clock(self) -> bool:
+        """Scheduled on wall-clock deadlines (and so run with the real-time scheduling settings)."""
+        return self is not Pacing.LOCKSTEP
+
+    @property
+    def pause_handling(self) -> str:
+        return PAUSE_HANDLING[self]
+
+    def __str__(self) -> str:
+        return self.value
+
+
+PAUSE_HANDLING = {
+    Pacing.PACED: "absorbed: the schedule re-anchored after each, the table advanced one period per SYNC",
+    Pacing.REALTIME: "not absorbed (strict real time): the slots were skipped while the table moved in wall time",
+    Pacing.LOCKSTEP: "none measured (lockstep: the table advances one period per SYNC)",
+}
+NO_CLOCK_PAUSE_HANDLING = "none (in-process, no wall clock)"
+DIRECT, AUTO = "direct", "auto"  # the two words that stand where a pacing may: no bus at all, or probe first
+
+
+def pacing_or_none(text: str, none_word: str) -> Pacing | None:
+    """``text`` as a pacing, or None where it is ``none_word`` (``direct`` for experiments and tables: no
+    clock at all; ``auto`` for the demo: probe the host, then choose)."""
+    return None if text == none_word else Pacing.parse(text)
+
+
+def mode_label(pacing: Pacing | None) -> str:
+    """The ``mode`` a summary records: the pacing's name, or ``direct`` for an in-process run."""
+    return DIRECT if pacing is None else pacing.value
+
+
+class TimeSource(Protocol):
+    def now(self) -> float: ...
+
+    def sleep(self, seconds: float) -> None: ...
+
+
+class SystemTime:
+    """The monotonic clock (``time.perf_counter``) and ``time.sleep``."""
+
+    now = staticmethod(time.perf_counter)
+    sleep = staticmethod(time.sleep)
+
+
+SYSTEM_TIME = SystemTime()
+
+
+class CycleClock:
+    """The controller's clock policy; this base is lockstep's (no deadlines, nothing skipped)."""
+
+    pacing = Pacing.LOCKSTEP
+
+    def __init__(self, period_s: float, clock: TimeSource = SYSTEM_TIME, spin_s: float = SPIN_S):
+        self.period = period_s
+        self.time = clock
+        self.spin_s = spin_s
+        self.pauses = PauseMeter(period_s)  # wake-ups more than a period late: the host paused this loop
+        self.t0 = 0.0
+        self.error_us = math.nan  # how late the latest SYNC went out against its deadline (NaN: none)
+
+    def start(self, delay_s: float = 0.0) -> None:
+        self.t0 = self.time.now() + delay_s
+
+    def skipped(self, k: int, remaining: int) -> int:
+        """How many slots from ``k`` (at most ``remaining``) have passed unserved and are skipped."""
+        return 0
+
+    def wait(self, k: int) -> float:
+        """Wait until SYNC ``k`` is due; return the wake time."""
+        return self.time.now()
+
+    def reply_timeout(self) -> float | None:
+        """How long the link waits for this cycle's ENCODER frame (None: the link's own)."""
+        return None
+
+    def replied(self, k: int, ok: bool, now: float) -> None:
+        """Cycle ``k``'s ENCODER frame came (``ok``) or not, by ``now``."""
+
+    def wall_s(self) -> float:
+        return self.time.now() - self.t0
+
+    def report(self) -> dict:
+        return self.pauses.report("host_pause")
+
+
+LockstepClock = CycleClock
+
+
+class _DeadlineClock(CycleClock):
+    def start(self, delay_s: float = 0.0) -> None:
+        super().start(delay_s)
+        self.anchor, self.k_anchor = self.t0, 0
+
+    def deadline(self, k: int) -> float:
+        return self.anchor + (k - self.k_anchor) * self.period
+
+    def _late(self, k: int) -> float:
+        """How late slot ``k`` is now, counted as a pause when it is a period or more."""
+        return self.pauses.gap(0.0, self.time.now() - self.deadline(k))
+
+    def wait(self, k: int) -> float:
+        deadline = self.deadline(k)
+        woke = wait_until(deadline, self.spin_s, self.time.now, self.time.sleep)
+        self.error_us = (woke - deadline) * 1e6
+        return woke
+
+
+class StrictClock(_DeadlineClock):
+    """``realtime``: fixed deadlines; the slots a pause passed over are skipped."""
+
+    pacing = Pacing.REALTIME
+
+    def skipped(self, k: int, remaining: int) -> int:
+        late = self._late(k)
+        return min(int(late / self.period), remaining) if late else 0
+
+
+class PacedClock(_DeadlineClock):
+    """``paced``: deadlines re-anchored after a pause; a drive that did not answer is waited for."""
+
+    pacing = Pacing.PACED
+
+    def __init__(self, period_s: float, clock: TimeSource = SYSTEM_TIME, spin_s: float = SPIN_S,
+                 enc_wait_periods: float = PACED_ENC_WAIT_PERIODS, miss_wait_s: float = PACED_MISS_WAIT_S):
+        super().__init__(period_s, clock, spin_s)
+        self.short_wait = enc_wait_periods * period_s
+        self.miss_wait = miss_wait_s
+        self.missed_last = False
+
+    def skipped(self, k: int, remaining: int) -> int:
+        late = self._late(k)
+        if late:  # the rig's time waits: carry on from this slot, one period a SYNC
+            self.anchor, self.k_anchor = self.deadline(k) + late, k
+        return 0
+
+    def reply_timeout(self) -> float | None:
+        return self.miss_wait if self.missed_last else self.short_wait
+
+    def replied(self, k: int, ok: bool, now: float) -> None:
+        if not ok and self.missed_last:  # the schedule carries on from here; the wait was ours, not the host's
+            self.anchor, self.k_anchor = now, k + 1
+        self.missed_last = not ok
+
+
+CLOCKS: dict[Pacing, type[CycleClock]] = {Pacing.LOCKSTEP: LockstepClock, Pacing.REALTIME: StrictClock,
+                                          Pacing.PACED: PacedClock}
+
+
+def cycle_clock(pacing: Pacing, period_s: float, clock: TimeSource = SYSTEM_TIME, spin_s: float = SPIN_S) -> CycleClock:
+    """The controller's clock policy for ``pacing``."""
+    return CLOCKS[pacing](period_s, clock, spin_s)

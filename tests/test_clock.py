@@ -1,0 +1,177 @@
+"""Each clock policy alone, on a fake time source: the controller's (``hilservo.rt.clock``) and the drive's
+(``firmware_sim.clocks``). No test here depends on how this host schedules."""
+
+import math
+
+import pytest
+from conftest import FakeTime
+
+from firmware_sim import clocks as drive_clocks
+from firmware_sim.drive import Drive
+from firmware_sim.node import DriveNode
+from firmware_sim.scenario import default_scenario
+from hilservo.bus import codes
+from hilservo.bus.protocol import default_protocol
+from hilservo.rt.clock import (
+    AUTO,
+    DIRECT,
+    CycleClock,
+    LockstepClock,
+    PacedClock,
+    Pacing,
+    StrictClock,
+    cycle_clock,
+    mode_label,
+    pacing_or_none,
+)
+
+T = 0.0004
+
+
+# -- the value ---------------------------------------------------------------------------------------------
+
+def test_pacing_parses_its_three_names_and_refuses_anything_else():
+    assert [Pacing.parse(p) for p in ("realtime", "paced", "lockstep")] == [Pacing.REALTIME, Pacing.PACED,
+                                                                          Pacing.LOCKSTEP]
+    with pytest.raises(ValueError, match=r"unknown pacing 'pacd' \(choose realtime, paced, lockstep\)"):
+        Pacing.parse("pacd")
+    assert pacing_or_none(DIRECT, DIRECT) is None and pacing_or_none(AUTO, AUTO) is None
+    with pytest.raises(ValueError):
+        pacing_or_none(DIRECT, AUTO)  # "direct" is no pacing where a pacing or "auto" is asked for
+    assert mode_label(None) == "direct" and mode_label(Pacing.PACED) == "paced"
+    assert not Pacing.LOCKSTEP.on_wall_clock and Pacing.PACED.on_wall_clock and Pacing.REALTIME.on_wall_clock
+    assert {type(cycle_clock(p, T)) for p in Pacing} == {LockstepClock, StrictClock, PacedClock}
+
+
+# -- the controller's clocks -------------------------------------------------------------------------------
+
+def test_lockstep_never_waits_never_skips_and_has_no_period_error():
+    fake = FakeTime()
+    clock = LockstepClock(T, fake)
+    clock.start(0.005)
+    t = fake.t
+    for k in range(10):
+        assert clock.skipped(k, 100) == 0
+        clock.wait(k)
+        assert clock.reply_timeout() is None
+    assert fake.slept == [] and math.isnan(clock.error_us) and fake.t - t < 1e-4
+    assert CycleClock is LockstepClock
+
+
+def test_strict_clock_keeps_absolute_deadlines_and_skips_the_slots_a_pause_passed():
+    fake = FakeTime()
+    clock = StrictClock(T, fake, spin_s=0.00015)
+    clock.start(0.0)
+    t0 = clock.t0
+    for k in range(5):
+        assert clock.skipped(k, 100) == 0
+        woke = clock.wait(k)
+        assert t0 + k * T <= woke < t0 + k * T + 1e-5  # on its deadline: slept, then spun
+        assert 0.0 <= clock.error_us < 10.0
+    fake.t += 0.030  # the host paused 30 ms before slot 5
+    skipped = clock.skipped(5, 100)
+    assert skipped == int((fake.t - (t0 + 5 * T)) / T) == 74  # the slots that passed (29.6 ms past slot 5)
+    assert clock.skipped(5 + skipped, 100) == 0  # the next slot is due within a period
+    assert clock.deadline(5 + skipped) == t0 + (5 + skipped) * T  # the schedule was not moved
+    assert clock.skipped(0, 3) == 3  # never past the end of the run
+    assert clock.report()["host_pauses"] >= 1
+
+
+def test_paced_clock_re_anchors_after_a_pause_and_skips_nothing():
+    fake = FakeTime()
+    clock = PacedClock(T, fake)
+    clock.start(0.0)
+    for k in range(3):
+        clock.wait(k)
+    fake.t += 0.030
+    assert clock.skipped(3, 100) == 0
+    assert clock.deadline(3) == pytest.approx(fake.t, abs=1e-5)  # slot 3 is due now
+    assert clock.deadline(4) == pytest.approx(clock.deadline(3) + T)
+    r = clock.report()
+    assert r["host_pauses"] == 1 and r["host_pause_max_ms"] == pytest.approx(30.0 - T * 1e3, abs=0.05)
+
+
+def test_paced_clock_waits_short_after_a_reply_long_after_a_miss_then_re_anchors():
+    fake = FakeTime()
+    clock = PacedClock(T, fake, enc_wait_periods=2.5, miss_wait_s=0.02)
+    clock.start(0.0)
+    assert clock.reply_timeout() == pytest.approx(2.5 * T)
+    clock.replied(0, True, fake.now())
+    clock.replied(1, False, fake.now())  # one miss: a lost frame, still the short wait's schedule
+    assert clock.reply_timeout() == pytest.approx(0.02)
+    before = clock.deadline(3)
+    fake.t += 0.02  # the long wait ran out: a drive stalled alone
+    now = fake.now()
+    clock.replied(2, False, now)
+    assert clock.deadline(3) == now != before  # the schedule carries on from the end of the wait
+    clock.replied(3, True, fake.now())
+    assert clock.reply_timeout() == pytest.approx(2.5 * T)
+    assert clock.report()["host_pauses"] == 0  # the wait was the rig's, not a pause of the host
+
+
+# -- the drive's clocks ------------------------------------------------------------------------------------
+
+class NullBus:
+    channel_info = "null"
+
+    def send(self, msg, timeout=None):
+        pass
+
+    def recv(self, timeout=None):
+        return None
+
+
+def node(pacing: Pacing) -> DriveNode:
+    n = DriveNode(NullBus(), default_protocol(), Drive(default_scenario()), pacing)
+    n.drive.on_command(codes.CMD_ENABLE, 0.0)
+    return n
+
+
+def test_each_pacing_gets_its_drive_clock():
+    assert {type(node(p).clock) for p in Pacing} == {drive_clocks.LockstepClock, drive_clocks.PacedClock,
+                                                     drive_clocks.WallClock}
+    assert not node(Pacing.LOCKSTEP).clock.polls and node(Pacing.PACED).clock.polls
+
+
+def test_lockstep_drive_clock_one_period_per_sync_and_the_fixed_command_delay():
+    n = node(Pacing.LOCKSTEP)
+    for k in range(3):
+        n._on_sync(bytes([k]), 5.0 + 0.1 * k)  # wall time means nothing here
+    assert n.drive.sync_t == pytest.approx(2 * T)
+    assert n.clock.command_time(2, 99.0, 0.003) == pytest.approx(2 * T + n.drive.sc.lockstep_command_delay_s)
+    assert n.clock.frame_time(99.0) == n.drive.sync_t
+
+
+def test_paced_drive_clock_counts_slots_and_applies_a_command_at_its_latency_or_refuses_it():
+    n = node(Pacing.PACED)
+    n._on_sync(bytes([0]), 1.0)
+    n._on_sync(bytes([3]), 1.5)  # three slots later by the counter, whatever the wall clock did
+    assert n.drive.sync_t == pytest.approx(3 * T)
+    assert n.clock.command_time(3, 1.5001, 0.0001) == pytest.approx(3 * T + 0.0001)
+    assert n.clock.command_time(3, 1.5005, T * 1.1) is None  # later than its period: a miss
+    assert n.clock.frame_time(1.5 + 0.0002) == pytest.approx(3 * T + 0.0002)
+    assert n.clock.frame_time(1.5 + 1.0) == pytest.approx(4 * T)  # at most a period after the SYNC
+
+
+def test_paced_drive_watchdog_reads_the_running_clock():
+    n = node(Pacing.PACED)
+    n._on_sync(bytes([0]), 1.0)
+    limit = n.drive.sc.paced_sync_timeout_s
+    n.pauses.gap(0.0, 10.0)  # this process did not run for 10 s: not the master's silence
+    n.clock.watchdog(1.0 + 10.0 + limit / 2)
+    assert n.drive.state == codes.ENABLED
+    n.clock.watchdog(1.0 + 10.0 + limit * 1.5)
+    assert (n.drive.state, n.drive.reason) == (codes.FAULT, codes.WATCHDOG)
+    assert n.watchdog_silence_s == pytest.approx(limit * 1.5, rel=0.01)
+
+
+def test_wall_drive_clock_samples_on_the_sync_schedule_and_refuses_a_command_after_its_cycle():
+    n = node(Pacing.REALTIME)
+    n.now = lambda: 1.0  # served at once
+    n._on_sync(bytes([0]), 1.0)
+    n.now = lambda: 1.0 + T
+    n._on_sync(bytes([1]), 1.0 + T + 0.00005)  # arrived 50 us late: sampled on the schedule, not on arrival
+    assert n.drive.sync_t == pytest.approx(T)
+    assert n.clock.command_time(1, 1.0 + 1.5 * T, 0.0001) == pytest.approx(1.5 * T)
+    assert n.clock.command_time(1, 1.0 + 2.5 * T, 0.0001) is None  # after the next sampling instant
+    assert n.clock.frame_time(1.0 + 0.01) == pytest.approx(0.01)
