@@ -60,6 +60,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority; 0 (default): SCHED_OTHER at nice -20, which may poll a whole "
                          "CPU without being throttled")
+    ap.add_argument("--slice-us", type=float, default=scheduling.SHORT_SLICE_US,
+                    help="with --rt-priority 0: the scheduler slice to request (default %(default)g us, the least "
+                         "Linux grants), so that a busy program on the same CPU yields to the drive as soon as a "
+                         "frame wakes it; 0: the kernel's default slice")
     ap.add_argument("--cpu", type=int, default=0, help="pin to this CPU (-1: no pinning)")
     ap.add_argument("--spin-us", type=float, default=150.0,
                     help="real time, while enabled: block until this long before the next expected SYNC, "
@@ -112,7 +116,10 @@ def _serve(args) -> int:
     signal.signal(signal.SIGINT, lambda *_: node.stop())
     # a child of hilservo demo/run gets SIGHUP when its parent dies (PR_SET_PDEATHSIG, hilservo.rig.processes)
     signal.signal(signal.SIGHUP, lambda *_: node.lose_master())
-    rt = scheduling.enter(args.rt_priority, None if args.cpu < 0 else args.cpu)
+    if args.slice_us and not 100 <= args.slice_us <= 100_000:
+        raise UsageError(f"--slice-us {args.slice_us:g}: must be 0 or in [100, 100000]")
+    rt = scheduling.enter(args.rt_priority, None if args.cpu < 0 else args.cpu,
+                          slice_us=(args.slice_us or None) if args.rt_priority == 0 else None)
     print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}, "
           f"profile {profile.label}", flush=True)
     until = time.perf_counter() + args.duration_s if args.duration_s else float("inf")

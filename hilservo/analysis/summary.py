@@ -196,8 +196,12 @@ def write(summary: dict, path: Path | str) -> None:
 
 
 def format_summary(s: dict) -> str:
+    from hilservo.analysis.timing import headline
+
     t = s["timing"]
-    lines = [f"mode {s['mode']}, controller {s['controller'].get('name')}, bus {s['transport'].get('interface')} "
+    first = headline(s)
+    lines = [first] if first else []
+    lines += [f"mode {s['mode']}, controller {s['controller'].get('name')}, bus {s['transport'].get('interface')} "
              f"{s['transport'].get('channel')}: {'stable' if s['stable'] else 'NOT STABLE'}"
              + (f" ({s['stop_reason']})" if s["stop_reason"] else "")
              + (f" (diverging: {s['stability']['reason']})" if s.get("stability", {}).get("verdict") == "diverging"
@@ -209,6 +213,12 @@ def format_summary(s: dict) -> str:
         lines.append(f"{axis:<5}{fmt(a['e_max_um'], '9.2f')}{fmt(a['l2_e_um'], '10.2f')}"
                      f"{fmt(a['l2_u_v'], '9.2f')}{fmt(a['c_u'], '7.3f')}")
     pct = lambda d: "  ".join(f"{k} {'-' if v is None else v}" for k, v in d.items())
+    twin = s.get("twin") or {}
+    if twin.get("available"):
+        e, l2, ta = twin["e_max_ratio"], twin["l2_e_ratio"], twin["axes"]
+        lines.append(f"twin (direct)  e_M x/y {ta['x']['e_max_um']:.2f}/{ta['y']['e_max_um']:.2f} um: "
+                     f"this run {e['x']:g}x/{e['y']:g}x; L2[e] {l2['x']:g}x/{l2['y']:g}x; timing "
+                     f"{s['timing_verdict']['verdict']}")
     lines.append(f"cycles {t['cycles']}, deadline misses {t['deadline_misses']}, overruns {t['overruns']}")
     if t.get("realtime_factor") is not None:
         lines.append(f"host pauses {t['host_pauses']} (max {t['host_pause_max_ms']:g} ms, total "

@@ -6,6 +6,7 @@ import argparse
 import time
 
 from hilservo.analysis import summary
+from hilservo.analysis.timing import exit_code
 from hilservo.cli.args import (
     add_bus_arguments,
     add_profile_arguments,
@@ -39,7 +40,7 @@ def cmd_demo(args) -> int:
              announce=lambda line: print(f"hilservo demo: {line}", flush=True), profile=profile_of(args))
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
-    return 0 if s["completed"] else 1
+    return exit_code(s)
 
 
 def register(sub) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from hilservo.analysis import summary
+from hilservo.analysis.timing import exit_code
 from hilservo.cli.args import (
     add_bus_arguments,
     add_profile_arguments,
@@ -40,7 +41,7 @@ def cmd_experiment(args) -> int:
     s = run_experiment(exp, args.controller, pacing, out, spec, params, traj, profile=profile_of(args))
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, errors.png")
-    return 0 if s["completed"] else 1
+    return exit_code(s)
 
 
 def register(sub) -> None:

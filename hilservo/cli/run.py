@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from hilservo.analysis import summary
+from hilservo.analysis.timing import exit_code
 from hilservo.cli.args import (
     add_bus_arguments,
     add_profile_arguments,
@@ -41,7 +42,7 @@ def cmd_run(args) -> int:
         recorder.stop()
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, bus.log, errors.png")
-    return 0 if s["completed"] else 1
+    return exit_code(s)
 
 
 def register(sub) -> None:

@@ -15,7 +15,7 @@ import numpy as np
 
 from firmware_sim.drive import Drive
 from firmware_sim.scenario import Scenario, default_scenario, load_scenario
-from hilservo.analysis import plots, summary
+from hilservo.analysis import plots, summary, timing
 from hilservo.bus.profiles import DBC, Profile
 from hilservo.bus.protocol import default_protocol
 from hilservo.bus.transport import BusSpec, open_bus
@@ -29,7 +29,7 @@ from hilservo.loop.dbc_link import DbcLink
 from hilservo.loop.direct_link import DirectLink
 from hilservo.loop.signal_log import SignalLog
 from hilservo.motion.trajectory import Trajectory
-from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.rig.experiment import ControllerConfig, build_controller, load_experiment, paper_circle
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
 from hilservo.rt import scheduling
 from hilservo.rt.clock import Pacing, cycle_clock
@@ -37,6 +37,8 @@ from hilservo.rt.clock import Pacing, cycle_clock
 ENC_TIMEOUT_REALTIME_S = 0.0003
 ENC_TIMEOUT_LOCKSTEP_S = 2.0
 PROBE_S = 0.5  # the demo's host probe before it chooses a mode
+CONTROLLER_PRIORITY = 80  # SCHED_FIFO 80 (scheduling.enter)
+DRIVE_PRIORITY = 0  # firmware-sim's default --rt-priority: SCHED_OTHER at nice -20, with its short slice
 
 
 def default_drive_timeout(pacing: Pacing) -> float:
@@ -47,11 +49,16 @@ def default_drive_timeout(pacing: Pacing) -> float:
 
 
 def choose_mode(probe_s: float = PROBE_S) -> tuple[Pacing, dict]:
-    """The demo's ``auto``: a short host probe (``hilservo latency``); strict real time where the host holds
-    the period, else paced. Returns the mode and the probe's report (with its verdict line)."""
+    """The demo's ``auto``: a short host probe (``hilservo latency``), the drive's CPU at the drive's
+    scheduling and the controller's at the controller's; strict real time only where both hold the period,
+    else paced. Returns the clock and the probe's report (with its verdict line)."""
     from hilservo.rt import hostprobe
 
-    host = hostprobe.measure(probe_s)
+    drive_cpu, ctl_cpu = cpu_plan()
+    if drive_cpu is None or ctl_cpu is None:
+        host = hostprobe.measure(probe_s)
+    else:  # each CPU at the scheduling the rig gives it there: another program on the drive's CPU shows
+        host = hostprobe.measure(probe_s, [drive_cpu, ctl_cpu], priorities=[DRIVE_PRIORITY, CONTROLLER_PRIORITY])
     pacing = Pacing.REALTIME if host["holds_period"] else Pacing.PACED
     host["chosen_mode"] = pacing.value
     host["verdict"] += ": running " + ("in strict real time" if pacing is Pacing.REALTIME else "paced")
@@ -125,11 +132,12 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
                truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
                drive_stopper=None, drive_timeout_s: float | None = None, inject: dict | None = None,
                following_error_m: float = FOLLOWING_ERROR_M, host: dict | None = None,
-               profile: Profile = DBC) -> dict:
+               profile: Profile = DBC, twin=None) -> dict:
     """The controller alone against whatever drive answers on the bus (emulator or real drives), on the clock
     ``pacing`` (a real drive runs in wall time: ``Pacing.REALTIME``). ``inject``: the controller's
     sent frames go through a ``FaultInjectingBus`` with these settings. ``host``: a host probe's report,
-    kept under ``host`` in the summary."""
+    kept under ``host`` in the summary. ``twin``: computes the run's deterministic twin (the same experiment
+    direct, ``hilservo.analysis.timing``) after the run; without it (real drives) the record says so."""
     if drive_timeout_s is None:
         drive_timeout_s = default_drive_timeout(pacing)
     traj = traj or paper_circle()
@@ -148,7 +156,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
         clock = cycle_clock(pacing, traj.period_s)
         with scheduling.IdlePoller(wall and idle_poll, None if cpu is None else [cpu]) as poller:
             if wall:
-                rt_report = scheduling.enter(80, cpu)
+                rt_report = scheduling.enter(CONTROLLER_PRIORITY, cpu)
                 rt_report["idle_poller"] = bool(poller.procs)
             try:
                 result = run_cycles(ctl, traj, link, log, clock, drive_timeout_s=drive_timeout_s,
@@ -170,6 +178,9 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
         s["injected"] = {"settings": inject, **bus.counters, "by_id": bus.by_id}
     if host is not None:
         s["host"] = host
+    s["twin"] = timing.twin_record(s, twin() if twin is not None else None,
+                                   "no emulator of this run's own: the drive's physics is not known here")
+    s["timing_verdict"] = timing.verdict(s)
     return _finish(out, s, log, f"{pacing} over {spec.interface}, {cfg.name}")
 
 
@@ -198,6 +209,11 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
         extra += profile.drive_args() + (drive_args or [])
         drive = start_drive(spec, scenario, pacing, out / "truth.csv", drive_cpu, extra)
 
+        def direct_twin() -> dict:
+            machine = (load_experiment(experiment).scenario() if experiment is not None else
+                       load_scenario(scenario) if scenario is not None else default_scenario())
+            return run_direct(cfg, machine, traj, profile=profile)
+
         def stop_drive() -> dict:
             code, stdout, _ = drive.stop()
             report = drive_report(stdout)
@@ -206,7 +222,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
 
         s = run_on_bus(spec, cfg, pacing, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
                        drive_stopper=stop_drive, drive_timeout_s=drive_timeout_s,
-                       following_error_m=following_error_m, host=host, profile=profile)
+                       following_error_m=following_error_m, host=host, profile=profile, twin=direct_twin)
     finally:
         if drive is not None and drive.alive():
             drive.stop()

@@ -26,11 +26,14 @@ STALL_S = 0.002
 HOLDS_MAX_LATE_S = PERIOD_S / 4
 
 
-def probe_cpu(seconds: float, start_at: float, out: Path, cpu: int | None, period_s: float = PERIOD_S) -> None:
-    """The probe loop, in this process: lateness of every wake-up, saved to ``out`` (.npy, seconds)."""
+def probe_cpu(seconds: float, start_at: float, out: Path, cpu: int | None, period_s: float = PERIOD_S,
+              priority: int = 80) -> None:
+    """The probe loop, in this process: lateness of every wake-up, saved to ``out`` (.npy, seconds).
+    ``priority``: as ``scheduling.enter`` takes it (80: the controller's SCHED_FIFO; 0: the emulated
+    drive's SCHED_OTHER at nice -20 with its short slice)."""
     from hilservo.rt import pacing, scheduling
 
-    scheduling.enter(80, cpu)
+    scheduling.enter(priority, cpu, slice_us=scheduling.SHORT_SLICE_US if priority == 0 else None)
     n = max(1, int(round(seconds / period_s)))
     late = np.empty(n)
     wait = pacing.wait_until
@@ -99,8 +102,10 @@ def verdict(report: dict) -> str:
     return f"this host pauses (p99 {late['p99'] / 1e3:.1f} ms, max {late['max'] / 1e3:.1f} ms late)"
 
 
-def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: float = PERIOD_S) -> dict:
-    """Run one probe per CPU at once (children, so that each has its own interpreter and CPU)."""
+def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: float = PERIOD_S,
+            priorities: list[int] | None = None) -> dict:
+    """Run one probe per CPU at once (children, so that each has its own interpreter and CPU), each at the
+    controller's scheduling unless ``priorities`` gives one per CPU."""
     if cpus is None:
         try:
             cpus = sorted(os.sched_getaffinity(0))[:2]
@@ -109,9 +114,10 @@ def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: floa
     start_at = time.perf_counter() + 0.3 + 0.1 * len(cpus)  # every child has started by then
     with tempfile.TemporaryDirectory(prefix="hilservo-latency-") as tmp:
         outs = [Path(tmp) / f"cpu{i}.npy" for i in range(len(cpus))]
+        prios = priorities or [80] * len(cpus)
         procs = [subprocess.Popen([sys.executable, "-m", "hilservo.rt.hostprobe", str(seconds), repr(start_at),
-                                   str(out), "-1" if cpu is None else str(cpu), repr(period_s)])
-                 for cpu, out in zip(cpus, outs)]
+                                   str(out), "-1" if cpu is None else str(cpu), repr(period_s), str(prio)])
+                 for cpu, out, prio in zip(cpus, outs, prios)]
         codes = [p.wait() for p in procs]
         if any(codes):
             raise RuntimeError(f"latency probe failed (exit codes {codes})")
@@ -119,6 +125,8 @@ def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: floa
     report = summarise(lates, period_s, start_at)
     report["seconds"] = seconds
     report["cpu_ids"] = cpus
+    report["priorities"] = priorities or [80] * len(cpus)
+    report["late_max_us_per_cpu"] = [round(float(x.max()) * 1e6, 1) for x in lates]
     report["verdict"] = verdict(report)
     return report
 
@@ -139,8 +147,9 @@ def format_report(r: dict) -> str:
 
 
 def main(argv: list[str]) -> int:
-    seconds, start_at, out, cpu, period = argv
-    probe_cpu(float(seconds), float(start_at), Path(out), None if cpu == "-1" else int(cpu), float(period))
+    seconds, start_at, out, cpu, period, priority = argv
+    probe_cpu(float(seconds), float(start_at), Path(out), None if cpu == "-1" else int(cpu), float(period),
+              int(priority))
     return 0
 
 

@@ -14,31 +14,83 @@ import gc
 import os
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}.get(os.uname().machine)
+SHORT_SLICE_US = 100  # the least slice a SCHED_OTHER task may ask for (Linux clamps to 0.1-100 ms)
 _saved: list[dict] = []  # what enter() changed, for leave()
 
 
-def enter(priority: int = 80, cpu: int | None = None, lock_memory: bool = True) -> dict:
+class _SchedAttr(ctypes.Structure):
+    _fields_ = [("size", ctypes.c_uint32), ("sched_policy", ctypes.c_uint32), ("sched_flags", ctypes.c_uint64),
+                ("sched_nice", ctypes.c_int32), ("sched_priority", ctypes.c_uint32),
+                ("sched_runtime", ctypes.c_uint64), ("sched_deadline", ctypes.c_uint64),
+                ("sched_period", ctypes.c_uint64), ("sched_util_min", ctypes.c_uint32),
+                ("sched_util_max", ctypes.c_uint32)]
+
+
+def threads() -> list[int]:
+    """The thread IDs of this process (Linux: /proc/self/task), or [0] (the calling thread) elsewhere."""
+    try:
+        return sorted(int(t) for t in os.listdir("/proc/self/task"))
+    except (OSError, ValueError):
+        return [0]
+
+
+def request_slice(slice_us: float, nice: int = -20, tid: int = 0) -> bool:
+    """SCHED_OTHER at ``nice`` with a requested slice of ``slice_us`` (``sched_setattr``'s ``sched_runtime``),
+    for thread ``tid`` (0: the calling thread); ``slice_us`` 0 gives the kernel's default slice back.
+
+    Under EEVDF (Linux 6.6 on) a woken task preempts the running one only if its virtual deadline is
+    earlier, and a task's deadline is its slice ahead: at the default slice a busy program on the same CPU
+    runs on for up to a slice (about 1.4 ms here) before a woken drive gets the CPU, even at nice -20. A
+    short slice (Linux 6.12 on) makes the woken task preempt at once. It stays SCHED_OTHER, so it can never
+    starve the kernel or the other program. False where the kernel or the platform does not take it."""
+    if SYS_SCHED_SETATTR is None:
+        return False
+    attr = _SchedAttr(size=ctypes.sizeof(_SchedAttr), sched_policy=os.SCHED_OTHER, sched_nice=nice,
+                      sched_runtime=int(slice_us * 1000))
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.syscall(SYS_SCHED_SETATTR, tid, ctypes.byref(attr), 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def enter(priority: int = 80, cpu: int | None = None, lock_memory: bool = True, slice_us: float | None = None) -> dict:
     """``priority`` > 0: SCHED_FIFO at that priority. 0: SCHED_OTHER at nice -20, for a loop that polls a
-    whole CPU (SCHED_FIFO would be throttled to 95 % of each second: a 50 ms stall every second)."""
+    whole CPU (SCHED_FIFO would be throttled to 95 % of each second: a 50 ms stall every second); with
+    ``slice_us``, that slice requested as well (``request_slice``).
+
+    Linux schedules threads, and policy, nice, slice and affinity are each a thread's own: every thread of
+    the process gets them (``threads``), not only the caller. A helper thread left at nice 0 (the drive's
+    truth writer, a library's worker) holds the GIL the loop needs while a busy program on the same CPU
+    runs instead of it: the loop then waits behind that program, whatever its own priority (measured:
+    stalls of the emulated drive up to 0.9 s with a busy loop on its CPU). Threads started later inherit
+    the settings from the thread that starts them."""
     report: dict = {}
     _saved.append(_current())
-    if priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            report["sched"] = f"SCHED_FIFO {priority}"
-        except (AttributeError, PermissionError, OSError) as exc:
-            report["sched"] = f"default ({type(exc).__name__})"
-    else:
-        try:
-            os.setpriority(os.PRIO_PROCESS, 0, -20)
-            report["sched"] = "SCHED_OTHER nice -20"
-        except (AttributeError, PermissionError, OSError) as exc:
-            report["sched"] = f"default ({type(exc).__name__})"
+    tids = threads()
+    report["threads"] = len(tids)
+    try:
+        for tid in tids:
+            if priority > 0:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            else:
+                os.setpriority(os.PRIO_PROCESS, tid, -20)
+        report["sched"] = f"SCHED_FIFO {priority}" if priority > 0 else "SCHED_OTHER nice -20"
+    except (AttributeError, PermissionError, OSError) as exc:
+        report["sched"] = f"default ({type(exc).__name__})"
+    if priority <= 0 and slice_us is not None:
+        applied = [request_slice(slice_us, tid=tid) for tid in tids]  # every thread, no short circuit
+        ok = all(applied)
+        report["slice_us"] = slice_us if ok else None
+        if ok:
+            report["sched"] += f", slice {slice_us:g} us"
     if cpu is not None:
         try:
             available = os.sched_getaffinity(0)
             if cpu in available and len(available) > 1:
-                os.sched_setaffinity(0, {cpu})
+                for tid in tids:
+                    os.sched_setaffinity(tid, {cpu})
             report["cpus"] = sorted(os.sched_getaffinity(0))
         except (AttributeError, OSError):
             report["cpus"] = None
@@ -64,21 +116,24 @@ def _current() -> dict:
 
 
 def leave() -> None:
-    """Undo the latest ``enter``: the garbage collector, the scheduling policy, nice, the CPU affinity and
-    the memory lock."""
+    """Undo the latest ``enter`` for every thread: the garbage collector, the scheduling policy, nice, the
+    slice, the CPU affinity and the memory lock."""
     gc.enable()
     gc.unfreeze()
     saved = _saved.pop() if _saved else {}
-    try:
-        os.sched_setscheduler(0, saved.get("policy", os.SCHED_OTHER), saved.get("param", os.sched_param(0)))
-    except (AttributeError, OSError):
-        pass
-    for restore in (lambda: os.setpriority(os.PRIO_PROCESS, 0, saved["nice"]),
-                    lambda: os.sched_setaffinity(0, saved["affinity"])):
+    for tid in threads():
         try:
-            restore()
-        except (AttributeError, KeyError, OSError):
+            os.sched_setscheduler(tid, saved.get("policy", os.SCHED_OTHER), saved.get("param", os.sched_param(0)))
+        except (AttributeError, OSError):
             pass
+        if saved.get("policy", os.SCHED_OTHER) == os.SCHED_OTHER and "nice" in saved:
+            request_slice(0, saved["nice"], tid)  # the kernel's default slice back
+        for restore in (lambda t=tid: os.setpriority(os.PRIO_PROCESS, t, saved["nice"]),
+                        lambda t=tid: os.sched_setaffinity(t, saved["affinity"])):
+            try:
+                restore()
+            except (AttributeError, KeyError, OSError):
+                pass
     try:
         ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).munlockall()
     except (OSError, AttributeError):
