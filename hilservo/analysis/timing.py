@@ -14,6 +14,8 @@ measures what timing cost it. With real drives there is no twin, and the verdict
 
 from __future__ import annotations
 
+from hilservo.rt.clock import Pacing, pacing_of_label
+
 HELD_RATIO, FAILED_RATIO = 1.5, 2.0
 HELD_MISSES, FAILED_MISSES = 0.01, 0.05
 DRIVE_STALL_NOTE_MS = 1.0  # an emulated-drive stall this long or longer is named in the advice
@@ -44,7 +46,8 @@ def verdict(s: dict) -> dict:
     twin = s.get("twin") or {}
     ratios = [r for key in ("e_max_ratio", "l2_e_ratio") for r in (twin.get(key) or {}).values() if r is not None]
     worst = max(ratios) if ratios else None
-    if s["mode"] in ("direct", "lockstep"):  # no wall clock: timing cannot fail
+    pacing = pacing_of_label(s["mode"])
+    if pacing is None or not pacing.on_wall_clock:  # no wall clock: timing cannot fail
         return {"verdict": "held", "worst_twin_ratio": worst, "missed_share": round(missed, 5), "why": [],
                 "advice": []}
     why = []
@@ -78,10 +81,11 @@ def advice(s: dict) -> list[str]:
                    f"{longest_ms:.1f} ms): another process used the drive's CPU")
     if t.get("host_pauses"):
         out.append(f"this host paused the controller {t['host_pauses']} times (longest {t['host_pause_max_ms']:g} ms)")
-    if s["mode"] == "realtime" and (s.get("host") or {}).get("chosen_mode") == "realtime":
+    strict = pacing_of_label(s["mode"]) is Pacing.REALTIME
+    if strict and (s.get("host") or {}).get("chosen_mode") == Pacing.REALTIME.value:
         out.append("auto chose strict real time from its probe, but it did not hold during the run: with the "
                    "emulator, --mode paced is the safe choice")
-    elif s["mode"] == "realtime":
+    elif strict:
         out.append("strict real time did not hold here: rerun with --mode paced")
     elif not out:
         out.append("rerun on a quieter machine, or with --mode lockstep for deterministic figures")

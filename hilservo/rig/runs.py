@@ -59,7 +59,8 @@ def choose_mode(probe_s: float = PROBE_S) -> tuple[Pacing, dict]:
         host = hostprobe.measure(probe_s)
     else:  # each CPU at the scheduling the rig gives it there: another program on the drive's CPU shows
         host = hostprobe.measure(probe_s, [drive_cpu, ctl_cpu], priorities=[DRIVE_PRIORITY, CONTROLLER_PRIORITY])
-    pacing = Pacing.REALTIME if host["holds_period"] else Pacing.PACED
+    quiet = (host.get("others_busy_cpus") or 0.0) < hostprobe.OTHERS_BUSY_CPUS
+    pacing = Pacing.REALTIME if host["holds_period"] and quiet else Pacing.PACED
     host["chosen_mode"] = pacing.value
     host["verdict"] += ": running " + ("in strict real time" if pacing is Pacing.REALTIME else "paced")
     return pacing, host

@@ -78,6 +78,11 @@ def mode_label(pacing: Pacing | None) -> str:
     return DIRECT if pacing is None else pacing.value
 
 
+def pacing_of_label(label: str) -> Pacing | None:
+    """A summary's ``mode`` read back: the inverse of ``mode_label``."""
+    return pacing_or_none(label, DIRECT)
+
+
 class TimeSource(Protocol):
     def now(self) -> float: ...
 

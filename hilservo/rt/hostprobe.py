@@ -11,6 +11,7 @@ scheduling inside it can avoid).
 from __future__ import annotations
 
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -24,6 +25,10 @@ STALL_S = 0.002
 # The host holds the period when no wake-up is more than a quarter period late: the rest of the period is
 # the round trip's (SYNC -> ENCODER -> compute -> DAC_COMMAND, p99 about 300 us on the node-local bus).
 HOLDS_MAX_LATE_S = PERIOD_S / 4
+# The host holds strict real time only where other programs keep less than this of a CPU busy: a busy
+# program on the drive's CPU (measured: a Python busy loop) made strict runs 2-5x worse than their twin,
+# while the probe's own wake-ups, preempting it, still held
+OTHERS_BUSY_CPUS = 0.3
 
 
 def probe_cpu(seconds: float, start_at: float, out: Path, cpu: int | None, period_s: float = PERIOD_S,
@@ -94,12 +99,32 @@ def summarise(lates: list[np.ndarray], period_s: float = PERIOD_S, start_at: flo
 
 def verdict(report: dict) -> str:
     late = report["late_us"]
+    others = report.get("others_busy_cpus")
+    if others is not None and others >= OTHERS_BUSY_CPUS:
+        return (f"other programs keep {others:g} CPU(s) of this host busy (max {late['max']:.0f} us late): "
+                "strict real time would share the rig's CPUs with them")
     if report["holds_period"]:
         return f"this host holds {report['period_us'] / 1e3:g} ms (max {late['max']:.0f} us late)"
     if late["max"] < report["period_us"]:  # late, but never by a whole period
         return (f"this host wakes up to {late['max']:.0f} us late (p99 {late['p99']:.0f} us), more than the "
                 f"{report['period_us'] / 4:.0f} us the round trip leaves of a period")
     return f"this host pauses (p99 {late['p99'] / 1e3:.1f} ms, max {late['max'] / 1e3:.1f} ms late)"
+
+
+def cpu_busy_seconds() -> float | None:
+    """CPU seconds spent busy by every CPU so far (/proc/stat: user, nice, system, irq, softirq)."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = fh.readline().split()
+    except OSError:
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq = (int(v) for v in fields[1:8])
+    return (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
+
+
+def children_cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: float = PERIOD_S,
@@ -112,6 +137,7 @@ def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: floa
         except AttributeError:
             cpus = [None]  # type: ignore[list-item]  # no affinity on this OS: one probe, unpinned
     start_at = time.perf_counter() + 0.3 + 0.1 * len(cpus)  # every child has started by then
+    busy0, own0, wall0 = cpu_busy_seconds(), children_cpu_seconds(), time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="hilservo-latency-") as tmp:
         outs = [Path(tmp) / f"cpu{i}.npy" for i in range(len(cpus))]
         prios = priorities or [80] * len(cpus)
@@ -119,12 +145,16 @@ def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: floa
                                    str(out), "-1" if cpu is None else str(cpu), repr(period_s), str(prio)])
                  for cpu, out, prio in zip(cpus, outs, prios)]
         codes = [p.wait() for p in procs]
+        busy1, own1, wall1 = cpu_busy_seconds(), children_cpu_seconds(), time.perf_counter()
         if any(codes):
             raise RuntimeError(f"latency probe failed (exit codes {codes})")
         lates = [np.load(out) for out in outs]
     report = summarise(lates, period_s, start_at)
     report["seconds"] = seconds
     report["cpu_ids"] = cpus
+    # CPUs' worth of work done meanwhile by other programs: every CPU's busy time less the probes' own
+    report["others_busy_cpus"] = (None if busy0 is None or busy1 is None else
+                                  round(max(0.0, (busy1 - busy0) - (own1 - own0)) / (wall1 - wall0), 2))
     report["priorities"] = priorities or [80] * len(cpus)
     report["late_max_us_per_cpu"] = [round(float(x.max()) * 1e6, 1) for x in lates]
     report["verdict"] = verdict(report)
