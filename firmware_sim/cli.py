@@ -123,6 +123,7 @@ def _serve(args) -> int:
     print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}, "
           f"profile {profile.label}", flush=True)
     until = time.perf_counter() + args.duration_s if args.duration_s else float("inf")
+    preemptions = scheduling.Preemptions(None if args.cpu < 0 else args.cpu)
     try:
         node.serve(until, math.inf if args.spin_us < 0 else args.spin_us * 1e-6)
     finally:
@@ -142,6 +143,7 @@ def _serve(args) -> int:
               "loop_stalls": len(node.stalls),
               "pauses": node.pauses.report("host_pause"),
               "sync_relocks": node.sync_clock.relocks,
+              "preempted": preemptions.report(),  # who took the CPU: other tasks, or the hypervisor
               "worst_stalls": [{"t_s": t, "gap_us": gap, "after_frame": None if fid is None else hex(fid),
                                 "recv_timeout_us": tmo}
                                for t, gap, fid, tmo in sorted(node.stalls, key=lambda x: -x[1])[:5]]}

@@ -140,6 +140,39 @@ def leave() -> None:
         pass
 
 
+def cpu_steal_seconds(cpu: int | None) -> float | None:
+    """Seconds the hypervisor ran something else while ``cpu`` (None: all CPUs) had work (/proc/stat)."""
+    name = "cpu" if cpu is None else f"cpu{cpu}"
+    try:
+        with open("/proc/stat") as fh:
+            for line in fh:
+                fields = line.split()
+                if fields[0] == name:
+                    return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        pass
+    return None
+
+
+class Preemptions:
+    """What took this process's CPU away over an interval: other tasks (involuntary context switches) and
+    the hypervisor (steal time of its CPU); ``report()`` gives both since construction."""
+
+    def __init__(self, cpu: int | None):
+        import resource
+
+        self._resource = resource
+        self.cpu = cpu
+        self.steal0 = cpu_steal_seconds(cpu)
+        self.switches0 = resource.getrusage(resource.RUSAGE_SELF).ru_nivcsw
+
+    def report(self) -> dict:
+        steal = cpu_steal_seconds(self.cpu)
+        return {"involuntary_switches": self._resource.getrusage(self._resource.RUSAGE_SELF).ru_nivcsw - self.switches0,
+                "cpu": self.cpu,
+                "steal_ms": None if steal is None or self.steal0 is None else round((steal - self.steal0) * 1e3, 1)}
+
+
 def _mlockall() -> bool:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
