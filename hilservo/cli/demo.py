@@ -17,6 +17,7 @@ from hilservo.cli.runargs import (
     MODE_HELP,
     MODES,
     add_controller_arguments,
+    add_limit_arguments,
     controller_config,
     drive_timeout,
     following_error,
@@ -57,11 +58,7 @@ def register(sub) -> None:
                    help="keep the controller's CPU from halting with a SCHED_IDLE poller (see README, timing)")
     p.add_argument("--drive-spin-us", type=float, default=None,
                    help="passed to firmware-sim --spin-us (how the emulated drive waits for frames)")
-    p.add_argument("--drive-timeout-ms", type=float, default=None,
-                   help="stop when nothing came from the drive for this long (default 20 in real time, 1000 "
-                        "paced, of the controller's running time; 1.2 = 3 periods)")
-    p.add_argument("--following-error-mm", type=float, default=1.0,
-                   help="fault the drive when the tracking error exceeds this (default 1 mm)")
+    add_limit_arguments(p)
     p.add_argument("--path", help="a part program (G-code) or a CSV path (t_s,x_m,y_m) instead of the circle")
     p.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
     add_profile_arguments(p)

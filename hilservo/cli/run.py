@@ -14,6 +14,7 @@ from hilservo.cli.runargs import (
     MODE_HELP,
     MODES,
     add_controller_arguments,
+    add_limit_arguments,
     controller_config,
     drive_timeout,
     following_error,
@@ -54,15 +55,11 @@ def register(sub) -> None:
                    help="realtime (default; what real drives need). paced and lockstep need firmware-sim "
                         "with the same --clock. " + MODE_HELP)
     p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
-    p.add_argument("--drive-timeout-ms", type=float, default=None,
-                   help="stop when nothing came from the drive for this long (default 20 in real time, 1000 "
-                        "paced, of the controller's running time; 1.2 = 3 periods)")
+    add_limit_arguments(p)
     p.add_argument("--seconds", type=float, default=None,
                    help="repeat the circle back to back, whole circles, for at least this long (default: "
                         "one circle, 1.5 s)")
     p.add_argument("--inject", help="fault injection on the frames this controller sends, e.g. "
                                      "drop=0.01,late=0.01,dup=0.01,seed=1 (probabilities per frame)")
-    p.add_argument("--following-error-mm", type=float, default=1.0,
-                   help="fault the drive when the tracking error exceeds this (default 1 mm)")
     add_profile_arguments(p)
     p.set_defaults(func=cmd_run)

@@ -50,6 +50,15 @@ def controller_config(args) -> ControllerConfig:
     return cfg
 
 
+def add_limit_arguments(p: argparse.ArgumentParser) -> None:
+    """The safety limits of a run on a bus: a silent drive, a following error (demo, run)."""
+    p.add_argument("--drive-timeout-ms", type=float, default=None,
+                   help="stop when nothing came from the drive for this long (default 20 in real time, 1000 "
+                        "paced, of the controller's running time; 1.2 = 3 periods)")
+    p.add_argument("--following-error-mm", type=float, default=1.0,
+                   help="fault the drive when the tracking error exceeds this (default 1 mm)")
+
+
 def following_error(args) -> float:
     if not 0.001 <= args.following_error_mm <= 1000:
         raise UsageError(f"--following-error-mm {args.following_error_mm:g}: must be in [0.001, 1000]")

@@ -48,6 +48,12 @@ def _controller(spec: BusSpec, out: Path, extra: list[str], mode: Pacing = Pacin
     return proc
 
 
+def _headline(stdout: str) -> str:
+    """The run's headline (``mode ...: stable`` or ``NOT STABLE (reason)``), after any TIMING line."""
+    lines = stdout.strip().splitlines()
+    return next((line for line in lines if line.startswith("mode ")), lines[0] if lines else "")
+
+
 def _wait_started(proc: subprocess.Popen) -> None:
     """Until the controller has announced its run (then it enables the drive and starts cycling)."""
     assert proc.stdout is not None and proc.stderr is not None  # both are pipes (_controller)
@@ -203,7 +209,7 @@ def emulator_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, drive
         "killed_mid_run": still_running and by_the_kill,
         "killed_truth_rows": truth_rows, "encoders_on_bus": encoders,
         "exit_code": ctl.returncode,
-        "message": (stdout.strip().splitlines() or [""])[0] if stdout.strip() else stderr.strip(),
+        "message": _headline(stdout) or stderr.strip(),
         "stderr_lines": len(stderr.strip().splitlines()),
         "stop_reason": reason,
         "reaction_ms": silent_ms,  # controller's clock: last frame from the drive -> stop
