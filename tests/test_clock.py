@@ -55,7 +55,7 @@ def test_lockstep_never_waits_never_skips_and_has_no_period_error():
         clock.wait(k)
         assert clock.reply_timeout() is None
     assert fake.slept == [] and math.isnan(clock.error_us) and fake.t - t < 1e-4
-    assert CycleClock is LockstepClock
+    assert isinstance(clock, CycleClock) and clock.pacing is Pacing.LOCKSTEP
 
 
 def test_strict_clock_keeps_absolute_deadlines_and_skips_the_slots_a_pause_passed():

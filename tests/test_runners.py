@@ -85,8 +85,11 @@ def test_demo_in_real_time_from_the_command_line(local_bus, tmp_path):
     cmd = [sys.executable, "-m", "hilservo", "demo", "--out", str(tmp_path), "--interface", "udp_multicast",
            "--channel", local_bus.channel, "--port", str(local_bus.options["port"])]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr + out.stdout
     s = json.loads((tmp_path / "summary.json").read_text())
+    # 0, or 3 where this host made the run's timing fail: then the headline says so first
+    assert out.returncode == (3 if s["timing_verdict"]["verdict"] == "failed" else 0), out.stderr + out.stdout
+    if out.returncode == 3:
+        assert "TIMING FAILED: " in out.stdout
     for key in ("mode", "controller", "stable"):
         assert key in s
     assert s["transport"]["interface"] == "udp_multicast" and s["transport"]["channel"].startswith("ff01:")

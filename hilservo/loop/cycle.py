@@ -81,7 +81,7 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
     """
     n = traj.cycles
     period = traj.period_s
-    clock = clock or LockstepClock(period)
+    clock = clock if clock is not None else LockstepClock(period)
     yd_x, yd_y = traj.pos[0].tolist(), traj.pos[1].tolist()
     law_x, law_y = controller.laws
     rx, ry = law_x.r, law_y.r

@@ -100,9 +100,10 @@ SYSTEM_TIME = SystemTime()
 
 
 class CycleClock:
-    """The controller's clock policy; this base is lockstep's (no deadlines, nothing skipped)."""
+    """The controller's clock policy: when SYNC k goes out, which slots passed unserved, how long the
+    ENCODER frame is waited for. Its methods are the do-nothing ones each policy overrides as it needs."""
 
-    pacing = Pacing.LOCKSTEP
+    pacing: Pacing
 
     def __init__(self, period_s: float, clock: TimeSource = SYSTEM_TIME, spin_s: float = SPIN_S):
         self.period = period_s
@@ -137,7 +138,10 @@ class CycleClock:
         return self.pauses.report("host_pause")
 
 
-LockstepClock = CycleClock
+class LockstepClock(CycleClock):
+    """``lockstep``: SYNC k as soon as command k-1 was sent; no deadlines, nothing skipped."""
+
+    pacing = Pacing.LOCKSTEP
 
 
 class _DeadlineClock(CycleClock):
