@@ -53,3 +53,10 @@ def test_help_lists_the_commands():
     out = run("--help")
     for cmd in ("demo", "run", "direct", "busload", "bench", "estop", "reset"):
         assert cmd in out.stdout
+
+
+def test_version_comes_from_the_installed_metadata():
+    import importlib.metadata
+
+    out = subprocess.run([sys.executable, "-m", "hilservo", "--version"], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == f"hilservo {importlib.metadata.version('hilservo')}"

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from hilservo import __version__
 from hilservo.cli import register_all
 from hilservo.cli.args import run_main
 from hilservo.loop.link import DriveFault
@@ -16,6 +17,7 @@ from hilservo.rig.processes import ChildError
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hilservo", description="hilservo: the controller side of the rig (the DSP's "
                                                               "role) and the user's commands.")
+    ap.add_argument("--version", action="version", version=f"hilservo {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     register_all(sub)
     return ap
