@@ -271,7 +271,7 @@ def estop_during_motion(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, a
         "bus_reaction_ms": None if None in (t_cmd, t_emcy) else round((t_emcy - t_cmd) * 1e3, 3),
         "commands_applied_after": applied_after,
         "controller_exit_code": ctl.returncode,
-        "controller_message": (stdout.strip().splitlines() or [""])[0] if stdout.strip() else "",
+        "controller_message": _headline(stdout),
     }
 
 

@@ -22,7 +22,7 @@ from hilservo.bus.transport import BusSpec, open_bus
 from hilservo.cia402 import objects as o
 from hilservo.rig.processes import drive_report
 from hilservo.rt.clock import Pacing
-from hilservo.verify.faults import _first, _last, _Rig, bus_frames
+from hilservo.verify.faults import _first, _headline, _last, _Rig, bus_frames
 
 PROFILE = ["--profile", "cia402"]
 N = o.DEFAULT_NODE_ID
@@ -146,5 +146,5 @@ def quick_stop(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, after_s: f
     return {"mode": mode.value, "confirmed": confirmed, "bus_quick_stop_to_status_ms": _ms(t_cmd, t_qs),
             "bus_quick_stop_to_switch_on_disabled_ms": _ms(t_cmd, t_sod),
             "commands_applied_after": applied_after, "controller_exit_code": ctl.returncode,
-            "controller_message": (stdout.strip().splitlines() or [""])[0], "device": report.get("cia402"),
+            "controller_message": _headline(stdout), "device": report.get("cia402"),
             "truth_last_u_v": (truth["x_u_v"][-1], truth["y_u_v"][-1]) if truth else None}
