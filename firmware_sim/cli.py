@@ -57,7 +57,7 @@ def parser() -> argparse.ArgumentParser:
     add_profile_arguments(ap)  # the same options, help and checks as hilservo's
     ap.add_argument("--truth", help="write the ground-truth CSV here (one row per period)")
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds")
-    ap.add_argument("--rt-priority", type=int, default=0,
+    ap.add_argument("--rt-priority", type=int, default=scheduling.DRIVE_PRIORITY,
                     help="SCHED_FIFO priority; 0 (default): SCHED_OTHER at nice -20, which may poll a whole "
                          "CPU without being throttled")
     ap.add_argument("--slice-us", type=float, default=scheduling.SHORT_SLICE_US,
@@ -119,7 +119,7 @@ def _serve(args) -> int:
     if args.slice_us and not 100 <= args.slice_us <= 100_000:
         raise UsageError(f"--slice-us {args.slice_us:g}: must be 0 or in [100, 100000]")
     rt = scheduling.enter(args.rt_priority, None if args.cpu < 0 else args.cpu,
-                          slice_us=(args.slice_us or None) if args.rt_priority == 0 else None)
+                          slice_us=(args.slice_us or None) if args.rt_priority == scheduling.DRIVE_PRIORITY else None)
     print(f"firmware-sim: ready on {spec.describe()}, scenario {sc.name}, clock {clock}, apply {sc.apply}, "
           f"profile {profile.label}", flush=True)
     until = time.perf_counter() + args.duration_s if args.duration_s else float("inf")

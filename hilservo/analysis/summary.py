@@ -17,6 +17,7 @@ from hilservo.loop.signal_log import INDEX
 from hilservo.rig.provenance import model_fingerprint
 from hilservo.rt.clock import NO_CLOCK_PAUSE_HANDLING, Pacing, mode_label
 
+SCHEMA = "hilservo-summary/1"  # keys are only added within a schema; a removed or changed key is a new one
 SATURATION_V = 9.99
 STABLE_E_MAX_UM = 1000.0
 STABLE_SATURATED_FRACTION = 0.01
@@ -26,15 +27,12 @@ STABLE_SATURATED_FRACTION = 0.01
 # doubled over the span and rising from window to window (GROWTH_STEADY_SHARE of the steps: a transient, such
 # as a disturbance switched off, jumps once and then decays), is a growing oscillation: the run diverges,
 # whatever its errors so far.
-SCHEMA = "hilservo-summary/1"  # keys are only added within a schema; a removed or changed key is a new one
 ENVELOPE_WINDOW_S = 0.05
 ENVELOPE_FLOOR_UM = 5.0
 MOTION_SPAN_S = 0.5
 GROWTH_LIMIT_PER_S = 1.0
 GROWTH_MIN_RATIO = 2.0
 GROWTH_STEADY_SHARE = 0.7
-
-
 
 
 def percentiles(values) -> dict:
@@ -139,7 +137,6 @@ def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "") -
                         "reason": f"{axis}: the error envelope grows {g:.2f}/s over {span} "
                                   f"({first:.1f} -> {last:.1f} um in {b - a:.2f} s)"}
     return {**out, "growth_per_s": round(worst, 3), "reason": "no growing error envelope (" + ", ".join(judged) + ")"}
-
 
 
 def build(pacing: Pacing | None, controller: dict, transport: dict, data: np.ndarray, result, truth: dict | None = None,

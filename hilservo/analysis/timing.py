@@ -18,6 +18,7 @@ from hilservo.rt.clock import Pacing, pacing_of_label
 
 HELD_RATIO, FAILED_RATIO = 1.5, 2.0
 HELD_MISSES, FAILED_MISSES = 0.01, 0.05
+RATIOS = {"e_max_ratio": ("e_M", "e_max_um"), "l2_e_ratio": ("L2[e]", "l2_e_um")}  # ratio -> (name, index)
 DRIVE_STALL_NOTE_MS = 1.0  # an emulated-drive stall this long or longer is named in the advice
 
 
@@ -44,19 +45,18 @@ def verdict(s: dict) -> dict:
     cycles = max(t.get("cycles") or 0, 1)
     missed = (t.get("deadline_misses") or 0) / cycles
     twin = s.get("twin") or {}
-    ratios = [r for key in ("e_max_ratio", "l2_e_ratio") for r in (twin.get(key) or {}).values() if r is not None]
-    worst = max(ratios) if ratios else None
+    entries = [(r, axis, key) for key in RATIOS for axis, r in (twin.get(key) or {}).items() if r is not None]
+    worst_entry = max(entries, key=lambda e: e[0], default=None)  # the first of equals, in RATIOS order
+    worst = None if worst_entry is None else worst_entry[0]
     pacing = pacing_of_label(s["mode"])
     if pacing is None or not pacing.on_wall_clock:  # no wall clock: timing cannot fail
         return {"verdict": "held", "worst_twin_ratio": worst, "missed_share": round(missed, 5), "why": [],
                 "advice": []}
     why = []
-    if worst is not None and worst > HELD_RATIO:
-        axis, key = max(((a, k) for k in ("e_max_ratio", "l2_e_ratio") for a, r in twin[k].items() if r is not None),
-                        key=lambda ak: twin[ak[1]][ak[0]])
-        name = "e_M" if key == "e_max_ratio" else "L2[e]"
-        ours = s["axes"][axis]["e_max_um" if key == "e_max_ratio" else "l2_e_um"]
-        theirs = twin["axes"][axis]["e_max_um" if key == "e_max_ratio" else "l2_e_um"]
+    if worst_entry is not None and worst_entry[0] > HELD_RATIO:
+        _, axis, key = worst_entry
+        name, index = RATIOS[key]
+        ours, theirs = s["axes"][axis][index], twin["axes"][axis][index]
         why.append(f"{name} {axis} {ours:.2f} um is {worst:.1f}x its deterministic twin's {theirs:.2f} um")
     if missed > HELD_MISSES:
         why.append(f"{t['deadline_misses']} of {t['cycles']} cycles missed their command ({100 * missed:.1f} %)")

@@ -37,8 +37,6 @@ from hilservo.rt.clock import Pacing, cycle_clock
 ENC_TIMEOUT_REALTIME_S = 0.0003
 ENC_TIMEOUT_LOCKSTEP_S = 2.0
 PROBE_S = 0.5  # the demo's host probe before it chooses a mode
-CONTROLLER_PRIORITY = 80  # SCHED_FIFO 80 (scheduling.enter)
-DRIVE_PRIORITY = 0  # firmware-sim's default --rt-priority: SCHED_OTHER at nice -20, with its short slice
 
 
 def default_drive_timeout(pacing: Pacing) -> float:
@@ -58,7 +56,8 @@ def choose_mode(probe_s: float = PROBE_S) -> tuple[Pacing, dict]:
     if drive_cpu is None or ctl_cpu is None:
         host = hostprobe.measure(probe_s)
     else:  # each CPU at the scheduling the rig gives it there: another program on the drive's CPU shows
-        host = hostprobe.measure(probe_s, [drive_cpu, ctl_cpu], priorities=[DRIVE_PRIORITY, CONTROLLER_PRIORITY])
+        host = hostprobe.measure(probe_s, [drive_cpu, ctl_cpu], priorities=[scheduling.DRIVE_PRIORITY,
+                                                                             scheduling.CONTROLLER_PRIORITY])
     quiet = (host.get("others_busy_cpus") or 0.0) < hostprobe.OTHERS_BUSY_CPUS
     pacing = Pacing.REALTIME if host["holds_period"] and quiet else Pacing.PACED
     host["chosen_mode"] = pacing.value
@@ -157,7 +156,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
         clock = cycle_clock(pacing, traj.period_s)
         with scheduling.IdlePoller(wall and idle_poll, None if cpu is None else [cpu]) as poller:
             if wall:
-                rt_report = scheduling.enter(CONTROLLER_PRIORITY, cpu)
+                rt_report = scheduling.enter(scheduling.CONTROLLER_PRIORITY, cpu)
                 rt_report["idle_poller"] = bool(poller.procs)
             try:
                 result = run_cycles(ctl, traj, link, log, clock, drive_timeout_s=drive_timeout_s,

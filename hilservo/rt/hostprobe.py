@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hilservo.rt import pacing, scheduling
+
 PERIOD_S = 0.0004
 STALL_S = 0.002
 # The host holds the period when no wake-up is more than a quarter period late: the rest of the period is
@@ -32,13 +34,13 @@ OTHERS_BUSY_CPUS = 0.3
 
 
 def probe_cpu(seconds: float, start_at: float, out: Path, cpu: int | None, period_s: float = PERIOD_S,
-              priority: int = 80) -> None:
+              priority: int | None = None) -> None:
     """The probe loop, in this process: lateness of every wake-up, saved to ``out`` (.npy, seconds).
     ``priority``: as ``scheduling.enter`` takes it (80: the controller's SCHED_FIFO; 0: the emulated
     drive's SCHED_OTHER at nice -20 with its short slice)."""
-    from hilservo.rt import pacing, scheduling
-
-    scheduling.enter(priority, cpu, slice_us=scheduling.SHORT_SLICE_US if priority == 0 else None)
+    priority = scheduling.CONTROLLER_PRIORITY if priority is None else priority
+    drive_like = priority == scheduling.DRIVE_PRIORITY
+    scheduling.enter(priority, cpu, slice_us=scheduling.SHORT_SLICE_US if drive_like else None)
     n = max(1, int(round(seconds / period_s)))
     late = np.empty(n)
     wait = pacing.wait_until
@@ -113,13 +115,8 @@ def verdict(report: dict) -> str:
 
 def cpu_busy_seconds() -> float | None:
     """CPU seconds spent busy by every CPU so far (/proc/stat: user, nice, system, irq, softirq)."""
-    try:
-        with open("/proc/stat") as fh:
-            fields = fh.readline().split()
-    except OSError:
-        return None
-    user, nice, system, _idle, _iowait, irq, softirq = (int(v) for v in fields[1:8])
-    return (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
+    t = scheduling.cpu_seconds()
+    return None if t is None else t["user"] + t["nice"] + t["system"] + t["irq"] + t["softirq"]
 
 
 def children_cpu_seconds() -> float:
@@ -140,7 +137,7 @@ def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: floa
     busy0, own0, wall0 = cpu_busy_seconds(), children_cpu_seconds(), time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="hilservo-latency-") as tmp:
         outs = [Path(tmp) / f"cpu{i}.npy" for i in range(len(cpus))]
-        prios = priorities or [80] * len(cpus)
+        prios = priorities or [scheduling.CONTROLLER_PRIORITY] * len(cpus)
         procs = [subprocess.Popen([sys.executable, "-m", "hilservo.rt.hostprobe", str(seconds), repr(start_at),
                                    str(out), "-1" if cpu is None else str(cpu), repr(period_s), str(prio)])
                  for cpu, out, prio in zip(cpus, outs, prios)]
@@ -155,7 +152,7 @@ def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: floa
     # CPUs' worth of work done meanwhile by other programs: every CPU's busy time less the probes' own
     report["others_busy_cpus"] = (None if busy0 is None or busy1 is None else
                                   round(max(0.0, (busy1 - busy0) - (own1 - own0)) / (wall1 - wall0), 2))
-    report["priorities"] = priorities or [80] * len(cpus)
+    report["priorities"] = priorities or [scheduling.CONTROLLER_PRIORITY] * len(cpus)
     report["late_max_us_per_cpu"] = [round(float(x.max()) * 1e6, 1) for x in lates]
     report["verdict"] = verdict(report)
     return report

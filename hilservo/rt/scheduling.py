@@ -12,10 +12,13 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import resource
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}.get(os.uname().machine)
 SHORT_SLICE_US = 100  # the least slice a SCHED_OTHER task may ask for (Linux clamps to 0.1-100 ms)
+CONTROLLER_PRIORITY = 80  # the controller's loop: SCHED_FIFO 80
+DRIVE_PRIORITY = 0  # the emulated drive's: SCHED_OTHER at nice -20, with the short slice (it may poll a CPU)
 _saved: list[dict] = []  # what enter() changed, for leave()
 
 
@@ -55,7 +58,8 @@ def request_slice(slice_us: float, nice: int = -20, tid: int = 0) -> bool:
         return False
 
 
-def enter(priority: int = 80, cpu: int | None = None, lock_memory: bool = True, slice_us: float | None = None) -> dict:
+def enter(priority: int = CONTROLLER_PRIORITY, cpu: int | None = None, lock_memory: bool = True,
+          slice_us: float | None = None) -> dict:
     """``priority`` > 0: SCHED_FIFO at that priority. 0: SCHED_OTHER at nice -20, for a loop that polls a
     whole CPU (SCHED_FIFO would be throttled to 95 % of each second: a 50 ms stall every second); with
     ``slice_us``, that slice requested as well (``request_slice``).
@@ -140,18 +144,28 @@ def leave() -> None:
         pass
 
 
-def cpu_steal_seconds(cpu: int | None) -> float | None:
-    """Seconds the hypervisor ran something else while ``cpu`` (None: all CPUs) had work (/proc/stat)."""
+PROC_STAT_FIELDS = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+
+
+def cpu_seconds(cpu: int | None = None) -> dict[str, float] | None:
+    """Seconds ``cpu`` (None: all CPUs together) has spent in each state of /proc/stat (``PROC_STAT_FIELDS``:
+    ``steal`` is the time the hypervisor ran something else while this CPU had work), or None elsewhere."""
     name = "cpu" if cpu is None else f"cpu{cpu}"
     try:
         with open("/proc/stat") as fh:
             for line in fh:
                 fields = line.split()
                 if fields[0] == name:
-                    return int(fields[8]) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
+                    tick = os.sysconf("SC_CLK_TCK")
+                    return {key: int(v) / tick for key, v in zip(PROC_STAT_FIELDS, fields[1:])}
+    except (OSError, ValueError):
         pass
     return None
+
+
+def cpu_steal_seconds(cpu: int | None) -> float | None:
+    times = cpu_seconds(cpu)
+    return None if times is None else times.get("steal")
 
 
 class Preemptions:
@@ -159,16 +173,13 @@ class Preemptions:
     the hypervisor (steal time of its CPU); ``report()`` gives both since construction."""
 
     def __init__(self, cpu: int | None):
-        import resource
-
-        self._resource = resource
         self.cpu = cpu
         self.steal0 = cpu_steal_seconds(cpu)
         self.switches0 = resource.getrusage(resource.RUSAGE_SELF).ru_nivcsw
 
     def report(self) -> dict:
         steal = cpu_steal_seconds(self.cpu)
-        return {"involuntary_switches": self._resource.getrusage(self._resource.RUSAGE_SELF).ru_nivcsw - self.switches0,
+        return {"involuntary_switches": resource.getrusage(resource.RUSAGE_SELF).ru_nivcsw - self.switches0,
                 "cpu": self.cpu,
                 "steal_ms": None if steal is None or self.steal0 is None else round((steal - self.steal0) * 1e3, 1)}
 

@@ -142,7 +142,7 @@ def bench(spec: BusSpec, seconds: float = 10.0, idle_poll: bool = False) -> dict
         try:
             bus = open_bus(spec)
             with scheduling.IdlePoller(idle_poll, None if ctl_cpu is None else [ctl_cpu]) as poller:
-                rt = scheduling.enter(80, ctl_cpu)
+                rt = scheduling.enter(scheduling.CONTROLLER_PRIORITY, ctl_cpu)
                 rt["idle_poller"] = bool(poller.procs)
                 try:
                     link = DbcLink(bus, default_protocol(), ENC_TIMEOUT_REALTIME_S, spin=True)
