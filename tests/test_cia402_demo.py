@@ -38,8 +38,8 @@ def test_cia402_lockstep_demo_is_the_dbc_demo_within_the_torque_quantisation(tmp
     assert run_direct(ControllerConfig(), profile=Profile.parse("cia402"))["axes"] == c4["axes"]
     assert run_direct(ControllerConfig())["axes"] == dbc["axes"]
     assert c4["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2 and c4["cia402"]["nmt"] == "PRE-OPERATIONAL"
-    assert c4["drive"]["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2  # the device's own view agrees
-    assert c4["drive"]["cia402"]["nmt"] == 0x7F
+    assert c4["drive"]["cia402"][0]["axes"] == ["SWITCH_ON_DISABLED"] * 2  # the device's own view agrees
+    assert c4["drive"]["cia402"][0]["nmt"] == 0x7F
     # every frame of the run decodes with the generated DBC (cantools' own command line, as a user runs it)
     log = (out / "bus.log").read_text()
     decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(dbcgen_path())],
@@ -67,6 +67,15 @@ def test_the_shipped_inspection_dbc_is_generated_from_the_eds():
     assert db.decode_message(0x181, (-5).to_bytes(4, "little", signed=True) + (7).to_bytes(4, "little")) == {
         "Position_actual_value_axis_1": -5, "Position_actual_value_axis_2": 7}
     assert db.get_message_by_name("RPDO1").signals[0].unit == "permille"
+
+
+def test_the_shipped_two_node_dbc_is_generated_from_the_axis_eds():
+    path = dbcgen_path().with_name(dbcgen.AXES_DBC_NAME)
+    assert path.read_bytes() == dbcgen.render(nodes=dbcgen.DEFAULT_NODES).encode()
+    db = cantools.database.load_file(str(path))
+    assert db.get_message_by_name("TPDO1_X").frame_id == 0x181 and db.get_message_by_name("TPDO1_Y").frame_id == 0x182
+    assert db.decode_message(0x182, (-9).to_bytes(4, "little", signed=True)) == {"Position_actual_value": -9}
+    assert db.get_message_by_name("EMCY_Y").frame_id == 0x82 and db.get_message_by_name("RPDO1_X").length == 2
 
 
 def test_busload_of_the_cia402_layout():

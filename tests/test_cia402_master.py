@@ -60,6 +60,8 @@ def test_an_independent_canopen_master_drives_the_emulated_cia402_device(device)
     for axis in (0x6502, 0x6D02):
         assert node.sdo[axis].raw & (1 << 9), "CST is not among the supported drive modes"
     assert node.sdo[0x1006].raw == 400
+    assert node.sdo[0x1019].raw == 0  # CiA 301's default: SYNC without counter
+    node.sdo[0x1019].raw = 240  # this master sends the counter
 
     # remap in pre-operational: TPDO1 with the axes swapped (y first), as a master may lay it out
     node.tpdo.read(from_od=False)
@@ -125,8 +127,8 @@ def test_pdo_mapping_is_refused_while_operational(device):
     node.nmt.state = "PRE-OPERATIONAL"
     time.sleep(0.05)
     node.sdo[0x1A00][0].raw = 2  # allowed again in pre-operational
-    with pytest.raises(canopen.SdoAbortedError):  # a mode other than CST
-        node.sdo[0x6060].raw = 8
+    with pytest.raises(canopen.SdoAbortedError):  # a mode the device does not have (profile velocity)
+        node.sdo[0x6060].raw = 3
 
 
 def _walk_up(node):
@@ -146,8 +148,8 @@ def test_target_torques_lost_while_sync_runs_trip_the_watchdog(device):
     node = network.add_node(NODE, str(EDS))
     node.tpdo.read(from_od=False)
     _walk_up(node)
-    for k in range(120):
-        network.sync.transmit(k % 240 + 1)
+    for _ in range(120):
+        network.sync.transmit()  # 0x1019 = 0: no counter
         time.sleep(0.002)
     deadline = time.time() + 3  # the EMCY came during the SYNCs: look in the library's log, not for a new one
     while not any(e.code == 0x8250 for e in node.emcy.log) and time.time() < deadline:
@@ -167,14 +169,14 @@ def test_nmt_stopped_silences_pdos_and_reset_node_restores_the_defaults(device):
     time.sleep(0.05)
     received = []
     network.subscribe(0x180 + NODE, lambda cob, data, ts: received.append(bytes(data)))
-    network.sync.transmit(1)
+    network.sync.transmit()
     time.sleep(0.1)
     assert received, "no TPDO1 on SYNC while operational"
     node.nmt.send_command(0x02)  # stop
     time.sleep(0.15)
     assert beats[-1] == 0x04  # STOPPED
     received.clear()
-    network.sync.transmit(2)
+    network.sync.transmit()
     time.sleep(0.1)
     assert not received, "a TPDO while stopped"
     beats.clear()

@@ -32,16 +32,17 @@ class Profile:
     node_class: ClassVar[tuple[str, str]]  # the emulator's node (firmware_sim)
     node_id: int = 1
     volts_at_rated: float = 10.0  # cia402: amplifier volts at 1000 per mille of rated torque
+    nodes: tuple[int, ...] = ()  # cia402: one single-axis node per axis (x, y) instead of node_id's two axes
 
     def __post_init__(self) -> None:
         if type(self) is Profile:
             raise TypeError("Profile is the base of the profiles: use Profile.parse(name) or one of PROFILES")
 
     @staticmethod
-    def parse(name: str, node_id: int = 1, volts_at_rated: float = 10.0) -> Profile:
+    def parse(name: str, node_id: int = 1, volts_at_rated: float = 10.0, nodes: tuple[int, ...] = ()) -> Profile:
         if name not in PROFILES:
             raise ValueError(f"unknown profile {name!r} (choose {', '.join(PROFILES)})")
-        return PROFILES[name](node_id, volts_at_rated)
+        return PROFILES[name](node_id, volts_at_rated, tuple(nodes))
 
     def link(self, bus, enc_timeout_s: float, spin: bool):
         """The controller's link to a drive of this profile on ``bus``."""
@@ -119,10 +120,13 @@ class Cia402Profile(Profile):
     master_view: ClassVar[bool] = True  # NMT, both axes' states, the last EMCY
 
     def node(self, bus, protocol, drive, clock):
-        return self.node_type()(bus, protocol, drive, clock, self.node_id, volts_at_rated=self.volts_at_rated)
+        return self.node_type()(bus, protocol, drive, clock, self.node_id, volts_at_rated=self.volts_at_rated,
+                                nodes=self.nodes or None)
 
     @property
     def label(self) -> str:
+        if self.nodes:
+            return f"{self.name} nodes {','.join(map(str, self.nodes))}"
         return f"{self.name} node {self.node_id}"
 
     def quantiser(self) -> Callable[[float, float], tuple[float, float]] | None:
@@ -133,10 +137,12 @@ class Cia402Profile(Profile):
                                per_mille_to_volts(volts_to_per_mille(uy, scale), scale))
 
     def drive_args(self) -> list[str]:
-        return ["--profile", self.name, "--node-id", str(self.node_id), "--torque-scale-v", repr(self.volts_at_rated)]
+        nodes = ["--nodes", ",".join(map(str, self.nodes))] if self.nodes else ["--node-id", str(self.node_id)]
+        return ["--profile", self.name, *nodes, "--torque-scale-v", repr(self.volts_at_rated)]
 
     def describe(self) -> dict:
-        return {"name": self.name, "node_id": self.node_id, "volts_at_rated_torque": self.volts_at_rated}
+        where = {"nodes": list(self.nodes)} if self.nodes else {"node_id": self.node_id}
+        return {"name": self.name, **where, "volts_at_rated_torque": self.volts_at_rated}
 
     def cycle_load(self, bitrate: int) -> tuple[dict, str]:
         from hilservo.cia402 import busload

@@ -1,6 +1,7 @@
 """CiA 301 / CiA 402 numbers of the profile, shared by the master (``hilservo``) and the emulated device.
 
-One dual-axis device: axis 2's profile objects sit at the CiA 402 multi-axis offset +0x800.
+Two device kinds: the dual-axis node (``dbc/hilservo_cia402.eds``; axis 2's profile objects at the CiA 402
+multi-axis offset +0x800) and the single-axis node (``dbc/hilservo_cia402_axis.eds``), one per axis.
 """
 
 from __future__ import annotations
@@ -9,10 +10,16 @@ AXIS_OFFSET = 0x800
 DEFAULT_NODE_ID = 1
 DEVICE_TYPE = 0x00020192  # 0x192 = 402 (drive profile), 0x0002 in the type bits: servo drive
 CYCLE_PERIOD_US = 400  # 0x1006, the paper's 0.4 ms
-SYNC_OVERFLOW = 240  # 0x1019: the SYNC carries a counter 1..240
+SYNC_OVERFLOW = 240  # 0x1019 as hilservo's master writes it: the SYNC carries a counter 1..240
+SYNC_OVERFLOW_DEFAULT = 0  # 0x1019's CiA 301 default: a SYNC without counter (0 bytes)
 HEARTBEAT_MS = 100  # 0x1017
-MODE_CST = 10  # 0x6060: cyclic synchronous torque
-SUPPORTED_MODES = 1 << 9  # 0x6502: bit 9 = CST
+HEARTBEAT_CONSUMERS = 4  # 0x1016 sub 1..4: (node ID << 16) | time in ms
+MODE_CSP, MODE_CSV, MODE_CST = 8, 9, 10  # 0x6060: cyclic synchronous position, velocity, torque
+MODES_SUPPORTED = (MODE_CSP, MODE_CSV, MODE_CST)
+MODE_BITS = {MODE_CSP: 1 << 7, MODE_CSV: 1 << 8, MODE_CST: 1 << 9}  # 0x6502 (CiA 402)
+SUPPORTED_MODES = MODE_BITS[MODE_CST]  # what hilservo's master needs
+ALL_SUPPORTED_MODES = MODE_BITS[MODE_CSP] | MODE_BITS[MODE_CSV] | MODE_BITS[MODE_CST]
+FOLLOWING_ERROR_WINDOW_COUNTS = 5000  # 0x6065 default: 5 mm of the 1 um encoder (0xFFFFFFFF: off)
 RATED_TORQUE_PER_MILLE = 1000
 DEFAULT_VOLTS_AT_RATED = 10.0  # 1000 per mille of rated torque = the amplifier's 10 V (configurable)
 TORQUE_SCALE_INDEX = 0x2000  # manufacturer object: mV of amplifier command at 1000 per mille
@@ -23,7 +30,11 @@ QUICK_STOP_OPTION = 0x605A
 MODES, MODES_DISPLAY = 0x6060, 0x6061
 POSITION_ACTUAL = 0x6064
 TARGET_TORQUE, MAX_TORQUE, TORQUE_ACTUAL, RATED_TORQUE = 0x6071, 0x6072, 0x6077, 0x6076
+TARGET_POSITION, TARGET_VELOCITY, VELOCITY_ACTUAL = 0x607A, 0x60FF, 0x606C  # counts, counts/s
+FOLLOWING_ERROR_WINDOW, FOLLOWING_ERROR_ACTUAL = 0x6065, 0x60F4  # counts
 SUPPORTED_DRIVE_MODES = 0x6502
+SERVO_GAINS = 0x2100  # manufacturer record: the drive's own loops in CSP/CSV (firmware_sim.servo_loop)
+SERVO_KP, SERVO_KV, SERVO_TI, SERVO_VFF = 1, 2, 3, 4  # its sub-indices (units: the EDS)
 
 
 def axis_index(index: int, axis: int) -> int:
@@ -74,7 +85,10 @@ def statusword(state: str) -> int:
 # EMCY error codes (CiA 301 / CiA 402) by the drive's fault reason (the DBC profile's names)
 ERROR_CODES = {"NONE": 0x0000, "WATCHDOG": 0x8250, "ESTOP": 0x9000, "FOLLOWING_ERROR": 0x8611,
                "TRAVEL_LIMIT": 0x8612, "BAD_COMMAND": 0x8210, "INTERNAL": 0x6100}
-ERROR_TEXT = {0x8250: "RPDO timeout (SYNC or target torque lost)", 0x9000: "external error (e-stop)",
+SYNC_LENGTH_ERROR, HEARTBEAT_ERROR, MAPPING_ERROR = 0x8240, 0x8130, 0x8200
+ERROR_TEXT = {0x8250: "RPDO timeout (SYNC or target torque lost)", 0x8240: "unexpected SYNC data length",
+              0x8130: "life guard or heartbeat error", 0x8200: "protocol error (PDO mapping)",
+              0x9000: "external error (e-stop)",
               0x8611: "following error", 0x8612: "reference limit (travel)", 0x8210: "PDO not processed",
               0x6100: "internal software", 0x0000: "no error"}
 ERROR_REGISTER_GENERIC, ERROR_REGISTER_COMMUNICATION = 0x01, 0x10

@@ -30,6 +30,9 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
                    help="dbc (default): the frames of dbc/hilservo.dbc; cia402: a CANopen CiA 402 drive in cyclic "
                         "synchronous torque (the emulator with the same profile, or an off-the-shelf servo drive)")
     g.add_argument("--node-id", type=int, default=1, help="cia402: the drive's CANopen node ID (default 1)")
+    g.add_argument("--nodes", metavar="X,Y",
+                   help="cia402: one single-axis node per axis, x on the first ID, y on the second "
+                        "(dbc/hilservo_cia402_axis.eds), instead of the dual-axis node --node-id")
     g.add_argument("--torque-scale-v", type=float, default=10.0,
                    help="cia402: amplifier volts at 1000 per mille of rated torque (default 10)")
 
@@ -39,7 +42,20 @@ def profile_of(args: argparse.Namespace) -> Profile:
         raise UsageError(f"--node-id {args.node_id}: must be in [1, 127]")
     if not 0.1 <= args.torque_scale_v <= 65.0:
         raise UsageError(f"--torque-scale-v {args.torque_scale_v:g}: must be in [0.1, 65]")
-    return Profile.parse(args.profile, args.node_id, args.torque_scale_v)
+    nodes = _nodes(args.nodes) if getattr(args, "nodes", None) else ()
+    if nodes and args.profile != "cia402":
+        raise UsageError("--nodes: only with --profile cia402")
+    return Profile.parse(args.profile, args.node_id, args.torque_scale_v, nodes)
+
+
+def _nodes(text: str) -> tuple[int, ...]:
+    try:
+        nodes = tuple(int(n) for n in text.split(","))
+    except ValueError:
+        raise UsageError(f"--nodes {text}: two node IDs, x then y, as 1,2") from None
+    if len(nodes) != 2 or len(set(nodes)) != 2 or not all(1 <= n <= 127 for n in nodes):
+        raise UsageError(f"--nodes {text}: two distinct node IDs in [1, 127], x then y, as 1,2")
+    return nodes
 
 
 def bus_spec(args: argparse.Namespace) -> BusSpec:

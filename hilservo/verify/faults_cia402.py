@@ -61,7 +61,7 @@ def master_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, kill_af
             "emcy_codes": [f"0x{c:04X}" for c in emcy], "fault_reason": fault.get("reason"),
             "reaction_ms": fault.get("sync_silence_ms") if mode is Pacing.PACED else fault.get("after_last_command_ms"),
             "bus_rpdo_to_emcy_ms": _ms(t_cmd, t_emcy), "bus_rpdo_to_fault_status_ms": _ms(t_cmd, t_fault),
-            "device": report.get("cia402"),
+            "device": _device(report),
             "truth_last_u_v": (truth["x_u_v"][-1], truth["y_u_v"][-1]) if truth else None}
 
 
@@ -116,7 +116,7 @@ def sync_lost(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, cycles: int
             "bus_sync_to_emcy_ms": _ms(t_sync, t_emcy),
             "reset_confirmed": reset_ok, "reset_ms": reset_ms,
             "bus_reset_to_switch_on_disabled_ms": _ms(t_reset, t_sod),
-            "emcy_error_reset_seen": t_emcy0 is not None, "device": report.get("cia402")}
+            "emcy_error_reset_seen": t_emcy0 is not None, "device": _device(report)}
 
 
 def quick_stop(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, after_s: float = 0.4) -> dict:
@@ -146,5 +146,11 @@ def quick_stop(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, after_s: f
     return {"mode": mode.value, "confirmed": confirmed, "bus_quick_stop_to_status_ms": _ms(t_cmd, t_qs),
             "bus_quick_stop_to_switch_on_disabled_ms": _ms(t_cmd, t_sod),
             "commands_applied_after": applied_after, "controller_exit_code": ctl.returncode,
-            "controller_message": _headline(stdout), "device": report.get("cia402"),
+            "controller_message": _headline(stdout), "device": _device(report),
             "truth_last_u_v": (truth["x_u_v"][-1], truth["y_u_v"][-1]) if truth else None}
+
+
+def _device(report: dict) -> dict | None:
+    """firmware-sim's view of its (first) CiA 402 node."""
+    nodes = report.get("cia402") or [None]
+    return nodes[0]
