@@ -44,6 +44,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--clock", choices=tuple(p.value for p in Pacing),
                     help="override the scenario's drive.clock: realtime (wall time), paced (one period per SYNC, "
                          "commands at their measured latency) or lockstep (one period per SYNC, fixed delay)")
+    ap.add_argument("--period-ms", type=float, default=None,
+                    help="override the scenario's drive.period_s (the control period; a CiA 402 master may "
+                         "also write it, 0x1006)")
     ap.add_argument("--apply", choices=("on_receipt", "next_sync"), help="override the scenario's drive.apply")
     ap.add_argument("--watchdog-periods", type=int, default=None,
                     help="override the scenario's drive.watchdog_periods (fault after this many periods "
@@ -89,6 +92,10 @@ def _serve(args) -> int:
     clock = Pacing.parse(args.clock or sc.clock)
     if args.apply:
         sc = dataclasses.replace(sc, apply=args.apply)
+    if args.period_ms is not None:
+        if not 0.05 <= args.period_ms <= 100:
+            raise UsageError(f"--period-ms {args.period_ms:g}: must be in [0.05, 100]")
+        sc = dataclasses.replace(sc, period_s=args.period_ms * 1e-3)
     if args.watchdog_periods is not None:
         if not 1 <= args.watchdog_periods <= 10000:
             raise UsageError(f"--watchdog-periods {args.watchdog_periods}: must be in [1, 10000]")

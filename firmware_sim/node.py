@@ -68,7 +68,9 @@ class DriveNode:
         self.on_idle = None  # called from housekeeping (the truth writer's periodic flush)
         self.on_state_change = None  # called after a transition went out (firmware-sim: a fault's truth flush)
         self.wake_at = math.inf  # a profile's housekeeping due before the next heartbeat (CiA 402: a statusword)
-        self.stalls: list[tuple] = []  # (t_s, gap_us, frame id or None if idle, recv timeout us)
+        # (t_s, gap_us, frame id or None if idle, recv timeout us): iterations that came later than the wait
+        # they asked for (the recv timeout) by more than STALL_S, gap_us being that excess
+        self.stalls: list[tuple] = []
 
     @staticmethod
     def sync_modulo(protocol: Protocol) -> int:
@@ -233,8 +235,9 @@ class DriveNode:
             d = self.drive
             if d.state == ENABLED:
                 pauses.gap(0.0, wall - handled)  # handling the previous frame (the wait is judged below)
-                if wall - last > STALL_S:
-                    stalls.append((round(wall - (self.t0 or wall), 4), round((wall - last) * 1e6), last_id,
+                late = wall - last - last_timeout
+                if late > STALL_S:
+                    stalls.append((round(wall - (self.t0 or wall), 4), round(late * 1e6), last_id,
                                    round(last_timeout * 1e6)))
             last = wall
             if self.master_lost:

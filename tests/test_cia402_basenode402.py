@@ -116,9 +116,11 @@ def test_basenode402_masters_drive_two_single_axis_nodes_in_cst_then_go_silent(t
     x.rpdo[1]["Target torque"].raw = 300  # +300 per mille (3 V) on x, nothing on y
     for node in (x, y):
         node.rpdo[1].start(0.001)
-    time.sleep(0.2)
+    end = time.time() + 5  # however many SYNCs this host lets the library's thread send meanwhile
+    while _position(x) - x0 < 2000 and time.time() < end:
+        time.sleep(0.01)
     moved_x, moved_y = _position(x) - x0, _position(y) - y0
-    assert moved_x > 500 and abs(moved_y) < moved_x / 20, (moved_x, moved_y)
+    assert moved_x >= 2000 and abs(moved_y) < moved_x / 50, (moved_x, moved_y)
 
     for node in (x, y):  # the master goes silent: each node faults, with EMCY and the fault bit
         node.rpdo[1].stop()
@@ -233,8 +235,10 @@ def test_basenode402_on_axis_1_of_the_dual_node_maps_what_it_likes_and_moves_it(
         x0 = _position(node, "Position actual value (axis 1)")
         node.rpdo[1]["Target torque (axis 1)"].raw = 300
         node.rpdo[1].start(0.001)
-        time.sleep(0.2)
-        assert _position(node, "Position actual value (axis 1)") - x0 > 500
+        end = time.time() + 5
+        while _position(node, "Position actual value (axis 1)") - x0 < 2000 and time.time() < end:
+            time.sleep(0.01)
+        assert _position(node, "Position actual value (axis 1)") - x0 >= 2000
         node.rpdo[1].stop()
     finally:
         network.sync.stop()

@@ -33,12 +33,13 @@ class FakeBus:
 
 
 def link_on(bus):
-    link = Cia402Link.__new__(Cia402Link)
-    Cia402Link.__init__(link, bus, 1, enc_timeout_s=0.002)
-    link.tpdo1 = codec.build(0x181, [codec.entry(0x6064, 32), codec.entry(0x6864, 32)], lambda i, s: True)
-    link._x_at, link._y_at = 0, 1
-    link.known = {0x181: 8}
-    link.own_ids = {0x080}
+    link = Cia402Link(bus, 1, enc_timeout_s=0.002)
+    link.nodes[0].build((0x181, 0x281, 0x201, 0x301),  # the layout the link writes (without the SDO)
+                        [[codec.entry(0x6064, 32), codec.entry(0x6864, 32)],
+                         [codec.entry(0x6041, 16), codec.entry(0x6841, 16)],
+                         [codec.entry(0x6071, 16), codec.entry(0x6871, 16)],
+                         [codec.entry(0x6040, 16), codec.entry(0x6840, 16)]], lambda i, s: True)
+    link._index()
     return link
 
 

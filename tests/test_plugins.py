@@ -63,6 +63,16 @@ def test_params_reach_the_law_and_are_parsed_as_numbers():
     assert ctl.laws[0].law.kp == pytest.approx(0.58522 * 150**2)
 
 
+def test_a_built_in_gain_given_per_j_reaches_the_law():
+    """``--param k_per_j=150`` once lost to the config's own K (350 J): the law ran the paper's gain."""
+    ctl = build_controller(ControllerConfig(name="arc", params=(("k_per_j", 150), ("gamma_per_j", 2000))),
+                           paper_circle())
+    law = ctl.laws[0]
+    assert law.k == pytest.approx(150 * 0.58522) and law.gamma == pytest.approx(2000 * 0.58522)
+    explicit = build_controller(ControllerConfig(name="arc", params=(("k", 42.0), ("k_per_j", 150))), paper_circle())
+    assert explicit.laws[1].k == 42.0  # an absolute K wins over one per J
+
+
 @pytest.mark.parametrize("spec,expect", [
     ("nope", "no such controller (registered: arc, dob, pd"),
     ("no_such_module_here:Law", "no_such_module_here does not import: ModuleNotFoundError"),

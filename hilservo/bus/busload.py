@@ -52,7 +52,17 @@ def cycle_load(protocol: Protocol, bitrate: int = 1_000_000, period_s: float = P
         "peak_cycle_load": (cyclic_bits + heartbeat.bits) / capacity,
         "budget": BUDGET_FRACTION,
         "within_budget": cyclic_bits / capacity <= BUDGET_FRACTION,
+        "shortest_period_us": round(cyclic_bits / (bitrate * BUDGET_FRACTION) * 1e6, 1),
     }
+
+
+def check_fits(load: dict, layout: str) -> None:
+    """Raise ValueError, in one line naming the shortest period that fits, if ``load`` is over the budget."""
+    if not load["within_budget"]:
+        raise ValueError(f"{layout}: {load['cyclic_bits']} bits a cycle are {100 * load['cyclic_load']:.0f} % of "
+                         f"{load['bitrate'] / 1e6:g} Mbit/s at a period of {load['period_us'] / 1e3:g} ms, over the "
+                         f"{100 * load['budget']:.0f} % budget; the shortest period that fits is "
+                         f"{load['shortest_period_us'] / 1e3:g} ms (--period-ms)")
 
 
 def format_load(load: dict) -> str:

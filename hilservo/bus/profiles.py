@@ -44,8 +44,8 @@ class Profile:
             raise ValueError(f"unknown profile {name!r} (choose {', '.join(PROFILES)})")
         return PROFILES[name](node_id, volts_at_rated, tuple(nodes))
 
-    def link(self, bus, enc_timeout_s: float, spin: bool):
-        """The controller's link to a drive of this profile on ``bus``."""
+    def link(self, bus, enc_timeout_s: float, spin: bool, period_s: float = 0.0004):
+        """The controller's link to a drive of this profile on ``bus``, cycling every ``period_s``."""
         raise NotImplementedError
 
     def node_type(self) -> Any:
@@ -73,9 +73,15 @@ class Profile:
     def describe(self) -> dict:
         return {"name": self.name}
 
-    def cycle_load(self, bitrate: int) -> tuple[dict, str]:
+    def cycle_load(self, bitrate: int, period_s: float = 0.0004) -> tuple[dict, str]:
         """The worst-case bus load of one cycle at ``bitrate``, and its printout."""
         raise NotImplementedError
+
+    def check_bus_load(self, bitrate: int, period_s: float) -> None:
+        """ValueError in one line (with the shortest period that fits) if the layout does not fit."""
+        from hilservo.bus.busload import check_fits
+
+        check_fits(self.cycle_load(bitrate, period_s)[0], f"the {self.label} layout")
 
     def state_command(self, bus, which: str) -> bool:
         """``estop``, ``reset`` or ``disable`` from any terminal; True once the drive confirmed it."""
@@ -88,16 +94,16 @@ class DbcProfile(Profile):
     link_class: ClassVar[tuple[str, str]] = ("hilservo.loop.dbc_link", "DbcLink")
     node_class: ClassVar[tuple[str, str]] = ("firmware_sim.node", "DriveNode")
 
-    def link(self, bus, enc_timeout_s: float, spin: bool):
+    def link(self, bus, enc_timeout_s: float, spin: bool, period_s: float = 0.0004):
         from hilservo.bus.protocol import default_protocol
 
         return _load(self.link_class)(bus, default_protocol(), enc_timeout_s, spin=spin)
 
-    def cycle_load(self, bitrate: int) -> tuple[dict, str]:
+    def cycle_load(self, bitrate: int, period_s: float = 0.0004) -> tuple[dict, str]:
         from hilservo.bus import busload
         from hilservo.bus.protocol import default_protocol
 
-        load = busload.cycle_load(default_protocol(), bitrate)
+        load = busload.cycle_load(default_protocol(), bitrate, period_s)
         return load, busload.format_load(load)
 
     def state_command(self, bus, which: str) -> bool:
@@ -114,8 +120,9 @@ class Cia402Profile(Profile):
     link_class: ClassVar[tuple[str, str]] = ("hilservo.cia402.link", "Cia402Link")
     node_class: ClassVar[tuple[str, str]] = ("firmware_sim.cia402_node", "Cia402Node")
 
-    def link(self, bus, enc_timeout_s: float, spin: bool):
-        return _load(self.link_class)(bus, self.node_id, enc_timeout_s, spin, self.volts_at_rated)
+    def link(self, bus, enc_timeout_s: float, spin: bool, period_s: float = 0.0004):
+        return _load(self.link_class)(bus, self.node_id, enc_timeout_s, spin, self.volts_at_rated,
+                                      nodes=self.nodes, period_s=period_s)
 
     master_view: ClassVar[bool] = True  # NMT, both axes' states, the last EMCY
 
@@ -144,16 +151,16 @@ class Cia402Profile(Profile):
         where = {"nodes": list(self.nodes)} if self.nodes else {"node_id": self.node_id}
         return {"name": self.name, **where, "volts_at_rated_torque": self.volts_at_rated}
 
-    def cycle_load(self, bitrate: int) -> tuple[dict, str]:
+    def cycle_load(self, bitrate: int, period_s: float = 0.0004) -> tuple[dict, str]:
         from hilservo.cia402 import busload
 
-        load = busload.cycle_load(bitrate)
+        load = busload.cycle_load(bitrate, period_s, self.nodes)
         return load, busload.format_load(load)
 
     def state_command(self, bus, which: str) -> bool:
         from hilservo.cia402.controlwords import state_command
 
-        return state_command(bus, self.node_id, which)
+        return state_command(bus, self.node_id, which, nodes=self.nodes)
 
 
 PROFILES: dict[str, type[Profile]] = {"dbc": DbcProfile, "cia402": Cia402Profile}

@@ -1,7 +1,8 @@
 """``hilservo estop | reset | disable --profile cia402``: controlwords from any terminal, confirmed by the
 statuswords. E-stop is the CiA 402 quick stop (both axes to Quick stop active, then Switch on disabled);
 reset is a fault reset (bit 7 rising); disable is Disable voltage. They use the EDS's default RPDO2 and
-TPDO2 layout (both controlwords, both statuswords), which the master writes too. RPDOs reach the drive only
+TPDO2 layout (the node's controlwords and statuswords: two in the dual-axis node, one in a single-axis
+node), which the master writes too. RPDOs reach the drive only
 while it is NMT operational; a drive that is not has its outputs off already."""
 
 from __future__ import annotations
@@ -19,22 +20,31 @@ CONFIRMS = {"estop": (o.QUICK_STOP_ACTIVE, o.SWITCH_ON_DISABLED), "reset": (o.SW
             "disable": (o.SWITCH_ON_DISABLED,)}
 
 
-def state_command(bus: can.BusABC, node_id: int, which: str, timeout_s: float = 1.0) -> bool:
-    """Send ``which``'s controlwords (again every 100 ms); True once both statuswords confirm it."""
+def state_command(bus: can.BusABC, node_id: int, which: str, timeout_s: float = 1.0,
+                  nodes: tuple[int, ...] = ()) -> bool:
+    """Send ``which``'s controlwords (again every 100 ms) to the dual-axis node ``node_id``, or to each
+    single-axis node of ``nodes``; True once every statusword confirms it."""
     words = WORDS[which]
+    layout = {n: struct.Struct("<H") for n in nodes} if nodes else {node_id: struct.Struct("<HH")}
+    confirmed: dict[int, bool] = dict.fromkeys(layout, False)
     end, resend, step = time.perf_counter() + timeout_s, 0.0, 0
     while time.perf_counter() < end:
         now = time.perf_counter()
         if now >= resend:
             word = words[min(step, len(words) - 1)]
-            bus.send(can.Message(arbitration_id=o.RPDO2 + node_id, is_extended_id=False,
-                                 data=struct.pack("<HH", word, word)))
+            for n, codec in layout.items():
+                bus.send(can.Message(arbitration_id=o.RPDO2 + n, is_extended_id=False,
+                                     data=codec.pack(*[word] * (codec.size // 2))))
             step += 1
             resend = now + 0.1
         msg = bus.recv(0.02)
-        if msg is None or msg.arbitration_id != o.TPDO2 + node_id or msg.dlc != 4 or step < len(words):
+        if msg is None or step < len(words):
             continue
-        states = [o.state_of(sw) for sw in struct.unpack("<HH", msg.data)]
-        if all(s in CONFIRMS[which] for s in states):
+        n = msg.arbitration_id - o.TPDO2
+        status = layout.get(n)
+        if status is None or msg.dlc != status.size:
+            continue
+        confirmed[n] = all(o.state_of(sw) in CONFIRMS[which] for sw in status.unpack(msg.data))
+        if all(confirmed.values()):
             return True
     return False

@@ -35,6 +35,9 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
                         "(dbc/hilservo_cia402_axis.eds), instead of the dual-axis node --node-id")
     g.add_argument("--torque-scale-v", type=float, default=10.0,
                    help="cia402: amplifier volts at 1000 per mille of rated torque (default 10)")
+    g.add_argument("--bitrate", type=int, default=1_000_000,
+                   help="the bus's bit rate, for the check that the profile's frames fit the period "
+                        "(default 1 Mbit/s; the UDP bus has none, so the check is the real bus's)")
 
 
 def profile_of(args: argparse.Namespace) -> Profile:
@@ -42,10 +45,15 @@ def profile_of(args: argparse.Namespace) -> Profile:
         raise UsageError(f"--node-id {args.node_id}: must be in [1, 127]")
     if not 0.1 <= args.torque_scale_v <= 65.0:
         raise UsageError(f"--torque-scale-v {args.torque_scale_v:g}: must be in [0.1, 65]")
+    return Profile.parse(args.profile, args.node_id, args.torque_scale_v, nodes_of(args))
+
+
+def nodes_of(args: argparse.Namespace) -> tuple[int, ...]:
+    """``--nodes X,Y``: two distinct node IDs (cia402 only), or () without it."""
     nodes = _nodes(args.nodes) if getattr(args, "nodes", None) else ()
     if nodes and args.profile != "cia402":
         raise UsageError("--nodes: only with --profile cia402")
-    return Profile.parse(args.profile, args.node_id, args.torque_scale_v, nodes)
+    return nodes
 
 
 def _nodes(text: str) -> tuple[int, ...]:

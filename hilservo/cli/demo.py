@@ -18,6 +18,8 @@ from hilservo.cli.runargs import (
     MODES,
     add_controller_arguments,
     add_limit_arguments,
+    add_period_argument,
+    check_bus_load,
     controller_config,
     drive_timeout,
     following_error,
@@ -31,14 +33,15 @@ def cmd_demo(args) -> int:
     from hilservo.rig.runs import demo
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
-    traj = trajectory_of(args)
+    traj, profile = trajectory_of(args), profile_of(args)
+    check_bus_load(profile, args)
     out = out_dir(args)
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
     t = time.monotonic()
     s = demo(spec, cfg, out, pacing_or_none(args.mode, AUTO), args.scenario, args.idle_poll, args.drive_spin_us,
              traj=traj,
              drive_timeout_s=timeout, following_error_m=ferror,
-             announce=lambda line: print(f"hilservo demo: {line}", flush=True), profile=profile_of(args))
+             announce=lambda line: print(f"hilservo demo: {line}", flush=True), profile=profile)
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
     return exit_code(s)
@@ -49,6 +52,7 @@ def register(sub) -> None:
                                     "(paced where the host pauses)")
     add_bus_arguments(p)
     add_controller_arguments(p)
+    add_period_argument(p)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     p.add_argument("--mode", choices=(AUTO, *MODES), default=AUTO,
                    help="auto (default): a 0.5 s host probe, then realtime where the host holds 0.4 ms, else "

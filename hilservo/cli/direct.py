@@ -8,6 +8,7 @@ from pathlib import Path
 from hilservo.analysis import summary
 from hilservo.cli.runargs import (
     add_controller_arguments,
+    add_period_argument,
     controller_config,
     trajectory_of,
 )
@@ -27,6 +28,7 @@ def cmd_direct(args) -> int:
 def register(sub) -> None:
     p = sub.add_parser("direct", help="controller and drive model in one process, no bus (lockstep)")
     add_controller_arguments(p)
+    add_period_argument(p)
     p.add_argument("--out", help="results folder (default: print only)")
     p.add_argument("--scenario", help="emulator scenario TOML")
     p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the circle")

@@ -15,6 +15,8 @@ from hilservo.cli.runargs import (
     MODES,
     add_controller_arguments,
     add_limit_arguments,
+    add_period_argument,
+    check_bus_load,
     controller_config,
     drive_timeout,
     following_error,
@@ -30,7 +32,8 @@ def cmd_run(args) -> int:
     from hilservo.rig.runs import run_on_bus
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
-    traj, inject = trajectory_of(args), inject_of(args)
+    traj, inject, profile = trajectory_of(args), inject_of(args), profile_of(args)
+    check_bus_load(profile, args)
     out = out_dir(args)
     out.mkdir(parents=True, exist_ok=True)
     print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
@@ -38,7 +41,7 @@ def cmd_run(args) -> int:
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     try:
         s = run_on_bus(spec, cfg, Pacing.parse(args.mode), out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
-                       drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile_of(args))
+                       drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile)
     finally:
         recorder.stop()
     print(summary.format_summary(s))
@@ -50,6 +53,7 @@ def register(sub) -> None:
     p = sub.add_parser("run", help="the controller alone against a running drive (emulator or real)")
     add_bus_arguments(p)
     add_controller_arguments(p)
+    add_period_argument(p)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     p.add_argument("--mode", choices=MODES, default="realtime",
                    help="realtime (default; what real drives need). paced and lockstep need firmware-sim "

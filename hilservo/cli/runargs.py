@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from hilservo import PERIOD_S
 from hilservo.cli.args import UsageError
 from hilservo.rig.experiment import ControllerConfig
 from hilservo.rt.clock import Pacing
@@ -50,6 +51,29 @@ def controller_config(args) -> ControllerConfig:
     return cfg
 
 
+def add_period_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--period-ms", type=float, default=PERIOD_S * 1e3,
+                   help="the control period (default %(default)g ms, the paper's): the laws are discretised for "
+                        "it, the drive told it (firmware-sim --period-ms, CiA 402 0x1006)")
+
+
+def period_of(args) -> float:
+    period_ms = getattr(args, "period_ms", PERIOD_S * 1e3)
+    if not 0.1 <= period_ms <= 100:
+        raise UsageError(f"--period-ms {period_ms:g}: must be in [0.1, 100]")
+    return period_ms * 1e-3
+
+
+def check_bus_load(profile, args) -> None:
+    """The profile's frames must fit the period at the bus's bit rate: else one line, exit 2."""
+    if not 10_000 <= args.bitrate <= 1_000_000:
+        raise UsageError(f"--bitrate {args.bitrate}: classic CAN runs at 10 kbit/s to 1 Mbit/s")
+    try:
+        profile.check_bus_load(args.bitrate, period_of(args))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def add_limit_arguments(p: argparse.ArgumentParser) -> None:
     """The safety limits of a run on a bus: a silent drive, a following error (demo, run)."""
     p.add_argument("--drive-timeout-ms", type=float, default=None,
@@ -88,13 +112,14 @@ def trajectory_of(args):
     from hilservo.motion.trajectory import repeated
     from hilservo.rig.experiment import paper_circle, path_trajectory
 
+    period = period_of(args)
     if getattr(args, "path", None):
-        return path_trajectory(Path(args.path))
+        return path_trajectory(Path(args.path), period)
     if args.seconds is None:
-        return None
+        return None if period == PERIOD_S else paper_circle(period)
     if not 0.1 <= args.seconds <= 3600:
         raise UsageError(f"--seconds {args.seconds:g}: must be in [0.1, 3600]")
-    return repeated(paper_circle(), args.seconds)
+    return repeated(paper_circle(period), args.seconds)
 
 
 def out_dir(args) -> Path:

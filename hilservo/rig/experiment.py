@@ -70,7 +70,11 @@ def axis_context(cfg: ControllerConfig, i: int, traj: Trajectory) -> plugins.Law
               "k1": cfg.k1, "p1": cfg.p1, "j_bounds": cfg.j_bounds[i] if cfg.j_bounds else None,
               "gamma_j": cfg.gamma_j[i], "gain_reference_j": jref, "robust": cfg.robust, "k_s": cfg.k_s,
               "eps": cfg.eps}
-    params.update(dict(cfg.params))
+    user = dict(cfg.params)
+    params.update(user)
+    for name in ("k", "gamma"):  # a gain given per J (--param k_per_j=150) scales the reference J, as the config's
+        if f"{name}_per_j" in user and name not in user:
+            params[name] = user[f"{name}_per_j"] * params["gain_reference_j"]
     vel = np.array(traj.vel[i])
     return plugins.LawContext("xy"[i], AxisNominal(*cfg.nominal[i]), traj.period_s, np.array(traj.pos[i]),
                               vel, np.gradient(vel, traj.period_s),
@@ -87,8 +91,9 @@ def build_controller(cfg: ControllerConfig, traj: Trajectory) -> XYController:
                         cfg.velocity_corner_rad_s, cfg.velocity_filter)
 
 
-def paper_circle() -> Trajectory:
-    return circle(PERIOD_S)
+def paper_circle(period_s: float = PERIOD_S) -> Trajectory:
+    """The paper's circle (Section V), sampled at ``period_s``."""
+    return circle(period_s)
 
 
 # -- experiment files (hilservo-experiment/1) ---------------------------------------------------------
@@ -159,7 +164,7 @@ class Experiment:
     def trajectory_(self) -> Trajectory:
         t = self.trajectory
         if t["kind"] in ("gcode", "csv"):
-            return path_trajectory(self.path.parent / t["file"], t)
+            return path_trajectory(self.path.parent / t["file"], t=t)
         feed = t["feed_m_per_min"] / 60.0
         if t["kind"] == "circle":
             return circle(PERIOD_S, t["radius_m"], feed, t["ramp_s"] or 0.26,
@@ -196,13 +201,13 @@ class Experiment:
             params=tuple(sorted({**self.params, **(params or {})}.items())))
 
 
-def path_trajectory(path: Path, t: dict | None = None) -> Trajectory:
-    """A user's path (G-code, or CSV by the ending .csv) with a trajectory table's limits."""
+def path_trajectory(path: Path, period_s: float = PERIOD_S, t: dict | None = None) -> Trajectory:
+    """A user's path (G-code, or CSV by the ending .csv) with a trajectory table's limits, at ``period_s``."""
     from hilservo.motion import FeedLimits, load_path
 
     t = t or {k: f.default for k, f in TRAJECTORY_FIELDS.items()}
     limits = FeedLimits(t["rapid_m_per_min"] / 60.0, t["max_acc_m_s2"], t["max_jerk_m_s3"])
-    return load_path(path, PERIOD_S, limits, 0.1 if t["dwell_s"] < 0 else t["dwell_s"])
+    return load_path(path, period_s, limits, 0.1 if t["dwell_s"] < 0 else t["dwell_s"])
 
 
 def check_trajectory(t: dict, where: str, base_dir: Path | None = None) -> None:
@@ -211,7 +216,7 @@ def check_trajectory(t: dict, where: str, base_dir: Path | None = None) -> None:
     if t["kind"] in ("gcode", "csv"):
         if not t["file"]:
             raise ConfigError(f"{where}.file: missing (kind {t['kind']!r} reads its path from a file)")
-        path_trajectory((base_dir or Path(".")) / t["file"], t)
+        path_trajectory((base_dir or Path(".")) / t["file"], t=t)
         return
     if t["kind"] != "circle":
         return

@@ -7,6 +7,7 @@ recorder's candump-format ``bus.log``.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 from pathlib import Path
 from typing import Any
@@ -109,6 +110,8 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     t0 = time.perf_counter()
     scenario = scenario or default_scenario()
     traj = traj or paper_circle()
+    if scenario.period_s != traj.period_s:  # the run's period is its path's: the drive is told it
+        scenario = dataclasses.replace(scenario, period_s=traj.period_s)
     ctl = build_controller(cfg, traj)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -123,6 +126,7 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     s = summary.build(None, controller_description(cfg, ctl), {"interface": None, "channel": None},
                       data, result)
     s["scenario"] = scenario.name
+    s["period_s"] = traj.period_s
     if timings is not None:
         timings.update(build_s=t1 - t0, cycles_s=t2 - t1, summary_s=time.perf_counter() - t2)
     return (_finish(out, s, log, f"direct, {cfg.name}") if out is not None else s), data
@@ -152,7 +156,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     rt_report = {}
     try:
         wall = pacing.on_wall_clock  # scheduled on the wall clock, with the real-time settings
-        link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if wall else ENC_TIMEOUT_LOCKSTEP_S, wall)
+        link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if wall else ENC_TIMEOUT_LOCKSTEP_S, wall, traj.period_s)
         clock = cycle_clock(pacing, traj.period_s)
         with scheduling.IdlePoller(wall and idle_poll, None if cpu is None else [cpu]) as poller:
             if wall:
@@ -172,6 +176,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
                  "profile": profile.describe()}
     s = summary.build(pacing, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
                       truth_cols, rt_report, drive)
+    s["period_s"] = traj.period_s
     if profile.master_view:
         s[profile.name] = result.drive
     if inject:
@@ -207,6 +212,8 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
         if experiment is not None:
             extra += ["--experiment", str(experiment)]
         extra += profile.drive_args() + (drive_args or [])
+        if traj is not None and traj.period_s != default_scenario().period_s:
+            extra += ["--period-ms", repr(traj.period_s * 1e3)]
         drive = start_drive(spec, scenario, pacing, out / "truth.csv", drive_cpu, extra)
 
         def direct_twin() -> dict:
