@@ -13,10 +13,11 @@ from hilservo.cia402 import dbcgen
 INDEXES = ("e_max_um", "l2_e_um", "l2_u_v", "c_u")
 
 
-def demo(tmp_path, local_bus, profile, name):
+def demo(tmp_path, local_bus, profile, name, *extra):
     out = tmp_path / name
     res = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--mode", "lockstep", "--profile", profile,
-                          "--out", str(out), *local_bus.cli_args()], capture_output=True, text=True, timeout=300)
+                          "--out", str(out), *local_bus.cli_args(), *extra], capture_output=True, text=True,
+                         timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     return out, json.loads((out / "summary.json").read_text())
 
@@ -51,6 +52,36 @@ def test_cia402_lockstep_demo_is_the_dbc_demo_within_the_torque_quantisation(tmp
     for name in ("SYNC(", "TPDO1(", "RPDO1(", "TPDO2(", "RPDO2(", "NMT(", "SDO_REQUEST(", "SDO_RESPONSE(",
                  "HEARTBEAT("):
         assert any(name in line for line in lines), name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", ["pd", "csp"])
+def test_two_single_axis_nodes_at_1_ms_in_lockstep_are_the_direct_run(tmp_path, local_bus, controller):
+    """One node per axis at --period-ms 1, the paper's PD (CST) and the drive's own loop (CSP): the bus run
+    is its direct twin, index for index (the twin runs the same ServoLoop for CSP)."""
+    from hilservo.bus.profiles import Profile
+    from hilservo.rig.experiment import ControllerConfig, paper_circle
+    from hilservo.rig.runs import run_direct
+
+    out, s = demo(tmp_path, local_bus, "cia402", controller, "--nodes", "1,2", "--period-ms", "1",
+                  "--controller", controller)
+    assert s["completed"] and s["period_s"] == 0.001 and s["timing"]["cycles"] == paper_circle(0.001).cycles
+    twin = run_direct(ControllerConfig(name=controller), traj=paper_circle(0.001),
+                      profile=Profile.parse("cia402", nodes=(1, 2)))
+    assert twin["axes"] == s["axes"]
+    assert [d["node_id"] for d in s["drive"]["cia402"]] == [1, 2]
+    assert [d["modes"] for d in s["drive"]["cia402"]] == [[8 if controller == "csp" else 10]] * 2
+    assert s["cia402"]["nodes"] == [1, 2] and s["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2
+
+
+def test_a_layout_that_does_not_fit_the_period_and_csp_over_the_dbc_profile_are_one_line_each(local_bus):
+    for extra, expect in ((["--profile", "cia402", "--nodes", "1,2"],
+                           "the shortest period that fits is 0.54 ms (--period-ms)"),
+                          (["--controller", "csp"], "carries amplifier volts only"),
+                          (["--profile", "cia402", "--controller", "csp"], "use one node per axis")):
+        res = subprocess.run([sys.executable, "-m", "hilservo", "demo", *local_bus.cli_args(), *extra],
+                             capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2 and expect in res.stderr and len(res.stderr.splitlines()) == 1, res.stderr
 
 
 def dbcgen_path():

@@ -74,7 +74,7 @@ def test_a_built_in_gain_given_per_j_reaches_the_law():
 
 
 @pytest.mark.parametrize("spec,expect", [
-    ("nope", "no such controller (registered: arc, dob, pd"),
+    ("nope", "no such controller (registered: arc, csp, dob, pd"),
     ("no_such_module_here:Law", "no_such_module_here does not import: ModuleNotFoundError"),
     ("examples/pd_feedforward.py:Nope", "has no 'Nope'"),
     ("math:pi", "is not callable"),

@@ -44,9 +44,16 @@ class Profile:
             raise ValueError(f"unknown profile {name!r} (choose {', '.join(PROFILES)})")
         return PROFILES[name](node_id, volts_at_rated, tuple(nodes))
 
-    def link(self, bus, enc_timeout_s: float, spin: bool, period_s: float = 0.0004):
-        """The controller's link to a drive of this profile on ``bus``, cycling every ``period_s``."""
+    def link(self, bus, enc_timeout_s: float, spin: bool, period_s: float = 0.0004, commands: str = "volts"):
+        """The controller's link to a drive of this profile on ``bus``, cycling every ``period_s``, for laws
+        whose commands are ``commands`` ("volts", or "position": the drive's own loop)."""
         raise NotImplementedError
+
+    def check_commands(self, commands: str) -> None:
+        """ValueError in one line if this profile cannot carry the laws' ``commands``."""
+        if commands != "volts":
+            raise ValueError(f"the {self.label} profile carries amplifier volts only: a law that commands "
+                             f"{commands}s (csp) needs --profile cia402 --nodes X,Y")
 
     def node_type(self) -> Any:
         """The emulated drive's node class of this profile (firmware-sim)."""
@@ -73,15 +80,16 @@ class Profile:
     def describe(self) -> dict:
         return {"name": self.name}
 
-    def cycle_load(self, bitrate: int, period_s: float = 0.0004) -> tuple[dict, str]:
+    def cycle_load(self, bitrate: int, period_s: float = 0.0004, commands: str = "volts") -> tuple[dict, str]:
         """The worst-case bus load of one cycle at ``bitrate``, and its printout."""
         raise NotImplementedError
 
-    def check_bus_load(self, bitrate: int, period_s: float) -> None:
+    def check_bus_load(self, bitrate: int, period_s: float, commands: str = "volts") -> None:
         """ValueError in one line (with the shortest period that fits) if the layout does not fit."""
         from hilservo.bus.busload import check_fits
 
-        check_fits(self.cycle_load(bitrate, period_s)[0], f"the {self.label} layout")
+        what = f"the {self.label} layout" + (f" for {commands} commands" if commands != "volts" else "")
+        check_fits(self.cycle_load(bitrate, period_s, commands)[0], what)
 
     def state_command(self, bus, which: str) -> bool:
         """``estop``, ``reset`` or ``disable`` from any terminal; True once the drive confirmed it."""
@@ -94,12 +102,13 @@ class DbcProfile(Profile):
     link_class: ClassVar[tuple[str, str]] = ("hilservo.loop.dbc_link", "DbcLink")
     node_class: ClassVar[tuple[str, str]] = ("firmware_sim.node", "DriveNode")
 
-    def link(self, bus, enc_timeout_s: float, spin: bool, period_s: float = 0.0004):
+    def link(self, bus, enc_timeout_s: float, spin: bool, period_s: float = 0.0004, commands: str = "volts"):
         from hilservo.bus.protocol import default_protocol
 
+        self.check_commands(commands)
         return _load(self.link_class)(bus, default_protocol(), enc_timeout_s, spin=spin)
 
-    def cycle_load(self, bitrate: int, period_s: float = 0.0004) -> tuple[dict, str]:
+    def cycle_load(self, bitrate: int, period_s: float = 0.0004, commands: str = "volts") -> tuple[dict, str]:
         from hilservo.bus import busload
         from hilservo.bus.protocol import default_protocol
 
@@ -120,9 +129,17 @@ class Cia402Profile(Profile):
     link_class: ClassVar[tuple[str, str]] = ("hilservo.cia402.link", "Cia402Link")
     node_class: ClassVar[tuple[str, str]] = ("firmware_sim.cia402_node", "Cia402Node")
 
-    def link(self, bus, enc_timeout_s: float, spin: bool, period_s: float = 0.0004):
+    def link(self, bus, enc_timeout_s: float, spin: bool, period_s: float = 0.0004, commands: str = "volts"):
+        self.check_commands(commands)
         return _load(self.link_class)(bus, self.node_id, enc_timeout_s, spin, self.volts_at_rated,
-                                      nodes=self.nodes, period_s=period_s)
+                                      nodes=self.nodes, period_s=period_s, commands=commands)
+
+    def check_commands(self, commands: str) -> None:
+        if commands == "position" and not self.nodes:
+            raise ValueError("csp over the dual-axis node: its TPDO1 has no room for the torques it would "
+                             "report; use one node per axis (--nodes X,Y)")
+        if commands not in ("volts", "position"):
+            super().check_commands(commands)
 
     master_view: ClassVar[bool] = True  # NMT, both axes' states, the last EMCY
 
@@ -151,10 +168,10 @@ class Cia402Profile(Profile):
         where = {"nodes": list(self.nodes)} if self.nodes else {"node_id": self.node_id}
         return {"name": self.name, **where, "volts_at_rated_torque": self.volts_at_rated}
 
-    def cycle_load(self, bitrate: int, period_s: float = 0.0004) -> tuple[dict, str]:
+    def cycle_load(self, bitrate: int, period_s: float = 0.0004, commands: str = "volts") -> tuple[dict, str]:
         from hilservo.cia402 import busload
 
-        load = busload.cycle_load(bitrate, period_s, self.nodes)
+        load = busload.cycle_load(bitrate, period_s, self.nodes, commands == "position")
         return load, busload.format_load(load)
 
     def state_command(self, bus, which: str) -> bool:

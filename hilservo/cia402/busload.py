@@ -11,15 +11,19 @@ CHOSEN = (("SYNC + counter (0x1019)", o.SYNC_ID, 1), ("TPDO1 2 x position (INTEG
           ("RPDO1 2 x target torque (INTEGER16)", o.RPDO1 + 1, 4))
 
 
-def chosen(nodes: tuple[int, ...] = ()) -> tuple:
+def chosen(nodes: tuple[int, ...] = (), csp: bool = False) -> tuple:
     """The cyclic frames of the layout hilservo's master writes: the dual-axis node's, or one TPDO1 and one
-    RPDO1 per single-axis node."""
+    RPDO1 per single-axis node (in CSP: position + torque actual, and the target position)."""
     if not nodes:
         return CHOSEN
     frames: list[tuple[str, int, int]] = [CHOSEN[0]]
     for axis, n in zip("xy", nodes):
-        frames += [(f"TPDO1 node {n} ({axis}) position (INTEGER32)", o.TPDO1 + n, 4),
-                   (f"RPDO1 node {n} ({axis}) target torque (INTEGER16)", o.RPDO1 + n, 2)]
+        if csp:
+            frames += [(f"TPDO1 node {n} ({axis}) position, torque actual", o.TPDO1 + n, 6),
+                       (f"RPDO1 node {n} ({axis}) target position (INTEGER32)", o.RPDO1 + n, 4)]
+        else:
+            frames += [(f"TPDO1 node {n} ({axis}) position (INTEGER32)", o.TPDO1 + n, 4),
+                       (f"RPDO1 node {n} ({axis}) target torque (INTEGER16)", o.RPDO1 + n, 2)]
     return tuple(frames)
 
 ALTERNATIVES = {
@@ -29,10 +33,11 @@ ALTERNATIVES = {
 }
 
 
-def cycle_load(bitrate: int = 1_000_000, period_s: float = PERIOD_S, nodes: tuple[int, ...] = ()) -> dict:
+def cycle_load(bitrate: int = 1_000_000, period_s: float = PERIOD_S, nodes: tuple[int, ...] = (),
+               csp: bool = False) -> dict:
     capacity = bitrate * period_s
     frames: list[dict] = [{"name": n, "frame_id": fid, "dlc": dlc, "bits": worst_case_bits(dlc), "per_cycle": 1.0}
-                          for n, fid, dlc in chosen(nodes)]
+                          for n, fid, dlc in chosen(nodes, csp)]
     cyclic = sum(f["bits"] for f in frames)
     count = max(len(nodes), 1)
     heartbeat = count * worst_case_bits(1) * period_s / (o.HEARTBEAT_MS * 1e-3)

@@ -58,14 +58,19 @@ class Node402:
     def offsets(self) -> list[int]:
         return [o.AXIS_OFFSET * k for k in range(len(self.axes))]
 
-    def plan(self) -> tuple:
+    def plan(self, mode: int = o.MODE_CST) -> tuple:
         """The layout this master writes: TPDO1 positions on every SYNC, TPDO2 statuswords on change,
-        RPDO1 torques, RPDO2 controlwords (the EDS defaults)."""
+        RPDO1 torques, RPDO2 controlwords (the EDS defaults). In CSP, RPDO1 carries target positions and
+        TPDO1 the torque actual value beside each position."""
         offs = self.offsets()
-        return (([o.POSITION_ACTUAL + a for a in offs], 1, 0, 0), ([o.STATUSWORD + a for a in offs], 255, 10, 100),
-                ([o.TARGET_TORQUE + a for a in offs], 255, 0, 0), ([o.CONTROLWORD + a for a in offs], 255, 0, 0))
+        tpdo1 = [i + a for a in offs for i in ((o.POSITION_ACTUAL, o.TORQUE_ACTUAL) if mode == o.MODE_CSP
+                                               else (o.POSITION_ACTUAL,))]
+        target = o.TARGET_POSITION if mode == o.MODE_CSP else o.TARGET_TORQUE
+        return ((tpdo1, 1, 0, 0), ([o.STATUSWORD + a for a in offs], 255, 10, 100),
+                ([target + a for a in offs], 255, 0, 0), ([o.CONTROLWORD + a for a in offs], 255, 0, 0))
 
-    def build(self, cob_ids: tuple[int, int, int, int], entries: list[list[int]], signed) -> None:
+    def build(self, cob_ids: tuple[int, int, int, int], entries: list[list[int]], signed,
+              mode: int = o.MODE_CST) -> None:
         """The cyclic codecs from the saved maps (TPDO1, TPDO2, RPDO1, RPDO2)."""
         self.tpdo1, self.tpdo2, self.rpdo1, self.rpdo2 = (codec.build(c, e, signed)
                                                           for c, e in zip(cob_ids, entries))
@@ -77,9 +82,12 @@ class Node402:
         self.pos_at = [self.tpdo1.index_of(o.POSITION_ACTUAL + a) for a in offs]
         self.status_at = [self.tpdo2.index_of(o.STATUSWORD + a) for a in offs]
         self.cw_at = [self.rpdo2.index_of(o.CONTROLWORD + a) for a in offs]
-        self.torque_at = [self.rpdo1.index_of(o.TARGET_TORQUE + a) for a in offs]
+        target = o.TARGET_POSITION if mode == o.MODE_CSP else o.TARGET_TORQUE
+        self.torque_at = [self.rpdo1.index_of(target + a) for a in offs]  # CSP: the target positions
+        self.report_at = [self.tpdo1.index_of(o.TORQUE_ACTUAL + a) for a in offs] if mode == o.MODE_CSP else []
         self.torques = [0] * len(self.torque_at)
         self.words = [0] * len(self.cw_at)
+        self.values: tuple = (0,) * len(self.tpdo1.objects)  # the latest TPDO1
 
     def take(self, msg: can.Message, sent_at: float, counters: dict) -> None:
         """A TPDO1 of this node after the SYNC sent at ``sent_at``. TPDO1 has no cycle counter: the node
@@ -99,11 +107,12 @@ class Node402:
             self.candidate = values
             return
         self.unanswered = 0
-        self.reply = values
+        self.reply = self.values = values
 
     def settle(self) -> None:
         if self.reply is None and self.candidate is not None:  # no second reply came: it was ours
             self.reply, self.unanswered = self.candidate, 0
+            self.values = self.reply
 
     def states(self) -> list[str]:
         return [o.state_of(sw) for sw in self.statuswords]
@@ -112,8 +121,12 @@ class Node402:
 class Cia402Link(Link):
     def __init__(self, bus: can.BusABC, node_id: int = o.DEFAULT_NODE_ID, enc_timeout_s: float = 0.0003,
                  spin: bool = False, volts_at_rated: float = o.DEFAULT_VOLTS_AT_RATED, eds: str | None = None,
-                 nodes: tuple[int, ...] = (), period_s: float = PERIOD_S):
+                 nodes: tuple[int, ...] = (), period_s: float = PERIOD_S, commands: str = "volts"):
+        """``commands``: "volts" (cyclic synchronous torque) or "position" (cyclic synchronous position: the
+        drive's own loop, the commands are target positions in counts from the start)."""
         self.bus = bus
+        self.mode = o.MODE_CSP if commands == "position" else o.MODE_CST
+        self.origin: tuple[int, int] | None = None
         self.enc_timeout, self.spin = enc_timeout_s, spin
         self.volts_at_rated = volts_at_rated
         self.period_us = round(period_s * 1e6)
@@ -185,8 +198,9 @@ class Cia402Link(Link):
             raise DriveFault(f"node {nid}: device type 0x{device_type:08X} is not a CiA 402 drive (0x1000)")
         for k, off in enumerate(n.offsets()):
             modes = node.sdo[o.SUPPORTED_DRIVE_MODES + off].raw
-            if not modes & o.SUPPORTED_MODES:
-                raise DriveFault(f"node {nid} axis {k + 1}: no cyclic synchronous torque in 0x6502 "
+            if not modes & o.MODE_BITS[self.mode]:
+                name = "position" if self.mode == o.MODE_CSP else "torque"
+                raise DriveFault(f"node {nid} axis {k + 1}: no cyclic synchronous {name} in 0x6502 "
                                  f"(0x{modes:08X})")
         try:
             node.sdo[0x1006].raw = self.period_us
@@ -194,7 +208,7 @@ class Cia402Link(Link):
             raise DriveFault(f"node {nid}: refuses the cycle period {self.period_us} us (0x1006): {exc}") from None
         node.sdo[0x1019].raw = o.SYNC_OVERFLOW
         for off in n.offsets():
-            node.sdo[o.MODES + off].raw = o.MODE_CST
+            node.sdo[o.MODES + off].raw = self.mode
         self._layout(n)
         node.nmt.state = "OPERATIONAL"
         self.nmt_state = "OPERATIONAL"
@@ -206,7 +220,7 @@ class Cia402Link(Link):
         node.tpdo.read(from_od=False)
         node.rpdo.read(from_od=False)
         pdos = (node.tpdo[1], node.tpdo[2], node.rpdo[1], node.rpdo[2])
-        for pdo, (indices, trans, inhibit, event_ms) in zip(pdos, n.plan()):
+        for pdo, (indices, trans, inhibit, event_ms) in zip(pdos, n.plan(self.mode)):
             pdo.clear()
             for index in indices:
                 pdo.add_variable(index)
@@ -220,7 +234,7 @@ class Cia402Link(Link):
         node.rpdo.save()
         n.build(tuple(p.cob_id for p in pdos),
                 [[codec.entry(v.index, len(v.od), v.subindex) for v in p.map] for p in pdos],
-                codec.signed_in(node.object_dictionary))
+                codec.signed_in(node.object_dictionary), self.mode)
 
     def _index(self) -> None:
         """Where each table axis's position comes from, and the IDs this link sends and expects."""
@@ -351,6 +365,8 @@ class Cia402Link(Link):
         (nx, ax), (ny, ay) = self._x, self._y
         if nx.reply is None or ny.reply is None:
             return None
+        if self.origin is None:
+            self.origin = nx.reply[ax], ny.reply[ay]
         return nx.reply[ax], ny.reply[ay]
 
     def _take(self, msg: can.Message):
@@ -365,7 +381,10 @@ class Cia402Link(Link):
 
     def command(self, counter: int, ux: float, uy: float):
         """Target torques in per mille of rated (1 per mille = 10 mV at the default scale); the returned
-        values are the volts the drive applies."""
+        values are the volts the drive applies. In CSP: target positions (counts from the start); the
+        returned values are the torques the drive reported in its latest TPDO1."""
+        if self.mode == o.MODE_CSP:
+            return self._targets(int(ux), int(uy))
         if not (-DAC_LIMIT_V <= ux <= DAC_LIMIT_V and -DAC_LIMIT_V <= uy <= DAC_LIMIT_V):
             self.counters["clamped_commands"] += 1
         tx = o.volts_to_per_mille(ux, self.volts_at_rated)
@@ -379,6 +398,20 @@ class Cia402Link(Link):
         except (can.CanError, OSError) as exc:
             raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
         return o.per_mille_to_volts(tx, self.volts_at_rated), o.per_mille_to_volts(ty, self.volts_at_rated)
+
+    def _targets(self, x: int, y: int):
+        origin = self.origin or (0, 0)
+        reported = [0.0, 0.0]
+        try:
+            for n in self.nodes:
+                for axis, at, rep in zip(n.axes, n.torque_at, n.report_at):
+                    n.torques[at] = origin[axis] + (y if axis else x)
+                    reported[axis] = o.per_mille_to_volts(n.values[rep], self.volts_at_rated)
+                n.rpdo1.codec.pack_into(n.rpdo1_msg.data, 0, *n.torques)
+                self.bus.send(n.rpdo1_msg)
+        except (can.CanError, OSError) as exc:
+            raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
+        return reported[0], reported[1]
 
     # -- session ---------------------------------------------------------------------------------------
     def send_command(self, command: int) -> None:

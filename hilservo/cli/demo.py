@@ -34,7 +34,7 @@ def cmd_demo(args) -> int:
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
     traj, profile = trajectory_of(args), profile_of(args)
-    check_bus_load(profile, args)
+    check_bus_load(profile, args, cfg)
     out = out_dir(args)
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
     t = time.monotonic()

@@ -33,7 +33,7 @@ def cmd_run(args) -> int:
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
     traj, inject, profile = trajectory_of(args), inject_of(args), profile_of(args)
-    check_bus_load(profile, args)
+    check_bus_load(profile, args, cfg)
     out = out_dir(args)
     out.mkdir(parents=True, exist_ok=True)
     print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)

@@ -64,12 +64,17 @@ def period_of(args) -> float:
     return period_ms * 1e-3
 
 
-def check_bus_load(profile, args) -> None:
-    """The profile's frames must fit the period at the bus's bit rate: else one line, exit 2."""
+def check_bus_load(profile, args, cfg: ControllerConfig) -> None:
+    """The profile must carry the laws' commands, and its frames fit the period at the bus's bit rate:
+    else one line, exit 2."""
+    from hilservo.rig.experiment import build_controller, paper_circle
+
     if not 10_000 <= args.bitrate <= 1_000_000:
         raise UsageError(f"--bitrate {args.bitrate}: classic CAN runs at 10 kbit/s to 1 Mbit/s")
+    commands = build_controller(cfg, paper_circle()).commands
     try:
-        profile.check_bus_load(args.bitrate, period_of(args))
+        profile.check_commands(commands)
+        profile.check_bus_load(args.bitrate, period_of(args), commands)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 

@@ -228,4 +228,12 @@ def arc(ctx: LawContext):
                           eps=p.get("eps", 1.0))
 
 
-BUILTIN = {"pd": pd, "dob": dob, "arc": arc}
+@_builtin
+def csp(ctx: LawContext):
+    """The drive's own loop in cyclic synchronous position: the path's next point each cycle (CiA 402)."""
+    from hilservo.controllers.drive_loop import DrivePositionAxis
+
+    return DrivePositionAxis(ctx.desired_pos, ctx.desired_vel, ctx.period_s)
+
+
+BUILTIN = {"pd": pd, "dob": dob, "arc": arc, "csp": csp}

@@ -12,11 +12,19 @@ from hilservo.loop.link import DriveFault, Link
 class DirectLink(Link):
     """The drive model called in-process at lockstep times k*T (no bus, no wall clock)."""
 
-    def __init__(self, drive, protocol: Protocol, period_s: float, command_delay_s: float, quantise=None):
+    def __init__(self, drive, protocol: Protocol, period_s: float, command_delay_s: float, quantise=None,
+                 servo_loops=None):
         """``quantise(ux, uy) -> (ux, uy)``: another profile's command resolution (CiA 402: 1 per mille of
-        rated torque) instead of the DBC's 16-bit DAC."""
+        rated torque) instead of the DBC's 16-bit DAC. ``servo_loops``: the drive's own position loops
+        (CiA 402 CSP, ``firmware_sim.servo_loop``): the commands are then target positions (counts from the
+        start) for the next SYNC, and what comes back is the torque the drive reported at this one, as the
+        device's TPDO1 does."""
         self.drive, self.p = drive, protocol
         self.quantise = quantise
+        self.servo = servo_loops
+        self.targets: list[int] | None = None
+        self.origin = (0, 0)
+        self.reported = (0.0, 0.0)
         self.period, self.delay = period_s, command_delay_s
         self.buf = bytearray(protocol.dac.length)
         self.k = 0
@@ -33,9 +41,29 @@ class DirectLink(Link):
         self.k += 1
         if self.drive.state == FAULT:
             raise DriveFault(f"drive fault: {self.p.reason_name(self.drive.reason)}")
-        return self.drive.on_sync(counter, self.t)
+        counts = self.drive.on_sync(counter, self.t)
+        if self.servo is not None:
+            self._servo_cycle(counter, counts)
+        return counts
+
+    def _servo_cycle(self, counter: int, counts: tuple[int, int]) -> None:
+        """The drive's loops at this SYNC, on the targets of the last cycle (the device's order: the torque
+        it reports is the one in effect before this SYNC's command)."""
+        ux, uy = self.drive.u
+        self.reported = self.quantise(ux, uy) if self.quantise is not None else (ux, uy)
+        if self.targets is None:
+            self.origin = counts
+            self.targets = list(counts)
+            for loop, c in zip(self.servo, counts):
+                loop.reset(c)
+        u = [loop.position_step(c, t) for loop, c, t in zip(self.servo, counts, self.targets)]
+        self.drive.on_dac(counter, u[0], u[1], self.t + self.delay, self.delay)
 
     def command(self, counter: int, ux: float, uy: float):
+        if self.servo is not None:  # target positions (counts from the start) for the next SYNC
+            assert self.targets is not None
+            self.targets[0], self.targets[1] = self.origin[0] + int(ux), self.origin[1] + int(uy)
+            return self.reported
         if not (-DAC_LIMIT_V <= ux <= DAC_LIMIT_V and -DAC_LIMIT_V <= uy <= DAC_LIMIT_V):
             self.counters["clamped_commands"] = self.counters.get("clamped_commands", 0) + 1
         if self.quantise is not None:

@@ -117,8 +117,13 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
         out.mkdir(parents=True, exist_ok=True)
     log = SignalLog(traj.cycles, out / "signals.npy" if out else None)
     drive = Drive(scenario)
+    servo = None
+    if ctl.commands == "position":  # the drive's own loops (CSP), as the emulated CiA 402 device runs them
+        from firmware_sim.servo_loop import ServoGains, ServoLoop
+
+        servo = [ServoLoop(ServoGains(), r, traj.period_s) for r in scenario.encoder_resolution_m]
     link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
-                      profile.quantiser())
+                      profile.quantiser(), servo)
     t1 = time.perf_counter()
     result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c)
     t2 = time.perf_counter()
@@ -156,7 +161,8 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     rt_report = {}
     try:
         wall = pacing.on_wall_clock  # scheduled on the wall clock, with the real-time settings
-        link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if wall else ENC_TIMEOUT_LOCKSTEP_S, wall, traj.period_s)
+        link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if wall else ENC_TIMEOUT_LOCKSTEP_S, wall, traj.period_s,
+                            ctl.commands)
         clock = cycle_clock(pacing, traj.period_s)
         with scheduling.IdlePoller(wall and idle_poll, None if cpu is None else [cpu]) as poller:
             if wall:
