@@ -102,11 +102,12 @@ def test_the_shipped_inspection_dbc_is_generated_from_the_eds():
 
 def test_the_shipped_two_node_dbc_is_generated_from_the_axis_eds():
     path = dbcgen_path().with_name(dbcgen.AXES_DBC_NAME)
-    assert path.read_bytes() == dbcgen.render(nodes=dbcgen.DEFAULT_NODES).encode()
+    assert path.read_bytes() == dbcgen.render(nodes=dbcgen.DEFAULT_NODES, sync_counter=False).encode()
     db = cantools.database.load_file(str(path))
     assert db.get_message_by_name("TPDO1_X").frame_id == 0x181 and db.get_message_by_name("TPDO1_Y").frame_id == 0x182
     assert db.decode_message(0x182, (-9).to_bytes(4, "little", signed=True)) == {"Position_actual_value": -9}
     assert db.get_message_by_name("EMCY_Y").frame_id == 0x82 and db.get_message_by_name("RPDO1_X").length == 2
+    assert db.get_message_by_name("SYNC").length == 0  # a master that leaves 0x1019 at its default
 
 
 def test_busload_of_the_cia402_layout():

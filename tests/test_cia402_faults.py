@@ -30,3 +30,19 @@ def test_estop_is_a_quick_stop_that_ends_the_run(local_bus, tmp_path):
     assert r["commands_applied_after"] == 0 and r["truth_last_u_v"] == (0.0, 0.0)
     assert r["controller_exit_code"] == 1 and "left Operation enabled" in r["controller_message"]
     assert r["device"]["axes"] == ["SWITCH_ON_DISABLED"] * 2
+
+
+@pytest.mark.slow
+def test_a_master_heartbeat_that_stops_faults_the_drive_with_emcy_8130(local_bus, tmp_path):
+    r = faults_cia402.heartbeat_lost(local_bus, tmp_path)
+    assert r["enabled_before"] == ["OPERATION_ENABLED"] * 2
+    assert r["emcy_code"] == "0x8130" and r["status_after"] == ["FAULT", "FAULT"] and r["error_code"] == "0x8130"
+    assert r["bus_last_heartbeat_to_emcy_ms"] >= r["consumer_ms"]  # not before the consumer time
+    assert r["syncs_after_the_last_heartbeat"] > 0  # SYNC went on: the heartbeat alone tripped it
+
+
+@pytest.mark.slow
+def test_a_sync_with_a_counter_while_0x1019_is_0_is_one_emcy_8240_and_no_tpdo(local_bus, tmp_path):
+    r = faults_cia402.wrong_sync(local_bus, tmp_path)
+    assert r["emcy_8240"] == 1 and r["counted"] == r["wrong_syncs"]
+    assert r["tpdo1_before_the_right_sync"] == 0 and r["tpdo1_after_it"] > 0

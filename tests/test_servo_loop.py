@@ -17,11 +17,11 @@ from hilservo.cia402.eds import eds_path
 T = 0.001
 
 
-def _run(targets, mode="position", gains=ServoGains()):
+def _run(targets, mode="position", gains=None):
     sc = dataclasses.replace(default_scenario(), period_s=T)
     d = Drive(sc, counter_modulo=240)
     d.on_command(CMD_ENABLE, 0.0)
-    loop = ServoLoop(gains, sc.encoder_resolution_m[0], T)
+    loop = ServoLoop(gains or ServoGains(), sc.encoder_resolution_m[0], T)
     counts, commands = [], []
     for k, target in enumerate(targets):
         cx, _ = d.on_sync(k % 240, k * T)

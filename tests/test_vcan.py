@@ -199,3 +199,117 @@ def test_a_cia402_run_over_vcan0_decodes_with_the_generated_dbc(tmp_path):
     frames = parse_candump(log)
     assert sum(1 for fid, _ in frames if fid == 0x080) == cycles  # one SYNC, with its counter, per cycle
     assert all(len(d) == 1 and 1 <= d[0] <= 240 for fid, d in frames if fid == 0x080)
+
+
+def _candump(tmp_path):
+    if shutil.which("candump") is None:
+        pytest.skip("candump (can-utils) not installed")
+    dump_dir = tmp_path / "candump"
+    dump_dir.mkdir()
+    proc = subprocess.Popen(["candump", "-l", "vcan0"], cwd=dump_dir)
+    time.sleep(0.5)
+    return proc, dump_dir
+
+
+def _decoded(dump_dir, dbc):
+    (log,) = dump_dir.glob("candump-*.log")
+    out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(dbc)],
+                         stdin=open(log), capture_output=True, text=True, check=True)
+    return log, out.stdout.splitlines()
+
+
+def test_two_single_axis_nodes_at_1_ms_over_vcan0(tmp_path):
+    """hilservo's master over two single-axis nodes (--nodes 1,2) at 1 ms, the frames decoded by the
+    generated two-node DBC with no unknown frame; the run is its direct twin."""
+    from hilservo.bus.profiles import Profile
+    from hilservo.cia402 import dbcgen
+    from hilservo.motion.trajectory import circle
+
+    candump, dump_dir = _candump(tmp_path)
+    profile = Profile.parse("cia402", nodes=(1, 2))
+    traj = circle(0.001, 0.002, ramp_s=0.05, dwell_s=0.02)
+    drive = None
+    try:
+        drive = start_drive(VCAN, None, Pacing.LOCKSTEP, None, None, profile.drive_args() + ["--period-ms", "1"])
+        s = run_on_bus(VCAN, ControllerConfig(), Pacing.LOCKSTEP, tmp_path / "run", traj, profile=profile)
+    finally:
+        if drive is not None:
+            drive.stop()
+        time.sleep(0.5)
+        candump.terminate()
+        candump.wait(10)
+    assert s["completed"] and s["stable"], s["stop_reason"]
+    assert s["axes"] == run_direct(ControllerConfig(), traj=traj, profile=profile)["axes"]
+    dbc = tmp_path / "two_nodes_sync_counter.dbc"  # hilservo's master sends the SYNC counter
+    assert dbcgen.main(["--nodes", "1,2", "--sync-counter", "--out", str(dbc)]) == 0
+    log, lines = _decoded(dump_dir, dbc)
+    assert not [ln for ln in lines if "Unknown frame id" in ln or "Wrong data size" in ln]
+    for name in ("TPDO1_X(", "TPDO1_Y(", "RPDO1_X(", "RPDO1_Y(", "HEARTBEAT_X(", "HEARTBEAT_Y(", "SYNC("):
+        assert any(name in ln for ln in lines), name
+    frames = parse_candump(log)
+    cycles = s["timing"]["cycles"]
+    assert sum(1 for fid, _ in frames if fid == 0x181) == sum(1 for fid, _ in frames if fid == 0x182) >= cycles
+
+
+def test_canopen_basenode402_masters_on_vcan0(tmp_path):
+    """The canopen library's BaseNode402, one per node, in CST on vcan0 (SocketCAN: a master does not hear
+    its own frames, so no echo to drop), on the EDS's default PDOs (TPDO1 position, TPDO2 statusword,
+    RPDO1 target torque, RPDO2 controlword; remapping is tested on the UDP bus): the state walk, an empty
+    SYNC from network.sync.start(), torque on x moves x, and the shipped two-node DBC decodes every frame.
+    The device's clock is lockstep (the VM is slow), so the library's SYNC period is the VM's pace, not
+    the plant's."""
+    import canopen
+
+    from hilservo.cia402 import dbcgen
+    from hilservo.cia402.eds import eds_path
+
+    candump, dump_dir = _candump(tmp_path)
+    drive = start_drive(VCAN, None, Pacing.LOCKSTEP, None, None, ["--profile", "cia402", "--nodes", "1,2"])
+    network = canopen.Network()
+    network.connect(interface="socketcan", channel="vcan0")
+    try:
+        nodes = []
+        for nid in (1, 2):
+            node = canopen.BaseNode402(nid, str(eds_path(1)))
+            network.add_node(node)
+            node.sdo.RESPONSE_TIMEOUT = 5.0
+            for name in ("TIMEOUT_SWITCH_OP_MODE", "TIMEOUT_SWITCH_STATE_FINAL", "TIMEOUT_SWITCH_STATE_SINGLE",
+                         "TIMEOUT_CHECK_TPDO"):
+                setattr(node, name, 10.0)  # the VM emulates its CPU
+            node.nmt.state = "PRE-OPERATIONAL"
+            node.sdo[0x1006].raw = 1000
+            node.setup_402_state_machine()  # the EDS's default PDOs, read from the device
+            nodes.append(node)
+        network.sync.start(0.01)
+        for node in nodes:
+            node.nmt.state = "OPERATIONAL"
+        time.sleep(0.5)
+        for node in nodes:
+            node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+            node.state = "OPERATION ENABLED"
+            assert node.state == "OPERATION ENABLED"
+        x, y = nodes
+        x.tpdo[1].wait_for_reception(5)
+        x0 = x.tpdo[1]["Position actual value"].raw
+        x.rpdo[1]["Target torque"].raw = 300
+        for node in nodes:
+            node.rpdo[1].start(0.01)
+        end = time.time() + 60
+        while x.tpdo[1]["Position actual value"].raw - x0 < 500 and time.time() < end:
+            time.sleep(0.05)
+        assert x.tpdo[1]["Position actual value"].raw - x0 >= 500
+        assert abs(y.tpdo[1]["Position actual value"].raw) < 50
+        for node in nodes:
+            node.rpdo[1].stop()
+            node.state = "SWITCH ON DISABLED"
+        network.sync.stop()
+    finally:
+        network.disconnect()
+        code, _, err = drive.stop()
+        time.sleep(0.5)
+        candump.terminate()
+        candump.wait(10)
+    assert "Traceback" not in err
+    _, lines = _decoded(dump_dir, eds_path().with_name(dbcgen.AXES_DBC_NAME))  # as shipped: the empty SYNC
+    assert not [ln for ln in lines if "Unknown frame id" in ln or "Wrong data size" in ln]
+    assert any("SYNC(" in ln for ln in lines) and any("TPDO1_X(" in ln for ln in lines)

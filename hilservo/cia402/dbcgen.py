@@ -1,8 +1,15 @@
 """The inspection DBC of a CiA 402 run, generated from the EDS's PDO mapping: ``candump -l`` of a run
 decodes with ``cantools decode dbc/hilservo_cia402.dbc`` (every frame: NMT, SYNC, EMCY, the four PDOs,
-SDO headers, heartbeat). ``python -m hilservo.cia402.dbcgen [NODE_ID | X,Y]`` rewrites the shipped files:
-the dual-axis node 1 (``hilservo_cia402.dbc``) and two single-axis nodes 1,2 (``hilservo_cia402_axes.dbc``,
-each node's frames suffixed ``_X`` and ``_Y``); a test checks those files are this module's output.
+SDO headers, heartbeat). ``python -m hilservo.cia402.dbcgen`` rewrites the shipped files, and a test checks
+they are this module's output:
+
+- ``hilservo_cia402.dbc``: the dual-axis node 1, SYNC with its counter (0x1019 = 240, as hilservo's master
+  writes it);
+- ``hilservo_cia402_axes.dbc``: two single-axis nodes 1,2 (each node's frames suffixed ``_X``, ``_Y``) with
+  the empty SYNC of a master that leaves 0x1019 at its default 0 (canopen's ``network.sync.start()``).
+
+``python -m hilservo.cia402.dbcgen --nodes 1,2 --sync-counter --out FILE`` writes any other variant (for
+hilservo's own two-node runs: the SYNC with its counter).
 """
 
 from __future__ import annotations
@@ -81,15 +88,23 @@ def _node_messages(od, n: int, suffix: str) -> list[Message]:
     ]
 
 
-def build(node_id: int = o.DEFAULT_NODE_ID, nodes: tuple[int, ...] = ()) -> cantools.database.Database:
+def _sync(counter: bool) -> Message:
+    if counter:
+        return Message(o.SYNC_ID, "SYNC", 1, [_sig("counter", 0, 8, comment="SYNC counter 1..240 (0x1019 = 240)",
+                                                  receivers=("Drive",))],
+                       senders=["Controller"], comment="SYNC with its counter, every cycle period (0x1006)")
+    return Message(o.SYNC_ID, "SYNC", 0, [], senders=["Controller"],
+                   comment="SYNC without counter (0x1019 = 0, the CiA 301 default), every cycle period (0x1006)")
+
+
+def build(node_id: int = o.DEFAULT_NODE_ID, nodes: tuple[int, ...] = (),
+          sync_counter: bool = True) -> cantools.database.Database:
     """The dual-axis node ``node_id``, or the single-axis nodes ``nodes`` (x, y)."""
     messages = [
         Message(o.NMT, "NMT", 2, [_sig("command", 0, 8, choices=NMT_COMMANDS, receivers=("Drive",)),
                                   _sig("node_id", 8, 8, receivers=("Drive",))], senders=["Controller"],
                 comment="NMT module control (node_id 0: all nodes)"),
-        Message(o.SYNC_ID, "SYNC", 1, [_sig("counter", 0, 8, comment="SYNC counter 1..240 (0x1019 = 240, as "
-                                            "hilservo writes it; 0x1019 = 0: an empty SYNC)", receivers=("Drive",))],
-                senders=["Controller"], comment="SYNC, every cycle period (0x1006)"),
+        _sync(sync_counter),
     ]
     if nodes:
         od = canopen.import_od(str(eds_path(1)), node_id=nodes[0])
@@ -101,19 +116,33 @@ def build(node_id: int = o.DEFAULT_NODE_ID, nodes: tuple[int, ...] = ()) -> cant
     return cantools.database.Database(messages, [Node("Controller"), Node("Drive")])
 
 
-def render(node_id: int = o.DEFAULT_NODE_ID, nodes: tuple[int, ...] = ()) -> str:
-    return build(node_id, nodes).as_dbc_string()
+def render(node_id: int = o.DEFAULT_NODE_ID, nodes: tuple[int, ...] = (), sync_counter: bool = True) -> str:
+    return build(node_id, nodes, sync_counter).as_dbc_string()
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
     folder = Path(__file__).resolve().parents[2] / "dbc"
-    if len(sys.argv) > 1:
-        arg = sys.argv[1]
-        nodes = tuple(int(n) for n in arg.split(",")) if "," in arg else ()
-        name = f"hilservo_cia402_nodes{'_'.join(map(str, nodes))}.dbc" if nodes else f"hilservo_cia402_node{arg}.dbc"
-        targets = [(folder / name, render(int(arg) if not nodes else 1, nodes))]
+    ap = argparse.ArgumentParser(prog="python -m hilservo.cia402.dbcgen", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--node-id", type=int, help="the dual-axis node")
+    ap.add_argument("--nodes", help="two single-axis nodes X,Y")
+    ap.add_argument("--sync-counter", action=argparse.BooleanOptionalAction, default=None,
+                    help="the SYNC with its counter (default: with it for the dual-axis node, without for nodes)")
+    ap.add_argument("--out", help="the file to write (default, with --node-id or --nodes: standard output; "
+                                  "without any option: the shipped files under dbc/)")
+    args = ap.parse_args(argv)
+    if args.node_id is None and args.nodes is None and args.out is None:
+        targets = [(folder / DBC_NAME, render()), (folder / AXES_DBC_NAME, render(nodes=DEFAULT_NODES,
+                                                                                 sync_counter=False))]
     else:
-        targets = [(folder / DBC_NAME, render()), (folder / AXES_DBC_NAME, render(nodes=DEFAULT_NODES))]
+        nodes = tuple(int(n) for n in args.nodes.split(",")) if args.nodes else ()
+        counter = args.sync_counter if args.sync_counter is not None else not nodes
+        text = render(args.node_id or o.DEFAULT_NODE_ID, nodes, counter)
+        if not args.out:
+            sys.stdout.write(text)
+            return 0
+        targets = [(Path(args.out), text)]
     for target, text in targets:
         target.write_text(text)
         print(f"wrote {target}")

@@ -7,13 +7,18 @@ own report, as ``hilservo.verify.faults`` does for the DBC profile:
 - ``sync_lost``: the master stays on the bus but its SYNC and RPDOs stop: the same watchdog; then a fault
   reset (controlword bit 7) back to Switch on disabled, and the EMCY "error reset" (code 0);
 - ``quick_stop``: ``hilservo estop --profile cia402`` (quick stop controlwords) from a third process while
-  the table moves: Quick stop active, outputs zero, the controller stops.
+  the table moves: Quick stop active, outputs zero, the controller stops;
+- ``heartbeat_lost``: a ``canopen`` master whose SYNC and RPDOs go on but whose heartbeat (consumed by
+  the drive, 0x1016) stops: EMCY 0x8130 and the fault bit after the consumer time;
+- ``wrong_sync``: SYNCs with a counter while 0x1019 = 0 (its default): no TPDO, one EMCY 0x8240 for the
+  run of them (each counted); the right SYNC brings the TPDOs back.
 """
 
 from __future__ import annotations
 
 import signal
 import struct
+import threading
 import time
 from pathlib import Path
 
@@ -148,6 +153,106 @@ def quick_stop(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, after_s: f
             "commands_applied_after": applied_after, "controller_exit_code": ctl.returncode,
             "controller_message": _headline(stdout), "device": _device(report),
             "truth_last_u_v": (truth["x_u_v"][-1], truth["y_u_v"][-1]) if truth else None}
+
+
+MASTER_ID = 0x7F
+CONSUMER_MS = 100
+
+
+def _canopen_master(spec: BusSpec):
+    """A ``canopen`` master of the dual-axis node: the EDS's default PDOs, 0x1019 left at 0."""
+    import canopen
+
+    from hilservo.cia402.eds import eds_path
+
+    network = canopen.Network()
+    network.connect(interface=spec.interface, channel=spec.channel, **spec.options)
+    node = network.add_node(N, str(eds_path()))
+    node.sdo.RESPONSE_TIMEOUT = 2.0
+    node.sdo[0x1006].raw = 1000  # its SYNC comes every 1 ms
+    node.tpdo.read(from_od=True)
+    node.rpdo.read(from_od=True)
+    return network, node
+
+
+def _walk_up(node) -> None:
+    node.nmt.state = "OPERATIONAL"
+    time.sleep(0.05)
+    for mode in (o.MODES, o.MODES + o.AXIS_OFFSET):
+        node.sdo[mode].raw = o.MODE_CST
+    for word in (o.CW_SHUTDOWN, o.CW_SWITCH_ON, o.CW_ENABLE_OPERATION):
+        for cw in (o.CONTROLWORD, o.CONTROLWORD + o.AXIS_OFFSET):
+            node.sdo[cw].raw = word
+
+
+def heartbeat_lost(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, run_s: float = 0.5) -> dict:
+    with _Rig(spec, out, PROFILE, mode) as rig:
+        network, node = _canopen_master(spec)
+        try:
+            node.sdo[0x1016][1].raw = (MASTER_ID << 16) | CONSUMER_MS
+            beat = network.send_periodic(o.HEARTBEAT + MASTER_ID, [o.OPERATIONAL], 0.02)
+            time.sleep(0.1)
+            _walk_up(node)
+            cycling = threading.Event()
+            cycling.set()
+
+            def cycle() -> None:  # the master's cycle: an empty SYNC (0x1019 = 0), then zero torques
+                while cycling.is_set():
+                    network.sync.transmit()
+                    network.send_message(o.RPDO1 + N, bytes(4))
+                    time.sleep(0.001)
+
+            cycler = threading.Thread(target=cycle, daemon=True)
+            cycler.start()
+            time.sleep(run_s)
+            enabled = [o.state_of(node.sdo[sw].raw) for sw in (o.STATUSWORD, o.STATUSWORD + o.AXIS_OFFSET)]
+            beat.stop()
+            emcy = node.emcy.wait(o.HEARTBEAT_ERROR, timeout=2.0)
+            status = [o.state_of(node.sdo[sw].raw) for sw in (o.STATUSWORD, o.STATUSWORD + o.AXIS_OFFSET)]
+            error_code = node.sdo[o.ERROR_CODE].raw
+            cycling.clear()
+            cycler.join(2)
+        finally:
+            network.disconnect()
+    frames = bus_frames(out / "bus.log")
+    t_beat = _last(frames, o.HEARTBEAT + MASTER_ID)
+    t_emcy = _first(frames, o.EMCY_BASE + N, after=t_beat or 0, where=lambda m: _code(m) == o.HEARTBEAT_ERROR)
+    return {"mode": mode.value, "consumer_ms": CONSUMER_MS, "enabled_before": enabled,
+            "emcy_code": None if emcy is None else f"0x{emcy.code:04X}", "status_after": status,
+            "error_code": f"0x{error_code:04X}", "bus_last_heartbeat_to_emcy_ms": _ms(t_beat, t_emcy),
+            "syncs_after_the_last_heartbeat": sum(1 for m in frames if m.arbitration_id == o.SYNC_ID
+                                                  and t_beat is not None and m.timestamp > t_beat),
+            "device": _device(drive_report(rig.drive_stdout))}
+
+
+def wrong_sync(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, wrong: int = 200) -> dict:
+    with _Rig(spec, out, PROFILE, mode) as rig:
+        network, node = _canopen_master(spec)
+        try:
+            node.nmt.state = "OPERATIONAL"
+            time.sleep(0.05)
+            for k in range(wrong):  # a counter in every SYNC, while the device expects none
+                network.sync.transmit(k % 240 + 1)
+                time.sleep(0.001)
+            time.sleep(0.1)
+            for _ in range(20):
+                network.sync.transmit()
+                time.sleep(0.001)
+            time.sleep(0.1)
+        finally:
+            network.disconnect()
+    frames = bus_frames(out / "bus.log")
+    first_wrong = _first(frames, o.SYNC_ID, where=lambda m: m.dlc == 1)
+    first_right = _first(frames, o.SYNC_ID, where=lambda m: m.dlc == 0)
+    emcys = [m.timestamp for m in frames if m.arbitration_id == o.EMCY_BASE + N and _code(m) == o.SYNC_LENGTH_ERROR]
+    tpdo1 = [m.timestamp for m in frames if m.arbitration_id == o.TPDO1 + N]
+    report = drive_report(rig.drive_stdout)
+    device = _device(report) or {}
+    return {"mode": mode.value, "wrong_syncs": wrong, "emcy_8240": len(emcys),
+            "bus_first_wrong_sync_to_emcy_ms": _ms(first_wrong, emcys[0] if emcys else None),
+            "tpdo1_before_the_right_sync": sum(1 for t in tpdo1 if first_right is None or t < first_right),
+            "tpdo1_after_it": sum(1 for t in tpdo1 if first_right is not None and t >= first_right),
+            "counted": (device.get("counters") or {}).get("sync_length_errors"), "device": device}
 
 
 def _device(report: dict) -> dict | None:
