@@ -43,7 +43,7 @@ def tracking_errors(data: np.ndarray, path: Path | str, title: str = "") -> None
 
     _per_axis(data, path, title, draw)
 
-COLOURS = {"arc": "tab:blue", "dob": "tab:orange", "pd": "tab:green"}
+COLOURS = {"arc": "tab:blue", "dob": "tab:orange", "pd": "tab:green", "csp": "tab:purple"}
 
 
 def set_errors(logs: dict, summaries: dict, path: Path | str, title: str = "") -> None:
