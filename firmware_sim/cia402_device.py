@@ -113,6 +113,7 @@ class Cia402Device:
         self.next_heartbeat = 0.0
         self.emcy_msg = can.Message(arbitration_id=o.EMCY_BASE + node_id, is_extended_id=False, data=bytearray(8))
         self.hb_msg = can.Message(arbitration_id=o.HEARTBEAT + node_id, is_extended_id=False, data=bytearray(1))
+        self._scenario_gains()
         self.counters = {"nmt_commands": 0, "sdo_requests": 0, "pdos_outside_operational": 0, "bad_mappings": 0,
                          "sync_length_errors": 0, "heartbeat_losses": 0, "bad_modes": 0, "target_timeouts": 0,
                          "following_errors": 0}
@@ -139,6 +140,7 @@ class Cia402Device:
         pre-operational."""
         if node:
             self.od.data_store.clear()
+            self._scenario_gains()
         else:
             for index in list(self.od.data_store):
                 if 0x1000 <= index < 0x2000:
@@ -361,6 +363,14 @@ class Cia402Device:
             if node and ms:
                 self.consumers[node] = ms * 1e-3
         self.heard = {n: t for n, t in self.heard.items() if n in self.consumers}
+
+    def _scenario_gains(self) -> None:
+        """0x2100 (+0x800) as the scenario gives the drive's loops (its defaults until a master writes it)."""
+        values = ServoGains(*self.host.drive.sc.servo_gains).to_object()
+        for k in range(len(self.channels)):
+            index = o.SERVO_GAINS + o.AXIS_OFFSET * k
+            record: Any = self.od.object_dictionary[index]
+            self.od.data_store[index] = {sub: record[sub].encode_raw(v) for sub, v in enumerate(values, 1)}
 
     def _load_gains(self, ch: AxisChannel) -> None:
         index = o.SERVO_GAINS + ch.offset

@@ -132,7 +132,10 @@ class Cia402Node(DriveNode):
             if len(data) != 8:
                 self.counters["wrong_lengths"] += 1
                 return
-            self.network.notify(fid, bytearray(data), wall)
+            try:
+                self.network.notify(fid, bytearray(data), wall)
+            except Exception:  # the library's server failed on it (e.g. a segment without a transfer):
+                self._sdo_abort(dev, data)  # answer as a server must, with the general abort
             self._refresh_ids()
         elif o.HEARTBEAT < fid <= o.HEARTBEAT + 0x7F:
             for dev in self.devices:
@@ -145,6 +148,12 @@ class Cia402Node(DriveNode):
                 self.counters["pdos_outside_operational"] += 1
             else:
                 self.counters["unknown_ids"] += 1
+
+    def _sdo_abort(self, dev: Cia402Device, request) -> None:
+        self.counters["sdo_aborts_of_ours"] = self.counters.get("sdo_aborts_of_ours", 0) + 1
+        abort = can.Message(arbitration_id=o.SDO_TX + dev.node_id, is_extended_id=False,
+                            data=bytes([0x80]) + bytes(request[1:4]) + (0x08000000).to_bytes(4, "little"))
+        self._send(abort)
 
     # -- the cycle: SYNC -> drive -> nodes; commands from the axes -> drive ----------------------------
     def _sync_counter(self, data):

@@ -43,6 +43,11 @@ DRIVE_FIELDS = {
                                   "paced clock: fault when the drive ran this long without a SYNC"),
     "lockstep_watchdog_s": Field(float, 1.0, 0.01, 3600.0),
     "max_substep_s": Field(float, 5e-5, 1e-7, 0.01),
+    # the drive's own loops in CiA 402 CSP and CSV (firmware_sim.servo_loop; the device's 0x2100 defaults)
+    "servo_position_gain_per_s": Field(float, 120.0, 0.0, 10000.0, "CSP: position loop gain"),
+    "servo_velocity_gain_v_per_m_s": Field(float, 150.0, 0.0, 100000.0, "CSP, CSV: velocity loop gain"),
+    "servo_integral_time_s": Field(float, 0.008, 0.0, 10.0, "velocity loop integral time (0: none)"),
+    "servo_velocity_feedforward": Field(float, 1.0, 0.0, 2.0, "CSP: share of the targets' speed fed forward"),
 }
 
 AXIS_FIELDS = {
@@ -139,6 +144,7 @@ class Scenario:
     source: str = "<built-in>"
     hold_periods: int = 3
     paced_sync_timeout_s: float = 0.5
+    servo_gains: tuple[float, float, float, float] = (120.0, 150.0, 0.008, 1.0)  # kp, kv, ti, velocity ff
 
 
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
@@ -178,7 +184,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                     drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
                     (params[0], params[1]), tuple(res), tuple(kf), tuple(x0), (travel[0], travel[1]), tuple(events),
                     source,
-                    hold_periods=drive["hold_periods"], paced_sync_timeout_s=drive["paced_sync_timeout_s"])
+                    hold_periods=drive["hold_periods"], paced_sync_timeout_s=drive["paced_sync_timeout_s"],
+                    servo_gains=(drive["servo_position_gain_per_s"], drive["servo_velocity_gain_v_per_m_s"],
+                                 drive["servo_integral_time_s"], drive["servo_velocity_feedforward"]))
 
 
 def parse_events(raw_events, params, kf, source: str) -> list[Event]:

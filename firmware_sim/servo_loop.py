@@ -28,7 +28,12 @@ class ServoGains:
     @staticmethod
     def from_object(kp_tenths: int, kv_mv_per_mm_s: int, ti_us: int, ff_per_mille: int) -> ServoGains:
         """From 0x2100's sub-indices 1..4 (0.1/s, mV per mm/s, us, per mille)."""
-        return ServoGains(kp_tenths * 0.1, float(kv_mv_per_mm_s), ti_us * 1e-6, ff_per_mille * 1e-3)
+        return ServoGains(kp_tenths / 10, float(kv_mv_per_mm_s), ti_us / 1e6, ff_per_mille / 1e3)
+
+    def to_object(self) -> tuple[int, int, int, int]:
+        """0x2100's sub-indices 1..4, rounded to the object's units."""
+        return (round(self.kp_per_s * 10), round(self.kv_v_per_m_s), round(self.ti_s * 1e6),
+                round(self.velocity_ff * 1e3))
 
 
 class ServoLoop:

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 AXIS_EDS = str(ROOT / "dbc" / "hilservo_cia402_axis.eds")
 DUAL_EDS = str(ROOT / "dbc" / "hilservo_cia402.eds")
 MASTER_ID = 0x7F
-CSP, CST = "CYCLIC SYNCHRONOUS POSITION", "CYCLIC SYNCHRONOUS TORQUE"
+CSP, CSV, CST = "CYCLIC SYNCHRONOUS POSITION", "CYCLIC SYNCHRONOUS VELOCITY", "CYCLIC SYNCHRONOUS TORQUE"
 
 
 def _firmware_sim(local_bus, *args):
@@ -152,6 +152,23 @@ def test_a_1000_count_csp_ramp_ends_within_a_few_counts(two_nodes):
     for node in (x, y):
         node.rpdo[1].stop()
     assert proc.poll() is None
+
+
+@pytest.mark.slow
+def test_csv_holds_the_target_velocity(two_nodes):
+    network, proc = two_nodes
+    y = _master(network, 2, AXIS_EDS, "Target velocity")
+    _enable(network, (y,), CSV)
+    y.rpdo[1]["Target velocity"].raw = -20_000  # 20 mm/s, in counts/s
+    y.rpdo[1].start(0.001)
+    y0, end = _position(y), time.time() + 5
+    while y0 - _position(y) < 3000 and time.time() < end:  # well past the speed-up
+        time.sleep(0.01)
+    speeds = [y.sdo[0x606C].raw for _ in range(5)]  # velocity actual: counts per period / period
+    assert all(abs(v + 20_000) <= 1000 for v in speeds), speeds  # 1 count a period is 1000 counts/s at 1 ms
+    y.rpdo[1]["Target velocity"].raw = 0
+    time.sleep(0.2)
+    y.rpdo[1].stop()
 
 
 @pytest.mark.slow

@@ -54,3 +54,14 @@ def test_the_eds_default_gains_are_the_loops():
     od = canopen.import_od(str(eds_path(1)))
     subs = [od[o.SERVO_GAINS][s].default for s in (o.SERVO_KP, o.SERVO_KV, o.SERVO_TI, o.SERVO_VFF)]
     assert ServoGains.from_object(*subs) == ServoGains()
+
+
+def test_a_scenario_sets_the_drives_loops():
+    from firmware_sim.scenario import builtin_scenario_path, parse_scenario
+    from hilservo.config import load_toml
+
+    data = load_toml(builtin_scenario_path())
+    data["drive"].update(servo_position_gain_per_s=80.0, servo_integral_time_s=0.0)
+    sc = parse_scenario(data)
+    assert ServoGains(*sc.servo_gains) == ServoGains(80.0, 150.0, 0.0, 1.0)
+    assert ServoGains(*sc.servo_gains).to_object() == (800, 150, 0, 1000)

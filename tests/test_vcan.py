@@ -255,7 +255,8 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path):
     """The canopen library's BaseNode402, one per node, in CST on vcan0 (SocketCAN: a master does not hear
     its own frames, so no echo to drop), on the EDS's default PDOs (TPDO1 position, TPDO2 statusword,
     RPDO1 target torque, RPDO2 controlword; remapping is tested on the UDP bus): the state walk, an empty
-    SYNC from network.sync.start(), torque on x moves x, and the shipped two-node DBC decodes every frame.
+    SYNC from network.sync.start(), torque on x moves x in CST, then y to a target in CSP, and the shipped
+    two-node DBC decodes every frame.
     The device's clock is lockstep (the VM is slow), so the library's SYNC period is the VM's pace, not
     the plant's."""
     import canopen
@@ -301,6 +302,15 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path):
         assert abs(y.tpdo[1]["Position actual value"].raw) < 50
         for node in nodes:
             node.rpdo[1].stop()
+        # CSP on the fly, the target written by SDO (not mapped: it holds); the drive's loop takes y there
+        y.op_mode = "CYCLIC SYNCHRONOUS POSITION"
+        target = y.tpdo[1]["Position actual value"].raw + 1000
+        y.sdo[0x607A].raw = target
+        end = time.time() + 60
+        while abs(y.tpdo[1]["Position actual value"].raw - target) > 2 and time.time() < end:
+            time.sleep(0.05)
+        assert abs(y.tpdo[1]["Position actual value"].raw - target) <= 2
+        for node in nodes:
             node.state = "SWITCH ON DISABLED"
         network.sync.stop()
     finally:

@@ -121,7 +121,8 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     if ctl.commands == "position":  # the drive's own loops (CSP), as the emulated CiA 402 device runs them
         from firmware_sim.servo_loop import ServoGains, ServoLoop
 
-        servo = [ServoLoop(ServoGains(), r, traj.period_s) for r in scenario.encoder_resolution_m]
+        gains = ServoGains.from_object(*ServoGains(*scenario.servo_gains).to_object())  # as 0x2100 holds them
+        servo = [ServoLoop(gains, r, traj.period_s) for r in scenario.encoder_resolution_m]
     link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
                       profile.quantiser(), servo)
     t1 = time.perf_counter()
