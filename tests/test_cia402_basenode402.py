@@ -8,6 +8,7 @@ being off), and the library would time its own RPDOs as if they came from elsewh
 periodic and stop sending the controlword; so each master drops its subscription to its own RPDO.
 """
 
+import contextlib
 import subprocess
 import sys
 import time
@@ -34,9 +35,10 @@ def _firmware_sim(local_bus, *args):
     return proc
 
 
-@pytest.fixture
-def two_nodes(local_bus):
-    proc = _firmware_sim(local_bus, "--nodes", "1,2")
+@contextlib.contextmanager
+def _device(local_bus, *args):
+    """firmware-sim and a canopen network on its bus; the device must not have left a traceback."""
+    proc = _firmware_sim(local_bus, *args)
     network = canopen.Network()
     network.connect(interface="udp_multicast", channel=local_bus.channel, port=local_bus.options["port"])
     try:
@@ -47,6 +49,12 @@ def two_nodes(local_bus):
         proc.terminate()
         out, err = proc.communicate(timeout=10)
         assert "Traceback" not in err, err
+
+
+@pytest.fixture
+def two_nodes(local_bus):
+    with _device(local_bus, "--nodes", "1,2") as rig:
+        yield rig
 
 
 def _master(network, node_id, eds, target, tpdo=("Statusword", "Position actual value")):
@@ -242,10 +250,7 @@ def test_a_mapping_the_node_cannot_serve_is_refused_by_its_sdo_abort_code(two_no
 def test_basenode402_on_axis_1_of_the_dual_node_maps_what_it_likes_and_moves_it(local_bus):
     """The mapping that once killed the device: RPDO1 = controlword + axis 1's torque, TPDO1 = statusword +
     position; axis 1 has its own power stage, so a single-axis master moves it."""
-    proc = _firmware_sim(local_bus, "--node-id", "1")
-    network = canopen.Network()
-    network.connect(interface="udp_multicast", channel=local_bus.channel, port=local_bus.options["port"])
-    try:
+    with _device(local_bus, "--node-id", "1") as (network, _):
         node = _master(network, 1, DUAL_EDS, "Target torque (axis 1)",
                        tpdo=("Statusword (axis 1)", "Position actual value (axis 1)"))
         _enable(network, (node,), CST)
@@ -257,9 +262,3 @@ def test_basenode402_on_axis_1_of_the_dual_node_maps_what_it_likes_and_moves_it(
             time.sleep(0.01)
         assert _position(node, "Position actual value (axis 1)") - x0 >= 2000
         node.rpdo[1].stop()
-    finally:
-        network.sync.stop()
-        network.disconnect()
-        proc.terminate()
-        out, err = proc.communicate(timeout=10)
-    assert "Traceback" not in err, err

@@ -165,12 +165,7 @@ def test_a_cia402_run_over_vcan0_decodes_with_the_generated_dbc(tmp_path):
     from hilservo.cia402.eds import eds_path
     from hilservo.motion.trajectory import circle
 
-    if shutil.which("candump") is None:
-        pytest.skip("candump (can-utils) not installed")
-    dump_dir = tmp_path / "candump"
-    dump_dir.mkdir()
-    candump = subprocess.Popen(["candump", "-l", "vcan0"], cwd=dump_dir)
-    time.sleep(0.5)
+    candump, dump_dir = _candump(tmp_path)
     profile = Profile.parse("cia402")
     drive = None
     try:  # a 2 mm circle with short ramps (445 cycles, 0.18 s), and no recorder (candump records): the VM
@@ -179,11 +174,7 @@ def test_a_cia402_run_over_vcan0_decodes_with_the_generated_dbc(tmp_path):
         s = run_on_bus(VCAN, ControllerConfig(), Pacing.LOCKSTEP, tmp_path / "run",
                        circle(PERIOD_S, 0.002, ramp_s=0.05, dwell_s=0.02), profile=profile)
     finally:
-        if drive is not None:
-            drive.stop()
-        time.sleep(0.5)
-        candump.terminate()
-        candump.wait(10)
+        _stop(drive, candump)
     assert s["completed"] and s["stable"], s["stop_reason"]
     assert s["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2
     (log,) = dump_dir.glob("candump-*.log")
@@ -211,6 +202,15 @@ def _candump(tmp_path):
     return proc, dump_dir
 
 
+def _stop(drive, candump) -> str:
+    """Stop the drive (its stderr back) and, half a second later, candump."""
+    err = drive.stop()[2] if drive is not None else ""
+    time.sleep(0.5)
+    candump.terminate()
+    candump.wait(10)
+    return err
+
+
 def _decoded(dump_dir, dbc):
     (log,) = dump_dir.glob("candump-*.log")
     out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(dbc)],
@@ -218,7 +218,17 @@ def _decoded(dump_dir, dbc):
     return log, out.stdout.splitlines()
 
 
-def test_two_single_axis_nodes_at_1_ms_over_vcan0(tmp_path):
+@pytest.fixture(scope="module")
+def two_nodes_on_vcan0():
+    """One firmware-sim --nodes 1,2 (lockstep) for both masters below: a process start costs the VM tens of
+    seconds. Each master resets the nodes' communication first; the drive must end without a traceback."""
+    drive = start_drive(VCAN, None, Pacing.LOCKSTEP, None, None, ["--profile", "cia402", "--nodes", "1,2"])
+    yield drive
+    err = drive.stop()[2]
+    assert "Traceback" not in err, err
+
+
+def test_two_single_axis_nodes_at_1_ms_over_vcan0(tmp_path, two_nodes_on_vcan0):
     """hilservo's master over two single-axis nodes (--nodes 1,2) at 1 ms, the frames decoded by the
     generated two-node DBC with no unknown frame; the run is its direct twin."""
     from hilservo.bus.profiles import Profile
@@ -227,17 +237,11 @@ def test_two_single_axis_nodes_at_1_ms_over_vcan0(tmp_path):
 
     candump, dump_dir = _candump(tmp_path)
     profile = Profile.parse("cia402", nodes=(1, 2))
-    traj = circle(0.001, 0.002, ramp_s=0.05, dwell_s=0.02)
-    drive = None
+    traj = circle(0.001, 0.002, ramp_s=0.05, dwell_s=0.02)  # the master writes 0x1006 = 1000 us
     try:
-        drive = start_drive(VCAN, None, Pacing.LOCKSTEP, None, None, profile.drive_args() + ["--period-ms", "1"])
         s = run_on_bus(VCAN, ControllerConfig(), Pacing.LOCKSTEP, tmp_path / "run", traj, profile=profile)
     finally:
-        if drive is not None:
-            drive.stop()
-        time.sleep(0.5)
-        candump.terminate()
-        candump.wait(10)
+        _stop(None, candump)
     assert s["completed"] and s["stable"], s["stop_reason"]
     assert s["axes"] == run_direct(ControllerConfig(), traj=traj, profile=profile)["axes"]
     dbc = tmp_path / "two_nodes_sync_counter.dbc"  # hilservo's master sends the SYNC counter
@@ -251,7 +255,7 @@ def test_two_single_axis_nodes_at_1_ms_over_vcan0(tmp_path):
     assert sum(1 for fid, _ in frames if fid == 0x181) == sum(1 for fid, _ in frames if fid == 0x182) >= cycles
 
 
-def test_canopen_basenode402_masters_on_vcan0(tmp_path):
+def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
     """The canopen library's BaseNode402, one per node, in CST on vcan0 (SocketCAN: a master does not hear
     its own frames, so no echo to drop), on the EDS's default PDOs (TPDO1 position, TPDO2 statusword,
     RPDO1 target torque, RPDO2 controlword; remapping is tested on the UDP bus): the state walk, an empty
@@ -265,7 +269,6 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path):
     from hilservo.cia402.eds import eds_path
 
     candump, dump_dir = _candump(tmp_path)
-    drive = start_drive(VCAN, None, Pacing.LOCKSTEP, None, None, ["--profile", "cia402", "--nodes", "1,2"])
     network = canopen.Network()
     network.connect(interface="socketcan", channel="vcan0")
     try:
@@ -277,7 +280,10 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path):
             for name in ("TIMEOUT_SWITCH_OP_MODE", "TIMEOUT_SWITCH_STATE_FINAL", "TIMEOUT_SWITCH_STATE_SINGLE",
                          "TIMEOUT_CHECK_TPDO"):
                 setattr(node, name, 10.0)  # the VM emulates its CPU
-            node.nmt.state = "PRE-OPERATIONAL"
+            booted = threading.Event()
+            node.nmt.add_heartbeat_callback(lambda state, booted=booted: booted.set() if state == 0 else None)
+            node.nmt.send_command(0x82)  # reset communication: the PDOs as the EDS has them
+            assert booted.wait(30), f"node {nid}: no boot-up"
             node.sdo[0x1006].raw = 1000
             node.setup_402_state_machine()  # the EDS's default PDOs, read from the device
             nodes.append(node)
@@ -315,11 +321,7 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path):
         network.sync.stop()
     finally:
         network.disconnect()
-        code, _, err = drive.stop()
-        time.sleep(0.5)
-        candump.terminate()
-        candump.wait(10)
-    assert "Traceback" not in err
+        _stop(None, candump)
     _, lines = _decoded(dump_dir, eds_path().with_name(dbcgen.AXES_DBC_NAME))  # as shipped: the empty SYNC
     assert not [ln for ln in lines if "Unknown frame id" in ln or "Wrong data size" in ln]
     assert any("SYNC(" in ln for ln in lines) and any("TPDO1_X(" in ln for ln in lines)
