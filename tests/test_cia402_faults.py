@@ -1,5 +1,7 @@
 """The fault matrix's CiA 402 rows with the processes (paced: a pause of the host is absorbed)."""
 
+import time
+
 import pytest
 
 from hilservo.verify import faults_cia402
@@ -46,3 +48,46 @@ def test_a_sync_with_a_counter_while_0x1019_is_0_is_one_emcy_8240_and_no_tpdo(lo
     r = faults_cia402.wrong_sync(local_bus, tmp_path)
     assert r["emcy_8240"] == 1 and r["counted"] == r["wrong_syncs"]
     assert r["tpdo1_before_the_right_sync"] == 0 and r["tpdo1_after_it"] > 0
+
+
+@pytest.mark.slow
+def test_estop_from_any_terminal_stops_both_single_axis_nodes(local_bus, tmp_path):
+    """``hilservo estop --profile cia402 --nodes 1,2`` while hilservo's master cycles both nodes: both axes
+    leave Operation enabled, and the master's next statusword says so."""
+    import subprocess
+    import sys
+    import threading
+
+    from hilservo.bus.transport import open_bus
+    from hilservo.cia402.link import Cia402Link
+    from hilservo.loop.link import DriveFault
+    from hilservo.rig.processes import start_drive
+    from hilservo.rt.clock import Pacing
+
+    drive = start_drive(local_bus, None, Pacing.PACED, None, None, ["--profile", "cia402", "--nodes", "1,2"])
+    bus = open_bus(local_bus)
+    ended: list[str] = []
+    try:
+        link = Cia402Link(bus, nodes=(1, 2), enc_timeout_s=0.05, period_s=0.001)
+        link.start()
+
+        def cycle() -> None:
+            try:
+                for k in range(20_000):
+                    if link.sync(k & 0xFF) is not None:
+                        link.command(k & 0xFF, 0.0, 0.0)
+                    time.sleep(0.001)
+            except DriveFault as exc:
+                ended.append(str(exc))
+
+        cycler = threading.Thread(target=cycle, daemon=True)
+        cycler.start()
+        res = subprocess.run([sys.executable, "-m", "hilservo", "estop", "--profile", "cia402", "--nodes", "1,2",
+                              *local_bus.cli_args()], capture_output=True, text=True, timeout=60)
+        cycler.join(5)
+        assert res.returncode == 0 and "confirmed by the drive" in res.stdout, res.stdout + res.stderr
+        assert ended and "left Operation enabled" in ended[0], ended
+    finally:
+        bus.shutdown()
+        report = drive.stop()[1]
+    assert report.count('"axes": ["SWITCH_ON_DISABLED"]') == 2

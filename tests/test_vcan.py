@@ -14,9 +14,11 @@ import cantools
 import numpy as np
 import pytest
 
+from hilservo import PERIOD_S
 from hilservo.bus.protocol import DBC_PATH, default_protocol
 from hilservo.bus.transport import BusSpec, interface_is_up
 from hilservo.loop.signal_log import INDEX, SignalLog
+from hilservo.motion.trajectory import circle
 from hilservo.rig.experiment import ControllerConfig
 from hilservo.rig.processes import start_drive
 from hilservo.rig.runs import demo, run_direct, run_on_bus
@@ -39,21 +41,19 @@ def parse_candump(path):
     return frames
 
 
+# A whole circle, 2 mm in radius with short ramps (445 cycles, 0.18 s): the VM runs Python ~45x slower, and
+# each cycle of the paper's circle (3744) cost it about 20 ms.
+SHORT_CIRCLE = circle(PERIOD_S, 0.002, ramp_s=0.05, dwell_s=0.02)
+
+
 @pytest.fixture(scope="module")
 def circle_on_vcan0(tmp_path_factory):
-    if shutil.which("candump") is None:
-        pytest.skip("candump (can-utils) not installed")
     out = tmp_path_factory.mktemp("vcan")
-    dump_dir = out / "candump"
-    dump_dir.mkdir()
-    candump = subprocess.Popen(["candump", "-l", "vcan0"], cwd=dump_dir)  # writes candump-<date>.log
-    time.sleep(0.5)
+    candump, dump_dir = _candump(out)
     try:
-        s = demo(VCAN, ControllerConfig(), out / "run", Pacing.LOCKSTEP)
+        s = demo(VCAN, ControllerConfig(), out / "run", Pacing.LOCKSTEP, traj=SHORT_CIRCLE)
     finally:
-        time.sleep(0.5)
-        candump.terminate()
-        candump.wait(10)
+        _stop(None, candump)
     (log,) = dump_dir.glob("candump-*.log")
     return s, out, log
 
@@ -70,7 +70,7 @@ def test_candump_log_decodes_with_no_unknown_frames(circle_on_vcan0):
     out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC_PATH)],
                          stdin=open(log), capture_output=True, text=True, check=True)
     lines = out.stdout.splitlines()
-    assert len(lines) > 3 * 3700
+    assert len(lines) > 3 * SHORT_CIRCLE.cycles
     assert not [ln for ln in lines if "Unknown frame id" in ln]
 
 
@@ -120,7 +120,7 @@ def test_the_runs_own_bus_log_matches_candumps(circle_on_vcan0):
 
 def test_results_equal_direct_mode(circle_on_vcan0, tmp_path):
     s, out, _ = circle_on_vcan0
-    direct = run_direct(ControllerConfig(), out=tmp_path)
+    direct = run_direct(ControllerConfig(), traj=SHORT_CIRCLE, out=tmp_path)
     assert s["axes"] == direct["axes"]
     a, b = SignalLog.load(out / "run" / "signals.npy"), SignalLog.load(tmp_path / "signals.npy")
     for name in ("x_count", "y_count", "u_x_v", "u_y_v"):
@@ -154,42 +154,6 @@ def test_vcan0_going_down_mid_run_stops_cleanly(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("firmware-sim: error: bus error") and "Traceback" not in stderr
     assert '"fault_reason": "INTERNAL"' in stdout
     assert (tmp_path / "truth.csv").stat().st_size > 1000
-
-
-def test_a_cia402_run_over_vcan0_decodes_with_the_generated_dbc(tmp_path):
-    """The CiA 402 profile end to end on SocketCAN: firmware-sim --profile cia402 and the NMT master,
-    candump -l of every frame, decoded by dbc/hilservo_cia402.dbc with no unknown frame."""
-    from hilservo import PERIOD_S
-    from hilservo.bus.profiles import Profile
-    from hilservo.cia402 import dbcgen
-    from hilservo.cia402.eds import eds_path
-    from hilservo.motion.trajectory import circle
-
-    candump, dump_dir = _candump(tmp_path)
-    profile = Profile.parse("cia402")
-    drive = None
-    try:  # a 2 mm circle with short ramps (445 cycles, 0.18 s), and no recorder (candump records): the VM
-        # runs Python ~45x slower, and each process start costs it tens of seconds
-        drive = start_drive(VCAN, None, Pacing.LOCKSTEP, None, None, profile.drive_args())
-        s = run_on_bus(VCAN, ControllerConfig(), Pacing.LOCKSTEP, tmp_path / "run",
-                       circle(PERIOD_S, 0.002, ramp_s=0.05, dwell_s=0.02), profile=profile)
-    finally:
-        _stop(drive, candump)
-    assert s["completed"] and s["stable"], s["stop_reason"]
-    assert s["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2
-    (log,) = dump_dir.glob("candump-*.log")
-    dbc = eds_path().with_name(dbcgen.DBC_NAME)
-    out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(dbc)],
-                         stdin=open(log), capture_output=True, text=True, check=True)
-    lines = out.stdout.splitlines()
-    cycles = s["timing"]["cycles"]
-    assert len(lines) >= 3 * cycles and not [ln for ln in lines if "Unknown frame id" in ln]
-    for name in ("NMT(", "SYNC(", "TPDO1(", "RPDO1(", "TPDO2(", "RPDO2(", "SDO_REQUEST(", "SDO_RESPONSE(",
-                 "HEARTBEAT("):
-        assert any(name in ln for ln in lines), name
-    frames = parse_candump(log)
-    assert sum(1 for fid, _ in frames if fid == 0x080) == cycles  # one SYNC, with its counter, per cycle
-    assert all(len(d) == 1 and 1 <= d[0] <= 240 for fid, d in frames if fid == 0x080)
 
 
 def _candump(tmp_path):
@@ -229,8 +193,9 @@ def two_nodes_on_vcan0():
 
 
 def test_two_single_axis_nodes_at_1_ms_over_vcan0(tmp_path, two_nodes_on_vcan0):
-    """hilservo's master over two single-axis nodes (--nodes 1,2) at 1 ms, the frames decoded by the
-    generated two-node DBC with no unknown frame; the run is its direct twin."""
+    """hilservo's CiA 402 master on SocketCAN, over two single-axis nodes (--nodes 1,2) at 1 ms: every frame
+    decoded by the generated two-node DBC (NMT, SYNC with its counter, EMCY, PDOs, SDO, heartbeats), no
+    unknown one; the run is its direct twin. The dual-axis node's bus.log is decoded in the fast suite."""
     from hilservo.bus.profiles import Profile
     from hilservo.cia402 import dbcgen
     from hilservo.motion.trajectory import circle
@@ -253,6 +218,9 @@ def test_two_single_axis_nodes_at_1_ms_over_vcan0(tmp_path, two_nodes_on_vcan0):
     frames = parse_candump(log)
     cycles = s["timing"]["cycles"]
     assert sum(1 for fid, _ in frames if fid == 0x181) == sum(1 for fid, _ in frames if fid == 0x182) >= cycles
+    assert sum(1 for fid, _ in frames if fid == 0x080) == cycles  # one SYNC, with its counter, per cycle
+    assert all(len(d) == 1 and 1 <= d[0] <= 240 for fid, d in frames if fid == 0x080)
+    assert s["cia402"]["axes"] == ["SWITCH_ON_DISABLED"] * 2
 
 
 def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
@@ -285,19 +253,21 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
             node.nmt.send_command(0x82)  # reset communication: the PDOs as the EDS has them
             assert booted.wait(30), f"node {nid}: no boot-up"
             node.sdo[0x1006].raw = 1000
-            node.setup_402_state_machine()  # the EDS's default PDOs, read from the device
+            node.tpdo.read(from_od=True)  # the reset left the EDS's default PDOs: no need to upload them
+            node.rpdo.read(from_od=True)
+            node.setup_402_state_machine(read_pdos=False)
             nodes.append(node)
         network.sync.start(0.01)
         for node in nodes:
             node.nmt.state = "OPERATIONAL"
-        time.sleep(0.5)
+        time.sleep(0.1)
         for node in nodes:
             node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
             node.state = "OPERATION ENABLED"
             assert node.state == "OPERATION ENABLED"
         x, y = nodes
         x.tpdo[1].wait_for_reception(5)
-        x0 = x.tpdo[1]["Position actual value"].raw
+        x0, y0 = x.tpdo[1]["Position actual value"].raw, y.tpdo[1]["Position actual value"].raw
         x.rpdo[1]["Target torque"].raw = 300
         for node in nodes:
             node.rpdo[1].start(0.01)
@@ -305,7 +275,7 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
         while x.tpdo[1]["Position actual value"].raw - x0 < 500 and time.time() < end:
             time.sleep(0.05)
         assert x.tpdo[1]["Position actual value"].raw - x0 >= 500
-        assert abs(y.tpdo[1]["Position actual value"].raw) < 50
+        assert abs(y.tpdo[1]["Position actual value"].raw - y0) < 50
         for node in nodes:
             node.rpdo[1].stop()
         # CSP on the fly, the target written by SDO (not mapped: it holds); the drive's loop takes y there
