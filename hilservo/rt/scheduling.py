@@ -20,6 +20,7 @@ SHORT_SLICE_US = 100  # the least slice a SCHED_OTHER task may ask for (Linux cl
 CONTROLLER_PRIORITY = 80  # the controller's loop: SCHED_FIFO 80
 DRIVE_PRIORITY = 0  # the emulated drive's: SCHED_OTHER at nice -20, with the short slice (it may poll a CPU)
 _saved: list[dict] = []  # what enter() changed, for leave()
+_blas_limits: list = []  # the BLAS thread limits enter() set, for leave()
 
 
 class _SchedAttr(ctypes.Structure):
@@ -70,7 +71,7 @@ def enter(priority: int = CONTROLLER_PRIORITY, cpu: int | None = None, lock_memo
     runs instead of it: the loop then waits behind that program, whatever its own priority (measured:
     stalls of the emulated drive up to 0.9 s with a busy loop on its CPU). Threads started later inherit
     the settings from the thread that starts them."""
-    report: dict = {}
+    report: dict = {"blas_threads": _one_blas_thread()}
     _saved.append(_current())
     tids = threads()
     report["threads"] = len(tids)
@@ -107,6 +108,19 @@ def enter(priority: int = CONTROLLER_PRIORITY, cpu: int | None = None, lock_memo
     return report
 
 
+def _one_blas_thread() -> int | None:
+    """Limit BLAS (OpenBLAS, MKL) to one thread before the loop's priority and CPU are set: a library's
+    worker threads may never run beside a SCHED_FIFO loop pinned to one CPU, and the call that waits for
+    them never returns (scipy's expm in a ZPETC design did, inside ``hilservo bench``). The runs' linear
+    algebra is tiny; one thread costs it nothing. Returns the limit in effect, None without threadpoolctl."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return None
+    _blas_limits.append(threadpool_limits(1))
+    return 1
+
+
 def _current() -> dict:
     state = {}
     for key, get in (("affinity", lambda: os.sched_getaffinity(0)),
@@ -124,6 +138,8 @@ def leave() -> None:
     slice, the CPU affinity and the memory lock."""
     gc.enable()
     gc.unfreeze()
+    if _blas_limits:
+        _blas_limits.pop().restore_original_limits()
     saved = _saved.pop() if _saved else {}
     for tid in threads():
         try:

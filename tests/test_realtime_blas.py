@@ -1,0 +1,59 @@
+"""In strict real time (SCHED_FIFO, pinned) nothing waits on a library's worker threads: the controller
+limits BLAS to one thread before it enters (``scheduling.enter``), so ``hilservo bench`` and a plug-in law
+that does linear algebra inside the loop run to the end. Without the limit, ``bench`` hung in scipy's expm
+for 300 s, and the law's 200 x 200 inverse below never returns on this host (OpenBLAS with 2 threads,
+SCHED_FIFO 80 on one CPU: killed after 60 s)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+LAW = '''
+import numpy as np
+
+
+class Law:
+    """PD with the model's feedforward, its gains solved from a 2x2 system every cycle; at reset, inside the
+    real-time loop, a 200 x 200 inverse (LAPACK, threaded by OpenBLAS where it may)."""
+
+    name = "linalg-pd"
+
+    def __init__(self, ctx):
+        self.ctx = ctx
+        jn, wn = ctx.nominal.jn, 100.0
+        self.a, self.b = np.array([[2.0, 0.0], [0.0, 4.0]]), np.array([2 * jn * wn**2, 4 * 2 * jn * wn])
+
+    def reset(self):
+        self.check = float(np.linalg.inv(np.eye(200) + np.full((200, 200), 1e-3))[0, 0])
+
+    def step(self, k, y, v):
+        kp, kd = np.linalg.solve(self.a, self.b)
+        c, n = self.ctx, self.ctx.nominal
+        return float(kp * (c.desired_pos[k] - y) + kd * (c.desired_vel[k] - v) + n.bn * c.desired_vel[k]
+                     + n.jn * c.desired_acc[k] + c.friction_v * np.sign(c.desired_vel[k]))
+'''
+
+
+@pytest.mark.slow
+def test_bench_runs_to_the_end_in_strict_real_time():
+    res = subprocess.run([sys.executable, "-m", "hilservo", "bench", "--seconds", "1", "--json"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    result = json.loads(res.stdout)
+    assert result["realtime"]["blas_threads"] == 1 and result["realtime"]["sched"].startswith("SCHED_FIFO")
+    assert result["hilservo"] and result["naive_rt"]  # both real-time loops ran
+
+
+@pytest.mark.slow
+def test_a_plugin_law_with_numpy_linalg_runs_in_strict_real_time_to_the_end(tmp_path, local_bus):
+    law = tmp_path / "linalg_law.py"
+    law.write_text(LAW)
+    res = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--mode", "realtime", "--controller",
+                          f"{law}:Law", "--seconds", "0.5", "--out", str(tmp_path / "run"), *local_bus.cli_args()],
+                         capture_output=True, text=True, timeout=300)
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert res.returncode in (0, 3), res.stdout + res.stderr  # 3: this host failed the run's timing, said so
+    assert s["completed"], s["stop_reason"]
+    assert s["realtime"]["blas_threads"] == 1 and s["realtime"]["sched"].startswith("SCHED_FIFO")
