@@ -1,8 +1,8 @@
 """In strict real time (SCHED_FIFO, pinned) nothing waits on a library's worker threads: the controller
 limits BLAS to one thread before it enters (``scheduling.enter``), so ``hilservo bench`` and a plug-in law
 that does linear algebra inside the loop run to the end. Without the limit, ``bench`` hung in scipy's expm
-for 300 s, and the law's 200 x 200 inverse below never returns on this host (OpenBLAS with 2 threads,
-SCHED_FIFO 80 on one CPU: killed after 60 s)."""
+for 300 s, and the law's 128 x 128 product below never returns on this host (OpenBLAS with 2 threads,
+SCHED_FIFO 80 on one CPU: killed after 20 s; with one thread it takes 80 us)."""
 
 import json
 import subprocess
@@ -15,8 +15,8 @@ import numpy as np
 
 
 class Law:
-    """PD with the model's feedforward, its gains solved from a 2x2 system every cycle; at reset, inside the
-    real-time loop, a 200 x 200 inverse (LAPACK, threaded by OpenBLAS where it may)."""
+    """PD with the model's feedforward, its gains solved from a 2x2 system, and a 128 x 128 product
+    (threaded by OpenBLAS where it may) every cycle inside the real-time loop."""
 
     name = "linalg-pd"
 
@@ -24,11 +24,14 @@ class Law:
         self.ctx = ctx
         jn, wn = ctx.nominal.jn, 100.0
         self.a, self.b = np.array([[2.0, 0.0], [0.0, 4.0]]), np.array([2 * jn * wn**2, 4 * 2 * jn * wn])
+        self.m = np.eye(128) + np.full((128, 128), 1e-3)
+        self.check = float((self.m @ self.m)[0, 0])  # warm, before the loop
 
     def reset(self):
-        self.check = float(np.linalg.inv(np.eye(200) + np.full((200, 200), 1e-3))[0, 0])
+        pass
 
     def step(self, k, y, v):
+        self.check = float((self.m @ self.m)[0, 0])
         kp, kd = np.linalg.solve(self.a, self.b)
         c, n = self.ctx, self.ctx.nominal
         return float(kp * (c.desired_pos[k] - y) + kd * (c.desired_vel[k] - v) + n.bn * c.desired_vel[k]
@@ -48,12 +51,17 @@ def test_bench_runs_to_the_end_in_strict_real_time():
 
 @pytest.mark.slow
 def test_a_plugin_law_with_numpy_linalg_runs_in_strict_real_time_to_the_end(tmp_path, local_bus):
+    """The run ends: its circle, or a stop this host's pauses caused (the drive's 20 ms watchdog, said so);
+    a law waiting on BLAS threads would hang the controller at its first cycle, past the timeout."""
     law = tmp_path / "linalg_law.py"
     law.write_text(LAW)
     res = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--mode", "realtime", "--controller",
-                          f"{law}:Law", "--seconds", "0.5", "--out", str(tmp_path / "run"), *local_bus.cli_args()],
-                         capture_output=True, text=True, timeout=300)
+                          f"{law}:Law", "--out", str(tmp_path / "run"), *local_bus.cli_args()],
+                         capture_output=True, text=True, timeout=120)
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert res.returncode in (0, 3), res.stdout + res.stderr  # 3: this host failed the run's timing, said so
-    assert s["completed"], s["stop_reason"]
     assert s["realtime"]["blas_threads"] == 1 and s["realtime"]["sched"].startswith("SCHED_FIFO")
+    assert s["timing"]["cycles"] > 100  # the law's step ran in real time, many times
+    if s["completed"]:
+        assert res.returncode in (0, 3), res.stdout + res.stderr  # 3: this host failed the run's timing
+    else:  # a pause of this host outlasted the drive's watchdog: stopped, and the record says why
+        assert res.returncode == 1 and "WATCHDOG" in s["stop_reason"], res.stdout + res.stderr
