@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -18,11 +19,17 @@ CPUS = sorted(os.sched_getaffinity(0))
 
 
 def test_the_hog_is_a_busy_process_on_its_cpu():
+    def cpu_ticks(pid: int) -> int:  # utime + stime (/proc/PID/stat fields 14 and 15, after the name)
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])
+
     with CpuHog(CPUS[0]) as hog:
         pid = hog.pid
         assert os.sched_getaffinity(pid) == {CPUS[0]}
-        stat = open(f"/proc/{pid}/stat").read().split()
-        assert stat[2] in "RS"
+        before = cpu_ticks(pid)
+        time.sleep(0.5)
+        busy = (cpu_ticks(pid) - before) / os.sysconf("SC_CLK_TCK") / 0.5
+        assert busy > 0.3, busy  # it burns its CPU (a state letter said R, S or even D: starting up, paging in)
     assert not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split()[2] == "Z"
     assert parse_hog("any") is None and parse_hog(str(CPUS[-1])) == CPUS[-1]
     with pytest.raises(ValueError, match="may use CPUs"):
