@@ -209,10 +209,14 @@ class Cia402Device:
         self.rx, self.tx = rx, tx
         self.sync_overflow = self._raw(0x1019)
         self.sync_length = 1 if self.sync_overflow else 0
-        mapped = {obj for _, pdo, _ in rx.values() for obj in pdo.objects}
         for ch in self.channels:
-            ch.cyclic = (TARGET_OF_MODE.get(ch.mode, -1) + ch.offset, 0) in mapped
+            self._mark_cyclic(ch)
             self._load_gains(ch)
+
+    def _mark_cyclic(self, ch: AxisChannel) -> None:
+        """Whether the target of the axis's mode is mapped in an RPDO (watched), or set by SDO (held)."""
+        target = (TARGET_OF_MODE.get(ch.mode, -1) + ch.offset, 0)
+        ch.cyclic = any(target in pdo.objects for _, pdo, _ in self.rx.values())
 
     def _channel(self, index: int) -> AxisChannel | None:
         """The axis whose profile object (0x6000-0x6FFF, or the gains 0x2100 / 0x2900) ``index`` is."""
@@ -386,8 +390,7 @@ class Cia402Device:
             ch.loop.reset(self.host.drive._latched[ch.axis])  # bumpless: from where the axis stands
             ch.targets[o.TARGET_POSITION] = self.host.drive._latched[ch.axis]
             ch.targets[o.TARGET_VELOCITY] = ch.targets[o.TARGET_TORQUE] = 0
-            mapped = {obj for _, pdo, _ in self.rx.values() for obj in pdo.objects}
-            ch.cyclic = (TARGET_OF_MODE.get(mode, -1) + ch.offset, 0) in mapped
+            self._mark_cyclic(ch)
             ch.fresh, ch.missed = False, 0
 
     def controlword(self, ch: AxisChannel, word: int) -> None:
@@ -487,9 +490,9 @@ class Cia402Device:
             t.pdo.codec.pack_into(t.msg.data, 0, *values)
             self.host.send(t.msg)
             t.sent, t.last, t.due = values, wall, wall + t.inhibit_s
-            self._quick_stops_shown(t)
+            self._quick_stops_shown()
 
-    def _quick_stops_shown(self, t: TxPdo) -> None:
+    def _quick_stops_shown(self) -> None:
         for ch in self.channels:
             if ch.sm.state == o.QUICK_STOP_ACTIVE:
                 ch.sm.quick_stop_done()  # quick stop option 2: shown once, then Switch on disabled
