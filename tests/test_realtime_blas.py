@@ -15,8 +15,9 @@ import numpy as np
 
 
 class Law:
-    """PD with the model's feedforward, its gains solved from a 2x2 system, and a 128 x 128 product
-    (threaded by OpenBLAS where it may) every cycle inside the real-time loop."""
+    """PD with the model's feedforward, its gains solved from a 2x2 system every cycle, and a 128 x 128
+    product (threaded by OpenBLAS where it may) every 25th cycle from the first, inside the real-time loop
+    (one thread takes 80 to 250 us: every cycle, it would eat the period on a slow host)."""
 
     name = "linalg-pd"
 
@@ -31,7 +32,8 @@ class Law:
         pass
 
     def step(self, k, y, v):
-        self.check = float((self.m @ self.m)[0, 0])
+        if k % 25 == 0:
+            self.check = float((self.m @ self.m)[0, 0])
         kp, kd = np.linalg.solve(self.a, self.b)
         c, n = self.ctx, self.ctx.nominal
         return float(kp * (c.desired_pos[k] - y) + kd * (c.desired_vel[k] - v) + n.bn * c.desired_vel[k]
@@ -51,8 +53,9 @@ def test_bench_runs_to_the_end_in_strict_real_time():
 
 @pytest.mark.slow
 def test_a_plugin_law_with_numpy_linalg_runs_in_strict_real_time_to_the_end(tmp_path, local_bus):
-    """The run ends: its circle, or a stop this host's pauses caused (the drive's 20 ms watchdog, said so);
-    a law waiting on BLAS threads would hang the controller at its first cycle, past the timeout."""
+    """The run ends: its circle, or a stop this host's timing caused (the drive's 20 ms watchdog, or a
+    following error from missed commands, the verdict saying TIMING FAILED); a law waiting on BLAS threads
+    would hang the controller at its first cycle, past the timeout."""
     law = tmp_path / "linalg_law.py"
     law.write_text(LAW)
     res = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--mode", "realtime", "--controller",
@@ -63,5 +66,6 @@ def test_a_plugin_law_with_numpy_linalg_runs_in_strict_real_time_to_the_end(tmp_
     assert s["timing"]["cycles"] > 100  # the law's step ran in real time, many times
     if s["completed"]:
         assert res.returncode in (0, 3), res.stdout + res.stderr  # 3: this host failed the run's timing
-    else:  # a pause of this host outlasted the drive's watchdog: stopped, and the record says why
-        assert res.returncode == 1 and "WATCHDOG" in s["stop_reason"], res.stdout + res.stderr
+    else:  # this host's pauses stopped it: the record says why, and whose fault it was
+        assert res.returncode == 1, res.stdout + res.stderr
+        assert "WATCHDOG" in s["stop_reason"] or "TIMING FAILED" in res.stdout, res.stdout + res.stderr

@@ -260,6 +260,8 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
         network.sync.start(0.01)
         for node in nodes:
             node.nmt.state = "OPERATIONAL"
+            node.rpdo[1]["Target torque"].raw = 0
+            node.rpdo[1].start(0.01)  # before enabling: a cyclic target missing for 50 SYNCs faults (0x8250)
         time.sleep(0.1)
         for node in nodes:
             node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
@@ -269,12 +271,11 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
         x.tpdo[1].wait_for_reception(5)
         x0, y0 = x.tpdo[1]["Position actual value"].raw, y.tpdo[1]["Position actual value"].raw
         x.rpdo[1]["Target torque"].raw = 300
-        for node in nodes:
-            node.rpdo[1].start(0.01)
         end = time.time() + 60
         while x.tpdo[1]["Position actual value"].raw - x0 < 500 and time.time() < end:
             time.sleep(0.05)
-        assert x.tpdo[1]["Position actual value"].raw - x0 >= 500
+        moved = x.tpdo[1]["Position actual value"].raw - x0
+        assert moved >= 500, (moved, [(n.id, n.state, [hex(e.code) for e in n.emcy.log]) for n in nodes])
         assert abs(y.tpdo[1]["Position actual value"].raw - y0) < 50
         for node in nodes:
             node.rpdo[1].stop()
