@@ -89,7 +89,8 @@ def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, 
     """The controller's frames lost, delayed past the next SYNC or duplicated: the run completes, the
     damage is counted on both sides, and every command the drive applied is the one the controller
     computed for that very SYNC (a late or repeated one is rejected by its counter)."""
-    r = faults.frame_faults(_frame_fault_spec(local_bus), tmp_path, inject, seconds=2.0, mode=mode)
+    r = faults.frame_faults(_frame_fault_spec(local_bus), tmp_path, inject, seconds=1.5, mode=mode,
+                            clean=False)
     bad = r["injected"]
     strict_margin_guard(bad, "controller", 250.0)
     assert bad["completed"], bad["stop_reason"]

@@ -329,13 +329,14 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
             "unmatched": unmatched, "changed_without_command": changed_without_command, "coasts": coasts}
 
 
-def frame_faults(spec_factory, out: Path, inject: str, seconds: float = 3.0, mode: Pacing = Pacing.PACED) -> dict:
-    """A clean run and one with ``--inject`` on the controller's frames, side by side: what the drive
-    did with the damaged stream and what it cost in tracking."""
+def frame_faults(spec_factory, out: Path, inject: str, seconds: float = 3.0, mode: Pacing = Pacing.PACED,
+                 clean: bool = True) -> dict:
+    """A clean run (unless ``clean`` is false) and one with ``--inject`` on the controller's frames, side by
+    side: what the drive did with the damaged stream and what it cost in tracking."""
     from hilservo.loop.signal_log import SignalLog
 
     result: dict = {"inject": inject, "mode": mode.value}
-    for name, extra in (("clean", []), ("injected", ["--inject", inject])):
+    for name, extra in (("clean", []), ("injected", ["--inject", inject]))[0 if clean else 1:]:
         s, report, truth = _run_with_drive(spec_factory(), out / name, ["--seconds", str(seconds), *extra], mode)
         check = applied_commands_check(SignalLog.load(out / name / "controller" / "signals.npy"), truth)
         result[name] = {
