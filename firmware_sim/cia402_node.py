@@ -35,7 +35,7 @@ class Cia402Node(DriveNode):
         if drive.counter_modulo != o.SYNC_OVERFLOW:
             raise ValueError(f"the drive's counter must run modulo {o.SYNC_OVERFLOW} (0x1019)")
         self.volts_at_rated = volts_at_rated
-        self.network = canopen.Network(bus)  # no notifier: handle() hands it the SDO frames
+        self.network = canopen.Network(self.bus)  # no notifier: handle() hands it the SDO frames
         self.counters.update({"handler_errors": 0, "pdos_outside_operational": 0})
         self.first_error: str | None = None
         self.handlers = {}
@@ -76,6 +76,13 @@ class Cia402Node(DriveNode):
 
     def _refresh_ids(self) -> None:
         self.own_ids = set().union(*(dev.tx_ids for dev in self.devices))
+        self.guard.set_own_ids(self.own_ids)
+
+    def fault_foreign(self, fid: int, wall: float) -> None:
+        """The device whose ID another node used faults its axes: EMCY 0x8150 (CiA 301: CAN-ID collision)."""
+        for dev in self.devices:
+            if fid in dev.tx_ids:
+                dev.fault(o.ERROR_CODES["FOREIGN_FRAME"], fid.to_bytes(2, "little"))
 
     # -- the period (0x1006) ---------------------------------------------------------------------------
     def set_period(self, period_s: float) -> bool:
@@ -98,8 +105,8 @@ class Cia402Node(DriveNode):
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             self.counters["unknown_ids"] += 1
             return
-        if fid in self.own_ids:
-            self.counters["echoes"] += 1
+        if self.guard.is_foreign(msg):
+            self.foreign(msg, wall)
             return
         self.frame_wall = wall
         try:

@@ -19,6 +19,7 @@ from firmware_sim.scenario import (
 )
 from firmware_sim.truth import TruthWriter
 from hilservo.bus.codes import FAULT
+from hilservo.bus.ownframes import ForeignPolicy
 from hilservo.bus.protocol import default_protocol
 from hilservo.bus.transport import BusError, open_bus
 from hilservo.cli.args import (
@@ -115,6 +116,7 @@ def _serve(args) -> int:
     truth = TruthWriter(args.truth, protocol.state_name) if args.truth else None
     drive = Drive(sc, truth.defer if truth else None, profile.node_type().sync_modulo(protocol))
     node = profile.node(bus, protocol, drive, clock)
+    node.foreign_policy = ForeignPolicy.shared(args.shared_bus)
     if truth:
         node.after_reply = truth.write_deferred
         node.on_idle = truth.idle
@@ -147,13 +149,14 @@ def _serve(args) -> int:
                "sync_silence_ms": None if math.isnan(node.watchdog_silence_s) else
                round(node.watchdog_silence_s * 1e3, 3)},
               "master_lost": node.master_lost,
+              "own_ids": node.guard.report(),
               "loop_stalls": len(node.stalls),
               "pauses": node.pauses.report("host_pause"),
               "sync_relocks": node.sync_clock.relocks,
               "preempted": preemptions.report(),  # who took the CPU: other tasks, or the hypervisor
               "worst_stalls": [{"t_s": t, "gap_us": gap, "after_frame": None if fid is None else hex(fid),
                                 "recv_timeout_us": tmo}
-                               for t, gap, fid, tmo in sorted(node.stalls, key=lambda x: -x[1])[:5]]}
+                               for t, gap, fid, tmo in node.stalls.worst()]}
     report.update(node.profile_report())
     if node.bus_error:
         report["bus_error"] = node.bus_error

@@ -38,7 +38,7 @@ from hilservo.bus.codes import (
 )
 
 # What on_dac says about a command.
-APPLIED, STALE, NOT_ENABLED, REJECTED = "applied", "stale", "not_enabled", "rejected"
+APPLIED, STALE, NOT_ENABLED, REJECTED, CONTESTED = "applied", "stale", "not_enabled", "rejected", "contested"
 
 AMPLIFIER_LIMIT_V = 10.0
 
@@ -72,15 +72,17 @@ class Drive:
         self.sync_counter = -1
         self.sync_t = 0.0
         self._commanded = False
+        self._commanded_values = (0.0, 0.0)
+        self._contested = False  # two different commands for this SYNC: one is not the controller's
         self._refused_late = False
         self._rtt_us = math.nan
         self._latched = (0, 0)
         self._served_late = False
         self._missing_in_row = 0
         self.last_command_t = 0.0
-        self.counters = {"deadline_misses": 0, "stale_commands": 0, "commands_while_not_enabled": 0,
-                         "bad_commands": 0, "served_late": 0, "stale_syncs": 0, "late_commands": 0,
-                         "coasts": 0}
+        self.counters = {"deadline_misses": 0, "stale_commands": 0, "contested_commands": 0,
+                         "commands_while_not_enabled": 0, "bad_commands": 0, "served_late": 0, "stale_syncs": 0,
+                         "late_commands": 0, "coasts": 0}
         self.state_changed = False  # set on every transition; the node clears it after telling the bus
         self.fault_t = math.nan  # when the first fault of this run happened (plant time, s)
         self.fault_after_command_s = math.nan  # ... and how long after the last command
@@ -172,6 +174,7 @@ class Drive:
         self.sync_counter = counter
         self.sync_t = t
         self._commanded = False
+        self._contested = False
         self._refused_late = False
         self._rtt_us = math.nan
         self._served_late = served_late
@@ -184,8 +187,18 @@ class Drive:
 
     def on_dac(self, counter: int, ux: float, uy: float, t_apply: float, rtt_s: float) -> str:
         """A DAC_COMMAND for cycle ``counter``; ``t_apply`` is when it takes effect (receipt time in real
-        time, SYNC time + command delay in lockstep); ``rtt_s`` is SYNC received -> this received."""
-        if not self._cycle_open or counter != self.sync_counter or self._commanded or self._refused_late:
+        time, SYNC time + command delay in lockstep); ``rtt_s`` is SYNC received -> this received.
+        A second, different command for the same SYNC means another node is commanding too: neither acts
+        (the one accepted is still pending until the cycle closes), the previous output holds, CONTESTED."""
+        pending = self._pending is not None or self._pending_at_sync is not None
+        if (self._commanded and pending and self._cycle_open and counter == self.sync_counter
+                and (ux, uy) != self._commanded_values):
+            self._contested, self._commanded = True, False
+            self._pending = self._pending_at_sync = None
+            self.counters["contested_commands"] += 1
+            return CONTESTED
+        if (not self._cycle_open or counter != self.sync_counter or self._commanded or self._refused_late
+                or self._contested):
             self.counters["stale_commands"] += 1
             return STALE
         if self.state != ENABLED:
@@ -195,6 +208,7 @@ class Drive:
             self.counters["bad_commands"] += 1
             self.fault(BAD_COMMAND)
             return REJECTED
+        self._commanded_values = (ux, uy)
         ux = min(max(ux, -AMPLIFIER_LIMIT_V), AMPLIFIER_LIMIT_V)
         uy = min(max(uy, -AMPLIFIER_LIMIT_V), AMPLIFIER_LIMIT_V)
         self._commanded = True

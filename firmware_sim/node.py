@@ -1,14 +1,17 @@
 """The drive on the bus: frames in, ``Drive`` calls, frames out; heartbeat, watchdog, counters.
 
 What plant time a frame acts at is the node's clock's (``firmware_sim.clocks``, one per ``Pacing``).
-Frames with unknown IDs, wrong lengths, extended IDs or RTR/error flags are counted and ignored; our own
-frames echoed back by the bus (udp_multicast loops them back) are skipped. Nothing a frame carries can
-raise out of the loop.
+Frames with unknown IDs, wrong lengths, extended IDs or RTR/error flags are counted and ignored. The bus
+is wrapped in an ``OwnFrameGuard`` (``hilservo.bus.ownframes``): our own frames echoed back (udp_multicast
+loops them back) never reach ``handle``; a frame with one of our IDs that we did not send is another node
+speaking as this drive, and faults it (FOREIGN_FRAME, with its EMERGENCY) unless the bus is shared on
+purpose (``foreign_policy``). Nothing a frame carries can raise out of the loop.
 """
 
 from __future__ import annotations
 
 import errno
+import heapq
 import math
 import time
 
@@ -17,7 +20,8 @@ import can
 from firmware_sim.clocks import CLOCKS
 from firmware_sim.drive import Drive
 from firmware_sim.syncclock import SyncClock
-from hilservo.bus.codes import ENABLED, FAULT, INTERNAL, WATCHDOG
+from hilservo.bus import ownframes
+from hilservo.bus.codes import ENABLED, FAULT, FOREIGN_FRAME, INTERNAL, WATCHDOG
 from hilservo.bus.protocol import Protocol
 from hilservo.rt.clock import Pacing
 from hilservo.rt.pacing import PauseMeter
@@ -29,9 +33,36 @@ SEND_ERRORS_TO_GIVE_UP = 20  # sends failing in a row: the bus is gone, not cong
 BUS_GONE_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)  # at once (a full queue, ENOBUFS, is not)
 
 
+class StallRecord:
+    """The loop's stalls: how many, and the ``keep`` longest (a soak of hours must not grow a list)."""
+
+    def __init__(self, keep: int = 5):
+        self.count, self.keep = 0, keep
+        self._worst: list[tuple] = []  # a heap of (gap_us, its number, entry): entries never compared
+
+    def add(self, entry: tuple) -> None:
+        self.count += 1
+        item = (entry[1], self.count, entry)
+        if len(self._worst) < self.keep:
+            heapq.heappush(self._worst, item)
+        elif item[0] > self._worst[0][0]:
+            heapq.heapreplace(self._worst, item)
+
+    def worst(self) -> list[tuple]:
+        """(t_s, gap_us, frame id or None, recv timeout us), the longest first."""
+        return [entry for _, _, entry in sorted(self._worst, key=lambda item: -item[0])]
+
+    def __len__(self) -> int:
+        return self.count
+
+
 class DriveNode:
     def __init__(self, bus: can.BusABC, protocol: Protocol, drive: Drive, pacing: Pacing):
-        self.bus, self.p, self.drive = bus, protocol, drive
+        self.p, self.drive = protocol, drive
+        self.own_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
+        names = {m.frame_id: m.name for m in protocol.messages.values()}
+        self.bus, self.guard = ownframes.guard(bus, self.own_ids, names)
+        self.foreign_policy = ownframes.ForeignPolicy()
         self.period = drive.period
         self.pacing = pacing
         self.clock = CLOCKS[pacing](self)
@@ -53,10 +84,9 @@ class DriveNode:
             protocol.dac.frame_id: (protocol.dac.length, self._on_dac),
             protocol.control_command.frame_id: (protocol.control_command.length, self._on_command),
         }
-        self.own_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
         self.bus_error: str | None = None
         self._send_errors_in_row = 0
-        self.counters = {"frames": 0, "unknown_ids": 0, "wrong_lengths": 0, "echoes": 0, "send_errors": 0}
+        self.counters = {"frames": 0, "unknown_ids": 0, "wrong_lengths": 0, "foreign_frames": 0, "send_errors": 0}
         self.t0: float | None = None  # wall time of the first SYNC (its sample): the scenario's t = 0
         self.t0_arrival: float | None = None  # wall time at which the first SYNC arrived
         self.sync_wall = 0.0
@@ -70,7 +100,7 @@ class DriveNode:
         self.wake_at = math.inf  # a profile's housekeeping due before the next heartbeat (CiA 402: a statusword)
         # (t_s, gap_us, frame id or None if idle, recv timeout us): iterations that came later than the wait
         # they asked for (the recv timeout) by more than STALL_S, gap_us being that excess
-        self.stalls: list[tuple] = []
+        self.stalls = StallRecord()
 
     @staticmethod
     def sync_modulo(protocol: Protocol) -> int:
@@ -141,8 +171,11 @@ class DriveNode:
         t_apply = self.clock.command_time(counter, wall, rtt)
         if t_apply is None:  # after its cycle: a miss, the previous command holds
             return
-        if d.on_dac(counter, ux, uy, t_apply, rtt) == "applied" and not rtt <= self.rtt_window_max:
+        result = d.on_dac(counter, ux, uy, t_apply, rtt)
+        if result == "applied" and not rtt <= self.rtt_window_max:
             self.rtt_window_max = rtt
+        elif result == "contested" and self.foreign_policy.stop:  # another node commands this drive too
+            d.fault(FOREIGN_FRAME, self.frame_time(wall))
 
     def _on_command(self, data, wall: float) -> None:
         (command,) = self.p.control_command.decode(data)
@@ -200,14 +233,24 @@ class DriveNode:
             self.heartbeat()
             self.next_heartbeat = wall + HEARTBEAT_S
 
+    def foreign(self, msg: can.Message, wall: float) -> None:
+        """A frame with one of this drive's IDs that it did not send (the guard dropped its echoes)."""
+        self.counters["foreign_frames"] += 1
+        if self.foreign_policy.stop:
+            self.fault_foreign(msg.arbitration_id, wall)
+
+    def fault_foreign(self, fid: int, wall: float) -> None:
+        d = self.drive
+        d.fault(FOREIGN_FRAME, self.frame_time(wall) if d.state == ENABLED else None)
+
     def handle(self, msg: can.Message, wall: float) -> None:
         self.counters["frames"] += 1
+        if self.guard.is_foreign(msg):
+            self.foreign(msg, wall)
+            return
         entry = self.handlers.get(msg.arbitration_id)
         if entry is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
-            if msg.arbitration_id in self.own_ids and not msg.is_extended_id:
-                self.counters["echoes"] += 1
-            else:
-                self.counters["unknown_ids"] += 1
+            self.counters["unknown_ids"] += 1
             return
         length, handler = entry
         if msg.dlc != length or len(msg.data) != length:
@@ -237,7 +280,7 @@ class DriveNode:
                 pauses.gap(0.0, wall - handled)  # handling the previous frame (the wait is judged below)
                 late = wall - last - last_timeout
                 if late > STALL_S:
-                    stalls.append((round(wall - (self.t0 or wall), 4), round(late * 1e6), last_id,
+                    stalls.add((round(wall - (self.t0 or wall), 4), round(late * 1e6), last_id,
                                    round(last_timeout * 1e6)))
             last = wall
             if self.master_lost:

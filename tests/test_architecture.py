@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # the clocks and real-time settings, configuration checks, the shared command-line options, and the CiA 402
 # object dictionary's numbers and codecs. Nothing of the controller, its laws, loop, runs or analysis.
 SHARED = ("hilservo.bus.protocol", "hilservo.bus.codes", "hilservo.bus.profiles", "hilservo.bus.transport",
+          "hilservo.bus.ownframes",
           "hilservo.rt.clock", "hilservo.rt.pacing", "hilservo.rt.scheduling", "hilservo.config",
           "hilservo.cli.args", "hilservo.cia402.objects", "hilservo.cia402.codec", "hilservo.cia402.eds")
 PACKAGES = ("hilservo", "hilservo.bus", "hilservo.rt", "hilservo.cli", "hilservo.cia402", "hilservo.dbc")  # dbc: data

@@ -39,11 +39,10 @@ def test_drive_counts_unknown_ids_and_wrong_lengths():
     n.handle(msg(P.dac.frame_id, b"\x00" * 4), 0.0)  # DAC_COMMAND is 5
     n.handle(msg(P.sync.frame_id, b"\x00", ext=True), 0.0)  # same number, 29-bit: another frame
     n.handle(msg(P.sync.frame_id, b"", is_remote_frame=True, dlc=1), 0.0)
-    n.handle(msg(P.encoder.frame_id, b"\x00" * 7), 0.0)  # our own frame echoed back
     assert n.counters["unknown_ids"] == 3
     assert n.counters["wrong_lengths"] == 2
-    assert n.counters["echoes"] == 1
     assert n.drive.cycles == 0 and n.bus.sent == []  # none of them did anything
+    assert n.drive.state == ENABLED
 
 
 @settings(max_examples=400, deadline=None)
@@ -64,8 +63,8 @@ def test_noise_between_cycles_does_not_change_the_control(noise):
             n.handle(msg(P.sync.frame_id, bytes([k])), 0.0)
             if with_noise:
                 for fid, data in noise:
-                    if fid in P.by_id and len(data) == P.by_id[fid].length and fid != P.encoder.frame_id:
-                        continue  # a well-formed protocol frame is not noise
+                    if (fid in P.by_id and len(data) == P.by_id[fid].length) or fid in n.own_ids:
+                        continue  # a well-formed protocol frame is not noise; one with our IDs is foreign
                     n.handle(msg(fid, data), 0.0)
             n.handle(msg(P.dac.frame_id, P.dac.encode(k, 1.0, -1.0)), 0.0)
         return n.drive.axes[0].x, n.drive.axes[1].x, n.drive.state
@@ -87,18 +86,17 @@ def test_controller_link_skips_garbage_and_stale_encoders():
     good = msg(P.encoder.frame_id, P.encoder.encode(3, 10, -20))
     frames = [msg(0x555, b"\x01"), msg(P.encoder.frame_id, b"\x00" * 3),
               msg(P.encoder.frame_id, P.encoder.encode(2, 1, 1)),  # stale counter
-              msg(P.sync.frame_id, b"\x03"),  # own echo
               good]
     link = DbcLink(ListBus(frames), P, 0.5)
     assert link.sync(3) == (10, -20)
     assert link.counters["unknown_ids"] == 1
     assert link.counters["wrong_lengths"] == 1
     assert link.counters["stale_encoder"] == 1
-    assert link.counters["echoes"] == 1
 
 
 def test_drive_enabled_stays_enabled_under_garbage():
     n = node()
     for fid in range(0, 0x800, 7):
-        n.handle(msg(fid, b"\xff" * 8), 0.0)
+        if fid not in n.own_ids:  # those are another node speaking as this one: tests/test_own_frames.py
+            n.handle(msg(fid, b"\xff" * 8), 0.0)
     assert n.drive.state == ENABLED

@@ -85,11 +85,17 @@ def _master(network, node_id, eds, target, tpdo=("Statusword", "Position actual 
     return node
 
 
-def _enable(network, nodes, mode):
+def _enable(network, nodes, mode, target):
+    """SYNC, NMT operational, the cyclic ``target`` (RPDO1: where the axis stands in CSP, else 0), then the
+    402 walk. The target runs before the walk, as a master's must: one missing for the watchdog's 50 SYNCs
+    faults its axis (0x8250), and the walk by SDO may take longer than that on a slow host."""
     network.sync.start(0.001)
     for node in nodes:
         node.nmt.state = "OPERATIONAL"
     time.sleep(0.05)
+    for node in nodes:
+        node.rpdo[1][target].raw = _position(node) if mode == CSP else 0
+        node.rpdo[1].start(0.001)
     for node in nodes:
         node.op_mode = mode
         assert node.op_mode == mode
@@ -119,7 +125,7 @@ def test_basenode402_masters_drive_two_single_axis_nodes_in_cst_then_go_silent(t
     x, y = (_master(network, n, AXIS_EDS, "Target torque") for n in (1, 2))
     assert x.sdo[0x1019].raw == 0 and y.sdo[0x1019].raw == 0  # CiA 301's default: the library's empty SYNC fits
     assert x.sdo[0x6502].raw & (1 << 7 | 1 << 8 | 1 << 9) == 0x380  # CSP, CSV, CST
-    _enable(network, (x, y), CST)
+    _enable(network, (x, y), CST, "Target torque")
     x0, y0 = _position(x), _position(y)
     x.rpdo[1]["Target torque"].raw = 300  # +300 per mille (3 V) on x, nothing on y
     for node in (x, y):
@@ -144,7 +150,7 @@ def test_basenode402_masters_drive_two_single_axis_nodes_in_cst_then_go_silent(t
 def test_a_1000_count_csp_ramp_ends_within_a_few_counts(two_nodes):
     network, proc = two_nodes
     x, y = (_master(network, n, AXIS_EDS, "Target position") for n in (1, 2))
-    _enable(network, (x, y), CSP)
+    _enable(network, (x, y), CSP, "Target position")
     x0, y0 = _position(x), _position(y)
     for node, start in ((x, x0), (y, y0)):
         node.rpdo[1]["Target position"].raw = start
@@ -166,7 +172,7 @@ def test_a_1000_count_csp_ramp_ends_within_a_few_counts(two_nodes):
 def test_csv_holds_the_target_velocity(two_nodes):
     network, proc = two_nodes
     y = _master(network, 2, AXIS_EDS, "Target velocity")
-    _enable(network, (y,), CSV)
+    _enable(network, (y,), CSV, "Target velocity")
     y.rpdo[1]["Target velocity"].raw = -20_000  # 20 mm/s, in counts/s
     y.rpdo[1].start(0.001)
     y0, end = _position(y), time.time() + 5
@@ -185,7 +191,7 @@ def test_a_lost_master_heartbeat_faults_the_node(two_nodes):
     x = _master(network, 1, AXIS_EDS, "Target torque")
     x.sdo[0x1016][1].raw = (MASTER_ID << 16) | 100  # consume the master's heartbeat, 100 ms
     beat = network.send_periodic(0x700 + MASTER_ID, [0x05], 0.02)
-    _enable(network, (x,), CST)
+    _enable(network, (x,), CST, "Target torque")
     x.rpdo[1].start(0.001)
     time.sleep(0.3)
     assert x.state == "OPERATION ENABLED"
@@ -253,7 +259,7 @@ def test_basenode402_on_axis_1_of_the_dual_node_maps_what_it_likes_and_moves_it(
     with _device(local_bus, "--node-id", "1") as (network, _):
         node = _master(network, 1, DUAL_EDS, "Target torque (axis 1)",
                        tpdo=("Statusword (axis 1)", "Position actual value (axis 1)"))
-        _enable(network, (node,), CST)
+        _enable(network, (node,), CST, "Target torque (axis 1)")
         x0 = _position(node, "Position actual value (axis 1)")
         node.rpdo[1]["Target torque (axis 1)"].raw = 300
         node.rpdo[1].start(0.001)

@@ -37,11 +37,26 @@ def test_command_applies_only_for_the_latest_sync():
     d.on_sync(5, 0.0)
     assert d.on_dac(4, 1.0, 1.0, 1e-4, 1e-4) == D.STALE  # older counter
     assert d.on_dac(5, 1.0, -1.0, 1e-4, 1e-4) == D.APPLIED
-    assert d.on_dac(5, 2.0, 2.0, 1e-4, 1e-4) == D.STALE  # duplicate for the same cycle
+    assert d.on_dac(5, 1.0, -1.0, 1e-4, 1e-4) == D.STALE  # duplicate for the same cycle
     d.on_sync(6, T)
     assert d.u == [1.0, -1.0]
     assert d.on_dac(5, 3.0, 3.0, T + 1e-4, 1e-4) == D.STALE  # late: after the next SYNC
     assert d.counters["stale_commands"] == 3
+
+
+def test_two_different_commands_for_one_sync_are_contested_and_neither_acts():
+    """Another node commanding too (a spoof that guessed the counter): whichever came first, the cycle's
+    command is withdrawn before it acts, the previous output holds, and any later copy is stale."""
+    d, _ = enabled()
+    d.on_sync(5, 0.0)
+    assert d.on_dac(5, 1.0, -1.0, 1e-4, 1e-4) == D.APPLIED
+    d.on_sync(6, T)
+    assert d.on_dac(6, 5.0, 5.0, T + 1e-4, 1e-4) == D.APPLIED  # the spoof, first
+    assert d.on_dac(6, 2.0, -2.0, T + 2e-4, 1e-4) == D.CONTESTED  # the controller's
+    assert d.on_dac(6, 2.0, -2.0, T + 3e-4, 1e-4) == D.STALE
+    d.on_sync(7, 2 * T)
+    assert d.u == [1.0, -1.0] and d.counters["contested_commands"] == 1  # neither: cycle 5's output held
+    assert d.counters["deadline_misses"] == 1  # cycle 6 had no command it could trust
 
 
 def test_disabled_drive_ignores_commands_and_stays_put():

@@ -237,7 +237,9 @@ def test_commands_move_the_table_only_when_enabled(local_bus):
 def test_garbage_frames_on_the_bus_do_not_change_the_control(local_bus, tmp_path):
     """Random frames from a third party during a lockstep run with the processes: unknown IDs, the
     protocol's IDs with wrong lengths, and DRIVE_STATE / EMERGENCY payloads whose values are outside the
-    DBC's tables. The run is bit-identical to the direct one, and both sides counted what they ignored.
+    DBC's tables. On a bus shared on purpose (``--shared-bus``: a frame with a node's own ID is counted, not
+    the end of the run; by default it is, tests/test_foreign_frames.py) the run is bit-identical to the
+    direct one, and both sides counted what they ignored.
     (A well-formed frame on a protocol ID is a real frame: CAN has no sender address.)"""
     import random
     import threading
@@ -290,11 +292,12 @@ def test_garbage_frames_on_the_bus_do_not_change_the_control(local_bus, tmp_path
     thread = threading.Thread(target=noise, daemon=True)
     thread.start()
     try:
-        s = demo(local_bus, ControllerConfig(), tmp_path / "bus", Pacing.LOCKSTEP)
+        s = demo(local_bus, ControllerConfig(), tmp_path / "bus", Pacing.LOCKSTEP, shared_bus=True)
     finally:
         stop.set()
         thread.join(5)
     assert s["completed"] and sent["n"] > 100
+    assert s["counters"]["foreign_frames"] > 0 and s["drive"]["own_ids"]["foreign_frames"] > 0
     a, b = SignalLog.load(direct_dir / "signals.npy"), SignalLog.load(tmp_path / "bus" / "signals.npy")
     cols = [i for i in range(a.shape[1]) if i not in (14, 15, 16)]
     assert np.array_equal(a[:, cols], b[:, cols], equal_nan=True)

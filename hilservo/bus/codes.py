@@ -24,6 +24,7 @@ FOLLOWING_ERROR: int = _reason["FOLLOWING_ERROR"]
 TRAVEL_LIMIT: int = _reason["TRAVEL_LIMIT"]
 BAD_COMMAND: int = _reason["BAD_COMMAND"]
 INTERNAL: int = _reason["INTERNAL"]
+FOREIGN_FRAME: int = _reason["FOREIGN_FRAME"]  # a frame with one of the node's own IDs that it did not send
 
 # CONTROL_COMMAND.command
 CMD_NOP: int = _command["NOP"]

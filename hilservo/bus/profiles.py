@@ -106,7 +106,7 @@ class DbcProfile(Profile):
         from hilservo.bus.protocol import default_protocol
 
         self.check_commands(commands)
-        return _load(self.link_class)(bus, default_protocol(), enc_timeout_s, spin=spin)
+        return _load(self.link_class)(bus, default_protocol(), enc_timeout_s, spin=spin, period_s=period_s)
 
     def cycle_load(self, bitrate: int, period_s: float = 0.0004, commands: str = "volts") -> tuple[dict, str]:
         from hilservo.bus import busload

@@ -26,6 +26,7 @@ import can
 import canopen
 
 from hilservo import PERIOD_S
+from hilservo.bus import ownframes
 from hilservo.bus.codes import CMD_DISABLE, CMD_ESTOP, CMD_FAULT_RESET, CMD_FOLLOWING_ERROR, DAC_LIMIT_V
 from hilservo.cia402 import codec
 from hilservo.cia402 import objects as o
@@ -124,14 +125,15 @@ class Cia402Link(Link):
                  nodes: tuple[int, ...] = (), period_s: float = PERIOD_S, commands: str = "volts"):
         """``commands``: "volts" (cyclic synchronous torque) or "position" (cyclic synchronous position: the
         drive's own loop, the commands are target positions in counts from the start)."""
-        self.bus = bus
+        self.nodes = [Node402(n, (axis,)) for axis, n in enumerate(nodes)] if nodes else [Node402(node_id, (0, 1))]
+        self.own_ids = {o.SYNC_ID, o.NMT} | {o.SDO_RX + n.node_id for n in self.nodes}
+        self.bus, self.guard = ownframes.guard(bus, self.own_ids, self._names())
         self.mode = o.MODE_CSP if commands == "position" else o.MODE_CST
         self.origin: tuple[int, int] | None = None
         self.enc_timeout, self.spin = enc_timeout_s, spin
         self.volts_at_rated = volts_at_rated
         self.period_us = round(period_s * 1e6)
-        self.network = canopen.Network(bus)  # no connect(): this link owns the bus and its reads
-        self.nodes = [Node402(n, (axis,)) for axis, n in enumerate(nodes)] if nodes else [Node402(node_id, (0, 1))]
+        self.network = canopen.Network(self.bus)  # no connect(): this link owns the bus and its reads
         self.node_id = self.nodes[0].node_id
         for n in self.nodes:
             n.remote = canopen.RemoteNode(n.node_id, str(eds or eds_path(len(n.axes))))
@@ -141,7 +143,9 @@ class Cia402Link(Link):
         self.k = 0
         self.nmt_state: str | None = None
         self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "bad_payloads": 0, "clamped_commands": 0,
-                         "stale_encoder": 0, "encoder_timeouts": 0, "echoes": 0}
+                         "stale_encoder": 0, "encoder_timeouts": 0, "foreign_frames": 0,
+                         "stop_requests_from_others": 0, "suspect_drive_frames": 0}
+        self.suspect = []
         self.last_drive_frame = time.perf_counter()
         self.cycling = False  # between the walk up and stop(): an axis leaving Operation enabled ends the run
         self._sent_at = 0.0
@@ -246,12 +250,33 @@ class Cia402Link(Link):
                     self._y = (n, at)
         self.own_ids = {o.SYNC_ID, o.NMT} | {i for n in self.nodes for i in
                                              (n.rpdo1.cob_id, n.rpdo2.cob_id, o.SDO_RX + n.node_id)}
+        self.rpdo2 = {n.rpdo2.cob_id: n for n in self.nodes}
+        if self.guard is not None:
+            self.guard.set_own_ids(self.own_ids)
+            self.guard.names.update(self._names())
         self.by_tpdo1 = {n.tpdo1.cob_id: n for n in self.nodes}
         self.known: dict[int, tuple[Node402, int]] = {}
         for n in self.nodes:
             self.known.update({n.tpdo1.cob_id: (n, n.tpdo1.length), n.tpdo2.cob_id: (n, n.tpdo2.length),
                                o.EMCY_BASE + n.node_id: (n, 8), o.HEARTBEAT + n.node_id: (n, 1),
                                o.SDO_TX + n.node_id: (n, 8)})
+
+    def _names(self) -> dict[int, str]:
+        names = {o.SYNC_ID: "SYNC", o.NMT: "NMT"}
+        for n in self.nodes:
+            names[o.SDO_RX + n.node_id] = f"SDO request to node {n.node_id}"
+            for k, pdo in ((1, getattr(n, "rpdo1", None)), (2, getattr(n, "rpdo2", None))):
+                if pdo is not None:
+                    names[pdo.cob_id] = f"RPDO{k} of node {n.node_id}"
+        return names
+
+    def _stop_request(self, msg: can.Message) -> bool:
+        """Controlwords that only stop (quick stop, disable voltage): an e-stop from another terminal."""
+        n = self.rpdo2.get(msg.arbitration_id)
+        if n is None or msg.dlc != n.rpdo2.length:
+            return False
+        words = n.rpdo2.codec.unpack_from(msg.data)
+        return all(words[at] in (o.CW_QUICK_STOP, o.CW_DISABLE_VOLTAGE) for at in n.cw_at)
 
     def _on_emcy_config(self, n: Node402, data) -> None:
         if len(data) == 8 and int.from_bytes(data[:2], "little"):
@@ -310,8 +335,8 @@ class Cia402Link(Link):
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             self.counters["unknown_ids"] += 1
             return
-        if fid in self.own_ids:
-            self.counters["echoes"] += 1
+        if fid in self.own_ids:  # the guard beneath dropped this link's echoes: another node sent it
+            self.foreign(msg, self.guard.name(fid) if self.guard else f"0x{fid:03X}", self._stop_request(msg))
             return
         if entry is None:
             self.counters["unknown_ids"] += 1
@@ -329,7 +354,9 @@ class Cia402Link(Link):
                 raise DriveFault(f"drive left Operation enabled: axes {self._states()}")
         elif fid == o.EMCY_BASE + n.node_id:
             code = int.from_bytes(msg.data[:2], "little")
-            if code:
+            if code and not msg.data[2] & o.ERROR_REGISTER_GENERIC:  # CiA 301: an error sets bit 0 of 0x1001
+                self.mark_suspect(f"EMCY 0x{code:04X} with error register 0x{msg.data[2]:02X} (bit 0 clear)", msg)
+            elif code:
                 n.emergency = code
                 raise DriveFault(self._emcy_text(code) + (f" (node {n.node_id})" if len(self.nodes) > 1 else ""))
         elif fid == n.tpdo1.cob_id:  # a reply that came after its cycle gave up waiting

@@ -22,6 +22,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--interface", "-i", help="python-can interface (socketcan, udp_multicast, virtual, ...)")
     g.add_argument("--channel", "-c", help="python-can channel (vcan0, can0, an ff01:: group, ...)")
     g.add_argument("--port", type=int, help="UDP port for udp_multicast (default 43131)")
+    g.add_argument("--shared-bus", action="store_true",
+                   help="a bus shared on purpose: a frame with one of this node's own IDs that it did not send is "
+                        "counted and logged, not the end of the run (default: it ends the run, the drive faults)")
 
 
 def add_profile_arguments(parser: argparse.ArgumentParser) -> None:

@@ -41,7 +41,8 @@ def cmd_demo(args) -> int:
     s = demo(spec, cfg, out, pacing_or_none(args.mode, AUTO), args.scenario, args.idle_poll, args.drive_spin_us,
              traj=traj,
              drive_timeout_s=timeout, following_error_m=ferror,
-             announce=lambda line: print(f"hilservo demo: {line}", flush=True), profile=profile)
+             announce=lambda line: print(f"hilservo demo: {line}", flush=True), profile=profile,
+             shared_bus=args.shared_bus)
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
     return exit_code(s)

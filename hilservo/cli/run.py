@@ -41,7 +41,8 @@ def cmd_run(args) -> int:
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     try:
         s = run_on_bus(spec, cfg, Pacing.parse(args.mode), out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
-                       drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile)
+                       drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile,
+                       shared_bus=args.shared_bus)
     finally:
         recorder.stop()
     print(summary.format_summary(s))

@@ -16,7 +16,7 @@ from typing import Any
 
 from hilservo.bus.codes import CMD_FOLLOWING_ERROR
 from hilservo.controllers.base import XYController
-from hilservo.loop.link import DriveFault, Link, LinkError
+from hilservo.loop.link import DriveFault, ForeignFrames, Link, LinkError
 from hilservo.loop.signal_log import SignalLog
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rt.clock import CycleClock, LockstepClock
@@ -167,6 +167,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
                 log.rows_written = k
                 if reason:
                     break
+        except ForeignFrames as exc:
+            reason = exc.at_cycle(k)
         except (DriveFault, LinkError) as exc:
             reason = str(exc)
         finally:

@@ -1,5 +1,10 @@
 """The DBC profile's link: SYNC / ENCODER / DAC_COMMAND over a python-can bus, with the compiled codec of
-``dbc/hilservo.dbc`` and reused messages (the cycle allocates no frame)."""
+``dbc/hilservo.dbc`` and reused messages (the cycle allocates no frame).
+
+What it reports as the drive's comes from frames it has reason to believe are the drive's: an EMERGENCY
+whose cycle counter is not one of the latest SYNCs', a DRIVE_STATE whose deadline-miss counter runs back or
+jumps further than the cycles since the previous one allow, or that claims FAULT without the EMERGENCY a
+drive sends first, is suspect (counted and kept with its bytes), not the drive's word."""
 
 from __future__ import annotations
 
@@ -7,18 +12,28 @@ import time
 
 import can
 
-from hilservo.bus.codes import CMD_DISABLE, CMD_ENABLE, DAC_LIMIT_V, DISABLED, ENABLED, FAULT
+from hilservo import PERIOD_S
+from hilservo.bus import ownframes
+from hilservo.bus.codes import CMD_DISABLE, CMD_ENABLE, CMD_ESTOP, DAC_LIMIT_V, DISABLED, ENABLED, FAULT
 from hilservo.bus.protocol import Protocol
 from hilservo.loop.link import DriveFault, Link, LinkError, receive_reply
+
+EMCY_COUNTER_WINDOW = 16  # an EMERGENCY names the latest SYNC the drive saw: one of the last few sent
+MISSES_SLACK = 16  # a DRIVE_STATE's deadline misses may grow by one a cycle (SYNCs sent or periods elapsed)
 
 
 class DbcLink(Link):
     """SYNC / ENCODER / DAC_COMMAND over a python-can bus with the compiled codec and reused messages."""
 
-    def __init__(self, bus: can.BusABC, protocol: Protocol, enc_timeout_s: float, spin: bool = False):
+    def __init__(self, bus: can.BusABC, protocol: Protocol, enc_timeout_s: float, spin: bool = False,
+                 period_s: float = PERIOD_S):
         """``spin``: poll for the ENCODER frame without blocking. On a virtual machine a blocked process
         takes tens of microseconds to wake up; polling takes that out of the round trip."""
-        self.bus, self.p = bus, protocol
+        self.p = protocol
+        self.own_ids = {protocol.sync.frame_id, protocol.dac.frame_id, protocol.control_command.frame_id}
+        names = {m.frame_id: m.name for m in protocol.messages.values()}
+        self.bus, self.guard = ownframes.guard(bus, self.own_ids, names)
+        self.period_s = period_s
         self.enc_timeout = enc_timeout_s
         self.spin = spin
         self.sync_msg = can.Message(arbitration_id=protocol.sync.frame_id, is_extended_id=False,
@@ -28,15 +43,19 @@ class DbcLink(Link):
         self.enc_id, self.enc_len = protocol.encoder.frame_id, protocol.encoder.length
         self.state_id = protocol.drive_state.frame_id
         self.emcy_id = protocol.emergency.frame_id
-        self.own_ids = {protocol.sync.frame_id, protocol.dac.frame_id, protocol.control_command.frame_id}
+        self.control_id = protocol.control_command.frame_id
+        self.stop_commands = {bytes(protocol.control_command.encode(c)) for c in (CMD_ESTOP, CMD_DISABLE)}
         self.known_lengths = {m.frame_id: m.length for m in protocol.messages.values()}
         self.valid_states = set(protocol.states.values())
         self.valid_reasons = set(protocol.fault_reasons.values())
         self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "bad_payloads": 0, "clamped_commands": 0,
-                         "stale_encoder": 0, "encoder_timeouts": 0,
-                         "echoes": 0}
+                         "stale_encoder": 0, "encoder_timeouts": 0, "foreign_frames": 0,
+                         "stop_requests_from_others": 0, "suspect_drive_frames": 0}
+        self.suspect = []
         self.drive_state: tuple | None = None  # (state, reason, deadline_misses, rtt_max_us): the last heartbeat
         self.emergency: tuple | None = None
+        self.syncs = 0  # SYNCs sent
+        self._believed_at = (0, 0.0)  # SYNCs sent and the time at the latest believed DRIVE_STATE
         self.heartbeat_rtt_max_us = 0.0
         self.last_drive_frame = time.perf_counter()
         self.drive_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
@@ -50,35 +69,55 @@ class DbcLink(Link):
     # -- frames --------------------------------------------------------------------------------------
     def _other(self, msg: can.Message) -> None:
         fid = msg.arbitration_id
-        if fid in self.drive_ids:
-            self.last_drive_frame = time.perf_counter()
         want = self.known_lengths.get(fid)
         if want is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             self.counters["unknown_ids"] += 1
+        elif fid in self.own_ids:  # the guard beneath dropped this link's echoes: another node sent it
+            self.foreign(msg, self.p.by_id[fid].name, fid == self.control_id and bytes(msg.data) in self.stop_commands)
         elif msg.dlc != want:
             self.counters["wrong_lengths"] += 1
         elif fid == self.state_id:
-            state = self.p.drive_state.decode(msg.data)
-            if state[0] not in self.valid_states or state[1] not in self.valid_reasons:
-                self.counters["bad_payloads"] += 1  # values outside the DBC's tables: not a drive's frame
-                return
-            self.drive_state = state
-            if self.drive_state[0] == FAULT:
-                raise DriveFault(f"drive fault: {self.p.reason_name(self.drive_state[1])}")
-            rtt = self.drive_state[3]
-            if rtt < 1020 and rtt > self.heartbeat_rtt_max_us:
-                self.heartbeat_rtt_max_us = rtt
+            self._on_drive_state(msg)
         elif fid == self.emcy_id:
             emcy = self.p.emergency.decode(msg.data)
             if emcy[0] not in self.valid_reasons or emcy[0] == 0 or emcy[1] != FAULT:
                 self.counters["bad_payloads"] += 1
                 return
+            if self.syncs and (self._counter - emcy[2]) % 256 >= EMCY_COUNTER_WINDOW:
+                self.mark_suspect(f"EMERGENCY names SYNC {emcy[2]}, the latest sent was {self._counter}", msg)
+                return
+            self.last_drive_frame = time.perf_counter()
             self.emergency = emcy
             raise DriveFault(f"drive emergency: {self.p.reason_name(self.emergency[0])}")
-        elif fid in self.own_ids:
-            self.counters["echoes"] += 1
         else:
+            self.last_drive_frame = time.perf_counter()
             self.counters["stale_encoder"] += 1
+
+    def _on_drive_state(self, msg: can.Message) -> None:
+        state = self.p.drive_state.decode(msg.data)
+        if state[0] not in self.valid_states or state[1] not in self.valid_reasons:
+            self.counters["bad_payloads"] += 1  # values outside the DBC's tables: not a drive's frame
+            return
+        now = time.perf_counter()
+        if self.drive_state is not None and self.syncs:
+            syncs, t = self._believed_at
+            allowed = max(self.syncs - syncs, (now - t) / self.period_s) + MISSES_SLACK
+            grew = (state[2] - self.drive_state[2]) % 65536
+            if grew > allowed:
+                self.mark_suspect(f"deadline misses {self.drive_state[2]} -> {state[2]} in "
+                                  f"{self.syncs - syncs} cycles", msg)
+                return
+            if state[0] == FAULT:  # a drive sends its EMERGENCY first, and that ended the run
+                self.mark_suspect("FAULT without the drive's EMERGENCY", msg)
+                return
+        self.last_drive_frame = now
+        self._believed_at = (self.syncs, now)
+        self.drive_state = state
+        if state[0] == FAULT:
+            raise DriveFault(f"drive fault: {self.p.reason_name(state[1])}")
+        rtt = state[3]
+        if rtt < 1020 and rtt > self.heartbeat_rtt_max_us:
+            self.heartbeat_rtt_max_us = rtt
 
     def sync(self, counter: int, timeout_s: float | None = None):
         """Send SYNC ``counter`` and wait for its ENCODER frame up to ``timeout_s`` (default: the link's).
@@ -95,6 +134,7 @@ class DbcLink(Link):
     def _sync(self, counter: int, timeout_s: float):
         self.sync_msg.data[0] = counter
         self._counter = counter
+        self.syncs += 1
         self.bus.send(self.sync_msg)
         reply = receive_reply(self.bus.recv, timeout_s, self.spin, self._take)
         if reply is None:
@@ -145,6 +185,7 @@ class DbcLink(Link):
             if msg is None or msg.arbitration_id != self.state_id or msg.dlc != self.p.drive_state.length:
                 continue
             self.drive_state = self.p.drive_state.decode(msg.data)
+            self._believed_at = (self.syncs, time.perf_counter())
             if self.drive_state[0] == want:
                 return True
             if self.drive_state[0] == FAULT and want == ENABLED:

@@ -6,7 +6,9 @@ SYNC, return the cycle's encoder counts or None) and ``command(counter, ux, uy)`
 the volts the drive will apply), ``send_command(code)`` for a state command (``hilservo.bus.codes``),
 ``silent_for()`` to judge a silent drive, and ``stop()``; ``counters`` and ``drive_report()`` go into the
 run's summary. A link raises ``DriveFault`` when the drive reports a fault and ``LinkError`` when the bus
-fails under it; both end the run with the message as its reason.
+fails under it; both end the run with the message as its reason. A frame with one of the link's own IDs
+that it did not send (``hilservo.bus.ownframes``) raises ``ForeignFrames``, unless the bus is shared on
+purpose (``foreign_policy``).
 """
 
 from __future__ import annotations
@@ -14,6 +16,9 @@ from __future__ import annotations
 import time
 from abc import ABC, abstractmethod
 
+import can
+
+from hilservo.bus.ownframes import ForeignPolicy, OwnFrameGuard
 from hilservo.rt.pacing import PAUSE_S
 
 
@@ -25,10 +30,50 @@ class LinkError(Exception):
     """The bus failed under the link (interface down, socket error); the message is one line."""
 
 
+class ForeignFrames(LinkError):
+    """Another node sent a frame with one of this controller's own IDs."""
+
+    def __init__(self, name: str, fid: int, data: bytes | bytearray):
+        self.name, self.fid, self.data = name, fid, bytes(data)
+        super().__init__(self.at_cycle(None))
+
+    def at_cycle(self, k: int | None) -> str:
+        where = "" if k is None else f" at cycle {k}"
+        return (f"foreign {self.name} on the bus{where}: another node is sending this rig's IDs "
+                f"(0x{self.fid:03X} #{self.data.hex()}; --shared-bus to carry on)")
+
+
 class Link(ABC):
     """How the controller reaches the drive each cycle."""
 
     counters: dict[str, int]
+    guard: OwnFrameGuard | None = None  # the bus beneath the link: its own IDs, echoes and foreign frames
+    foreign_policy: ForeignPolicy = ForeignPolicy()
+    suspect: list[dict]  # the drive's frames not believed (the first few): why, and the bytes
+
+    def foreign(self, msg: can.Message, name: str, stop_request: bool = False) -> None:
+        """A frame with one of this link's own IDs reached it: the guard beneath dropped the echoes, so another
+        node sent it. A stop request (an e-stop from another terminal) is obeyed by the drive and counted;
+        anything else ends the run unless the bus is shared on purpose."""
+        if stop_request:
+            self.counters["stop_requests_from_others"] = self.counters.get("stop_requests_from_others", 0) + 1
+            return
+        self.counters["foreign_frames"] = self.counters.get("foreign_frames", 0) + 1
+        if self.foreign_policy.stop:
+            raise ForeignFrames(name, msg.arbitration_id, msg.data)
+
+    def mark_suspect(self, why: str, msg: can.Message) -> None:
+        """A frame with the drive's ID that contradicts the drive's own sequence: counted and kept, not believed."""
+        self.counters["suspect_drive_frames"] = self.counters.get("suspect_drive_frames", 0) + 1
+        if len(self.suspect) < 10:
+            self.suspect.append({"why": why, "id": f"0x{msg.arbitration_id:03X}", "data": bytes(msg.data).hex()})
+
+    def bus_report(self) -> dict:
+        """The guard's record (foreign frames with their times and bytes, echoes dropped) and the suspect frames."""
+        report = self.guard.report() if self.guard is not None else {}
+        report["policy"] = "stop" if self.foreign_policy.stop else "shared bus: warn"
+        report["suspect_drive_frames"] = list(self.suspect)
+        return report
 
     @abstractmethod
     def start(self) -> None:

@@ -17,6 +17,7 @@ import numpy as np
 from firmware_sim.drive import Drive
 from firmware_sim.scenario import Scenario, default_scenario, load_scenario
 from hilservo.analysis import plots, summary, timing
+from hilservo.bus.ownframes import ForeignPolicy
 from hilservo.bus.profiles import DBC, Profile
 from hilservo.bus.protocol import default_protocol
 from hilservo.bus.transport import BusSpec, open_bus
@@ -142,12 +143,14 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
                truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
                drive_stopper=None, drive_timeout_s: float | None = None, inject: dict | None = None,
                following_error_m: float = FOLLOWING_ERROR_M, host: dict | None = None,
-               profile: Profile = DBC, twin=None) -> dict:
+               profile: Profile = DBC, twin=None, shared_bus: bool = False) -> dict:
     """The controller alone against whatever drive answers on the bus (emulator or real drives), on the clock
     ``pacing`` (a real drive runs in wall time: ``Pacing.REALTIME``). ``inject``: the controller's
     sent frames go through a ``FaultInjectingBus`` with these settings. ``host``: a host probe's report,
-    kept under ``host`` in the summary. ``twin``: computes the run's deterministic twin (the same experiment
-    direct, ``hilservo.analysis.timing``) after the run; without it (real drives) the record says so."""
+    kept under ``host`` in the summary. ``shared_bus``: a foreign frame with the controller's IDs is logged,
+    not the end of the run (``hilservo.bus.ownframes``). ``twin``: computes the run's deterministic twin (the
+    same experiment direct, ``hilservo.analysis.timing``) after the run; without it (real drives) the record
+    says so."""
     if drive_timeout_s is None:
         drive_timeout_s = default_drive_timeout(pacing)
     traj = traj or paper_circle()
@@ -164,6 +167,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
         wall = pacing.on_wall_clock  # scheduled on the wall clock, with the real-time settings
         link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if wall else ENC_TIMEOUT_LOCKSTEP_S, wall, traj.period_s,
                             ctl.commands)
+        link.foreign_policy = ForeignPolicy.shared(shared_bus)
         clock = cycle_clock(pacing, traj.period_s)
         with scheduling.IdlePoller(wall and idle_poll, None if cpu is None else [cpu]) as poller:
             if wall:
@@ -186,6 +190,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     s["period_s"] = traj.period_s
     if profile.master_view:
         s[profile.name] = result.drive
+    s["own_ids"] = link.bus_report()
     if inject:
         s["injected"] = {"settings": inject, **bus.counters, "by_id": bus.by_id}
     if host is not None:
@@ -200,7 +205,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
          idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
          traj: Trajectory | None = None, drive_timeout_s: float | None = None,
          drive_args: list[str] | None = None, following_error_m: float = FOLLOWING_ERROR_M,
-         host: dict | None = None, announce=None, profile: Profile = DBC) -> dict:
+         host: dict | None = None, announce=None, profile: Profile = DBC, shared_bus: bool = False) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
     merge. ``experiment``: the drive runs that experiment file's scenario and events. ``pacing`` None
     (``auto``): probe the host first (``choose_mode``) and ``announce`` its verdict line."""
@@ -218,7 +223,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
         extra = [] if drive_spin_us is None else ["--spin-us", str(drive_spin_us)]
         if experiment is not None:
             extra += ["--experiment", str(experiment)]
-        extra += profile.drive_args() + (drive_args or [])
+        extra += profile.drive_args() + (drive_args or []) + (["--shared-bus"] if shared_bus else [])
         if traj is not None and traj.period_s != default_scenario().period_s:
             extra += ["--period-ms", repr(traj.period_s * 1e3)]
         drive = start_drive(spec, scenario, pacing, out / "truth.csv", drive_cpu, extra)
@@ -236,7 +241,8 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
 
         s = run_on_bus(spec, cfg, pacing, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
                        drive_stopper=stop_drive, drive_timeout_s=drive_timeout_s,
-                       following_error_m=following_error_m, host=host, profile=profile, twin=direct_twin)
+                       following_error_m=following_error_m, host=host, profile=profile, twin=direct_twin,
+                       shared_bus=shared_bus)
     finally:
         if drive is not None and drive.alive():
             drive.stop()

@@ -1,0 +1,213 @@
+"""A third process on the rig's bus: random, mutated and spoofed frames thrown at a running drive and a running
+controller (``tools/fuzz-bus``, the foreign-frame rows of docs/faults.md).
+
+``frames(kind, rng, profile)`` makes them:
+
+- ``random``: any 11-bit ID (a third of them the rig's own), any length, any bytes;
+- ``spoof-dac``: well-formed commands of +5 V on both axes (DBC: DAC_COMMAND with guessed counters; CiA 402:
+  RPDO1 target torques of 500 per mille);
+- ``mutate``: the profile's own frames, well formed, then one thing wrong (a bit flipped, a byte cut or
+  added, the ID off by one);
+- ``cia402``: what a CANopen master may send a device: SDO requests of every command specifier, among them
+  writes to the PDO mappings and communication parameters, the controlword and the mode; NMT commands.
+
+``round_(...)`` runs one: firmware-sim and a recorder as children, ``hilservo run`` (paced) as a third
+child, and, once the table moves, this process throwing frames at ``rate_hz`` until the run ends. Its
+record says what was thrown, whether both processes lived (no traceback; firmware-sim answers its stop),
+how the run ended, and, in the DBC profile, whether any command outside the protocol's rules was applied
+(truth.csv against the controller's own log, cycle by cycle, ``faults.applied_commands_check``).
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from hilservo.bus.protocol import default_protocol
+from hilservo.bus.transport import BusSpec, open_bus
+from hilservo.cia402 import objects as o
+
+KINDS = ("random", "spoof-dac", "mutate", "cia402")
+SDO_INDEXES = (0x1006, 0x1016, 0x1017, 0x1019, 0x1400, 0x1401, 0x1600, 0x1601, 0x1800, 0x1801, 0x1A00, 0x1A01,
+               0x6040, 0x6060, 0x6071, 0x607A, 0x60FF, 0x6065, 0x2100, 0x1000, 0x1018, 0x9999)
+
+
+def rig_ids(profile: str, nodes: tuple[int, ...] = (1,)) -> list[int]:
+    if profile == "dbc":
+        return [m.frame_id for m in default_protocol().messages.values()]
+    ids = [o.NMT, o.SYNC_ID]
+    for n in nodes:
+        ids += [o.EMCY_BASE + n, o.HEARTBEAT + n, o.SDO_RX + n, o.SDO_TX + n]
+        ids += [base + n for base in (0x180, 0x280, 0x380, 0x480, 0x200, 0x300, 0x400, 0x500)]
+    return ids
+
+
+def _random(rng: random.Random, ids: list[int]) -> can.Message:
+    fid = rng.choice(ids) if rng.random() < 1 / 3 else rng.randrange(0x800)
+    return can.Message(arbitration_id=fid, is_extended_id=False, data=rng.randbytes(rng.randrange(9)))
+
+
+def _spoof(rng: random.Random, profile: str, nodes: tuple[int, ...]) -> can.Message:
+    if profile == "dbc":
+        p = default_protocol()
+        return can.Message(arbitration_id=p.dac.frame_id, is_extended_id=False,
+                           data=p.dac.encode(rng.randrange(256), 5.0, 5.0))
+    n = rng.choice(nodes)
+    data = (500).to_bytes(2, "little", signed=True) * (1 if len(nodes) > 1 else 2)
+    return can.Message(arbitration_id=o.RPDO1 + n, is_extended_id=False, data=data)
+
+
+def _well_formed(rng: random.Random, profile: str, nodes: tuple[int, ...]) -> can.Message:
+    if profile == "dbc":
+        p = default_protocol()
+        m = rng.choice(list(p.messages.values()))
+        data = bytearray(rng.randbytes(m.length))
+        if m is p.sync:
+            data = bytearray(p.sync.encode(rng.randrange(256)))
+        return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data)
+    n = rng.choice(nodes)
+    fid, length = rng.choice([(o.SYNC_ID, 1), (o.NMT, 2), (o.RPDO1 + n, 4), (o.RPDO2 + n, 4), (o.SDO_RX + n, 8),
+                              (o.HEARTBEAT + n, 1), (o.EMCY_BASE + n, 8), (0x180 + n, 8)])
+    return can.Message(arbitration_id=fid, is_extended_id=False, data=rng.randbytes(length))
+
+
+def _mutate(rng: random.Random, profile: str, nodes: tuple[int, ...]) -> can.Message:
+    m = _well_formed(rng, profile, nodes)
+    data = bytearray(m.data)
+    what = rng.randrange(4)
+    if what == 0 and data:
+        i = rng.randrange(len(data) * 8)
+        data[i // 8] ^= 1 << (i % 8)
+    elif what == 1 and data:
+        data = data[:-1]
+    elif what == 2 and len(data) < 8:
+        data.append(rng.randrange(256))
+    else:
+        m.arbitration_id = (m.arbitration_id + rng.choice((-1, 1))) % 0x800
+    m.data, m.dlc = data, len(data)
+    return m
+
+
+def _cia402(rng: random.Random, nodes: tuple[int, ...]) -> can.Message:
+    n = rng.choice(nodes)
+    if rng.random() < 0.1:  # NMT: any command, to the node or to all
+        return can.Message(arbitration_id=o.NMT, is_extended_id=False,
+                           data=bytes([rng.choice((1, 2, 0x80, 0x81, 0x82, rng.randrange(256))),
+                                       rng.choice((0, n))]))
+    index = rng.choice(SDO_INDEXES)
+    cs = rng.choice((0x23, 0x27, 0x2B, 0x2F, 0x40, 0x21, 0x00, 0x10, 0x60, 0x80, 0xA0, 0xC0, rng.randrange(256)))
+    data = bytes([cs]) + index.to_bytes(2, "little") + bytes([rng.randrange(9)]) + rng.randbytes(4)
+    return can.Message(arbitration_id=o.SDO_RX + n, is_extended_id=False, data=data)
+
+
+def frames(kind: str, rng: random.Random, profile: str = "dbc", nodes: tuple[int, ...] = (1,)):
+    """An endless stream of frames of ``kind`` (module docstring)."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown kind {kind!r} (choose {', '.join(KINDS)})")
+    ids = rig_ids(profile, nodes)
+    while True:
+        if kind == "random":
+            yield _random(rng, ids)
+        elif kind == "spoof-dac":
+            yield _spoof(rng, profile, nodes)
+        elif kind == "mutate":
+            yield _mutate(rng, profile, nodes)
+        else:
+            yield _cia402(rng, nodes)
+
+
+class Sprayer(threading.Thread):
+    """Throws ``kind`` frames on ``spec`` at ``rate_hz`` until ``stop()``; ``sent`` counts them by ID."""
+
+    def __init__(self, spec: BusSpec, kind: str, rate_hz: float, seed: int = 1, profile: str = "dbc",
+                 nodes: tuple[int, ...] = (1,)):
+        super().__init__(name=f"fuzz-{kind}", daemon=True)
+        self.spec, self.rate_hz = spec, rate_hz
+        self.stream = frames(kind, random.Random(seed), profile, nodes)
+        self.sent = 0
+        self.send_errors = 0
+        self.by_id: dict[int, int] = {}
+        self._halt = threading.Event()
+
+    def run(self) -> None:
+        bus = open_bus(self.spec)
+        try:
+            period, t = 1.0 / self.rate_hz, time.perf_counter()
+            while not self._halt.is_set():
+                m = next(self.stream)
+                try:
+                    bus.send(m)
+                except (can.CanError, OSError):
+                    self.send_errors += 1
+                    continue
+                self.sent += 1
+                self.by_id[m.arbitration_id] = self.by_id.get(m.arbitration_id, 0) + 1
+                t += period
+                delay = t - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                elif delay < -0.05:  # this process paused: do not burst to catch up
+                    t = time.perf_counter()
+        finally:
+            bus.shutdown()
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join(5)
+
+
+def round_(spec: BusSpec, out: Path, kind: str, profile: str = "dbc", seconds: float = 2.0, rate_hz: float = 2000.0,
+           seed: int = 1, shared_bus: bool = False, nodes: tuple[int, ...] = (1, 2)) -> dict:
+    """One fuzz round (module docstring): the drive, the controller for ``seconds`` of circle, and frames of
+    ``kind`` from this process throughout the run."""
+    from hilservo.loop.signal_log import SignalLog
+    from hilservo.rig.processes import drive_report
+    from hilservo.verify import faults
+
+    profile_args = [] if profile == "dbc" else ["--profile", "cia402", "--nodes", ",".join(map(str, nodes)),
+                                                "--period-ms", "1"]  # two nodes' frames fit 1 Mbit/s from 0.54 ms
+    shared = ["--shared-bus"] if shared_bus else []
+    with faults._Rig(spec, out, profile_args + shared) as rig:
+        ctl = rig.controller(["--seconds", str(seconds), *profile_args, *shared])  # once it cycles
+        spray = Sprayer(spec, kind, rate_hz, seed, profile, nodes if profile != "dbc" else (1,))
+        spray.start()
+        try:
+            _, stderr = ctl.communicate(timeout=180)
+        finally:
+            spray.stop()
+        drive_alive = rig.drive.alive()
+    drive = drive_report(rig.drive_stdout)
+    path = out / "controller" / "summary.json"
+    s = json.loads(path.read_text()) if path.exists() else {}
+    guard = s.get("own_ids", {})
+    record = {
+        "kind": kind, "profile": profile, "seconds": seconds, "rate_hz": rate_hz, "seed": seed,
+        "shared_bus": shared_bus, "thrown": spray.sent,
+        "thrown_at_rig_ids": sum(v for k, v in spray.by_id.items() if k in rig_ids(profile, nodes)),
+        "controller_exit_code": ctl.returncode, "controller_traceback": "Traceback" in stderr,
+        "controller_error": stderr.strip().splitlines()[-1] if stderr.strip() else None,
+        "drive_alive_at_the_end": drive_alive, "drive_exit_code": rig.drive_code,
+        "drive_traceback": "Traceback" in (rig.drive_stdout or ""),
+        "completed": s.get("completed"), "stop_reason": s.get("stop_reason"),
+        "cycles": s.get("timing", {}).get("cycles"),
+        "controller_foreign": guard.get("foreign_frames"),
+        "controller_suspect": len(guard.get("suspect_drive_frames", [])),
+        "drive_state": drive.get("state"), "drive_fault": (drive.get("fault") or {}).get("reason"),
+        "drive_foreign": drive.get("own_ids", {}).get("foreign_frames"),
+        "drive_contested": drive.get("drive", {}).get("contested_commands"),
+        "drive_handler_errors": drive.get("node", {}).get("handler_errors", 0),
+    }
+    if profile == "dbc" and (out / "controller" / "signals.npy").exists() and (out / "truth.csv").exists():
+        from hilservo.analysis.summary import read_truth
+
+        check = faults.applied_commands_check(SignalLog.load(out / "controller" / "signals.npy"),
+                                              read_truth(out / "truth.csv"))
+        record["commands"] = check
+        record["applied_outside_the_rules"] = check["not_the_controllers"] + check["unmatched"] + \
+            check["changed_without_command"]
+    return record

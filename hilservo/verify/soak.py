@@ -1,0 +1,172 @@
+"""The soak: ``hilservo run --seconds N`` (paced) against a separately started firmware-sim, with the bus
+recorder, for as long as an hour; what must stay flat and whole (``tools/soak``, docs/faults.md).
+
+While it runs, every ``sample_s`` it reads each process's anonymous resident memory (``RssAnon``: the
+memory-mapped signals.npy and the files' page cache are not the process's own) and its open file
+descriptors from /proc. At the end it checks that
+
+- bus.log holds every frame: as many SYNCs as the controller's cycles, an ENCODER for each answered one and
+  a DAC_COMMAND for each command sent (the controller's own counts);
+- truth.csv has one whole row a drive cycle, numbered without a gap, and signals.npy one a controller cycle;
+- the e_M of the last whole circle equals the first's within noise;
+- the counters add up: the drive's cycles are the controller's, its deadline misses the cycles without a
+  command, its applied commands the controller's commands (``faults.applied_commands_check``, cycle by
+  cycle, on the first and last circles).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hilservo.bus.protocol import default_protocol
+from hilservo.bus.transport import BusSpec
+from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
+from hilservo.rt.clock import Pacing
+
+
+def proc_sample(pid: int) -> tuple[int, int]:
+    """(RssAnon in KiB, open file descriptors) of process ``pid``; (-1, -1) once it is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            rss = next(int(line.split()[1]) for line in fh if line.startswith("RssAnon:"))
+        return rss, len(os.listdir(f"/proc/{pid}/fd"))
+    except (OSError, StopIteration):
+        return -1, -1
+
+
+def count_frames(log: Path) -> dict[int, int]:
+    """Frames per ID in a candump-format log, streamed (an hour is tens of millions of lines)."""
+    counts: dict[int, int] = {}
+    with open(log) as fh:
+        for line in fh:
+            fields = line.split(" ", 3)
+            if len(fields) >= 3:
+                fid = int(fields[2].split("#", 1)[0], 16)
+                counts[fid] = counts.get(fid, 0) + 1
+    return counts
+
+
+def truth_rows(path: Path) -> dict:
+    """Rows of truth.csv, whether every row is whole and the cycles are numbered without a gap."""
+    rows, gaps, broken, columns = 0, 0, 0, 0
+    with open(path) as fh:
+        columns = len(fh.readline().split(","))
+        previous = -1
+        for line in fh:
+            fields = line.rstrip("\n").split(",")
+            if len(fields) != columns:
+                broken += 1
+                continue
+            cycle = int(fields[0])
+            gaps += cycle != previous + 1
+            previous = cycle
+            rows += 1
+    return {"rows": rows, "broken_rows": broken, "numbering_gaps": gaps}
+
+
+def _e_max_um(errors: np.ndarray) -> list[float]:
+    return [round(float(np.max(np.abs(errors[:, a]))) * 1e6, 3) for a in (0, 1)]
+
+
+def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: Pacing = Pacing.PACED) -> dict:
+    """Run the soak (module docstring); its record, also written to ``out/soak.json``."""
+    from hilservo.loop.signal_log import INDEX, SignalLog
+    from hilservo.rig.experiment import paper_circle
+
+    out.mkdir(parents=True, exist_ok=True)
+    drive_cpu, ctl_cpu = cpu_plan()
+    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    drive = start_drive(spec, None, mode, out / "truth.csv", drive_cpu, [])
+    t0 = time.monotonic()
+    ctl = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--mode", mode.value, "--seconds", repr(seconds),
+                            "--out", str(out / "controller"), *spec.cli_args()],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pids = {"controller": ctl.pid, "drive": drive.proc.pid, "recorder": recorder.proc.pid}
+    samples: list[dict] = []
+    try:
+        while ctl.poll() is None:
+            samples.append({"t_s": round(time.monotonic() - t0, 1),
+                            **{name: proc_sample(pid) for name, pid in pids.items()}})
+            try:
+                ctl.wait(sample_s)
+            except subprocess.TimeoutExpired:
+                pass
+        _, stderr = ctl.communicate()
+    finally:
+        code, drive_stdout, _ = drive.stop()
+        recorder.stop()
+    wall_s = time.monotonic() - t0
+    s = json.loads((out / "controller" / "summary.json").read_text())
+    report = drive_report(drive_stdout)
+    cycles = s["timing"]["cycles"]
+    data = SignalLog.load(out / "controller" / "signals.npy")
+    sent = int(np.sum(data[:cycles, INDEX["enc_ok"]] == 1.0))
+    p = default_protocol()
+    frames = count_frames(out / "bus.log")
+    n = paper_circle().cycles
+    whole = cycles // n
+    errors = data[:cycles, [INDEX["e_x_m"], INDEX["e_y_m"]]]
+    first, last = _e_max_um(errors[:n]), _e_max_um(errors[(whole - 1) * n: whole * n])
+    truth = truth_rows(out / "truth.csv")
+    record = {
+        "seconds": seconds, "wall_s": round(wall_s, 1), "mode": mode.value, "completed": s["completed"],
+        "stop_reason": s["stop_reason"], "controller_exit_code": ctl.returncode, "drive_exit_code": code,
+        "tracebacks": "Traceback" in stderr + drive_stdout,
+        "cycles": cycles, "commands_sent": sent, "circles": whole,
+        "frames": {"sync": frames.get(p.sync.frame_id, 0), "encoder": frames.get(p.encoder.frame_id, 0),
+                   "dac_command": frames.get(p.dac.frame_id, 0), "drive_state": frames.get(p.drive_state.frame_id, 0),
+                   "total": sum(frames.values())},
+        "signals_rows": int(np.sum(data[:, INDEX["cycle"]] == np.arange(len(data)))),
+        "truth": truth,
+        "drive": {"cycles": report.get("cycles"), "deadline_misses": report.get("drive", {}).get("deadline_misses"),
+                  "stale_commands": report.get("drive", {}).get("stale_commands"),
+                  "foreign_frames": report.get("own_ids", {}).get("foreign_frames")},
+        "controller": {"deadline_misses": s["timing"]["deadline_misses"],
+                       "encoder_timeouts": s["counters"].get("encoder_timeouts"),
+                       "foreign_frames": s.get("own_ids", {}).get("foreign_frames")},
+        "e_max_um_first_circle": first, "e_max_um_last_circle": last,
+        "samples": samples,
+    }
+    record["memory_kib"] = {name: _flat([smp[name][0] for smp in samples]) for name in pids}
+    record["fds"] = {name: _flat([smp[name][1] for smp in samples]) for name in pids}
+    (out / "soak.json").write_text(json.dumps(record, indent=1))
+    _figure(record, out / "soak.png")
+    return record
+
+
+def _flat(values: list[int]) -> dict:
+    """First (after a warm-up tenth), last and maximum of a sampled quantity, and its growth."""
+    values = [v for v in values if v >= 0]
+    if not values:
+        return {}
+    start = values[len(values) // 10]
+    return {"after_warmup": start, "last": values[-1], "max": max(values), "growth": values[-1] - start}
+
+
+def _figure(record: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = [smp["t_s"] / 60 for smp in record["samples"]]
+    fig, (ax_m, ax_f) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    for name in ("controller", "drive", "recorder"):
+        ax_m.plot(t, [smp[name][0] / 1024 for smp in record["samples"]], label=name)
+        ax_f.plot(t, [smp[name][1] for smp in record["samples"]], label=name)
+    ax_m.set_ylabel("RssAnon (MiB)")
+    ax_f.set_ylabel("open fds")
+    ax_f.set_xlabel("minutes")
+    ax_m.legend(loc="center right")
+    ax_m.set_title(f"soak: {record['cycles']} cycles, {record['circles']} circles, e_M first/last "
+                   f"{record['e_max_um_first_circle']}/{record['e_max_um_last_circle']} um")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,190 @@
+"""A node's own IDs: its echoes are dropped, a frame with one of them that it did not send is foreign, on both
+sides and in both profiles; what the controller reports as the drive's is what it believes the drive sent."""
+
+import can
+import pytest
+
+from firmware_sim.cia402_node import Cia402Node
+from firmware_sim.drive import ENABLED, FAULT, Drive
+from firmware_sim.node import DriveNode
+from firmware_sim.scenario import default_scenario
+from hilservo.bus import codes
+from hilservo.bus.faultbus import FaultInjectingBus
+from hilservo.bus.ownframes import ForeignPolicy, OwnFrameGuard, guard
+from hilservo.bus.protocol import default_protocol
+from hilservo.cia402 import objects as o
+from hilservo.loop.dbc_link import DbcLink
+from hilservo.loop.link import DriveFault, ForeignFrames
+from hilservo.rt.clock import Pacing
+
+P = default_protocol()
+
+
+def msg(fid, data, **kw):
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False, **kw)
+
+
+class LoopBus:
+    """A bus that loops every sent frame back (as udp_multicast does), with frames from others queued too."""
+
+    def __init__(self):
+        self.queue: list[can.Message] = []
+        self.sent: list[can.Message] = []
+
+    def send(self, m, timeout=None):
+        self.sent.append(m)
+        self.queue.append(msg(m.arbitration_id, bytes(m.data)))
+
+    def recv(self, timeout=None):
+        return self.queue.pop(0) if self.queue else None
+
+    def inject(self, m):
+        self.queue.append(m)
+
+
+def test_the_guard_drops_its_echoes_and_passes_up_the_foreign_frame_with_its_id():
+    bus = LoopBus()
+    g = OwnFrameGuard(bus, {0x201}, {0x201: "DAC_COMMAND"}, echoes=True)
+    sent = msg(0x201, b"\x01\x02")
+    g.send(sent)
+    sent.data[0] = 9  # the sender reuses its message: the guard kept a copy
+    g.send(sent)
+    bus.inject(msg(0x201, b"\x05\x05"))  # someone else, with our ID
+    bus.inject(msg(0x181, b"\x00"))  # the drive's frame
+    got = [g.recv(0.0) for _ in range(3)]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got[:2]] == [(0x201, b"\x05\x05"), (0x181, b"\x00")]
+    assert got[2] is None
+    assert g.echoes_dropped == 2 and g.foreign == 1
+    assert g.report()["foreign_first"][0]["name"] == "DAC_COMMAND" and g.report()["foreign_first"][0]["data"] == "0505"
+
+
+def test_a_copy_of_our_own_frame_is_one_frame_too_many():
+    """Another node replaying our exact frame: one echo is ours, the second is foreign."""
+    bus = LoopBus()
+    g = OwnFrameGuard(bus, {0x080}, echoes=True)
+    g.send(msg(0x080, b"\x07"))
+    bus.inject(msg(0x080, b"\x07"))
+    assert g.recv(0.0) is not None and g.recv(0.0) is None and g.foreign == 1
+
+
+def test_fault_injection_sits_above_the_guard():
+    """A frame the injector duplicates is two frames on the bus: both echoes are ours."""
+    bus = LoopBus()
+    injected = FaultInjectingBus(bus, dup=1.0)
+    wrapped, g = guard(injected, {0x201})
+    assert wrapped is injected and injected.bus is g and g.echoes is False  # LoopBus is not udp_multicast
+    g.echoes = True
+    wrapped.send(msg(0x201, b"\x01"))
+    assert len(bus.sent) == 2 and g.recv(0.0) is None and g.foreign == 0 and g.echoes_dropped == 2
+
+
+def enabled_node(cls=DriveNode, **kw):
+    n = cls(LoopBus(), P, Drive(default_scenario(), counter_modulo=kw.pop("modulo", 256)), Pacing.LOCKSTEP, **kw)
+    return n
+
+
+def test_the_drive_faults_on_a_foreign_frame_with_its_id_and_says_why():
+    n = enabled_node()
+    n.drive.on_command(codes.CMD_ENABLE, 0.0)
+    n.handle(msg(P.encoder.frame_id, P.encoder.encode(0, 1, 2)), 0.001)
+    assert n.drive.state == FAULT and n.drive.reason == codes.FOREIGN_FRAME
+    assert n.counters["foreign_frames"] == 1
+    n.housekeeping(0.002, idle=False)  # the EMERGENCY goes out at once, with the reason
+    emcy = [m for m in n.bus.bus.sent if m.arbitration_id == P.emergency.frame_id]
+    assert P.emergency.decode(emcy[0].data)[:2] == (codes.FOREIGN_FRAME, FAULT)
+
+
+def test_on_a_shared_bus_the_drive_counts_the_foreign_frame_and_carries_on():
+    n = enabled_node()
+    n.foreign_policy = ForeignPolicy.shared(True)
+    n.drive.on_command(codes.CMD_ENABLE, 0.0)
+    n.handle(msg(P.drive_state.frame_id, b"\x21\x00\x00\x00"), 0.001)
+    assert n.drive.state == ENABLED and n.counters["foreign_frames"] == 1
+
+
+def test_the_drive_never_faults_on_its_own_echo():
+    n = enabled_node()
+    n.drive.on_command(codes.CMD_ENABLE, 0.0)
+    n.guard.echoes = True
+    n.heartbeat()  # a DRIVE_STATE out, and back
+    m = n.bus.recv(0.0)
+    assert m is None and n.guard.echoes_dropped == 1 and n.drive.state == ENABLED
+
+
+def test_the_cia402_device_whose_id_is_used_faults_with_emcy_0x8150():
+    n = Cia402Node(LoopBus(), P, Drive(default_scenario(), counter_modulo=o.SYNC_OVERFLOW), Pacing.LOCKSTEP,
+                   nodes=(1, 2))
+    n.handle(msg(o.HEARTBEAT + 2, b"\x05"), 0.0)  # node 2's heartbeat, not from node 2
+    x, y = n.devices
+    assert [ch.sm.state for ch in y.channels] == [o.FAULT] and [ch.sm.state for ch in x.channels] != [o.FAULT]
+    emcy = [m for m in n.bus.bus.sent if m.arbitration_id == o.EMCY_BASE + 2]
+    assert int.from_bytes(emcy[-1].data[:2], "little") == 0x8150
+
+
+class Feed:
+    """Frames for a link: each recv returns the next (None when empty); sends are kept."""
+
+    def __init__(self, frames):
+        self.frames, self.sent = list(frames), []
+
+    def send(self, m, timeout=None):
+        self.sent.append(m)
+
+    def recv(self, timeout=None):
+        return self.frames.pop(0) if self.frames else None
+
+
+def link_with(frames, shared=False):
+    link = DbcLink(Feed(frames), P, 0.001)
+    link.foreign_policy = ForeignPolicy.shared(shared)
+    return link
+
+
+def test_the_controller_ends_the_run_on_a_foreign_dac_command_and_names_it():
+    link = link_with([msg(P.dac.frame_id, P.dac.encode(3, 5.0, 5.0))])
+    with pytest.raises(ForeignFrames) as exc:
+        link.sync(3)
+    text = exc.value.at_cycle(1234)
+    assert text.startswith("foreign DAC_COMMAND on the bus at cycle 1234: another node is sending this rig's IDs")
+    assert link.counters["foreign_frames"] == 1
+
+
+def test_an_estop_from_another_terminal_is_not_a_masquerade():
+    link = link_with([msg(P.control_command.frame_id, P.control_command.encode(codes.CMD_ESTOP))])
+    assert link.sync(0) is None  # the drive will answer it with its EMERGENCY; the link counts it
+    assert link.counters["stop_requests_from_others"] == 1 and link.counters["foreign_frames"] == 0
+
+
+def test_on_a_shared_bus_the_controller_counts_and_carries_on():
+    link = link_with([msg(P.sync.frame_id, b"\x09"), msg(P.encoder.frame_id, P.encoder.encode(0, 4, 5))], shared=True)
+    assert link.sync(0) == (4, 5) and link.counters["foreign_frames"] == 1
+
+
+def state(state, reason, misses):
+    return msg(P.drive_state.frame_id, P.drive_state.encode(state, reason, misses, 0))
+
+
+def test_a_drive_state_that_contradicts_the_drives_sequence_is_suspect_not_the_drives_word():
+    link = link_with([state(codes.ENABLED, codes.NONE, 7)])
+    link.wait_state(codes.ENABLED, 0.01)  # the drive's heartbeat before the run
+    for k in range(3):
+        link.sync(k)
+    feed = link.bus.bus.frames
+    feed += [state(codes.FAULT, 14 % 8, 53113), state(codes.FAULT, codes.WATCHDOG, 8)]
+    link.sync(3)  # neither raised: a jump of 53106 misses in 3 cycles, and a FAULT without its EMERGENCY
+    assert link.counters["suspect_drive_frames"] == 2
+    assert link.drive_report()["state"] == "ENABLED" and link.drive_report()["deadline_misses_mod_65536"] == 7
+    assert [s["why"].split()[0] for s in link.bus_report()["suspect_drive_frames"]] == ["deadline", "FAULT"]
+
+
+def test_an_emergency_for_a_sync_long_past_is_suspect_the_drives_own_ends_the_run():
+    link = link_with([])
+    for k in range(100):
+        link.sync(k)
+    feed = link.bus.bus.frames
+    feed.append(msg(P.emergency.frame_id, P.emergency.encode(codes.WATCHDOG, FAULT, 20)))
+    link.sync(100)
+    assert link.counters["suspect_drive_frames"] == 1
+    feed.append(msg(P.emergency.frame_id, P.emergency.encode(codes.FOREIGN_FRAME, FAULT, 99)))
+    with pytest.raises(DriveFault, match="drive emergency: FOREIGN_FRAME"):
+        link.sync(101)

@@ -1,0 +1,36 @@
+"""The soak's two-minute version (the hour is ``tools/soak``; its figures are in docs/faults.md):
+``hilservo run --seconds 120`` paced against a separately started firmware-sim, with the recorder."""
+
+import pytest
+
+from hilservo.verify.soak import soak
+
+MIB = 1024  # KiB
+
+
+@pytest.mark.slow
+def test_two_minutes_of_circles_leave_memory_descriptors_frames_and_files_whole(local_bus, tmp_path):
+    r = soak(local_bus, tmp_path, 120.0, sample_s=2.0)
+    assert r["completed"] and r["controller_exit_code"] == 0 and r["drive_exit_code"] == 0, r["stop_reason"]
+    assert not r["tracebacks"]
+    n = r["cycles"]
+    assert n == 300_000 and r["circles"] >= 70
+    # every frame is in bus.log: one SYNC a cycle, an ENCODER for each answered one, a DAC_COMMAND per command
+    f = r["frames"]
+    assert f["sync"] == n and f["encoder"] == n - r["controller"]["encoder_timeouts"], f
+    assert f["dac_command"] == r["commands_sent"], (f, r["commands_sent"])
+    assert f["drive_state"] >= 110 * 10  # heartbeats every 100 ms
+    # the files are whole: a row a cycle on both sides, numbered without a gap
+    assert r["signals_rows"] == n
+    assert r["truth"] == {"rows": n, "broken_rows": 0, "numbering_gaps": 0} and r["drive"]["cycles"] == n
+    # the counters add up: what the drive missed is what the controller did not send on time
+    assert r["drive"]["deadline_misses"] >= n - r["commands_sent"]
+    assert r["drive"]["foreign_frames"] == r["controller"]["foreign_frames"] == 0
+    # flat: no process grows (after its first tenth), no descriptor leaks
+    for name in ("controller", "drive", "recorder"):
+        assert r["memory_kib"][name]["growth"] < 4 * MIB, (name, r["memory_kib"][name])
+        assert r["fds"][name]["growth"] == 0, (name, r["fds"][name])
+    # the last circle tracks as the first did
+    for first, last in zip(r["e_max_um_first_circle"], r["e_max_um_last_circle"]):
+        assert abs(last - first) <= max(1.0, 0.1 * first), (r["e_max_um_first_circle"], r["e_max_um_last_circle"])
+    assert (tmp_path / "soak.png").stat().st_size > 10_000
