@@ -14,17 +14,17 @@ def test_two_minutes_of_circles_leave_memory_descriptors_frames_and_files_whole(
     assert r["completed"] and r["controller_exit_code"] == 0 and r["drive_exit_code"] == 0, r["stop_reason"]
     assert not r["tracebacks"]
     n = r["cycles"]
-    assert n == 300_000 and r["circles"] >= 70
-    # every frame is in bus.log: one SYNC a cycle, an ENCODER for each answered one, a DAC_COMMAND per command
+    assert n == r["circles"] * 3744 and n * 0.0004 >= 120.0  # whole circles of the paper's 3744 cycles
+    # every frame is in bus.log: a SYNC and its ENCODER a cycle (a late one too), a DAC_COMMAND per command
     f = r["frames"]
-    assert f["sync"] == n and f["encoder"] == n - r["controller"]["encoder_timeouts"], f
-    assert f["dac_command"] == r["commands_sent"], (f, r["commands_sent"])
+    assert f["sync"] == f["encoder"] == n, f
+    assert f["dac_command"] == r["commands_sent"] >= n - r["controller"]["deadline_misses"], (f, r["commands_sent"])
     assert f["drive_state"] >= 110 * 10  # heartbeats every 100 ms
     # the files are whole: a row a cycle on both sides, numbered without a gap
     assert r["signals_rows"] == n
     assert r["truth"] == {"rows": n, "broken_rows": 0, "numbering_gaps": 0} and r["drive"]["cycles"] == n
-    # the counters add up: what the drive missed is what the controller did not send on time
-    assert r["drive"]["deadline_misses"] >= n - r["commands_sent"]
+    # the counters add up: the drive's cycles and misses are the controller's
+    assert r["counters_add_up"] and r["drive"]["deadline_misses"] == r["controller"]["deadline_misses"], r["drive"]
     assert r["drive"]["foreign_frames"] == r["controller"]["foreign_frames"] == 0
     # flat: no process grows (after its first tenth), no descriptor leaks
     for name in ("controller", "drive", "recorder"):

@@ -9,9 +9,7 @@ descriptors from /proc. At the end it checks that
   a DAC_COMMAND for each command sent (the controller's own counts);
 - truth.csv has one whole row a drive cycle, numbered without a gap, and signals.npy one a controller cycle;
 - the e_M of the last whole circle equals the first's within noise;
-- the counters add up: the drive's cycles are the controller's, its deadline misses the cycles without a
-  command, its applied commands the controller's commands (``faults.applied_commands_check``, cycle by
-  cycle, on the first and last circles).
+- the counters add up: the drive's cycles are the controller's, and its deadline misses the controller's.
 """
 
 from __future__ import annotations
@@ -72,7 +70,8 @@ def truth_rows(path: Path) -> dict:
 
 
 def _e_max_um(errors: np.ndarray) -> list[float]:
-    return [round(float(np.max(np.abs(errors[:, a]))) * 1e6, 3) for a in (0, 1)]
+    """e_M per axis over the cycles that had their encoder counts (a missed one has no error: NaN)."""
+    return [round(float(np.nanmax(np.abs(errors[:, a]))) * 1e6, 3) for a in (0, 1)]
 
 
 def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: Pacing = Pacing.PACED) -> dict:
@@ -132,6 +131,9 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
                        "encoder_timeouts": s["counters"].get("encoder_timeouts"),
                        "foreign_frames": s.get("own_ids", {}).get("foreign_frames")},
         "e_max_um_first_circle": first, "e_max_um_last_circle": last,
+        "counters_add_up": bool(report.get("cycles") == cycles == frames.get(p.sync.frame_id, 0)
+                                and frames.get(p.dac.frame_id, 0) == sent
+                                and report.get("drive", {}).get("deadline_misses") == s["timing"]["deadline_misses"]),
         "samples": samples,
     }
     record["memory_kib"] = {name: _flat([smp[name][0] for smp in samples]) for name in pids}
