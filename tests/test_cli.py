@@ -34,9 +34,10 @@ def test_bad_values_are_one_line_errors(args, words):
 
 def test_run_without_a_drive_says_so(local_bus):
     out = run("run", "--interface", "udp_multicast", "--channel", local_bus.channel, "--port",
-              str(local_bus.options["port"]), "--mode", "lockstep", "--out", "/tmp/hilservo-no-drive")
+              str(local_bus.options["port"]), "--mode", "lockstep", "--out", "/tmp/hilservo-no-drive",
+              "--start-timeout-s", "1")
     assert out.returncode == 2
-    assert "no drive answered ENABLE" in out.stderr and "Traceback" not in out.stderr
+    assert "no drive answered ENABLE within 1 s" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_firmware_sim_bad_watchdog():

@@ -5,6 +5,7 @@ from __future__ import annotations
 from hilservo.analysis import summary
 from hilservo.analysis.timing import exit_code
 from hilservo.cli.args import (
+    UsageError,
     add_bus_arguments,
     add_profile_arguments,
     bus_spec,
@@ -33,6 +34,8 @@ def cmd_run(args) -> int:
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
     traj, inject, profile = trajectory_of(args), inject_of(args), profile_of(args)
+    if not 0.1 <= args.start_timeout_s <= 600:
+        raise UsageError(f"--start-timeout-s {args.start_timeout_s:g}: must be in [0.1, 600]")
     check_bus_load(profile, args, cfg)
     out = out_dir(args)
     out.mkdir(parents=True, exist_ok=True)
@@ -42,7 +45,7 @@ def cmd_run(args) -> int:
     try:
         s = run_on_bus(spec, cfg, Pacing.parse(args.mode), out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
                        drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile,
-                       shared_bus=args.shared_bus)
+                       shared_bus=args.shared_bus, start_timeout_s=args.start_timeout_s)
     finally:
         recorder.stop()
     print(summary.format_summary(s))
@@ -66,5 +69,8 @@ def register(sub) -> None:
                         "one circle, 1.5 s)")
     p.add_argument("--inject", help="fault injection on the frames this controller sends, e.g. "
                                      "drop=0.01,late=0.01,dup=0.01,seed=1 (probabilities per frame)")
+    p.add_argument("--start-timeout-s", type=float, default=10.0,
+                   help="how long to wait for the drive to answer ENABLE (default 10; a real drive that boots "
+                        "slowly may need more)")
     add_profile_arguments(p)
     p.set_defaults(func=cmd_run)

@@ -66,7 +66,7 @@ class CtrlC:
 def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: SignalLog,
                clock: CycleClock | None = None, start_delay_s: float = 0.005,
                drive_timeout_s: float = DRIVE_TIMEOUT_S, following_error_m: float = FOLLOWING_ERROR_M,
-               ctrl_c: bool = True) -> RunResult:
+               ctrl_c: bool = True, start_timeout_s: float = 10.0) -> RunResult:
     """Run every cycle of ``traj`` on ``clock`` (default: lockstep); stop early, cleanly, on a drive fault,
     a silent drive, a following error, a failing law or Ctrl-C.
 
@@ -102,7 +102,7 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
     stop_end: int | None = None
     t_stop = 0.0
     with CtrlC(ctrl_c) as interrupt:
-        link.start()
+        link.start(start_timeout_s)
         clock.start(start_delay_s)
         try:
             while k < n:

@@ -30,7 +30,7 @@ class DirectLink(Link):
         self.k = 0
         self.counters = {}
 
-    def start(self) -> None:
+    def start(self, timeout_s: float = 10.0) -> None:
         self.drive.on_command(CMD_ENABLE, 0.0)
 
     def silent_for(self) -> float:

@@ -76,8 +76,8 @@ class Link(ABC):
         return report
 
     @abstractmethod
-    def start(self) -> None:
-        """Bring the drive to enabled (raise ``DriveFault`` when it cannot be)."""
+    def start(self, timeout_s: float = 10.0) -> None:
+        """Bring the drive to enabled within ``timeout_s`` (raise ``DriveFault`` when it cannot be)."""
 
     @abstractmethod
     def sync(self, counter: int, timeout_s: float | None = None) -> tuple[int, int] | None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import os
 from pathlib import Path
 from typing import Any
 
@@ -72,11 +73,13 @@ def default_out_dir() -> Path:
 
 
 def _finish(out: Path, s: dict, log: SignalLog, title: str) -> dict:
+    """signals.csv, summary.json and errors.png (not where ``HILSERVO_NO_FIGURES`` is set: tools/vcan-vm,
+    whose emulated CPU takes about a minute to import matplotlib and draw)."""
     data = log.data[: log.rows_written]
     s["signal_log"] = log.storage
     log.to_csv(out / "signals.csv")
     summary.write(s, out / "summary.json")
-    if data.shape[0]:
+    if data.shape[0] and not os.environ.get("HILSERVO_NO_FIGURES"):
         plots.tracking_errors(data, out / "errors.png", title)
     return s
 
@@ -143,7 +146,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
                truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
                drive_stopper=None, drive_timeout_s: float | None = None, inject: dict | None = None,
                following_error_m: float = FOLLOWING_ERROR_M, host: dict | None = None,
-               profile: Profile = DBC, twin=None, shared_bus: bool = False) -> dict:
+               profile: Profile = DBC, twin=None, shared_bus: bool = False, start_timeout_s: float = 10.0) -> dict:
     """The controller alone against whatever drive answers on the bus (emulator or real drives), on the clock
     ``pacing`` (a real drive runs in wall time: ``Pacing.REALTIME``). ``inject``: the controller's
     sent frames go through a ``FaultInjectingBus`` with these settings. ``host``: a host probe's report,
@@ -175,7 +178,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
                 rt_report["idle_poller"] = bool(poller.procs)
             try:
                 result = run_cycles(ctl, traj, link, log, clock, drive_timeout_s=drive_timeout_s,
-                                    following_error_m=following_error_m)
+                                    following_error_m=following_error_m, start_timeout_s=start_timeout_s)
             finally:
                 if wall:
                     scheduling.leave()
