@@ -3,6 +3,8 @@ sides and in both profiles; what the controller reports as the drive's is what i
 
 import can
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_sim.cia402_node import Cia402Node
 from firmware_sim.drive import ENABLED, FAULT, Drive
@@ -188,3 +190,61 @@ def test_an_emergency_for_a_sync_long_past_is_suspect_the_drives_own_ends_the_ru
     feed.append(msg(P.emergency.frame_id, P.emergency.encode(codes.FOREIGN_FRAME, FAULT, 99)))
     with pytest.raises(DriveFault, match="drive emergency: FOREIGN_FRAME"):
         link.sync(101)
+
+
+def test_after_the_run_the_report_is_the_drives_not_the_last_frame_on_its_id():
+    """The issue's misreport: a foreign DRIVE_STATE (reason 14, 53113 misses) read while the controller
+    disabled the drive became 'fault_reason: UNKNOWN_14' in the record."""
+    link = link_with([state(codes.ENABLED, codes.NONE, 7)])
+    link.wait_state(codes.ENABLED, 0.01)
+    for k in range(3):
+        link.sync(k)
+    foreign = msg(P.drive_state.frame_id, bytes([0xE2, 0x79, 0xCF, 0x00]))  # FAULT, reason 14, 53113 misses
+    link.bus.bus.frames += [foreign, state(codes.DISABLED, codes.NONE, 53113), state(codes.DISABLED, codes.NONE, 8)]
+    assert link.wait_state(codes.DISABLED, 0.5)
+    report = link.drive_report()
+    assert (report["state"], report["fault_reason"], report["deadline_misses_mod_65536"]) == ("DISABLED", "NONE", 8)
+    assert link.counters["bad_payloads"] == 1 and link.counters["suspect_drive_frames"] == 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(cycles=st.lists(st.lists(st.tuples(st.sampled_from([P.dac.frame_id, P.sync.frame_id, P.control_command.frame_id,
+                                                             P.encoder.frame_id, 0x123]),
+                                           st.binary(min_size=0, max_size=8), st.booleans()), max_size=4),
+                       min_size=3, max_size=12),
+       shared=st.booleans())
+def test_no_command_but_the_controllers_ever_acts_whatever_else_is_on_the_bus(cycles, shared):
+    """Each cycle: the controller's SYNC and command, and before or after it frames from another node
+    (well-formed spoofs with the cycle's own counter among them). After every cycle the output is the
+    controller's command for it, the one before (held: a contested cycle), or zero (a fault)."""
+    n = enabled_node()
+    n.foreign_policy = ForeignPolicy.shared(shared)
+    n.drive.on_command(codes.CMD_ENABLE, 0.0)
+    outputs, t = [(0.0, 0.0)], 0.0
+    for k, others in enumerate(cycles):
+        t += 0.0004
+        n.handle(msg(P.sync.frame_id, P.sync.encode(k)), t)
+        mine = (round(0.1 * (k + 1), 3), -round(0.1 * (k + 1), 3))
+        before = [(fid, data) for fid, data, first in others if first]
+        after = [(fid, data) for fid, data, first in others if not first]
+        for fid, data in before:
+            n.handle(msg(fid, P.dac.encode(k, 5.0, 5.0) if fid == P.dac.frame_id and len(data) > 4 else data), t)
+        n.handle(msg(P.dac.frame_id, P.dac.encode(k, *mine)), t + 1e-4)
+        for fid, data in after:
+            n.handle(msg(fid, data), t + 2e-4)
+        n.drive.finish(t + 0.0004)
+        u = tuple(round(v, 3) for v in n.drive.u)
+        sent = tuple(round(v, 3) for v in P.dac.decode(P.dac.encode(k, *mine))[1:])
+        assert u in (sent, outputs[-1], (0.0, 0.0)), (k, u, outputs[-1])
+        outputs.append(u)
+
+
+@settings(max_examples=300, deadline=None)
+@given(frames=st.lists(st.tuples(st.integers(0, 0x7FF), st.binary(max_size=8)), max_size=12), shared=st.booleans())
+def test_nothing_on_the_bus_makes_the_controllers_link_raise_but_a_fault_it_reports(frames, shared):
+    link = link_with([msg(fid, data) for fid, data in frames], shared=shared)
+    try:
+        for k in range(3):
+            link.sync(k)
+    except (DriveFault, ForeignFrames):
+        pass  # the run ends with that reason

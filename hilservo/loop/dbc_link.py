@@ -94,10 +94,23 @@ class DbcLink(Link):
             self.counters["stale_encoder"] += 1
 
     def _on_drive_state(self, msg: can.Message) -> None:
+        state = self._believed(msg, cycling=True)
+        if state is None:
+            return
+        if state[0] == FAULT:
+            raise DriveFault(f"drive fault: {self.p.reason_name(state[1])}")
+        rtt = state[3]
+        if rtt < 1020 and rtt > self.heartbeat_rtt_max_us:
+            self.heartbeat_rtt_max_us = rtt
+
+    def _believed(self, msg: can.Message, cycling: bool) -> tuple | None:
+        """The DRIVE_STATE's (state, reason, deadline misses, rtt) if it is the drive's word, else None (a
+        bad payload, or suspect: its misses run back or jump further than the cycles since the previous
+        one allow; while cycling, a FAULT without the EMERGENCY a drive sends first)."""
         state = self.p.drive_state.decode(msg.data)
         if state[0] not in self.valid_states or state[1] not in self.valid_reasons:
             self.counters["bad_payloads"] += 1  # values outside the DBC's tables: not a drive's frame
-            return
+            return None
         now = time.perf_counter()
         if self.drive_state is not None and self.syncs:
             syncs, t = self._believed_at
@@ -106,18 +119,14 @@ class DbcLink(Link):
             if grew > allowed:
                 self.mark_suspect(f"deadline misses {self.drive_state[2]} -> {state[2]} in "
                                   f"{self.syncs - syncs} cycles", msg)
-                return
-            if state[0] == FAULT:  # a drive sends its EMERGENCY first, and that ended the run
+                return None
+            if cycling and state[0] == FAULT:  # a drive sends its EMERGENCY first, and that ended the run
                 self.mark_suspect("FAULT without the drive's EMERGENCY", msg)
-                return
+                return None
         self.last_drive_frame = now
         self._believed_at = (self.syncs, now)
         self.drive_state = state
-        if state[0] == FAULT:
-            raise DriveFault(f"drive fault: {self.p.reason_name(state[1])}")
-        rtt = state[3]
-        if rtt < 1020 and rtt > self.heartbeat_rtt_max_us:
-            self.heartbeat_rtt_max_us = rtt
+        return state
 
     def sync(self, counter: int, timeout_s: float | None = None):
         """Send SYNC ``counter`` and wait for its ENCODER frame up to ``timeout_s`` (default: the link's).
@@ -184,12 +193,13 @@ class DbcLink(Link):
             msg = self.bus.recv(0.02)
             if msg is None or msg.arbitration_id != self.state_id or msg.dlc != self.p.drive_state.length:
                 continue
-            self.drive_state = self.p.drive_state.decode(msg.data)
-            self._believed_at = (self.syncs, time.perf_counter())
-            if self.drive_state[0] == want:
+            state = self._believed(msg, cycling=False)
+            if state is None:
+                continue
+            if state[0] == want:
                 return True
-            if self.drive_state[0] == FAULT and want == ENABLED:
-                raise DriveFault(f"drive is in FAULT ({self.p.reason_name(self.drive_state[1])}); "
+            if state[0] == FAULT and want == ENABLED:
+                raise DriveFault(f"drive is in FAULT ({self.p.reason_name(state[1])}); "
                                  f"clear it with 'hilservo reset'")
         return False
 
