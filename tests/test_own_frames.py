@@ -248,3 +248,14 @@ def test_nothing_on_the_bus_makes_the_controllers_link_raise_but_a_fault_it_repo
             link.sync(k)
     except (DriveFault, ForeignFrames):
         pass  # the run ends with that reason
+
+
+def test_an_emergency_after_a_skip_of_slots_names_a_sync_that_was_sent():
+    """Strict real time after a pause: the loop skips slots, the counter jumps; the drive's EMERGENCY (its
+    watchdog, at the last SYNC it saw) is still the drive's word."""
+    link = link_with([])
+    for k in range(10):
+        link.sync(k)
+    link.bus.bus.frames.append(msg(P.emergency.frame_id, P.emergency.encode(codes.WATCHDOG, FAULT, 9)))
+    with pytest.raises(DriveFault, match="drive emergency: WATCHDOG"):
+        link.sync(110)  # 100 slots skipped

@@ -55,6 +55,7 @@ class DbcLink(Link):
         self.drive_state: tuple | None = None  # (state, reason, deadline_misses, rtt_max_us): the last heartbeat
         self.emergency: tuple | None = None
         self.syncs = 0  # SYNCs sent
+        self._recent = [-1] * EMCY_COUNTER_WINDOW  # the counters of the latest SYNCs sent (a skip jumps them)
         self._believed_at = (0, 0.0)  # SYNCs sent and the time at the latest believed DRIVE_STATE
         self.heartbeat_rtt_max_us = 0.0
         self.last_drive_frame = time.perf_counter()
@@ -83,8 +84,9 @@ class DbcLink(Link):
             if emcy[0] not in self.valid_reasons or emcy[0] == 0 or emcy[1] != FAULT:
                 self.counters["bad_payloads"] += 1
                 return
-            if self.syncs and (self._counter - emcy[2]) % 256 >= EMCY_COUNTER_WINDOW:
-                self.mark_suspect(f"EMERGENCY names SYNC {emcy[2]}, the latest sent was {self._counter}", msg)
+            if self.syncs and emcy[2] not in self._recent:
+                self.mark_suspect(f"EMERGENCY names SYNC {emcy[2]}, none of the last {EMCY_COUNTER_WINDOW} sent "
+                                  f"(the latest {self._counter})", msg)
                 return
             self.last_drive_frame = time.perf_counter()
             self.emergency = emcy
@@ -143,6 +145,7 @@ class DbcLink(Link):
     def _sync(self, counter: int, timeout_s: float):
         self.sync_msg.data[0] = counter
         self._counter = counter
+        self._recent[self.syncs % EMCY_COUNTER_WINDOW] = counter  # counters 0-255: no allocation
         self.syncs += 1
         self.bus.send(self.sync_msg)
         reply = receive_reply(self.bus.recv, timeout_s, self.spin, self._take)
