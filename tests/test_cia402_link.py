@@ -5,6 +5,8 @@ import struct
 import time
 
 import can
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hilservo.cia402 import codec
 from hilservo.cia402.link import Cia402Link
@@ -74,3 +76,31 @@ def test_skipped_slots_advance_the_sync_counter():
     link.sync(251)
     link.sync(5)  # strict real time skipped 10 slots (251 -> 5 modulo 256)
     assert [d[0] for d in bus.sent] == [1, 2, 12]
+
+
+@settings(max_examples=300, deadline=None)
+@given(frames=st.lists(st.tuples(st.sampled_from([0x000, 0x080, 0x181, 0x281, 0x201, 0x301, 0x601, 0x581, 0x081,
+                                                  0x701, 0x123]), st.binary(max_size=8)), max_size=16),
+       shared=st.booleans())
+def test_nothing_on_the_bus_makes_the_cia402_link_raise_but_a_fault_it_reports(frames, shared):
+    """Random frames on the rig's IDs (its own among them) between the cycles: the link answers each cycle
+    with counts or None, or ends the run with DriveFault or ForeignFrames (which names the frame)."""
+    from hilservo.bus.ownframes import ForeignPolicy
+    from hilservo.loop.link import DriveFault, ForeignFrames
+
+    bus = FakeBus()
+    link = link_on(bus)
+    link.cycling = True
+    link.foreign_policy = ForeignPolicy.shared(shared)
+    bus.after_sync = [[(k, -k)] for k in range(4)]
+    try:
+        for k in range(4):
+            bus.queue += [can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+                          for fid, data in frames[k * 4:(k + 1) * 4]]
+            reply = link.sync(k)
+            assert reply is None or len(reply) == 2
+            link.command(k, 0.5, -0.5)
+    except ForeignFrames as exc:
+        assert not shared and exc.at_cycle(k).startswith("foreign ")
+    except DriveFault:
+        pass

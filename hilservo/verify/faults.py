@@ -284,11 +284,13 @@ def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str],
     return s, drive_report(rig.drive_stdout), read_truth(out / "truth.csv")
 
 
-def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s: float = 0.0004) -> dict:
+def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s: float = 0.0004,
+                           modulo: int = 256) -> dict:
     """Every command the drive applied (truth ``on_time``) is the one the controller computed for that very
     SYNC; every cycle without its command holds the previous output. The one exception is the hold's
     expiry: ``hold_periods`` periods after the period of the last applied command the output is zero
-    (``coasts``), which a row shows once its cycle lasts past that instant. Nothing stale, nothing else."""
+    (``coasts``), which a row shows once its cycle lasts past that instant. Nothing stale, nothing else.
+    ``modulo``: the drive's SYNC counter's (256 in the DBC profile; CiA 402's drive counts 0-239)."""
     import math
 
     import numpy as np
@@ -296,7 +298,7 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
     from hilservo.loop.signal_log import INDEX
 
     sent = signals[signals[:, INDEX["enc_ok"]] == 1.0]
-    counters = sent[:, INDEX["cycle"]].astype(int) & 0xFF
+    counters = sent[:, INDEX["cycle"]].astype(int) % modulo
     rows = np.flatnonzero(truth["state"] == "ENABLED")
     u = np.column_stack([truth["x_u_v"], truth["y_u_v"]])
     t, rtt = truth["t_s"], truth["rtt_us"]

@@ -202,11 +202,12 @@ def round_(spec: BusSpec, out: Path, kind: str, profile: str = "dbc", seconds: f
         "drive_contested": drive.get("drive", {}).get("contested_commands"),
         "drive_handler_errors": drive.get("node", {}).get("handler_errors", 0),
     }
-    if profile == "dbc" and (out / "controller" / "signals.npy").exists() and (out / "truth.csv").exists():
+    if (out / "controller" / "signals.npy").exists() and (out / "truth.csv").exists():
         from hilservo.analysis.summary import read_truth
 
         check = faults.applied_commands_check(SignalLog.load(out / "controller" / "signals.npy"),
-                                              read_truth(out / "truth.csv"))
+                                              read_truth(out / "truth.csv"), period_s=s.get("period_s", 0.0004),
+                                              modulo=256 if profile == "dbc" else o.SYNC_OVERFLOW)
         record["commands"] = check
         record["applied_outside_the_rules"] = check["not_the_controllers"] + check["unmatched"] + \
             check["changed_without_command"]
