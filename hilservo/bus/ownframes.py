@@ -111,7 +111,7 @@ class OwnFrameGuard:
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """The next frame that is not this node's echo (within ``timeout``, as python-can's recv)."""
-        end = None if timeout is None else time.perf_counter() + timeout
+        end = None if not timeout else time.perf_counter() + timeout  # polling (0): no clock to read
         while True:
             msg = self.bus.recv(timeout)
             if msg is None or not self.is_echo(msg):
