@@ -1,5 +1,5 @@
-"""The soak: ``hilservo run --seconds N`` (paced) against a separately started firmware-sim, with the bus
-recorder, for as long as an hour; what must stay flat and whole (``tools/soak``, docs/faults.md).
+"""The soak: ``hilservo run --seconds N`` (paced, with its bus recorder) against a separately started
+firmware-sim, for as long as an hour; what must stay flat and whole (``tools/soak``, docs/faults.md).
 
 While it runs, every ``sample_s`` it reads each process's anonymous resident memory (``RssAnon``: the
 memory-mapped signals.npy and the files' page cache are not the process's own) and its open file
@@ -25,7 +25,7 @@ import numpy as np
 
 from hilservo.bus.protocol import default_protocol
 from hilservo.bus.transport import BusSpec
-from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
+from hilservo.rig.processes import cpu_plan, drive_report, start_drive
 from hilservo.rt.clock import Pacing
 
 
@@ -37,6 +37,20 @@ def proc_sample(pid: int) -> tuple[int, int]:
         return rss, len(os.listdir(f"/proc/{pid}/fd"))
     except (OSError, StopIteration):
         return -1, -1
+
+
+def _child(pid: int, module: str) -> int:
+    """The PID of ``pid``'s child process that runs ``module``, or -1 while there is none."""
+    try:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{task}/children") as fh:
+                for child in fh.read().split():
+                    with open(f"/proc/{child}/cmdline", "rb") as cmd:
+                        if module.encode() in cmd.read():
+                            return int(child)
+    except OSError:
+        pass
+    return -1
 
 
 def count_frames(log: Path) -> dict[int, int]:
@@ -80,17 +94,18 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     from hilservo.rig.experiment import paper_circle
 
     out.mkdir(parents=True, exist_ok=True)
-    drive_cpu, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    drive_cpu, _ = cpu_plan()
     drive = start_drive(spec, None, mode, out / "truth.csv", drive_cpu, [])
     t0 = time.monotonic()
     ctl = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--mode", mode.value, "--seconds", repr(seconds),
                             "--out", str(out / "controller"), *spec.cli_args()],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    pids = {"controller": ctl.pid, "drive": drive.proc.pid, "recorder": recorder.proc.pid}
+    pids = {"controller": ctl.pid, "drive": drive.proc.pid, "recorder": -1}  # the run's own recorder, its child
     samples: list[dict] = []
     try:
         while ctl.poll() is None:
+            if pids["recorder"] < 0:
+                pids["recorder"] = _child(ctl.pid, "hilservo.bus.recorder")
             samples.append({"t_s": round(time.monotonic() - t0, 1),
                             **{name: proc_sample(pid) for name, pid in pids.items()}})
             try:
@@ -100,7 +115,6 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
         _, stderr = ctl.communicate()
     finally:
         code, drive_stdout, _ = drive.stop()
-        recorder.stop()
     wall_s = time.monotonic() - t0
     s = json.loads((out / "controller" / "summary.json").read_text())
     report = drive_report(drive_stdout)
@@ -108,7 +122,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     data = SignalLog.load(out / "controller" / "signals.npy")
     sent = int(np.sum(data[:cycles, INDEX["enc_ok"]] == 1.0))
     p = default_protocol()
-    frames = count_frames(out / "bus.log")
+    frames = count_frames(out / "controller" / "bus.log")
     n = paper_circle().cycles
     whole = cycles // n
     errors = data[:cycles, [INDEX["e_x_m"], INDEX["e_y_m"]]]
