@@ -175,9 +175,12 @@ def _figure(record: dict, path: Path) -> None:
     t = [smp["t_s"] / 60 for smp in record["samples"]]
     fig, (ax_m, ax_f) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     for name in ("controller", "drive", "recorder"):
-        ax_m.plot(t, [smp[name][0] / 1024 for smp in record["samples"]], label=name)
-        ax_f.plot(t, [smp[name][1] for smp in record["samples"]], label=name)
-    ax_m.set_ylabel("RssAnon (MiB)")
+        base = record["memory_kib"].get(name, {}).get("after_warmup", 0)
+        rss = [(smp[name][0] - base) / 1024 if smp[name][0] >= 0 else float("nan") for smp in record["samples"]]
+        ax_m.plot(t, rss, label=f"{name} ({base / 1024:.0f} MiB after warm-up)")
+        ax_f.plot(t, [smp[name][1] if smp[name][1] >= 0 else float("nan") for smp in record["samples"]], label=name)
+    ax_m.set_ylabel("RssAnon change (MiB)")
+    ax_m.set_ylim(-50, 50)
     ax_f.set_ylabel("open fds")
     ax_f.set_xlabel("minutes")
     ax_m.legend(loc="center right")
