@@ -158,12 +158,15 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
 
 
 def _flat(values: list[int]) -> dict:
-    """First (after a warm-up tenth), last and maximum of a sampled quantity, and its growth."""
+    """A sampled quantity after a warm-up tenth, its last and largest value since, and its growth: the
+    largest since the warm-up less the value then (a leak grows it; the process closing at the end does not
+    shrink it)."""
     values = [v for v in values if v >= 0]
     if not values:
         return {}
-    start = values[len(values) // 10]
-    return {"after_warmup": start, "last": values[-1], "max": max(values), "growth": values[-1] - start}
+    warm = len(values) // 10
+    start, peak = values[warm], max(values[warm:])
+    return {"after_warmup": start, "last": values[-1], "max": peak, "growth": peak - start}
 
 
 def _figure(record: dict, path: Path) -> None:
