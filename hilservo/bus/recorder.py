@@ -1,12 +1,9 @@
 """A bus recorder process: every frame into a candump-format log with python-can's ``CanutilsLogWriter``.
 
 ``python -m hilservo.bus.recorder --out bus.log [bus arguments]`` prints ``ready`` once listening, flushes every
-100 ms (a killed recorder loses at most that), and stops on SIGTERM/SIGINT once it has written what the
+100 ms (a killed recorder loses at most that), and stops on SIGTERM/SIGINT once it has written what its
 socket still holds (a recorder that fell behind catches up before it exits). The log's channel name is the
 SocketCAN interface, or ``udp0`` for the udp_multicast bus (candump format has no room for an IPv6 group).
-
-``convert(log, paths)`` writes a finished log again in other formats, each through python-can's own writer
-for its suffix (``can.Logger``: .blf and .asc for Vector's tools, .mf4 through asammdf, .trc, .csv).
 """
 
 from __future__ import annotations
@@ -17,7 +14,6 @@ import signal
 import socket
 import sys
 import time
-from pathlib import Path
 
 import can
 
@@ -39,22 +35,6 @@ def main(argv: list[str] | None = None) -> int:
 
 RECEIVE_BUFFER_BYTES = 16 << 20
 DRAIN_S = 5.0  # at most this long to write the socket's backlog when told to stop
-
-
-def convert(log: Path, paths: tuple[Path, ...]) -> int:
-    """Write ``log``'s frames to each of ``paths`` in the format of its suffix (python-can's writers);
-    the number of frames."""
-    writers = [can.Logger(str(path)) for path in paths]
-    frames = 0
-    try:
-        for msg in can.LogReader(str(log)):
-            for w in writers:
-                w.on_message_received(msg)
-            frames += 1
-    finally:
-        for w in writers:
-            w.stop()
-    return frames
 
 
 def enlarge_receive_buffer(bus, size: int = RECEIVE_BUFFER_BYTES) -> int | None:

@@ -16,14 +16,12 @@ from hilservo.cli.runargs import (
     MODES,
     add_controller_arguments,
     add_limit_arguments,
-    add_log_argument,
     add_period_argument,
     check_bus_load,
     controller_config,
     drive_timeout,
     following_error,
     inject_of,
-    logs_of,
     out_dir,
     trajectory_of,
 )
@@ -35,7 +33,7 @@ def cmd_run(args) -> int:
     from hilservo.rig.runs import run_on_bus
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
-    traj, inject, profile, logs = trajectory_of(args), inject_of(args), profile_of(args), logs_of(args)
+    traj, inject, profile = trajectory_of(args), inject_of(args), profile_of(args)
     if not 0.1 <= args.start_timeout_s <= 600:
         raise UsageError(f"--start-timeout-s {args.start_timeout_s:g}: must be in [0.1, 600]")
     check_bus_load(profile, args, cfg)
@@ -50,11 +48,6 @@ def cmd_run(args) -> int:
                        shared_bus=args.shared_bus, start_timeout_s=args.start_timeout_s)
     finally:
         recorder.stop()
-    if logs:
-        from hilservo.bus.recorder import convert
-
-        for path in logs:
-            print(f"hilservo run: {path}: {convert(out / 'bus.log', (path,))} frames")
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, bus.log, errors.png")
     return exit_code(s)
@@ -79,6 +72,5 @@ def register(sub) -> None:
     p.add_argument("--start-timeout-s", type=float, default=10.0,
                    help="how long to wait for the drive to answer ENABLE (default 10; a real drive that boots "
                         "slowly may need more)")
-    add_log_argument(p)
     add_profile_arguments(p)
     p.set_defaults(func=cmd_run)

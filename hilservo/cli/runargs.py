@@ -131,33 +131,3 @@ def out_dir(args) -> Path:
     from hilservo.rig.runs import default_out_dir
 
     return Path(args.out) if args.out else default_out_dir()
-
-
-LOG_SUFFIXES = {".blf": "Vector BLF", ".asc": "Vector ASC", ".mf4": "ASAM MDF4 (asammdf)", ".trc": "PCAN trace",
-                ".csv": "python-can CSV", ".log": "candump"}
-
-
-def add_log_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--log", action="append", default=[], metavar="FILE",
-                   help="write the run's bus.log again here when it ends, in the format of the suffix, through "
-                        "python-can's own writers: " + ", ".join(f"{k} ({v})" for k, v in LOG_SUFFIXES.items()))
-
-
-def logs_of(args) -> tuple[Path, ...]:
-    """The ``--log`` files, checked before anything starts: a known suffix, a folder that exists, and asammdf
-    for MF4."""
-    paths = []
-    for name in args.log:
-        path = Path(name)
-        if path.suffix.lower() not in LOG_SUFFIXES:
-            raise UsageError(f"--log {name}: unknown format {path.suffix or '(no suffix)'!r} "
-                             f"(choose {', '.join(LOG_SUFFIXES)})")
-        if not path.resolve().parent.is_dir():
-            raise UsageError(f"--log {name}: folder {path.resolve().parent} does not exist")
-        if path.suffix.lower() == ".mf4":
-            try:
-                import asammdf  # noqa: F401  (python-can's MF4 writer needs it)
-            except ImportError:
-                raise UsageError(f"--log {name}: MF4 needs asammdf (pip install 'hilservo[mf4]')") from None
-        paths.append(path.resolve())
-    return tuple(paths)

@@ -208,12 +208,10 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
          idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
          traj: Trajectory | None = None, drive_timeout_s: float | None = None,
          drive_args: list[str] | None = None, following_error_m: float = FOLLOWING_ERROR_M,
-         host: dict | None = None, announce=None, profile: Profile = DBC, shared_bus: bool = False,
-         logs: tuple[Path, ...] = ()) -> dict:
+         host: dict | None = None, announce=None, profile: Profile = DBC, shared_bus: bool = False) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
     merge. ``experiment``: the drive runs that experiment file's scenario and events. ``pacing`` None
-    (``auto``): probe the host first (``choose_mode``) and ``announce`` its verdict line. ``logs``: once the
-    recorder stopped, bus.log is written again to each, in the format of its suffix (.blf, .asc, .mf4, ...)."""
+    (``auto``): probe the host first (``choose_mode``) and ``announce`` its verdict line."""
     if scenario is not None:
         load_scenario(scenario)  # validate here, for a one-line error before anything starts
     if pacing is None:
@@ -252,10 +250,6 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
         if drive is not None and drive.alive():
             drive.stop()
         recorder.stop()
-    if logs:
-        from hilservo.bus.recorder import convert
-
-        s["logs"] = {str(path): convert(out / "bus.log", (path,)) for path in logs}
     return s
 
 
