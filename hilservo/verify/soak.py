@@ -148,6 +148,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
         "counters_add_up": bool(report.get("cycles") == cycles == frames.get(p.sync.frame_id, 0)
                                 and frames.get(p.dac.frame_id, 0) == sent
                                 and report.get("drive", {}).get("deadline_misses") == s["timing"]["deadline_misses"]),
+        "drive_report": report, "controller_timing": s["timing"],
         "samples": samples,
     }
     record["memory_kib"] = {name: _flat([smp[name][0] for smp in samples]) for name in pids}
