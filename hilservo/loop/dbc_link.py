@@ -59,7 +59,6 @@ class DbcLink(Link):
         self._believed_at = (0, 0.0)  # SYNCs sent and the time at the latest believed DRIVE_STATE
         self.heartbeat_rtt_max_us = 0.0
         self.last_drive_frame = time.perf_counter()
-        self.drive_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
         self._counter = 0
         self._take = self._encoder  # bound once: the cycle allocates no method object
 
