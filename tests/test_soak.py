@@ -15,10 +15,16 @@ def test_two_minutes_of_circles_leave_memory_descriptors_frames_and_files_whole(
     assert not r["tracebacks"]
     n = r["cycles"]
     assert n == r["circles"] * 3744 and n * 0.0004 >= 120.0  # whole circles of the paper's 3744 cycles
-    # every frame is in bus.log: a SYNC and its ENCODER a cycle (a late one too), a DAC_COMMAND per command
-    f = r["frames"]
-    assert f["sync"] == f["encoder"] == n, f
-    assert f["dac_command"] == r["commands_sent"] >= n - r["controller"]["deadline_misses"], (f, r["commands_sent"])
+    # every frame is in bus.log: a SYNC and its ENCODER a cycle (a late one too), a DAC_COMMAND per command;
+    # a recorder starved past its receive buffer (a loaded CI host) says how many the kernel dropped
+    f, log = r["frames"], r["bus_log"]
+    assert log["frames"] == f["total"], log
+    assert r["commands_sent"] >= n - r["controller"]["deadline_misses"], r["commands_sent"]
+    missing = [n - f["sync"], n - f["encoder"], r["commands_sent"] - f["dac_command"]]
+    if log["whole"]:
+        assert missing == [0, 0, 0], (f, r["commands_sent"])
+    else:
+        assert min(missing) >= 0 and 0 < sum(missing) <= log["kernel_drops"], (f, log, r["commands_sent"])
     assert f["drive_state"] >= 110 * 10  # heartbeats every 100 ms
     # the files are whole: a row a cycle on both sides, numbered without a gap
     assert r["signals_rows"] == n

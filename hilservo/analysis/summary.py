@@ -224,4 +224,8 @@ def format_summary(s: dict) -> str:
     lines.append(f"period error us    {pct(t['period_error_us'])}")
     lines.append(f"SYNC->ENCODER us   {pct(t['enc_wait_us'])}")
     lines.append(f"compute+send us    {pct(t['compute_us'])}")
+    drops = s.get("bus_log", {}).get("kernel_drops")
+    if drops:
+        lines.append(f"bus.log is not the whole bus: the kernel dropped {drops} frames the recorder fell behind on "
+                     f"(its receive buffer was full)")
     return "\n".join(lines)

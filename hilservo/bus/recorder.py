@@ -2,13 +2,17 @@
 
 ``python -m hilservo.bus.recorder --out bus.log [bus arguments]`` prints ``ready`` once listening, flushes every
 100 ms (a killed recorder loses at most that), and stops on SIGTERM/SIGINT once it has written what its
-socket still holds (a recorder that fell behind catches up before it exits). The log's channel name is the
+socket still holds (a recorder that fell behind catches up before it exits). Its last line,
+``hilservo-recorder: stopped {"frames": N, "kernel_drops": M}``, says how many frames the kernel dropped
+because the recorder fell further behind than its receive buffer holds (None where the kernel does not say:
+SocketCAN); a log with drops is not the whole bus, and the run says so. The log's channel name is the
 SocketCAN interface, or ``udp0`` for the udp_multicast bus (candump format has no room for an IPv6 group).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import socket
@@ -29,15 +33,20 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="hilservo-recorder", description="Record the bus to a candump log.")
     add_bus_arguments(ap)
     ap.add_argument("--out", required=True, help="candump-format log file to write")
+    ap.add_argument("--receive-buffer-mib", type=float, default=RECEIVE_BUFFER_BYTES / (1 << 20),
+                    help="the socket's receive buffer, how far the recorder may fall behind before the kernel "
+                         "drops frames (default %(default)g; the kernel doubles it)")
     args = ap.parse_args(argv)
+    if not 0.001 <= args.receive_buffer_mib <= 1024:
+        ap.error(f"--receive-buffer-mib {args.receive_buffer_mib:g}: must be in [0.001, 1024]")
     return run_main("hilservo-recorder", lambda: record(args))
 
 
-RECEIVE_BUFFER_BYTES = 16 << 20
+RECEIVE_BUFFER_BYTES = 64 << 20
 DRAIN_S = 5.0  # at most this long to write the socket's backlog when told to stop
 
 
-def enlarge_receive_buffer(bus, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
+def set_receive_buffer(bus, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
     """Give the bus's socket a large receive buffer, so that a recorder that falls behind for a while (a
     slow machine, a VM) catches up instead of the kernel dropping frames. Returns the size in effect."""
     try:
@@ -54,10 +63,30 @@ def enlarge_receive_buffer(bus, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
         return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
 
+def kernel_drops(bus) -> int | None:
+    """Datagrams the kernel dropped on the bus's UDP socket (its receive buffer was full): the ``drops``
+    column of /proc/net/udp6 (or udp) on the socket's inode; None for a socket the kernel does not list."""
+    try:
+        inode = os.fstat(bus.fileno()).st_ino
+    except (AttributeError, NotImplementedError, OSError, ValueError):
+        return None
+    for table in ("/proc/net/udp6", "/proc/net/udp"):
+        try:
+            with open(table) as fh:
+                next(fh)
+                for line in fh:
+                    fields = line.split()
+                    if len(fields) >= 13 and fields[9] == str(inode):
+                        return int(fields[-1])
+        except (OSError, StopIteration, ValueError):
+            continue
+    return None
+
+
 def record(args) -> int:
     spec = bus_spec(args)
     bus = open_bus(spec)
-    rcvbuf = enlarge_receive_buffer(bus)
+    rcvbuf = set_receive_buffer(bus, int(args.receive_buffer_mib * (1 << 20)))
     running = [True]
     signal.signal(signal.SIGTERM, lambda *_: running.clear())
     signal.signal(signal.SIGINT, lambda *_: running.clear())
@@ -85,10 +114,11 @@ def record(args) -> int:
             msg.channel = None
             writer.on_message_received(msg)
             frames += 1
+        drops = kernel_drops(bus)
     finally:
         writer.stop()
         bus.shutdown()
-    print(f"hilservo-recorder: stopped, {frames} frames", flush=True)
+    print(f"hilservo-recorder: stopped {json.dumps({'frames': frames, 'kernel_drops': drops})}", flush=True)
     return 0
 
 

@@ -29,8 +29,8 @@ from hilservo.rt.clock import Pacing
 
 
 def cmd_run(args) -> int:
-    from hilservo.rig.processes import cpu_plan, start_recorder
-    from hilservo.rig.runs import run_on_bus
+    from hilservo.rig.processes import cpu_plan, start_recorder, stop_recorder
+    from hilservo.rig.runs import run_on_bus, with_bus_log
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
     traj, inject, profile = trajectory_of(args), inject_of(args), profile_of(args)
@@ -47,7 +47,8 @@ def cmd_run(args) -> int:
                        drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile,
                        shared_bus=args.shared_bus, start_timeout_s=args.start_timeout_s)
     finally:
-        recorder.stop()
+        bus_log = stop_recorder(recorder)
+    s = with_bus_log(s, bus_log, out)
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, bus.log, errors.png")
     return exit_code(s)

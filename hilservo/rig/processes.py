@@ -106,6 +106,21 @@ def start_recorder(spec: BusSpec, out: Path, cpu: int | None = None) -> Child:
     return Child("bus recorder", "hilservo.bus.recorder", spec.cli_args() + ["--out", str(out)], cpu=cpu)
 
 
+def stop_recorder(recorder: Child) -> dict:
+    """Stop the recorder; its report: ``frames`` written to bus.log and the ``kernel_drops`` of its socket
+    (None where the kernel does not say), and ``whole`` (no drops known), or {} if it printed none."""
+    _, stdout, _ = recorder.stop()
+    for line in reversed(stdout.splitlines()):
+        if line.startswith("hilservo-recorder: stopped "):
+            try:
+                report = json.loads(line.split("stopped ", 1)[1])
+            except json.JSONDecodeError:
+                break
+            report["whole"] = not report.get("kernel_drops")
+            return report
+    return {}
+
+
 def drive_report(stdout: str) -> dict:
     """The JSON report firmware-sim prints when it stops."""
     for line in reversed(stdout.splitlines()):

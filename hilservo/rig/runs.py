@@ -33,7 +33,7 @@ from hilservo.loop.direct_link import DirectLink
 from hilservo.loop.signal_log import SignalLog
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, load_experiment, paper_circle
-from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
+from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder, stop_recorder
 from hilservo.rt import scheduling
 from hilservo.rt.clock import Pacing, cycle_clock
 
@@ -249,7 +249,16 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
     finally:
         if drive is not None and drive.alive():
             drive.stop()
-        recorder.stop()
+        bus_log = stop_recorder(recorder)
+    return with_bus_log(s, bus_log, out)
+
+
+def with_bus_log(s: dict, bus_log: dict, out: Path) -> dict:
+    """The recorder's report (``stop_recorder``) into the summary, also the one in ``out/summary.json``,
+    which the run wrote before the recorder stopped."""
+    s["bus_log"] = bus_log
+    if (out / "summary.json").exists():
+        summary.write(s, out / "summary.json")
     return s
 
 

@@ -3,10 +3,12 @@ firmware-sim, for as long as an hour; what must stay flat and whole (``tools/soa
 
 While it runs, every ``sample_s`` it reads each process's anonymous resident memory (``RssAnon``: the
 memory-mapped signals.npy and the files' page cache are not the process's own) and its open file
-descriptors from /proc. At the end it checks that
+descriptors from /proc; memory and descriptors are judged over the samples taken while the loop ran.
+At the end it checks that
 
 - bus.log holds every frame: as many SYNCs as the controller's cycles, an ENCODER for each answered one and
-  a DAC_COMMAND for each command sent (the controller's own counts);
+  a DAC_COMMAND for each command sent (the controller's own counts), or, if the recorder fell further behind
+  than its receive buffer holds, the frames missing are no more than the kernel says it dropped;
 - truth.csv has one whole row a drive cycle, numbered without a gap, and signals.npy one a controller cycle;
 - the e_M of the last whole circle equals the first's within noise;
 - the counters add up: the drive's cycles are the controller's, and its deadline misses the controller's.
@@ -14,6 +16,7 @@ descriptors from /proc. At the end it checks that
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import subprocess
@@ -106,7 +109,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
         while ctl.poll() is None:
             if pids["recorder"] < 0:
                 pids["recorder"] = _child(ctl.pid, "hilservo.bus.recorder")
-            samples.append({"t_s": round(time.monotonic() - t0, 1),
+            samples.append({"t_s": round(time.monotonic() - t0, 1), "truth_bytes": _size(out / "truth.csv"),
                             **{name: proc_sample(pid) for name, pid in pids.items()}})
             try:
                 ctl.wait(sample_s)
@@ -136,6 +139,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
         "frames": {"sync": frames.get(p.sync.frame_id, 0), "encoder": frames.get(p.encoder.frame_id, 0),
                    "dac_command": frames.get(p.dac.frame_id, 0), "drive_state": frames.get(p.drive_state.frame_id, 0),
                    "total": sum(frames.values())},
+        "bus_log": s.get("bus_log", {}),
         "signals_rows": int(np.sum(data[:, INDEX["cycle"]] == np.arange(len(data)))),
         "truth": truth,
         "drive": {"cycles": report.get("cycles"), "deadline_misses": report.get("drive", {}).get("deadline_misses"),
@@ -145,17 +149,30 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
                        "encoder_timeouts": s["counters"].get("encoder_timeouts"),
                        "foreign_frames": s.get("own_ids", {}).get("foreign_frames")},
         "e_max_um_first_circle": first, "e_max_um_last_circle": last,
-        "counters_add_up": bool(report.get("cycles") == cycles == frames.get(p.sync.frame_id, 0)
-                                and frames.get(p.dac.frame_id, 0) == sent
+        "counters_add_up": bool(report.get("cycles") == cycles
                                 and report.get("drive", {}).get("deadline_misses") == s["timing"]["deadline_misses"]),
         "drive_report": report, "controller_timing": s["timing"],
         "samples": samples,
     }
-    record["memory_kib"] = {name: _flat([smp[name][0] for smp in samples]) for name in pids}
-    record["fds"] = {name: _flat([smp[name][1] for smp in samples]) for name in pids}
+    cycling = _cycling(samples)
+    record["memory_kib"] = {name: _flat([smp[name][0] for smp in cycling]) for name in pids}
+    record["fds"] = {name: _flat([smp[name][1] for smp in cycling]) for name in pids}
     (out / "soak.json").write_text(json.dumps(record, indent=1))
     _figure(record, out / "soak.png")
     return record
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
+
+
+def _cycling(samples: list[dict]) -> list[dict]:
+    """The samples taken while the loop ran: the drive's truth.csv grew since the one before. Before, the
+    processes start; after, the controller analyses its run and writes its files, which is not a leak."""
+    return [smp for before, smp in itertools.pairwise(samples) if smp["truth_bytes"] > before["truth_bytes"]]
 
 
 def _flat(values: list[int]) -> dict:
