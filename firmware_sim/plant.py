@@ -29,10 +29,20 @@ compare it with.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from numba import njit
+
+if os.environ.get("NUMBA_DISABLE_JIT") == "1":  # numba's own switch: then its import (seconds on an emulated
+    def njit(*args: Any, **kwargs: Any) -> Any:  # CPU, tools/vcan-vm) would buy nothing
+        def plain(f: Any) -> Any:
+            f.py_func = f
+            return f
+        return plain(args[0]) if args and callable(args[0]) else plain
+else:
+    from numba import njit
 
 X1, V1, X2, V2, F = range(5)  # state: motor position and velocity, table position and velocity, lag output
 # parameter vector

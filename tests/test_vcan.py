@@ -4,6 +4,9 @@ Run with ``pytest -m vcan``; skipped where vcan0 is not up. In the virtual machi
 slower, so these tests run in lockstep and assert function, never timing.
 """
 
+import argparse
+import contextlib
+import io
 import shutil
 import subprocess
 import sys
@@ -41,6 +44,25 @@ def parse_candump(path):
     return frames
 
 
+def cantools_decode(log, dbc) -> list[str]:
+    """The lines of ``cantools decode --single-line DBC < LOG``: cantools' own decode subcommand, its parser
+    and its function, run here. The CLI (``python -m cantools``) first loads every subcommand, the plot one
+    with matplotlib, which costs the VM about 45 s a call; tests/test_runners.py runs the CLI itself."""
+    from cantools.subparsers import decode
+
+    parser = argparse.ArgumentParser(prog="cantools")
+    decode.add_subparser(parser.add_subparsers())
+    args = parser.parse_args(["decode", "--single-line", str(dbc)])
+    out = io.StringIO()
+    with open(log) as fh, contextlib.redirect_stdout(out):
+        stdin, sys.stdin = sys.stdin, fh
+        try:
+            args.func(args)
+        finally:
+            sys.stdin = stdin
+    return out.getvalue().splitlines()
+
+
 # A whole circle, 2 mm in radius with short ramps (445 cycles, 0.18 s): the VM runs Python ~45x slower, and
 # each cycle of the paper's circle (3744) cost it about 20 ms.
 SHORT_CIRCLE = circle(PERIOD_S, 0.002, ramp_s=0.05, dwell_s=0.02)
@@ -67,9 +89,7 @@ def test_the_whole_circle_runs_over_vcan0(circle_on_vcan0):
 
 def test_candump_log_decodes_with_no_unknown_frames(circle_on_vcan0):
     _, _, log = circle_on_vcan0
-    out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC_PATH)],
-                         stdin=open(log), capture_output=True, text=True, check=True)
-    lines = out.stdout.splitlines()
+    lines = cantools_decode(log, DBC_PATH)
     assert len(lines) > 3 * SHORT_CIRCLE.cycles
     assert not [ln for ln in lines if "Unknown frame id" in ln]
 
@@ -177,9 +197,7 @@ def _stop(drive, candump) -> str:
 
 def _decoded(dump_dir, dbc):
     (log,) = dump_dir.glob("candump-*.log")
-    out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(dbc)],
-                         stdin=open(log), capture_output=True, text=True, check=True)
-    return log, out.stdout.splitlines()
+    return log, cantools_decode(log, dbc)
 
 
 @pytest.fixture(scope="module")
