@@ -53,7 +53,10 @@ def _device(local_bus, *args):
 
 @pytest.fixture
 def two_nodes(local_bus):
-    with _device(local_bus, "--nodes", "1,2") as rig:
+    """Targets may go missing for 250 SYNCs (0.25 s) before the device faults, not the default 50: the
+    masters' threads (SYNC, two RPDOs, the test's own loop) share one GIL on a 2-core host that also runs
+    the device, and a loaded CI host starved them past 50 ms. The watchdog has tests of its own, below."""
+    with _device(local_bus, "--nodes", "1,2", "--watchdog-periods", "250") as rig:
         yield rig
 
 
@@ -160,8 +163,8 @@ def test_a_1000_count_csp_ramp_ends_within_a_few_counts(two_nodes):
         y.rpdo[1]["Target position"].raw = y0 - k
         time.sleep(0.001)
     time.sleep(0.5)
-    assert abs(_position(x) - (x0 + 1000)) <= 3 and abs(_position(y) - (y0 - 1000)) <= 3, (_position(x) - x0,
-                                                                                           _position(y) - y0)
+    assert abs(_position(x) - (x0 + 1000)) <= 3 and abs(_position(y) - (y0 - 1000)) <= 3, (
+        _position(x) - x0, _position(y) - y0, [hex(e.code) for e in x.emcy.log + y.emcy.log])
     assert x.sdo[0x60F4].raw in range(-3, 4)  # following error actual
     for node in (x, y):
         node.rpdo[1].stop()
