@@ -32,6 +32,10 @@ PURE = {
     "hilservo/motion": ("hilservo.motion", "hilservo.config",
                         "hilservo.controllers.base"),  # the paper's J_id, B_id: can the amplifiers follow a path?
     "hilservo/analysis/indexes.py": (),
+    # identification: the excitation law, the model and the estimators (the runs are in ident/session.py)
+    "hilservo/ident/program.py": ("hilservo.motion", "hilservo.controllers.base"),
+    "hilservo/ident/model.py": (),
+    "hilservo/ident/estimate.py": ("hilservo.ident.model", "hilservo.ident.program"),
     "firmware_sim/plant.py": (),
     "firmware_sim/drive.py": ("firmware_sim.plant", "firmware_sim.scenario", "hilservo.bus.codes"),
 }

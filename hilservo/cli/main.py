@@ -26,9 +26,11 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     from hilservo.controllers.plugins import PluginError
+    from hilservo.ident.estimate import IdentificationError
     from hilservo.sweep.run import SweepError
 
-    return run_main("hilservo", lambda: args.func(args), expected=(DriveFault, ChildError, PluginError, SweepError))
+    return run_main("hilservo", lambda: args.func(args),
+                    expected=(DriveFault, ChildError, PluginError, SweepError, IdentificationError))
 
 
 if __name__ == "__main__":

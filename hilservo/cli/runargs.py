@@ -29,6 +29,10 @@ def add_controller_arguments(ap: argparse.ArgumentParser) -> None:
                    help="derivative as backward difference (default) or bilinear (pole at z = -1)")
     g.add_argument("--no-friction-compensation", action="store_true",
                    help="Set 1: no Coulomb friction compensation (default: Set 2, eq. 29)")
+    g.add_argument("--machine", metavar="TOML",
+                   help="design the law from this identified machine (hilservo identify's identified.toml): "
+                        "nominal J and B, f_M, PD's wn, DOB's tau, ARC's K and bounds (hilservo/ident/design.py); "
+                        "default: the paper's hand-derived values")
 
 
 def params_of(args) -> dict:
@@ -47,8 +51,23 @@ def controller_config(args) -> ControllerConfig:
     cfg = ControllerConfig(name=args.controller, wn=args.wn, discretisation=args.pd_discretisation,
                            friction_compensation=not args.no_friction_compensation,
                            params=tuple(sorted(params_of(args).items())))
+    if getattr(args, "machine", None):
+        cfg = machine_config(args.machine, cfg)
     build_controller(cfg, paper_circle())
     return cfg
+
+
+def machine_config(path: str, base: ControllerConfig) -> ControllerConfig:
+    """``base`` designed from the machine in ``path`` (``hilservo.ident.design``); a bad file is one line."""
+    from hilservo.config import ConfigError
+    from hilservo.ident.design import design, load_identified
+
+    if not Path(path).is_file():
+        raise UsageError(f"--machine {path}: no such file")
+    try:
+        return design(load_identified(path), base)
+    except ConfigError as exc:
+        raise UsageError(f"--machine: {exc}") from None
 
 
 def add_period_argument(p: argparse.ArgumentParser) -> None:

@@ -128,6 +128,8 @@ CONTROLLER_FIELDS = {
     "wn_rad_s": Field(float, 200.0, 1.0, 20000.0),
     "discretisation": Field(("backward", "bilinear"), "backward"),
     "velocity_filter": Field(("zoh", "bilinear"), "zoh"),
+    "machine": Field(str, "", doc="an identified.toml (hilservo identify), relative to the experiment file: the "
+                                  "nominal model (J_id, B_id) and f_M come from it, not from the paper"),
 }
 DOB_FIELDS = {"tau_s": Field(float, PAPER_TAU_S, 1e-5, 1.0)}
 ARC_FIELDS = {
@@ -178,7 +180,14 @@ class Experiment:
         B_id of Section V-A, f_M of eq. 29) is this experiment's machine, as if identified on it, instead
         of the paper's numbers (which equal the ``paper_xy`` machine's: the same run either way there)."""
         c, arc = self.controller, self.arc
-        if identify:
+        if c["machine"]:
+            from firmware_sim.scenario import load_scenario
+
+            found = load_scenario(self.path.parent / c["machine"]).axes
+            jid = (found[0].inertia, found[1].inertia)
+            bid = (found[0].damping, found[1].damping)
+            friction = (found[0].stiction, found[1].stiction)
+        elif identify:
             sc = self.scenario()
             jid = (sc.axes[0].inertia, sc.axes[1].inertia)
             bid = (sc.axes[0].damping, sc.axes[1].damping)
@@ -258,6 +267,13 @@ def parse_experiment(data: dict, path: Path, scenario_data: dict | None = None) 
     exp = Experiment(top["set"], top["name"], top["title"], top["description"], top["paper"], top["table"],
                      tuple(names), traj, ctl, dob, arc, path, data, dict(params), scenario_data)
     exp.scenario()  # validate the emulator's part now
+    if ctl["machine"]:
+        from firmware_sim.scenario import load_scenario
+
+        machine = path.parent / ctl["machine"]
+        if not machine.is_file():
+            raise ConfigError(f"{src}: controller.machine = {ctl['machine']!r}: no such file")
+        load_scenario(machine)  # an identified.toml is a scenario: validated as one
     check_trajectory(traj, f"{src}: trajectory", path.parent)
     lo, hi = arc["j_bounds_ratio"]
     if "arc" in names and arc["inertia_adaptation"] and \

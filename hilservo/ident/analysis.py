@@ -1,0 +1,70 @@
+"""From a finished identification run (its signal log) to the estimates of both axes (``estimate``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hilservo.ident import estimate as est
+from hilservo.ident.program import Program
+from hilservo.loop.signal_log import INDEX
+
+TRANSIT_UNCERTAINTY_S = 30e-6  # the frames' transit, which the controller does not see (udp_multicast, CAN)
+
+
+def command_delay_s(summary: dict, data: np.ndarray, lockstep_delay_s: float) -> tuple[float, float]:
+    """When a command acts after its SYNC, and the uncertainty of that: in lockstep the drive's definition
+    (the emulator's ``lockstep_command_delay_s``, exact); else when this controller sent it, the median over
+    the run of SYNC to ENCODER plus compute and send. The drive's own round trip differs from it by the
+    frames' transit (``TRANSIT_UNCERTAINTY_S``) and varies cycle to cycle (half the interquartile range)."""
+    if summary["mode"] in ("lockstep", "direct"):
+        return lockstep_delay_s, 0.0
+    spent = data[:, INDEX["enc_wait_us"]] + data[:, INDEX["compute_us"]]
+    spent = spent[~np.isnan(spent)] * 1e-6
+    if not spent.size:
+        return lockstep_delay_s, lockstep_delay_s
+    q1, q2, q3 = np.percentile(spent, [25, 50, 75])
+    return float(q2), float(np.hypot(TRANSIT_UNCERTAINTY_S, (q3 - q1) / 2))
+
+
+def analyse(data: np.ndarray, program: Program, resolution_m: tuple[float, float], delay_s: float,
+            about: dict, delay_uncertainty_s: float = 0.0) -> tuple[dict, dict, dict]:
+    """(result, measured responses, fitted models) per axis. ``about``: mode, profile and such for the record.
+    The data fix the lag and the command delay together: the delay's uncertainty is the lag's too."""
+    traj, segments, _ = program.build()
+    n = min(len(data), traj.cycles)
+    if n < traj.cycles:
+        raise est.IdentificationError(f"the run ended at cycle {n} of {traj.cycles}: no estimates from a part")
+    axes, frfs, models = {}, {}, {}
+    travel = 0.0
+    for i, axis in enumerate(("x", "y")):
+        u, x, filled = est.fill_gaps(data[:n, INDEX[f"u_{axis}_v"]], data[:n, INDEX[f"{axis}_count"]] * resolution_m[i])
+        travel = max(travel, float(np.nanmax(np.abs(x))))
+        friction = est.friction_sweep(u, x, segments, program.period_s)
+        frf = est.frequency_response(u, x, segments, program)
+        if frf.freqs_hz.size < 12:
+            raise est.IdentificationError(
+                f"{axis}: {frf.freqs_hz.size} lines of the multisine stand out of the noise, need 12 (raise "
+                f"--amplitude; {frf.dropped_lines} were within it)")
+        damping, spread = est.operating_damping(x, segments, program, friction)
+        fit = est.fit_response(frf, damping, program.period_s, delay_s, spread)
+        stiction = est.breakaway(u, x, segments, program, resolution_m[i], fit["inertia"].value,
+                                 friction["coulomb"].value)
+        lag = fit["amplifier_lag_s"]
+        fit["amplifier_lag_s"] = est.Estimate(lag.value, float(np.hypot(lag.uncertainty, delay_uncertainty_s)))
+        estimates = {"inertia": fit["inertia"], "damping": friction["damping"], "coulomb": friction["coulomb"],
+                     "stiction": stiction, "strengthening": friction["strengthening"],
+                     "strengthening_speed": friction["strengthening_speed"],
+                     "table_fraction": fit["table_fraction"], "resonance_hz": fit["resonance_hz"],
+                     "resonance_damping": fit["resonance_damping"], "amplifier_lag_s": fit["amplifier_lag_s"]}
+        axes[axis] = {k: est.with_floor(e).as_dict() for k, e in estimates.items()}
+        axes[axis]["fit"] = {"reduced_chi2": fit["reduced_chi2"], "operating_damping_v_per_m_s": damping,
+                             "cycles_filled": filled, "lines_used": int(frf.freqs_hz.size),
+                             "lines_in_the_noise": frf.dropped_lines,
+                             "friction_points": friction["points"]}
+        frfs[axis], models[axis] = frf, fit["model"]
+    result = {"schema": "hilservo-identification/1", **about, "period_s": program.period_s,
+              "cycles": traj.cycles, "seconds": traj.cycles * program.period_s, "command_delay_s": delay_s,
+              "command_delay_uncertainty_s": delay_uncertainty_s,
+              "resolution_m": list(resolution_m), "travel_used_mm": travel * 1e3,
+              "program": program.params(), "axes": axes}
+    return result, frfs, models

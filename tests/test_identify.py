@@ -1,0 +1,135 @@
+"""``hilservo identify``: the machine found from the encoder counts alone, against machines whose truth is
+known (paper_xy and five it has not seen), in-process, over the bus (DBC and CiA 402, lockstep and paced),
+the laws designed from it, and the envelope."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from firmware_sim.scenario import builtin_scenario_path, load_scenario, parse_scenario
+from hilservo.bus.profiles import Profile
+from hilservo.config import load_toml
+from hilservo.ident.estimate import IdentificationError
+from hilservo.ident.program import Program
+from hilservo.ident.session import identify_bus, identify_direct, verify_direct
+from hilservo.rig.processes import start_drive
+from hilservo.rt.clock import Pacing
+
+ROOT = Path(__file__).resolve().parents[1]
+UNSEEN = ("unseen_heavy", "unseen_light", "unseen_sticky", "unseen_soft", "unseen_stiff")
+# the issue's bounds, in per cent of the true value
+BOUNDS = {"inertia": 5, "damping": 5, "coulomb": 15, "stiction": 15, "resonance_hz": 5, "amplifier_lag_s": 30}
+
+
+def truth(scenario, i: int) -> dict:
+    p = scenario.axes[i]
+    return {"inertia": p.inertia, "damping": p.damping, "coulomb": p.coulomb, "stiction": p.stiction,
+            "strengthening": p.strengthening_v, "strengthening_speed": p.strengthening_speed_m_s,
+            "table_fraction": p.table_fraction, "resonance_hz": p.resonance_hz,
+            "resonance_damping": p.resonance_damping, "amplifier_lag_s": p.amplifier_lag_s}
+
+
+def misses(result: dict, scenario) -> list[str]:
+    """Every estimate outside the issue's bound or outside its own interval, said as a line."""
+    bad = []
+    for i, axis in enumerate(("x", "y")):
+        for key, true in truth(scenario, i).items():
+            e = result["axes"][axis][key]
+            err = 100 * (e["value"] / true - 1)
+            if abs(e["value"] - true) > e["uncertainty"] or abs(err) > BOUNDS.get(key, 100):
+                bad.append(f"{axis} {key}: {e['value']:.5g} +- {e['uncertainty']:.2g}, true {true:.5g} ({err:+.2f} %)")
+    return bad
+
+
+@pytest.mark.parametrize("name", ("paper_xy", *UNSEEN))
+def test_each_machine_is_found_within_the_bounds_and_its_own_intervals(name, tmp_path):
+    scenario = load_scenario(builtin_scenario_path(name))
+    r = identify_direct(scenario, Program(), tmp_path)
+    assert misses(r, scenario) == []
+    # identified.toml is a scenario: firmware-sim can run the machine found
+    found = parse_scenario(load_toml(tmp_path / "identified.toml"))
+    assert found.axes[0].inertia == pytest.approx(r["axes"]["x"]["inertia"]["value"], rel=1e-5)
+    assert json.loads((tmp_path / "identification.json").read_text())["travel_used_mm"] < 40
+    assert (tmp_path / "bode.png").stat().st_size > 20_000
+
+
+def test_the_laws_designed_from_it_track_the_circle_as_the_hand_derived_ones_do():
+    scenario = load_scenario(builtin_scenario_path("paper_xy"))
+    import tempfile
+
+    r = identify_direct(scenario, Program(), Path(tempfile.mkdtemp()))
+    rows = verify_direct(r, scenario)
+    for law, row in rows.items():
+        assert all(row["stable"]), law
+        assert max(row["ratio"]) <= 1.2, (law, row)
+
+
+def test_a_small_multisine_widens_the_intervals_and_they_still_cover_the_truth(tmp_path):
+    """A multisine at a tenth of the default puts its high lines near the encoder's quantisation: the
+    intervals are wider, and still cover the truth (lines within the noise are left out)."""
+    scenario = load_scenario(builtin_scenario_path("paper_xy"))
+    r = identify_direct(scenario, Program(amplitude=0.1), tmp_path)
+    full = identify_direct(scenario, Program(), tmp_path / "full")
+    assert misses(r, scenario) == []
+    assert r["axes"]["x"]["amplifier_lag_s"]["uncertainty"] > full["axes"]["x"]["amplifier_lag_s"]["uncertainty"]
+
+
+def test_leaving_the_envelope_stops_the_run_with_the_reason(tmp_path):
+    """An 8 V push for 50 ms the identification did not ask for (a scenario event): the axis runs away;
+    the law stops it as it passes 1.5 times the program's top speed and the drive is disabled."""
+    sc = load_toml(builtin_scenario_path("paper_xy"))
+    sc["events"] = [{"at_s": 2.0, "until_s": 2.05, "axis": "x", "kind": "amplifier_input", "signal_v": 8.0}]
+    with pytest.raises(IdentificationError, match=r"identification.*EnvelopeExceeded: x at \+\d+\.\d mm/s exceeded "
+                                                  r"48\.0 mm/s at cycle \d+: nothing sent; the drive was disabled"):
+        identify_direct(parse_scenario(sc), Program(), tmp_path)
+
+
+def test_a_schedule_that_needs_more_travel_than_allowed_is_one_line_before_anything_moves():
+    out = subprocess.run([sys.executable, "-m", "hilservo", "identify", "--direct", "paper_xy", "--travel-mm", "20"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0, out.stderr
+    assert "the schedule needs 32.8 mm of travel, more than travel_m = 20 mm" in out.stderr
+
+
+def test_no_drive_on_the_bus_is_one_clear_line(local_bus, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "hilservo", "identify", "--mode", "lockstep", "--out", str(tmp_path),
+                          "--start-timeout-s", "1", *local_bus.cli_args()], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0, out.stderr
+    assert "no drive answered ENABLE within 1 s (is firmware-sim running on this bus?)" in out.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("profile, pacing", [("dbc", Pacing.LOCKSTEP), ("cia402", Pacing.LOCKSTEP),
+                                             ("dbc", Pacing.PACED)])
+def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path):
+    """A machine it has not seen, in a separate firmware-sim process, identified over the bus."""
+    name = "unseen_heavy"
+    prof = Profile.parse(profile)
+    drive = start_drive(local_bus, str(builtin_scenario_path(name)), pacing, None, None, prof.drive_args())
+    try:
+        r = identify_bus(local_bus, Program(), pacing, tmp_path, prof)
+    finally:
+        code, _, err = drive.stop()
+    assert "Traceback" not in err, err
+    scenario = load_scenario(builtin_scenario_path(name))
+    assert misses(r, scenario) == [], (r["command_delay_s"], r["mode"])
+    assert r["profile"] == profile and (tmp_path / "run" / "bus.log").stat().st_size > 1_000_000
+
+
+def test_an_experiment_takes_the_identified_file_as_its_nominal_model(tmp_path):
+    from hilservo.config import ConfigError
+    from hilservo.rig.experiment import builtin_experiment_path, load_experiment
+
+    identify_direct(load_scenario(builtin_scenario_path("unseen_light")), Program(), tmp_path)
+    text = builtin_experiment_path(2).read_text().replace('scenario = "paper_xy"', 'scenario = "unseen_light"')
+    (tmp_path / "exp.toml").write_text(text.replace("[controller]\n", '[controller]\nmachine = "identified.toml"\n'))
+    cfg = load_experiment(tmp_path / "exp.toml").controller_config("arc")
+    found = json.loads((tmp_path / "identification.json").read_text())["axes"]
+    assert cfg.nominal[0][0] == pytest.approx(found["x"]["inertia"]["value"], rel=1e-5)
+    assert cfg.friction_v[1] == pytest.approx(found["y"]["stiction"]["value"], rel=1e-5)
+    (tmp_path / "bad.toml").write_text(text.replace("[controller]\n", '[controller]\nmachine = "nope.toml"\n'))
+    with pytest.raises(ConfigError, match=r"controller.machine = 'nope.toml': no such file"):
+        load_experiment(tmp_path / "bad.toml")
