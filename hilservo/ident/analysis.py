@@ -8,6 +8,10 @@ from hilservo.ident import estimate as est
 from hilservo.ident.program import Program
 from hilservo.loop.signal_log import INDEX
 
+# an estimate whose 95 % interval is wider than this share of its value is not determined: no
+# identified.toml is written, and the command says which and why
+DETERMINED = {"inertia": 0.1, "damping": 0.1, "coulomb": 0.3, "stiction": 0.3, "resonance_hz": 0.1,
+              "amplifier_lag_s": 0.5}
 TRANSIT_UNCERTAINTY_S = 30e-6  # the frames' transit, which the controller does not see (udp_multicast, CAN)
 
 
@@ -29,7 +33,7 @@ def command_delay_s(summary: dict, data: np.ndarray, lockstep_delay_s: float) ->
 def analyse(data: np.ndarray, program: Program, resolution_m: tuple[float, float], delay_s: float,
             about: dict, delay_uncertainty_s: float = 0.0) -> tuple[dict, dict, dict]:
     """(result, measured responses, fitted models) per axis. ``about``: mode, profile and such for the record.
-    The data fix the lag and the command delay together: the delay's uncertainty is the lag's too."""
+    The delay's uncertainty goes into the fit's intervals (``estimate.fit_response``)."""
     traj, segments, _ = program.build()
     n = min(len(data), traj.cycles)
     if n < traj.cycles:
@@ -37,20 +41,21 @@ def analyse(data: np.ndarray, program: Program, resolution_m: tuple[float, float
     axes, frfs, models = {}, {}, {}
     travel = 0.0
     for i, axis in enumerate(("x", "y")):
-        u, x, filled = est.fill_gaps(data[:n, INDEX[f"u_{axis}_v"]], data[:n, INDEX[f"{axis}_count"]] * resolution_m[i])
+        raw_u, raw_x = data[:n, INDEX[f"u_{axis}_v"]], data[:n, INDEX[f"{axis}_count"]] * resolution_m[i]
+        missing = np.isnan(raw_u) | np.isnan(raw_x)
+        u, x, filled = est.fill_gaps(raw_u, raw_x)
         travel = max(travel, float(np.nanmax(np.abs(x))))
-        friction = est.friction_sweep(u, x, segments, program.period_s)
-        frf = est.frequency_response(u, x, segments, program)
+        friction = est.friction_sweep(u, x, segments, program.period_s, missing)
+        frf = est.frequency_response(u, x, segments, program, missing)
         if frf.freqs_hz.size < 12:
             raise est.IdentificationError(
                 f"{axis}: {frf.freqs_hz.size} lines of the multisine stand out of the noise, need 12 (raise "
                 f"--amplitude; {frf.dropped_lines} were within it)")
         damping, spread = est.operating_damping(x, segments, program, friction)
-        fit = est.fit_response(frf, damping, program.period_s, delay_s, spread)
+        fit = est.fit_response(frf, damping, program.period_s, delay_s, spread, delay_uncertainty_s)
+        at_rest = friction["damping"].value + friction["strengthening"].value / friction["strengthening_speed"].value
         stiction = est.breakaway(u, x, segments, program, resolution_m[i], fit["inertia"].value,
-                                 friction["coulomb"].value)
-        lag = fit["amplifier_lag_s"]
-        fit["amplifier_lag_s"] = est.Estimate(lag.value, float(np.hypot(lag.uncertainty, delay_uncertainty_s)))
+                                 friction["coulomb"].value, at_rest)
         estimates = {"inertia": fit["inertia"], "damping": friction["damping"], "coulomb": friction["coulomb"],
                      "stiction": stiction, "strengthening": friction["strengthening"],
                      "strengthening_speed": friction["strengthening_speed"],
@@ -62,7 +67,10 @@ def analyse(data: np.ndarray, program: Program, resolution_m: tuple[float, float
                              "lines_in_the_noise": frf.dropped_lines,
                              "friction_points": friction["points"]}
         frfs[axis], models[axis] = frf, fit["model"]
-    result = {"schema": "hilservo-identification/1", **about, "period_s": program.period_s,
+    undetermined = [f"{axis} {key} {e['value']:.4g} +- {e['uncertainty']:.2g}" for axis in axes
+                    for key, e in axes[axis].items()
+                    if key in DETERMINED and e["uncertainty"] > DETERMINED[key] * abs(e["value"])]
+    result = {"schema": "hilservo-identification/1", "undetermined": undetermined, **about, "period_s": program.period_s,
               "cycles": traj.cycles, "seconds": traj.cycles * program.period_s, "command_delay_s": delay_s,
               "command_delay_uncertainty_s": delay_uncertainty_s,
               "resolution_m": list(resolution_m), "travel_used_mm": travel * 1e3,

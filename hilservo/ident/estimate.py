@@ -5,7 +5,8 @@ fit's own systematic limits added where they are known.
 - friction and B: the steady command of each constant-velocity move, u = B v + s (F_c + F_s (1 -
   exp(-|v| / v_s))) with s the sign of v (the plant's friction law), least squares over both directions;
 - breakaway: the command at the first encoder count after release, less what the ramp added while the
-  axis accelerated through that count (from J and F_c), the mean over the repeats;
+  axis accelerated through that count (from J and F_c; on a command staircase, half a step), the mean over
+  the repeats;
 - J, the table's share of it, the resonance, its damping and the amplifier's lag: the frequency
   response X/U measured at the multisine's lines (the mean over periods and both directions), fitted by
   ``model.AxisModel`` in the complex logarithm, each line weighted by its own spread over the periods.
@@ -65,8 +66,8 @@ def fill_gaps(u: np.ndarray, x: np.ndarray, hold_cycles: int = 3) -> tuple[np.nd
     command, so the drive held the previous one (for ``hold_cycles``; the DBC profile's hold_periods): the
     command is that one, the position the straight line between its neighbours. Longer gaps stay NaN (the
     analysis leaves their periods out). Returns the filled copies and the cycles filled."""
-    u, x = u.copy(), x.copy()
     missing = np.isnan(x) | np.isnan(u)
+    u, x = u.copy(), x.copy()
     filled = 0
     k, n = 1, len(x)
     while k < n:
@@ -84,15 +85,23 @@ def fill_gaps(u: np.ndarray, x: np.ndarray, hold_cycles: int = 3) -> tuple[np.nd
     return u, x, filled
 
 
-def friction_sweep(u: np.ndarray, x: np.ndarray, segments: list[Segment], period_s: float) -> dict:
-    """B, F_c, F_s, v_s from the sweep's constant-velocity moves (module docstring)."""
+def _gappy(missing: np.ndarray | None, a: int, b: int, most: float) -> bool:
+    """More than the fraction ``most`` of cycles ``a`` to ``b`` had no measurement: a loop that ran on
+    held commands for that long did not hold the steady state the estimate assumes."""
+    return missing is not None and float(np.mean(missing[a:b])) > most
+
+
+def friction_sweep(u: np.ndarray, x: np.ndarray, segments: list[Segment], period_s: float,
+                   missing: np.ndarray | None = None) -> dict:
+    """B, F_c, F_s, v_s from the sweep's constant-velocity moves (module docstring); a move with more than
+    2 % of its cycles unmeasured (``missing``) is left out."""
     speeds, volts, spread = [], [], []
     for s in segments:
         if s.kind != "sweep":
             continue
         a = s.start + int(SETTLED * (s.stop - s.start))
         window = u[a:s.stop]
-        if np.isnan(window).any() or np.isnan(x[[a, s.stop - 1]]).any():
+        if np.isnan(window).any() or np.isnan(x[[a, s.stop - 1]]).any() or _gappy(missing, a, s.stop, 0.02):
             continue
         speeds.append((x[s.stop - 1] - x[a]) / ((s.stop - 1 - a) * period_s))
         volts.append(float(np.mean(window)))
@@ -118,7 +127,8 @@ def friction_sweep(u: np.ndarray, x: np.ndarray, segments: list[Segment], period
         def resid(p):
             b, fc, fs, lvs = p
             return (b * v + sgn * (fc + fs * -np.expm1(-np.abs(v) / math.exp(lvs))) - uu)[keep]
-        return least_squares(resid, [b0, fc0, max(fs0, 1e-4), math.log(vs0)])
+        return least_squares(resid, [max(b0, 1e-3), max(fc0, 0.0), max(fs0, 1e-4), math.log(vs0)],
+                             bounds=([1e-4, 0.0, 0.0, math.log(2e-4)], [np.inf, np.inf, np.inf, math.log(0.05)]))
 
     everything = np.ones(len(uu), dtype=bool)
     fit = fit_points(everything)
@@ -135,7 +145,7 @@ def friction_sweep(u: np.ndarray, x: np.ndarray, segments: list[Segment], period
 
 
 def breakaway(u: np.ndarray, x: np.ndarray, segments: list[Segment], program: Program, resolution_m: float,
-              inertia: float, coulomb: float) -> Estimate:
+              inertia: float, coulomb: float, damping_at_rest: float = 1e-9) -> Estimate:
     """The breakaway (stiction) level from the ramps (module docstring)."""
     levels = []
     rate, period = program.breakaway_rate_v_s, program.period_s
@@ -152,14 +162,17 @@ def breakaway(u: np.ndarray, x: np.ndarray, segments: list[Segment], program: Pr
         steps = np.abs(np.diff(u[s.ramp_from:k]))
         steps = steps[steps > 1e-9]
         step = float(np.median(steps)) if steps.size else 0.0
-        stair = step if step > 2 * rate * period else 0.0
-        u_first = abs(float(u[k - 1])) - stair / 2  # the last command before the count: what moved it
+        stair = step if step > 20 * rate * period else 0.0  # a DAC's fine steps (DBC: 0.3 mV) are still a ramp
+        u_first = abs(float(u[k - 1]))  # the last command before the count: what moved it
+        if stair:  # it broke away on the step it reached: somewhere in the step below it
+            levels.append((u_first - stair / 2, stair))
+            continue
         level = u_first
         for _ in range(20):  # time from breakaway to the first count: res = (F_s - F_c) t^2 / 2J + rate t^3 / 6J
             excess = max(level - coulomb, 1e-4)
-            t = _first_count_time(resolution_m, inertia, excess, rate)
+            t = _first_count_time(resolution_m, inertia, excess, rate, max(damping_at_rest, 1e-9))
             level = u_first - rate * t
-        levels.append((level, rate * t + stair))
+        levels.append((level, rate * t))
     if len(levels) < 2:
         raise IdentificationError(f"breakaway: {len(levels)} ramps moved the axis, need 2 (raise breakaway_window_s "
                                   f"or max_volts)")
@@ -169,19 +182,29 @@ def breakaway(u: np.ndarray, x: np.ndarray, segments: list[Segment], program: Pr
     return Estimate(float(np.mean(vals)), math.hypot(stat, 0.5 * correction + rate * period))
 
 
-def _first_count_time(res: float, j: float, excess: float, rate: float) -> float:
+def _first_count_time(res: float, j: float, excess: float, rate: float, b: float) -> float:
+    """Time from breakaway to a travel of ``res``: J v' = excess + rate t - b v from rest, where b is B plus
+    the strengthening friction's slope at rest (it acts from the first micrometre)."""
+    tau = j / b
+    a = (excess - rate * tau) / b
+
+    def travel(t: float) -> float:
+        return a * (t + tau * math.expm1(-t / tau)) + rate * t * t / (2 * b)
+
     lo, hi = 0.0, 1.0
     for _ in range(60):
         t = 0.5 * (lo + hi)
-        if excess * t * t / (2 * j) + rate * t ** 3 / (6 * j) < res:
+        if travel(t) < res:
             lo = t
         else:
             hi = t
     return 0.5 * (lo + hi)
 
 
-def frequency_response(u: np.ndarray, x: np.ndarray, segments: list[Segment], program: Program) -> FrequencyResponse:
-    """X/U at the excited lines: the mean spectrum over the measured periods of both directions."""
+def frequency_response(u: np.ndarray, x: np.ndarray, segments: list[Segment], program: Program,
+                       missing: np.ndarray | None = None) -> FrequencyResponse:
+    """X/U at the excited lines: the mean spectrum over the measured periods of both directions (a period
+    with more than 1 % of its cycles unmeasured is left out)."""
     n, period = program.frf_cycles, program.period_s
     bins = program.excited_bins()
     w = 2 * np.pi * bins / (n * period)
@@ -191,7 +214,8 @@ def frequency_response(u: np.ndarray, x: np.ndarray, segments: list[Segment], pr
             continue
         for q in range(1, program.frf_periods + 1):
             a = s.start + q * n
-            if a + n > s.stop or np.isnan(u[a:a + n]).any() or np.isnan(x[a - 1:a + n]).any():
+            if (a + n > s.stop or np.isnan(u[a:a + n]).any() or np.isnan(x[a - 1:a + n]).any()
+                    or _gappy(missing, a, a + n, 0.01)):
                 continue
             dx = x[a:a + n] - x[a - 1:a + n - 1]  # the velocity is periodic; the position drifts
             us.append(np.fft.fft(u[a:a + n])[bins])
@@ -205,14 +229,15 @@ def frequency_response(u: np.ndarray, x: np.ndarray, segments: list[Segment], pr
     # what the mean spectra hold at the unexcited bins beside each line: noise, quantisation, distortion.
     # Where it repeats period after period (the encoder's quantisation of a motion that repeats), the spread
     # over periods does not see it; the neighbours do.
-    nx, nu = _neighbours(segments, program, x, u)
+    nx, nu = _neighbours(segments, program, x, u, missing)
     floor = np.abs(g) * np.hypot(nx / np.abs(x_mean), nu / np.abs(u_mean))
     keep = np.abs(x_mean) >= MIN_LINE_SNR * nx  # a line within the noise biases the fit, beyond its interval
     return FrequencyResponse(bins[keep] / (n * period), g[keep], np.maximum(spread, floor)[keep],
                              int(np.count_nonzero(~keep)))
 
 
-def _neighbours(segments: list[Segment], program: Program, x: np.ndarray, u: np.ndarray):
+def _neighbours(segments: list[Segment], program: Program, x: np.ndarray, u: np.ndarray,
+                missing: np.ndarray | None = None):
     """RMS magnitude of the mean spectra of X and U at the bins just below and above each excited one."""
     n, period = program.frf_cycles, program.period_s
     bins = program.excited_bins()
@@ -224,7 +249,8 @@ def _neighbours(segments: list[Segment], program: Program, x: np.ndarray, u: np.
             continue
         for q in range(1, program.frf_periods + 1):
             a = s.start + q * n
-            if a + n > s.stop or np.isnan(u[a:a + n]).any() or np.isnan(x[a - 1:a + n]).any():
+            if (a + n > s.stop or np.isnan(u[a:a + n]).any() or np.isnan(x[a - 1:a + n]).any()
+                    or _gappy(missing, a, a + n, 0.01)):
                 continue
             us.append(np.fft.fft(u[a:a + n])[side])
             xs.append(np.fft.fft(x[a:a + n] - x[a - 1:a + n - 1])[side] / (1 - np.exp(-1j * w * period)))
@@ -248,18 +274,21 @@ def operating_damping(x: np.ndarray, segments: list[Segment], program: Program, 
 
 
 def fit_response(frf: FrequencyResponse, damping: float, period_s: float, delay_s: float,
-                 damping_spread: float = 0.0) -> dict:
+                 damping_spread: float = 0.0, delay_uncertainty_s: float = 0.0) -> dict:
     """J, table fraction, resonance, its damping and the lag from the measured response, with the damping
-    known (``operating_damping``); the fit repeated at the damping +- 1.96 times its spread bounds what
-    that costs."""
+    (``operating_damping``) and the command delay known. What their uncertainties cost is what the fit
+    moves when repeated at the damping +- 1.96 times its spread and at the delay +- its uncertainty (the
+    data fix lag and delay together: the delay's uncertainty becomes mostly the lag's)."""
     best = _fit_response(frf, damping, period_s, delay_s)
-    if damping_spread > 0:
-        for other in (damping - Z95 * damping_spread, damping + Z95 * damping_spread):
-            alt = _fit_response(frf, other, period_s, delay_s, start=best["_x"])
-            for key, est in best.items():
-                if isinstance(est, Estimate):
-                    shift = abs(alt[key].value - est.value)
-                    best[key] = Estimate(est.value, math.hypot(est.uncertainty, shift))
+    causes = [[(damping + sign * Z95 * damping_spread, delay_s) for sign in (-1, 1)]] if damping_spread > 0 else []
+    if delay_uncertainty_s > 0:
+        causes.append([(damping, max(0.0, delay_s + sign * delay_uncertainty_s)) for sign in (-1, 1)])
+    for cause in causes:  # each cause's larger shift, the causes added in quadrature
+        alts = [_fit_response(frf, b, period_s, d, start=best["_x"]) for b, d in cause]
+        for key, e in list(best.items()):
+            if isinstance(e, Estimate):
+                shift = max(abs(alt[key].value - e.value) for alt in alts)
+                best[key] = Estimate(e.value, math.hypot(e.uncertainty, shift))
     return best
 
 

@@ -49,7 +49,8 @@ def scenario_toml(result: dict, name: str = "identified") -> str:
 
 def write(result: dict, out: Path, frfs: dict, models: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    (out / "identified.toml").write_text(scenario_toml(result))
+    if not result["undetermined"]:  # nobody designs from values the data did not fix
+        (out / "identified.toml").write_text(scenario_toml(result))
     (out / "identification.json").write_text(json.dumps(result, indent=1) + "\n")
     if not os.environ.get("HILSERVO_NO_FIGURES"):
         bode(frfs, models, result, out / "bode.png")

@@ -72,6 +72,10 @@ def _finish(s: dict, data, program: Program, resolution_m, out: Path, wall_s: fl
     result["run_wall_s"] = round(wall_s, 2)
     result["analysis_s"] = round(time.perf_counter() - t0, 2)
     report.write(result, out, frfs, models)
+    if result["undetermined"]:
+        gaps = max(a["fit"]["cycles_filled"] for a in result["axes"].values())
+        raise IdentificationError(f"not determined: {'; '.join(result['undetermined'])} ({gaps} cycles without a "
+                                  f"measurement; the fits are in {out}/identification.json, no identified.toml)")
     return result
 
 
