@@ -70,7 +70,8 @@ def analyse(data: np.ndarray, program: Program, resolution_m: tuple[float, float
     undetermined = [f"{axis} {key} {e['value']:.4g} +- {e['uncertainty']:.2g}" for axis in axes
                     for key, e in axes[axis].items()
                     if key in DETERMINED and e["uncertainty"] > DETERMINED[key] * abs(e["value"])]
-    result = {"schema": "hilservo-identification/1", "undetermined": undetermined, **about, "period_s": program.period_s,
+    result = {"schema": "hilservo-identification/1", "undetermined": undetermined, **about,
+              "period_s": program.period_s,
               "cycles": traj.cycles, "seconds": traj.cycles * program.period_s, "command_delay_s": delay_s,
               "command_delay_uncertainty_s": delay_uncertainty_s,
               "resolution_m": list(resolution_m), "travel_used_mm": travel * 1e3,
