@@ -60,6 +60,17 @@ def test_the_guard_drops_its_echoes_and_passes_up_the_foreign_frame_with_its_id(
     assert g.report()["foreign_first"][0]["name"] == "DAC_COMMAND" and g.report()["foreign_first"][0]["data"] == "0505"
 
 
+def test_a_backlog_answered_before_its_echoes_come_back_is_not_foreign():
+    """After a pause the drive finds 400 SYNCs queued (0.16 s at 0.4 ms) and answers each before it reads
+    the first echo: they queue behind the backlog. A ring of 32 took the 33rd echo for a stranger's frame
+    (a CiA 402 device in strict real time faulted 0x8150 on 41 of its own TPDOs)."""
+    bus = LoopBus()
+    g = OwnFrameGuard(bus, {0x181}, echoes=True)
+    for k in range(400):
+        g.send(msg(0x181, k.to_bytes(4, "little")))
+    assert g.recv(0.0) is None and g.foreign == 0 and g.echoes_dropped == 400
+
+
 def test_a_copy_of_our_own_frame_is_one_frame_too_many():
     """Another node replaying our exact frame: one echo is ours, the second is foreign."""
     bus = LoopBus()

@@ -20,7 +20,10 @@ from dataclasses import dataclass
 
 import can
 
-DEPTH = 32  # own frames awaiting their echo, per ID (a node has at most a few in flight)
+# own frames awaiting their echo, per ID: after a pause a node answers the backlog of SYNCs in its socket
+# before it reads the first echo, which queued behind them (1024: a pause of 0.4 s at 0.4 ms); matching
+# takes the oldest first, so the depth costs nothing a frame
+DEPTH = 1024
 EVENTS_KEPT = 20
 
 
