@@ -79,11 +79,11 @@ def test_a_small_multisine_widens_the_intervals_and_they_still_cover_the_truth(t
 
 def test_leaving_the_envelope_stops_the_run_with_the_reason(tmp_path):
     """An 8 V push for 50 ms the identification did not ask for (a scenario event): the axis runs away;
-    the law stops it as it passes 1.5 times the program's top speed and the drive is disabled."""
+    the law stops it once it has been above twice the program's top speed for 10 cycles and the drive is disabled."""
     sc = load_toml(builtin_scenario_path("paper_xy"))
     sc["events"] = [{"at_s": 2.0, "until_s": 2.05, "axis": "x", "kind": "amplifier_input", "signal_v": 8.0}]
     with pytest.raises(IdentificationError, match=r"identification.*EnvelopeExceeded: x at \+\d+\.\d mm/s exceeded "
-                                                  r"48\.0 mm/s at cycle \d+: nothing sent; the drive was disabled"):
+                                                  r"64\.0 mm/s for 10 cycles at cycle \d+: nothing sent; the drive was disabled"):
         identify_direct(parse_scenario(sc), Program(), tmp_path)
 
 

@@ -94,14 +94,14 @@ def _gappy(missing: np.ndarray | None, a: int, b: int, most: float) -> bool:
 def friction_sweep(u: np.ndarray, x: np.ndarray, segments: list[Segment], period_s: float,
                    missing: np.ndarray | None = None) -> dict:
     """B, F_c, F_s, v_s from the sweep's constant-velocity moves (module docstring); a move with more than
-    2 % of its cycles unmeasured (``missing``) is left out."""
+    5 % of its cycles unmeasured (``missing``) is left out."""
     speeds, volts, spread = [], [], []
     for s in segments:
         if s.kind != "sweep":
             continue
         a = s.start + int(SETTLED * (s.stop - s.start))
         window = u[a:s.stop]
-        if np.isnan(window).any() or np.isnan(x[[a, s.stop - 1]]).any() or _gappy(missing, a, s.stop, 0.02):
+        if np.isnan(window).any() or np.isnan(x[[a, s.stop - 1]]).any() or _gappy(missing, a, s.stop, 0.05):
             continue
         speeds.append((x[s.stop - 1] - x[a]) / ((s.stop - 1 - a) * period_s))
         volts.append(float(np.mean(window)))
@@ -204,7 +204,7 @@ def _first_count_time(res: float, j: float, excess: float, rate: float, b: float
 def frequency_response(u: np.ndarray, x: np.ndarray, segments: list[Segment], program: Program,
                        missing: np.ndarray | None = None) -> FrequencyResponse:
     """X/U at the excited lines: the mean spectrum over the measured periods of both directions (a period
-    with more than 1 % of its cycles unmeasured is left out)."""
+    with more than 5 % of its cycles unmeasured is left out; the filled ones show in the neighbours)."""
     n, period = program.frf_cycles, program.period_s
     bins = program.excited_bins()
     w = 2 * np.pi * bins / (n * period)
@@ -215,7 +215,7 @@ def frequency_response(u: np.ndarray, x: np.ndarray, segments: list[Segment], pr
         for q in range(1, program.frf_periods + 1):
             a = s.start + q * n
             if (a + n > s.stop or np.isnan(u[a:a + n]).any() or np.isnan(x[a - 1:a + n]).any()
-                    or _gappy(missing, a, a + n, 0.01)):
+                    or _gappy(missing, a, a + n, 0.05)):
                 continue
             dx = x[a:a + n] - x[a - 1:a + n - 1]  # the velocity is periodic; the position drifts
             us.append(np.fft.fft(u[a:a + n])[bins])
@@ -250,7 +250,7 @@ def _neighbours(segments: list[Segment], program: Program, x: np.ndarray, u: np.
         for q in range(1, program.frf_periods + 1):
             a = s.start + q * n
             if (a + n > s.stop or np.isnan(u[a:a + n]).any() or np.isnan(x[a - 1:a + n]).any()
-                    or _gappy(missing, a, a + n, 0.01)):
+                    or _gappy(missing, a, a + n, 0.05)):
                 continue
             us.append(np.fft.fft(u[a:a + n])[side])
             xs.append(np.fft.fft(x[a:a + n] - x[a - 1:a + n - 1])[side] / (1 - np.exp(-1j * w * period)))

@@ -13,8 +13,8 @@ Both axes run the same schedule at once (the axes are mechanically independent).
 
 Between and during the tests a PD loop on the schedule's reference holds the axis, with gains from
 ``gain_inertia`` (a guess of J, V per m/s^2; the loop stays stable and stiff enough from half to twice it).
-The envelope: the axis stays within ``travel_m`` of where it started and below 1.5 times the fastest
-sweep speed, the command within ``max_volts``; leaving it raises ``EnvelopeExceeded`` and the cycle loop
+The envelope: the axis stays within ``travel_m`` of where it started and below twice the fastest
+sweep speed (twice, for ``OVERSPEED_CYCLES`` in a row), the command within ``max_volts``; leaving it raises ``EnvelopeExceeded`` and the cycle loop
 stops the run and disables the drive, with the reason. ``amplitude`` scales the multisine.
 """
 
@@ -28,6 +28,12 @@ import numpy as np
 from hilservo.motion.trajectory import Trajectory
 
 SETTLE_S = 0.15
+# over the speed limit this many cycles in a row: in strict real time a late SYNC stretches one cycle's
+# difference (the estimate divides by the period), a runaway stays fast
+OVERSPEED_CYCLES = 10
+# the holding loop's error is clamped here: in strict real time a pause of the host moves the reference on
+# while the axis coasts, and an unclamped loop would catch up at a run (the schedule's own largest is 0.3 mm)
+MAX_ERROR_M = 0.5e-3
 
 
 class EnvelopeExceeded(Exception):
@@ -204,21 +210,24 @@ class IdentificationAxis:
         for i, s in enumerate(self.segments):
             if s.kind == "breakaway":
                 self.ramp[s.start:s.stop] = i
-        self.max_speed = 1.5 * max(*program.speeds_m_s, program.frf_speed_m_s)
+        self.max_speed = 2.0 * max(*program.speeds_m_s, program.frf_speed_m_s)
         self.reset()
 
     def reset(self) -> None:
         self.released_at = math.nan  # the position at release of the current breakaway
         self.broke_away: dict[int, int] = {}  # breakaway segment -> the cycle motion was detected
         self.stopped = False
+        self.fast = 0  # consecutive cycles above the speed limit
 
     def step(self, k: int, y: float, v: float) -> float:
         p = self.program
         if abs(y) > p.travel_m:
             raise EnvelopeExceeded(f"{self.axis} at {y * 1e3:+.3f} mm left its travel window of "
                                    f"+-{p.travel_m * 1e3:g} mm")
-        if abs(v) > self.max_speed:
-            raise EnvelopeExceeded(f"{self.axis} at {v * 1e3:+.1f} mm/s exceeded {self.max_speed * 1e3:.1f} mm/s")
+        self.fast = self.fast + 1 if abs(v) > self.max_speed else 0
+        if self.fast >= OVERSPEED_CYCLES:
+            raise EnvelopeExceeded(f"{self.axis} at {v * 1e3:+.1f} mm/s exceeded {self.max_speed * 1e3:.1f} mm/s "
+                                   f"for {OVERSPEED_CYCLES} cycles")
         i = -1 if self.stopped else int(self.ramp[k])
         if i >= 0 and i not in self.broke_away:
             s = self.segments[i]
@@ -232,7 +241,8 @@ class IdentificationAxis:
                 return min(p.max_volts, p.breakaway_rate_v_s * (k - s.ramp_from) * p.period_s) * s.direction
         if i >= 0 and k == self.broke_away.get(i):
             self.r[k:self.segments[i].stop] = y  # hold where it broke away
-        u = self.kp * (self.r[k] - y) + self.kd * (self.desired_vel[k] - v) + (0.0 if self.stopped else self.ff[k])
+        e = max(-MAX_ERROR_M, min(MAX_ERROR_M, self.r[k] - y))  # after a pause, catch up gently
+        u = self.kp * e + self.kd * (self.desired_vel[k] - v) + (0.0 if self.stopped else self.ff[k])
         return max(-p.max_volts, min(p.max_volts, u))
 
     def plan_stop(self, k: int, end: int, stop_s: float, desired: list) -> None:
