@@ -78,13 +78,34 @@ def test_a_small_multisine_widens_the_intervals_and_they_still_cover_the_truth(t
 
 
 def test_leaving_the_envelope_stops_the_run_with_the_reason(tmp_path):
-    """An 8 V push for 50 ms the identification did not ask for (a scenario event): the axis runs away;
-    the law stops it once it has been above twice the program's top speed for 10 cycles and the drive is disabled."""
+    """An 8 V push for 50 ms the identification did not ask for (a scenario event): the axis runs away, the
+    run stops at once with the reason (the loop's following error, or the law's speed limit) and the drive
+    is faulted or disabled; nothing is identified from it."""
     sc = load_toml(builtin_scenario_path("paper_xy"))
     sc["events"] = [{"at_s": 2.0, "until_s": 2.05, "axis": "x", "kind": "amplifier_input", "signal_v": 8.0}]
-    with pytest.raises(IdentificationError, match=r"identification.*EnvelopeExceeded: x at \+\d+\.\d mm/s exceeded "
-                                                  r"64\.0 mm/s for 10 cycles at cycle \d+: nothing sent; the drive was disabled"):
+    with pytest.raises(IdentificationError, match=r"the identification run stopped: (following error "
+                                                  r"[+-]\d\.\d+ mm on x at cycle \d+ .*drive faulted|"
+                                                  r".*EnvelopeExceeded: x .*disabled)"):
         identify_direct(parse_scenario(sc), Program(), tmp_path)
+    assert not (tmp_path / "identified.toml").exists()
+
+
+def test_the_law_keeps_its_travel_window_and_its_speed_limit():
+    from hilservo.ident.program import OVERSPEED_CYCLES, EnvelopeExceeded, IdentificationAxis
+
+    p = Program()
+    traj, _, _ = p.build()
+    law = IdentificationAxis(p, traj.pos[0].copy(), traj.vel[0].copy(), "x")
+    with pytest.raises(EnvelopeExceeded, match=r"x at \+40\.001 mm left its travel window of \+-40 mm"):
+        law.step(100, 0.040001, 0.0)
+    law.reset()
+    for k in range(OVERSPEED_CYCLES - 1):  # a late SYNC's stretched difference, for a few cycles: carry on
+        law.step(100 + k, 0.0, 0.07)
+    law.step(200, 0.0, 0.0)
+    for k in range(OVERSPEED_CYCLES - 1):
+        law.step(300 + k, 0.0, -0.07)
+    with pytest.raises(EnvelopeExceeded, match=r"x at -70\.0 mm/s exceeded 64\.0 mm/s for 10 cycles"):
+        law.step(400, 0.0, -0.07)
 
 
 def test_a_schedule_that_needs_more_travel_than_allowed_is_one_line_before_anything_moves():

@@ -14,8 +14,9 @@ Both axes run the same schedule at once (the axes are mechanically independent).
 Between and during the tests a PD loop on the schedule's reference holds the axis, with gains from
 ``gain_inertia`` (a guess of J, V per m/s^2; the loop stays stable and stiff enough from half to twice it).
 The envelope: the axis stays within ``travel_m`` of where it started and below twice the fastest
-sweep speed (twice, for ``OVERSPEED_CYCLES`` in a row), the command within ``max_volts``; leaving it raises ``EnvelopeExceeded`` and the cycle loop
-stops the run and disables the drive, with the reason. ``amplitude`` scales the multisine.
+sweep speed (``OVERSPEED_CYCLES`` in a row above it ends it), the command within ``max_volts``; leaving it
+raises ``EnvelopeExceeded`` and the cycle loop stops the run and disables the drive, with the reason.
+``amplitude`` scales the multisine.
 """
 
 from __future__ import annotations
