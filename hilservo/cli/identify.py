@@ -69,6 +69,10 @@ def cmd_identify(args) -> int:
 
     program = _program(args)
     profile = profile_of(args)
+    if not 0.1 <= args.start_timeout_s <= 600:
+        raise UsageError(f"--start-timeout-s {args.start_timeout_s:g}: must be in [0.1, 600]")
+    if args.command_delay_us is not None and not 0 <= args.command_delay_us <= 100_000:
+        raise UsageError(f"--command-delay-us {args.command_delay_us:g}: must be in [0, 100000]")
     stamp = default_out_dir()
     out = Path(args.out) if args.out else stamp.with_name("identify-" + stamp.name)
     delay = None if args.command_delay_us is None else args.command_delay_us * 1e-6
@@ -120,8 +124,8 @@ def register(sub) -> None:
                    help="a guess of J (V per m/s^2) for the holding loop's gains; half to twice the truth works "
                         "(default 0.6)")
     p.add_argument("--command-delay-us", type=float, default=None,
-                   help="when a command acts after its SYNC (default: lockstep 100, else the run's median round "
-                        "trip; a drive that applies at the next SYNC: the period)")
+                   help="when a command acts after its SYNC (default: lockstep 100, else the median of this "
+                        "controller's SYNC-to-send times; a drive that applies at the next SYNC: the period)")
     p.add_argument("--verify", action="store_true",
                    help="then run the paper's circle with PD, DOB and ARC designed from the identified machine "
                         "and from the hand-derived one, side by side")

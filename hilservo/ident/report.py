@@ -71,8 +71,9 @@ def bode(frfs: dict, models: dict, result: dict, path: Path) -> None:
         mag, ph = axes[0][col], axes[1][col]
         mag.loglog(f, np.abs(frf.response) * 1e6, "o", ms=3, label=f"measured ({result['mode']})")
         mag.loglog(fine, np.abs(g_model) * 1e6, "-", label="fitted model")
-        mag.fill_between(f, np.maximum((np.abs(frf.response) - 2 * frf.spread) * 1e6, 1e-6),
-                         (np.abs(frf.response) + 2 * frf.spread) * 1e6, alpha=0.3, lw=0)
+        band = 1 + 2 * frf.spread / np.abs(frf.response)  # +-2 sigma, as a factor on the log axis
+        mag.fill_between(f, np.abs(frf.response) / band * 1e6, np.abs(frf.response) * band * 1e6, alpha=0.3, lw=0,
+                         label="2 sigma")
         ph.semilogx(f, np.degrees(np.unwrap(np.angle(frf.response))), "o", ms=3)
         ph.semilogx(fine, np.degrees(np.unwrap(np.angle(g_model))), "-")
         a = result["axes"][axis]

@@ -93,7 +93,7 @@ def verify_direct(identified: dict, scenario: Scenario, laws=("pd", "dob", "arc"
     hand-derived model (the paper's values), side by side: e_M per axis and their ratio."""
     from hilservo.rig.runs import run_direct
 
-    rows = _compare(laws, lambda cfg: run_direct(cfg, scenario), identified)
+    rows = _compare(laws, lambda cfg, _label: run_direct(cfg, scenario), identified)
     truth = machine_of(scenario)
     for law in laws:  # the machine's own values, as a perfect identification would give them
         s = run_direct(design(truth, ControllerConfig(name=law)), scenario)
@@ -105,21 +105,21 @@ def verify_bus(identified: dict, spec, pacing, out: Path, profile: Profile = DBC
     """``verify_direct`` over the bus, against the drive there."""
     from hilservo.rig.runs import run_on_bus
 
-    def run(cfg: ControllerConfig) -> dict:
-        where = out / f"{cfg.name}-{'identified' if cfg.nominal != ControllerConfig().nominal else 'hand'}"
-        s = run_on_bus(spec, cfg, pacing, where, profile=profile)
+    def run(cfg: ControllerConfig, label: str) -> dict:
+        s = run_on_bus(spec, cfg, pacing, out / f"{cfg.name}-{label}", profile=profile)
         if not s["completed"]:
-            raise IdentificationError(f"verify: {cfg.name} stopped: {s['stop_reason']}")
+            raise IdentificationError(f"verify: {cfg.name} ({label}) stopped: {s['stop_reason']}")
         return s
 
     return _compare(laws, run, identified)
 
 
 def _compare(laws, run, identified: dict) -> dict:
+    """Each law on the circle, ``run(cfg, label)``, with the hand-derived model and with the identified."""
     rows = {}
     for law in laws:
-        hand = run(ControllerConfig(name=law))
-        ident = run(designed(identified, law))
+        hand = run(ControllerConfig(name=law), "hand")
+        ident = run(designed(identified, law), "identified")
         rows[law] = {
             "hand_e_max_um": [hand["axes"][a]["e_max_um"] for a in ("x", "y")],
             "identified_e_max_um": [ident["axes"][a]["e_max_um"] for a in ("x", "y")],
