@@ -84,9 +84,13 @@ class PacedClock(DriveClock):
     pacing = Pacing.PACED
 
     def sync_time(self, counter: int, wall: float) -> tuple[float, bool]:
+        """The next period of the table; served late (as in real time: the drive handles it more than half
+        a period after it arrived) when the drive's own CPU was away, so that a backlog of SYNCs that the
+        controller could not answer is not taken for a silent controller by the watchdog."""
         d = self.node.drive
         slots = (counter - d.sync_counter) % d.counter_modulo if d.sync_counter >= 0 else 1
-        return (d.sync_t + max(slots, 1) * self.period if d.cycles else 0.0), False
+        return ((d.sync_t + max(slots, 1) * self.period if d.cycles else 0.0),
+                self.node.now() - wall > self.period / 2)
 
     def service_excess(self, wall: float) -> float:
         return max(0.0, self.node.now() - wall - SERVICE_BUDGET_S)

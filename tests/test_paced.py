@@ -101,6 +101,25 @@ def test_paced_latency_leaves_out_the_emulators_own_delay_in_serving_a_sync():
     assert d._pending[0] == pytest.approx(0.00025, abs=1e-9)
 
 
+def test_a_backlog_of_syncs_the_drive_itself_served_late_is_not_held_against_the_controller():
+    """The drive's CPU is taken away for 30 ms (a hypervisor's steal) while the controller runs on: its
+    SYNCs queue, each times out for want of an ENCODER, and none is commanded. The drive serves the 75 of
+    them when it runs again: deadline misses, all of them, but its own lateness, not 75 periods of a silent
+    controller; the watchdog (50) stays quiet. The same SYNCs on time and uncommanded fault it (test_drive)."""
+    node, _ = paced_node()
+    d = node.drive
+    node.handle(frame(P.sync, 0), 1.0)
+    node.handle(frame(P.dac, 0, 1.0, 1.0), 1.0001)
+    node.now = lambda: 1.0305
+    for k in range(1, 76):
+        DriveNode.handle(node, frame(P.sync, k & 0xFF), 1.0 + k * T)  # received then, served at 1.0305
+    node.now = lambda: 1.0308
+    DriveNode.handle(node, frame(P.sync, 76), 1.0308)  # on time again, and commanded
+    node.handle(frame(P.dac, 76, 1.0, 1.0), 1.0309)
+    assert d.state == codes.ENABLED, d.reason
+    assert d.counters["deadline_misses"] == 75 and d.counters["served_late"] == 75
+
+
 def test_paced_sync_watchdog_counts_only_the_time_the_drive_ran():
     node, _ = paced_node(paced_sync_timeout_s=0.1)
     d = node.drive
