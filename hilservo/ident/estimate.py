@@ -207,19 +207,7 @@ def frequency_response(u: np.ndarray, x: np.ndarray, segments: list[Segment], pr
     with more than 5 % of its cycles unmeasured is left out; the filled ones show in the neighbours)."""
     n, period = program.frf_cycles, program.period_s
     bins = program.excited_bins()
-    w = 2 * np.pi * bins / (n * period)
-    xs, us = [], []
-    for s in segments:
-        if s.kind != "frf":
-            continue
-        for q in range(1, program.frf_periods + 1):
-            a = s.start + q * n
-            if (a + n > s.stop or np.isnan(u[a:a + n]).any() or np.isnan(x[a - 1:a + n]).any()
-                    or _gappy(missing, a, a + n, 0.05)):
-                continue
-            dx = x[a:a + n] - x[a - 1:a + n - 1]  # the velocity is periodic; the position drifts
-            us.append(np.fft.fft(u[a:a + n])[bins])
-            xs.append(np.fft.fft(dx)[bins] / (1 - np.exp(-1j * w * period)))
+    xs, us = _period_spectra(u, x, segments, program, bins, missing)
     if len(xs) < 2:
         raise IdentificationError(f"frequency response: {len(xs)} whole periods of data, need 2")
     xa, ua = np.array(xs), np.array(us)
@@ -236,13 +224,12 @@ def frequency_response(u: np.ndarray, x: np.ndarray, segments: list[Segment], pr
                              int(np.count_nonzero(~keep)))
 
 
-def _neighbours(segments: list[Segment], program: Program, x: np.ndarray, u: np.ndarray,
-                missing: np.ndarray | None = None):
-    """RMS magnitude of the mean spectra of X and U at the bins just below and above each excited one."""
+def _period_spectra(u: np.ndarray, x: np.ndarray, segments: list[Segment], program: Program, bins: np.ndarray,
+                    missing: np.ndarray | None) -> tuple[list, list]:
+    """X and U at ``bins`` for each whole measured period of the multisine (more than 5 % of it unmeasured:
+    left out). X comes from the velocity, which is periodic, where the position drifts."""
     n, period = program.frf_cycles, program.period_s
-    bins = program.excited_bins()
-    side = np.concatenate([np.where(bins > 1, bins - 1, bins + 1), bins + 1])  # never the DC bin
-    w = 2 * np.pi * side / (n * period)
+    w = 2 * np.pi * bins / (n * period)
     xs, us = [], []
     for s in segments:
         if s.kind != "frf":
@@ -252,8 +239,17 @@ def _neighbours(segments: list[Segment], program: Program, x: np.ndarray, u: np.
             if (a + n > s.stop or np.isnan(u[a:a + n]).any() or np.isnan(x[a - 1:a + n]).any()
                     or _gappy(missing, a, a + n, 0.05)):
                 continue
-            us.append(np.fft.fft(u[a:a + n])[side])
-            xs.append(np.fft.fft(x[a:a + n] - x[a - 1:a + n - 1])[side] / (1 - np.exp(-1j * w * period)))
+            us.append(np.fft.fft(u[a:a + n])[bins])
+            xs.append(np.fft.fft(x[a:a + n] - x[a - 1:a + n - 1])[bins] / (1 - np.exp(-1j * w * period)))
+    return xs, us
+
+
+def _neighbours(segments: list[Segment], program: Program, x: np.ndarray, u: np.ndarray,
+                missing: np.ndarray | None = None):
+    """RMS magnitude of the mean spectra of X and U at the bins just below and above each excited one."""
+    bins = program.excited_bins()
+    side = np.concatenate([np.where(bins > 1, bins - 1, bins + 1), bins + 1])  # never the DC bin
+    xs, us = _period_spectra(u, x, segments, program, side, missing)
     mx, mu = np.abs(np.mean(xs, axis=0)), np.abs(np.mean(us, axis=0))
     k = bins.size
     return np.sqrt((mx[:k] ** 2 + mx[k:] ** 2) / 2), np.sqrt((mu[:k] ** 2 + mu[k:] ** 2) / 2)

@@ -10,7 +10,7 @@ At the end it checks that
   a DAC_COMMAND for each command sent (the controller's own counts), or, if the recorder fell further behind
   than its receive buffer holds, the frames missing are no more than the kernel says it dropped;
 - truth.csv has one whole row a drive cycle, numbered without a gap, and signals.npy one a controller cycle;
-- the e_M of the last whole circle equals the first's within noise;
+- the e_M of the last whole circles equals the first's within noise (the median over five of each);
 - the counters add up: the drive's cycles are the controller's, and its deadline misses the controller's.
 """
 
@@ -86,6 +86,9 @@ def truth_rows(path: Path) -> dict:
     return {"rows": rows, "broken_rows": broken, "numbering_gaps": gaps}
 
 
+TRACKING_CIRCLES = 5  # first and last circles compared, by the median of their e_M
+
+
 def _e_max_um(errors: np.ndarray) -> list[float]:
     """e_M per axis over the cycles that had their encoder counts (a missed one has no error: NaN)."""
     return [round(float(np.nanmax(np.abs(errors[:, a]))) * 1e6, 3) for a in (0, 1)]
@@ -130,6 +133,12 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     whole = cycles // n
     errors = data[:cycles, [INDEX["e_x_m"], INDEX["e_y_m"]]]
     first, last = _e_max_um(errors[:n]), _e_max_um(errors[(whole - 1) * n: whole * n])
+    # the same over several circles, the median: one missed cycle (a pause of the host) moves one circle's
+    # e_M by a micrometre, a drift moves them all
+    k = min(TRACKING_CIRCLES, whole)
+    first_k = np.median([_e_max_um(errors[j * n:(j + 1) * n]) for j in range(k)], axis=0).round(3).tolist()
+    last_k = np.median([_e_max_um(errors[j * n:(j + 1) * n]) for j in range(whole - k, whole)],
+                       axis=0).round(3).tolist()
     truth = truth_rows(out / "truth.csv")
     record = {
         "seconds": seconds, "wall_s": round(wall_s, 1), "mode": mode.value, "completed": s["completed"],
@@ -149,6 +158,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
                        "encoder_timeouts": s["counters"].get("encoder_timeouts"),
                        "foreign_frames": s.get("own_ids", {}).get("foreign_frames")},
         "e_max_um_first_circle": first, "e_max_um_last_circle": last,
+        "e_max_um_first_circles_median": first_k, "e_max_um_last_circles_median": last_k,
         "counters_add_up": bool(report.get("cycles") == cycles
                                 and report.get("drive", {}).get("deadline_misses") == s["timing"]["deadline_misses"]),
         "drive_report": report, "controller_timing": s["timing"],
