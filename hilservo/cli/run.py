@@ -29,8 +29,7 @@ from hilservo.rt.clock import Pacing
 
 
 def cmd_run(args) -> int:
-    from hilservo.rig.processes import cpu_plan, start_recorder, stop_recorder
-    from hilservo.rig.runs import run_on_bus, with_bus_log
+    from hilservo.rig.runs import run_recorded
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
     traj, inject, profile = trajectory_of(args), inject_of(args), profile_of(args)
@@ -40,15 +39,9 @@ def cmd_run(args) -> int:
     out = out_dir(args)
     out.mkdir(parents=True, exist_ok=True)
     print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
-    _, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
-    try:
-        s = run_on_bus(spec, cfg, Pacing.parse(args.mode), out, traj, cpu=ctl_cpu, idle_poll=args.idle_poll,
-                       drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile,
-                       shared_bus=args.shared_bus, start_timeout_s=args.start_timeout_s)
-    finally:
-        bus_log = stop_recorder(recorder)
-    s = with_bus_log(s, bus_log, out)
+    s = run_recorded(spec, cfg, Pacing.parse(args.mode), out, traj, idle_poll=args.idle_poll,
+                     drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile,
+                     shared_bus=args.shared_bus, start_timeout_s=args.start_timeout_s)
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, bus.log, errors.png")
     return exit_code(s)

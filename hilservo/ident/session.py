@@ -40,22 +40,13 @@ def identify_direct(scenario: Scenario | None, program: Program, out: Path, prof
 def identify_bus(spec, program: Program, pacing, out: Path, profile: Profile = DBC,
                  resolution_m: tuple[float, float] = (1e-6, 1e-6), delay_s: float | None = None, **run_args) -> dict:
     """The program over the bus against the drive there (``run_on_bus``), with the recorder."""
-    from hilservo.rig.processes import cpu_plan, start_recorder, stop_recorder
-    from hilservo.rig.runs import run_on_bus, with_bus_log
+    from hilservo.rig.runs import run_recorded
 
     traj, _, _ = program.build()
     run_dir = out / "run"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    _, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, run_dir / "bus.log", ctl_cpu)
     t0 = time.perf_counter()
-    try:
-        s = run_on_bus(spec, law_config(program, resolution_m), pacing, run_dir, traj, cpu=ctl_cpu, profile=profile,
-                       **run_args)
-    finally:
-        bus_log = stop_recorder(recorder)
+    s = run_recorded(spec, law_config(program, resolution_m), pacing, run_dir, traj, profile=profile, **run_args)
     wall = time.perf_counter() - t0
-    s = with_bus_log(s, bus_log, run_dir)
     data = SignalLog.load(run_dir / "signals.npy")
     lockstep = default_scenario().lockstep_command_delay_s
     delay = (delay_s, 0.0) if delay_s is not None else command_delay_s(s, data, lockstep)

@@ -253,6 +253,20 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
     return with_bus_log(s, bus_log, out)
 
 
+def run_recorded(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, traj: Trajectory | None = None,
+                 **run_args) -> dict:
+    """``run_on_bus`` on the controller's CPU with a bus recorder beside it writing ``out/bus.log``; the
+    recorder's report goes into the summary (``with_bus_log``). What ``hilservo run`` and ``identify`` do."""
+    out.mkdir(parents=True, exist_ok=True)
+    _, ctl_cpu = cpu_plan()
+    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    try:
+        s = run_on_bus(spec, cfg, pacing, out, traj, cpu=ctl_cpu, **run_args)
+    finally:
+        bus_log = stop_recorder(recorder)
+    return with_bus_log(s, bus_log, out)
+
+
 def with_bus_log(s: dict, bus_log: dict, out: Path) -> dict:
     """The recorder's report (``stop_recorder``) into the summary, also the one in ``out/summary.json``,
     which the run wrote before the recorder stopped."""
