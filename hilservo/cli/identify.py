@@ -61,9 +61,9 @@ def format_verify(rows: dict) -> str:
 
 def cmd_identify(args) -> int:
     from firmware_sim.scenario import load_scenario, resolve_scenario
-    from hilservo.ident.design import describe, design
+    from hilservo.ident.design import describe
+    from hilservo.ident.session import designed as designed_law
     from hilservo.ident.session import identify_bus, identify_direct, verify_bus, verify_direct
-    from hilservo.rig.experiment import ControllerConfig
     from hilservo.rig.runs import default_out_dir
     from hilservo.rt.clock import Pacing
 
@@ -86,9 +86,7 @@ def cmd_identify(args) -> int:
         r = identify_bus(spec, program, Pacing.parse(args.mode), out, profile, delay_s=delay,
                          shared_bus=args.shared_bus, start_timeout_s=args.start_timeout_s)
     print(format_result(r))
-    machine = {a: {k: v["value"] for k, v in r["axes"][a].items() if isinstance(v, dict) and "value" in v}
-               for a in ("x", "y")}
-    designed = {law: describe(design(machine, ControllerConfig(name=law))) for law in ("pd", "dob", "arc")}
+    designed = {law: describe(designed_law(r, law)) for law in ("pd", "dob", "arc")}  # as --verify runs them
     (out / "designed.json").write_text(json.dumps(designed, indent=1) + "\n")
     print(f"designed from it: PD wn {designed['pd']['wn_rad_s']:g} rad/s, "
           f"DOB tau {designed['dob']['tau_s'] * 1e3:.2f} ms, "
