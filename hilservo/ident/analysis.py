@@ -41,9 +41,8 @@ def analyse(data: np.ndarray, program: Program, resolution_m: tuple[float, float
     axes, frfs, models = {}, {}, {}
     travel = 0.0
     for i, axis in enumerate(("x", "y")):
-        raw_u, raw_x = data[:n, INDEX[f"u_{axis}_v"]], data[:n, INDEX[f"{axis}_count"]] * resolution_m[i]
-        missing = np.isnan(raw_u) | np.isnan(raw_x)
-        u, x, filled = est.fill_gaps(raw_u, raw_x)
+        u, x, missing, filled = est.fill_gaps(data[:n, INDEX[f"u_{axis}_v"]],
+                                              data[:n, INDEX[f"{axis}_count"]] * resolution_m[i])
         travel = max(travel, float(np.nanmax(np.abs(x))))
         friction = est.friction_sweep(u, x, segments, program.period_s, missing)
         frf = est.frequency_response(u, x, segments, program, missing)

@@ -61,11 +61,12 @@ class FrequencyResponse:
     dropped_lines: int = 0  # lines within the noise (``MIN_LINE_SNR``), left out
 
 
-def fill_gaps(u: np.ndarray, x: np.ndarray, hold_cycles: int = 3) -> tuple[np.ndarray, np.ndarray, int]:
+def fill_gaps(u: np.ndarray, x: np.ndarray, hold_cycles: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """A cycle without a measurement (paced or strict real time: the encoder frame came late) sent no
     command, so the drive held the previous one (for ``hold_cycles``; the DBC profile's hold_periods): the
     command is that one, the position the straight line between its neighbours. Longer gaps stay NaN (the
-    analysis leaves their periods out). Returns the filled copies and the cycles filled."""
+    analysis leaves their periods out). Returns the filled copies, which cycles had no measurement, and how
+    many were filled."""
     missing = np.isnan(x) | np.isnan(u)
     u, x = u.copy(), x.copy()
     filled = 0
@@ -82,7 +83,7 @@ def fill_gaps(u: np.ndarray, x: np.ndarray, hold_cycles: int = 3) -> tuple[np.nd
             x[k:end] = np.interp(np.arange(k, end), [k - 1, end], [x[k - 1], x[end]])
             filled += end - k
         k = end
-    return u, x, filled
+    return u, x, missing, filled
 
 
 def _gappy(missing: np.ndarray | None, a: int, b: int, most: float) -> bool:

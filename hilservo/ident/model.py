@@ -30,7 +30,8 @@ class AxisModel:
     resonance_damping: float = 0.0
     lag_s: float = 0.0
 
-    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, b, c) of x' = A x + b u, y = c x."""
         j, b = self.inertia, self.damping
         lag = self.lag_s > MIN_LAG_S
         two = self.table_fraction > 0 and self.resonance_hz > 0
@@ -38,8 +39,7 @@ class AxisModel:
         n = (1 if lag else 0) + (4 if two else 2)
         a = np.zeros((n, n))
         bu = np.zeros(n)
-        i_f = 0 if lag else None
-        i_x1 = 1 if lag else 0
+        i_x1 = 1 if lag else 0  # the lag's state, if any, is the first
         i_v1 = i_x1 + 1
         if lag:
             a[0, 0] = -1.0 / self.lag_s
@@ -47,7 +47,7 @@ class AxisModel:
         a[i_x1, i_v1] = 1.0
         a[i_v1, i_v1] = -b / j1
         if lag:
-            a[i_v1, i_f] = 1.0 / j1
+            a[i_v1, 0] = 1.0 / j1
         else:
             bu[i_v1] = 1.0 / j1
         if two:
@@ -67,12 +67,11 @@ class AxisModel:
             a[i_v2, i_v2] += -c / j2
         c_out = np.zeros(n)
         c_out[i_x1] = 1.0
-        return a, np.vstack([bu, c_out])
+        return a, bu, c_out
 
     def response(self, freqs_hz: np.ndarray, period_s: float, delay_s: float) -> np.ndarray:
         """X/U (m per V) at ``freqs_hz``, sampled at ``period_s``, the command acting ``delay_s`` late."""
-        a, bc = self.matrices()
-        bu, c_out = bc[0], bc[1]
+        a, bu, c_out = self.matrices()
         n = a.shape[0]
         whole, part = divmod(max(0.0, delay_s), period_s)
         phi, g_first = _zoh(a, bu, part)  # over the delay: the previous command acts

@@ -89,13 +89,15 @@ class Program:
     @classmethod
     def from_params(cls, params: dict, period_s: float) -> Program:
         """The program a run's ``--param`` pairs name (the law and the analysis build the same one)."""
-        known = {f for f in cls.__dataclass_fields__ if f not in ("frf_lines", "speeds_m_s")}
-        values = {k: params[k] for k in known if k in params}
-        return replace(cls(period_s=period_s), **values)
+        return replace(cls(period_s=period_s), **{k: params[k] for k in cls._scalars() if k in params})
 
     def params(self) -> dict:
-        d = {f: getattr(self, f) for f in self.__dataclass_fields__ if f not in ("frf_lines", "speeds_m_s")}
-        return d
+        """The scalar fields, as ``--param`` pairs carry them (the tuples keep their defaults)."""
+        return {f: getattr(self, f) for f in self._scalars()}
+
+    @classmethod
+    def _scalars(cls) -> list[str]:
+        return [f for f in cls.__dataclass_fields__ if f not in ("frf_lines", "speeds_m_s")]
 
     @property
     def frf_cycles(self) -> int:

@@ -180,18 +180,13 @@ class Experiment:
         B_id of Section V-A, f_M of eq. 29) is this experiment's machine, as if identified on it, instead
         of the paper's numbers (which equal the ``paper_xy`` machine's: the same run either way there)."""
         c, arc = self.controller, self.arc
-        if c["machine"]:
+        if c["machine"] or identify:
             from firmware_sim.scenario import load_scenario
 
-            found = load_scenario(self.path.parent / c["machine"]).axes
+            found = (load_scenario(self.path.parent / c["machine"]) if c["machine"] else self.scenario()).axes
             jid = (found[0].inertia, found[1].inertia)
             bid = (found[0].damping, found[1].damping)
             friction = (found[0].stiction, found[1].stiction)
-        elif identify:
-            sc = self.scenario()
-            jid = (sc.axes[0].inertia, sc.axes[1].inertia)
-            bid = (sc.axes[0].damping, sc.axes[1].damping)
-            friction = (sc.axes[0].stiction, sc.axes[1].stiction)
         else:
             jid = (PAPER_NOMINAL["x"][0], PAPER_NOMINAL["y"][0])
             bid = (PAPER_NOMINAL["x"][1], PAPER_NOMINAL["y"][1])
