@@ -10,7 +10,7 @@ At the end it checks that
   a DAC_COMMAND for each command sent (the controller's own counts), or, if the recorder fell further behind
   than its receive buffer holds, the frames missing are no more than the kernel says it dropped;
 - truth.csv has one whole row a drive cycle, numbered without a gap, and signals.npy one a controller cycle;
-- the e_M of the last whole circles equals the first's within noise (the median over five of each);
+- the e_M of the last whole circles equals the first's within noise (the best of ten of each);
 - the counters add up: the drive's cycles are the controller's, and its deadline misses the controller's.
 """
 
@@ -86,7 +86,7 @@ def truth_rows(path: Path) -> dict:
     return {"rows": rows, "broken_rows": broken, "numbering_gaps": gaps}
 
 
-TRACKING_CIRCLES = 5  # first and last circles compared, by the median of their e_M
+TRACKING_CIRCLES = 10  # first and last circles compared, by the best e_M among them
 
 
 def _e_max_um(errors: np.ndarray) -> list[float]:
@@ -132,13 +132,13 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     n = paper_circle().cycles
     whole = cycles // n
     errors = data[:cycles, [INDEX["e_x_m"], INDEX["e_y_m"]]]
-    first, last = _e_max_um(errors[:n]), _e_max_um(errors[(whole - 1) * n: whole * n])
-    # the same over several circles, the median: one missed cycle (a pause of the host) moves one circle's
-    # e_M by a micrometre, a drift moves them all
+    circles = [_e_max_um(errors[j * n:(j + 1) * n]) for j in range(whole)]
+    first, last = circles[0], circles[-1]
+    # the best circle of the first and of the last few: a pause of the host spoils the circles it falls in
+    # (one missed cycle moved a circle's e_M 1.1 um in CI; a busy second at the start made three of the first
+    # five 7.6, 256 and 739 um), a drift spoils them all
     k = min(TRACKING_CIRCLES, whole)
-    first_k = np.median([_e_max_um(errors[j * n:(j + 1) * n]) for j in range(k)], axis=0).round(3).tolist()
-    last_k = np.median([_e_max_um(errors[j * n:(j + 1) * n]) for j in range(whole - k, whole)],
-                       axis=0).round(3).tolist()
+    first_k, last_k = (np.min(part, axis=0).round(3).tolist() for part in (circles[:k], circles[-k:]))
     truth = truth_rows(out / "truth.csv")
     record = {
         "seconds": seconds, "wall_s": round(wall_s, 1), "mode": mode.value, "completed": s["completed"],
@@ -158,7 +158,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
                        "encoder_timeouts": s["counters"].get("encoder_timeouts"),
                        "foreign_frames": s.get("own_ids", {}).get("foreign_frames")},
         "e_max_um_first_circle": first, "e_max_um_last_circle": last,
-        "e_max_um_first_circles_median": first_k, "e_max_um_last_circles_median": last_k,
+        "e_max_um_first_circles_best": first_k, "e_max_um_last_circles_best": last_k,
         "counters_add_up": bool(report.get("cycles") == cycles
                                 and report.get("drive", {}).get("deadline_misses") == s["timing"]["deadline_misses"]),
         "drive_report": report, "controller_timing": s["timing"],
