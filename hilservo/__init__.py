@@ -6,6 +6,14 @@ tools: an adaptive robust control approach and comparative experiments" (IEEE/AS
 """
 
 import importlib.metadata
+import os
+import sys
+
+# python-can imports asammdf (and pandas, about 0.6 s) at ``import can`` wherever asammdf is installed; the
+# rig's processes never write MF4, so they start without it. MF4 output runs in a process of its own
+# (hilservo.bus.logfiles.in_mf4_process), started with HILSERVO_MF4=1.
+if os.environ.get("HILSERVO_MF4") != "1" and "can" not in sys.modules:
+    sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]  (None: "not installed", by the import system)
 
 try:
     __version__ = importlib.metadata.version("hilservo")  # from the git tag it was built at (setuptools-scm)

@@ -1,6 +1,7 @@
 import os
 import random
 
+import can  # noqa: F401  (before hilservo: the tests read MF4 here, and python-can finds asammdf only if it loads first)
 import pytest
 
 from hilservo.bus.transport import LOCAL_GROUP, BusSpec

@@ -18,11 +18,13 @@ from hilservo.cli.runargs import (
     MODES,
     add_controller_arguments,
     add_limit_arguments,
+    add_log_argument,
     add_period_argument,
     check_bus_load,
     controller_config,
     drive_timeout,
     following_error,
+    logs_of,
     out_dir,
     trajectory_of,
 )
@@ -33,7 +35,7 @@ def cmd_demo(args) -> int:
     from hilservo.rig.runs import demo
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
-    traj, profile = trajectory_of(args), profile_of(args)
+    traj, profile, logs = trajectory_of(args), profile_of(args), logs_of(args)
     check_bus_load(profile, args, cfg)
     out = out_dir(args)
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
@@ -42,8 +44,10 @@ def cmd_demo(args) -> int:
              traj=traj,
              drive_timeout_s=timeout, following_error_m=ferror,
              announce=lambda line: print(f"hilservo demo: {line}", flush=True), profile=profile,
-             shared_bus=args.shared_bus)
+             shared_bus=args.shared_bus, logs=logs)
     print(summary.format_summary(s))
+    for path, frames in s.get("logs", {}).items():
+        print(f"hilservo demo: {path}: {frames} frames")
     print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
     return exit_code(s)
 
@@ -59,6 +63,7 @@ def register(sub) -> None:
                    help="auto (default): a 0.5 s host probe, then realtime where the host holds 0.4 ms, else "
                         "paced. " + MODE_HELP)
     p.add_argument("--scenario", help="emulator scenario TOML (default: the paper's X-Y table)")
+    add_log_argument(p)
     p.add_argument("--idle-poll", action="store_true",
                    help="keep the controller's CPU from halting with a SCHED_IDLE poller (see README, timing)")
     p.add_argument("--drive-spin-us", type=float, default=None,

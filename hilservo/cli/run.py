@@ -16,12 +16,14 @@ from hilservo.cli.runargs import (
     MODES,
     add_controller_arguments,
     add_limit_arguments,
+    add_log_argument,
     add_period_argument,
     check_bus_load,
     controller_config,
     drive_timeout,
     following_error,
     inject_of,
+    logs_of,
     out_dir,
     trajectory_of,
 )
@@ -32,7 +34,7 @@ def cmd_run(args) -> int:
     from hilservo.rig.runs import run_recorded
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
-    traj, inject, profile = trajectory_of(args), inject_of(args), profile_of(args)
+    traj, inject, profile, logs = trajectory_of(args), inject_of(args), profile_of(args), logs_of(args)
     if not 0.1 <= args.start_timeout_s <= 600:
         raise UsageError(f"--start-timeout-s {args.start_timeout_s:g}: must be in [0.1, 600]")
     check_bus_load(profile, args, cfg)
@@ -41,8 +43,10 @@ def cmd_run(args) -> int:
     print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
     s = run_recorded(spec, cfg, Pacing.parse(args.mode), out, traj, idle_poll=args.idle_poll,
                      drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile,
-                     shared_bus=args.shared_bus, start_timeout_s=args.start_timeout_s)
+                     shared_bus=args.shared_bus, start_timeout_s=args.start_timeout_s, logs=logs)
     print(summary.format_summary(s))
+    for path, frames in s.get("logs", {}).items():
+        print(f"hilservo run: {path}: {frames} frames")
     print(f"wrote {out}/summary.json, signals.csv, bus.log, errors.png")
     return exit_code(s)
 
@@ -57,6 +61,7 @@ def register(sub) -> None:
                    help="realtime (default; what real drives need). paced and lockstep need firmware-sim "
                         "with the same --clock. " + MODE_HELP)
     p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
+    add_log_argument(p)
     add_limit_arguments(p)
     p.add_argument("--seconds", type=float, default=None,
                    help="repeat the circle back to back, whole circles, for at least this long (default: "

@@ -150,3 +150,28 @@ def out_dir(args) -> Path:
     from hilservo.rig.runs import default_out_dir
 
     return Path(args.out) if args.out else default_out_dir()
+
+
+def add_log_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log", action="append", default=[], metavar="FILE",
+                   help="write the run's bus.log again here when it ends, in the format of the suffix, through "
+                        "python-can's own writers: .blf, .asc (Vector), .mf4 (ASAM MDF4, asammdf), .trc, .csv, .log")
+
+
+def logs_of(args) -> tuple[Path, ...]:
+    """The ``--log`` files, checked before anything starts: a known suffix, a folder that exists, and asammdf
+    for MF4."""
+    from hilservo.bus.logfiles import LOG_SUFFIXES, asammdf_installed
+
+    paths = []
+    for name in args.log:
+        path = Path(name)
+        if path.suffix.lower() not in LOG_SUFFIXES:
+            raise UsageError(f"--log {name}: unknown format {path.suffix or '(no suffix)'!r} "
+                             f"(choose {', '.join(LOG_SUFFIXES)})")
+        if not path.resolve().parent.is_dir():
+            raise UsageError(f"--log {name}: folder {path.resolve().parent} does not exist")
+        if path.suffix.lower() == ".mf4" and not asammdf_installed():
+            raise UsageError(f"--log {name}: MF4 needs asammdf (pip install 'hilservo[mf4]')")
+        paths.append(path.resolve())
+    return tuple(paths)

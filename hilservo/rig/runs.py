@@ -208,10 +208,12 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
          idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
          traj: Trajectory | None = None, drive_timeout_s: float | None = None,
          drive_args: list[str] | None = None, following_error_m: float = FOLLOWING_ERROR_M,
-         host: dict | None = None, announce=None, profile: Profile = DBC, shared_bus: bool = False) -> dict:
+         host: dict | None = None, announce=None, profile: Profile = DBC, shared_bus: bool = False,
+         logs: tuple[Path, ...] = ()) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
     merge. ``experiment``: the drive runs that experiment file's scenario and events. ``pacing`` None
-    (``auto``): probe the host first (``choose_mode``) and ``announce`` its verdict line."""
+    (``auto``): probe the host first (``choose_mode``) and ``announce`` its verdict line. ``logs``: bus.log
+    written again to each once the recorder stopped, in the format of its suffix (``with_bus_log``)."""
     if scenario is not None:
         load_scenario(scenario)  # validate here, for a one-line error before anything starts
     if pacing is None:
@@ -250,11 +252,11 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
         if drive is not None and drive.alive():
             drive.stop()
         bus_log = stop_recorder(recorder)
-    return with_bus_log(s, bus_log, out)
+    return with_bus_log(s, bus_log, out, logs)
 
 
 def run_recorded(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, traj: Trajectory | None = None,
-                 **run_args) -> dict:
+                 logs: tuple[Path, ...] = (), **run_args) -> dict:
     """``run_on_bus`` on the controller's CPU with a bus recorder beside it writing ``out/bus.log``; the
     recorder's report goes into the summary (``with_bus_log``). What ``hilservo run`` and ``identify`` do."""
     out.mkdir(parents=True, exist_ok=True)
@@ -264,13 +266,18 @@ def run_recorded(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path
         s = run_on_bus(spec, cfg, pacing, out, traj, cpu=ctl_cpu, **run_args)
     finally:
         bus_log = stop_recorder(recorder)
-    return with_bus_log(s, bus_log, out)
+    return with_bus_log(s, bus_log, out, logs)
 
 
-def with_bus_log(s: dict, bus_log: dict, out: Path) -> dict:
+def with_bus_log(s: dict, bus_log: dict, out: Path, logs: tuple[Path, ...] = ()) -> dict:
     """The recorder's report (``stop_recorder``) into the summary, also the one in ``out/summary.json``,
-    which the run wrote before the recorder stopped."""
+    which the run wrote before the recorder stopped; with ``logs``, bus.log written again to each
+    (python-can's writer for its suffix) and the frames each holds as ``logs``."""
     s["bus_log"] = bus_log
+    if logs:
+        from hilservo.bus.logfiles import convert_logs
+
+        s["logs"] = convert_logs(out / "bus.log", logs)
     if (out / "summary.json").exists():
         summary.write(s, out / "summary.json")
     return s

@@ -1,0 +1,86 @@
+"""A finished ``bus.log`` written again in the formats measurement tools read, through python-can's own
+writers (``can.Logger`` picks one by suffix): .blf and .asc for Vector's tools, .mf4 (ASAM MDF4) through
+asammdf, .trc (PCAN), .csv.
+
+python-can imports asammdf, and with it pandas (about 0.6 s), at ``import can`` wherever asammdf is
+installed. The rig starts many processes that never write MF4, so ``hilservo``'s own ``__init__`` hides
+asammdf from them; what needs it runs in a process of its own started with ``HILSERVO_MF4=1``
+(``in_mf4_process``).
+
+``python -m hilservo.bus.logfiles LOG FILE...`` converts in this process and prints ``{FILE: frames}``.
+"""
+
+from __future__ import annotations
+
+import importlib.machinery
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+LOG_SUFFIXES = {".blf": "Vector BLF", ".asc": "Vector ASC", ".mf4": "ASAM MDF4 (asammdf)", ".trc": "PCAN trace",
+                ".csv": "python-can CSV", ".log": "candump"}
+MF4_ENV = "HILSERVO_MF4"
+
+
+class LogFileError(Exception):
+    """A log or export could not be written; the message is one line."""
+
+
+def asammdf_installed() -> bool:
+    """asammdf is on the path (whether or not this process hides it)."""
+    return importlib.machinery.PathFinder.find_spec("asammdf") is not None
+
+
+def convert(log: Path, paths: tuple[Path, ...]) -> dict[str, int]:
+    """Write ``log``'s frames to each of ``paths`` in the format of its suffix; the frames written to each."""
+    import can
+
+    writers = [can.Logger(str(path)) for path in paths]
+    frames = 0
+    try:
+        for msg in can.LogReader(str(log)):
+            for w in writers:
+                w.on_message_received(msg)
+            frames += 1
+    finally:
+        for w in writers:
+            w.stop()
+    return {str(path): frames for path in paths}
+
+
+def convert_logs(log: Path, paths: tuple[Path, ...]) -> dict[str, int]:
+    """``convert``, in a process of its own where MF4 is among the formats."""
+    if not any(p.suffix.lower() == ".mf4" for p in paths):
+        return convert(log, paths)
+    return in_mf4_process("hilservo.bus.logfiles", [str(log), *map(str, paths)])
+
+
+def in_mf4_process(module: str, args: list[str]) -> dict:
+    """Run ``python -m module args`` with asammdf importable; its last stdout line is its JSON result, its
+    stderr's last line the reason it failed."""
+    env = {**os.environ, MF4_ENV: "1"}
+    res = subprocess.run([sys.executable, "-m", module, *args], check=False, capture_output=True, text=True,
+                         env=env)
+    if res.returncode != 0:
+        lines = res.stderr.strip().splitlines() or [f"exit code {res.returncode}"]
+        raise LogFileError(lines[-1])
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) < 2:
+        print("usage: python -m hilservo.bus.logfiles LOG FILE...", file=sys.stderr)
+        return 2
+    try:
+        print(json.dumps(convert(Path(argv[0]), tuple(Path(a) for a in argv[1:]))))
+    except (OSError, ValueError, ImportError) as exc:
+        print(f"hilservo.bus.logfiles: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
