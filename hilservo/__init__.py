@@ -11,9 +11,9 @@ import sys
 
 # python-can imports asammdf (and pandas, about 0.6 s) at ``import can`` wherever asammdf is installed; the
 # rig's processes never write MF4, so they start without it. MF4 output runs in a process of its own
-# (hilservo.bus.logfiles.in_mf4_process), started with HILSERVO_MF4=1.
+# (hilservo.bus.logfiles.in_mf4_process), started with HILSERVO_MF4=1. (None in sys.modules: "not installed".)
 if os.environ.get("HILSERVO_MF4") != "1" and "can" not in sys.modules:
-    sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]  (None: "not installed", by the import system)
+    sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
 
 try:
     __version__ = importlib.metadata.version("hilservo")  # from the git tag it was built at (setuptools-scm)
