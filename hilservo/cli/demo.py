@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import time
 
 from hilservo.analysis import summary
@@ -70,6 +69,7 @@ def register(sub) -> None:
                    help="passed to firmware-sim --spin-us (how the emulated drive waits for frames)")
     add_limit_arguments(p)
     p.add_argument("--path", help="a part program (G-code) or a CSV path (t_s,x_m,y_m) instead of the circle")
-    p.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--seconds", type=float, default=None,
+                   help="the circle repeated for this long (default: one circle, 1.5 s)")
     add_profile_arguments(p)
     p.set_defaults(func=cmd_demo)

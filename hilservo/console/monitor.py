@@ -1,0 +1,144 @@
+"""The bus as the console hears it: a listener that never sends, in a thread of the console's process.
+
+Per frame it counts bits for the load (can-utils canbusload's worst case, ``hilservo.bus.busload``) and
+decodes only what says how the drive is: the DBC's DRIVE_STATE and EMERGENCY, or a CiA 402 node's
+statuswords (TPDO2) and EMCY. Whatever else is on the bus is counted and left alone; nothing a frame holds
+can stop the thread.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from hilservo.bus.busload import worst_case_bits
+from hilservo.bus.protocol import default_protocol
+from hilservo.bus.recorder import kernel_drops, set_receive_buffer
+from hilservo.bus.transport import BusSpec, open_bus
+from hilservo.cia402 import objects as o
+
+LOAD_WINDOW_S = 1.0
+RECEIVE_BUFFER_BYTES = 16 << 20  # a console that falls behind for a while (it is niced) catches up
+
+
+@dataclass
+class DriveView:
+    """The drive's last word on the bus."""
+
+    state: str = "UNKNOWN"
+    fault: str = ""
+    deadline_misses: int | None = None
+    emergencies: int = 0
+    last_emergency: str = ""
+    heard_s: float | None = None  # monotonic time of the last frame from the drive
+    axes: dict[int, str] = field(default_factory=dict)  # CiA 402: node -> state of its statusword(s)
+
+
+class BusMonitor:
+    """Listen on ``spec`` until ``close``; ``snapshot()`` is safe from any thread."""
+
+    def __init__(self, spec: BusSpec, profile_name: str = "dbc", nodes: tuple[int, ...] = (1,),
+                 bitrate: int = 1_000_000):
+        self.spec, self.profile_name, self.nodes, self.bitrate = spec, profile_name, tuple(nodes), bitrate
+        self.view = DriveView()
+        self.frames = 0
+        self.malformed = 0
+        self._bits: deque[tuple[float, int]] = deque()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        p = default_protocol()
+        self._p = p
+        self._dbc = {p.drive_state.frame_id: self._drive_state, p.emergency.frame_id: self._emergency}
+        self._cia = {}
+        for n in self.nodes:
+            self._cia[0x280 + n] = self._statuswords
+            self._cia[0x080 + n] = self._emcy
+        self._bus = open_bus(spec)
+        set_receive_buffer(self._bus, RECEIVE_BUFFER_BYTES)
+        self._drops: tuple[float, int | None] = (0.0, None)
+        self._thread = threading.Thread(target=self._run, name="console-bus", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        handlers = self._cia if self.profile_name == "cia402" else self._dbc
+        recv = self._bus.recv
+        while not self._stop.is_set():
+            try:
+                msg = recv(0.2)
+            except Exception:  # a bus that went away: say so in the view, keep the console up
+                self.view.state = "NO BUS"
+                time.sleep(0.5)
+                continue
+            if msg is None:
+                continue
+            now = time.monotonic()
+            with self._lock:
+                self.frames += 1  # the load by when the frame was on the bus, not when this thread got to it
+                self._bits.append((msg.timestamp, worst_case_bits(msg.dlc, msg.is_extended_id)))
+                handler = handlers.get(msg.arbitration_id)
+                if handler is not None and not msg.is_extended_id:
+                    try:
+                        handler(bytes(msg.data), msg.arbitration_id)
+                        self.view.heard_s = now
+                    except (ValueError, KeyError, IndexError):
+                        self.malformed += 1
+
+    def _drive_state(self, data: bytes, _id: int) -> None:
+        state, reason, misses, _rtt = self._p.drive_state.decode(data)
+        self.view.state = self._p.state_name(int(state))
+        self.view.fault = self._reason(int(reason)) if int(reason) else ""
+        self.view.deadline_misses = int(misses)
+
+    def _emergency(self, data: bytes, _id: int) -> None:
+        reason, _state, counter = self._p.emergency.decode(data)
+        self.view.emergencies += 1
+        self.view.last_emergency = f"{self._reason(int(reason))} at SYNC {int(counter)}"
+
+    def _reason(self, code: int) -> str:
+        return self._p.reason_name(code)
+
+    def _statuswords(self, data: bytes, cob_id: int) -> None:
+        node = cob_id - 0x280
+        words = [int.from_bytes(data[i:i + 2], "little") for i in range(0, len(data) - 1, 2)]
+        if not words:
+            raise ValueError("empty TPDO2")
+        states = [o.state_of(w) for w in words]
+        self.view.axes[node] = "/".join(states)
+        all_states = [s for v in self.view.axes.values() for s in v.split("/")]
+        self.view.state = next((s for s in (o.FAULT, o.FAULT_REACTION_ACTIVE, o.QUICK_STOP_ACTIVE)
+                                if s in all_states), all_states[0] if len(set(all_states)) == 1 else "MIXED")
+
+    def _emcy(self, data: bytes, cob_id: int) -> None:
+        if len(data) < 3:
+            raise ValueError("short EMCY")
+        code, register = int.from_bytes(data[:2], "little"), data[2]
+        self.view.emergencies += 1
+        self.view.last_emergency = f"node {cob_id - 0x80}: 0x{code:04X} (error register 0x{register:02X})"
+        self.view.fault = "" if code == 0 else f"0x{code:04X}"
+
+    def snapshot(self) -> dict:
+        now, wall = time.monotonic(), time.time()
+        if now - self._drops[0] > 1.0:
+            self._drops = (now, kernel_drops(self._bus))
+        with self._lock:
+            # the second before the newest frame heard: the load is right even while this thread lags
+            newest = self._bits[-1][0] if self._bits else wall
+            while self._bits and self._bits[0][0] < min(newest, wall) - LOAD_WINDOW_S:
+                self._bits.popleft()
+            bits = sum(b for _, b in self._bits)
+            behind = round(max(0.0, wall - newest), 3) if self._bits and wall - newest < LOAD_WINDOW_S * 5 else None
+            v = self.view
+            heard = None if v.heard_s is None else round(now - v.heard_s, 3)
+            return {"state": v.state, "fault": v.fault, "deadline_misses": v.deadline_misses,
+                    "emergencies": v.emergencies, "last_emergency": v.last_emergency, "drive_heard_s_ago": heard,
+                    "axes": {str(k): s for k, s in v.axes.items()}, "frames": self.frames,
+                    "frames_per_s": round(len(self._bits) / LOAD_WINDOW_S), "malformed": self.malformed,
+                    "kernel_drops": self._drops[1], "behind_s": behind, "bitrate": self.bitrate,
+                    "bus_load": round(bits / (self.bitrate * LOAD_WINDOW_S), 4)}
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self._bus.shutdown()

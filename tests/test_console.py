@@ -1,0 +1,401 @@
+"""hilservo console: the rules of its server in-process (token, Host, Origin, bodies, files, bad requests),
+the run folder read while it is written, the tuning limits; and the page in a real browser (Debian's
+headless Chromium driven by selenium) against firmware-sim: live plots and values during a paced demo,
+the e-stop button faulting the drive, the token required, runs compared. The browser test writes the
+README's screenshots where HILSERVO_SCREENSHOTS names a folder."""
+
+import http.client
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hilservo.analysis.summary import read_truth
+from hilservo.bus.profiles import DBC
+from hilservo.console import tuning
+from hilservo.console.control import Launcher, RunRequest
+from hilservo.console.live import RunFolder
+from hilservo.console.server import Console, make_server
+from hilservo.console.tuning import TuningError
+from hilservo.loop.signal_log import INDEX, SignalLog
+from hilservo.rig.processes import start_drive
+from hilservo.rt.clock import Pacing
+from hilservo.verify.browser import ConsoleProcess, browser_available, chromium
+
+TOKEN = "t0ken-for-the-tests-0123456789"
+
+
+class RecordingLauncher(Launcher):
+    """The launcher with its bus commands recorded instead of sent."""
+
+    def __init__(self, root, spec):
+        super().__init__(root, spec, DBC)
+        self.sent: list[str] = []
+
+    def state_command(self, which, current_run):
+        self.sent.append(which)
+        return {"command": which, "confirmed": False, "ms": 0.0, "run": None}
+
+
+@pytest.fixture
+def server(tmp_path, local_bus):
+    root = tmp_path / "runs"
+    root.mkdir()
+    launcher = RecordingLauncher(root, local_bus)
+    console = Console(root, None, launcher, TOKEN)
+    srv = make_server(console, "127.0.0.1", 0)
+    thread = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    thread.start()
+    yield srv, root, launcher
+    srv.closing = True
+    srv.shutdown()
+    srv.server_close()
+
+
+def request(srv, method, path, body=None, headers=None, token=TOKEN, host=None):
+    port = srv.server_address[1]
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    h = {"Host": host or f"127.0.0.1:{port}"}
+    if token is not None:
+        h["Authorization"] = f"Bearer {token}"
+    if isinstance(body, dict | list):
+        body = json.dumps(body).encode()
+        h["Content-Type"] = "application/json"
+    h.update(headers or {})
+    conn.request(method, path, body=body, headers=h)
+    r = conn.getresponse()
+    data = r.read()
+    conn.close()
+    return r.status, data, dict(r.getheaders())
+
+
+def write_run(root: Path, name: str, rows: int, total: int = 5000, summary: dict | None = None) -> SignalLog:
+    """A run folder as the controller leaves it while ``rows`` of ``total`` cycles are done."""
+    d = root / name
+    d.mkdir(parents=True, exist_ok=True)
+    log = SignalLog(total, d / "signals.npy")
+    for k in range(rows):
+        r = log.data[k]
+        r[INDEX["cycle"]], r[INDEX["t_s"]] = k, k * 4e-4
+        r[INDEX["e_x_m"]], r[INDEX["e_y_m"]] = 3e-6 * np.sin(k / 50), -2e-6
+        r[INDEX["u_x_v"]], r[INDEX["u_y_v"]] = 0.5, -0.25
+        r[INDEX["yd_x_m"]], r[INDEX["yd_y_m"]] = 0.025 * np.cos(k / 1000), 0.025 * np.sin(k / 1000)
+        r[INDEX["period_error_us"]] = 2500.0 if k == 7 else 3.0
+    log.rows_written = rows
+    log.data.flush()
+    if summary is not None:
+        (d / "summary.json").write_text(json.dumps(summary))
+    return log
+
+
+# -- the server's rules ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("method,path", [("GET", "/"), ("GET", "/api/live"), ("GET", "/api/runs"),
+                                         ("GET", "/api/stream"), ("GET", "/runs/a/summary.json"),
+                                         ("POST", "/api/estop"), ("POST", "/api/reset"), ("POST", "/api/stop"),
+                                         ("POST", "/api/runs")])
+def test_every_request_needs_the_token(server, method, path):
+    srv, _, launcher = server
+    status, body, _ = request(srv, method, path, token=None)
+    assert status == 401 and "token" in json.loads(body)["error"]
+    status, body, _ = request(srv, method, path, token="not-the-token")
+    assert status == 403 and json.loads(body)["error"] == "wrong token"
+    status, _, _ = request(srv, method, path + "?token=not-the-token", token=None)
+    assert status == 403
+    assert launcher.sent == [] and not launcher.active()  # nothing reached the bus or started
+
+
+def test_the_token_in_the_url_or_the_header_opens_it(server):
+    srv, _, launcher = server
+    status, body, headers = request(srv, "GET", f"/?token={TOKEN}", token=None)
+    assert status == 200 and b"E-STOP" in body
+    assert "frame-ancestors 'none'" in headers["Content-Security-Policy"] and headers["X-Frame-Options"] == "DENY"
+    status, body, _ = request(srv, "POST", "/api/estop")
+    assert status == 200 and launcher.sent == ["estop"]
+    status, _, _ = request(srv, "POST", f"/api/reset?token={TOKEN}", token=None)
+    assert status == 200 and launcher.sent == ["estop", "reset"]
+
+
+def test_another_host_name_another_origin_and_a_form_are_refused(server):
+    srv, _, launcher = server
+    status, body, _ = request(srv, "GET", "/api/live", host="rebound.example:8050")
+    assert status == 403 and "Host" in json.loads(body)["error"]
+    port = srv.server_address[1]
+    status, body, _ = request(srv, "POST", "/api/estop", body={}, headers={"Origin": "http://evil.example"})
+    assert status == 403 and "Origin" in json.loads(body)["error"]
+    status, _, _ = request(srv, "POST", "/api/estop", body={}, headers={"Origin": f"http://127.0.0.1:{port}"})
+    assert status == 200
+    status, body, _ = request(srv, "POST", "/api/runs", body=b"kind=demo",
+                              headers={"Content-Type": "application/x-www-form-urlencoded"})
+    assert status == 415
+    status, _, _ = request(srv, "POST", "/api/runs", body=b"{not json", headers={"Content-Type": "application/json"})
+    assert status == 400
+    status, _, _ = request(srv, "POST", "/api/runs", body=b"x" * (65 << 10),
+                           headers={"Content-Type": "application/json"})
+    assert status == 413
+    assert launcher.sent == ["estop"] and not launcher.active()
+
+
+def test_no_file_outside_runs_is_served(server, tmp_path):
+    srv, root, _ = server
+    write_run(root, "r1", 10, summary={"timing": {}})
+    (tmp_path / "secret.json").write_text('{"secret": 1}')
+    (root / "r1" / "escape.json").symlink_to(tmp_path / "secret.json")
+    (root / "r1" / "code.py").write_text("print('no')")
+    status, body, _ = request(srv, "GET", "/runs/r1/summary.json")
+    assert status == 200 and json.loads(body) == {"timing": {}}
+    for path in ("/runs/../secret.json", "/runs/r1/../../secret.json", "/runs/%2e%2e/secret.json",
+                 "/runs/r1/escape.json", "/runs/r1/code.py", "/runs//etc/passwd", "/runs/r1/signals.npy",
+                 "/static/../server.py", "/static/%2e%2e/server.py", "/static/../../../../etc/passwd"):
+        status, body, _ = request(srv, "GET", path)
+        assert status == 404, path
+        assert b'"secret": 1' not in body and b"root:x:" not in body and b"from __future__" not in body
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(method=st.sampled_from(["GET", "POST", "PUT", "DELETE", "HEAD", "OPTIONS", "PATCH"]),
+       path=st.one_of(st.sampled_from(["/", "/api/live", "/api/runs", "/api/runs/x", "/api/compare?a=1",
+                                       "/api/laws", "/runs/", "/api/estop", "/static/"]),
+                      st.text(alphabet=st.characters(min_codepoint=33, max_codepoint=126), max_size=40)
+                      .map(lambda s: "/" + s)),
+       body=st.one_of(st.none(), st.binary(max_size=200), st.dictionaries(st.text(max_size=8),
+                                                                        st.integers() | st.text(max_size=8),
+                                                                        max_size=4)))
+def test_a_bad_request_is_a_4xx_and_the_server_stays_up(server, method, path, body):
+    srv, _, launcher = server
+    if method == "POST" and path.startswith(("/api/estop", "/api/reset")):
+        path = "/api/nowhere"
+    headers = {"Content-Type": "application/json"} if isinstance(body, bytes) else None
+    try:
+        status, data, _ = request(srv, method, path, body=body, headers=headers)
+    except http.client.HTTPException:
+        return  # a request line http.client itself will not send
+    assert status < 500, (method, path, body, data)
+    if status >= 400 and method != "HEAD":
+        assert json.loads(data)["error"]
+    assert request(srv, "GET", "/api/laws")[0] == 200
+    if launcher.active():
+        launcher.close()
+
+
+# -- what it reads and what it starts --------------------------------------------------------------------
+
+def test_a_run_is_read_while_it_is_written(server):
+    srv, root, _ = server
+    log = write_run(root, "20261216-120000", 120)
+    run = RunFolder(root / "20261216-120000")
+    assert run.rows() == 120 and run.running()
+    status, body, _ = request(srv, "GET", "/api/live")
+    live = json.loads(body)
+    for key in ("cycle", "t_s", "e_x_um", "e_y_um", "u_x_v", "u_y_v", "state", "run"):
+        assert key in live, key
+    assert live["run"] == "20261216-120000" and live["run_status"] == "running" and live["cycle"] == 119
+    assert live["u_x_v"] == 0.5 and live["e_y_um"] == -2.0 and live["late_syncs"] == 1
+    for k in range(120, 300):
+        log.data[k, INDEX["cycle"]], log.data[k, INDEX["t_s"]] = k, k * 4e-4
+    log.data.flush()
+    assert json.loads(request(srv, "GET", "/api/live")[1])["cycle"] == 299
+    (root / "20261216-120000" / "summary.json").write_text(json.dumps(
+        {"mode": "paced", "controller": {"law": "pd", "params": {"wn": 150.0}}, "completed": True,
+         "axes": {"x": {"e_max_um": 7.1}, "y": {"e_max_um": 9.2}}, "timing": {"deadline_misses": 3}}))
+    live = json.loads(request(srv, "GET", "/api/live")[1])
+    assert live["run_status"] == "finished" and live["deadline_misses"] == 3
+    runs = json.loads(request(srv, "GET", "/api/runs")[1])
+    assert runs[0]["name"] == "20261216-120000" and runs[0]["e_M_um"] == [7.1, 9.2]
+    assert runs[0]["params"] == {"wn": 150.0}
+
+
+def test_the_stream_sends_the_rows_as_they_come(server):
+    srv, root, _ = server
+    write_run(root, "r", 2000)
+    port = srv.server_address[1]
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    conn.request("GET", f"/api/stream?hz=20&token={TOKEN}", headers={"Host": f"127.0.0.1:{port}"})
+    r = conn.getresponse()
+    assert r.status == 200 and r.getheader("Content-Type") == "text/event-stream"
+    events = []
+    while len(events) < 3:
+        line = r.fp.readline()
+        if line.startswith(b"data: "):
+            events.append(json.loads(line[6:]))
+    conn.close()
+    first = events[0]
+    assert first["new_run"] and first["run"] == "r"
+    t, ex = first["points"][0], first["points"][1]
+    assert len(t) == 200 and t[1] - t[0] == pytest.approx(10 * 4e-4)  # every 10th cycle; errors in um
+    assert max(ex) == pytest.approx(3.0, abs=0.01)
+    assert events[1]["points"] is None  # nothing new was written
+
+
+def test_gains_outside_the_tuning_limits_are_refused(server):
+    srv, _, launcher = server
+    for body, words in (({"controller": "arc", "params": {"k_per_j": 5000}}, "outside the tuning limits"),
+                        ({"controller": "pd", "params": {"k_per_j": 100}}, "no tunable parameter"),
+                        ({"controller": "pd", "params": {"wn": "fast"}}, "not a number"),
+                        ({"controller": "evil.module:Law"}, "the console runs"),
+                        ({"kind": "experiment", "set": 9}, "set 9"),
+                        ({"mode": "direct"}, "mode"), ({"seconds": 1e6}, "seconds"),
+                        ({"controller": "csp"}, "one node per axis"), ({"shell": "rm"}, "unknown field")):
+        status, data, _ = request(srv, "POST", "/api/runs", body=body)
+        assert status == 400 and words in json.loads(data)["error"], (body, data)
+    assert not launcher.active()
+    req = RunRequest.parse({"kind": "experiment", "set": 2, "controller": "dob", "params": {"tau_s": 0.004},
+                            "mode": "paced"})
+    argv = req.argv(launcher.spec, Path("runs/x"))
+    assert argv[3:6] == ["experiment", "--set", "2"] and "tau_s=0.004" in argv
+    with pytest.raises(TuningError, match=r"\[25, 400\]"):
+        tuning.checked_params("pd", {"wn": 401})
+    assert tuning.table()["arc"]["k_per_j"]["paper"] == 350.0
+
+
+def test_the_console_listens_on_127_0_0_1_only_and_prints_one_line(local_bus, tmp_path):
+    console = ConsoleProcess(local_bus, tmp_path / "runs", cwd=tmp_path)
+    try:
+        hex_port = f"{console.port:04X}"
+        listening = [line.split()[1] for line in Path("/proc/net/tcp").read_text().splitlines()[1:]
+                     if line.split()[1].endswith(":" + hex_port) and line.split()[3] == "0A"]
+        six = [line.split()[1] for line in Path("/proc/net/tcp6").read_text().splitlines()[1:]
+               if line.split()[1].endswith(":" + hex_port) and line.split()[3] == "0A"]
+        assert listening == [f"0100007F:{hex_port}"] and six == []
+    finally:
+        assert console.stop() == 0
+    res = subprocess.run([sys.executable, "-m", "hilservo", "console", "--http-port", "70000"], capture_output=True,
+                         text=True)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+
+
+# -- in a real browser -----------------------------------------------------------------------------------
+
+def _need_browser():
+    why = browser_available()
+    if why and os.environ.get("CI"):
+        pytest.fail(f"CI installs the browser (.ci/run), yet it is missing: {why}")
+    if why:
+        pytest.skip(f"no browser here: {why}")
+
+
+def _wait(what, fn, timeout_s=60.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = fn()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _screenshot(driver, name, element=None):
+    folder = os.environ.get("HILSERVO_SCREENSHOTS")
+    if folder:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        path = str(Path(folder) / name)
+        element.screenshot(path) if element is not None else driver.save_screenshot(path)
+
+
+@pytest.mark.slow
+def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_path):
+    """A paced demo started from the page: its plot and values change while it runs; E-STOP faults the
+    drive (truth.csv ends in FAULT); a second run, the two compared; e-stop and reset of a drive started
+    by hand; no token, no page."""
+    _need_browser()
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import Select
+
+    runs = tmp_path / "runs"
+    console = ConsoleProcess(local_bus, runs, cwd=tmp_path)
+    driver = chromium(1400, 900)
+    try:
+        status = http.client.HTTPConnection("127.0.0.1", console.port, timeout=10)
+        status.request("GET", "/")
+        assert status.getresponse().status == 401  # the page itself needs the token
+        driver.get(console.url)
+        text = lambda i: driver.find_element(By.ID, i).text
+        _wait("the page to load the laws", lambda: driver.find_elements(By.CSS_SELECTOR, "#f-params input"))
+        field = driver.find_element(By.ID, "f-seconds")
+        field.clear()
+        field.send_keys("30")
+        wn = driver.find_element(By.CSS_SELECTOR, "#f-params input[name=wn]")
+        wn.clear()
+        wn.send_keys("180")
+        driver.find_element(By.ID, "start").click()
+        _wait("the drive to be enabled", lambda: text("state") == "ENABLED", 120)
+        _wait("cycles to count", lambda: text("v-cycle") not in ("-", "") and int(text("v-cycle")) > 2000, 60)
+        canvas = "return document.querySelector('#plot-e canvas').toDataURL()"
+        look = lambda: (int(text("v-cycle")), text("v-ex"), driver.execute_script(canvas),
+                        driver.execute_script("return series.t.length"),
+                        driver.execute_script("return consoleStats.events"), time.monotonic())
+        first = look()
+        time.sleep(3.0)
+        second = look()
+        assert second[0] > first[0] and second[2] != first[2] and second[3] != first[3], (first[:2], second[:2])
+        # live, not a snapshot: events kept coming (the rate itself, 10 a second or more, is the benchmark's)
+        assert (second[4] - first[4]) / (second[5] - first[5]) > 3
+        run_name = text("run-name")
+        _screenshot(driver, "console-live.png")
+        driver.find_element(By.ID, "estop").click()
+        _wait("the drive to fault", lambda: text("state") == "FAULT", 30)
+        _wait("the run to end", lambda: text("run-status") == "finished", 60)
+        assert "E-STOP" in text("message")
+        truth = read_truth(runs / run_name / "truth.csv")
+        assert truth["state"][-1] == "FAULT" and "FAULT" not in set(truth["state"][:100])
+        summary = json.loads((runs / run_name / "summary.json").read_text())
+        assert summary["completed"] is False and "ESTOP" in summary["stop_reason"]
+        assert summary["controller"]["params"] == {"wn": 180.0}
+        record = json.loads((runs / run_name / "console.json").read_text())
+        assert record["request"]["params"] == {"wn": 180.0} and record["events"][0]["event"] == "estop"
+        # a second run, a different law, to the end; then the two compared
+        Select(driver.find_element(By.ID, "f-controller")).select_by_value("arc")
+        field = driver.find_element(By.ID, "f-seconds")
+        field.clear()
+        field.send_keys("3")
+        _wait("start to be enabled again", lambda: driver.find_element(By.ID, "start").is_enabled(), 30)
+        driver.find_element(By.ID, "start").click()
+        _wait("the second run", lambda: text("run-name") != run_name, 60)
+        _wait("it to finish", lambda: text("run-status") == "finished", 120)
+        _wait("both in the list", lambda: len(driver.find_elements(By.CSS_SELECTOR, "#runs tbody tr")) >= 2, 30)
+        boxes = driver.find_elements(By.CSS_SELECTOR, "#runs tbody input[type=checkbox]")
+        _wait("the checkboxes", lambda: all(b.is_enabled() for b in boxes[:2]), 30)
+        boxes[0].click()
+        boxes[1].click()
+        driver.find_element(By.ID, "compare").click()
+        _wait("the comparison", lambda: " against " in text("detail-title"), 30)
+        detail = driver.find_element(By.ID, "detail")
+        assert "ESTOP" in detail.text and "arc" in detail.text
+        _wait("its figures", lambda: driver.execute_script(
+            "return [...document.querySelectorAll('#detail-figures img')].every(i => i.complete && i.naturalWidth)"))
+        driver.set_window_size(1400, 1900)  # the whole page in the window: the header covers nothing
+        _screenshot(driver, "console-compare.png", detail)
+        # a drive of its own on the bus, started by hand: e-stop and reset from the page, each confirmed
+        drive = start_drive(local_bus, None, Pacing.PACED, tmp_path / "drive-truth.csv")
+        try:
+            _wait("the standalone drive's heartbeat", lambda: text("state") == "DISABLED", 30)
+            driver.find_element(By.ID, "estop").click()
+            _wait("the e-stop", lambda: text("state") == "FAULT" and "confirmed" in text("message"), 30)
+            driver.find_element(By.ID, "reset").click()
+            _wait("the reset", lambda: text("state") == "DISABLED" and "fault reset" in text("message"), 30)
+        finally:
+            drive.stop()
+        errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+        assert errors == [], errors
+    finally:
+        driver.quit()
+        assert console.stop() == 0
+
+
+def test_screenshots_in_the_readme_are_the_browser_tests():
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    for name in ("console-live.png", "console-compare.png"):
+        assert f"docs/{name}" in readme
+        assert (Path(__file__).parent.parent / "docs" / name).stat().st_size > 20_000
+    assert re.search(r"HILSERVO_SCREENSHOTS=docs", readme)
+    assert shutil.which("chromium") or not os.environ.get("CI")
