@@ -46,6 +46,10 @@ class RecordingLauncher(Launcher):
         self.sent.append(which)
         return {"command": which, "confirmed": False, "ms": 0.0, "run": None}
 
+    def start(self, req, busy_with=None):  # checked as the real one checks, started nowhere
+        self.sent.append(f"start {req.kind}")
+        return "not-started"
+
 
 @pytest.fixture
 def server(tmp_path, local_bus):
@@ -112,7 +116,7 @@ def test_every_request_needs_the_token(server, method, path):
     assert status == 403 and json.loads(body)["error"] == "wrong token"
     status, _, _ = request(srv, method, path + "?token=not-the-token", token=None)
     assert status == 403
-    assert launcher.sent == [] and not launcher.active()  # nothing reached the bus or started
+    assert launcher.sent == []  # nothing reached the bus or started
 
 
 def test_the_token_in_the_url_or_the_header_opens_it(server):
@@ -143,7 +147,7 @@ def test_another_host_name_another_origin_and_a_form_are_refused(server):
     status, _, _ = request(srv, "POST", "/api/runs", body=b"x" * (65 << 10),
                            headers={"Content-Type": "application/json"})
     assert status == 413
-    assert launcher.sent == ["estop"] and not launcher.active()
+    assert launcher.sent == ["estop"]
 
 
 def test_no_file_outside_runs_is_served(server, tmp_path):
@@ -184,8 +188,6 @@ def test_a_bad_request_is_a_4xx_and_the_server_stays_up(server, method, path, bo
     if status >= 400 and method != "HEAD":
         assert json.loads(data)["error"]
     assert request(srv, "GET", "/api/laws")[0] == 200
-    if launcher.active():
-        launcher.close()
 
 
 # -- what it reads and what it starts --------------------------------------------------------------------
@@ -248,7 +250,9 @@ def test_gains_outside_the_tuning_limits_are_refused(server):
                         ({"controller": "csp"}, "one node per axis"), ({"shell": "rm"}, "unknown field")):
         status, data, _ = request(srv, "POST", "/api/runs", body=body)
         assert status == 400 and words in json.loads(data)["error"], (body, data)
-    assert not launcher.active()
+    assert launcher.sent == []
+    status, data, _ = request(srv, "POST", "/api/runs", body={"controller": "arc", "params": {"k_per_j": 700}})
+    assert status == 201 and launcher.sent == ["start demo"]
     req = RunRequest.parse({"kind": "experiment", "set": 2, "controller": "dob", "params": {"tau_s": 0.004},
                             "mode": "paced"})
     argv = req.argv(launcher.spec, Path("runs/x"))
@@ -399,3 +403,39 @@ def test_screenshots_in_the_readme_are_the_browser_tests():
         assert (Path(__file__).parent.parent / "docs" / name).stat().st_size > 20_000
     assert re.search(r"HILSERVO_SCREENSHOTS=docs", readme)
     assert shutil.which("chromium") or not os.environ.get("CI")
+
+
+def test_the_bus_monitor_decodes_the_drive_and_survives_anything(tmp_path):
+    """DRIVE_STATE and EMERGENCY (DBC), statuswords, EMCY and heartbeats (CiA 402), load by the frames' own
+    time; malformed frames counted, never the end of the listener."""
+    import can
+
+    from hilservo.bus.protocol import default_protocol
+    from hilservo.bus.transport import BusSpec
+    from hilservo.cia402 import objects as o
+    from hilservo.console.monitor import BusMonitor
+
+    spec = BusSpec("virtual", f"console-{os.getpid()}", {}, "test")
+    monitor = BusMonitor(spec, "dbc")
+    sender = can.Bus(interface="virtual", channel=spec.channel)
+    p = default_protocol()
+    try:
+        state = bytearray(4)
+        p.drive_state.encode_into(state, p.states["FAULT"], p.fault_reasons["ESTOP"], 17, 40)
+        for data, frame_id in ((bytes(state), p.drive_state.frame_id), (b"", p.drive_state.frame_id),
+                               (b"\xff" * 8, 0x123), (b"\x01", p.emergency.frame_id)):
+            sender.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        snap = _wait("the DBC frames", lambda: monitor.snapshot() if monitor.frames >= 4 else None, 10)
+        assert snap["state"] == "FAULT" and snap["fault"] == "ESTOP" and snap["deadline_misses"] == 17
+        assert snap["malformed"] == 2 and snap["frames_per_s"] == 4 and snap["bus_load"] > 0
+        monitor.set_profile("cia402", (3,))
+        words = o.statusword(o.OPERATION_ENABLED).to_bytes(2, "little") * 2
+        for data, frame_id in ((bytes([5]), 0x703), (words, 0x283), (b"\x50\x81\x11\x00\x00\x00\x00\x00", 0x083),
+                               (b"", 0x283), (b"\x01", 0x083)):
+            sender.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        snap = _wait("the CiA 402 frames", lambda: monitor.snapshot() if monitor.frames >= 9 else None, 10)
+        assert snap["state"] == "OPERATION_ENABLED" and snap["nmt"] == {"3": "OPERATIONAL"}
+        assert snap["fault"] == "0x8150" and "node 3" in snap["last_emergency"] and snap["malformed"] == 4
+    finally:
+        sender.shutdown()
+        monitor.close()

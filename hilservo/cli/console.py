@@ -10,7 +10,8 @@ from pathlib import Path
 
 from hilservo.cli.args import UsageError, add_bus_arguments, add_profile_arguments, bus_spec, profile_of
 
-NICE = 10  # the console yields the CPU to the loop, the drive and the recorder
+NICE = 10
+
 
 
 def cmd_console(args) -> int:
@@ -25,8 +26,10 @@ def cmd_console(args) -> int:
     root = Path(args.runs)
     if root.exists() and not root.is_dir():
         raise UsageError(f"--runs {args.runs}: not a folder")
+    if not 0 <= args.nice <= 19:
+        raise UsageError(f"--nice {args.nice}: must be in [0, 19]")
     try:
-        os.nice(NICE)
+        os.nice(args.nice)
     except OSError:
         pass
     token = secrets.token_urlsafe(24)
@@ -34,7 +37,8 @@ def cmd_console(args) -> int:
         monitor = BusMonitor(spec, profile.name, profile.nodes or (profile.node_id,), args.bitrate)
     except BusError as exc:
         raise UsageError(f"the console listens on the bus: {exc}") from None
-    console = Console(root, monitor, Launcher(root, spec, profile), token)
+    follow = lambda p: monitor.set_profile(p.name, p.nodes or (p.node_id,))
+    console = Console(root, monitor, Launcher(root, spec, profile, on_profile=follow), token)
     try:
         server = make_server(console, args.listen, args.http_port)
     except OSError as exc:
@@ -71,4 +75,7 @@ def register(sub) -> None:
                    help="the address to listen on (default 127.0.0.1: this machine only)")
     p.add_argument("--runs", default="runs",
                    help="the runs folder it watches and starts runs in (default runs/ under the working directory)")
+    p.add_argument("--nice", type=int, default=NICE,
+                   help=f"the console's nice value (default {NICE}): the loop and the drive run SCHED_FIFO "
+                        "above it either way; higher yields more to the recorder and other programs")
     p.set_defaults(func=cmd_console)

@@ -114,8 +114,9 @@ def new_run_name(root: Path) -> str:
 class Launcher:
     """One run at a time from the console, and the state commands for whichever run is on the bus."""
 
-    def __init__(self, root: Path, spec: BusSpec, profile: Profile):
+    def __init__(self, root: Path, spec: BusSpec, profile: Profile, on_profile=None):
         self.root, self.spec, self.profile = root, spec, profile
+        self.on_profile = on_profile  # told the profile of each run this console starts (the bus monitor)
         self.proc: subprocess.Popen | None = None
         self.run_dir: Path | None = None
         self._lock = threading.Lock()
@@ -145,7 +146,24 @@ class Launcher:
                                          env=env, cwd=os.getcwd())
             log.close()
             self.run_dir, self.profile = out, req.profile_object()
+            if self.on_profile is not None:
+                self.on_profile(self.profile)
             return name
+
+    def outcome(self) -> dict | None:
+        """The run this console started last: its name, and once it ended its exit code and last line
+        (a run that could not start says why there: its folder has no signals.npy for the list)."""
+        if self.proc is None or self.run_dir is None:
+            return None
+        code = self.proc.poll()
+        out: dict = {"run": self.run_dir.name, "exit_code": code}
+        if code is not None:
+            try:
+                lines = (self.run_dir / "console-run.log").read_text(errors="replace").strip().splitlines()
+            except OSError:
+                lines = []
+            out["last_line"] = lines[-1][-300:] if lines else ""
+        return out
 
     def stop(self) -> str:
         """The controlled stop of the run this console started (SIGINT, as Ctrl-C in its terminal)."""

@@ -23,6 +23,7 @@ from hilservo.rt.pacing import PAUSE_S
 PLOT_COLUMNS = ("t_s", "e_x_m", "e_y_m", "u_x_v", "u_y_v", "yd_x_m", "yd_y_m")
 _PLOT = [INDEX[c] for c in PLOT_COLUMNS]
 FIGURES = ("errors.png", "bode.png", "soak.png")
+LIST_S = 0.25  # the runs folder listed at most this often
 STALE_S = 3.0  # a signals.npy not written for this long, without summary.json, was left by a killed run
 
 
@@ -36,16 +37,24 @@ class RunFolder:
     _pause_rows: int = 0  # rows scanned for pauses so far
     pauses: int = 0
     late_max_ms: float = 0.0
+    _summary: dict | None = None
+    _summary_stamp: int = -1
 
     @property
     def name(self) -> str:
         return self.path.name
 
     def summary(self) -> dict | None:
+        """summary.json, read again only when it changed."""
+        path = self.path / "summary.json"
         try:
-            return json.loads((self.path / "summary.json").read_text())
+            stamp = path.stat().st_mtime_ns
+            if stamp != self._summary_stamp:
+                self._summary = json.loads(path.read_text())
+                self._summary_stamp = stamp
         except (OSError, ValueError):
             return None
+        return self._summary if isinstance(self._summary, dict) else None
 
     def _signals(self) -> np.ndarray | None:
         npy = self.path / "signals.npy"
@@ -146,7 +155,17 @@ class RunsWatcher:
     root: Path
     _runs: dict[str, RunFolder] = field(default_factory=dict)
 
+    _listed: tuple[float, list[RunFolder]] = (0.0, [])
+
     def folders(self) -> list[RunFolder]:
+        """The run folders, oldest first; the folder is listed again at most every ``LIST_S``."""
+        now = time.monotonic()
+        if now - self._listed[0] < LIST_S:
+            return self._listed[1]
+        self._listed = (now, self._list())
+        return self._listed[1]
+
+    def _list(self) -> list[RunFolder]:
         try:
             paths = [p for p in self.root.iterdir() if p.is_dir() and (p / "signals.npy").exists()]
         except OSError:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from hilservo.bus.busload import worst_case_bits
@@ -34,6 +35,7 @@ class DriveView:
     last_emergency: str = ""
     heard_s: float | None = None  # monotonic time of the last frame from the drive
     axes: dict[int, str] = field(default_factory=dict)  # CiA 402: node -> state of its statusword(s)
+    nmt: dict[int, str] = field(default_factory=dict)  # CiA 402: node -> NMT state of its heartbeat
 
 
 class BusMonitor:
@@ -50,19 +52,31 @@ class BusMonitor:
         self._stop = threading.Event()
         p = default_protocol()
         self._p = p
-        self._dbc = {p.drive_state.frame_id: self._drive_state, p.emergency.frame_id: self._emergency}
-        self._cia = {}
-        for n in self.nodes:
-            self._cia[0x280 + n] = self._statuswords
-            self._cia[0x080 + n] = self._emcy
+        self._handlers: dict[int, Callable[[bytes, int], None]] = {}
+        self.set_profile(profile_name, self.nodes)
         self._bus = open_bus(spec)
         set_receive_buffer(self._bus, RECEIVE_BUFFER_BYTES)
         self._drops: tuple[float, int | None] = (0.0, None)
         self._thread = threading.Thread(target=self._run, name="console-bus", daemon=True)
         self._thread.start()
 
+    def set_profile(self, name: str, nodes: tuple[int, ...] = (1,)) -> None:
+        """Decode as the profile ``name`` speaks from now on (the console follows the run it starts)."""
+        handlers: dict[int, Callable[[bytes, int], None]]
+        if name == "cia402":
+            handlers = {}
+            for n in nodes:
+                handlers[0x280 + n] = self._statuswords
+                handlers[0x080 + n] = self._emcy
+                handlers[0x700 + n] = self._heartbeat
+        else:
+            p = self._p
+            handlers = {p.drive_state.frame_id: self._drive_state, p.emergency.frame_id: self._emergency}
+        with self._lock:
+            self.profile_name, self.nodes, self._handlers = name, tuple(nodes), handlers
+            self.view = DriveView()
+
     def _run(self) -> None:
-        handlers = self._cia if self.profile_name == "cia402" else self._dbc
         recv = self._bus.recv
         while not self._stop.is_set():
             try:
@@ -77,7 +91,7 @@ class BusMonitor:
             with self._lock:
                 self.frames += 1  # the load by when the frame was on the bus, not when this thread got to it
                 self._bits.append((msg.timestamp, worst_case_bits(msg.dlc, msg.is_extended_id)))
-                handler = handlers.get(msg.arbitration_id)
+                handler = self._handlers.get(msg.arbitration_id)
                 if handler is not None and not msg.is_extended_id:
                     try:
                         handler(bytes(msg.data), msg.arbitration_id)
@@ -85,13 +99,17 @@ class BusMonitor:
                     except (ValueError, KeyError, IndexError):
                         self.malformed += 1
 
-    def _drive_state(self, data: bytes, _id: int) -> None:
+    def _drive_state(self, data: bytes, cob_id: int) -> None:
+        if len(data) != self._p.drive_state.length:
+            raise ValueError(f"DRIVE_STATE of {len(data)} bytes")
         state, reason, misses, _rtt = self._p.drive_state.decode(data)
         self.view.state = self._p.state_name(int(state))
         self.view.fault = self._reason(int(reason)) if int(reason) else ""
         self.view.deadline_misses = int(misses)
 
-    def _emergency(self, data: bytes, _id: int) -> None:
+    def _emergency(self, data: bytes, cob_id: int) -> None:
+        if len(data) != self._p.emergency.length:
+            raise ValueError(f"EMERGENCY of {len(data)} bytes")
         reason, _state, counter = self._p.emergency.decode(data)
         self.view.emergencies += 1
         self.view.last_emergency = f"{self._reason(int(reason))} at SYNC {int(counter)}"
@@ -109,6 +127,17 @@ class BusMonitor:
         all_states = [s for v in self.view.axes.values() for s in v.split("/")]
         self.view.state = next((s for s in (o.FAULT, o.FAULT_REACTION_ACTIVE, o.QUICK_STOP_ACTIVE)
                                 if s in all_states), all_states[0] if len(set(all_states)) == 1 else "MIXED")
+
+    def _heartbeat(self, data: bytes, cob_id: int) -> None:
+        """CiA 301 heartbeat: the NMT state, shown until a statusword says more."""
+        if not data:
+            raise ValueError("empty heartbeat")
+        nmt = {0: "BOOTUP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}.get(data[0] & 0x7F)
+        if nmt is None:
+            raise ValueError(f"heartbeat state {data[0]}")
+        self.view.nmt[cob_id - 0x700] = nmt
+        if not self.view.axes:
+            self.view.state = f"NMT {nmt}"
 
     def _emcy(self, data: bytes, cob_id: int) -> None:
         if len(data) < 3:
@@ -133,7 +162,8 @@ class BusMonitor:
             heard = None if v.heard_s is None else round(now - v.heard_s, 3)
             return {"state": v.state, "fault": v.fault, "deadline_misses": v.deadline_misses,
                     "emergencies": v.emergencies, "last_emergency": v.last_emergency, "drive_heard_s_ago": heard,
-                    "axes": {str(k): s for k, s in v.axes.items()}, "frames": self.frames,
+                    "axes": {str(k): s for k, s in v.axes.items()}, "nmt": {str(k): s for k, s in v.nmt.items()},
+                    "profile": self.profile_name, "frames": self.frames,
                     "frames_per_s": round(len(self._bits) / LOAD_WINDOW_S), "malformed": self.malformed,
                     "kernel_drops": self._drops[1], "behind_s": behind, "bitrate": self.bitrate,
                     "bus_load": round(bits / (self.bitrate * LOAD_WINDOW_S), 4)}

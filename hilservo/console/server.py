@@ -87,6 +87,7 @@ class Console:
                                e_y_um=_num(r["e_y_m"] * 1e6), u_x_v=_num(r["u_x_v"]), u_y_v=_num(r["u_y_v"]))
                     factor = self.rate.update(run.name, r["t_s"], time.monotonic()) if running else None
                     out["realtime_factor"] = factor
+            out["last_start"] = self.launcher.outcome()
             bus = self.monitor.snapshot() if self.monitor is not None else {"state": "NO BUS"}
             out["state"], out["bus"] = bus["state"], bus
             out["deadline_misses"] = bus.get("deadline_misses")
@@ -245,8 +246,10 @@ class Handler(BaseHTTPRequestHandler):
     def do_POST(self) -> None:
         self._guarded(self._post)
 
-    def do_HEAD(self) -> None:
-        self._guarded(lambda: self._error(HTTPStatus.METHOD_NOT_ALLOWED, "HEAD is not served"))
+    def do_HEAD(self) -> None:  # no body may follow: the status alone
+        self.send_response(HTTPStatus.METHOD_NOT_ALLOWED)
+        self.send_header("Content-Length", "0")
+        self.end_headers()
 
     def _not_allowed(self) -> None:
         self._guarded(lambda: self._error(HTTPStatus.METHOD_NOT_ALLOWED, f"{self.command} is not served"))

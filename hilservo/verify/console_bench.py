@@ -14,7 +14,9 @@ import json
 import statistics
 import subprocess
 import sys
+import threading
 import time
+import urllib.request
 from pathlib import Path
 
 from hilservo.bus.transport import BusSpec
@@ -26,7 +28,9 @@ METRICS = (("deadline_misses", "deadline misses"), ("host_pauses", "host pauses"
            ("compute_p50_us", "compute p50 (us)"), ("compute_p99_us", "compute p99 (us)"),
            ("period_error_p99_us", "period error p99 (us)"), ("e_M_x_um", "e_M x (um)"),
            ("e_M_y_um", "e_M y (um)"), ("console_cpu", "console CPU (% of a core)"),
-           ("browser_cpu", "browser CPU (% of a core)"), ("page_events_per_s", "page updates/s"),
+           ("browser_cpu", "browser CPU (% of a core)"), ("steal", "steal (% of the machine)"),
+           ("bus_view_late_p50_s", "bus view late p50 (s)"), ("bus_view_late_max_s", "bus view late max (s)"),
+           ("page_events_per_s", "page updates/s"),
            ("page_draws_per_s", "page redraws/s"))
 
 
@@ -41,7 +45,27 @@ def demo_figures(run: Path) -> dict:
             "stable": s["stability"]["verdict"], "completed": s["completed"]}
 
 
-def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float) -> dict:
+def _poll_lag(console: ConsoleProcess, lags: list[float], done: threading.Event) -> None:
+    """How late the console hears the bus (``bus.behind_s`` of ``/api/live``), four times a second, while
+    the cycles run (the drive's state on the page is as late as this)."""
+    req = urllib.request.Request(console.base + "/api/live", headers={"Authorization": f"Bearer {console.token}"})
+    while not done.wait(0.25):
+        try:
+            with urllib.request.urlopen(req, timeout=5) as r:
+                live = json.load(r)
+        except OSError:
+            continue
+        if live.get("run_status") == "running" and live["bus"].get("frames_per_s", 0) > 1000:
+            lags.append(live["bus"].get("behind_s") or 0.0)
+
+
+def cpu_times() -> tuple[int, int]:
+    """All of the machine's CPU time and the part the hypervisor kept for others (steal), in ticks."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    return sum(fields[:8]), fields[7]
+
+
+def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float, page_hz: float = 20.0) -> dict:
     runs = root / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     console = ConsoleProcess(spec, runs, cwd=root) if condition != "without" else None
@@ -50,7 +74,7 @@ def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float
         if condition == "console+page":
             assert console is not None
             driver = chromium(1400, 1000)
-            driver.get(console.url)
+            driver.get(f"{console.url}&hz={page_hz:g}")
             time.sleep(1.0)
         argv = [sys.executable, "-m", "hilservo", "demo", "--mode", "paced", "--seconds", repr(seconds),
                 "--out", str(runs / name), *spec.cli_args()]
@@ -58,12 +82,24 @@ def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float
         browser_pid = driver.service.process.pid if driver is not None else None
         b0 = tree_cpu_s(browser_pid) if browser_pid else 0.0
         page0 = driver.execute_script("return {...consoleStats}") if driver is not None else None
+        steal0 = cpu_times()
+        lags: list[float] = []
+        done = threading.Event()
+        poller = threading.Thread(target=_poll_lag, args=(console, lags, done), daemon=True) if console else None
+        if poller is not None:
+            poller.start()
         t0 = time.monotonic()
         res = subprocess.run(argv, check=False, capture_output=True, text=True, cwd=root)
         dt = time.monotonic() - t0
+        done.set()
+        steal1 = cpu_times()
         if res.returncode not in (0, 1):
             raise RuntimeError(f"demo exited {res.returncode}: {res.stderr.strip()[-300:]}")
         out = {"condition": condition, "run": name, "wall_s": round(dt, 2), **demo_figures(runs / name)}
+        late = sorted(lags)
+        out["bus_view_late_p50_s"] = late[len(late) // 2] if late else None
+        out["bus_view_late_max_s"] = late[-1] if late else None
+        out["steal"] = round(100 * (steal1[1] - steal0[1]) / max(1, steal1[0] - steal0[0]), 2)
         out["console_cpu"] = round(100 * (console.cpu_s() - cpu0) / dt, 1) if console else None
         out["browser_cpu"] = round(100 * (tree_cpu_s(browser_pid) - b0) / dt, 1) if browser_pid else None
         if driver is not None and page0 is not None:
@@ -80,12 +116,13 @@ def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float
             console.stop()
 
 
-def bench(spec: BusSpec, root: Path, rounds: int = 5, seconds: float = 10.0, progress=print) -> dict:
+def bench(spec: BusSpec, root: Path, rounds: int = 5, seconds: float = 10.0, page_hz: float = 20.0,
+          progress=print) -> dict:
     results = []
     for i in range(rounds):
         order = CONDITIONS[i % 3:] + CONDITIONS[:i % 3]
         for condition in order:
-            r = one_run(spec, root, f"{i:02d}-{condition.replace('+', '-')}", condition, seconds)
+            r = one_run(spec, root, f"{i:02d}-{condition.replace('+', '-')}", condition, seconds, page_hz)
             results.append(r)
             progress(f"round {i + 1}/{rounds} {condition:13s} misses {r['deadline_misses']:4d}  rtt p99 "
                      f"{r['rtt_p99_us']:7.1f} us  compute p99 {r['compute_p99_us']:7.1f} us  timing "
@@ -93,7 +130,8 @@ def bench(spec: BusSpec, root: Path, rounds: int = 5, seconds: float = 10.0, pro
     medians = {c: {k: _median([r[k] for r in results if r["condition"] == c]) for k, _ in METRICS}
                for c in CONDITIONS}
     verdicts = {c: [r["timing_verdict"] for r in results if r["condition"] == c] for c in CONDITIONS}
-    return {"rounds": rounds, "seconds": seconds, "results": results, "medians": medians, "verdicts": verdicts}
+    return {"rounds": rounds, "seconds": seconds, "page_hz": page_hz, "results": results, "medians": medians,
+            "verdicts": verdicts}
 
 
 def _median(values):

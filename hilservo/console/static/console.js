@@ -2,7 +2,9 @@
 // operator's commands with the token the page got from its URL (Authorization: Bearer).
 "use strict";
 
-const TOKEN = new URLSearchParams(location.search).get("token") || "";
+const QUERY = new URLSearchParams(location.search);
+const TOKEN = QUERY.get("token") || "";
+const HZ = Number(QUERY.get("hz")) || 20; // values a second from the stream (the plots redraw at most 10)
 const WINDOW_S = 10;
 const $ = (id) => document.getElementById(id);
 const fmt = (v, digits) => (v === null || v === undefined ? "-" : Number(v).toFixed(digits));
@@ -90,25 +92,27 @@ function append(points) {
   if (cut) for (const k in series) series[k].splice(0, cut);
 }
 
-// The stream only appends; drawing waits for the next animation frame, once however many events came.
+// The stream only appends; the plots are drawn at most every DRAW_MS, once however many events came: the browser shares the machine with the loop (docs/console.md has what it costs).
+const DRAW_MS = 100;
 const stats = { events: 0, draws: 0, draw_ms: 0, handle_ms: 0 };
 window.consoleStats = stats;
-let dirty = false;
+let dirty = false, lastDraw = 0;
 function redraw() {
   if (dirty) return;
   dirty = true;
-  requestAnimationFrame(() => {
+  setTimeout(() => {
     const t0 = performance.now();
     plotE.setData([series.t, series.ex, series.ey]);
     plotU.setData([series.t, series.ux, series.uy]);
     drawXY();
     stats.draws++; stats.draw_ms += performance.now() - t0;
+    lastDraw = t0;
     dirty = false;
-  });
+  }, Math.max(0, lastDraw + DRAW_MS - performance.now()));
 }
 
 // -- live values ---------------------------------------------------------------------------------------
-let updates = 0, lastRuns = "";
+let updates = 0, lastRuns = "", shownFailure = "";
 setInterval(() => { $("v-ups").textContent = String(updates); updates = 0; }, 1000);
 
 function show(live) {
@@ -139,12 +143,17 @@ function show(live) {
   $("v-fps").textContent = live.bus && live.bus.frames_per_s !== undefined ? String(live.bus.frames_per_s) : "-";
   $("stop").disabled = !(live.started_here && live.run_status === "running");
   $("start").disabled = live.run_status === "running";
+  const started = live.last_start;
+  if (started && started.exit_code === 2 && started.run !== shownFailure) {
+    shownFailure = started.run;
+    say(`${started.run} did not start: ${started.last_line}`, false);
+  }
   const key = live.run + live.run_status;
   if (key !== lastRuns) { lastRuns = key; loadRuns(); }
 }
 
 function connect() {
-  const es = new EventSource("/api/stream?token=" + encodeURIComponent(TOKEN));
+  const es = new EventSource(`/api/stream?hz=${HZ}&token=${encodeURIComponent(TOKEN)}`);
   es.onmessage = (ev) => {
     const t0 = performance.now();
     const live = JSON.parse(ev.data);
