@@ -111,3 +111,16 @@ def test_the_shared_layer_is_what_the_docs_name():
     page = (ROOT / "docs" / "architecture.md").read_text()
     for name in SHARED:
         assert f"`{name}`" in page, f"docs/architecture.md does not name {name}"
+
+
+def test_the_console_is_not_in_the_cycle():
+    """The console reads the run's file and hears the bus: it loads no law, no cycle loop, no run, and no
+    link until a person e-stops or resets (``Profile.state_command``, as ``hilservo estop`` does)."""
+    forbidden = ("hilservo.controllers", "hilservo.loop.cycle", "hilservo.loop.link", "hilservo.loop.dbc_link",
+                 "hilservo.cia402.link", "hilservo.rig", "hilservo.ident")
+    for path in files("hilservo/console"):
+        for name in imports(path):
+            assert not any(name == f or name.startswith(f + ".") for f in forbidden), \
+                f"{path.relative_to(ROOT)} imports {name}"
+    loaded = _loaded("hilservo.console.server", "hilservo.cli.console")
+    assert [m for m in loaded if any(m == f or m.startswith(f + ".") for f in forbidden)] == []

@@ -251,14 +251,14 @@ def test_gains_outside_the_tuning_limits_are_refused(server):
         status, data, _ = request(srv, "POST", "/api/runs", body=body)
         assert status == 400 and words in json.loads(data)["error"], (body, data)
     assert launcher.sent == []
-    status, data, _ = request(srv, "POST", "/api/runs", body={"controller": "arc", "params": {"k_per_j": 700}})
+    status, data, _ = request(srv, "POST", "/api/runs", body={"controller": "arc", "params": {"k_per_j": 450}})
     assert status == 201 and launcher.sent == ["start demo"]
     req = RunRequest.parse({"kind": "experiment", "set": 2, "controller": "dob", "params": {"tau_s": 0.004},
                             "mode": "paced"})
     argv = req.argv(launcher.spec, Path("runs/x"))
     assert argv[3:6] == ["experiment", "--set", "2"] and "tau_s=0.004" in argv
-    with pytest.raises(TuningError, match=r"\[25, 400\]"):
-        tuning.checked_params("pd", {"wn": 401})
+    with pytest.raises(TuningError, match=r"\[25, 350\]"):
+        tuning.checked_params("pd", {"wn": 351})
     assert tuning.table()["arc"]["k_per_j"]["paper"] == 350.0
 
 
@@ -309,15 +309,15 @@ def _screenshot(driver, name, element=None):
 @pytest.mark.slow
 def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_path):
     """A paced demo started from the page: its plot and values change while it runs; E-STOP faults the
-    drive (truth.csv ends in FAULT); a second run, the two compared; e-stop and reset of a drive started
-    by hand; no token, no page."""
+    drive (truth.csv ends in FAULT); a second run, ARC, its K changed from the page while it runs; the two
+    compared; e-stop and reset of a drive started by hand; no token, no page."""
     _need_browser()
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import Select
 
     runs = tmp_path / "runs"
     console = ConsoleProcess(local_bus, runs, cwd=tmp_path)
-    driver = chromium(1400, 900)
+    driver = chromium(1400, 1000)
     try:
         status = http.client.HTTPConnection("127.0.0.1", console.port, timeout=10)
         status.request("GET", "/")
@@ -345,7 +345,7 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
         # live, not a snapshot: events kept coming (the rate itself, 10 a second or more, is the benchmark's)
         assert (second[4] - first[4]) / (second[5] - first[5]) > 3
         run_name = text("run-name")
-        _screenshot(driver, "console-live.png")
+        assert not driver.find_element(By.ID, "tune-form").is_displayed()  # PD: no gain changes mid-run
         driver.find_element(By.ID, "estop").click()
         _wait("the drive to fault", lambda: text("state") == "FAULT", 30)
         _wait("the run to end", lambda: text("run-status") == "finished", 60)
@@ -361,11 +361,26 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
         Select(driver.find_element(By.ID, "f-controller")).select_by_value("arc")
         field = driver.find_element(By.ID, "f-seconds")
         field.clear()
-        field.send_keys("3")
+        field.send_keys("8")
         _wait("start to be enabled again", lambda: driver.find_element(By.ID, "start").is_enabled(), 30)
         driver.find_element(By.ID, "start").click()
         _wait("the second run", lambda: text("run-name") != run_name, 60)
+        # ARC's K changed while it runs, from the page: applied at a cycle, kept in the run's record
+        _wait("the live tuning form", lambda: driver.find_element(By.ID, "tune-form").is_displayed(), 60)
+        k_field = driver.find_element(By.ID, "t-k")
+        k_field.clear()
+        k_field.send_keys("450")
+        driver.find_element(By.ID, "tune").click()
+        applied = _wait("the change", lambda: re.search(r"gains applied at cycle (\d+)", text("message")), 30)
+        second = text("run-name")
+        time.sleep(1.0)
+        driver.execute_script("window.scrollTo(0, 0)")
+        _screenshot(driver, "console-live.png")
         _wait("it to finish", lambda: text("run-status") == "finished", 120)
+        events = json.loads((runs / second / "summary.json").read_text())["tuning_events"]
+        assert [(e["cycle"], e["k_per_j"], e["status"]) for e in events] == [(int(applied.group(1)), 450.0,
+                                                                              "applied")]
+        assert "tune" in [e["event"] for e in json.loads((runs / second / "console.json").read_text())["events"]]
         _wait("both in the list", lambda: len(driver.find_elements(By.CSS_SELECTOR, "#runs tbody tr")) >= 2, 30)
         boxes = driver.find_elements(By.CSS_SELECTOR, "#runs tbody input[type=checkbox]")
         _wait("the checkboxes", lambda: all(b.is_enabled() for b in boxes[:2]), 30)

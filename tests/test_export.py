@@ -32,7 +32,7 @@ def logged_run(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_blf_asc_and_mf4_hold_every_frame_of_bus_log(logged_run):
+def test_blf_asc_and_mf4_hold_every_frame_of_bus_log_and_mf4_its_signals(logged_run):
     d, stdout = logged_run
     reference = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(d / "run" / "bus.log"))]
     assert len(reference) > 3 * 3744  # SYNC, ENCODER, DAC_COMMAND a cycle, and the heartbeats
@@ -40,6 +40,12 @@ def test_blf_asc_and_mf4_hold_every_frame_of_bus_log(logged_run):
         frames = [(m.arbitration_id, bytes(m.data)) for m in reader(str(d / name))]
         assert frames == reference, name
         assert f"{d / name}: {len(reference)} frames" in stdout
+    from asammdf import MDF
+
+    with MDF(str(d / "run.mf4")) as mdf:  # beside the raw frames, the same frames decoded by the DBC
+        volts, counts = mdf.get("DAC_COMMAND.x_voltage"), mdf.get("ENCODER.y_position")
+        assert volts.unit == "V" and counts.unit == "count" and len(volts.samples) >= 3744
+        assert abs(volts.samples).max() > 1.0
 
 
 @pytest.mark.slow

@@ -1,20 +1,22 @@
-"""The soak's two-minute version (the hour is ``tools/soak``; its figures are in docs/faults.md):
-``hilservo run --seconds 120`` paced against a separately started firmware-sim, with the recorder."""
+"""The soak's short version (the hour is ``tools/soak``; its figures are in docs/faults.md):
+``hilservo run --seconds 75`` paced against a separately started firmware-sim, with the recorder: 50
+circles, so that the first ten and the last ten are apart by thirty."""
 
 import pytest
 
 from hilservo.verify.soak import soak
 
 MIB = 1024  # KiB
+SECONDS = 75.0
 
 
 @pytest.mark.slow
-def test_two_minutes_of_circles_leave_memory_descriptors_frames_and_files_whole(local_bus, tmp_path):
-    r = soak(local_bus, tmp_path, 120.0, sample_s=2.0)
+def test_fifty_circles_leave_memory_descriptors_frames_and_files_whole(local_bus, tmp_path):
+    r = soak(local_bus, tmp_path, SECONDS, sample_s=2.0)
     assert r["completed"] and r["controller_exit_code"] == 0 and r["drive_exit_code"] == 0, r["stop_reason"]
     assert not r["tracebacks"]
     n = r["cycles"]
-    assert n == r["circles"] * 3744 and n * 0.0004 >= 120.0  # whole circles of the paper's 3744 cycles
+    assert n == r["circles"] * 3744 and n * 0.0004 >= SECONDS  # whole circles of the paper's 3744 cycles
     # every frame is in bus.log: a SYNC and its ENCODER a cycle (a late one too), a DAC_COMMAND per command;
     # a recorder starved past its receive buffer (a loaded CI host) says how many the kernel dropped
     f, log = r["frames"], r["bus_log"]
@@ -25,7 +27,7 @@ def test_two_minutes_of_circles_leave_memory_descriptors_frames_and_files_whole(
         assert missing == [0, 0, 0], (f, r["commands_sent"])
     else:
         assert min(missing) >= 0 and 0 < sum(missing) <= log["kernel_drops"], (f, log, r["commands_sent"])
-    assert f["drive_state"] >= 110 * 10  # heartbeats every 100 ms
+    assert f["drive_state"] >= (SECONDS - 10) * 10  # heartbeats every 100 ms
     # the files are whole: a row a cycle on both sides, numbered without a gap
     assert r["signals_rows"] == n
     assert r["truth"] == {"rows": n, "broken_rows": 0, "numbering_gaps": 0} and r["drive"]["cycles"] == n

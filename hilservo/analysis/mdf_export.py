@@ -61,6 +61,33 @@ def run_dbc(summary: dict, tmp: Path) -> Path:
     return path
 
 
+def decoded_frames(raw: Path, summary: dict, tmp: Path):
+    """The frames of ``raw`` (python-can's MF4 bus logging) decoded by the run's DBC: one channel group per
+    message, its signals named and in the DBC's units (asammdf's own decoder); and the DBC's path."""
+    from asammdf import MDF
+
+    dbc = run_dbc(summary, tmp)
+    with MDF(raw) as bus:
+        return bus.extract_bus_logging({"CAN": [(str(dbc), 0)]}), dbc
+
+
+def add_decoded(log: Path, summary: dict) -> int:
+    """``--log FILE.mf4``: python-can's bus logging in ``log``, with the same frames decoded by the DBC
+    added as channel groups of their own, so that asammdf shows the signals with names and units while the
+    raw frames stay for tools that read bus logging. The number of decoded groups."""
+    import can  # noqa: F401  (first: see export_mf4)
+    from asammdf import MDF
+
+    with tempfile.TemporaryDirectory() as tmpdir:
+        decoded, _ = decoded_frames(log, summary, Path(tmpdir))
+        if not decoded.groups:
+            return 0
+        with MDF(log) as raw:
+            both = MDF.stack([raw, decoded])
+        both.save(log, overwrite=True)
+        return len(decoded.groups)
+
+
 def export_mf4(run: Path, out: Path) -> dict:
     """Write ``out``; return what went in (channel counts, frames, the DBC)."""
     import can  # first: asammdf imports python-can, whose MF4 writer finds asammdf only if can loads first
@@ -95,7 +122,6 @@ def export_mf4(run: Path, out: Path) -> dict:
     if (run / "bus.log").exists():
         with tempfile.TemporaryDirectory() as tmpdir:
             tmp = Path(tmpdir)
-            dbc = run_dbc(summary, tmp)
             raw = tmp / "frames.mf4"
             writer = can.Logger(str(raw))
             for msg in can.LogReader(str(run / "bus.log")):
@@ -104,8 +130,7 @@ def export_mf4(run: Path, out: Path) -> dict:
                 frames += 1
             writer.stop()
             if frames:
-                with MDF(raw) as bus:
-                    decoded = bus.extract_bus_logging({"CAN": [(str(dbc), 0)]})
+                decoded, dbc = decoded_frames(raw, summary, tmp)
                 decoded_groups = len(decoded.groups)
                 mdf = MDF.stack([mdf, decoded])
     mdf.save(out, overwrite=True)
@@ -114,13 +139,10 @@ def export_mf4(run: Path, out: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from hilservo.bus.logfiles import child_main
+
     run, out = sys.argv[1:] if argv is None else argv
-    try:
-        print(json.dumps(export_mf4(Path(run), Path(out))))
-    except (ExportError, OSError, ValueError) as exc:
-        print(f"hilservo export: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return child_main("hilservo export", lambda: export_mf4(Path(run), Path(out)))
 
 
 if __name__ == "__main__":

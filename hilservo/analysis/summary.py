@@ -183,6 +183,7 @@ def build(pacing: Pacing | None, controller: dict, transport: dict, data: np.nda
         "axes": axes,
         "timing": timing,
         "counters": result.link_counters,
+        "tuning_events": getattr(result, "tuning", []),
         "drive": drive_report if drive_report is not None else result.drive,
         "realtime": realtime_report or {},
     }

@@ -7,7 +7,9 @@ installed. The rig starts many processes that never write MF4, so ``hilservo``'s
 asammdf from them; what needs it runs in a process of its own started with ``HILSERVO_MF4=1``
 (``in_mf4_process``).
 
-``python -m hilservo.bus.logfiles LOG FILE...`` converts in this process and prints ``{FILE: frames}``.
+``python -m hilservo.bus.logfiles LOG FILE...`` converts in this process and prints ``{FILE: frames}``;
+where LOG is a run's bus.log, an MF4 file also gets the frames decoded by the run's DBC
+(``hilservo.analysis.mdf_export.add_decoded``).
 """
 
 from __future__ import annotations
@@ -69,17 +71,37 @@ def in_mf4_process(module: str, args: list[str]) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+def child_main(prog: str, work) -> int:
+    """The end of an ``in_mf4_process`` child: ``work()``'s result as one JSON line, or why not as one line
+    on stderr and exit code 1."""
+    try:
+        print(json.dumps(work()))
+    except (LogFileError, OSError, ValueError, ImportError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def convert_run_log(log: Path, paths: tuple[Path, ...]) -> dict[str, int]:
+    """``convert``; where ``log`` is a run's bus.log, MF4 files get the frames decoded by its DBC too."""
+    frames = convert(log, paths)
+    summary = log.parent / "summary.json"
+    if summary.exists():
+        from hilservo.analysis.mdf_export import add_decoded
+
+        for path in paths:
+            if path.suffix.lower() == ".mf4":
+                add_decoded(path, json.loads(summary.read_text()))
+    return frames
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) < 2:
         print("usage: python -m hilservo.bus.logfiles LOG FILE...", file=sys.stderr)
         return 2
-    try:
-        print(json.dumps(convert(Path(argv[0]), tuple(Path(a) for a in argv[1:]))))
-    except (OSError, ValueError, ImportError) as exc:
-        print(f"hilservo.bus.logfiles: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return child_main("hilservo.bus.logfiles",
+                      lambda: convert_run_log(Path(argv[0]), tuple(Path(a) for a in argv[1:])))
 
 
 if __name__ == "__main__":

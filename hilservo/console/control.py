@@ -190,6 +190,10 @@ class Launcher:
         return {"command": which, "confirmed": confirmed, "ms": ms,
                 "run": current_run.name if current_run is not None else None}
 
+    def note(self, run: Path, kind: str, text: str) -> None:
+        """An event of the run in ``run`` into its console.json (a live gain change, say)."""
+        self._event(kind, text, run)
+
     def _event(self, kind: str, text: str, run: Path | None = None) -> None:
         run = run or self.run_dir
         if run is None:

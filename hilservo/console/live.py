@@ -39,6 +39,8 @@ class RunFolder:
     late_max_ms: float = 0.0
     _summary: dict | None = None
     _summary_stamp: int = -1
+    _seen_rows: int | None = None  # rows at the last look that saw them change
+    _grew_at: float = 0.0  # monotonic time of that look
 
     @property
     def name(self) -> str:
@@ -114,12 +116,21 @@ class RunFolder:
         return [f for f in FIGURES if (self.path / f).is_file()]
 
     def running(self) -> bool:
+        """No summary yet, and rows were written in the last ``STALE_S``: seen growing, or (the first look)
+        a log made that recently. The file's time alone does not say: the controller writes through a
+        mapping whose pages are all dirty from the start, so the kernel updates it only at write-back."""
         if (self.path / "summary.json").exists():
             return False
-        try:
-            return time.time() - (self.path / "signals.npy").stat().st_mtime < STALE_S
-        except OSError:
-            return False
+        now, rows = time.monotonic(), self.rows()
+        if self._seen_rows is None:
+            try:
+                age = time.time() - (self.path / "signals.npy").stat().st_mtime
+            except OSError:
+                return False
+            self._seen_rows, self._grew_at = rows, now - age
+        elif rows != self._seen_rows:
+            self._seen_rows, self._grew_at = rows, now
+        return now - self._grew_at < STALE_S
 
 
 def run_entry(run: RunFolder) -> dict:

@@ -33,7 +33,8 @@ from hilservo import PERIOD_S
 from hilservo.console.control import Busy, Launcher, RunRequest
 from hilservo.console.live import DEFAULT_EVERY, RateMeter, RunFolder, RunsWatcher, headline, run_entry
 from hilservo.console.monitor import BusMonitor
-from hilservo.console.tuning import TuningError, table
+from hilservo.console.tuning import TuningError, checked_params, table
+from hilservo.loop import live_tuning
 
 STATIC = Path(str(resources.files("hilservo.console").joinpath("static")))
 STREAM_HZ = 20.0
@@ -67,6 +68,9 @@ class Console:
                 return run
         return self.watcher.current()
 
+    def is_running(self, run: RunFolder) -> bool:
+        return run.running() or (self.launcher.active() and self.launcher.run_dir == run.path)
+
     def live(self) -> dict:
         with self._lock:
             run = self.current()
@@ -77,10 +81,11 @@ class Console:
             if run is not None:
                 rows = run.rows()
                 run.count_pauses(rows)
-                running = run.running() or (self.launcher.active() and self.launcher.run_dir == run.path)
+                running = self.is_running(run)
                 out.update(run=run.name, run_status="running" if running else "finished", rows=rows,
                            late_syncs=run.pauses, late_max_ms=round(run.late_max_ms, 3),
                            started_here=self.launcher.run_dir == run.path)
+                out["live_tuning"] = live_tuning.in_effect(run.path) if running else None
                 if rows:
                     r = run.row(rows - 1)
                     out.update(cycle=int(r["cycle"]), t_s=r["t_s"], e_x_um=_num(r["e_x_m"] * 1e6),
@@ -96,6 +101,30 @@ class Console:
                 for key in ("host_pauses", "deadline_misses", "realtime_factor"):
                     out[key] = timing.get(key, out[key])
             return _finite(out)
+
+    def tune(self, body: object) -> dict:
+        """ARC's K / J and Gamma / J in the run in progress, from the next cycle (``hilservo.loop.live_tuning``)."""
+        if not isinstance(body, dict) or set(body) - {"k_per_j", "gamma_per_j"} or not body:
+            raise HttpError(HTTPStatus.BAD_REQUEST, "tune takes k_per_j and/or gamma_per_j")
+        run = self.current()
+        if run is None or not self.is_running(run):
+            raise HttpError(HTTPStatus.CONFLICT, "no run in progress")
+        now = live_tuning.in_effect(run.path)
+        if now is None:
+            raise HttpError(HTTPStatus.CONFLICT, f"run {run.name} takes no live changes (only ARC's K and Gamma can "
+                                                 "change during a run)")
+        values = {"k_per_j": now["k_per_j"], "gamma_per_j": now["gamma_per_j"]}
+        try:
+            values.update(checked_params("arc", body))
+        except TuningError as exc:
+            raise HttpError(HTTPStatus.BAD_REQUEST, str(exc)) from None
+        try:
+            answer = live_tuning.request(run.path, values["k_per_j"], values["gamma_per_j"])
+        except live_tuning.TuningUnavailable as exc:
+            raise HttpError(HTTPStatus.CONFLICT, str(exc)) from None
+        self.launcher.note(run.path, "tune", f"K/J {values['k_per_j']:g}, Gamma/J {values['gamma_per_j']:g}: "
+                                             f"{answer['status']} at cycle {answer['cycle']}")
+        return {"run": run.name, **answer}
 
     def runs(self) -> list[dict]:
         return [run_entry(r) for r in reversed(self.watcher.folders())]
@@ -294,6 +323,8 @@ class Handler(BaseHTTPRequestHandler):
             return self._json(c.launcher.state_command("estop", _path_of(c.current())))
         if path == "/api/reset":
             return self._json(c.launcher.state_command("reset", _path_of(c.current())))
+        if path == "/api/tune":
+            return self._json(c.tune(body))
         if path == "/api/stop":
             try:
                 return self._json({"stopping": c.launcher.stop()})

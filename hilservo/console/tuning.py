@@ -1,14 +1,17 @@
 """The gains a person may set from the console, each with the paper's value and the bounds it must stay in.
 
-The lower bound is where ``hilservo tune`` starts its search (a cautious loop); the upper one twice the
-paper's bandwidth or four times its gain (Section V-C: beyond it measurement noise and the neglected
-dynamics show first). A value outside is refused with the bound it broke; a parameter not listed here is
-refused too: the console does not pass through what it cannot bound.
+The bounds were measured (direct runs on the paper's machine, docs/console.md): the aggressive end is the
+last value at which the chatter index c_u stays at or below 0.35 on both axes (about 1.5 times ARC's at
+the paper's gains) and the command's RMS within 10 % of the paper's setting; the gentle end is where
+``hilservo tune`` starts its search (a slow loop, not a dangerous one). A value outside, or a parameter not
+listed here, is refused with the bound it broke: the console does not pass through what it cannot bound.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+
+from hilservo.loop.live_tuning import LIMITS as LIVE_LIMITS
 
 
 @dataclass(frozen=True)
@@ -20,13 +23,14 @@ class Limit:
     text: str
 
 
-WN = Limit(25.0, 400.0, 200.0, "rad/s", "closed-loop bandwidth of the PD part, omega_n")
+WN = Limit(25.0, 350.0, 200.0, "rad/s", "closed-loop bandwidth of the PD part, omega_n")
+_K, _GAMMA = LIVE_LIMITS["k_per_j"], LIVE_LIMITS["gamma_per_j"]  # the same bounds as during a run
 LAWS: dict[str, dict[str, Limit]] = {
     "pd": {"wn": WN},
-    "dob": {"wn": WN, "tau_s": Limit(0.001, 0.05, 0.006, "s", "DOB Q-filter time constant tau (Fig. 2)")},
+    "dob": {"wn": WN, "tau_s": Limit(0.003, 0.05, 0.006, "s", "DOB Q-filter time constant tau (Fig. 2)")},
     "arc": {"wn": WN,
-            "k_per_j": Limit(25.0, 1400.0, 350.0, "1/s", "robust feedback gain K over J_id (eq. 13)"),
-            "gamma_per_j": Limit(0.0, 20000.0, 5000.0, "", "adaptation rate Gamma over J_id (eq. 12)")},
+            "k_per_j": Limit(*_K, 350.0, "1/s", "robust feedback gain K over J_id (eq. 11); also during a run"),
+            "gamma_per_j": Limit(*_GAMMA, 5000.0, "", "adaptation rate Gamma over J_id (eq. 14); also during a run")},
     "csp": {},
 }
 SETS = range(1, 9)  # the paper's experiment sets

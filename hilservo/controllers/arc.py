@@ -60,6 +60,7 @@ class ArcAxis(PdZpetcAxis):
                  gain_reference_j: float | None = None):
         """``gain_reference_j``: the J the paper's K = 350 J_id and Gamma = 5000 J_id refer to (default Jn)."""
         jref = nominal.jn if gain_reference_j is None else gain_reference_j
+        self.gain_reference_j = jref  # K / J and Gamma / J are per this J (a live change gives those)
         self.k = PAPER_K_PER_J * jref if k is None else k
         self.gamma = PAPER_GAMMA_PER_J * jref if gamma is None else gamma
         self.d_lo, self.d_hi = d_bounds

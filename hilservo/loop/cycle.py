@@ -17,6 +17,7 @@ from typing import Any
 from hilservo.bus.codes import CMD_FOLLOWING_ERROR
 from hilservo.controllers.base import XYController
 from hilservo.loop.link import DriveFault, ForeignFrames, Link, LinkError
+from hilservo.loop.live_tuning import LiveTuning
 from hilservo.loop.signal_log import SignalLog
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rt.clock import CycleClock, LockstepClock
@@ -38,6 +39,7 @@ class RunResult:
     drive: dict = field(default_factory=dict)
     pauses: dict = field(default_factory=dict)  # PauseMeter.report(): host_pauses, host_pause_max_ms, ..._total_ms
     realtime_factor: float | None = None  # plant seconds per wall second over the cycling
+    tuning: list = field(default_factory=list)  # live gain changes (LiveTuning.events), each with its cycle
 
 
 class CtrlC:
@@ -66,7 +68,7 @@ class CtrlC:
 def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: SignalLog,
                clock: CycleClock | None = None, start_delay_s: float = 0.005,
                drive_timeout_s: float = DRIVE_TIMEOUT_S, following_error_m: float = FOLLOWING_ERROR_M,
-               ctrl_c: bool = True, start_timeout_s: float = 10.0) -> RunResult:
+               ctrl_c: bool = True, start_timeout_s: float = 10.0, tuner: LiveTuning | None = None) -> RunResult:
     """Run every cycle of ``traj`` on ``clock`` (default: lockstep); stop early, cleanly, on a drive fault,
     a silent drive, a following error, a failing law or Ctrl-C.
 
@@ -77,7 +79,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
     inf, sends nothing; the reason names the law and the cycle, and the link's stop disables the drive.
     Slots the clock skips (strict real time after a pause) are logged without a measurement and counted as
     ``overruns``. Ctrl-C is a controlled stop (``XYController.plan_stop``: to rest in ``STOP_S``, held for
-    ``STOP_SETTLE_CYCLES``); a second Ctrl-C stops at once.
+    ``STOP_SETTLE_CYCLES``); a second Ctrl-C stops at once. ``tuner``: ARC's K and Gamma changed between
+    two cycles when asked (``hilservo.loop.live_tuning``), each change kept with its cycle.
     """
     n = traj.cycles
     period = traj.period_s
@@ -106,6 +109,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
         clock.start(start_delay_s)
         try:
             while k < n:
+                if tuner is not None and tuner.seq[0] != tuner.seen:  # a cycle boundary: the laws are idle
+                    tuner.apply(k)
                 if interrupt.count:  # Ctrl-C: bring the table to rest, then end the run
                     if stop_end is None:
                         stop_end, t_stop = controller.plan_stop(k, (yd_x, yd_y), STOP_S, STOP_SETTLE_CYCLES), k * period
@@ -182,4 +187,5 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
     counters["overruns"] = overruns
     completed = not reason and log.rows_written == n
     return RunResult(log.rows_written, completed, reason, link_counters=counters, drive=link.drive_report(),
-                     pauses=clock.report(), realtime_factor=realtime_factor(log.rows_written * period, wall_s))
+                     pauses=clock.report(), realtime_factor=realtime_factor(log.rows_written * period, wall_s),
+                     tuning=list(tuner.events) if tuner is not None else [])

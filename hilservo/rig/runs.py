@@ -30,6 +30,7 @@ from hilservo.loop.cycle import (
 )
 from hilservo.loop.dbc_link import DbcLink
 from hilservo.loop.direct_link import DirectLink
+from hilservo.loop.live_tuning import LiveTuning
 from hilservo.loop.signal_log import SignalLog
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, load_experiment, paper_circle
@@ -172,16 +173,20 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
                             ctl.commands)
         link.foreign_policy = ForeignPolicy.shared(shared_bus)
         clock = cycle_clock(pacing, traj.period_s)
+        tuner = LiveTuning.for_laws(out, ctl.laws, traj.period_s)  # before real time: it maps a file
         with scheduling.IdlePoller(wall and idle_poll, None if cpu is None else [cpu]) as poller:
             if wall:
                 rt_report = scheduling.enter(scheduling.CONTROLLER_PRIORITY, cpu)
                 rt_report["idle_poller"] = bool(poller.procs)
             try:
                 result = run_cycles(ctl, traj, link, log, clock, drive_timeout_s=drive_timeout_s,
-                                    following_error_m=following_error_m, start_timeout_s=start_timeout_s)
+                                    following_error_m=following_error_m, start_timeout_s=start_timeout_s,
+                                    tuner=tuner)
             finally:
                 if wall:
                     scheduling.leave()
+                if tuner is not None:
+                    tuner.close()
     finally:
         bus.shutdown()
     drive = drive_stopper() if drive_stopper is not None else None

@@ -143,6 +143,7 @@ function show(live) {
   $("v-fps").textContent = live.bus && live.bus.frames_per_s !== undefined ? String(live.bus.frames_per_s) : "-";
   $("stop").disabled = !(live.started_here && live.run_status === "running");
   $("start").disabled = live.run_status === "running";
+  showTuning(live.live_tuning);
   const started = live.last_start;
   if (started && started.exit_code === 2 && started.run !== shownFailure) {
     shownFailure = started.run;
@@ -177,6 +178,28 @@ $("reset").addEventListener("click", () => {
 $("stop").addEventListener("click", () => {
   api("POST", "/api/stop").then((r) => say(`stopping ${r.stopping} (controlled stop)`, true))
     .catch((e) => say(e.message, false));
+});
+
+function showTuning(t) {
+  const form = $("tune-form");
+  form.hidden = !t;
+  if (!t) return;
+  for (const [id, key] of [["t-k", "k_per_j"], ["t-g", "gamma_per_j"]]) {
+    const input = $(id);
+    if (input.dataset.shown !== String(t[key])) { input.value = t[key]; input.dataset.shown = String(t[key]); }
+    const [lo, hi] = t.limits[key];
+    Object.assign(input, { min: lo, max: hi });
+    $(id + "-lim").textContent = `[${lo}, ${hi}]`;
+  }
+  $("t-now").textContent = `in effect: K/J ${t.k_per_j}, Γ/J ${t.gamma_per_j}` +
+    (t.last_cycle !== null ? ` (changed at cycle ${t.last_cycle})` : "");
+}
+$("tune-form").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  const body = { k_per_j: Number($("t-k").value), gamma_per_j: Number($("t-g").value) };
+  api("POST", "/api/tune", body).then((r) => {
+    say(`gains ${r.status} at cycle ${r.cycle}: K/J ${r.k_per_j}, Γ/J ${r.gamma_per_j}`, r.status === "applied");
+  }).catch((e) => say("tune: " + e.message, false));
 });
 
 let laws = {};
@@ -239,7 +262,8 @@ function loadRuns() {
       check.addEventListener("click", (ev) => { ev.stopPropagation(); compareButton(); });
       const cells = [r.name, r.controller || "", r.mode || "",
                      r.e_M_um ? r.e_M_um.map((v) => fmt(v, 2)).join(" / ") : "",
-                     r.deadline_misses ?? "", r.status === "finished" ? (r.stable || "") : r.status];
+                     r.deadline_misses ?? "",
+                     r.status !== "finished" ? r.status : r.completed === false ? "stopped" : (r.stable || "")];
       const first = document.createElement("td"); first.append(check); tr.append(first);
       for (const c of cells) { const td = document.createElement("td"); td.textContent = String(c); tr.append(td); }
       tr.addEventListener("click", () => showRun(r.name));

@@ -1,0 +1,161 @@
+"""ARC's gains changed while a run goes on, at a cycle boundary, bounded, and written into the run's record.
+
+Only K (eq. 11's robust feedback, -K p) and Gamma (eq. 14's adaptation rate) can change safely mid-run: they
+enter the law alone and are read afresh every step. The feedforward (ZPETC, designed from omega_n before
+the run) and the DOB's filter are left as they are; their gains change between runs.
+
+The request box is ``tuning.bin`` in the run's folder: 64 bytes that the controller maps and reads once
+per cycle (one machine word; no system call, nothing allocated), and that a tuner (``hilservo console``)
+writes (``Box``, ``request``)::
+
+    int64   [0] request number (0-255, the tuner's)     [3] the last request taken   [4] at cycle
+            [5] its status (1 applied, 2 refused)
+    float64 [1] K / J requested  [2] Gamma / J requested  [6] K / J in effect  [7] Gamma / J in effect
+
+The tuner writes the values, then the number; the controller, seeing a new number at the top of a cycle,
+checks the values against ``LIMITS`` (again: the box is a file), applies them to both axes or refuses them,
+keeps the event, and answers with [3]-[5].
+"""
+
+from __future__ import annotations
+
+import math
+import mmap
+import os
+import struct
+import time
+from pathlib import Path
+
+FILE = "tuning.bin"
+SIZE = 64
+APPLIED, REFUSED = 1, 2
+# K / J_id and Gamma / J_id (the paper's 350 and 5000, Section V-C): bounds a change must stay in. Above
+# 500 the loop chatters (direct, paper_xy: c_u 0.33 at 500, 0.49 at 550, 0.66 at 600; docs/console.md)
+LIMITS = {"k_per_j": (25.0, 500.0), "gamma_per_j": (0.0, 20000.0)}
+
+
+class LiveTuning:
+    """The controller's side of the box: ``seq[0] != seen`` at the top of a cycle means ``apply(k)``."""
+
+    def __init__(self, path: Path, laws, period_s: float):
+        self.path, self.laws, self.period = path, list(laws), period_s
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            os.ftruncate(fd, SIZE)
+            self._map = mmap.mmap(fd, SIZE)
+        finally:
+            os.close(fd)
+        self.seq = memoryview(self._map).cast("q")
+        self.values = memoryview(self._map).cast("d")
+        jref = self.laws[0].gain_reference_j
+        self.values[1] = self.values[6] = self.laws[0].k / jref
+        self.values[2] = self.values[7] = self.laws[0].gamma / jref
+        self.seen = 0
+        self.events: list[dict] = []
+
+    @staticmethod
+    def for_laws(folder: Path, laws, period_s: float) -> LiveTuning | None:
+        """A box for these laws if every one of them has ARC's K and Gamma, else None."""
+        if not all(hasattr(law, "gain_reference_j") and hasattr(law, "k") and hasattr(law, "gamma")
+                   for law in laws):
+            return None
+        try:
+            return LiveTuning(folder / FILE, laws, period_s)
+        except OSError:  # a filesystem that cannot map files shared (9p): the run goes on, untunable
+            return None
+
+    def apply(self, k: int) -> None:
+        seq = self.seq[0]
+        self.seen = seq
+        k_per_j, gamma_per_j = self.values[1], self.values[2]
+        why = refusal(k_per_j, gamma_per_j)
+        if why is None:
+            for law in self.laws:
+                law.k = k_per_j * law.gain_reference_j
+                law.gamma = gamma_per_j * law.gain_reference_j
+            self.values[6], self.values[7] = k_per_j, gamma_per_j
+        self.events.append({"cycle": k, "t_s": round(k * self.period, 6), "k_per_j": k_per_j,
+                            "gamma_per_j": gamma_per_j, "status": "applied" if why is None else f"refused: {why}"})
+        self.seq[4], self.seq[5] = k, APPLIED if why is None else REFUSED
+        self.seq[3] = seq  # last: the answer is whole once the number is there
+
+    def close(self) -> None:
+        self.seq.release()
+        self.values.release()
+        self._map.close()
+
+
+def refusal(k_per_j: float, gamma_per_j: float) -> str | None:
+    """Why these values may not be applied, or None."""
+    for name, value in (("k_per_j", k_per_j), ("gamma_per_j", gamma_per_j)):
+        lo, hi = LIMITS[name]
+        if not math.isfinite(value) or not lo <= value <= hi:
+            return f"{name} = {value:g} outside [{lo:g}, {hi:g}]"
+    return None
+
+
+def in_effect(folder: Path) -> dict | None:
+    """The gains in effect in the run in ``folder`` (its box, read as a file), or None without one."""
+    try:
+        raw = (folder / FILE).read_bytes()
+    except OSError:
+        return None
+    if len(raw) != SIZE:
+        return None
+    q, d = struct.unpack("<8q", raw), struct.unpack("<8d", raw)
+    return {"k_per_j": d[6], "gamma_per_j": d[7], "changes": q[3], "last_cycle": q[4] if q[3] else None,
+            "limits": LIMITS}
+
+
+class TuningUnavailable(Exception):
+    """No run takes live changes here; the message says why, in one line."""
+
+
+class Box:
+    """The tuner's side of a run's box: ``post`` a change, ``answer`` to it."""
+
+    def __init__(self, folder: Path):
+        try:
+            fd = os.open(folder / FILE, os.O_RDWR)
+        except OSError:
+            raise TuningUnavailable(f"run {folder.name} takes no live changes (its law has no K and Gamma, or "
+                                    "it is not on the bus)") from None
+        try:
+            self._map = mmap.mmap(fd, SIZE)
+        finally:
+            os.close(fd)
+        self.seq, self.values = memoryview(self._map).cast("q"), memoryview(self._map).cast("d")
+
+    def post(self, k_per_j: float, gamma_per_j: float) -> int:
+        """Write the values, then a new request number (returned)."""
+        number = (max(self.seq[0], self.seq[3]) + 1) % 256
+        self.values[1], self.values[2] = k_per_j, gamma_per_j
+        self.seq[0] = number  # last: the values are there once the number is
+        return number
+
+    def answer(self, number: int) -> dict | None:
+        if self.seq[3] != number:
+            return None
+        return {"cycle": self.seq[4], "status": "applied" if self.seq[5] == APPLIED else "refused",
+                "k_per_j": self.values[6], "gamma_per_j": self.values[7]}
+
+    def close(self) -> None:
+        self.seq.release()
+        self.values.release()
+        self._map.close()
+
+
+def request(folder: Path, k_per_j: float, gamma_per_j: float, timeout_s: float = 2.0) -> dict:
+    """Ask the run in ``folder`` for new gains and wait for its answer (cycle, status, the gains in effect)."""
+    box = Box(folder)
+    try:
+        number = box.post(k_per_j, gamma_per_j)
+        end = time.monotonic() + timeout_s
+        while (answer := box.answer(number)) is None:
+            if time.monotonic() > end:
+                raise TuningUnavailable(f"run {folder.name} did not take the change within {timeout_s:g} s "
+                                        "(it has ended, or it is paused)")
+            time.sleep(0.002)
+        return answer
+    finally:
+        box.close()
