@@ -107,7 +107,7 @@ def write_run(root: Path, name: str, rows: int, total: int = 5000, summary: dict
 @pytest.mark.parametrize("method,path", [("GET", "/"), ("GET", "/api/live"), ("GET", "/api/runs"),
                                          ("GET", "/api/stream"), ("GET", "/runs/a/summary.json"),
                                          ("POST", "/api/estop"), ("POST", "/api/reset"), ("POST", "/api/stop"),
-                                         ("POST", "/api/runs")])
+                                         ("POST", "/api/runs"), ("POST", "/api/tune")])
 def test_every_request_needs_the_token(server, method, path):
     srv, _, launcher = server
     status, body, _ = request(srv, method, path, token=None)
@@ -253,6 +253,10 @@ def test_gains_outside_the_tuning_limits_are_refused(server):
     assert launcher.sent == []
     status, data, _ = request(srv, "POST", "/api/runs", body={"controller": "arc", "params": {"k_per_j": 450}})
     assert status == 201 and launcher.sent == ["start demo"]
+    status, data, _ = request(srv, "POST", "/api/tune", body={"k_per_j": 400})
+    assert status == 409 and "no run in progress" in json.loads(data)["error"]
+    for body in ({"wn": 300}, {}, [1]):
+        assert request(srv, "POST", "/api/tune", body=body)[0] == 400, body
     req = RunRequest.parse({"kind": "experiment", "set": 2, "controller": "dob", "params": {"tau_s": 0.004},
                             "mode": "paced"})
     argv = req.argv(launcher.spec, Path("runs/x"))
@@ -276,6 +280,24 @@ def test_the_console_listens_on_127_0_0_1_only_and_prints_one_line(local_bus, tm
     res = subprocess.run([sys.executable, "-m", "hilservo", "console", "--http-port", "70000"], capture_output=True,
                          text=True)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+    # --listen ADDR: there and nowhere else (IPv6 loopback here, which stays on this machine too)
+    proc = subprocess.Popen([sys.executable, "-m", "hilservo", "console", "--http-port", "0", "--listen", "::1",
+                             "--runs", str(tmp_path / "runs"), *local_bus.cli_args()], stdout=subprocess.PIPE,
+                            text=True, cwd=tmp_path)
+    try:
+        line = proc.stdout.readline().strip()
+        m = re.match(r"^console: http://\[::1\]:(\d+)/\?token=([\w-]+)$", line)
+        assert m, line
+        hex_port = f"{int(m.group(1)):04X}"
+        six = [row.split()[1] for row in Path("/proc/net/tcp6").read_text().splitlines()[1:]
+               if row.split()[1].endswith(":" + hex_port) and row.split()[3] == "0A"]
+        assert six == ["00000000000000000000000001000000:" + hex_port]
+        conn = http.client.HTTPConnection("::1", int(m.group(1)), timeout=10)
+        conn.request("GET", "/api/laws", headers={"Authorization": f"Bearer {m.group(2)}"})
+        assert conn.getresponse().status == 200
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
 
 
 # -- in a real browser -----------------------------------------------------------------------------------
@@ -341,7 +363,9 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
         first = look()
         time.sleep(3.0)
         second = look()
-        assert second[0] > first[0] and second[2] != first[2] and second[3] != first[3], (first[:2], second[:2])
+        assert second[0] > first[0] and second[2] != first[2] and second[3] != first[3], \
+            (first[:2], second[:2], first[3:], second[3:], driver.execute_script("return consoleStats"),
+             driver.get_log("browser"))
         # live, not a snapshot: events kept coming (the rate itself, 10 a second or more, is the benchmark's)
         assert (second[4] - first[4]) / (second[5] - first[5]) > 3
         run_name = text("run-name")
@@ -406,6 +430,8 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
             drive.stop()
         errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
         assert errors == [], errors
+        page = driver.execute_script("return consoleStats")
+        assert page["draw_errors"] == 0 and page["draws"] > 10, page
     finally:
         driver.quit()
         assert console.stop() == 0

@@ -74,3 +74,40 @@ def test_a_law_without_k_and_gamma_takes_no_change(tmp_path):
     with pytest.raises(live_tuning.TuningUnavailable, match="takes no live changes"):
         live_tuning.request(tmp_path, 500.0, 5000.0)
     assert live_tuning.in_effect(tmp_path) is None
+
+
+def test_the_check_each_cycle_allocates_nothing(tmp_path):
+    """The loop's per-cycle look at the box: one word of a mapping, a small int, no object made."""
+    import tracemalloc
+
+    ctl = build_controller(ControllerConfig(name="arc"), paper_circle())
+    tuner = live_tuning.LiveTuning.for_laws(tmp_path, ctl.laws, 0.0004)
+    box = live_tuning.Box(tmp_path)
+    for _ in range(3):  # a few changes first: the request number stays within the small ints CPython keeps
+        box.post(400.0, 5000.0)
+        tuner.apply(0)
+    changed = 0
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for _ in range(100_000):
+        if tuner.seq[0] != tuner.seen:
+            changed += 1
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    box.close()
+    tuner.close()
+    assert changed == 0 and grown < 1024, grown
+
+
+def test_the_twin_of_a_tuned_run_replays_its_changes_at_their_cycles(tmp_path):
+    """A bus run's deterministic twin (the timing verdict's reference) takes the same changes at the same
+    cycles: without that, a run tuned live would be judged against a law it no longer ran."""
+    from hilservo.rig.runs import run_direct_signals
+
+    tuned, after, _, _ = direct_arc(tmp_path, "tuned", at=1500, values=(480.0, 8000.0))
+    s, replayed = run_direct_signals(ControllerConfig(name="arc"), tuning=tuned.tuning)
+    u = [INDEX["u_x_v"], INDEX["u_y_v"], INDEX["e_x_m"], INDEX["e_y_m"]]
+    assert np.array_equal(replayed[:, u], after[:, u])
+    assert s["tuning_events"] == tuned.tuning
+    plain = run_direct_signals(ControllerConfig(name="arc"))[1]
+    assert not np.array_equal(plain[:, u], after[:, u])

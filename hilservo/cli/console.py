@@ -44,12 +44,6 @@ def cmd_console(args) -> int:
     except OSError as exc:
         monitor.close()
         raise UsageError(f"cannot listen on {args.listen}:{args.http_port}: {exc.strerror or exc}") from None
-    host = f"[{args.listen}]" if ":" in args.listen else args.listen
-    shown = "127.0.0.1" if args.listen in ("0.0.0.0", "::") else host
-    print(f"console: http://{shown}:{server.server_address[1]}/?token={token}", flush=True)
-    if args.listen not in ("127.0.0.1", "::1", "localhost"):
-        print(f"console: listening on {args.listen}: anyone who can reach it and has the token drives the machine",
-              flush=True)
 
     def shut(*_) -> None:
         server.closing = True
@@ -57,6 +51,12 @@ def cmd_console(args) -> int:
 
     signal.signal(signal.SIGTERM, shut)
     signal.signal(signal.SIGINT, shut)
+    host = f"[{args.listen}]" if ":" in args.listen else args.listen
+    shown = "127.0.0.1" if args.listen in ("0.0.0.0", "::") else host
+    print(f"console: http://{shown}:{server.server_address[1]}/?token={token}", flush=True)
+    if args.listen not in ("127.0.0.1", "::1", "localhost"):
+        print(f"console: listening on {args.listen}: anyone who can reach it and has the token drives the machine",
+              flush=True)
     try:
         server.serve_forever(poll_interval=0.2)
     finally:

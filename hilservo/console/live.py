@@ -156,6 +156,7 @@ def headline(s: dict) -> dict:
         "deadline_misses": t.get("deadline_misses"), "host_pauses": t.get("host_pauses"),
         "realtime_factor": t.get("realtime_factor"), "round_trip_us": t.get("rtt_us"),
         "compute_us": t.get("compute_us"), "timing_verdict": s.get("timing_verdict"),
+        "tuning_events": s.get("tuning_events", []),
     }
 
 

@@ -199,7 +199,8 @@ class Handler(BaseHTTPRequestHandler):
         auth = self.headers.get("Authorization") or ""
         given = auth[7:].strip() if auth.lower().startswith("bearer ") else (query.get("token") or [""])[0]
         if not given:
-            raise HttpError(HTTPStatus.UNAUTHORIZED, "the token is missing (Authorization: Bearer TOKEN)")
+            raise HttpError(HTTPStatus.UNAUTHORIZED, "the token is missing: open the URL that hilservo console "
+                                                     "printed (/?token=...), or send Authorization: Bearer TOKEN")
         if not hmac.compare_digest(given.encode(), self.console.token.encode()):
             raise HttpError(HTTPStatus.FORBIDDEN, "wrong token")
 
@@ -380,7 +381,7 @@ class Handler(BaseHTTPRequestHandler):
             live = self.console.live()
             points = None
             if live["run"] is not None:
-                if live["run"] != run_name:
+                if live["run"] != run_name or live["rows"] < sent:  # another run, or this one's log anew
                     run_name, sent = live["run"], max(0, live["rows"] - WINDOW_ROWS)
                     live["new_run"] = True
                 run = self.console.watcher.get(live["run"])

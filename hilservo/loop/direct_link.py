@@ -4,6 +4,8 @@ bus runs apply bit-identical commands."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from hilservo.bus.codes import CMD_DISABLE, CMD_ENABLE, DAC_LIMIT_V, FAULT
 from hilservo.bus.protocol import Protocol
 from hilservo.loop.link import DriveFault, Link
@@ -29,6 +31,7 @@ class DirectLink(Link):
         self.buf = bytearray(protocol.dac.length)
         self.k = 0
         self.counters = {}
+        self.before_sync: Callable[[int], None] | None = None  # called with the cycle before its SYNC (a replay)
 
     def start(self, timeout_s: float = 10.0) -> None:
         self.drive.on_command(CMD_ENABLE, 0.0)
@@ -37,6 +40,8 @@ class DirectLink(Link):
         return 0.0
 
     def sync(self, counter: int, timeout_s: float | None = None):
+        if self.before_sync is not None:  # a replay of what happened on the bus at this cycle (live tuning)
+            self.before_sync(self.k)
         self.t = self.k * self.period
         self.k += 1
         if self.drive.state == FAULT:

@@ -159,3 +159,23 @@ def request(folder: Path, k_per_j: float, gamma_per_j: float, timeout_s: float =
         return answer
     finally:
         box.close()
+
+
+class Replay:
+    """A run's ``tuning_events`` again in its direct twin (``DirectLink.before_sync``): each applied change
+    is posted while the cycle before it is answered, so that the twin takes it at the same cycle."""
+
+    def __init__(self, folder: Path, events: list[dict]):
+        self.box = Box(folder)
+        self.at = {int(e["cycle"]) - 1: (e["k_per_j"], e["gamma_per_j"]) for e in events
+                   if e.get("status") == "applied"}
+        if -1 in self.at:  # a change at cycle 0: there before the first look
+            self.box.post(*self.at.pop(-1))
+
+    def __call__(self, k: int) -> None:
+        values = self.at.get(k)
+        if values is not None:
+            self.box.post(*values)
+
+    def close(self) -> None:
+        self.box.close()

@@ -7,6 +7,7 @@ human-readable copy at the end.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -25,15 +26,21 @@ class SignalLog:
         shape = (rows, len(COLUMNS))
         self.storage = "memory"
         data: np.ndarray | None = None
+        fresh = None
         if self.path is not None:
+            fresh = self.path.with_name(self.path.name + ".new")
             try:
-                data = np.lib.format.open_memmap(self.path, mode="w+", dtype=np.float64, shape=shape)
+                data = np.lib.format.open_memmap(fresh, mode="w+", dtype=np.float64, shape=shape)
                 self.storage = "memory-mapped file, written as the loop runs"
             except OSError:  # some filesystems (9p, some network mounts) cannot map files shared
                 self.storage = "memory, saved at the end (this filesystem cannot memory-map)"
         self.data: np.ndarray = np.empty(shape) if data is None else data
         self.data[:] = np.nan
         self.data[:, 0] = -1.0
+        if data is not None and fresh is not None and self.path is not None:
+            # under its name only once every row says "not written": a reader (the console) never sees the
+            # zeros of a new file as rows of cycle 0
+            os.replace(fresh, self.path)
         self.rows_written = 0
 
     def column(self, name: str) -> np.ndarray:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,7 @@ from hilservo.loop.cycle import (
 )
 from hilservo.loop.dbc_link import DbcLink
 from hilservo.loop.direct_link import DirectLink
-from hilservo.loop.live_tuning import LiveTuning
+from hilservo.loop.live_tuning import LiveTuning, Replay
 from hilservo.loop.signal_log import SignalLog
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, load_experiment, paper_circle
@@ -99,15 +100,17 @@ def controller_description(cfg: ControllerConfig, ctl) -> dict:
 
 
 def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
-               out: Path | None = None, profile: Profile = DBC) -> dict:
+               out: Path | None = None, profile: Profile = DBC, tuning: list[dict] | None = None) -> dict:
     """Controller and drive model in one process, lockstep, no bus: the reference for bus runs (with the
-    command resolution of ``profile``: a CiA 402 lockstep run is this, bit for bit)."""
-    return run_direct_signals(cfg, scenario, traj, out, profile=profile)[0]
+    command resolution of ``profile``: a CiA 402 lockstep run is this, bit for bit). ``tuning``: a bus
+    run's ``tuning_events``, applied again at their cycles (``live_tuning.Replay``)."""
+    return run_direct_signals(cfg, scenario, traj, out, profile=profile, tuning=tuning)[0]
 
 
 def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
                        out: Path | None = None, timings: dict | None = None,
-                       profile: Profile = DBC, ctrl_c: bool = True) -> tuple[dict, np.ndarray]:
+                       profile: Profile = DBC, ctrl_c: bool = True,
+                       tuning: list[dict] | None = None) -> tuple[dict, np.ndarray]:
     """``run_direct``, returning the signal log's rows too (in memory without ``out``). ``timings`` gets
     the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``."""
     import time
@@ -131,7 +134,19 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
                       profile.quantiser(), servo)
     t1 = time.perf_counter()
-    result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c)
+    if tuning:
+        with tempfile.TemporaryDirectory(prefix="hilservo-replay-") as folder:
+            tuner = LiveTuning.for_laws(Path(folder), ctl.laws, traj.period_s)
+            replay = Replay(Path(folder), tuning) if tuner is not None else None
+            link.before_sync = replay
+            try:
+                result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c, tuner=tuner)
+            finally:
+                if replay is not None and tuner is not None:
+                    replay.close()
+                    tuner.close()
+    else:
+        result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c)
     t2 = time.perf_counter()
     data = log.data[: log.rows_written]
     s = summary.build(None, controller_description(cfg, ctl), {"interface": None, "channel": None},
@@ -152,8 +167,9 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     ``pacing`` (a real drive runs in wall time: ``Pacing.REALTIME``). ``inject``: the controller's
     sent frames go through a ``FaultInjectingBus`` with these settings. ``host``: a host probe's report,
     kept under ``host`` in the summary. ``shared_bus``: a foreign frame with the controller's IDs is logged,
-    not the end of the run (``hilservo.bus.ownframes``). ``twin``: computes the run's deterministic twin (the
-    same experiment direct, ``hilservo.analysis.timing``) after the run; without it (real drives) the record
+    not the end of the run (``hilservo.bus.ownframes``). ``twin(tuning_events)``: computes the run's
+    deterministic twin (the same experiment direct, with the same live gain changes at the same cycles,
+    ``hilservo.analysis.timing``) after the run; without it (real drives) the record
     says so."""
     if drive_timeout_s is None:
         drive_timeout_s = default_drive_timeout(pacing)
@@ -203,7 +219,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
         s["injected"] = {"settings": inject, **bus.counters, "by_id": bus.by_id}
     if host is not None:
         s["host"] = host
-    s["twin"] = timing.twin_record(s, twin() if twin is not None else None,
+    s["twin"] = timing.twin_record(s, twin(result.tuning) if twin is not None else None,
                                    "no emulator of this run's own: the drive's physics is not known here")
     s["timing_verdict"] = timing.verdict(s)
     return _finish(out, s, log, f"{pacing} over {spec.interface}, {cfg.name}")
@@ -238,10 +254,10 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
             extra += ["--period-ms", repr(traj.period_s * 1e3)]
         drive = start_drive(spec, scenario, pacing, out / "truth.csv", drive_cpu, extra)
 
-        def direct_twin() -> dict:
+        def direct_twin(tuning: list[dict]) -> dict:
             machine = (load_experiment(experiment).scenario() if experiment is not None else
                        load_scenario(scenario) if scenario is not None else default_scenario())
-            return run_direct(cfg, machine, traj, profile=profile)
+            return run_direct(cfg, machine, traj, profile=profile, tuning=tuning)
 
         def stop_drive() -> dict:
             code, stdout, _ = drive.stop()

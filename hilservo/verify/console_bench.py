@@ -93,7 +93,7 @@ def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float
         dt = time.monotonic() - t0
         done.set()
         steal1 = cpu_times()
-        if res.returncode not in (0, 1):
+        if res.returncode not in (0, 1, 3):  # 3: completed, its timing failed: a result like the others
             raise RuntimeError(f"demo exited {res.returncode}: {res.stderr.strip()[-300:]}")
         out = {"condition": condition, "run": name, "wall_s": round(dt, 2), **demo_figures(runs / name)}
         late = sorted(lags)
@@ -124,6 +124,7 @@ def bench(spec: BusSpec, root: Path, rounds: int = 5, seconds: float = 10.0, pag
         for condition in order:
             r = one_run(spec, root, f"{i:02d}-{condition.replace('+', '-')}", condition, seconds, page_hz)
             results.append(r)
+            (root / "console-bench.partial.json").write_text(json.dumps(results, indent=1) + "\n")
             progress(f"round {i + 1}/{rounds} {condition:13s} misses {r['deadline_misses']:4d}  rtt p99 "
                      f"{r['rtt_p99_us']:7.1f} us  compute p99 {r['compute_p99_us']:7.1f} us  timing "
                      f"{r['timing_verdict']}")
@@ -164,6 +165,8 @@ def figure(r: dict, path: Path) -> None:
         ax.boxplot(data, tick_labels=list(CONDITIONS), showfliers=True)
         for i, values in enumerate(data, start=1):
             ax.plot([i] * len(values), values, "o", ms=3, alpha=.6)
+        if key in ("deadline_misses", "e_M_x_um"):  # a host pause spoils one run by orders of magnitude
+            ax.set_yscale("log")
         ax.set_title(label, fontsize=10)
         ax.tick_params(axis="x", labelsize=8)
     fig.suptitle(f"a paced demo of {r['seconds']:g} s, {r['rounds']} rounds each: without the console, with the "

@@ -92,23 +92,27 @@ function append(points) {
   if (cut) for (const k in series) series[k].splice(0, cut);
 }
 
-// The stream only appends; the plots are drawn at most every DRAW_MS, once however many events came: the browser shares the machine with the loop (docs/console.md has what it costs).
+// The stream only appends; the plots are drawn on an event at most every DRAW_MS, once however many
+// events came since (no timers: the events come 20 times a second, and the browser shares the machine with
+// the loop; docs/console.md has what it costs).
 const DRAW_MS = 100;
-const stats = { events: 0, draws: 0, draw_ms: 0, handle_ms: 0 };
+const stats = { events: 0, draws: 0, draw_ms: 0, handle_ms: 0, draw_errors: 0, last_error: "" };
 window.consoleStats = stats;
-let dirty = false, lastDraw = 0;
-function redraw() {
-  if (dirty) return;
-  dirty = true;
-  setTimeout(() => {
-    const t0 = performance.now();
+let dirty = false, lastDraw = -Infinity;
+function redraw() { dirty = true; }
+function drawIfDue() {
+  const t0 = performance.now();
+  if (!dirty || t0 - lastDraw < DRAW_MS) return;
+  lastDraw = t0;
+  dirty = false;
+  try {
     plotE.setData([series.t, series.ex, series.ey]);
     plotU.setData([series.t, series.ux, series.uy]);
     drawXY();
-    stats.draws++; stats.draw_ms += performance.now() - t0;
-    lastDraw = t0;
-    dirty = false;
-  }, Math.max(0, lastDraw + DRAW_MS - performance.now()));
+  } catch (e) {
+    stats.draw_errors++; stats.last_error = String(e);
+  }
+  stats.draws++; stats.draw_ms += performance.now() - t0;
 }
 
 // -- live values ---------------------------------------------------------------------------------------
@@ -160,6 +164,7 @@ function connect() {
     const live = JSON.parse(ev.data);
     if (live.new_run) clearSeries();
     if (live.points) { append(live.points); redraw(); }
+    drawIfDue();
     show(live);
     stats.events++; stats.handle_ms += performance.now() - t0;
   };
@@ -276,7 +281,10 @@ function loadRuns() {
 function checked() { return [...$("runs").querySelectorAll("input:checked")].map((c) => c.value); }
 function compareButton() { $("compare").disabled = checked().length !== 2; }
 
+const changes = (h) => (h.tuning_events || []).map((e) =>
+  `K/J ${e.k_per_j}, Γ/J ${e.gamma_per_j} at cycle ${e.cycle}` + (e.status === "applied" ? "" : ` (${e.status})`)).join("; ") || "none";
 const ROWS = [["controller", (h) => h.controller], ["params", (h) => JSON.stringify(h.params || {})],
+  ["changed during the run", changes],
   ["mode", (h) => h.mode], ["completed", (h) => h.completed + (h.stop_reason ? ` (${h.stop_reason})` : "")],
   ["stability", (h) => h.stable], ["e_M x / y (µm)", (h) => (h.e_M_um || []).map((v) => fmt(v, 2)).join(" / ")],
   ["L2[e] x / y (µm)", (h) => (h.l2_e_um || []).map((v) => fmt(v, 2)).join(" / ")],
@@ -336,7 +344,7 @@ $("compare").addEventListener("click", () => {
     }).catch((e) => say(e.message, false));
 });
 
-$("xy-gain").addEventListener("change", drawXY);
+$("xy-gain").addEventListener("change", () => { redraw(); lastDraw = -Infinity; drawIfDue(); });
 startForm();
 loadRuns();
 connect();
