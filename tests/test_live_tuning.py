@@ -58,7 +58,7 @@ def test_a_change_takes_effect_at_the_next_cycle_and_not_before(tmp_path):
     for law0, law in zip(ctl0.laws, ctl.laws):
         assert law.k == pytest.approx(480.0 * law.gain_reference_j) and law.k > 1.3 * law0.k
         assert law.gamma == pytest.approx(8000.0 * law.gain_reference_j)
-    assert box["k_per_j"] == 480.0 and box["last_cycle"] == 1501 and box["changes"] == 1
+    assert box["k_per_j"] == 480.0 and box["last_cycle"] == 1501 and box["last_request"] == 1
 
 
 def test_values_outside_the_bounds_are_refused_by_the_controller_too(tmp_path):

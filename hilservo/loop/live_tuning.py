@@ -25,6 +25,7 @@ import os
 import struct
 import time
 from pathlib import Path
+from typing import Any
 
 FILE = "tuning.bin"
 SIZE = 64
@@ -39,14 +40,7 @@ class LiveTuning:
 
     def __init__(self, path: Path, laws, period_s: float):
         self.path, self.laws, self.period = path, list(laws), period_s
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
-        try:
-            os.ftruncate(fd, SIZE)
-            self._map = mmap.mmap(fd, SIZE)
-        finally:
-            os.close(fd)
-        self.seq = memoryview(self._map).cast("q")
-        self.values = memoryview(self._map).cast("d")
+        self._map, self.seq, self.values = _mapped(path, create=True)
         jref = self.laws[0].gain_reference_j
         self.values[1] = self.values[6] = self.laws[0].k / jref
         self.values[2] = self.values[7] = self.laws[0].gamma / jref
@@ -80,9 +74,25 @@ class LiveTuning:
         self.seq[3] = seq  # last: the answer is whole once the number is there
 
     def close(self) -> None:
-        self.seq.release()
-        self.values.release()
-        self._map.close()
+        _unmap(self._map, self.seq, self.values)
+
+
+def _mapped(path: Path, create: bool = False) -> tuple[mmap.mmap, memoryview[int], memoryview[float]]:
+    """The box at ``path`` mapped shared (``create``: a new one, zeroed), as its int64 and float64 views."""
+    fd = os.open(path, os.O_RDWR | (os.O_CREAT | os.O_TRUNC if create else 0), 0o600)
+    try:
+        if create:
+            os.ftruncate(fd, SIZE)
+        box = mmap.mmap(fd, SIZE)
+    finally:
+        os.close(fd)
+    return box, memoryview(box).cast("q"), memoryview(box).cast("d")
+
+
+def _unmap(box: mmap.mmap, *views: memoryview[Any]) -> None:
+    for view in views:
+        view.release()
+    box.close()
 
 
 def refusal(k_per_j: float, gamma_per_j: float) -> str | None:
@@ -103,7 +113,8 @@ def in_effect(folder: Path) -> dict | None:
     if len(raw) != SIZE:
         return None
     q, d = struct.unpack("<8q", raw), struct.unpack("<8d", raw)
-    return {"k_per_j": d[6], "gamma_per_j": d[7], "changes": q[3], "last_cycle": q[4] if q[3] else None,
+    answered = q[5] in (APPLIED, REFUSED)  # a request has been taken (its number alone wraps to 0)
+    return {"k_per_j": d[6], "gamma_per_j": d[7], "last_request": q[3], "last_cycle": q[4] if answered else None,
             "limits": LIMITS}
 
 
@@ -116,15 +127,10 @@ class Box:
 
     def __init__(self, folder: Path):
         try:
-            fd = os.open(folder / FILE, os.O_RDWR)
-        except OSError:
+            self._map, self.seq, self.values = _mapped(folder / FILE)
+        except (OSError, ValueError):  # no box, or not a whole one
             raise TuningUnavailable(f"run {folder.name} takes no live changes (its law has no K and Gamma, or "
                                     "it is not on the bus)") from None
-        try:
-            self._map = mmap.mmap(fd, SIZE)
-        finally:
-            os.close(fd)
-        self.seq, self.values = memoryview(self._map).cast("q"), memoryview(self._map).cast("d")
 
     def post(self, k_per_j: float, gamma_per_j: float) -> int:
         """Write the values, then a new request number (returned)."""
@@ -140,9 +146,7 @@ class Box:
                 "k_per_j": self.values[6], "gamma_per_j": self.values[7]}
 
     def close(self) -> None:
-        self.seq.release()
-        self.values.release()
-        self._map.close()
+        _unmap(self._map, self.seq, self.values)
 
 
 def request(folder: Path, k_per_j: float, gamma_per_j: float, timeout_s: float = 2.0) -> dict:

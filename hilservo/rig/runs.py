@@ -7,6 +7,7 @@ recorder's candump-format ``bus.log``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
 import os
@@ -134,19 +135,15 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
                       profile.quantiser(), servo)
     t1 = time.perf_counter()
-    if tuning:
-        with tempfile.TemporaryDirectory(prefix="hilservo-replay-") as folder:
-            tuner = LiveTuning.for_laws(Path(folder), ctl.laws, traj.period_s)
-            replay = Replay(Path(folder), tuning) if tuner is not None else None
-            link.before_sync = replay
-            try:
-                result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c, tuner=tuner)
-            finally:
-                if replay is not None and tuner is not None:
-                    replay.close()
-                    tuner.close()
-    else:
-        result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c)
+    with contextlib.ExitStack() as stack:
+        tuner = None
+        if tuning:  # the bus run's live changes, posted again as the cycle before each is answered
+            folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="hilservo-replay-")))
+            tuner = LiveTuning.for_laws(folder, ctl.laws, traj.period_s)
+            if tuner is not None:
+                stack.callback(tuner.close)
+                link.before_sync = stack.enter_context(contextlib.closing(Replay(folder, tuning)))
+        result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c, tuner=tuner)
     t2 = time.perf_counter()
     data = log.data[: log.rows_written]
     s = summary.build(None, controller_description(cfg, ctl), {"interface": None, "channel": None},

@@ -20,6 +20,7 @@ import urllib.request
 from pathlib import Path
 
 from hilservo.bus.transport import BusSpec
+from hilservo.rt.scheduling import cpu_seconds
 from hilservo.verify.browser import ConsoleProcess, chromium, tree_cpu_s
 
 CONDITIONS = ("without", "console", "console+page")
@@ -59,10 +60,12 @@ def _poll_lag(console: ConsoleProcess, lags: list[float], done: threading.Event)
             lags.append(live["bus"].get("behind_s") or 0.0)
 
 
-def cpu_times() -> tuple[int, int]:
-    """All of the machine's CPU time and the part the hypervisor kept for others (steal), in ticks."""
-    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
-    return sum(fields[:8]), fields[7]
+def _steal_share(before: dict | None, after: dict | None) -> float | None:
+    """The share of the machine's CPU time (all CPUs, all states) that the hypervisor kept, in %."""
+    if before is None or after is None:
+        return None
+    total = sum(after.values()) - sum(before.values())
+    return round(100 * (after["steal"] - before["steal"]) / total, 2) if total > 0 else None
 
 
 def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float, page_hz: float = 20.0) -> dict:
@@ -82,7 +85,7 @@ def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float
         browser_pid = driver.service.process.pid if driver is not None else None
         b0 = tree_cpu_s(browser_pid) if browser_pid else 0.0
         page0 = driver.execute_script("return {...consoleStats}") if driver is not None else None
-        steal0 = cpu_times()
+        steal0 = cpu_seconds()
         lags: list[float] = []
         done = threading.Event()
         poller = threading.Thread(target=_poll_lag, args=(console, lags, done), daemon=True) if console else None
@@ -92,14 +95,14 @@ def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float
         res = subprocess.run(argv, check=False, capture_output=True, text=True, cwd=root)
         dt = time.monotonic() - t0
         done.set()
-        steal1 = cpu_times()
+        steal1 = cpu_seconds()
         if res.returncode not in (0, 1, 3):  # 3: completed, its timing failed: a result like the others
             raise RuntimeError(f"demo exited {res.returncode}: {res.stderr.strip()[-300:]}")
         out = {"condition": condition, "run": name, "wall_s": round(dt, 2), **demo_figures(runs / name)}
         late = sorted(lags)
         out["bus_view_late_p50_s"] = late[len(late) // 2] if late else None
         out["bus_view_late_max_s"] = late[-1] if late else None
-        out["steal"] = round(100 * (steal1[1] - steal0[1]) / max(1, steal1[0] - steal0[0]), 2)
+        out["steal"] = _steal_share(steal0, steal1)
         out["console_cpu"] = round(100 * (console.cpu_s() - cpu0) / dt, 1) if console else None
         out["browser_cpu"] = round(100 * (tree_cpu_s(browser_pid) - b0) / dt, 1) if browser_pid else None
         if driver is not None and page0 is not None:
