@@ -44,3 +44,17 @@ def test_fifty_circles_leave_memory_descriptors_frames_and_files_whole(local_bus
     for a, b in zip(first, last):
         assert abs(b - a) <= max(1.0, 0.1 * a), (first, last, r["e_max_um_first_circle"], r["e_max_um_last_circle"])
     assert (tmp_path / "soak.png").stat().st_size > 10_000
+
+
+def test_memory_is_judged_only_while_the_loop_runs():
+    """A sample taken once the loop ended (the analysis allocates) or before it began is not judged."""
+    from hilservo.verify.soak import _cycling, _flat
+
+    rows = [0, 0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100, 100, 100]
+    rss = [4, 300, 300, 300, 300, 300, 300, 300, 300, 300, 300, 300, 4770, 5000]  # the last: analysis
+    samples = [{"rows": r, "controller": (m, 9)} for r, m in zip(rows, rss)]
+    judged = _cycling(samples)
+    assert [s["rows"] for s in judged] == [10, 20, 30, 40, 50, 60, 70, 80, 90]
+    assert _flat([s["controller"][0] for s in judged])["growth"] == 0
+    samples[6]["controller"] = (300 + 5000, 9)  # a leak while it runs is seen
+    assert _flat([s["controller"][0] for s in _cycling(samples)])["growth"] == 5000

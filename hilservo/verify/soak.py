@@ -3,7 +3,8 @@ firmware-sim, for as long as an hour; what must stay flat and whole (``tools/soa
 
 While it runs, every ``sample_s`` it reads each process's anonymous resident memory (``RssAnon``: the
 memory-mapped signals.npy and the files' page cache are not the process's own) and its open file
-descriptors from /proc; memory and descriptors are judged over the samples taken while the loop ran.
+descriptors from /proc; memory and descriptors are judged over the samples taken while the loop ran: the
+controller's signals.npy grew both before and after them.
 At the end it checks that
 
 - bus.log holds every frame: as many SYNCs as the controller's cycles, an ENCODER for each answered one and
@@ -16,7 +17,6 @@ At the end it checks that
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import subprocess
@@ -28,6 +28,7 @@ import numpy as np
 
 from hilservo.bus.protocol import default_protocol
 from hilservo.bus.transport import BusSpec
+from hilservo.console.live import RunFolder
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive
 from hilservo.rt.clock import Pacing
 
@@ -107,12 +108,13 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
                             "--out", str(out / "controller"), *spec.cli_args()],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pids = {"controller": ctl.pid, "drive": drive.proc.pid, "recorder": -1}  # the run's own recorder, its child
+    signals = RunFolder(out / "controller")  # its rows, read from the pages the controller writes
     samples: list[dict] = []
     try:
         while ctl.poll() is None:
             if pids["recorder"] < 0:
                 pids["recorder"] = _child(ctl.pid, "hilservo.bus.recorder")
-            samples.append({"t_s": round(time.monotonic() - t0, 1), "truth_bytes": _size(out / "truth.csv"),
+            samples.append({"t_s": round(time.monotonic() - t0, 1), "rows": signals.rows(),
                             **{name: proc_sample(pid) for name, pid in pids.items()}})
             try:
                 ctl.wait(sample_s)
@@ -172,17 +174,12 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     return record
 
 
-def _size(path: Path) -> int:
-    try:
-        return path.stat().st_size
-    except OSError:
-        return 0
-
-
 def _cycling(samples: list[dict]) -> list[dict]:
-    """The samples taken while the loop ran: the drive's truth.csv grew since the one before. Before, the
-    processes start; after, the controller analyses its run and writes its files, which is not a leak."""
-    return [smp for before, smp in itertools.pairwise(samples) if smp["truth_bytes"] > before["truth_bytes"]]
+    """The samples taken while the loop ran: the controller's rows grew since the one before and grow again by
+    the one after. Before, the processes start; after, the controller analyses its run and writes its files,
+    which is not a leak (the drive's buffered truth.csv can still grow then)."""
+    return [smp for before, smp, after in zip(samples, samples[1:], samples[2:])
+            if before["rows"] < smp["rows"] < after["rows"]]
 
 
 def _flat(values: list[int]) -> dict:
