@@ -36,7 +36,8 @@ def test_fifty_circles_leave_memory_descriptors_frames_and_files_whole(local_bus
     assert r["drive"]["foreign_frames"] == r["controller"]["foreign_frames"] == 0
     # flat: no process grows (after its first tenth), no descriptor leaks
     for name in ("controller", "drive", "recorder"):
-        assert r["memory_kib"][name]["growth"] < 4 * MIB, (name, r["memory_kib"][name])
+        assert r["memory_kib"][name]["growth"] < 4 * MIB, (name, r["memory_kib"][name],
+                                                           [(x["t_s"], x["rows"], x[name][0]) for x in r["samples"]])
         assert r["fds"][name]["growth"] == 0, (name, r["fds"][name])
     # the last circles track as the first did: the best of ten each (a pause of the host spoils the circles
     # it falls in: one circle's e_M moved 1.1 um in CI19; a busy start made the first five's median 8.8 um)
