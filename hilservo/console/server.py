@@ -394,7 +394,8 @@ class Handler(BaseHTTPRequestHandler):
             live["points"] = points
             self.wfile.write(b"data: " + json.dumps(live, allow_nan=False, default=_jsonable).encode() + b"\n\n")
             self.wfile.flush()
-            tick = max(tick + 1.0 / hz, time.monotonic() - 1.0 / hz)  # a fixed rate; no burst after a stall
+            # a fixed rate; after a stall, the next event half a period on (catching up would send a burst)
+            tick = max(tick + 1.0 / hz, time.monotonic() + 0.5 / hz)
             time.sleep(max(0.0, tick - time.monotonic()))
 
 

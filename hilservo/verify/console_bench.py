@@ -68,10 +68,12 @@ def _steal_share(before: dict | None, after: dict | None) -> float | None:
     return round(100 * (after["steal"] - before["steal"]) / total, 2) if total > 0 else None
 
 
-def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float, page_hz: float = 20.0) -> dict:
+def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float, page_hz: float = 20.0,
+            console_nice: int | None = None) -> dict:
     runs = root / "runs"
     runs.mkdir(parents=True, exist_ok=True)
-    console = ConsoleProcess(spec, runs, cwd=root) if condition != "without" else None
+    extra = ["--nice", str(console_nice)] if console_nice is not None else []
+    console = ConsoleProcess(spec, runs, cwd=root, extra=extra) if condition != "without" else None
     driver = None
     try:
         if condition == "console+page":
@@ -84,7 +86,9 @@ def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float
         cpu0 = console.cpu_s() if console else 0.0
         browser_pid = driver.service.process.pid if driver is not None else None
         b0 = tree_cpu_s(browser_pid) if browser_pid else 0.0
-        page0 = driver.execute_script("return {...consoleStats}") if driver is not None else None
+        # the span of new rows starts with this demo's (on loading, the page got the last run's tail)
+        page0 = (driver.execute_script("consoleStats.live_first_ms = null; return {...consoleStats}")
+                 if driver is not None else None)
         steal0 = cpu_seconds()
         lags: list[float] = []
         done = threading.Event()
@@ -108,7 +112,9 @@ def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float
         if driver is not None and page0 is not None:
             page1 = driver.execute_script("return {...consoleStats}")
             out["page_events_per_s"] = round((page1["events"] - page0["events"]) / dt, 1)
-            out["page_draws_per_s"] = round((page1["draws"] - page0["draws"]) / dt, 1)
+            live_s = ((page1["live_last_ms"] or 0.0) - (page1["live_first_ms"] or 0.0)) / 1000.0
+            # redraws while the run's rows came in: before its first row and after its last none are due
+            out["page_draws_per_s"] = round((page1["draws"] - page0["draws"]) / live_s, 1) if live_s > 0 else None
         else:
             out["page_events_per_s"] = out["page_draws_per_s"] = None
         return out
@@ -120,12 +126,13 @@ def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float
 
 
 def bench(spec: BusSpec, root: Path, rounds: int = 5, seconds: float = 10.0, page_hz: float = 20.0,
-          progress=print) -> dict:
+          progress=print, console_nice: int | None = None) -> dict:
     results = []
     for i in range(rounds):
         order = CONDITIONS[i % 3:] + CONDITIONS[:i % 3]
         for condition in order:
-            r = one_run(spec, root, f"{i:02d}-{condition.replace('+', '-')}", condition, seconds, page_hz)
+            r = one_run(spec, root, f"{i:02d}-{condition.replace('+', '-')}", condition, seconds, page_hz,
+                        console_nice)
             results.append(r)
             (root / "console-bench.partial.json").write_text(json.dumps(results, indent=1) + "\n")
             progress(f"round {i + 1}/{rounds} {condition:13s} misses {r['deadline_misses']:4d}  rtt p99 "
@@ -134,8 +141,8 @@ def bench(spec: BusSpec, root: Path, rounds: int = 5, seconds: float = 10.0, pag
     medians = {c: {k: _median([r[k] for r in results if r["condition"] == c]) for k, _ in METRICS}
                for c in CONDITIONS}
     verdicts = {c: [r["timing_verdict"] for r in results if r["condition"] == c] for c in CONDITIONS}
-    return {"rounds": rounds, "seconds": seconds, "page_hz": page_hz, "results": results, "medians": medians,
-            "verdicts": verdicts}
+    return {"rounds": rounds, "seconds": seconds, "page_hz": page_hz, "console_nice": console_nice,
+            "results": results, "medians": medians, "verdicts": verdicts}
 
 
 def _median(values):

@@ -92,18 +92,23 @@ function append(points) {
   if (cut) for (const k in series) series[k].splice(0, cut);
 }
 
-// The stream only appends; the plots are drawn on an event at most every DRAW_MS, once however many
-// events came since (no timers: the events come 20 times a second, and the browser shares the machine with
-// the loop; docs/console.md has what it costs).
+// The stream only appends; the plots are drawn on the first event of each DRAW_MS slot, once however many
+// events came since: 10 times a second from 20 events (no timers: the browser shares the machine with the
+// loop; docs/console.md has what it costs). Slots, not "DRAW_MS since the last draw": that skipped the
+// event 99 ms after a draw and drew at the next, 150 ms apart. After a stall it draws once, then half a
+// slot later, not a burst.
 const DRAW_MS = 100;
-const stats = { events: 0, draws: 0, draw_ms: 0, handle_ms: 0, draw_errors: 0, last_error: "" };
+// live_first_ms / live_last_ms: the first and the latest event that brought new rows (the redraw rate is
+// draws over that span: before a run's first row and after its last there is nothing new to draw)
+const stats = { events: 0, draws: 0, draw_ms: 0, handle_ms: 0, draw_errors: 0, last_error: "",
+  live_first_ms: null, live_last_ms: null };
 window.consoleStats = stats;
-let dirty = false, lastDraw = -Infinity;
+let dirty = false, nextDraw = -Infinity;
 function redraw() { dirty = true; }
 function drawIfDue() {
   const t0 = performance.now();
-  if (!dirty || t0 - lastDraw < DRAW_MS) return;
-  lastDraw = t0;
+  if (!dirty || t0 < nextDraw) return;
+  nextDraw = Math.max(nextDraw + DRAW_MS, t0 + DRAW_MS / 2);
   dirty = false;
   try {
     plotE.setData([series.t, series.ex, series.ey]);
@@ -163,7 +168,11 @@ function connect() {
     const t0 = performance.now();
     const live = JSON.parse(ev.data);
     if (live.new_run) clearSeries();
-    if (live.points) { append(live.points); redraw(); }
+    if (live.points) {
+      append(live.points); redraw();
+      if (stats.live_first_ms === null) stats.live_first_ms = t0;
+      stats.live_last_ms = t0;
+    }
     drawIfDue();
     show(live);
     stats.events++; stats.handle_ms += performance.now() - t0;
@@ -344,7 +353,7 @@ $("compare").addEventListener("click", () => {
     }).catch((e) => say(e.message, false));
 });
 
-$("xy-gain").addEventListener("change", () => { redraw(); lastDraw = -Infinity; drawIfDue(); });
+$("xy-gain").addEventListener("change", () => { redraw(); nextDraw = -Infinity; drawIfDue(); });
 startForm();
 loadRuns();
 connect();
