@@ -480,3 +480,16 @@ def test_the_bus_monitor_decodes_the_drive_and_survives_anything(tmp_path):
     finally:
         sender.shutdown()
         monitor.close()
+
+
+def test_the_stream_keeps_its_rate_and_sends_no_burst_after_a_stall():
+    from hilservo.console.server import next_event_at
+
+    p = 0.05
+    assert next_event_at(1.0, 1.004, p) == pytest.approx(1.05)  # on time: the fixed grid
+    t, now, sent = 1.0, 1.3, []  # a stall of 300 ms: the next events come 25 ms, then 50 ms apart
+    for _ in range(3):
+        t = next_event_at(t, now, p)
+        sent.append(t)
+        now = t + 0.001
+    assert sent == pytest.approx([1.325, 1.375, 1.425])

@@ -46,6 +46,12 @@ RUN_FILES = {".png": "image/png", ".json": "application/json", ".csv": "text/csv
              ".toml": "text/plain"}
 
 
+def next_event_at(last_s: float, now_s: float, period_s: float) -> float:
+    """When the stream's next event is due: a fixed rate, and after a stall half a period from now, not a
+    burst that catches up the events missed."""
+    return max(last_s + period_s, now_s + 0.5 * period_s)
+
+
 class HttpError(Exception):
     def __init__(self, status: HTTPStatus, message: str):
         super().__init__(message)
@@ -394,8 +400,7 @@ class Handler(BaseHTTPRequestHandler):
             live["points"] = points
             self.wfile.write(b"data: " + json.dumps(live, allow_nan=False, default=_jsonable).encode() + b"\n\n")
             self.wfile.flush()
-            # a fixed rate; after a stall, the next event half a period on (catching up would send a burst)
-            tick = max(tick + 1.0 / hz, time.monotonic() + 0.5 / hz)
+            tick = next_event_at(tick, time.monotonic(), 1.0 / hz)
             time.sleep(max(0.0, tick - time.monotonic()))
 
 
