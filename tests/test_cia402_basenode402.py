@@ -258,8 +258,9 @@ def test_a_mapping_the_node_cannot_serve_is_refused_by_its_sdo_abort_code(two_no
 @pytest.mark.slow
 def test_basenode402_on_axis_1_of_the_dual_node_maps_what_it_likes_and_moves_it(local_bus):
     """The mapping that once killed the device: RPDO1 = controlword + axis 1's torque, TPDO1 = statusword +
-    position; axis 1 has its own power stage, so a single-axis master moves it."""
-    with _device(local_bus, "--node-id", "1") as (network, _):
+    position; axis 1 has its own power stage, so a single-axis master moves it. The watchdog as in
+    ``two_nodes``: a CPU kept busy beside it starved the master's RPDO thread past 50 SYNCs."""
+    with _device(local_bus, "--node-id", "1", "--watchdog-periods", "250") as (network, _):
         node = _master(network, 1, DUAL_EDS, "Target torque (axis 1)",
                        tpdo=("Statusword (axis 1)", "Position actual value (axis 1)"))
         _enable(network, (node,), CST, "Target torque (axis 1)")
@@ -269,5 +270,5 @@ def test_basenode402_on_axis_1_of_the_dual_node_maps_what_it_likes_and_moves_it(
         end = time.time() + 5
         while _position(node, "Position actual value (axis 1)") - x0 < 2000 and time.time() < end:
             time.sleep(0.01)
-        assert _position(node, "Position actual value (axis 1)") - x0 >= 2000
+        assert _position(node, "Position actual value (axis 1)") - x0 >= 2000, [hex(e.code) for e in node.emcy.log]
         node.rpdo[1].stop()
