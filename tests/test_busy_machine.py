@@ -27,9 +27,11 @@ def test_the_hog_is_a_busy_process_on_its_cpu():
         pid = hog.pid
         assert os.sched_getaffinity(pid) == {CPUS[0]}
         before = cpu_ticks(pid)
-        time.sleep(0.5)
-        busy = (cpu_ticks(pid) - before) / os.sysconf("SC_CLK_TCK") / 0.5
-        assert busy > 0.3, busy  # it burns its CPU (a state letter said R, S or even D: starting up, paging in)
+        time.sleep(1.0)
+        busy = (cpu_ticks(pid) - before) / os.sysconf("SC_CLK_TCK") / 1.0
+        # it burns its CPU (a state letter said R, S or even D: starting up, paging in); a share, not all of
+        # it: another busy program on that CPU left it 0.24 of 0.5 s
+        assert busy > 0.1, busy
     assert not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split()[2] == "Z"
     assert parse_hog("any") is None and parse_hog(str(CPUS[-1])) == CPUS[-1]
     with pytest.raises(ValueError, match="may use CPUs"):

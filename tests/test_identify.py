@@ -139,8 +139,21 @@ def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path)
     name = "unseen_heavy"
     prof = Profile.parse(profile)
     drive = start_drive(local_bus, str(builtin_scenario_path(name)), pacing, None, None, prof.drive_args())
+    where = tmp_path
     try:
-        r = identify_bus(local_bus, Program(), pacing, tmp_path, prof)
+        try:
+            r = identify_bus(local_bus, Program(), pacing, where, prof)
+        except IdentificationError:
+            # paced, a busy or paused host leaves cycles without a measurement; when they leave a value
+            # undetermined (a CPU kept busy beside it: y's resonance +-3.2 Hz after 164 such cycles), the
+            # refusal is the identification's right answer, and the machine is looked for once more.
+            # Lockstep has no such gaps: there a refusal fails the test.
+            fits = json.loads((tmp_path / "identification.json").read_text())
+            gaps = max(a["fit"]["cycles_filled"] for a in fits["axes"].values())
+            if pacing is not Pacing.PACED or not gaps or not fits["undetermined"]:
+                raise
+            where = tmp_path / "again"
+            r = identify_bus(local_bus, Program(), pacing, where, prof)
         if profile == "dbc" and pacing is Pacing.LOCKSTEP:  # --verify over the bus, against the same drive
             rows = verify_bus(r, local_bus, pacing, tmp_path / "verify", prof, laws=("arc",))
             assert max(rows["arc"]["ratio"]) <= 1.2 and all(rows["arc"]["stable"]), rows
@@ -150,7 +163,7 @@ def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path)
     scenario = load_scenario(builtin_scenario_path(name))
     bounds = PACED_BOUNDS if pacing is Pacing.PACED else None
     assert misses(r, scenario, bounds) == [], (r["command_delay_s"], r["mode"])
-    assert r["profile"] == profile and (tmp_path / "run" / "bus.log").stat().st_size > 1_000_000
+    assert r["profile"] == profile and (where / "run" / "bus.log").stat().st_size > 1_000_000
 
 
 def test_an_experiment_takes_the_identified_file_as_its_nominal_model(tmp_path):
