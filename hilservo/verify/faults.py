@@ -207,6 +207,8 @@ def emulator_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, drive
     silent_ms = float(reason.split("for ")[1].split(" ms")[0]) if "no frame from it for" in reason else None
     return {
         "killed_mid_run": still_running and by_the_kill,
+        # the drive's last reply this long before the kill (a stall of its CPU, not the kill, silenced it)
+        "drive_silent_before_kill_ms": None if last_drive is None else round((t_kill - last_drive) * 1e3, 1),
         "killed_truth_rows": truth_rows, "encoders_on_bus": encoders,
         "exit_code": ctl.returncode,
         "message": _headline(stdout) or stderr.strip(),
