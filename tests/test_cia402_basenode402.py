@@ -23,6 +23,7 @@ AXIS_EDS = str(ROOT / "dbc" / "hilservo_cia402_axis.eds")
 DUAL_EDS = str(ROOT / "dbc" / "hilservo_cia402.eds")
 MASTER_ID = 0x7F
 CSP, CSV, CST = "CYCLIC SYNCHRONOUS POSITION", "CYCLIC SYNCHRONOUS VELOCITY", "CYCLIC SYNCHRONOUS TORQUE"
+MASTER_WATCHDOG = ("--watchdog-periods", "250")  # targets may go missing this long (``two_nodes``)
 
 
 def _firmware_sim(local_bus, *args):
@@ -56,7 +57,7 @@ def two_nodes(local_bus):
     """Targets may go missing for 250 SYNCs (0.25 s) before the device faults, not the default 50: the
     masters' threads (SYNC, two RPDOs, the test's own loop) share one GIL on a 2-core host that also runs
     the device, and a loaded CI host starved them past 50 ms. The watchdog has tests of its own, below."""
-    with _device(local_bus, "--nodes", "1,2", "--watchdog-periods", "250") as rig:
+    with _device(local_bus, "--nodes", "1,2", *MASTER_WATCHDOG) as rig:
         yield rig
 
 
@@ -260,7 +261,7 @@ def test_basenode402_on_axis_1_of_the_dual_node_maps_what_it_likes_and_moves_it(
     """The mapping that once killed the device: RPDO1 = controlword + axis 1's torque, TPDO1 = statusword +
     position; axis 1 has its own power stage, so a single-axis master moves it. The watchdog as in
     ``two_nodes``: a CPU kept busy beside it starved the master's RPDO thread past 50 SYNCs."""
-    with _device(local_bus, "--node-id", "1", "--watchdog-periods", "250") as (network, _):
+    with _device(local_bus, "--node-id", "1", *MASTER_WATCHDOG) as (network, _):
         node = _master(network, 1, DUAL_EDS, "Target torque (axis 1)",
                        tpdo=("Statusword (axis 1)", "Position actual value (axis 1)"))
         _enable(network, (node,), CST, "Target torque (axis 1)")
