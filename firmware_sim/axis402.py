@@ -3,7 +3,7 @@ statusword out. The device (``firmware_sim.cia402_node``) runs one per axis."""
 
 from __future__ import annotations
 
-from hilservo.cia402.objects import (
+from hilservo.shared.cia402.objects import (
     FAULT,
     FAULT_REACTION_ACTIVE,
     OPERATION_ENABLED,

@@ -29,9 +29,9 @@ from canopen.sdo import SdoAbortedError
 
 from firmware_sim.axis402 import Axis402
 from firmware_sim.servo_loop import ServoGains, ServoLoop
-from hilservo.cia402 import codec
-from hilservo.cia402 import objects as o
-from hilservo.cia402.eds import eds_path
+from hilservo.shared.cia402 import codec
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.cia402.eds import eds_path
 
 if TYPE_CHECKING:
     from firmware_sim.cia402_node import Cia402Node

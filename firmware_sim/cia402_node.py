@@ -23,9 +23,9 @@ import canopen
 
 from firmware_sim.cia402_device import AxisChannel, Cia402Device
 from firmware_sim.node import DriveNode
-from hilservo.bus.codes import CMD_DISABLE, CMD_ENABLE, CMD_FAULT_RESET, DISABLED, ENABLED, FAULT
-from hilservo.cia402 import objects as o
-from hilservo.rt.clock import Pacing
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.codes import CMD_DISABLE, CMD_ENABLE, CMD_FAULT_RESET, DISABLED, ENABLED, FAULT
+from hilservo.shared.pacing import Pacing
 
 
 class Cia402Node(DriveNode):

@@ -18,21 +18,22 @@ from firmware_sim.scenario import (
     load_scenario,
 )
 from firmware_sim.truth import TruthWriter
-from hilservo.bus.codes import FAULT
-from hilservo.bus.ownframes import ForeignPolicy
-from hilservo.bus.protocol import default_protocol
-from hilservo.bus.transport import BusError, open_bus
-from hilservo.cli.args import (
+from hilservo.shared import scheduling
+from hilservo.shared.codes import FAULT
+from hilservo.shared.options import (
     UsageError,
     add_bus_arguments,
+    add_clock_argument,
     add_profile_arguments,
     bus_spec,
+    clock_of,
     profile_of,
     run_main,
 )
-from hilservo.config import load_toml
-from hilservo.rt import scheduling
-from hilservo.rt.clock import Pacing
+from hilservo.shared.ownframes import ForeignPolicy
+from hilservo.shared.protocol import default_protocol
+from hilservo.shared.schema import load_toml
+from hilservo.shared.transport import BusError, open_bus
 
 
 def parser() -> argparse.ArgumentParser:
@@ -42,9 +43,9 @@ def parser() -> argparse.ArgumentParser:
                     help="scenario TOML (default: the paper's X-Y table, %(default)s)")
     ap.add_argument("--experiment", help="an experiment TOML (hilservo-experiment/1): its scenario plus its "
                                          "[[events]]; the controller's parts of the file are not read here")
-    ap.add_argument("--clock", choices=tuple(p.value for p in Pacing),
-                    help="override the scenario's drive.clock: realtime (wall time), paced (one period per SYNC, "
-                         "commands at their measured latency) or lockstep (one period per SYNC, fixed delay)")
+    add_clock_argument(ap, None, help="override the scenario's drive.clock: realtime (wall time), paced (one "
+                                      "period per SYNC, commands at their measured latency) or lockstep (one "
+                                      "period per SYNC, fixed delay)")
     ap.add_argument("--period-ms", type=float, default=None,
                     help="override the scenario's drive.period_s (the control period; a CiA 402 master may "
                          "also write it, 0x1006)")
@@ -90,7 +91,7 @@ def _serve(args) -> int:
         sc = experiment_scenario(load_toml(path), str(path), path.parent)
     else:
         sc = load_scenario(args.scenario)
-    clock = Pacing.parse(args.clock or sc.clock)
+    clock = clock_of(args) if args.clock else sc.clock
     if args.apply:
         sc = dataclasses.replace(sc, apply=args.apply)
     if args.period_ms is not None:

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from hilservo.bus.codes import WATCHDOG
-from hilservo.rt.clock import Pacing
+from hilservo.shared.codes import WATCHDOG
+from hilservo.shared.pacing import Pacing
 
 if TYPE_CHECKING:
     from firmware_sim.node import DriveNode

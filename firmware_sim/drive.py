@@ -20,7 +20,7 @@ from collections.abc import Callable
 
 from firmware_sim.plant import AxisPlant
 from firmware_sim.scenario import Scenario
-from hilservo.bus.codes import (
+from hilservo.shared.codes import (
     BAD_COMMAND,
     CMD_DISABLE,
     CMD_ENABLE,

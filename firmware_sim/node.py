@@ -2,7 +2,7 @@
 
 What plant time a frame acts at is the node's clock's (``firmware_sim.clocks``, one per ``Pacing``).
 Frames with unknown IDs, wrong lengths, extended IDs or RTR/error flags are counted and ignored. The bus
-is wrapped in an ``OwnFrameGuard`` (``hilservo.bus.ownframes``): our own frames echoed back (udp_multicast
+is wrapped in an ``OwnFrameGuard`` (``hilservo.shared.ownframes``): our own frames echoed back (udp_multicast
 loops them back) never reach ``handle``; a frame with one of our IDs that we did not send is another node
 speaking as this drive, and faults it (FOREIGN_FRAME, with its EMERGENCY) unless the bus is shared on
 purpose (``foreign_policy``). Nothing a frame carries can raise out of the loop.
@@ -20,11 +20,11 @@ import can
 from firmware_sim.clocks import CLOCKS
 from firmware_sim.drive import Drive
 from firmware_sim.syncclock import SyncClock
-from hilservo.bus import ownframes
-from hilservo.bus.codes import ENABLED, FAULT, FOREIGN_FRAME, INTERNAL, WATCHDOG
-from hilservo.bus.protocol import Protocol
-from hilservo.rt.clock import Pacing
-from hilservo.rt.pacing import PauseMeter
+from hilservo.shared import ownframes
+from hilservo.shared.codes import ENABLED, FAULT, FOREIGN_FRAME, INTERNAL, WATCHDOG
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.protocol import Protocol
+from hilservo.shared.waiting import PauseMeter
 
 HEARTBEAT_S = 0.1
 STALL_S = 0.0003

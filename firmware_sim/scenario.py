@@ -27,13 +27,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from firmware_sim.plant import AxisParams
-from hilservo.config import ConfigError, Field, check_table, load_toml
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import PERIOD_S, Pacing
+from hilservo.shared.schema import ConfigError, Field, check_table, load_toml
 
 SCHEMA = "hilservo-scenario/1"
 
 DRIVE_FIELDS = {
-    "period_s": Field(float, 0.0004, 5e-5, 0.1, "control period the drive expects"),
+    "period_s": Field(float, PERIOD_S, 5e-5, 0.1, "control period the drive expects"),
     "clock": Field(tuple(p.value for p in Pacing), Pacing.REALTIME.value),
     "apply": Field(("on_receipt", "next_sync"), "on_receipt"),
     "lockstep_command_delay_s": Field(float, 0.0001, 0.0, 0.1),
@@ -130,7 +130,7 @@ class Scenario:
     name: str
     description: str
     period_s: float
-    clock: str
+    clock: Pacing
     apply: str
     lockstep_command_delay_s: float
     watchdog_periods: int
@@ -180,7 +180,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         travel.append((a["travel_min_m"], a["travel_max_m"]))
         x0.append(a["initial_position_m"])
     events = parse_events(data.get("events", []), params, kf, source)
-    return Scenario(top["name"], top["description"], drive["period_s"], drive["clock"], drive["apply"],
+    return Scenario(top["name"], top["description"], drive["period_s"], Pacing.parse(drive["clock"]), drive["apply"],
                     drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
                     (params[0], params[1]), tuple(res), tuple(kf), tuple(x0), (travel[0], travel[1]), tuple(events),
                     source,

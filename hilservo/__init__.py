@@ -19,6 +19,3 @@ try:
     __version__ = importlib.metadata.version("hilservo")  # from the git tag it was built at (setuptools-scm)
 except importlib.metadata.PackageNotFoundError:  # a source tree that was never installed
     __version__ = "0+unknown"
-
-PERIOD_S = 0.0004
-"""The paper's sampling period Delta T (Section V-A)."""

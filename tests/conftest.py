@@ -4,7 +4,7 @@ import random
 import can  # noqa: F401  (before hilservo: the tests read MF4 here, and python-can finds asammdf only if it loads first)
 import pytest
 
-from hilservo.bus.transport import LOCAL_GROUP, BusSpec
+from hilservo.shared.transport import LOCAL_GROUP, BusSpec
 
 
 @pytest.fixture

@@ -1,7 +1,7 @@
 """The CiA 402 power state machine against the profile's transitions."""
 
 from firmware_sim.axis402 import Axis402, command
-from hilservo.cia402 import objects as o
+from hilservo.shared.cia402 import objects as o
 
 
 def walk(ax, *words):

@@ -7,9 +7,9 @@ from hypothesis import strategies as st
 from firmware_sim.drive import ENABLED, Drive
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import default_scenario
-from hilservo.bus.protocol import default_protocol
 from hilservo.loop.dbc_link import DbcLink
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.protocol import default_protocol
 
 P = default_protocol()
 

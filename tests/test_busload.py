@@ -2,8 +2,8 @@ import json
 import subprocess
 import sys
 
-from hilservo.bus.busload import cycle_load, worst_case_bits
-from hilservo.bus.protocol import default_protocol
+from hilservo.shared.busload import cycle_load, worst_case_bits
+from hilservo.shared.protocol import default_protocol
 
 
 def test_worst_case_frame_lengths_are_canbusloads():

@@ -56,7 +56,7 @@ def _device(local_bus, *args):
 def two_nodes(local_bus):
     """Targets may go missing for 250 SYNCs (0.25 s) before the device faults, not the default 50: the
     masters' threads (SYNC, two RPDOs, the test's own loop) share one GIL on a 2-core host that also runs
-    the device, and a loaded CI host starved them past 50 ms. The watchdog has tests of its own, below."""
+    the device, and a loaded host can starve them past 50 ms. The watchdog has tests of its own, below."""
     with _device(local_bus, "--nodes", "1,2", *MASTER_WATCHDOG) as rig:
         yield rig
 

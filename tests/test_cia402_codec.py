@@ -7,8 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hilservo.cia402 import codec, dbcgen
-from hilservo.cia402.eds import eds_path
+from hilservo.cia402 import dbcgen
+from hilservo.shared.cia402 import codec
+from hilservo.shared.cia402.eds import eds_path
 from hilservo.verify.bench_cia402 import bench_codec
 
 

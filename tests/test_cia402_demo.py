@@ -32,9 +32,9 @@ def test_cia402_lockstep_demo_is_the_dbc_demo_within_the_torque_quantisation(tmp
             a, b = dbc["axes"][axis][key], c4["axes"][axis][key]
             assert abs(b / a - 1) < 0.05, (axis, key, a, b)  # 1 per mille = 10 mV against the DAC's 0.3 mV
     # the whole difference is the torque's resolution: a direct run quantised to 1 per mille is the same run
-    from hilservo.bus.profiles import Profile
     from hilservo.rig.experiment import ControllerConfig
     from hilservo.rig.runs import run_direct
+    from hilservo.shared.profiles import Profile
 
     assert run_direct(ControllerConfig(), profile=Profile.parse("cia402"))["axes"] == c4["axes"]
     assert run_direct(ControllerConfig())["axes"] == dbc["axes"]
@@ -59,9 +59,9 @@ def test_cia402_lockstep_demo_is_the_dbc_demo_within_the_torque_quantisation(tmp
 def test_two_single_axis_nodes_at_1_ms_in_lockstep_are_the_direct_run(tmp_path, local_bus, controller):
     """One node per axis at --period-ms 1, the paper's PD (CST) and the drive's own loop (CSP): the bus run
     is its direct twin, index for index (the twin runs the same ServoLoop for CSP)."""
-    from hilservo.bus.profiles import Profile
     from hilservo.rig.experiment import ControllerConfig, paper_circle
     from hilservo.rig.runs import run_direct
+    from hilservo.shared.profiles import Profile
 
     out, s = demo(tmp_path, local_bus, "cia402", controller, "--nodes", "1,2", "--period-ms", "1",
                   "--controller", controller)
@@ -85,7 +85,7 @@ def test_a_layout_that_does_not_fit_the_period_and_csp_over_the_dbc_profile_are_
 
 
 def dbcgen_path():
-    from hilservo.cia402.eds import eds_path
+    from hilservo.shared.cia402.eds import eds_path
 
     return eds_path().with_name(dbcgen.DBC_NAME)
 

@@ -11,9 +11,9 @@ from hypothesis import strategies as st
 from firmware_sim.cia402_node import Cia402Node
 from firmware_sim.drive import Drive
 from firmware_sim.scenario import default_scenario
-from hilservo.bus.protocol import default_protocol
-from hilservo.cia402 import objects as o
-from hilservo.rt.clock import Pacing
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.protocol import default_protocol
 
 
 class NullBus:

@@ -3,8 +3,8 @@ needs, in the dual-axis node and in the single-axis node."""
 
 import canopen
 
-from hilservo.cia402 import eds
-from hilservo.cia402 import objects as o
+from hilservo.shared.cia402 import eds
+from hilservo.shared.cia402 import objects as o
 
 
 def test_the_shipped_eds_files_are_generated():

@@ -58,11 +58,11 @@ def test_estop_from_any_terminal_stops_both_single_axis_nodes(local_bus, tmp_pat
     import sys
     import threading
 
-    from hilservo.bus.transport import open_bus
     from hilservo.cia402.link import Cia402Link
     from hilservo.loop.link import DriveFault
     from hilservo.rig.processes import start_drive
-    from hilservo.rt.clock import Pacing
+    from hilservo.shared.pacing import Pacing
+    from hilservo.shared.transport import open_bus
 
     drive = start_drive(local_bus, None, Pacing.PACED, None, None, ["--profile", "cia402", "--nodes", "1,2"])
     bus = open_bus(local_bus)

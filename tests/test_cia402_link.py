@@ -8,8 +8,8 @@ import can
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hilservo.cia402 import codec
 from hilservo.cia402.link import Cia402Link
+from hilservo.shared.cia402 import codec
 
 
 class FakeBus:
@@ -85,8 +85,8 @@ def test_skipped_slots_advance_the_sync_counter():
 def test_nothing_on_the_bus_makes_the_cia402_link_raise_but_a_fault_it_reports(frames, shared):
     """Random frames on the rig's IDs (its own among them) between the cycles: the link answers each cycle
     with counts or None, or ends the run with DriveFault or ForeignFrames (which names the frame)."""
-    from hilservo.bus.ownframes import ForeignPolicy
     from hilservo.loop.link import DriveFault, ForeignFrames
+    from hilservo.shared.ownframes import ForeignPolicy
 
     bus = FakeBus()
     link = link_on(bus)

@@ -61,3 +61,31 @@ def test_version_comes_from_the_installed_metadata():
 
     out = subprocess.run([sys.executable, "-m", "hilservo", "--version"], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == f"hilservo {importlib.metadata.version('hilservo')}"
+
+
+def test_one_clock_flag_on_both_processes_and_the_old_name_too():
+    """``--clock`` on hilservo's commands and on firmware-sim, ``--mode`` as before: each parses to the same
+    ``Pacing``, and a name that is not a clock is refused."""
+    import argparse
+
+    from hilservo.shared.options import add_clock_argument, clock_of, clock_or_none
+    from hilservo.shared.pacing import AUTO, DIRECT, Pacing
+
+    ap = argparse.ArgumentParser()
+    add_clock_argument(ap, Pacing.REALTIME.value)
+    for flag in ("--clock", "--mode"):
+        assert clock_of(ap.parse_args([flag, "paced"])) is Pacing.PACED
+    assert clock_of(ap.parse_args([])) is Pacing.REALTIME
+    with pytest.raises(SystemExit):
+        ap.parse_args(["--clock", "direct"])
+    table = argparse.ArgumentParser()
+    add_clock_argument(table, DIRECT, (DIRECT,))
+    assert clock_or_none(table.parse_args([]), DIRECT) is None
+    assert clock_or_none(table.parse_args(["--mode", "lockstep"]), DIRECT) is Pacing.LOCKSTEP
+    demo = argparse.ArgumentParser()
+    add_clock_argument(demo, AUTO, (AUTO,))
+    assert clock_or_none(demo.parse_args(["--clock", "auto"]), AUTO) is None
+    for process in ("hilservo", "firmware_sim"):
+        args = ("demo", "--help") if process == "hilservo" else ("--help",)
+        text = run(*args, module=process).stdout
+        assert "--clock" in text and "--mode" in text, process

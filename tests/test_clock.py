@@ -10,20 +10,10 @@ from firmware_sim import clocks as drive_clocks
 from firmware_sim.drive import Drive
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import default_scenario
-from hilservo.bus import codes
-from hilservo.bus.protocol import default_protocol
-from hilservo.rt.clock import (
-    AUTO,
-    DIRECT,
-    CycleClock,
-    LockstepClock,
-    PacedClock,
-    Pacing,
-    StrictClock,
-    cycle_clock,
-    mode_label,
-    pacing_or_none,
-)
+from hilservo.rt.clock import CycleClock, LockstepClock, PacedClock, StrictClock, cycle_clock
+from hilservo.shared import codes
+from hilservo.shared.pacing import AUTO, DIRECT, Pacing, mode_label, pacing_or_none
+from hilservo.shared.protocol import default_protocol
 
 T = 0.0004
 

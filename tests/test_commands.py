@@ -5,13 +5,13 @@ import sys
 
 import pytest
 
-from hilservo.bus import codes
-from hilservo.bus.protocol import default_protocol
-from hilservo.bus.transport import open_bus
 from hilservo.loop.dbc_link import DbcLink
 from hilservo.loop.link import DriveFault
 from hilservo.rig.processes import start_drive
-from hilservo.rt.clock import Pacing
+from hilservo.shared import codes
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.protocol import default_protocol
+from hilservo.shared.transport import open_bus
 
 
 def cli(spec, *args):

@@ -21,7 +21,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hilservo.analysis.summary import read_truth
-from hilservo.bus.profiles import DBC
 from hilservo.console import tuning
 from hilservo.console.control import Launcher, RunRequest
 from hilservo.console.live import RunFolder
@@ -29,7 +28,8 @@ from hilservo.console.server import Console, make_server
 from hilservo.console.tuning import TuningError
 from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.rig.processes import start_drive
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.profiles import DBC, Profile
 from hilservo.verify.browser import ConsoleProcess, browser_available, chromium
 
 TOKEN = "t0ken-for-the-tests-0123456789"
@@ -451,13 +451,13 @@ def test_the_bus_monitor_decodes_the_drive_and_survives_anything(tmp_path):
     time; malformed frames counted, never the end of the listener."""
     import can
 
-    from hilservo.bus.protocol import default_protocol
-    from hilservo.bus.transport import BusSpec
-    from hilservo.cia402 import objects as o
     from hilservo.console.monitor import BusMonitor
+    from hilservo.shared.cia402 import objects as o
+    from hilservo.shared.protocol import default_protocol
+    from hilservo.shared.transport import BusSpec
 
     spec = BusSpec("virtual", f"console-{os.getpid()}", {}, "test")
-    monitor = BusMonitor(spec, "dbc")
+    monitor = BusMonitor(spec, DBC)
     sender = can.Bus(interface="virtual", channel=spec.channel)
     p = default_protocol()
     try:
@@ -469,7 +469,7 @@ def test_the_bus_monitor_decodes_the_drive_and_survives_anything(tmp_path):
         snap = _wait("the DBC frames", lambda: monitor.snapshot() if monitor.frames >= 4 else None, 10)
         assert snap["state"] == "FAULT" and snap["fault"] == "ESTOP" and snap["deadline_misses"] == 17
         assert snap["malformed"] == 2 and snap["frames_per_s"] == 4 and snap["bus_load"] > 0
-        monitor.set_profile("cia402", (3,))
+        monitor.set_profile(Profile.parse("cia402", node_id=3))
         words = o.statusword(o.OPERATION_ENABLED).to_bytes(2, "little") * 2
         for data, frame_id in ((bytes([5]), 0x703), (words, 0x283), (b"\x50\x81\x11\x00\x00\x00\x00\x00", 0x083),
                                (b"", 0x283), (b"\x01", 0x083)):

@@ -71,11 +71,11 @@ def test_a_non_finite_command_is_never_sent(tmp_path):
     """A control law that returns NaN stops the run at that cycle with the reason; the drive never sees
     the value (no BAD_COMMAND), ends DISABLED, and the log keeps every cycle before it."""
     from firmware_sim.drive import DISABLED, Drive
-    from hilservo.bus.protocol import default_protocol
     from hilservo.loop.cycle import run_cycles
     from hilservo.loop.direct_link import DirectLink
     from hilservo.loop.signal_log import SignalLog
     from hilservo.rig.experiment import build_controller, paper_circle
+    from hilservo.shared.protocol import default_protocol
 
     traj = paper_circle()
     ctl = build_controller(ControllerConfig(name="arc"), traj)
@@ -96,11 +96,11 @@ def test_ctrl_c_is_a_controlled_stop():
     import signal as sig
 
     from firmware_sim.drive import DISABLED, Drive
-    from hilservo.bus.protocol import default_protocol
     from hilservo.loop.cycle import STOP_S, STOP_SETTLE_CYCLES, run_cycles
     from hilservo.loop.direct_link import DirectLink
     from hilservo.loop.signal_log import INDEX, SignalLog
     from hilservo.rig.experiment import build_controller, paper_circle
+    from hilservo.shared.protocol import default_protocol
 
     traj = paper_circle()
     ctl = build_controller(ControllerConfig(name="arc"), traj)

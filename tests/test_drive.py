@@ -7,7 +7,7 @@ import pytest
 
 from firmware_sim import drive as D
 from firmware_sim.scenario import Event, default_scenario
-from hilservo.bus import codes
+from hilservo.shared import codes
 
 T = 0.0004
 

@@ -43,9 +43,9 @@ def test_truth_file_is_flushed_while_running(tmp_path, local_bus):
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
     try:
         assert "ready" in proc.stdout.readline()
-        from hilservo.bus.protocol import default_protocol
-        from hilservo.bus.transport import open_bus
         from hilservo.loop.dbc_link import DbcLink
+        from hilservo.shared.protocol import default_protocol
+        from hilservo.shared.transport import open_bus
         bus = open_bus(local_bus)
         link = DbcLink(bus, default_protocol(), 2.0)
         link.start()

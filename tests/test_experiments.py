@@ -9,14 +9,14 @@ import pytest
 
 from firmware_sim.milling import EndMill, MillingForce
 from firmware_sim.scenario import default_scenario
-from hilservo.config import ConfigError
 from hilservo.loop.signal_log import SignalLog
 from hilservo.motion.trajectory import tangent_circle
 from hilservo.paper import published
 from hilservo.paper.claims import check
 from hilservo.paper.tables import run_experiment, run_table
 from hilservo.rig.experiment import SETS, builtin_experiment, builtin_experiment_path, load_experiment
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.schema import ConfigError
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ def hilservo(*args, cwd=None):
 def logged_run(tmp_path_factory):
     import random
 
-    from hilservo.bus.transport import LOCAL_GROUP
+    from hilservo.shared.transport import LOCAL_GROUP
 
     d = tmp_path_factory.mktemp("logged")
     port = str(random.randint(44000, 48999))

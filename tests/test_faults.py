@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from hilservo.bus import codes
-from hilservo.rt.clock import Pacing
+from hilservo.shared import codes
+from hilservo.shared.pacing import Pacing
 from hilservo.verify import faults
 
 MODES = [Pacing.PACED, Pacing.REALTIME]  # paced: the fault logic decides; realtime: strict wall clock, wide margins
@@ -83,7 +83,7 @@ def test_estop_from_another_process_disables_the_drive_at_once(local_bus, tmp_pa
 def _frame_fault_spec(local_bus):
     import random
 
-    from hilservo.bus.transport import LOCAL_GROUP, BusSpec
+    from hilservo.shared.transport import LOCAL_GROUP, BusSpec
 
     port = local_bus.options["port"]
     return lambda: BusSpec("udp_multicast", LOCAL_GROUP, {"port": port + random.randint(1, 50)}, "test")
@@ -106,7 +106,7 @@ def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, 
     assert counts["dropped"] + counts["late"] + counts["duplicated"] > 50
     assert bad["commands"] == {**bad["commands"], "not_the_controllers": 0, "unmatched": 0,
                                "changed_without_command": 0}
-    from hilservo.bus.protocol import default_protocol
+    from hilservo.shared.protocol import default_protocol
 
     p = default_protocol()
     none = {"dropped": 0, "late": 0, "duplicated": 0}
@@ -211,9 +211,7 @@ def test_ctrl_c_with_the_processes_is_a_controlled_stop_with_complete_results(lo
     # the stop (a 50 ms ramp, then at rest until the disable: 100 ms, 250 cycles) and 60 ms before it
     lost = int(np.sum(SignalLog.load(tmp_path / "ctl" / "signals.npy")[-400:, INDEX["enc_ok"]] != 1.0))
     if mode is Pacing.REALTIME and lost:
-        # CI30: 74 of the last 200 cycles without the drive's counts; CI31: 71 of the last 300, at the ramp's
-        # start; the controller's own pauses 0.5 ms at most: the drive's CPU stalled, and strict real time
-        # stopped blind
+        # the drive's CPU stalled while the controller's did not: strict real time stopped blind
         pytest.skip(f"{lost} of the last 400 cycles without the drive's counts (its CPU stalled): the rest "
                     "after a blind stop is not this test's to judge")
     truth = read_truth(tmp_path / "truth.csv")
@@ -229,10 +227,10 @@ def test_commands_move_the_table_only_when_enabled(local_bus):
     fault ENABLE is refused until FAULT_RESET (tests/test_commands.py has the e-stop half)."""
     import can
 
-    from hilservo.bus.protocol import default_protocol
-    from hilservo.bus.transport import open_bus
     from hilservo.loop.dbc_link import DbcLink
     from hilservo.rig.processes import drive_report, start_drive
+    from hilservo.shared.protocol import default_protocol
+    from hilservo.shared.transport import open_bus
 
     p = default_protocol()
     drive = start_drive(local_bus, None, Pacing.REALTIME, None)
@@ -264,11 +262,11 @@ def test_garbage_frames_on_the_bus_do_not_change_the_control(local_bus, tmp_path
 
     import can
 
-    from hilservo.bus.protocol import default_protocol
-    from hilservo.bus.transport import open_bus
     from hilservo.loop.signal_log import SignalLog
     from hilservo.rig.experiment import ControllerConfig
-    from hilservo.rig.runs import demo, run_direct
+    from hilservo.rig.runs import RunOptions, demo, run_direct
+    from hilservo.shared.protocol import default_protocol
+    from hilservo.shared.transport import open_bus
 
     p = default_protocol()
     direct_dir = tmp_path / "direct"
@@ -310,7 +308,7 @@ def test_garbage_frames_on_the_bus_do_not_change_the_control(local_bus, tmp_path
     thread = threading.Thread(target=noise, daemon=True)
     thread.start()
     try:
-        s = demo(local_bus, ControllerConfig(), tmp_path / "bus", Pacing.LOCKSTEP, shared_bus=True)
+        s = demo(local_bus, ControllerConfig(), tmp_path / "bus", Pacing.LOCKSTEP, options=RunOptions(shared_bus=True))
     finally:
         stop.set()
         thread.join(5)

@@ -5,7 +5,10 @@ is applied (truth.csv against the controller's own log, cycle by cycle)."""
 
 import pytest
 
+from hilservo.shared.profiles import Profile
 from hilservo.verify import fuzz
+
+CIA402_NODES = Profile.parse("cia402", nodes=(1, 2))
 
 
 def _alive(r):
@@ -45,7 +48,7 @@ def test_on_a_shared_bus_spoofed_commands_are_contested_never_applied_and_the_ru
 
 @pytest.mark.slow
 def test_cia402_random_frames_end_the_run_with_a_reason_that_names_them(local_bus, tmp_path):
-    r = fuzz.round_(local_bus, tmp_path, "random", "cia402", seed=6)
+    r = fuzz.round_(local_bus, tmp_path, "random", CIA402_NODES, seed=6)
     _alive(r)
     assert not r["completed"] and ("foreign" in r["stop_reason"] or "0x8150" in r["stop_reason"]), r
 
@@ -54,6 +57,6 @@ def test_cia402_random_frames_end_the_run_with_a_reason_that_names_them(local_bu
 def test_cia402_sdo_nmt_and_mapping_fuzz_never_ends_a_process(local_bus, tmp_path):
     """On a shared bus the run carries on under a CANopen master's every request (SDO of every command
     specifier, mapping and communication writes, NMT) until one of them stops it, and says which."""
-    r = fuzz.round_(local_bus, tmp_path, "cia402", "cia402", seed=7, shared_bus=True, rate_hz=1000.0)
+    r = fuzz.round_(local_bus, tmp_path, "cia402", CIA402_NODES, seed=7, shared_bus=True, rate_hz=1000.0)
     _alive(r)
     assert r["completed"] or r["stop_reason"], r

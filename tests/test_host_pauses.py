@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from hilservo.analysis.summary import read_truth
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import Pacing
 from hilservo.verify import faults
 
 T = 0.0004

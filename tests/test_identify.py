@@ -10,13 +10,13 @@ from pathlib import Path
 import pytest
 
 from firmware_sim.scenario import builtin_scenario_path, load_scenario, parse_scenario
-from hilservo.bus.profiles import Profile
-from hilservo.config import load_toml
 from hilservo.ident.estimate import IdentificationError
 from hilservo.ident.program import Program
 from hilservo.ident.session import identify_bus, identify_direct, verify_bus, verify_direct
 from hilservo.rig.processes import start_drive
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.profiles import Profile
+from hilservo.shared.schema import load_toml
 
 ROOT = Path(__file__).resolve().parents[1]
 UNSEEN = ("unseen_heavy", "unseen_light", "unseen_sticky", "unseen_soft", "unseen_stiff")
@@ -167,8 +167,8 @@ def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path)
 
 
 def test_an_experiment_takes_the_identified_file_as_its_nominal_model(tmp_path):
-    from hilservo.config import ConfigError
     from hilservo.rig.experiment import builtin_experiment_path, load_experiment
+    from hilservo.shared.schema import ConfigError
 
     identify_direct(load_scenario(builtin_scenario_path("unseen_light")), Program(), tmp_path)
     text = builtin_experiment_path(2).read_text().replace('scenario = "paper_xy"', 'scenario = "unseen_light"')

@@ -30,7 +30,7 @@ class PostingLink(DirectLink):
 def direct_arc(tmp_path, name, at=None, values=None):
     from firmware_sim.drive import Drive
     from firmware_sim.scenario import default_scenario
-    from hilservo.bus.protocol import default_protocol
+    from hilservo.shared.protocol import default_protocol
 
     scenario, traj = default_scenario(), paper_circle()
     ctl = build_controller(ControllerConfig(name="arc"), traj)

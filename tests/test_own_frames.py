@@ -10,14 +10,14 @@ from firmware_sim.cia402_node import Cia402Node
 from firmware_sim.drive import ENABLED, FAULT, Drive
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import default_scenario
-from hilservo.bus import codes
 from hilservo.bus.faultbus import FaultInjectingBus
-from hilservo.bus.ownframes import ForeignPolicy, OwnFrameGuard, guard
-from hilservo.bus.protocol import default_protocol
-from hilservo.cia402 import objects as o
 from hilservo.loop.dbc_link import DbcLink
 from hilservo.loop.link import DriveFault, ForeignFrames
-from hilservo.rt.clock import Pacing
+from hilservo.shared import codes
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.ownframes import ForeignPolicy, OwnFrameGuard, guard
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.protocol import default_protocol
 
 P = default_protocol()
 

@@ -14,13 +14,14 @@ from conftest import FakeTime
 from firmware_sim import drive as D
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import default_scenario
-from hilservo.bus import codes
-from hilservo.bus.protocol import default_protocol
 from hilservo.loop.cycle import run_cycles
 from hilservo.loop.direct_link import DirectLink
 from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
-from hilservo.rt.clock import Pacing, cycle_clock
+from hilservo.rt.clock import cycle_clock
+from hilservo.shared import codes
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.protocol import default_protocol
 
 T = 0.0004
 P = default_protocol()

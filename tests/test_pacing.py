@@ -8,7 +8,7 @@ import pytest
 
 from firmware_sim.syncclock import SyncClock
 from hilservo.rt import hostprobe
-from hilservo.rt.pacing import PauseMeter, realtime_factor, wait_until
+from hilservo.shared.waiting import PauseMeter, realtime_factor, wait_until
 
 T = 0.0004
 
@@ -120,7 +120,7 @@ def test_leaving_a_real_time_loop_restores_the_process():
     drive there (seen: 950 ms of every second, the kernel's real-time throttle)."""
     import os
 
-    from hilservo.rt import scheduling
+    from hilservo.shared import scheduling
 
     before = (os.sched_getaffinity(0), os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))
     cpu = sorted(before[0])[-1]

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hilservo.config import ConfigError
 from hilservo.motion import FeedLimits, load_path
 from hilservo.motion.gcode import load_gcode
 from hilservo.paper.tables import run_experiment
 from hilservo.rig.experiment import builtin_experiment_path, load_experiment
+from hilservo.shared.schema import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
 POCKET = ROOT / "examples" / "pocket.nc"
@@ -122,7 +122,7 @@ def test_an_experiment_file_reads_its_path_relative_to_itself(tmp_path):
     text = text.replace('kind = "circle"', 'kind = "gcode"\nfile = "part.nc"\nmax_acc_m_s2 = 1.0')
     (tmp_path / "exp.toml").write_text(text.replace("radius_m = 0.02\n", "").replace("feed_m_per_min = 7.0\n", ""))
     exp = load_experiment(tmp_path / "exp.toml")
-    assert exp.trajectory_().name == "G-code part.nc" and derivatives(exp.trajectory_())[1].max() <= 1.001
+    assert exp.trajectory().name == "G-code part.nc" and derivatives(exp.trajectory())[1].max() <= 1.001
     (tmp_path / "part.nc").unlink()
     with pytest.raises(ConfigError, match=r"part\.nc: no such file"):
         load_experiment(tmp_path / "exp.toml")

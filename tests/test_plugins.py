@@ -17,7 +17,7 @@ from hilservo.controllers.plugins import PluginError
 from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.rig.runs import demo, run_direct
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import Pacing
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "pd_feedforward.py"

@@ -6,8 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_sim import drive
-from hilservo.bus import codes
-from hilservo.bus.protocol import DBC_PATH, Protocol, ProtocolError, default_protocol
+from hilservo.shared import codes
+from hilservo.shared.protocol import DBC_PATH, Protocol, ProtocolError, default_protocol
 
 DB = cantools.database.load_file(str(DBC_PATH))
 P = default_protocol()
@@ -64,7 +64,7 @@ def test_encode_into_reuses_the_buffer():
 
 
 def test_the_codes_are_the_dbc_value_tables_as_cantools_reads_them():
-    """hilservo.bus.codes against cantools' own reading of the DBC, and the drive uses those very codes."""
+    """hilservo.shared.codes against cantools' own reading of the DBC, and the drive uses those very codes."""
     import cantools
 
     db = cantools.database.load_file(str(DBC_PATH))

@@ -6,8 +6,8 @@ import time
 
 import can
 
-from hilservo.bus.transport import open_bus
 from hilservo.rig.processes import Child, stop_recorder
+from hilservo.shared.transport import open_bus
 from hilservo.verify.soak import count_frames
 
 

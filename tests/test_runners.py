@@ -9,11 +9,11 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from hilservo.bus.protocol import DBC_PATH, default_protocol
 from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.rig.experiment import ControllerConfig
 from hilservo.rig.runs import demo, run_direct, run_virtual
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.protocol import DBC_PATH, default_protocol
 
 COMPARED = ("x_count", "y_count", "u_x_v", "u_y_v", "r_x_m", "r_y_m", "v_x_m_s", "v_y_m_s")
 

@@ -4,7 +4,7 @@ import sys
 import pytest
 
 from firmware_sim.scenario import builtin_scenario_path, default_scenario, load_scenario
-from hilservo.config import ConfigError
+from hilservo.shared.schema import ConfigError
 
 GOOD = builtin_scenario_path().read_text()
 

@@ -10,9 +10,9 @@ import pytest
 from firmware_sim.drive import Drive
 from firmware_sim.scenario import default_scenario
 from firmware_sim.servo_loop import AMPLIFIER_LIMIT_V, ServoGains, ServoLoop
-from hilservo.bus.codes import CMD_ENABLE
-from hilservo.cia402 import objects as o
-from hilservo.cia402.eds import eds_path
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.cia402.eds import eds_path
+from hilservo.shared.codes import CMD_ENABLE
 
 T = 0.001
 
@@ -58,7 +58,7 @@ def test_the_eds_default_gains_are_the_loops():
 
 def test_a_scenario_sets_the_drives_loops():
     from firmware_sim.scenario import builtin_scenario_path, parse_scenario
-    from hilservo.config import load_toml
+    from hilservo.shared.schema import load_toml
 
     data = load_toml(builtin_scenario_path())
     data["drive"].update(servo_position_gain_per_s=80.0, servo_integral_time_s=0.0)

@@ -18,7 +18,7 @@ def test_fifty_circles_leave_memory_descriptors_frames_and_files_whole(local_bus
     n = r["cycles"]
     assert n == r["circles"] * 3744 and n * 0.0004 >= SECONDS  # whole circles of the paper's 3744 cycles
     # every frame is in bus.log: a SYNC and its ENCODER a cycle (a late one too), a DAC_COMMAND per command;
-    # a recorder starved past its receive buffer (a loaded CI host) says how many the kernel dropped
+    # a recorder starved past its receive buffer (a loaded host) says how many the kernel dropped
     f, log = r["frames"], r["bus_log"]
     assert log["frames"] == f["total"], log
     assert r["commands_sent"] >= n - r["controller"]["deadline_misses"], r["commands_sent"]
@@ -40,7 +40,7 @@ def test_fifty_circles_leave_memory_descriptors_frames_and_files_whole(local_bus
                                                            [(x["t_s"], x["rows"], x[name][0]) for x in r["samples"]])
         assert r["fds"][name]["growth"] == 0, (name, r["fds"][name])
     # the last circles track as the first did: the best of ten each (a pause of the host spoils the circles
-    # it falls in: one circle's e_M moved 1.1 um in CI19; a busy start made the first five's median 8.8 um)
+    # it falls in, a drift spoils them all)
     first, last = r["e_max_um_first_circles_best"], r["e_max_um_last_circles_best"]
     for a, b in zip(first, last):
         assert abs(b - a) <= max(1.0, 0.1 * a), (first, last, r["e_max_um_first_circle"], r["e_max_um_last_circle"])

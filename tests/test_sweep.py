@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hilservo.config import ConfigError
+from hilservo.shared.schema import ConfigError
 from hilservo.sweep import dotted
 from hilservo.sweep.spec import Base, Param, parse_spec
 
@@ -93,8 +93,8 @@ def test_dotted_paths_land_where_they_name():
     tau = Param("controller.tau_s", ("controller.tau_s",))
     assert dotted.experiment(Base(set=2), {tau.name: 0.01}, (tau,)).controller_config("dob").tau_s == 0.01
     feed = Param("trajectory.feed_m_per_min", ("trajectory.feed_m_per_min",))
-    t7 = dotted.experiment(Base(set=2), {feed.name: 3.5}, (feed,)).trajectory_()
-    assert t7.cycles > dotted.experiment(Base(set=2), {}, ()).trajectory_().cycles  # half the feed: longer
+    t7 = dotted.experiment(Base(set=2), {feed.name: 3.5}, (feed,)).trajectory()
+    assert t7.cycles > dotted.experiment(Base(set=2), {}, ()).trajectory().cycles  # half the feed: longer
     plug = Param("controller.params.gain", ("controller.params.gain",))
     assert dotted.experiment(Base(set=2), {plug.name: 3}, (plug,)).controller_config("pd").params == (("gain", 3),)
 

@@ -8,7 +8,15 @@ from pathlib import Path
 import can
 import pytest
 
-from hilservo.bus.transport import LOCAL_GROUP, BusError, BusSpec, check_stays_local, interface_is_up, open_bus, resolve
+from hilservo.shared.transport import (
+    LOCAL_GROUP,
+    BusError,
+    BusSpec,
+    check_stays_local,
+    interface_is_up,
+    open_bus,
+    resolve,
+)
 
 
 def test_default_is_vcan0_when_up_else_the_interface_local_group():

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from hilservo.config import ConfigError
+from hilservo.shared.schema import ConfigError
 from hilservo.sweep.tune import chatter_limits, knee, tune
 
 

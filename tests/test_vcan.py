@@ -17,15 +17,14 @@ import cantools
 import numpy as np
 import pytest
 
-from hilservo import PERIOD_S
-from hilservo.bus.protocol import DBC_PATH, default_protocol
-from hilservo.bus.transport import BusSpec, interface_is_up
 from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.motion.trajectory import circle
 from hilservo.rig.experiment import ControllerConfig
 from hilservo.rig.processes import start_drive
-from hilservo.rig.runs import demo, run_direct, run_on_bus
-from hilservo.rt.clock import Pacing
+from hilservo.rig.runs import RunOptions, demo, run_direct, run_on_bus
+from hilservo.shared.pacing import PERIOD_S, Pacing
+from hilservo.shared.protocol import DBC_PATH, default_protocol
+from hilservo.shared.transport import BusSpec, interface_is_up
 
 pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not interface_is_up("vcan0"), reason="needs vcan0 up (tools/setup-vcan or "
@@ -214,15 +213,15 @@ def test_two_single_axis_nodes_at_1_ms_over_vcan0(tmp_path, two_nodes_on_vcan0):
     """hilservo's CiA 402 master on SocketCAN, over two single-axis nodes (--nodes 1,2) at 1 ms: every frame
     decoded by the generated two-node DBC (NMT, SYNC with its counter, EMCY, PDOs, SDO, heartbeats), no
     unknown one; the run is its direct twin. The dual-axis node's bus.log is decoded in the fast suite."""
-    from hilservo.bus.profiles import Profile
     from hilservo.cia402 import dbcgen
     from hilservo.motion.trajectory import circle
+    from hilservo.shared.profiles import Profile
 
     candump, dump_dir = _candump(tmp_path)
     profile = Profile.parse("cia402", nodes=(1, 2))
     traj = circle(0.001, 0.002, ramp_s=0.05, dwell_s=0.02)  # the master writes 0x1006 = 1000 us
     try:
-        s = run_on_bus(VCAN, ControllerConfig(), Pacing.LOCKSTEP, tmp_path / "run", traj, profile=profile)
+        s = run_on_bus(VCAN, ControllerConfig(), Pacing.LOCKSTEP, tmp_path / "run", traj, RunOptions(profile))
     finally:
         _stop(None, candump)
     assert s["completed"] and s["stable"], s["stop_reason"]
@@ -252,7 +251,7 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
     import canopen
 
     from hilservo.cia402 import dbcgen
-    from hilservo.cia402.eds import eds_path
+    from hilservo.shared.cia402.eds import eds_path
 
     candump, dump_dir = _candump(tmp_path)
     network = canopen.Network()

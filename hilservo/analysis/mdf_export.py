@@ -47,18 +47,9 @@ def _column(name: str) -> int:
 
 def run_dbc(summary: dict, tmp: Path) -> Path:
     """The DBC that decodes this run's frames."""
-    from hilservo.bus.protocol import DBC_PATH
-    from hilservo.cia402 import dbcgen
+    from hilservo.shared.profiles import DBC, Profile
 
-    profile = summary.get("transport", {}).get("profile", {"name": "dbc"})
-    if profile.get("name") != "cia402":
-        return Path(DBC_PATH)
-    path = tmp / "run.dbc"  # hilservo's CiA 402 master sends the SYNC counter: that variant of the layout
-    nodes = profile.get("nodes") or []
-    args = ["--nodes", ",".join(map(str, nodes))] if nodes else ["--node-id", str(profile.get("node_id", 1))]
-    if dbcgen.main([*args, "--sync-counter", "--out", str(path)]) != 0:
-        raise ExportError(f"cannot generate the CiA 402 DBC of {profile}")
-    return path
+    return Profile.of_description(summary.get("transport", {}).get("profile", {"name": DBC.name})).decoding_dbc(tmp)
 
 
 def decoded_frames(raw: Path, summary: dict, tmp: Path):

@@ -13,9 +13,9 @@ import numpy as np
 
 from hilservo import __version__
 from hilservo.analysis.indexes import indexes
+from hilservo.analysis.provenance import model_fingerprint
 from hilservo.loop.signal_log import INDEX
-from hilservo.rig.provenance import model_fingerprint
-from hilservo.rt.clock import NO_CLOCK_PAUSE_HANDLING, Pacing, mode_label
+from hilservo.shared.pacing import NO_CLOCK_PAUSE_HANDLING, Pacing, mode_label
 
 SCHEMA = "hilservo-summary/1"  # keys are only added within a schema; a removed or changed key is a new one
 SATURATION_V = 9.99

@@ -14,7 +14,7 @@ measures what timing cost it. With real drives there is no twin, and the verdict
 
 from __future__ import annotations
 
-from hilservo.rt.clock import Pacing, pacing_of_label
+from hilservo.shared.pacing import Pacing, pacing_of_label
 
 HELD_RATIO, FAILED_RATIO = 1.5, 2.0
 HELD_MISSES, FAILED_MISSES = 0.01, 0.05
@@ -92,7 +92,7 @@ def advice(s: dict) -> list[str]:
     return out
 
 
-EXIT_OK, EXIT_STOPPED, EXIT_TIMING_FAILED = 0, 1, 3  # 2: a bad argument, file or bus (hilservo.cli.args)
+EXIT_OK, EXIT_STOPPED, EXIT_TIMING_FAILED = 0, 1, 3  # 2: a bad argument, file or bus (hilservo.shared.options)
 
 
 def exit_code(s: dict) -> int:

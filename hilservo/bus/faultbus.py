@@ -41,7 +41,7 @@ def parse_inject(text: str) -> dict:
 
 
 class FaultInjectingBus:
-    injects_faults = True  # an OwnFrameGuard goes beneath it (hilservo.bus.ownframes.guard)
+    injects_faults = True  # an OwnFrameGuard goes beneath it (hilservo.shared.ownframes.guard)
 
     def __init__(self, bus: can.BusABC, drop: float = 0.0, late: float = 0.0, dup: float = 0.0, seed: int = 1):
         self.bus = bus

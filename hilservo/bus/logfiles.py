@@ -7,9 +7,7 @@ installed. The rig starts many processes that never write MF4, so ``hilservo``'s
 asammdf from them; what needs it runs in a process of its own started with ``HILSERVO_MF4=1``
 (``in_mf4_process``).
 
-``python -m hilservo.bus.logfiles LOG FILE...`` converts in this process and prints ``{FILE: frames}``;
-where LOG is a run's bus.log, an MF4 file also gets the frames decoded by the run's DBC
-(``hilservo.analysis.mdf_export.add_decoded``).
+A run's bus.log, with MF4 decoded by the run's DBC, is converted by ``hilservo.analysis.run_logs``.
 """
 
 from __future__ import annotations
@@ -52,13 +50,6 @@ def convert(log: Path, paths: tuple[Path, ...]) -> dict[str, int]:
     return {str(path): frames for path in paths}
 
 
-def convert_logs(log: Path, paths: tuple[Path, ...]) -> dict[str, int]:
-    """``convert``, in a process of its own where MF4 is among the formats."""
-    if not any(p.suffix.lower() == ".mf4" for p in paths):
-        return convert(log, paths)
-    return in_mf4_process("hilservo.bus.logfiles", [str(log), *map(str, paths)])
-
-
 def in_mf4_process(module: str, args: list[str]) -> dict:
     """Run ``python -m module args`` with asammdf importable; its last stdout line is its JSON result, its
     stderr's last line the reason it failed."""
@@ -80,29 +71,3 @@ def child_main(prog: str, work) -> int:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 1
     return 0
-
-
-def convert_run_log(log: Path, paths: tuple[Path, ...]) -> dict[str, int]:
-    """``convert``; where ``log`` is a run's bus.log, MF4 files get the frames decoded by its DBC too."""
-    frames = convert(log, paths)
-    summary = log.parent / "summary.json"
-    if summary.exists():
-        from hilservo.analysis.mdf_export import add_decoded
-
-        for path in paths:
-            if path.suffix.lower() == ".mf4":
-                add_decoded(path, json.loads(summary.read_text()))
-    return frames
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) < 2:
-        print("usage: python -m hilservo.bus.logfiles LOG FILE...", file=sys.stderr)
-        return 2
-    return child_main("hilservo.bus.logfiles",
-                      lambda: convert_run_log(Path(argv[0]), tuple(Path(a) for a in argv[1:])))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -21,8 +21,8 @@ import time
 
 import can
 
-from hilservo.bus.transport import open_bus
-from hilservo.cli.args import add_bus_arguments, bus_spec, run_main
+from hilservo.shared.options import add_bus_arguments, bus_spec, run_main
+from hilservo.shared.transport import open_bus
 
 
 def log_channel_name(interface: str, channel: str) -> str:

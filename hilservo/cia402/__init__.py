@@ -1,8 +1,9 @@
-"""The CANopen CiA 402 profile: cyclic synchronous torque (CST) on an off-the-shelf servo drive.
+"""The CANopen CiA 402 profile on the controller's side: cyclic synchronous torque (CST) or position (CSP) on
+an off-the-shelf servo drive.
 
 The drive is the paper's amplifier in current (torque) mode plus the encoder; the servo law stays in the
-master. ``objects`` holds the profile's numbers (object indices, controlword and statusword, COB-IDs,
-error codes, the torque scale), ``eds`` writes the device's EDS (``dbc/hilservo_cia402.eds``), ``codec``
-the precompiled struct codec of the cyclic PDOs, ``dbcgen`` the inspection DBC, and ``link`` the master
-(NMT master and SYNC producer) behind the same interface as the DBC profile's ``DbcLink``.
+master. ``link`` is the master (NMT master and SYNC producer) behind the same interface as the DBC
+profile's ``DbcLink``, ``dbcgen`` writes the inspection DBC and ``controlwords`` the state commands from a
+terminal. What both sides know (the object dictionary's numbers, the EDS, the PDO codecs, the bus load) is
+in ``hilservo.shared.cia402``.
 """

@@ -12,7 +12,7 @@ import time
 
 import can
 
-from hilservo.cia402 import objects as o
+from hilservo.shared.cia402 import objects as o
 
 WORDS = {"estop": (o.CW_QUICK_STOP,), "reset": (o.CW_DISABLE_VOLTAGE, o.CW_FAULT_RESET),
          "disable": (o.CW_DISABLE_VOLTAGE,)}
@@ -48,3 +48,8 @@ def state_command(bus: can.BusABC, node_id: int, which: str, timeout_s: float = 
         if all(confirmed.values()):
             return True
     return False
+
+
+def terminal_command(bus: can.BusABC, profile, which: str) -> bool:
+    """``Profile.state_command`` of the CiA 402 profile: ``which`` to its node or nodes."""
+    return state_command(bus, profile.node_id, which, nodes=profile.nodes)

@@ -22,8 +22,8 @@ import cantools
 from cantools.database.can import Message, Node, Signal
 from cantools.database.conversion import BaseConversion
 
-from hilservo.cia402 import objects as o
-from hilservo.cia402.eds import eds_path
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.cia402.eds import eds_path
 
 DBC_NAME = "hilservo_cia402.dbc"
 AXES_DBC_NAME = "hilservo_cia402_axes.dbc"

@@ -8,7 +8,7 @@ not change. The split the feasibility study found best:
   settings (0x1000, 0x6502, 0x1006, 0x1019, 0x6060), the PDO layout written by SDO in pre-operational
   (``pdo.save()``), EMCY; the library's notifier runs only while configuring;
 - cyclic, ours: the SYNC with its counter, each node's TPDO1 and RPDO1 through ``struct`` codecs built from
-  the saved maps (``hilservo.cia402.codec``).
+  the saved maps (``hilservo.shared.cia402.codec``).
 
 The DBC profile's cycle counter has no place in a CiA 402 PDO. What CANopen offers instead is used: the
 SYNC counter (0x1019 = 240, one more byte per cycle) lets the drive count the slots of a paced clock and
@@ -25,13 +25,13 @@ from dataclasses import dataclass, field
 import can
 import canopen
 
-from hilservo import PERIOD_S
-from hilservo.bus import ownframes
-from hilservo.bus.codes import CMD_DISABLE, CMD_ESTOP, CMD_FAULT_RESET, CMD_FOLLOWING_ERROR, DAC_LIMIT_V
-from hilservo.cia402 import codec
-from hilservo.cia402 import objects as o
-from hilservo.cia402.eds import eds_path
-from hilservo.loop.link import DriveFault, Link, LinkError, receive_reply
+from hilservo.loop.link import BusLink, DriveFault, receive_reply
+from hilservo.shared.cia402 import codec
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.cia402.eds import eds_path
+from hilservo.shared.codes import CMD_DISABLE, CMD_ESTOP, CMD_FAULT_RESET, CMD_FOLLOWING_ERROR
+from hilservo.shared.commands import Commands
+from hilservo.shared.pacing import PERIOD_S
 
 STALE_SLACK_S = 20e-6
 MAX_UNANSWERED = 4  # a drive that misses more SYNCs than this in a row has lost them, not delayed them
@@ -84,9 +84,9 @@ class Node402:
         self.status_at = [self.tpdo2.index_of(o.STATUSWORD + a) for a in offs]
         self.cw_at = [self.rpdo2.index_of(o.CONTROLWORD + a) for a in offs]
         target = o.TARGET_POSITION if mode == o.MODE_CSP else o.TARGET_TORQUE
-        self.torque_at = [self.rpdo1.index_of(target + a) for a in offs]  # CSP: the target positions
+        self.target_at = [self.rpdo1.index_of(target + a) for a in offs]  # torques, or in CSP positions
         self.report_at = [self.tpdo1.index_of(o.TORQUE_ACTUAL + a) for a in offs] if mode == o.MODE_CSP else []
-        self.torques = [0] * len(self.torque_at)
+        self.targets = [0] * len(self.target_at)
         self.words = [0] * len(self.cw_at)
         self.values: tuple = (0,) * len(self.tpdo1.objects)  # the latest TPDO1
 
@@ -119,16 +119,15 @@ class Node402:
         return [o.state_of(sw) for sw in self.statuswords]
 
 
-class Cia402Link(Link):
+class Cia402Link(BusLink):
     def __init__(self, bus: can.BusABC, node_id: int = o.DEFAULT_NODE_ID, enc_timeout_s: float = 0.0003,
                  spin: bool = False, volts_at_rated: float = o.DEFAULT_VOLTS_AT_RATED, eds: str | None = None,
-                 nodes: tuple[int, ...] = (), period_s: float = PERIOD_S, commands: str = "volts"):
-        """``commands``: "volts" (cyclic synchronous torque) or "position" (cyclic synchronous position: the
+                 nodes: tuple[int, ...] = (), period_s: float = PERIOD_S, commands: Commands = Commands.VOLTS):
+        """``commands``: volts (cyclic synchronous torque) or positions (cyclic synchronous position: the
         drive's own loop, the commands are target positions in counts from the start)."""
         self.nodes = [Node402(n, (axis,)) for axis, n in enumerate(nodes)] if nodes else [Node402(node_id, (0, 1))]
-        self.own_ids = {o.SYNC_ID, o.NMT} | {o.SDO_RX + n.node_id for n in self.nodes}
-        self.bus, self.guard = ownframes.guard(bus, self.own_ids, self._names())
-        self.mode = o.MODE_CSP if commands == "position" else o.MODE_CST
+        super().__init__(bus, {o.SYNC_ID, o.NMT} | {o.SDO_RX + n.node_id for n in self.nodes}, self._names())
+        self.mode = o.MODE_CSP if commands is Commands.POSITION else o.MODE_CST
         self.origin: tuple[int, int] | None = None
         self.enc_timeout, self.spin = enc_timeout_s, spin
         self.volts_at_rated = volts_at_rated
@@ -142,11 +141,6 @@ class Cia402Link(Link):
         self.sync_msg = can.Message(arbitration_id=o.SYNC_ID, is_extended_id=False, data=bytearray(1))
         self.k = 0
         self.nmt_state: str | None = None
-        self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "bad_payloads": 0, "clamped_commands": 0,
-                         "stale_encoder": 0, "encoder_timeouts": 0, "foreign_frames": 0,
-                         "stop_requests_from_others": 0, "suspect_drive_frames": 0}
-        self.suspect = []
-        self.last_drive_frame = time.perf_counter()
         self.cycling = False  # between the walk up and stop(): an axis leaving Operation enabled ends the run
         self._sent_at = 0.0
         self._last_counter: int | None = None
@@ -162,9 +156,6 @@ class Cia402Link(Link):
     def emergency(self) -> int | None:
         return next((n.emergency for n in self.nodes if n.emergency), None)
 
-    def silent_for(self) -> float:
-        return time.perf_counter() - self.last_drive_frame
-
     # -- configuration (the canopen library, its notifier running) ---------------------------------------
     def start(self, timeout_s: float = 10.0) -> None:
         notifier = can.Notifier(self.bus, self.network.listeners, 0.05)
@@ -178,9 +169,8 @@ class Cia402Link(Link):
             raise DriveFault(f"CiA 402 node {self._ids()}: SDO failed: {exc}") from None
         finally:
             notifier.stop()
-        while self.bus.recv(0.0) is not None:
-            pass
-        self.last_drive_frame = time.perf_counter()
+        self.drain()
+        self.heard()
         self.cycling = True
 
     def _ids(self) -> str:
@@ -331,7 +321,7 @@ class Cia402Link(Link):
         fid = msg.arbitration_id
         entry = self.known.get(fid)
         if entry is not None:
-            self.last_drive_frame = time.perf_counter()
+            self.heard()
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             self.counters["unknown_ids"] += 1
             return
@@ -362,12 +352,6 @@ class Cia402Link(Link):
         elif fid == n.tpdo1.cob_id:  # a reply that came after its cycle gave up waiting
             self.counters["stale_encoder"] += 1
             n.unanswered = max(n.unanswered - 1, 0)
-
-    def sync(self, counter: int, timeout_s: float | None = None):
-        try:
-            return self._sync(counter, self.enc_timeout if timeout_s is None else timeout_s)
-        except (can.CanError, OSError) as exc:
-            raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
 
     def _sync(self, counter: int, timeout_s: float):
         if self._last_counter is not None:  # the loop's slots (strict real time skips the ones it missed)
@@ -402,46 +386,39 @@ class Cia402Link(Link):
         if n is None or msg.dlc != n.tpdo1.length or msg.is_extended_id:
             self._other(msg)
             return None
-        self.last_drive_frame = time.perf_counter()
+        self.heard()
         n.take(msg, self._sent_at, self.counters)
         return self._positions()
 
-    def command(self, counter: int, ux: float, uy: float):
+    def _command(self, counter: int, ux: float, uy: float):
         """Target torques in per mille of rated (1 per mille = 10 mV at the default scale); the returned
         values are the volts the drive applies. In CSP: target positions (counts from the start); the
         returned values are the torques the drive reported in its latest TPDO1."""
         if self.mode == o.MODE_CSP:
             return self._targets(int(ux), int(uy))
-        if not (-DAC_LIMIT_V <= ux <= DAC_LIMIT_V and -DAC_LIMIT_V <= uy <= DAC_LIMIT_V):
-            self.counters["clamped_commands"] += 1
+        self.count_clamped(ux, uy)
         tx = o.volts_to_per_mille(ux, self.volts_at_rated)
         ty = o.volts_to_per_mille(uy, self.volts_at_rated)
-        try:
-            for n in self.nodes:
-                for axis, at in zip(n.axes, n.torque_at):
-                    n.torques[at] = ty if axis else tx
-                n.rpdo1.codec.pack_into(n.rpdo1_msg.data, 0, *n.torques)
-                self.bus.send(n.rpdo1_msg)
-        except (can.CanError, OSError) as exc:
-            raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
+        for n in self.nodes:
+            for axis, at in zip(n.axes, n.target_at):
+                n.targets[at] = ty if axis else tx
+            n.rpdo1.codec.pack_into(n.rpdo1_msg.data, 0, *n.targets)
+            self.bus.send(n.rpdo1_msg)
         return o.per_mille_to_volts(tx, self.volts_at_rated), o.per_mille_to_volts(ty, self.volts_at_rated)
 
     def _targets(self, x: int, y: int):
         origin = self.origin or (0, 0)
         reported = [0.0, 0.0]
-        try:
-            for n in self.nodes:
-                for axis, at, rep in zip(n.axes, n.torque_at, n.report_at):
-                    n.torques[at] = origin[axis] + (y if axis else x)
-                    reported[axis] = o.per_mille_to_volts(n.values[rep], self.volts_at_rated)
-                n.rpdo1.codec.pack_into(n.rpdo1_msg.data, 0, *n.torques)
-                self.bus.send(n.rpdo1_msg)
-        except (can.CanError, OSError) as exc:
-            raise LinkError(f"bus error on {self.bus.channel_info}: {exc}") from None
+        for n in self.nodes:
+            for axis, at, rep in zip(n.axes, n.target_at, n.report_at):
+                n.targets[at] = origin[axis] + (y if axis else x)
+                reported[axis] = o.per_mille_to_volts(n.values[rep], self.volts_at_rated)
+            n.rpdo1.codec.pack_into(n.rpdo1_msg.data, 0, *n.targets)
+            self.bus.send(n.rpdo1_msg)
         return reported[0], reported[1]
 
     # -- session ---------------------------------------------------------------------------------------
-    def send_command(self, command: int) -> None:
+    def send_state_command(self, command: int) -> None:
         """The DBC profile's commands as controlwords: e-stop and a following error are a quick stop."""
         word = {CMD_ESTOP: o.CW_QUICK_STOP, CMD_FOLLOWING_ERROR: o.CW_QUICK_STOP, CMD_DISABLE: o.CW_DISABLE_VOLTAGE,
                 CMD_FAULT_RESET: o.CW_FAULT_RESET}.get(command)

@@ -1,6 +1,6 @@
 """The command line: one module per ``hilservo`` subcommand (as cantools keeps its ``subparsers/``), each with
-``register(subparsers)``, which adds its parser and sets ``func``; ``main`` composes them, ``args`` holds the
-options every process shares (firmware-sim's too), ``runargs`` those of the commands that run the rig."""
+``register(subparsers)``, which adds its parser and sets ``func``; ``main`` composes them, ``rig_options`` holds
+the options of the commands that run the rig (those firmware-sim shares are ``hilservo.shared.options``)."""
 
 from __future__ import annotations
 

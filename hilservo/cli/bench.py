@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 
-from hilservo.bus.profiles import PROFILES, Cia402Profile, Profile
-from hilservo.cli.args import (
+from hilservo.shared.options import (
     UsageError,
     add_bus_arguments,
     bus_spec,
 )
+from hilservo.shared.profiles import PROFILES, Cia402Profile, Profile
 
 
 def cmd_bench(args) -> int:

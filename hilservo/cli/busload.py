@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 
-from hilservo.bus.profiles import PROFILES, Profile
-from hilservo.cli.args import UsageError, nodes_of
-from hilservo.cli.runargs import add_period_argument, period_of
+from hilservo.cli.rig_options import add_period_argument, period_of
+from hilservo.shared.options import UsageError, nodes_of
+from hilservo.shared.profiles import PROFILES, Profile
 
 
 def cmd_busload(args) -> int:

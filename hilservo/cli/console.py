@@ -8,17 +8,17 @@ import signal
 import threading
 from pathlib import Path
 
-from hilservo.cli.args import UsageError, add_bus_arguments, add_profile_arguments, bus_spec, profile_of
+from hilservo.shared.options import UsageError, add_bus_arguments, add_profile_arguments, bus_spec, profile_of
 
 NICE = 10
 
 
 
 def cmd_console(args) -> int:
-    from hilservo.bus.transport import BusError
     from hilservo.console.control import Launcher
     from hilservo.console.monitor import BusMonitor
     from hilservo.console.server import Console, make_server
+    from hilservo.shared.transport import BusError
 
     if not 0 <= args.http_port <= 65535:
         raise UsageError(f"--http-port {args.http_port}: must be in [0, 65535]")
@@ -34,10 +34,10 @@ def cmd_console(args) -> int:
         pass
     token = secrets.token_urlsafe(24)
     try:
-        monitor = BusMonitor(spec, profile.name, profile.nodes or (profile.node_id,), args.bitrate)
+        monitor = BusMonitor(spec, profile, args.bitrate)
     except BusError as exc:
         raise UsageError(f"the console listens on the bus: {exc}") from None
-    follow = lambda p: monitor.set_profile(p.name, p.nodes or (p.node_id,))
+    follow = monitor.set_profile
     console = Console(root, monitor, Launcher(root, spec, profile, on_profile=follow), token)
     try:
         server = make_server(console, args.listen, args.http_port)

@@ -6,15 +6,7 @@ import time
 
 from hilservo.analysis import summary
 from hilservo.analysis.timing import exit_code
-from hilservo.cli.args import (
-    add_bus_arguments,
-    add_profile_arguments,
-    bus_spec,
-    profile_of,
-)
-from hilservo.cli.runargs import (
-    MODE_HELP,
-    MODES,
+from hilservo.cli.rig_options import (
     add_controller_arguments,
     add_limit_arguments,
     add_log_argument,
@@ -27,11 +19,20 @@ from hilservo.cli.runargs import (
     out_dir,
     trajectory_of,
 )
-from hilservo.rt.clock import AUTO, pacing_or_none
+from hilservo.shared.options import (
+    CLOCK_HELP,
+    add_bus_arguments,
+    add_clock_argument,
+    add_profile_arguments,
+    bus_spec,
+    clock_or_none,
+    profile_of,
+)
+from hilservo.shared.pacing import AUTO
 
 
 def cmd_demo(args) -> int:
-    from hilservo.rig.runs import demo
+    from hilservo.rig.runs import RunOptions, demo
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
     traj, profile, logs = trajectory_of(args), profile_of(args), logs_of(args)
@@ -39,11 +40,10 @@ def cmd_demo(args) -> int:
     out = out_dir(args)
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
     t = time.monotonic()
-    s = demo(spec, cfg, out, pacing_or_none(args.mode, AUTO), args.scenario, args.idle_poll, args.drive_spin_us,
-             traj=traj,
-             drive_timeout_s=timeout, following_error_m=ferror,
-             announce=lambda line: print(f"hilservo demo: {line}", flush=True), profile=profile,
-             shared_bus=args.shared_bus, logs=logs)
+    options = RunOptions(profile, args.shared_bus, args.idle_poll, timeout, ferror, logs=logs, scenario=args.scenario,
+                         drive_spin_us=args.drive_spin_us)
+    s = demo(spec, cfg, out, clock_or_none(args, AUTO), traj, options,
+             announce=lambda line: print(f"hilservo demo: {line}", flush=True))
     print(summary.format_summary(s))
     for path, frames in s.get("logs", {}).items():
         print(f"hilservo demo: {path}: {frames} frames")
@@ -58,9 +58,8 @@ def register(sub) -> None:
     add_controller_arguments(p)
     add_period_argument(p)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
-    p.add_argument("--mode", choices=(AUTO, *MODES), default=AUTO,
-                   help="auto (default): a 0.5 s host probe, then realtime where the host holds 0.4 ms, else "
-                        "paced. " + MODE_HELP)
+    add_clock_argument(p, AUTO, (AUTO,), "auto (default): a 0.5 s host probe, then realtime where the host holds "
+                                         "0.4 ms, else paced. " + CLOCK_HELP)
     p.add_argument("--scenario", help="emulator scenario TOML (default: the paper's X-Y table)")
     add_log_argument(p)
     p.add_argument("--idle-poll", action="store_true",

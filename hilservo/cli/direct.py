@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from hilservo.analysis import summary
-from hilservo.cli.runargs import (
+from hilservo.cli.rig_options import (
     add_controller_arguments,
     add_period_argument,
     controller_config,

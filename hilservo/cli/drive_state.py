@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from hilservo.cli.args import (
+from hilservo.shared.options import (
     add_bus_arguments,
     add_profile_arguments,
     bus_spec,
@@ -11,7 +11,7 @@ from hilservo.cli.args import (
 
 
 def cmd_state_command(args) -> int:
-    from hilservo.bus.transport import open_bus
+    from hilservo.shared.transport import open_bus
 
     profile = profile_of(args)
     bus = open_bus(bus_spec(args))

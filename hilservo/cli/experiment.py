@@ -4,20 +4,21 @@ from __future__ import annotations
 
 from hilservo.analysis import summary
 from hilservo.analysis.timing import exit_code
-from hilservo.cli.args import (
-    add_bus_arguments,
-    add_profile_arguments,
-    bus_spec,
-    profile_of,
-)
-from hilservo.cli.runargs import (
-    MODE_HELP,
-    MODES,
+from hilservo.cli.rig_options import (
     out_dir,
     params_of,
     trajectory_of,
 )
-from hilservo.rt.clock import DIRECT, pacing_or_none
+from hilservo.shared.options import (
+    CLOCK_HELP,
+    add_bus_arguments,
+    add_clock_argument,
+    add_profile_arguments,
+    bus_spec,
+    clock_or_none,
+    profile_of,
+)
+from hilservo.shared.pacing import DIRECT
 
 
 def cmd_experiment(args) -> int:
@@ -33,11 +34,11 @@ def cmd_experiment(args) -> int:
         print(f"hilservo experiment: note: the paper ran set {exp.set} with {', '.join(exp.controllers)} only")
     params = params_of(args)
     traj = trajectory_of(args) if args.path else None
-    build_controller(exp.controller_config(args.controller, params), traj or exp.trajectory_())  # fail early
+    build_controller(exp.controller_config(args.controller, params), traj or exp.trajectory())  # fail early
     out = out_dir(args)
-    pacing = pacing_or_none(args.mode, DIRECT)
+    pacing = clock_or_none(args, DIRECT)
     spec = bus_spec(args) if pacing is not None else None
-    print(f"hilservo experiment: {exp.title}, {args.controller}, mode {args.mode}; results in {out}/", flush=True)
+    print(f"hilservo experiment: {exp.title}, {args.controller}, clock {args.clock}; results in {out}/", flush=True)
     s = run_experiment(exp, args.controller, pacing, out, spec, params, traj, profile=profile_of(args))
     print(summary.format_summary(s))
     print(f"wrote {out}/summary.json, signals.csv, errors.png")
@@ -54,8 +55,8 @@ def register(sub) -> None:
                    help="pd, dob, arc, or a plug-in (as for demo)")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="a parameter for the controller, over the file's [controller.params] (repeatable)")
-    p.add_argument("--mode", choices=(DIRECT, *MODES), default=DIRECT,
-                   help="direct (default: in-process, no bus), or firmware-sim over the bus: " + MODE_HELP)
+    add_clock_argument(p, DIRECT, (DIRECT,), "direct (default: in-process, no bus), or firmware-sim over the bus: "
+                       + CLOCK_HELP)
     p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the file's trajectory")
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     add_profile_arguments(p)

@@ -6,8 +6,17 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from hilservo.cli.args import UsageError, add_bus_arguments, add_profile_arguments, bus_spec, profile_of
-from hilservo.cli.runargs import MODE_HELP, MODES
+from hilservo.shared.options import (
+    CLOCK_HELP,
+    UsageError,
+    add_bus_arguments,
+    add_clock_argument,
+    add_profile_arguments,
+    bus_spec,
+    clock_of,
+    profile_of,
+)
+from hilservo.shared.pacing import Pacing
 
 ROWS = (("inertia", "J", "V/(m/s^2)", 1.0), ("damping", "B", "V/(m/s)", 1.0), ("coulomb", "Coulomb", "V", 1.0),
         ("stiction", "breakaway", "V", 1.0), ("strengthening", "strengthening", "V", 1.0),
@@ -65,7 +74,6 @@ def cmd_identify(args) -> int:
     from hilservo.ident.session import designed as designed_law
     from hilservo.ident.session import identify_bus, identify_direct, verify_bus, verify_direct
     from hilservo.rig.runs import default_out_dir
-    from hilservo.rt.clock import Pacing
 
     program = _program(args)
     profile = profile_of(args)
@@ -82,8 +90,8 @@ def cmd_identify(args) -> int:
         r = identify_direct(scenario, program, out, profile)
     else:
         spec = bus_spec(args)
-        print(f"hilservo identify: bus {spec.describe()}, {args.mode}; results in {out}/", flush=True)
-        r = identify_bus(spec, program, Pacing.parse(args.mode), out, profile, delay_s=delay,
+        print(f"hilservo identify: bus {spec.describe()}, {args.clock}; results in {out}/", flush=True)
+        r = identify_bus(spec, program, clock_of(args), out, profile, delay_s=delay,
                          shared_bus=args.shared_bus, start_timeout_s=args.start_timeout_s)
     print(format_result(r))
     designed = {law: describe(designed_law(r, law)) for law in ("pd", "dob", "arc")}  # as --verify runs them
@@ -94,7 +102,7 @@ def cmd_identify(args) -> int:
           f"+-{designed['arc']['d_bounds_v'][1]:g} V")
     if args.verify:
         rows = (verify_direct(r, scenario) if args.direct else
-                verify_bus(r, spec, Pacing.parse(args.mode), out / "verify", profile))
+                verify_bus(r, spec, clock_of(args), out / "verify", profile))
         (out / "verify.json").write_text(json.dumps(rows, indent=1) + "\n")
         print(format_verify(rows))
     print(f"wrote {out}/identified.toml, identification.json, designed.json"
@@ -107,7 +115,7 @@ def register(sub) -> None:
                                         "amplifier lag, each with its interval; design the laws from it")
     add_bus_arguments(p)
     add_profile_arguments(p)
-    p.add_argument("--mode", choices=MODES, default="realtime", help="as hilservo run (default realtime). " + MODE_HELP)
+    add_clock_argument(p, Pacing.REALTIME.value, help="as hilservo run (default realtime). " + CLOCK_HELP)
     p.add_argument("--out", help="results folder (default runs/identify-<timestamp>)")
     p.add_argument("--direct", metavar="SCENARIO",
                    help="no bus: identify this scenario (a built-in name or a .toml) in-process")

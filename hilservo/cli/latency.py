@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from hilservo.cli.args import (
+from hilservo.shared.options import (
     UsageError,
 )
 

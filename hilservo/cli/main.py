@@ -9,9 +9,9 @@ import sys
 
 from hilservo import __version__
 from hilservo.cli import register_all
-from hilservo.cli.args import run_main
 from hilservo.loop.link import DriveFault
 from hilservo.rig.processes import ChildError
+from hilservo.shared.options import run_main
 
 
 def parser() -> argparse.ArgumentParser:

@@ -6,12 +6,12 @@ import dataclasses
 import json
 from pathlib import Path
 
-from hilservo.cli.args import UsageError
 from hilservo.cli.sweep import add_executor_arguments, check_executor_arguments
+from hilservo.shared.options import UsageError
 
 
 def cmd_robustness(args) -> int:
-    from hilservo.config import load_toml
+    from hilservo.shared.schema import load_toml
     from hilservo.sweep import robustness
     from hilservo.sweep.run import Executor, run_sweep
     from hilservo.sweep.spec import parse_spec

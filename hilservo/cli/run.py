@@ -4,16 +4,7 @@ from __future__ import annotations
 
 from hilservo.analysis import summary
 from hilservo.analysis.timing import exit_code
-from hilservo.cli.args import (
-    UsageError,
-    add_bus_arguments,
-    add_profile_arguments,
-    bus_spec,
-    profile_of,
-)
-from hilservo.cli.runargs import (
-    MODE_HELP,
-    MODES,
+from hilservo.cli.rig_options import (
     add_controller_arguments,
     add_limit_arguments,
     add_log_argument,
@@ -27,11 +18,21 @@ from hilservo.cli.runargs import (
     out_dir,
     trajectory_of,
 )
-from hilservo.rt.clock import Pacing
+from hilservo.shared.options import (
+    CLOCK_HELP,
+    UsageError,
+    add_bus_arguments,
+    add_clock_argument,
+    add_profile_arguments,
+    bus_spec,
+    clock_of,
+    profile_of,
+)
+from hilservo.shared.pacing import Pacing
 
 
 def cmd_run(args) -> int:
-    from hilservo.rig.runs import run_recorded
+    from hilservo.rig.runs import RunOptions, run_recorded
 
     spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
     traj, inject, profile, logs = trajectory_of(args), inject_of(args), profile_of(args), logs_of(args)
@@ -41,9 +42,9 @@ def cmd_run(args) -> int:
     out = out_dir(args)
     out.mkdir(parents=True, exist_ok=True)
     print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
-    s = run_recorded(spec, cfg, Pacing.parse(args.mode), out, traj, idle_poll=args.idle_poll,
-                     drive_timeout_s=timeout, inject=inject, following_error_m=ferror, profile=profile,
-                     shared_bus=args.shared_bus, start_timeout_s=args.start_timeout_s, logs=logs)
+    options = RunOptions(profile, args.shared_bus, args.idle_poll, timeout, ferror, args.start_timeout_s, inject,
+                         logs=logs)
+    s = run_recorded(spec, cfg, clock_of(args), out, traj, options)
     print(summary.format_summary(s))
     for path, frames in s.get("logs", {}).items():
         print(f"hilservo run: {path}: {frames} frames")
@@ -57,9 +58,9 @@ def register(sub) -> None:
     add_controller_arguments(p)
     add_period_argument(p)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
-    p.add_argument("--mode", choices=MODES, default="realtime",
-                   help="realtime (default; what real drives need). paced and lockstep need firmware-sim "
-                        "with the same --clock. " + MODE_HELP)
+    add_clock_argument(p, Pacing.REALTIME.value,
+                       help="realtime (default; what real drives need). paced and lockstep need firmware-sim "
+                            "with the same --clock. " + CLOCK_HELP)
     p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
     add_log_argument(p)
     add_limit_arguments(p)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hilservo.cli.args import UsageError
+from hilservo.shared.options import UsageError
 
 
 def add_executor_arguments(p) -> None:

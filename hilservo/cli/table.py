@@ -5,24 +5,26 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from hilservo.cli.args import (
-    add_bus_arguments,
-    add_profile_arguments,
-    bus_spec,
-    profile_of,
-)
-from hilservo.cli.runargs import (
-    MODES,
+from hilservo.cli.rig_options import (
     out_dir,
 )
-from hilservo.rt.clock import DIRECT, pacing_or_none
+from hilservo.shared.options import (
+    CLOCK_HELP,
+    add_bus_arguments,
+    add_clock_argument,
+    add_profile_arguments,
+    bus_spec,
+    clock_or_none,
+    profile_of,
+)
+from hilservo.shared.pacing import DIRECT
 
 
 def cmd_table(args) -> int:
     from hilservo.paper.tables import format_table, run_table, table_json
 
     out = Path(args.out) if args.out else None
-    pacing = pacing_or_none(args.mode, DIRECT)
+    pacing = clock_or_none(args, DIRECT)
     if out is None and pacing is not None:
         out = out_dir(args)
     spec = bus_spec(args) if pacing is not None else None
@@ -40,7 +42,8 @@ def register(sub) -> None:
     p = sub.add_parser("table", help="rerun Table I or II of the paper and print it beside the paper's")
     add_bus_arguments(p)
     p.add_argument("number", type=int, choices=(1, 2))
-    p.add_argument("--mode", choices=(DIRECT, *MODES), default=DIRECT)
+    add_clock_argument(p, DIRECT, (DIRECT,), "direct (default: in-process, no bus), or firmware-sim over the bus: "
+                       + CLOCK_HELP)
     p.add_argument("--json", help="write sets.<set>.<controller> -> summary here")
     p.add_argument("--out", help="write every run and the figures here (default for bus modes: runs/<timestamp>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -9,7 +9,7 @@ def cmd_tune(args) -> int:
     from hilservo.sweep.tune import format_tune, tune
 
     if args.machine:
-        from hilservo.cli.runargs import machine_config
+        from hilservo.cli.rig_options import machine_config
         from hilservo.ident.design import describe
         from hilservo.rig.experiment import ControllerConfig
 

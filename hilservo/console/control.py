@@ -22,10 +22,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from hilservo.bus.profiles import Profile
-from hilservo.bus.transport import BusSpec, open_bus
 from hilservo.console import tuning
 from hilservo.console.tuning import TuningError
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.profiles import DBC, Profile
+from hilservo.shared.transport import BusSpec, open_bus
 
 KINDS = ("demo", "experiment", "run")
 
@@ -42,8 +43,8 @@ class RunRequest:
     kind: str
     controller: str
     params: dict
-    mode: str
-    profile: str
+    clock: Pacing
+    profile: Profile
     set: int | None = None
     nodes: tuple[int, ...] = ()
     seconds: float | None = None  # demo, run: the circle repeated this long (default one circle, 1.5 s)
@@ -52,7 +53,7 @@ class RunRequest:
     def parse(body: object) -> RunRequest:
         if not isinstance(body, dict):
             raise TuningError("the request must be a JSON object")
-        unknown = set(body) - {"kind", "controller", "params", "mode", "profile", "set", "nodes", "seconds"}
+        unknown = set(body) - {"kind", "controller", "params", "mode", "clock", "profile", "set", "nodes", "seconds"}
         if unknown:
             raise TuningError(f"unknown field {sorted(unknown)[0]!r}")
         kind = body.get("kind", "demo")
@@ -60,12 +61,8 @@ class RunRequest:
             raise TuningError(f"kind {kind!r}: one of {', '.join(KINDS)}")
         controller = body.get("controller", "pd")
         params = tuning.checked_params(controller, body.get("params"))
-        mode = body.get("mode", "paced")
-        if mode not in tuning.MODES:
-            raise TuningError(f"mode {mode!r}: one of {', '.join(tuning.MODES)}")
-        profile = body.get("profile", "dbc")
-        if profile not in tuning.PROFILES:
-            raise TuningError(f"profile {profile!r}: one of {', '.join(tuning.PROFILES)}")
+        named = "clock" if "clock" in body else "mode"  # the clock's name on both command lines, and as before
+        clock = _parsed(named, Pacing.parse, body.get(named, tuning.DEFAULT_CLOCK.value))
         set_number = body.get("set")
         if kind == "experiment":
             if isinstance(set_number, bool) or set_number not in tuning.SETS:
@@ -73,9 +70,11 @@ class RunRequest:
         elif set_number is not None:
             raise TuningError("set: only for an experiment")
         nodes = body.get("nodes") or ()
-        if nodes and (profile != "cia402" or not isinstance(nodes, list) or len(nodes) != 2
+        if nodes and (not isinstance(nodes, list) or len(nodes) != 2
                       or not all(isinstance(n, int) and 1 <= n <= 127 for n in nodes) or nodes[0] == nodes[1]):
-            raise TuningError("nodes: two distinct CANopen node IDs in [1, 127], with profile cia402")
+            raise TuningError("nodes: two distinct CANopen node IDs in [1, 127]")
+        profile = _parsed("profile", lambda name: Profile.parse(name, nodes=tuple(nodes)),
+                          body.get("profile", DBC.name))
         if controller == "csp" and not nodes:
             raise TuningError("controller csp: needs profile cia402 with one node per axis (nodes)")
         seconds = body.get("seconds")
@@ -84,22 +83,29 @@ class RunRequest:
                     or not 0.1 <= seconds <= 3600:
                 raise TuningError(f"seconds {seconds!r}: a demo's or a run's length, 0.1-3600 s")
             seconds = float(seconds)
-        return RunRequest(kind, controller, params, mode, profile, set_number, tuple(nodes), seconds)
+        return RunRequest(kind, controller, params, clock, profile, set_number, tuple(nodes), seconds)
 
     def argv(self, spec: BusSpec, out: Path) -> list[str]:
         args = [sys.executable, "-m", "hilservo", self.kind]
         if self.kind == "experiment":
             args += ["--set", str(self.set)]
-        args += ["--controller", self.controller, "--mode", self.mode, "--out", str(out)]
+        args += ["--controller", self.controller, "--clock", self.clock.value, "--out", str(out)]
         if self.seconds is not None:
             args += ["--seconds", repr(self.seconds)]
         for key, value in self.params.items():
             args += ["--param", f"{key}={value!r}"]
-        args += self.profile_object().drive_args() + spec.cli_args()
+        args += self.profile.drive_args() + spec.cli_args()
         return args
 
-    def profile_object(self) -> Profile:
-        return Profile.parse(self.profile, nodes=self.nodes)
+
+def _parsed(field: str, parse, value: object):
+    """``parse(value)`` where ``value`` is a name it knows; else TuningError naming the field and the choices."""
+    if not isinstance(value, str):
+        raise TuningError(f"{field} {value!r}: must be a name")
+    try:
+        return parse(value)
+    except ValueError as exc:
+        raise TuningError(f"{field}: {exc}") from None
 
 
 def new_run_name(root: Path) -> str:
@@ -136,8 +142,8 @@ class Launcher:
             out.mkdir()
             argv = req.argv(self.spec, out)
             self._record(out, {"started_by": "hilservo console", "started_at": _now(), "request": {
-                "kind": req.kind, "controller": req.controller, "params": req.params, "mode": req.mode,
-                "profile": req.profile, "set": req.set, "nodes": list(req.nodes), "seconds": req.seconds},
+                "kind": req.kind, "controller": req.controller, "params": req.params, "clock": req.clock.value,
+                "profile": req.profile.name, "set": req.set, "nodes": list(req.nodes), "seconds": req.seconds},
                 "tuning_limits": {k: [v.low, v.high] for k, v in tuning.LAWS[req.controller].items()},
                 "argv": argv[1:], "events": []})
             log = open(out / "console-run.log", "wb")
@@ -145,7 +151,7 @@ class Launcher:
             self.proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                          env=env, cwd=os.getcwd())
             log.close()
-            self.run_dir, self.profile = out, req.profile_object()
+            self.run_dir, self.profile = out, req.profile
             if self.on_profile is not None:
                 self.on_profile(self.profile)
             return name

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hilservo import PERIOD_S
 from hilservo.loop.signal_log import INDEX
-from hilservo.rt.pacing import PAUSE_S
+from hilservo.shared.pacing import PERIOD_S
+from hilservo.shared.waiting import PAUSE_S
 
 # the columns the page plots, in the order ``RunFolder.since`` returns them
 PLOT_COLUMNS = ("t_s", "e_x_m", "e_y_m", "u_x_v", "u_y_v", "yd_x_m", "yd_y_m")

@@ -1,6 +1,6 @@
 """The bus as the console hears it: a listener that never sends, in a thread of the console's process.
 
-Per frame it counts bits for the load (can-utils canbusload's worst case, ``hilservo.bus.busload``) and
+Per frame it counts bits for the load (can-utils canbusload's worst case, ``hilservo.shared.busload``) and
 decodes only what says how the drive is: the DBC's DRIVE_STATE and EMERGENCY, or a CiA 402 node's
 statuswords (TPDO2) and EMCY. Whatever else is on the bus is counted and left alone; nothing a frame holds
 can stop the thread.
@@ -13,12 +13,14 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
-from hilservo.bus.busload import worst_case_bits
-from hilservo.bus.protocol import default_protocol
 from hilservo.bus.recorder import kernel_drops, set_receive_buffer
-from hilservo.bus.transport import BusSpec, open_bus
-from hilservo.cia402 import objects as o
+from hilservo.shared.busload import worst_case_bits
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.profiles import DBC, Cia402Profile, DbcProfile, Profile
+from hilservo.shared.protocol import default_protocol
+from hilservo.shared.transport import BusSpec, open_bus
 
 LOAD_WINDOW_S = 1.0
 RECEIVE_BUFFER_BYTES = 16 << 20  # a console that falls behind for a while (it is niced) catches up
@@ -41,9 +43,8 @@ class DriveView:
 class BusMonitor:
     """Listen on ``spec`` until ``close``; ``snapshot()`` is safe from any thread."""
 
-    def __init__(self, spec: BusSpec, profile_name: str = "dbc", nodes: tuple[int, ...] = (1,),
-                 bitrate: int = 1_000_000):
-        self.spec, self.profile_name, self.nodes, self.bitrate = spec, profile_name, tuple(nodes), bitrate
+    def __init__(self, spec: BusSpec, profile: Profile = DBC, bitrate: int = 1_000_000):
+        self.spec, self.profile, self.bitrate = spec, profile, bitrate
         self.view = DriveView()
         self.frames = 0
         self.malformed = 0
@@ -53,28 +54,33 @@ class BusMonitor:
         p = default_protocol()
         self._p = p
         self._handlers: dict[int, Callable[[bytes, int], None]] = {}
-        self.set_profile(profile_name, self.nodes)
+        self.set_profile(profile)
         self._bus = open_bus(spec)
         set_receive_buffer(self._bus, RECEIVE_BUFFER_BYTES)
         self._drops: tuple[float, int | None] = (0.0, None)
         self._thread = threading.Thread(target=self._run, name="console-bus", daemon=True)
         self._thread.start()
 
-    def set_profile(self, name: str, nodes: tuple[int, ...] = (1,)) -> None:
-        """Decode as the profile ``name`` speaks from now on (the console follows the run it starts)."""
-        handlers: dict[int, Callable[[bytes, int], None]]
-        if name == "cia402":
-            handlers = {}
-            for n in nodes:
-                handlers[0x280 + n] = self._statuswords
-                handlers[0x080 + n] = self._emcy
-                handlers[0x700 + n] = self._heartbeat
-        else:
-            p = self._p
-            handlers = {p.drive_state.frame_id: self._drive_state, p.emergency.frame_id: self._emergency}
+    def set_profile(self, profile: Profile) -> None:
+        """Decode as ``profile`` speaks from now on (the console follows the run it starts)."""
+        handlers = self._handlers_of[type(profile)](self, profile)
         with self._lock:
-            self.profile_name, self.nodes, self._handlers = name, tuple(nodes), handlers
+            self.profile, self._handlers = profile, handlers
             self.view = DriveView()
+
+    def _dbc_handlers(self, profile: Profile) -> dict[int, Callable[[bytes, int], None]]:
+        p = self._p
+        return {p.drive_state.frame_id: self._drive_state, p.emergency.frame_id: self._emergency}
+
+    def _cia402_handlers(self, profile: Profile) -> dict[int, Callable[[bytes, int], None]]:
+        handlers: dict[int, Callable[[bytes, int], None]] = {}
+        for n in profile.nodes or (profile.node_id,):
+            handlers[o.TPDO2 + n] = self._statuswords
+            handlers[o.EMCY_BASE + n] = self._emcy
+            handlers[o.HEARTBEAT + n] = self._heartbeat
+        return handlers
+
+    _handlers_of: ClassVar[dict] = {DbcProfile: _dbc_handlers, Cia402Profile: _cia402_handlers}  # by profile
 
     def _run(self) -> None:
         recv = self._bus.recv
@@ -118,7 +124,7 @@ class BusMonitor:
         return self._p.reason_name(code)
 
     def _statuswords(self, data: bytes, cob_id: int) -> None:
-        node = cob_id - 0x280
+        node = cob_id - o.TPDO2
         words = [int.from_bytes(data[i:i + 2], "little") for i in range(0, len(data) - 1, 2)]
         if not words:
             raise ValueError("empty TPDO2")
@@ -135,7 +141,7 @@ class BusMonitor:
         nmt = {0: "BOOTUP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}.get(data[0] & 0x7F)
         if nmt is None:
             raise ValueError(f"heartbeat state {data[0]}")
-        self.view.nmt[cob_id - 0x700] = nmt
+        self.view.nmt[cob_id - o.HEARTBEAT] = nmt
         if not self.view.axes:
             self.view.state = f"NMT {nmt}"
 
@@ -144,7 +150,7 @@ class BusMonitor:
             raise ValueError("short EMCY")
         code, register = int.from_bytes(data[:2], "little"), data[2]
         self.view.emergencies += 1
-        self.view.last_emergency = f"node {cob_id - 0x80}: 0x{code:04X} (error register 0x{register:02X})"
+        self.view.last_emergency = f"node {cob_id - o.EMCY_BASE}: 0x{code:04X} (error register 0x{register:02X})"
         self.view.fault = "" if code == 0 else f"0x{code:04X}"
 
     def snapshot(self) -> dict:
@@ -163,7 +169,7 @@ class BusMonitor:
             return {"state": v.state, "fault": v.fault, "deadline_misses": v.deadline_misses,
                     "emergencies": v.emergencies, "last_emergency": v.last_emergency, "drive_heard_s_ago": heard,
                     "axes": {str(k): s for k, s in v.axes.items()}, "nmt": {str(k): s for k, s in v.nmt.items()},
-                    "profile": self.profile_name, "frames": self.frames,
+                    "profile": self.profile.name, "frames": self.frames,
                     "frames_per_s": round(len(self._bits) / LOAD_WINDOW_S), "malformed": self.malformed,
                     "kernel_drops": self._drops[1], "behind_s": behind, "bitrate": self.bitrate,
                     "bus_load": round(bits / (self.bitrate * LOAD_WINDOW_S), 4)}

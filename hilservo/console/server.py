@@ -29,12 +29,12 @@ from importlib import resources
 from pathlib import Path
 from urllib.parse import parse_qs, unquote, urlsplit
 
-from hilservo import PERIOD_S
 from hilservo.console.control import Busy, Launcher, RunRequest
 from hilservo.console.live import DEFAULT_EVERY, RateMeter, RunFolder, RunsWatcher, headline, run_entry
 from hilservo.console.monitor import BusMonitor
-from hilservo.console.tuning import TuningError, checked_params, table
+from hilservo.console.tuning import CHOICES, TuningError, checked_params, table
 from hilservo.loop import live_tuning
+from hilservo.shared.pacing import PERIOD_S
 
 STATIC = Path(str(resources.files("hilservo.console").joinpath("static")))
 STREAM_HZ = 20.0
@@ -310,6 +310,8 @@ class Handler(BaseHTTPRequestHandler):
             return self._json(c.runs())
         if path == "/api/laws":
             return self._json(table())
+        if path == "/api/choices":
+            return self._json(CHOICES)
         if path == "/api/compare":
             a, b = (query.get("a") or [""])[0], (query.get("b") or [""])[0]
             if not a or not b:

@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from hilservo.loop.live_tuning import LIMITS as LIVE_LIMITS
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.profiles import PROFILES
 
 
 @dataclass(frozen=True)
@@ -34,8 +36,10 @@ LAWS: dict[str, dict[str, Limit]] = {
     "csp": {},
 }
 SETS = range(1, 9)  # the paper's experiment sets
-MODES = ("paced", "lockstep", "realtime")
-PROFILES = ("dbc", "cia402")
+DEFAULT_CLOCK = Pacing.PACED  # the clock that keeps its timing on a host that pauses; the page's first choice
+CLOCKS = (DEFAULT_CLOCK, *(p for p in Pacing if p is not DEFAULT_CLOCK))
+CHOICES = {"clocks": [p.value for p in CLOCKS], "profiles": list(PROFILES)}  # ``GET /api/choices``: the page's
+
 
 
 class TuningError(ValueError):

@@ -10,6 +10,8 @@ from typing import Protocol
 import numpy as np
 from scipy import signal
 
+from hilservo.shared.commands import Commands
+
 PAPER_NOMINAL = {
     "x": (0.58522, 32.385),  # J_xid V/(m/s^2), B_xid V/(m/s), Section V-A
     "y": (0.7216, 32.19),
@@ -88,7 +90,7 @@ class AxisLaw(Protocol):
 
 class XYController:
     """Two axis laws fed by encoder counts; ``step`` returns both commands: in volts, or, where the laws
-    command positions (``commands = "position"``: the drive's own loop, ``hilservo.controllers.drive_loop``),
+    command positions (``commands = Commands.POSITION``: the drive's own loop, ``hilservo.controllers.drive_loop``),
     target positions in encoder counts from the start.
 
     The desired positions (for the tracking error e = y_d - y, logged by the runner) are the trajectory's.
@@ -98,10 +100,10 @@ class XYController:
                  velocity_corner_rad_s: float = 3750.0, velocity_filter: str = "zoh"):
         self.laws = tuple(laws)
         self.name = self.laws[0].name
-        kinds = {getattr(law, "commands", "volts") for law in self.laws}
+        kinds = {Commands.of(getattr(law, "commands", Commands.VOLTS)) for law in self.laws}
         if len(kinds) > 1:
-            raise ValueError(f"the axes' laws command different things ({', '.join(sorted(kinds))})")
-        self.commands: str = kinds.pop()
+            raise ValueError(f"the axes' laws command different things ({', '.join(sorted(map(str, kinds)))})")
+        self.commands: Commands = kinds.pop()
         self.resolution = tuple(float(r) for r in resolution_m)
         self.estimators = tuple(VelocityEstimator(period_s, velocity_corner_rad_s, velocity_filter) for _ in self.laws)
         self.period = period_s
@@ -134,7 +136,7 @@ class XYController:
         vx = ex.update(yx, gap)
         vy = ey.update(yy, gap)
         self.v[0], self.v[1] = vx, vy
-        if self.commands == "position":  # target positions, in encoder counts from the start
+        if self.commands is Commands.POSITION:  # target positions, in encoder counts from the start
             return round(lx.step(k, yx, vx) / self.resolution[0]), round(ly.step(k, yy, vy) / self.resolution[1])
         return lx.step(k, yx, vx), ly.step(k, yy, vy)
 

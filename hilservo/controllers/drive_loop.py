@@ -3,7 +3,7 @@
 The CiA 402 masters of PLCs, CNCs and ros2_control mostly run cyclic synchronous position (CSP): every
 SYNC they send the next point of the path (0x607A), and the drive closes position and velocity loops
 itself (in the emulator ``firmware_sim.servo_loop``). This law is that master: its command for cycle k is
-the desired position of cycle k + 1, in metres (``commands = "position"``); the link sends it as a target
+the desired position of cycle k + 1, in metres (``commands = Commands.POSITION``); the link sends it as a target
 position and logs the torque the drive reports. It is the row beside PD, DOB and ARC that shows the
 drive's loop against the paper's laws.
 """
@@ -13,11 +13,12 @@ from __future__ import annotations
 import numpy as np
 
 from hilservo.controllers.base import cosine_stop
+from hilservo.shared.commands import Commands
 
 
 class DrivePositionAxis:
     name = "csp"
-    commands = "position"  # the law's command is a target position (m), not volts
+    commands = Commands.POSITION  # the law's command is a target position (m), not volts
     d_hat = float("nan")
     j_hat = float("nan")
     zpetc = None  # no feedforward of ours: the path itself is the command

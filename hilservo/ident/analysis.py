@@ -7,6 +7,7 @@ import numpy as np
 from hilservo.ident import estimate as est
 from hilservo.ident.program import Program
 from hilservo.loop.signal_log import INDEX
+from hilservo.shared.pacing import pacing_of_label
 
 # an estimate whose 95 % interval is wider than this share of its value is not determined: no
 # identified.toml is written, and the command says which and why
@@ -20,7 +21,8 @@ def command_delay_s(summary: dict, data: np.ndarray, lockstep_delay_s: float) ->
     (the emulator's ``lockstep_command_delay_s``, exact); else when this controller sent it, the median over
     the run of SYNC to ENCODER plus compute and send. The drive's own round trip differs from it by the
     frames' transit (``TRANSIT_UNCERTAINTY_S``) and varies cycle to cycle (half the interquartile range)."""
-    if summary["mode"] in ("lockstep", "direct"):
+    pacing = pacing_of_label(summary["mode"])
+    if pacing is None or not pacing.on_wall_clock:  # direct or lockstep: the drive's own definition
         return lockstep_delay_s, 0.0
     spent = data[:, INDEX["enc_wait_us"]] + data[:, INDEX["compute_us"]]
     spent = spent[~np.isnan(spent)] * 1e-6

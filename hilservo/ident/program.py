@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from hilservo.motion.trajectory import Trajectory
+from hilservo.shared.pacing import PERIOD_S
 
 SETTLE_S = 0.15
 # over the speed limit this many cycles in a row: in strict real time a late SYNC stretches one cycle's
@@ -53,7 +54,7 @@ class Segment:
 
 @dataclass(frozen=True)
 class Program:
-    period_s: float = 0.0004
+    period_s: float = PERIOD_S
     speeds_m_s: tuple[float, ...] = (0.0005, 0.001, 0.002, 0.004, 0.008, 0.016, 0.032)
     sweep_hold_s: float = 0.3
     accel_m_s2: float = 0.5

@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 
 from firmware_sim.scenario import Scenario, default_scenario
-from hilservo.bus.profiles import DBC, Profile
 from hilservo.ident import report
 from hilservo.ident.analysis import analyse, command_delay_s
 from hilservo.ident.design import design, machine_of
@@ -16,6 +15,7 @@ from hilservo.ident.estimate import IdentificationError
 from hilservo.ident.program import Program
 from hilservo.loop.signal_log import SignalLog
 from hilservo.rig.experiment import ControllerConfig
+from hilservo.shared.profiles import DBC, Profile
 
 LAW = "hilservo.ident.program:law"
 
@@ -38,14 +38,16 @@ def identify_direct(scenario: Scenario | None, program: Program, out: Path, prof
 
 
 def identify_bus(spec, program: Program, pacing, out: Path, profile: Profile = DBC,
-                 resolution_m: tuple[float, float] = (1e-6, 1e-6), delay_s: float | None = None, **run_args) -> dict:
+                 resolution_m: tuple[float, float] = (1e-6, 1e-6), delay_s: float | None = None,
+                 shared_bus: bool = False, start_timeout_s: float = 10.0) -> dict:
     """The program over the bus against the drive there (``run_on_bus``), with the recorder."""
-    from hilservo.rig.runs import run_recorded
+    from hilservo.rig.runs import RunOptions, run_recorded
 
     traj, _, _ = program.build()
     run_dir = out / "run"
     t0 = time.perf_counter()
-    s = run_recorded(spec, law_config(program, resolution_m), pacing, run_dir, traj, profile=profile, **run_args)
+    s = run_recorded(spec, law_config(program, resolution_m), pacing, run_dir, traj,
+                     RunOptions(profile, shared_bus, start_timeout_s=start_timeout_s))
     wall = time.perf_counter() - t0
     data = SignalLog.load(run_dir / "signals.npy")
     lockstep = default_scenario().lockstep_command_delay_s
@@ -94,10 +96,10 @@ def verify_direct(identified: dict, scenario: Scenario, laws=("pd", "dob", "arc"
 
 def verify_bus(identified: dict, spec, pacing, out: Path, profile: Profile = DBC, laws=("pd", "dob", "arc")) -> dict:
     """``verify_direct`` over the bus, against the drive there."""
-    from hilservo.rig.runs import run_on_bus
+    from hilservo.rig.runs import RunOptions, run_on_bus
 
     def run(cfg: ControllerConfig, label: str) -> dict:
-        s = run_on_bus(spec, cfg, pacing, out / f"{cfg.name}-{label}", profile=profile)
+        s = run_on_bus(spec, cfg, pacing, out / f"{cfg.name}-{label}", options=RunOptions(profile))
         if not s["completed"]:
             raise IdentificationError(f"verify: {cfg.name} ({label}) stopped: {s['stop_reason']}")
         return s

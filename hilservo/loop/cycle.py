@@ -1,4 +1,5 @@
-"""The controller's cycle loop: wait for the slot, SYNC, step the controller, command, log.
+"""The controller's cycle loop: each cycle read (wait for the slot, SYNC, the counts), update (the law), write
+(the command), log (its row).
 
 It composes a controller (``hilservo.controllers``), a link to the drive (``hilservo.loop.link.Link``), a
 clock policy (``hilservo.rt.clock``: when SYNC k goes out, what a late wake-up means) and the signal log.
@@ -14,14 +15,14 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any
 
-from hilservo.bus.codes import CMD_FOLLOWING_ERROR
 from hilservo.controllers.base import XYController
 from hilservo.loop.link import DriveFault, ForeignFrames, Link, LinkError
 from hilservo.loop.live_tuning import LiveTuning
-from hilservo.loop.signal_log import SignalLog
+from hilservo.loop.signal_log import SignalLog, cycle_row, missed_row
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rt.clock import CycleClock, LockstepClock
-from hilservo.rt.pacing import realtime_factor
+from hilservo.shared.codes import CMD_FOLLOWING_ERROR
+from hilservo.shared.waiting import realtime_factor
 
 DRIVE_TIMEOUT_S = 0.02  # no frame at all from the drive for this long: lost (see the drive's watchdog)
 STOP_S = 0.05  # Ctrl-C: the desired motion ramps to rest in this long
@@ -65,42 +66,116 @@ class CtrlC:
             signal.signal(signal.SIGINT, self._previous)
 
 
+class CycleLoop:
+    """The steps of one cycle, each named: ``read`` (wait for the slot, SYNC, the cycle's counts), ``update``
+    (the law's command from them), ``write`` (the command to the drive) and ``log`` (the cycle's row,
+    ``cycle_row``). A cycle ends without a command when a step says no: the counts did not come, the
+    tracking error is beyond ``following_error_m``, or the law raised or gave NaN or inf; ``log_missed``
+    writes its row then. A step that ends the run says why in ``reason``."""
+
+    def __init__(self, controller: XYController, traj: Trajectory, link: Link, log: SignalLog, clock: CycleClock,
+                 drive_timeout_s: float, following_error_m: float):
+        self.controller, self.link, self.log, self.clock = controller, link, log, clock
+        self.period = traj.period_s
+        self.yd_x, self.yd_y = traj.pos[0].tolist(), traj.pos[1].tolist()  # a controlled stop rewrites them
+        self.law_x, self.law_y = controller.laws
+        self.rx, self.ry = self.law_x.r, self.law_y.r
+        self.res_x, self.res_y = controller.resolution
+        self.drive_timeout_s, self.following_error_m = drive_timeout_s, following_error_m
+        self.data = log.data
+        self.perf = clock.time.now
+        self.origin: tuple[int, int] | None = None
+        self.reason = ""
+        self.t_sync = self.t_enc = self.t_dac = 0.0
+        self.cx = self.cy = 0
+        self.ex = self.ey = self.ux = self.uy = 0.0
+
+    def read(self, k: int) -> bool:
+        """Wait for slot ``k``, send its SYNC; True with the counts since the run's first (``cx``, ``cy``)
+        and the tracking errors (``ex``, ``ey``), False when none came in time (a drive silent for longer
+        than ``drive_timeout_s`` ends the run)."""
+        clock = self.clock
+        self.t_sync = clock.wait(k)
+        counts = self.link.sync(k & 0xFF, clock.reply_timeout())
+        self.t_enc = self.perf()
+        clock.replied(k, counts is not None, self.t_enc)
+        if counts is None:
+            silent = self.link.silent_for()
+            if silent > self.drive_timeout_s:
+                self.reason = f"drive lost: no frame from it for {silent * 1e3:.1f} ms"
+            return False
+        if self.origin is None:
+            self.origin = counts
+            self.controller.reset((0, 0))
+        self.cx, self.cy = counts[0] - self.origin[0], counts[1] - self.origin[1]
+        self.ex, self.ey = self.yd_x[k] - self.cx * self.res_x, self.yd_y[k] - self.cy * self.res_y
+        return True
+
+    def update(self, k: int) -> bool:
+        """The law's command for cycle ``k`` (``ux``, ``uy``); False, with the reason, where none is sent: a
+        following error faults the drive (CONTROL_COMMAND FOLLOWING_ERROR: outputs zeroed at once), a law
+        that raises or gives a non-finite command sends nothing."""
+        limit, ex, ey = self.following_error_m, self.ex, self.ey
+        if not (-limit <= ex <= limit and -limit <= ey <= limit):
+            self.link.send_state_command(CMD_FOLLOWING_ERROR)
+            axis, e = ("x", ex) if abs(ex) > limit else ("y", ey)
+            self.reason = (f"following error {e * 1e3:+.3f} mm on {axis} at cycle {k} (limit "
+                           f"{limit * 1e3:g} mm): drive faulted")
+            return False
+        name = self.controller.name
+        try:
+            ux, uy = self.controller.step(k, self.cx, self.cy)
+        except Exception as exc:  # a user's law that raises: stop safely, say where
+            self.reason = (f"controller {name} raised {type(exc).__name__}: {exc} at cycle {k}: nothing sent; "
+                           f"the drive was disabled")
+            return False
+        if not (-1e300 < ux < 1e300 and -1e300 < uy < 1e300):  # NaN fails both comparisons
+            self.reason = (f"controller {name} produced a non-finite command (x {ux!r}, y {uy!r}) at cycle {k}: "
+                           f"not sent; the drive was disabled")
+            return False
+        self.ux, self.uy = ux, uy
+        return True
+
+    def write(self, k: int) -> None:
+        """Send cycle ``k``'s command; ``ux``, ``uy`` become what the drive will apply."""
+        self.ux, self.uy = self.link.command(k & 0xFF, self.ux, self.uy)
+        self.t_dac = self.perf()
+
+    def log_row(self, k: int) -> None:
+        """The row of a cycle that sent its command."""
+        c, lx, ly = self.controller, self.law_x, self.law_y
+        self.data[k] = cycle_row(k, k * self.period, self.yd_x[k], self.yd_y[k], self.rx[k], self.ry[k], self.cx,
+                                 self.cy, c.v[0], c.v[1], self.ux, self.uy, self.ex, self.ey, self.clock.error_us,
+                                 (self.t_enc - self.t_sync) * 1e6, (self.t_dac - self.t_enc) * 1e6, 1.0, lx.d_hat,
+                                 ly.d_hat, lx.j_hat, ly.j_hat)
+
+    def log_missed(self, k: int, period_error_us: float) -> None:
+        """The row of a cycle without a measurement or without a command (the one way a cycle ends so)."""
+        self.data[k] = missed_row(k, k * self.period, self.yd_x[k], self.yd_y[k], self.rx[k], self.ry[k],
+                                  period_error_us)
+
+
 def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: SignalLog,
                clock: CycleClock | None = None, start_delay_s: float = 0.005,
                drive_timeout_s: float = DRIVE_TIMEOUT_S, following_error_m: float = FOLLOWING_ERROR_M,
                ctrl_c: bool = True, start_timeout_s: float = 10.0, tuner: LiveTuning | None = None) -> RunResult:
-    """Run every cycle of ``traj`` on ``clock`` (default: lockstep); stop early, cleanly, on a drive fault,
-    a silent drive, a following error, a failing law or Ctrl-C.
+    """Run every cycle of ``traj`` on ``clock`` (default: lockstep), each read, update, write, log
+    (``CycleLoop``); stop early, cleanly, on a drive fault, a silent drive, a following error, a failing law
+    or Ctrl-C.
 
     A cycle whose ENCODER frame does not come in time sends no command (the drive holds the last one). The
     drive counts as lost only when nothing at all came from it for ``drive_timeout_s``: a drive that
-    answers late is slow, not gone. A tracking error beyond ``following_error_m`` on either axis faults the
-    drive (CONTROL_COMMAND FOLLOWING_ERROR: outputs zeroed at once). A law that raises, or gives NaN or
-    inf, sends nothing; the reason names the law and the cycle, and the link's stop disables the drive.
-    Slots the clock skips (strict real time after a pause) are logged without a measurement and counted as
-    ``overruns``. Ctrl-C is a controlled stop (``XYController.plan_stop``: to rest in ``STOP_S``, held for
-    ``STOP_SETTLE_CYCLES``); a second Ctrl-C stops at once. ``tuner``: ARC's K and Gamma changed between
-    two cycles when asked (``hilservo.loop.live_tuning``), each change kept with its cycle.
+    answers late is slow, not gone. Slots the clock skips (strict real time after a pause) are logged
+    without a measurement and counted as ``overruns``. Ctrl-C is a controlled stop
+    (``XYController.plan_stop``: to rest in ``STOP_S``, held for ``STOP_SETTLE_CYCLES``); a second Ctrl-C
+    stops at once. ``tuner``: ARC's K and Gamma changed between two cycles when asked
+    (``hilservo.loop.live_tuning``), each change kept with its cycle.
     """
     n = traj.cycles
     period = traj.period_s
     clock = clock if clock is not None else LockstepClock(period)
-    yd_x, yd_y = traj.pos[0].tolist(), traj.pos[1].tolist()
-    law_x, law_y = controller.laws
-    rx, ry = law_x.r, law_y.r
-    res_x, res_y = controller.resolution
-    data = log.data
-    nan = math.nan
-    perf = clock.time.now
-
-    def missed(j: int, period_error_us: float) -> None:
-        """The row of a cycle without a measurement or without a command."""
-        data[j] = (j, j * period, yd_x[j], yd_y[j], rx[j], ry[j], nan, nan, nan, nan, nan, nan, nan, nan,
-                   period_error_us, nan, nan, 0.0, nan, nan, nan, nan)
-
-    origin = None
+    cycle = CycleLoop(controller, traj, link, log, clock, drive_timeout_s, following_error_m)
     overruns = 0
-    reason = ""
     k = 0
     stop_end: int | None = None
     t_stop = 0.0
@@ -113,78 +188,44 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
                     tuner.apply(k)
                 if interrupt.count:  # Ctrl-C: bring the table to rest, then end the run
                     if stop_end is None:
-                        stop_end, t_stop = controller.plan_stop(k, (yd_x, yd_y), STOP_S, STOP_SETTLE_CYCLES), k * period
+                        stop_end = controller.plan_stop(k, (cycle.yd_x, cycle.yd_y), STOP_S, STOP_SETTLE_CYCLES)
+                        t_stop = k * period
                     if k >= stop_end or interrupt.count > 1:
-                        reason = (f"interrupted (Ctrl-C): controlled stop from t = {t_stop:.3f} s in "
-                                  f"{STOP_S * 1e3:g} ms" if interrupt.count == 1 else
-                                  "interrupted twice (Ctrl-C): stopped at once")
+                        cycle.reason = (f"interrupted (Ctrl-C): controlled stop from t = {t_stop:.3f} s in "
+                                        f"{STOP_S * 1e3:g} ms" if interrupt.count == 1 else
+                                        "interrupted twice (Ctrl-C): stopped at once")
                         break
                 skipped = clock.skipped(k, n - k)
                 if skipped:  # strict real time after a pause: these slots have passed
                     for j in range(k, k + skipped):
-                        missed(j, nan)
+                        cycle.log_missed(j, math.nan)
                     overruns += skipped
                     k += skipped
                     log.rows_written = k
                     continue
-                t_sync = clock.wait(k)
-                counts = link.sync(k & 0xFF, clock.reply_timeout())
-                t_enc = perf()
-                clock.replied(k, counts is not None, t_enc)
-                if counts is not None:
-                    cx, cy = counts
-                    if origin is None:
-                        origin = counts
-                        controller.reset((0, 0))
-                    cx -= origin[0]
-                    cy -= origin[1]
-                    ex, ey = yd_x[k] - cx * res_x, yd_y[k] - cy * res_y
-                    if -following_error_m <= ex <= following_error_m and -following_error_m <= ey <= following_error_m:
-                        try:
-                            ux, uy = controller.step(k, cx, cy)
-                        except Exception as exc:  # a user's law that raises: stop safely, say where
-                            reason = (f"controller {controller.name} raised {type(exc).__name__}: {exc} at cycle "
-                                      f"{k}: nothing sent; the drive was disabled")
-                        else:
-                            if -1e300 < ux < 1e300 and -1e300 < uy < 1e300:  # NaN fails both comparisons
-                                ux, uy = link.command(k & 0xFF, ux, uy)
-                                t_dac = perf()
-                                data[k] = (k, k * period, yd_x[k], yd_y[k], rx[k], ry[k], cx, cy, controller.v[0],
-                                           controller.v[1], ux, uy, ex, ey, clock.error_us,
-                                           (t_enc - t_sync) * 1e6, (t_dac - t_enc) * 1e6, 1.0, law_x.d_hat,
-                                           law_y.d_hat, law_x.j_hat, law_y.j_hat)
-                                k += 1
-                                log.rows_written = k
-                                continue
-                            reason = (f"controller {controller.name} produced a non-finite command (x {ux!r}, "
-                                      f"y {uy!r}) at cycle {k}: not sent; the drive was disabled")
-                    else:
-                        link.send_command(CMD_FOLLOWING_ERROR)
-                        axis, e = ("x", ex) if abs(ex) > following_error_m else ("y", ey)
-                        reason = (f"following error {e * 1e3:+.3f} mm on {axis} at cycle {k} (limit "
-                                  f"{following_error_m * 1e3:g} mm): drive faulted")
+                if cycle.read(k) and cycle.update(k):
+                    cycle.write(k)
+                    cycle.log_row(k)
                 else:
-                    silent = link.silent_for()
-                    if silent > drive_timeout_s:
-                        reason = f"drive lost: no frame from it for {silent * 1e3:.1f} ms"
-                missed(k, clock.error_us)  # the one way a cycle ends without a command
+                    cycle.log_missed(k, clock.error_us)
                 k += 1
                 log.rows_written = k
-                if reason:
+                if cycle.reason:
                     break
         except ForeignFrames as exc:
-            reason = exc.at_cycle(k)
+            cycle.reason = exc.at_cycle(k)
         except (DriveFault, LinkError) as exc:
-            reason = str(exc)
+            cycle.reason = str(exc)
         finally:
             wall_s = clock.wall_s()
             try:
                 link.stop()
             except Exception as exc:  # the bus may be gone; the log must still be saved
-                reason = reason or f"stop failed: {exc}"
+                cycle.reason = cycle.reason or f"stop failed: {exc}"
             log.close()
     counters = dict(link.counters)
     counters["overruns"] = overruns
+    reason = cycle.reason
     completed = not reason and log.rows_written == n
     return RunResult(log.rows_written, completed, reason, link_counters=counters, drive=link.drive_report(),
                      pauses=clock.report(), realtime_factor=realtime_factor(log.rows_written * period, wall_s),

@@ -12,17 +12,24 @@ import time
 
 import can
 
-from hilservo import PERIOD_S
-from hilservo.bus import ownframes
-from hilservo.bus.codes import CMD_DISABLE, CMD_ENABLE, CMD_ESTOP, DAC_LIMIT_V, DISABLED, ENABLED, FAULT
-from hilservo.bus.protocol import Protocol
-from hilservo.loop.link import DriveFault, Link, LinkError, receive_reply
+from hilservo.loop.link import BusLink, DriveFault, receive_reply
+from hilservo.shared.codes import (
+    CMD_DISABLE,
+    CMD_ENABLE,
+    CMD_ESTOP,
+    CMD_FAULT_RESET,
+    DISABLED,
+    ENABLED,
+    FAULT,
+)
+from hilservo.shared.pacing import PERIOD_S
+from hilservo.shared.protocol import Protocol
 
 EMCY_COUNTER_WINDOW = 16  # an EMERGENCY names the latest SYNC the drive saw: one of the last few sent
 MISSES_SLACK = 16  # a DRIVE_STATE's deadline misses may grow by one a cycle (SYNCs sent or periods elapsed)
 
 
-class DbcLink(Link):
+class DbcLink(BusLink):
     """SYNC / ENCODER / DAC_COMMAND over a python-can bus with the compiled codec and reused messages."""
 
     def __init__(self, bus: can.BusABC, protocol: Protocol, enc_timeout_s: float, spin: bool = False,
@@ -30,9 +37,8 @@ class DbcLink(Link):
         """``spin``: poll for the ENCODER frame without blocking. On a virtual machine a blocked process
         takes tens of microseconds to wake up; polling takes that out of the round trip."""
         self.p = protocol
-        self.own_ids = {protocol.sync.frame_id, protocol.dac.frame_id, protocol.control_command.frame_id}
-        names = {m.frame_id: m.name for m in protocol.messages.values()}
-        self.bus, self.guard = ownframes.guard(bus, self.own_ids, names)
+        super().__init__(bus, {protocol.sync.frame_id, protocol.dac.frame_id, protocol.control_command.frame_id},
+                         {m.frame_id: m.name for m in protocol.messages.values()})
         self.period_s = period_s
         self.enc_timeout = enc_timeout_s
         self.spin = spin
@@ -48,23 +54,14 @@ class DbcLink(Link):
         self.known_lengths = {m.frame_id: m.length for m in protocol.messages.values()}
         self.valid_states = set(protocol.states.values())
         self.valid_reasons = set(protocol.fault_reasons.values())
-        self.counters = {"unknown_ids": 0, "wrong_lengths": 0, "bad_payloads": 0, "clamped_commands": 0,
-                         "stale_encoder": 0, "encoder_timeouts": 0, "foreign_frames": 0,
-                         "stop_requests_from_others": 0, "suspect_drive_frames": 0}
-        self.suspect = []
         self.drive_state: tuple | None = None  # (state, reason, deadline_misses, rtt_max_us): the last heartbeat
         self.emergency: tuple | None = None
         self.syncs = 0  # SYNCs sent
         self._recent = [-1] * EMCY_COUNTER_WINDOW  # the counters of the latest SYNCs sent (a skip jumps them)
         self._believed_at = (0, 0.0)  # SYNCs sent and the time at the latest believed DRIVE_STATE
         self.heartbeat_rtt_max_us = 0.0
-        self.last_drive_frame = time.perf_counter()
         self._counter = 0
         self._take = self._encoder  # bound once: the cycle allocates no method object
-
-    def silent_for(self) -> float:
-        """Seconds since the last frame of any kind from the drive."""
-        return time.perf_counter() - self.last_drive_frame
 
     # -- frames --------------------------------------------------------------------------------------
     def _other(self, msg: can.Message) -> None:
@@ -87,11 +84,11 @@ class DbcLink(Link):
                 self.mark_suspect(f"EMERGENCY names SYNC {emcy[2]}, none of the last {EMCY_COUNTER_WINDOW} sent "
                                   f"(the latest {self._counter})", msg)
                 return
-            self.last_drive_frame = time.perf_counter()
+            self.heard()
             self.emergency = emcy
             raise DriveFault(f"drive emergency: {self.p.reason_name(self.emergency[0])}")
         else:
-            self.last_drive_frame = time.perf_counter()
+            self.heard()
             self.counters["stale_encoder"] += 1
 
     def _on_drive_state(self, msg: can.Message) -> None:
@@ -129,18 +126,6 @@ class DbcLink(Link):
         self.drive_state = state
         return state
 
-    def sync(self, counter: int, timeout_s: float | None = None):
-        """Send SYNC ``counter`` and wait for its ENCODER frame up to ``timeout_s`` (default: the link's).
-        Polling (``spin``), the wait counts this process's running time: a pause of the process between
-        two polls extends it. Either way a frame that arrived by the end is still taken."""
-        try:
-            return self._sync(counter, self.enc_timeout if timeout_s is None else timeout_s)
-        except (can.CanError, OSError) as exc:
-            raise self._bus_error(exc) from None
-
-    def _bus_error(self, exc: Exception) -> LinkError:
-        return LinkError(f"bus error on {self.bus.channel_info}: {exc}")
-
     def _sync(self, counter: int, timeout_s: float):
         self.sync_msg.data[0] = counter
         self._counter = counter
@@ -155,7 +140,7 @@ class DbcLink(Link):
     def _encoder(self, msg: can.Message):
         """The positions if ``msg`` is this cycle's ENCODER frame; any other frame is handled and None."""
         if msg.arbitration_id == self.enc_id and msg.dlc == self.enc_len and not msg.is_extended_id:
-            self.last_drive_frame = time.perf_counter()
+            self.heard()
             c, x, y = self.p.encoder.decode(msg.data)
             if c == self._counter:
                 return x, y
@@ -164,21 +149,17 @@ class DbcLink(Link):
             self._other(msg)
         return None
 
-    def command(self, counter: int, ux: float, uy: float):
-        """Send cycle ``counter``'s command; values beyond the DAC's +-10 V are clamped by the codec and
-        counted (``clamped_commands``); the returned values are what the drive receives."""
-        if not (-DAC_LIMIT_V <= ux <= DAC_LIMIT_V and -DAC_LIMIT_V <= uy <= DAC_LIMIT_V):
-            self.counters["clamped_commands"] += 1
+    def _command(self, counter: int, ux: float, uy: float):
+        """DAC_COMMAND ``counter``; values beyond the DAC's +-10 V are clamped by the codec and counted; the
+        returned values are what the drive receives."""
+        self.count_clamped(ux, uy)
         data = self.p.dac.encode_into(self.dac_msg.data, counter, ux, uy)
-        try:
-            self.bus.send(self.dac_msg)
-        except (can.CanError, OSError) as exc:
-            raise self._bus_error(exc) from None
+        self.bus.send(self.dac_msg)
         _, qx, qy = self.p.dac.decode(data)
         return qx, qy
 
     # -- session -------------------------------------------------------------------------------------
-    def send_command(self, command: int) -> None:
+    def send_state_command(self, command: int) -> None:
         msg = can.Message(arbitration_id=self.p.control_command.frame_id, is_extended_id=False,
                           data=self.p.control_command.encode(command))
         self.bus.send(msg)
@@ -190,7 +171,7 @@ class DbcLink(Link):
         while time.perf_counter() < end:
             now = time.perf_counter()
             if resend is not None and now >= next_send:
-                self.send_command(resend)
+                self.send_state_command(resend)
                 next_send = now + 0.1
             msg = self.bus.recv(0.02)
             if msg is None or msg.arbitration_id != self.state_id or msg.dlc != self.p.drive_state.length:
@@ -209,17 +190,13 @@ class DbcLink(Link):
         if not self.wait_state(ENABLED, timeout_s, resend=CMD_ENABLE):
             raise DriveFault(f"no drive answered ENABLE within {timeout_s:g} s "
                              f"(is firmware-sim running on this bus?)")
-        self._drain()
-        self.last_drive_frame = time.perf_counter()
+        self.drain()
+        self.heard()
 
     def stop(self) -> None:
         try:
             self.wait_state(DISABLED, 2.0, resend=CMD_DISABLE)
         except DriveFault:
-            pass
-
-    def _drain(self) -> None:
-        while self.bus.recv(0.0) is not None:
             pass
 
     def drive_report(self) -> dict:
@@ -230,3 +207,10 @@ class DbcLink(Link):
                       "deadline_misses_mod_65536": self.drive_state[2]}
         report["heartbeat_rtt_max_us"] = self.heartbeat_rtt_max_us
         return report
+
+
+def terminal_command(bus: can.BusABC, profile, which: str) -> bool:
+    """``Profile.state_command`` of the DBC profile: CONTROL_COMMAND ``which`` until a heartbeat confirms it."""
+    command, want = {"estop": (CMD_ESTOP, FAULT), "reset": (CMD_FAULT_RESET, DISABLED),
+                     "disable": (CMD_DISABLE, DISABLED)}[which]
+    return profile.link(bus, 0.1, False).wait_state(want, 1.0, resend=command)

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from hilservo.bus.codes import CMD_DISABLE, CMD_ENABLE, DAC_LIMIT_V, FAULT
-from hilservo.bus.protocol import Protocol
 from hilservo.loop.link import DriveFault, Link
+from hilservo.shared.codes import CMD_DISABLE, CMD_ENABLE, DAC_LIMIT_V, FAULT
+from hilservo.shared.protocol import Protocol
 
 
 class DirectLink(Link):
@@ -78,7 +78,7 @@ class DirectLink(Link):
         self.drive.on_dac(counter, qx, qy, self.t + self.delay, self.delay)
         return qx, qy
 
-    def send_command(self, command: int) -> None:
+    def send_state_command(self, command: int) -> None:
         self.drive.on_command(command, self.t)
 
     def stop(self) -> None:

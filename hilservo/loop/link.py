@@ -3,11 +3,11 @@
 
 The loop calls ``start()`` (bring the drive to enabled), then per cycle ``sync(counter, timeout_s)`` (send
 SYNC, return the cycle's encoder counts or None) and ``command(counter, ux, uy)`` (send the command, return
-the volts the drive will apply), ``send_command(code)`` for a state command (``hilservo.bus.codes``),
+the volts the drive will apply), ``send_state_command(code)`` for a state command (``hilservo.shared.codes``),
 ``silent_for()`` to judge a silent drive, and ``stop()``; ``counters`` and ``drive_report()`` go into the
 run's summary. A link raises ``DriveFault`` when the drive reports a fault and ``LinkError`` when the bus
 fails under it; both end the run with the message as its reason. A frame with one of the link's own IDs
-that it did not send (``hilservo.bus.ownframes``) raises ``ForeignFrames``, unless the bus is shared on
+that it did not send (``hilservo.shared.ownframes``) raises ``ForeignFrames``, unless the bus is shared on
 purpose (``foreign_policy``).
 """
 
@@ -18,8 +18,10 @@ from abc import ABC, abstractmethod
 
 import can
 
-from hilservo.bus.ownframes import ForeignPolicy, OwnFrameGuard
-from hilservo.rt.pacing import PAUSE_S
+from hilservo.shared import ownframes
+from hilservo.shared.codes import DAC_LIMIT_V
+from hilservo.shared.ownframes import ForeignPolicy, OwnFrameGuard
+from hilservo.shared.waiting import PAUSE_S
 
 
 class DriveFault(Exception):
@@ -88,8 +90,8 @@ class Link(ABC):
         """Send cycle ``counter``'s command in volts; return the volts the drive will apply."""
 
     @abstractmethod
-    def send_command(self, command: int) -> None:
-        """A state command (``hilservo.bus.codes.CMD_*``), as the profile expresses it."""
+    def send_state_command(self, command: int) -> None:
+        """A state command (``hilservo.shared.codes.CMD_*``), as the profile expresses it."""
 
     @abstractmethod
     def stop(self) -> None:
@@ -102,6 +104,69 @@ class Link(ABC):
     @abstractmethod
     def drive_report(self) -> dict:
         """What the link knows of the drive, for the summary."""
+
+
+class BusLink(Link):
+    """A link over a python-can bus (``DbcLink``, ``Cia402Link``): what every such link does is written here
+    once, as python-can's ``BusABC`` writes ``recv`` and lets each interface fill ``_recv_internal``. The
+    guard beneath (``OwnFrameGuard``), the counters, the silence of the drive and the wrapping of bus errors
+    into ``LinkError``; each link fills the hooks ``_sync`` and ``_command``."""
+
+    COUNTERS = ("unknown_ids", "wrong_lengths", "bad_payloads", "clamped_commands", "stale_encoder",
+                "encoder_timeouts", "foreign_frames", "stop_requests_from_others", "suspect_drive_frames")
+
+    def __init__(self, bus: can.BusABC, own_ids: set[int], names: dict[int, str]):
+        self.own_ids = set(own_ids)
+        self.bus, self.guard = ownframes.guard(bus, self.own_ids, names)
+        self.counters = dict.fromkeys(self.COUNTERS, 0)
+        self.suspect = []
+        self.last_drive_frame = time.perf_counter()
+
+    def silent_for(self) -> float:
+        """Seconds since the last frame of any kind from the drive."""
+        return time.perf_counter() - self.last_drive_frame
+
+    def heard(self) -> None:
+        """A frame from the drive came now."""
+        self.last_drive_frame = time.perf_counter()
+
+    def sync(self, counter: int, timeout_s: float | None = None):
+        """Send SYNC ``counter`` and wait for this cycle's positions up to ``timeout_s`` (default: the link's).
+        Polling (``spin``), the wait counts this process's running time: a pause of the process between two
+        polls extends it. Either way a frame that arrived by the end is still taken."""
+        try:
+            return self._sync(counter, self.enc_timeout if timeout_s is None else timeout_s)
+        except (can.CanError, OSError) as exc:
+            raise self._bus_error(exc) from None
+
+    def command(self, counter: int, ux: float, uy: float) -> tuple[float, float]:
+        try:
+            return self._command(counter, ux, uy)
+        except (can.CanError, OSError) as exc:
+            raise self._bus_error(exc) from None
+
+    def count_clamped(self, ux: float, uy: float) -> None:
+        """Commands beyond the DAC's +-10 V are clamped on the way out, and counted (``clamped_commands``)."""
+        if not (-DAC_LIMIT_V <= ux <= DAC_LIMIT_V and -DAC_LIMIT_V <= uy <= DAC_LIMIT_V):
+            self.counters["clamped_commands"] += 1
+
+    def _bus_error(self, exc: Exception) -> LinkError:
+        return LinkError(f"bus error on {self.bus.channel_info}: {exc}")
+
+    def drain(self) -> None:
+        """Drop whatever the bus holds (the frames of the configuration, before the first cycle)."""
+        while self.bus.recv(0.0) is not None:
+            pass
+
+    enc_timeout: float
+
+    @abstractmethod
+    def _sync(self, counter: int, timeout_s: float) -> tuple[int, int] | None:
+        """Send SYNC ``counter``; this cycle's (x, y) counts within ``timeout_s``, or None."""
+
+    @abstractmethod
+    def _command(self, counter: int, ux: float, uy: float) -> tuple[float, float]:
+        """Send cycle ``counter``'s command; what the drive will apply."""
 
 
 def receive_reply(recv, timeout_s: float, spin: bool, take):

@@ -7,6 +7,7 @@ human-readable copy at the end.
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -18,6 +19,24 @@ COLUMNS = (
     "dhat_x_v", "dhat_y_v", "jhat_x", "jhat_y",
 )
 INDEX = {name: i for i, name in enumerate(COLUMNS)}
+
+
+def cycle_row(cycle, t_s, yd_x_m, yd_y_m, r_x_m, r_y_m, x_count, y_count, v_x_m_s, v_y_m_s, u_x_v, u_y_v, e_x_m,
+              e_y_m, period_error_us, enc_wait_us, compute_us, enc_ok, dhat_x_v, dhat_y_v, jhat_x, jhat_y) -> tuple:
+    """One row of ``COLUMNS``, its arguments named and ordered as the columns are (a test holds it)."""
+    return (cycle, t_s, yd_x_m, yd_y_m, r_x_m, r_y_m, x_count, y_count, v_x_m_s, v_y_m_s, u_x_v, u_y_v, e_x_m,
+            e_y_m, period_error_us, enc_wait_us, compute_us, enc_ok, dhat_x_v, dhat_y_v, jhat_x, jhat_y)
+
+
+NAN = math.nan
+
+
+def missed_row(cycle: int, t_s: float, yd_x_m: float, yd_y_m: float, r_x_m: float, r_y_m: float,
+               period_error_us: float) -> tuple:
+    """The row of a cycle without a measurement or without a command: the desired motion and the SYNC's
+    lateness, NaN where nothing was measured or sent, ``enc_ok`` 0."""
+    return cycle_row(cycle, t_s, yd_x_m, yd_y_m, r_x_m, r_y_m, NAN, NAN, NAN, NAN, NAN, NAN, NAN, NAN,
+                     period_error_us, NAN, NAN, 0.0, NAN, NAN, NAN, NAN)
 
 
 class SignalLog:

@@ -6,9 +6,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from hilservo.motion.feed import FeedLimits
+from hilservo.shared.pacing import PERIOD_S
 
 
-def load_path(path: Path | str, period_s: float = 0.0004, limits: FeedLimits | None = None,
+def load_path(path: Path | str, period_s: float = PERIOD_S, limits: FeedLimits | None = None,
               dwell_s: float = 0.1):
     from hilservo.motion.csvpath import load_csv
     from hilservo.motion.gcode import load_gcode

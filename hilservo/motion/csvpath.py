@@ -13,15 +13,16 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from hilservo.config import ConfigError
 from hilservo.controllers.base import PAPER_NOMINAL
 from hilservo.motion.trajectory import Trajectory
+from hilservo.shared.pacing import PERIOD_S
+from hilservo.shared.schema import ConfigError
 
 COLUMNS = ("t_s", "x_m", "y_m")
 AMPLIFIER_V = 10.0
 
 
-def load_csv(path: Path | str, period_s: float = 0.0004, dwell_s: float = 0.1) -> Trajectory:
+def load_csv(path: Path | str, period_s: float = PERIOD_S, dwell_s: float = 0.1) -> Trajectory:
     path = Path(path)
     try:
         with path.open(newline="") as fh:

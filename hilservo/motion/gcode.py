@@ -15,9 +15,10 @@ import math
 import re
 from pathlib import Path
 
-from hilservo.config import ConfigError
 from hilservo.motion.feed import FeedLimits, Segment, sample
 from hilservo.motion.trajectory import Trajectory
+from hilservo.shared.pacing import PERIOD_S
+from hilservo.shared.schema import ConfigError
 
 WORD = re.compile(r"([A-Za-z])\s*([-+]?(?:\d+\.?\d*|\.\d+))")
 PASSED_OVER = {"S", "T"}
@@ -159,7 +160,7 @@ def _arc(start, end, words, scale, clockwise, feed, source, line_no) -> Segment:
     return Segment(start, end, feed, center, r0, sweep, line_no=line_no)
 
 
-def load_gcode(path: Path | str, period_s: float = 0.0004, limits: FeedLimits | None = None,
+def load_gcode(path: Path | str, period_s: float = PERIOD_S, limits: FeedLimits | None = None,
                dwell_s: float = 0.1) -> Trajectory:
     path = Path(path)
     try:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hilservo.shared.pacing import PERIOD_S
+
 
 @dataclass(frozen=True)
 class Trajectory:
@@ -38,7 +40,7 @@ def _smoothstep7(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return s, integral
 
 
-def circle(period_s: float = 0.0004, radius_m: float = 0.02, feed_m_per_s: float = 7.0 / 60.0,
+def circle(period_s: float = PERIOD_S, radius_m: float = 0.02, feed_m_per_s: float = 7.0 / 60.0,
            ramp_s: float = 0.26, dwell_s: float = 0.16) -> Trajectory:
     """One circle at constant feed between smooth ramps, then ``dwell_s`` at rest."""
     if min(period_s, radius_m, feed_m_per_s, ramp_s) <= 0 or dwell_s < 0:
@@ -92,7 +94,7 @@ def repeated(traj: Trajectory, seconds: float) -> Trajectory:
     return Trajectory(traj.period_s, np.arange(n) * traj.period_s, pos, vel, f"{traj.name}, repeated {seconds:g} s")
 
 
-def tangent_circle(period_s: float = 0.0004, radius_m: float = 0.02, feed_m_per_s: float = 7.0 / 60.0,
+def tangent_circle(period_s: float = PERIOD_S, radius_m: float = 0.02, feed_m_per_s: float = 7.0 / 60.0,
                    ramp_s: float = 0.35, dwell_s: float = 0.1) -> Trajectory:
     """The Fig. 9 path: a straight acceleration segment along +Y, tangent to the circle at its +X point,
     one circle counter-clockwise at the constant feed, then a straight deceleration segment along +Y.

@@ -16,8 +16,9 @@ from hilservo.analysis import plots
 from hilservo.loop.signal_log import SignalLog
 from hilservo.paper import published
 from hilservo.rig.experiment import Experiment, builtin_experiment
-from hilservo.rig.runs import demo, run_direct_signals
-from hilservo.rt.clock import Pacing, mode_label
+from hilservo.rig.runs import RunOptions, demo, run_direct_signals
+from hilservo.shared.pacing import Pacing, mode_label
+from hilservo.shared.profiles import DBC
 
 TABLE_SETS = {1: (1, 2, 3), 2: (4, 5, 6, 7, 8)}
 
@@ -28,7 +29,7 @@ def run_experiment(exp: Experiment, controller: str, pacing: Pacing | None = Non
     ``out`` gets summary.json, the signals and errors.png (direct without ``out``: none).
     ``controller``: a built-in or a plug-in; ``params`` over the file's ``[controller.params]``."""
     cfg = exp.controller_config(controller, params)
-    traj = traj or exp.trajectory_()
+    traj = traj or exp.trajectory()
     scenario = exp.scenario()
     injected = [ev for ev in scenario.events if ev.kind == "amplifier_input"]
     data = None
@@ -39,7 +40,7 @@ def run_experiment(exp: Experiment, controller: str, pacing: Pacing | None = Non
     else:
         if out is None or bus is None:
             raise ValueError("bus runs need an output folder and a bus")
-        s = demo(bus, cfg, out, pacing, experiment=exp.path, traj=traj, **({"profile": profile} if profile else {}))
+        s = demo(bus, cfg, out, pacing, traj, RunOptions(profile or DBC, experiment=exp.path))
     if injected:
         if data is None:
             assert out is not None  # a bus run always has its folder

@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 
 from firmware_sim.scenario import Scenario, experiment_scenario
-from hilservo import PERIOD_S
-from hilservo.config import ConfigError, Field, check_table, load_toml
 from hilservo.controllers import XYController, plugins
 from hilservo.controllers.base import PAPER_FRICTION_V, PAPER_NOMINAL, AxisNominal
 from hilservo.controllers.dob import PAPER_TAU_S
 from hilservo.motion.trajectory import Trajectory, circle, tangent_circle
+from hilservo.shared.pacing import PERIOD_S
+from hilservo.shared.schema import ConfigError, Field, check_table, load_toml
 
 CONTROLLERS = ("pd", "dob", "arc")
 Pair = tuple[float, float]
@@ -151,7 +151,7 @@ class Experiment:
     paper: str
     table: int
     controllers: tuple[str, ...]
-    trajectory: dict
+    trajectory_table: dict  # the file's [trajectory], checked (the path is built by ``trajectory()``)
     controller: dict
     dob: dict
     arc: dict
@@ -163,8 +163,9 @@ class Experiment:
     def scenario(self) -> Scenario:
         return experiment_scenario(self.data, str(self.path), self.path.parent, self.scenario_data)
 
-    def trajectory_(self) -> Trajectory:
-        t = self.trajectory
+    def trajectory(self) -> Trajectory:
+        """The desired motion of the file's [trajectory] table, at the paper's period."""
+        t = self.trajectory_table
         if t["kind"] in ("gcode", "csv"):
             return path_trajectory(self.path.parent / t["file"], t=t)
         feed = t["feed_m_per_min"] / 60.0

@@ -18,8 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-from hilservo.bus.transport import BusSpec
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.transport import BusSpec
 
 PR_SET_PDEATHSIG = 1
 _LIBC: ctypes.CDLL | None

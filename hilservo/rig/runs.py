@@ -12,6 +12,7 @@ import dataclasses
 import datetime as _dt
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,10 +21,6 @@ import numpy as np
 from firmware_sim.drive import Drive
 from firmware_sim.scenario import Scenario, default_scenario, load_scenario
 from hilservo.analysis import plots, summary, timing
-from hilservo.bus.ownframes import ForeignPolicy
-from hilservo.bus.profiles import DBC, Profile
-from hilservo.bus.protocol import default_protocol
-from hilservo.bus.transport import BusSpec, open_bus
 from hilservo.loop.cycle import (
     DRIVE_TIMEOUT_S,
     FOLLOWING_ERROR_M,
@@ -37,18 +34,46 @@ from hilservo.loop.signal_log import SignalLog
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, load_experiment, paper_circle
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder, stop_recorder
-from hilservo.rt import scheduling
-from hilservo.rt.clock import Pacing, cycle_clock
+from hilservo.rt.clock import cycle_clock
+from hilservo.shared import scheduling
+from hilservo.shared.commands import Commands
+from hilservo.shared.ownframes import ForeignPolicy
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.profiles import DBC, Profile
+from hilservo.shared.protocol import default_protocol
+from hilservo.shared.transport import BusSpec, open_bus
 
 ENC_TIMEOUT_REALTIME_S = 0.0003
 ENC_TIMEOUT_LOCKSTEP_S = 2.0
 PROBE_S = 0.5  # the demo's host probe before it chooses a mode
 
 
+@dataclass(frozen=True)
+class RunOptions:
+    """How a run on the bus is made, beside its law, clock, path and folder: what ``hilservo demo`` and
+    ``hilservo run`` take from their command lines. The emulator's part (``scenario``, ``experiment``,
+    ``drive_spin_us``, ``drive_args``) is read by ``demo`` alone, which starts one."""
+
+    profile: Profile = DBC
+    shared_bus: bool = False  # a foreign frame with the controller's IDs is logged, not the end of the run
+    idle_poll: bool = False  # keep the controller's CPU from halting (scheduling.IdlePoller)
+    drive_timeout_s: float | None = None  # None: default_drive_timeout(pacing)
+    following_error_m: float = FOLLOWING_ERROR_M
+    start_timeout_s: float = 10.0  # for the drive to come up enabled
+    inject: dict | None = None  # the controller's sent frames through a FaultInjectingBus with these settings
+    host: dict | None = None  # a host probe's report, kept under ``host`` in the summary
+    logs: tuple[Path, ...] = ()  # bus.log written again to each, in the format of its suffix
+    scenario: str | None = None  # demo: the emulator's scenario file (default: the paper's X-Y table)
+    experiment: Path | None = None  # demo: the drive runs that experiment file's scenario and events
+    drive_spin_us: float | None = None  # demo: firmware-sim --spin-us
+    drive_args: tuple[str, ...] = ()  # demo: more firmware-sim arguments
+
+
 def default_drive_timeout(pacing: Pacing) -> float:
     """No frame from the drive for this long ends the run: 20 ms in real time; in the paced clock a silent
     drive costs only waiting (the table does not move), so 1 s of this process's running time (a drive
-    process alone stalled 262 ms once here, its write of truth.csv held up by the kernel's writeback)."""
+    process alone can stall for hundreds of milliseconds, its write of truth.csv held up by the kernel's
+    writeback; docs/realtime.md)."""
     return PACED_DRIVE_TIMEOUT_S if pacing is Pacing.PACED else DRIVE_TIMEOUT_S
 
 
@@ -127,7 +152,7 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     log = SignalLog(traj.cycles, out / "signals.npy" if out else None)
     drive = Drive(scenario)
     servo = None
-    if ctl.commands == "position":  # the drive's own loops (CSP), as the emulated CiA 402 device runs them
+    if ctl.commands is Commands.POSITION:  # the drive's own loops (CSP), as the emulated CiA 402 device runs them
         from firmware_sim.servo_loop import ServoGains, ServoLoop
 
         gains = ServoGains.from_object(*ServoGains(*scenario.servo_gains).to_object())  # as 0x2100 holds them
@@ -156,44 +181,41 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
 
 
 def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, traj: Trajectory | None = None,
-               truth: Path | None = None, cpu: int | None = None, idle_poll: bool = False,
-               drive_stopper=None, drive_timeout_s: float | None = None, inject: dict | None = None,
-               following_error_m: float = FOLLOWING_ERROR_M, host: dict | None = None,
-               profile: Profile = DBC, twin=None, shared_bus: bool = False, start_timeout_s: float = 10.0) -> dict:
+               options: RunOptions = RunOptions(), *, truth: Path | None = None, cpu: int | None = None,
+               drive_stopper=None, twin=None) -> dict:
     """The controller alone against whatever drive answers on the bus (emulator or real drives), on the clock
-    ``pacing`` (a real drive runs in wall time: ``Pacing.REALTIME``). ``inject``: the controller's
-    sent frames go through a ``FaultInjectingBus`` with these settings. ``host``: a host probe's report,
-    kept under ``host`` in the summary. ``shared_bus``: a foreign frame with the controller's IDs is logged,
-    not the end of the run (``hilservo.bus.ownframes``). ``twin(tuning_events)``: computes the run's
-    deterministic twin (the same experiment direct, with the same live gain changes at the same cycles,
-    ``hilservo.analysis.timing``) after the run; without it (real drives) the record
-    says so."""
-    if drive_timeout_s is None:
-        drive_timeout_s = default_drive_timeout(pacing)
+    ``pacing`` (a real drive runs in wall time: ``Pacing.REALTIME``), made as ``options`` say. What a demo
+    composes around it: ``truth`` (the emulator's truth.csv, read into the summary), ``cpu`` (the
+    controller's), ``drive_stopper()`` (stops the emulator, returns its report) and ``twin(tuning_events)``
+    (the run's deterministic twin: the same experiment direct, with the same live gain changes at the same
+    cycles, ``hilservo.analysis.timing``); without a twin (real drives) the record says so."""
+    o = options
+    profile = o.profile
+    drive_timeout_s = default_drive_timeout(pacing) if o.drive_timeout_s is None else o.drive_timeout_s
     traj = traj or paper_circle()
     ctl = build_controller(cfg, traj)
     out.mkdir(parents=True, exist_ok=True)
     log = SignalLog(traj.cycles, out / "signals.npy")
     bus: Any = open_bus(spec)
-    if inject:
+    if o.inject:
         from hilservo.bus.faultbus import FaultInjectingBus
 
-        bus = FaultInjectingBus(bus, **inject)  # python-can's interface, each sent frame through the faults
+        bus = FaultInjectingBus(bus, **o.inject)  # python-can's interface, each sent frame through the faults
     rt_report = {}
     try:
         wall = pacing.on_wall_clock  # scheduled on the wall clock, with the real-time settings
         link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if wall else ENC_TIMEOUT_LOCKSTEP_S, wall, traj.period_s,
                             ctl.commands)
-        link.foreign_policy = ForeignPolicy.shared(shared_bus)
+        link.foreign_policy = ForeignPolicy.shared(o.shared_bus)
         clock = cycle_clock(pacing, traj.period_s)
         tuner = LiveTuning.for_laws(out, ctl.laws, traj.period_s)  # before real time: it maps a file
-        with scheduling.IdlePoller(wall and idle_poll, None if cpu is None else [cpu]) as poller:
+        with scheduling.IdlePoller(wall and o.idle_poll, None if cpu is None else [cpu]) as poller:
             if wall:
                 rt_report = scheduling.enter(scheduling.CONTROLLER_PRIORITY, cpu)
                 rt_report["idle_poller"] = bool(poller.procs)
             try:
                 result = run_cycles(ctl, traj, link, log, clock, drive_timeout_s=drive_timeout_s,
-                                    following_error_m=following_error_m, start_timeout_s=start_timeout_s,
+                                    following_error_m=o.following_error_m, start_timeout_s=o.start_timeout_s,
                                     tuner=tuner)
             finally:
                 if wall:
@@ -212,30 +234,27 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     if profile.master_view:
         s[profile.name] = result.drive
     s["own_ids"] = link.bus_report()
-    if inject:
-        s["injected"] = {"settings": inject, **bus.counters, "by_id": bus.by_id}
-    if host is not None:
-        s["host"] = host
+    if o.inject:
+        s["injected"] = {"settings": o.inject, **bus.counters, "by_id": bus.by_id}
+    if o.host is not None:
+        s["host"] = o.host
     s["twin"] = timing.twin_record(s, twin(result.tuning) if twin is not None else None,
                                    "no emulator of this run's own: the drive's physics is not known here")
     s["timing_verdict"] = timing.verdict(s)
     return _finish(out, s, log, f"{pacing} over {spec.interface}, {cfg.name}")
 
 
-def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None = None, scenario: str | None = None,
-         idle_poll: bool = False, drive_spin_us: float | None = None, experiment: Path | None = None,
-         traj: Trajectory | None = None, drive_timeout_s: float | None = None,
-         drive_args: list[str] | None = None, following_error_m: float = FOLLOWING_ERROR_M,
-         host: dict | None = None, announce=None, profile: Profile = DBC, shared_bus: bool = False,
-         logs: tuple[Path, ...] = ()) -> dict:
+def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None = None,
+         traj: Trajectory | None = None, options: RunOptions = RunOptions(), announce=None) -> dict:
     """Start firmware-sim and a bus recorder as child processes, run the circle (or ``traj``), stop all,
-    merge. ``experiment``: the drive runs that experiment file's scenario and events. ``pacing`` None
-    (``auto``): probe the host first (``choose_mode``) and ``announce`` its verdict line. ``logs``: bus.log
-    written again to each once the recorder stopped, in the format of its suffix (``with_bus_log``)."""
+    merge. ``pacing`` None (``auto``): probe the host first (``choose_mode``) and ``announce`` its verdict
+    line. ``options.logs``: bus.log written again to each once the recorder stopped (``with_bus_log``)."""
+    scenario, experiment, profile = options.scenario, options.experiment, options.profile
     if scenario is not None:
         load_scenario(scenario)  # validate here, for a one-line error before anything starts
     if pacing is None:
         pacing, host = choose_mode()
+        options = dataclasses.replace(options, host=host)
         if announce is not None:
             announce(host["verdict"])
     out.mkdir(parents=True, exist_ok=True)
@@ -243,10 +262,10 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     drive = None
     try:
-        extra = [] if drive_spin_us is None else ["--spin-us", str(drive_spin_us)]
+        extra = [] if options.drive_spin_us is None else ["--spin-us", str(options.drive_spin_us)]
         if experiment is not None:
             extra += ["--experiment", str(experiment)]
-        extra += profile.drive_args() + (drive_args or []) + (["--shared-bus"] if shared_bus else [])
+        extra += profile.drive_args() + list(options.drive_args) + (["--shared-bus"] if options.shared_bus else [])
         if traj is not None and traj.period_s != default_scenario().period_s:
             extra += ["--period-ms", repr(traj.period_s * 1e3)]
         drive = start_drive(spec, scenario, pacing, out / "truth.csv", drive_cpu, extra)
@@ -262,29 +281,27 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
             report["exit_code"] = code
             return report
 
-        s = run_on_bus(spec, cfg, pacing, out, traj, truth=out / "truth.csv", cpu=ctl_cpu, idle_poll=idle_poll,
-                       drive_stopper=stop_drive, drive_timeout_s=drive_timeout_s,
-                       following_error_m=following_error_m, host=host, profile=profile, twin=direct_twin,
-                       shared_bus=shared_bus)
+        s = run_on_bus(spec, cfg, pacing, out, traj, options, truth=out / "truth.csv", cpu=ctl_cpu,
+                       drive_stopper=stop_drive, twin=direct_twin)
     finally:
         if drive is not None and drive.alive():
             drive.stop()
         bus_log = stop_recorder(recorder)
-    return with_bus_log(s, bus_log, out, logs)
+    return with_bus_log(s, bus_log, out, options.logs)
 
 
 def run_recorded(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, traj: Trajectory | None = None,
-                 logs: tuple[Path, ...] = (), **run_args) -> dict:
+                 options: RunOptions = RunOptions()) -> dict:
     """``run_on_bus`` on the controller's CPU with a bus recorder beside it writing ``out/bus.log``; the
     recorder's report goes into the summary (``with_bus_log``). What ``hilservo run`` and ``identify`` do."""
     out.mkdir(parents=True, exist_ok=True)
     _, ctl_cpu = cpu_plan()
     recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
     try:
-        s = run_on_bus(spec, cfg, pacing, out, traj, cpu=ctl_cpu, **run_args)
+        s = run_on_bus(spec, cfg, pacing, out, traj, options, cpu=ctl_cpu)
     finally:
         bus_log = stop_recorder(recorder)
-    return with_bus_log(s, bus_log, out, logs)
+    return with_bus_log(s, bus_log, out, options.logs)
 
 
 def with_bus_log(s: dict, bus_log: dict, out: Path, logs: tuple[Path, ...] = ()) -> dict:
@@ -293,7 +310,7 @@ def with_bus_log(s: dict, bus_log: dict, out: Path, logs: tuple[Path, ...] = ())
     (python-can's writer for its suffix) and the frames each holds as ``logs``."""
     s["bus_log"] = bus_log
     if logs:
-        from hilservo.bus.logfiles import convert_logs
+        from hilservo.analysis.run_logs import convert_logs
 
         s["logs"] = convert_logs(out / "bus.log", logs)
     if (out / "summary.json").exists():

@@ -1,7 +1,7 @@
 """``hilservo latency``: how late this host wakes the rig's 0.4 ms loop, as cyclictest measures it.
 
 One probe process per CPU, each pinned there with the controller's own settings (SCHED_FIFO 80,
-mlockall, garbage collector off) and the controller's own wait (``pacing.wait_until``: sleep, then spin),
+mlockall, garbage collector off) and the controller's own wait (``waiting.wait_until``: sleep, then spin),
 to absolute deadlines ``t0 + k T`` on the shared monotonic clock. A probe records how late it woke for
 every deadline; a stall is a run of wake-ups later than ``STALL_S``, and the report says which share of
 the stalls on one CPU overlap a stall on the other (a pause of the whole virtual machine, which no
@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hilservo.rt import pacing, scheduling
+from hilservo.shared import scheduling, waiting
+from hilservo.shared.pacing import PERIOD_S
 
-PERIOD_S = 0.0004
 STALL_S = 0.002
 # The host holds the period when no wake-up is more than a quarter period late: the rest of the period is
 # the round trip's (SYNC -> ENCODER -> compute -> DAC_COMMAND, p99 about 300 us on the node-local bus).
@@ -43,7 +43,7 @@ def probe_cpu(seconds: float, start_at: float, out: Path, cpu: int | None, perio
     scheduling.enter(priority, cpu, slice_us=scheduling.SHORT_SLICE_US if drive_like else None)
     n = max(1, int(round(seconds / period_s)))
     late = np.empty(n)
-    wait = pacing.wait_until
+    wait = waiting.wait_until
     try:
         for k in range(n):
             deadline = start_at + k * period_s

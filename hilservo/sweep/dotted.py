@@ -19,7 +19,6 @@ import functools
 from pathlib import Path
 
 from firmware_sim.scenario import AXIS_FIELDS, DRIVE_FIELDS, EVENT_FIELDS, resolve_scenario
-from hilservo.config import ConfigError, load_toml
 from hilservo.rig.experiment import (
     ARC_FIELDS,
     CONTROLLER_FIELDS,
@@ -30,6 +29,7 @@ from hilservo.rig.experiment import (
     builtin_experiment_path,
     parse_experiment,
 )
+from hilservo.shared.schema import ConfigError, load_toml
 
 HEADS = ("scenario", "trajectory", "events", "controller")
 CONTROLLER_ALIASES = {"wn": "wn_rad_s", "tau_s": "dob.tau_s", "k_per_j": "arc.k_per_j",
@@ -130,9 +130,9 @@ def check_value(src: str, base, param, value, identify: bool, controllers=()) ->
         exp = experiment(base, {param.name: value}, (param,), identify)
         if any(p.startswith("controller.") for p in param.paths):
             for ctl in controllers or exp.controllers:
-                build_controller(exp.controller_config(ctl, identify=identify), exp.trajectory_())
+                build_controller(exp.controller_config(ctl, identify=identify), exp.trajectory())
         elif any(p.startswith("trajectory.") for p in param.paths):
-            exp.trajectory_()
+            exp.trajectory()
     except ConfigError as exc:
         raise ConfigError(f"{src}: {param.name} = {value!r} (on {base.ident()}): {exc}") from None
 
@@ -140,4 +140,4 @@ def check_value(src: str, base, param, value, identify: bool, controllers=()) ->
 def check_controller(src: str, base, controller: str) -> None:
     """The controller builds on the base experiment (a plug-in that does not load fails here, once)."""
     exp = experiment(base, {}, ())
-    build_controller(exp.controller_config(controller), exp.trajectory_())
+    build_controller(exp.controller_config(controller), exp.trajectory())

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from hilservo import __version__
-from hilservo.rig.provenance import model_fingerprint
+from hilservo.analysis.provenance import model_fingerprint
 from hilservo.sweep import worker
 from hilservo.sweep.spec import Plan
 

@@ -36,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hilservo.config import ConfigError, Field, check_table, load_toml
-from hilservo.rig.provenance import model_fingerprint
+from hilservo.analysis.provenance import model_fingerprint
+from hilservo.shared.schema import ConfigError, Field, check_table, load_toml
 from hilservo.sweep import dotted
 
 SCHEMA = "hilservo-sweep/1"

@@ -19,8 +19,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from hilservo.config import ConfigError
 from hilservo.paper import published
+from hilservo.shared.schema import ConfigError
 from hilservo.sweep.spec import Base, Param, Point
 from hilservo.sweep.worker import run_point
 

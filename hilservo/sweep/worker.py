@@ -21,7 +21,7 @@ def run_point(point, params, identify: bool, ctrl_c: bool = True) -> tuple[dict,
     t0 = time.perf_counter()
     exp = dotted.experiment(point.base, dict(point.values), params, identify)
     cfg = exp.controller_config(point.controller, identify=identify)
-    traj = exp.trajectory_()
+    traj = exp.trajectory()
     scenario = exp.scenario()
     t1 = time.perf_counter()
     timings: dict = {}

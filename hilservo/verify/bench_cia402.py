@@ -3,7 +3,7 @@ against the precompiled struct codecs, interleaved in one run (medians of ``roun
 
 One cycle's master work on the PDOs: two target torques into RPDO1's data, and two positions out of a
 received TPDO1. Library: ``PdoMap`` variables (``.raw`` set, ``on_message``, ``.raw`` read), as a master
-written with it does; ours: ``struct.Struct.pack_into`` / ``unpack_from`` (``hilservo.cia402.codec``).
+written with it does; ours: ``struct.Struct.pack_into`` / ``unpack_from`` (``hilservo.shared.cia402.codec``).
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import time
 
 import canopen
 
-from hilservo.cia402 import codec
-from hilservo.cia402 import objects as o
-from hilservo.cia402.eds import eds_path
+from hilservo.shared.cia402 import codec
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.cia402.eds import eds_path
 
 
 def bench_codec(cycles: int = 20000, rounds: int = 5) -> dict:

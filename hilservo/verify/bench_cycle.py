@@ -27,8 +27,6 @@ import cantools
 import numpy as np
 
 from hilservo.analysis.summary import percentiles, read_truth
-from hilservo.bus.protocol import DBC_PATH, default_protocol
-from hilservo.bus.transport import BusSpec, open_bus
 from hilservo.loop.cycle import RunResult, run_cycles
 from hilservo.loop.dbc_link import DbcLink
 from hilservo.loop.signal_log import INDEX, SignalLog
@@ -36,8 +34,11 @@ from hilservo.motion.trajectory import Trajectory, repeated
 from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive
 from hilservo.rig.runs import ENC_TIMEOUT_REALTIME_S
-from hilservo.rt import scheduling
-from hilservo.rt.clock import Pacing, StrictClock
+from hilservo.rt.clock import StrictClock
+from hilservo.shared import scheduling
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.protocol import DBC_PATH, default_protocol
+from hilservo.shared.transport import BusSpec, open_bus
 
 
 def naive_loop(bus: can.BusABC, controller, traj: Trajectory, log: SignalLog) -> RunResult:

@@ -13,6 +13,7 @@ import time
 
 from firmware_sim import plant
 from hilservo.rig.experiment import builtin_experiment
+from hilservo.shared.pacing import PERIOD_S
 
 
 @contextlib.contextmanager
@@ -33,7 +34,7 @@ def bench_direct(repeats: int = 5) -> dict:
     from hilservo.paper.tables import run_experiment, run_table
 
     exp = builtin_experiment(2)
-    machine_s = exp.trajectory_().cycles * 0.0004
+    machine_s = exp.trajectory().cycles * PERIOD_S
     run_experiment(exp, "arc")  # warm: kernels loaded, imports done
     result: dict = {"machine_seconds": machine_s, "repeats": repeats, "controllers": {}}
     for ctl in ("pd", "dob", "arc"):

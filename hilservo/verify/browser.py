@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from hilservo.bus.transport import BusSpec
+from hilservo.shared.transport import BusSpec
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 URL_LINE = re.compile(r"^console: (http://127\.0\.0\.1:(\d+)/\?token=([A-Za-z0-9_-]{20,}))$")

@@ -19,8 +19,8 @@ import time
 import urllib.request
 from pathlib import Path
 
-from hilservo.bus.transport import BusSpec
-from hilservo.rt.scheduling import cpu_seconds
+from hilservo.shared.scheduling import cpu_seconds
+from hilservo.shared.transport import BusSpec
 from hilservo.verify.browser import ConsoleProcess, chromium, tree_cpu_s
 
 CONDITIONS = ("without", "console", "console+page")
@@ -81,7 +81,7 @@ def one_run(spec: BusSpec, root: Path, name: str, condition: str, seconds: float
             driver = chromium(1400, 1000)
             driver.get(f"{console.url}&hz={page_hz:g}")
             time.sleep(1.0)
-        argv = [sys.executable, "-m", "hilservo", "demo", "--mode", "paced", "--seconds", repr(seconds),
+        argv = [sys.executable, "-m", "hilservo", "demo", "--clock", "paced", "--seconds", repr(seconds),
                 "--out", str(runs / name), *spec.cli_args()]
         cpu0 = console.cpu_s() if console else 0.0
         browser_pid = driver.service.process.pid if driver is not None else None

@@ -30,10 +30,10 @@ from pathlib import Path
 import can
 
 from hilservo.analysis.summary import read_truth
-from hilservo.bus.protocol import default_protocol
-from hilservo.bus.transport import BusSpec
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import PERIOD_S, Pacing
+from hilservo.shared.protocol import default_protocol
+from hilservo.shared.transport import BusSpec
 
 STRICT_WATCHDOG_PERIODS = 250  # 100 ms
 STRICT_DRIVE_ARGS = ["--watchdog-periods", str(STRICT_WATCHDOG_PERIODS)]
@@ -42,7 +42,7 @@ STRICT_CONTROLLER_ARGS = ["--drive-timeout-ms", "250", "--following-error-mm", "
 
 def _controller(spec: BusSpec, out: Path, extra: list[str], mode: Pacing = Pacing.PACED) -> subprocess.Popen:
     margins = STRICT_CONTROLLER_ARGS if mode is Pacing.REALTIME else []
-    args = [sys.executable, "-m", "hilservo", "run", "--mode", mode.value, "--out", str(out), *spec.cli_args(),
+    args = [sys.executable, "-m", "hilservo", "run", "--clock", mode.value, "--out", str(out), *spec.cli_args(),
             *margins, *extra]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     return proc
@@ -229,9 +229,9 @@ def emulator_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, drive
 
 def send_estop(spec: BusSpec) -> bool:
     """ESTOP on the bus from this process, as ``hilservo estop`` sends it; True once the drive says FAULT."""
-    from hilservo.bus.codes import CMD_ESTOP, FAULT
-    from hilservo.bus.transport import open_bus
     from hilservo.loop.dbc_link import DbcLink
+    from hilservo.shared.codes import CMD_ESTOP, FAULT
+    from hilservo.shared.transport import open_bus
 
     bus = open_bus(spec)
     try:
@@ -286,7 +286,7 @@ def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str],
     return s, drive_report(rig.drive_stdout), read_truth(out / "truth.csv")
 
 
-def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s: float = 0.0004,
+def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s: float = PERIOD_S,
                            modulo: int = 256) -> dict:
     """Every command the drive applied (truth ``on_time``) is the one the controller computed for that very
     SYNC; every cycle without its command holds the previous output. The one exception is the hold's

@@ -23,10 +23,10 @@ import time
 from pathlib import Path
 
 from hilservo.analysis.summary import read_truth
-from hilservo.bus.transport import BusSpec, open_bus
-from hilservo.cia402 import objects as o
 from hilservo.rig.processes import drive_report
-from hilservo.rt.clock import Pacing
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.pacing import PERIOD_S, Pacing
+from hilservo.shared.transport import BusSpec, open_bus
 from hilservo.verify.faults import _first, _headline, _last, _Rig, bus_frames
 
 PROFILE = ["--profile", "cia402"]
@@ -84,7 +84,7 @@ def sync_lost(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, cycles: int
                 t = time.perf_counter()
                 if link.sync(0) is not None:
                     link.command(0, 0.0, 0.0)
-                while time.perf_counter() - t < 0.0004:
+                while time.perf_counter() - t < PERIOD_S:
                     pass
             emcy, fault_status, end = None, None, time.time() + 3.0
             while time.time() < end and (emcy is None or fault_status is None):
@@ -163,7 +163,7 @@ def _canopen_master(spec: BusSpec):
     """A ``canopen`` master of the dual-axis node: the EDS's default PDOs, 0x1019 left at 0."""
     import canopen
 
-    from hilservo.cia402.eds import eds_path
+    from hilservo.shared.cia402.eds import eds_path
 
     network = canopen.Network()
     network.connect(interface=spec.interface, channel=spec.channel, **spec.options)

@@ -28,23 +28,77 @@ from pathlib import Path
 
 import can
 
-from hilservo.bus.protocol import default_protocol
-from hilservo.bus.transport import BusSpec, open_bus
-from hilservo.cia402 import objects as o
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.pacing import PERIOD_S
+from hilservo.shared.profiles import DBC, Cia402Profile, DbcProfile, Profile
+from hilservo.shared.protocol import default_protocol
+from hilservo.shared.transport import BusSpec, open_bus
 
 KINDS = ("random", "spoof-dac", "mutate", "cia402")
 SDO_INDEXES = (0x1006, 0x1016, 0x1017, 0x1019, 0x1400, 0x1401, 0x1600, 0x1601, 0x1800, 0x1801, 0x1A00, 0x1A01,
                0x6040, 0x6060, 0x6071, 0x607A, 0x60FF, 0x6065, 0x2100, 0x1000, 0x1018, 0x9999)
 
 
-def rig_ids(profile: str, nodes: tuple[int, ...] = (1,)) -> list[int]:
-    if profile == "dbc":
-        return [m.frame_id for m in default_protocol().messages.values()]
-    ids = [o.NMT, o.SYNC_ID]
-    for n in nodes:
-        ids += [o.EMCY_BASE + n, o.HEARTBEAT + n, o.SDO_RX + n, o.SDO_TX + n]
-        ids += [base + n for base in (0x180, 0x280, 0x380, 0x480, 0x200, 0x300, 0x400, 0x500)]
-    return ids
+class DbcFrames:
+    """The DBC profile's frames, for the kinds that speak a profile."""
+
+    drive_args: tuple[str, ...] = ()
+
+    def __init__(self, profile: Profile):
+        self.p = default_protocol()
+
+    def ids(self) -> list[int]:
+        return [m.frame_id for m in self.p.messages.values()]
+
+    def spoof(self, rng: random.Random) -> can.Message:
+        return can.Message(arbitration_id=self.p.dac.frame_id, is_extended_id=False,
+                           data=self.p.dac.encode(rng.randrange(256), 5.0, 5.0))
+
+    def well_formed(self, rng: random.Random) -> can.Message:
+        m = rng.choice(list(self.p.messages.values()))
+        data = bytearray(rng.randbytes(m.length))
+        if m is self.p.sync:
+            data = bytearray(self.p.sync.encode(rng.randrange(256)))
+        return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data)
+
+
+class Cia402Frames:
+    """A CiA 402 profile's frames (its nodes), for the kinds that speak a profile."""
+
+    drive_args = ("--period-ms", "1")  # two nodes' frames fit 1 Mbit/s from 0.54 ms
+
+    def __init__(self, profile: Profile):
+        self.nodes = profile.nodes or (profile.node_id,)
+
+    def ids(self) -> list[int]:
+        ids = [o.NMT, o.SYNC_ID]
+        for n in self.nodes:
+            ids += [o.EMCY_BASE + n, o.HEARTBEAT + n, o.SDO_RX + n, o.SDO_TX + n]
+            ids += [base + n for base in (0x180, 0x280, 0x380, 0x480, 0x200, 0x300, 0x400, 0x500)]
+        return ids
+
+    def spoof(self, rng: random.Random) -> can.Message:
+        n = rng.choice(self.nodes)
+        data = (500).to_bytes(2, "little", signed=True) * (1 if len(self.nodes) > 1 else 2)
+        return can.Message(arbitration_id=o.RPDO1 + n, is_extended_id=False, data=data)
+
+    def well_formed(self, rng: random.Random) -> can.Message:
+        n = rng.choice(self.nodes)
+        fid, length = rng.choice([(o.SYNC_ID, 1), (o.NMT, 2), (o.RPDO1 + n, 4), (o.RPDO2 + n, 4), (o.SDO_RX + n, 8),
+                                  (o.HEARTBEAT + n, 1), (o.EMCY_BASE + n, 8), (0x180 + n, 8)])
+        return can.Message(arbitration_id=fid, is_extended_id=False, data=rng.randbytes(length))
+
+
+FRAMES: dict[type[Profile], type[DbcFrames] | type[Cia402Frames]] = {DbcProfile: DbcFrames,
+                                                                     Cia402Profile: Cia402Frames}
+
+
+def profile_frames(profile: Profile) -> DbcFrames | Cia402Frames:
+    return FRAMES[type(profile)](profile)
+
+
+def rig_ids(profile: Profile) -> list[int]:
+    return profile_frames(profile).ids()
 
 
 def _random(rng: random.Random, ids: list[int]) -> can.Message:
@@ -52,32 +106,8 @@ def _random(rng: random.Random, ids: list[int]) -> can.Message:
     return can.Message(arbitration_id=fid, is_extended_id=False, data=rng.randbytes(rng.randrange(9)))
 
 
-def _spoof(rng: random.Random, profile: str, nodes: tuple[int, ...]) -> can.Message:
-    if profile == "dbc":
-        p = default_protocol()
-        return can.Message(arbitration_id=p.dac.frame_id, is_extended_id=False,
-                           data=p.dac.encode(rng.randrange(256), 5.0, 5.0))
-    n = rng.choice(nodes)
-    data = (500).to_bytes(2, "little", signed=True) * (1 if len(nodes) > 1 else 2)
-    return can.Message(arbitration_id=o.RPDO1 + n, is_extended_id=False, data=data)
-
-
-def _well_formed(rng: random.Random, profile: str, nodes: tuple[int, ...]) -> can.Message:
-    if profile == "dbc":
-        p = default_protocol()
-        m = rng.choice(list(p.messages.values()))
-        data = bytearray(rng.randbytes(m.length))
-        if m is p.sync:
-            data = bytearray(p.sync.encode(rng.randrange(256)))
-        return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data)
-    n = rng.choice(nodes)
-    fid, length = rng.choice([(o.SYNC_ID, 1), (o.NMT, 2), (o.RPDO1 + n, 4), (o.RPDO2 + n, 4), (o.SDO_RX + n, 8),
-                              (o.HEARTBEAT + n, 1), (o.EMCY_BASE + n, 8), (0x180 + n, 8)])
-    return can.Message(arbitration_id=fid, is_extended_id=False, data=rng.randbytes(length))
-
-
-def _mutate(rng: random.Random, profile: str, nodes: tuple[int, ...]) -> can.Message:
-    m = _well_formed(rng, profile, nodes)
+def _mutate(rng: random.Random, own: DbcFrames | Cia402Frames) -> can.Message:
+    m = own.well_formed(rng)
     data = bytearray(m.data)
     what = rng.randrange(4)
     if what == 0 and data:
@@ -105,18 +135,20 @@ def _cia402(rng: random.Random, nodes: tuple[int, ...]) -> can.Message:
     return can.Message(arbitration_id=o.SDO_RX + n, is_extended_id=False, data=data)
 
 
-def frames(kind: str, rng: random.Random, profile: str = "dbc", nodes: tuple[int, ...] = (1,)):
-    """An endless stream of frames of ``kind`` (module docstring)."""
+def frames(kind: str, rng: random.Random, profile: Profile = DBC, nodes: tuple[int, ...] = (1,)):
+    """An endless stream of frames of ``kind`` (module docstring); ``nodes``: those the ``cia402`` kind
+    addresses."""
     if kind not in KINDS:
         raise ValueError(f"unknown kind {kind!r} (choose {', '.join(KINDS)})")
-    ids = rig_ids(profile, nodes)
+    own = profile_frames(profile)
+    ids = own.ids()
     while True:
         if kind == "random":
             yield _random(rng, ids)
         elif kind == "spoof-dac":
-            yield _spoof(rng, profile, nodes)
+            yield own.spoof(rng)
         elif kind == "mutate":
-            yield _mutate(rng, profile, nodes)
+            yield _mutate(rng, own)
         else:
             yield _cia402(rng, nodes)
 
@@ -124,7 +156,7 @@ def frames(kind: str, rng: random.Random, profile: str = "dbc", nodes: tuple[int
 class Sprayer(threading.Thread):
     """Throws ``kind`` frames on ``spec`` at ``rate_hz`` until ``stop()``; ``sent`` counts them by ID."""
 
-    def __init__(self, spec: BusSpec, kind: str, rate_hz: float, seed: int = 1, profile: str = "dbc",
+    def __init__(self, spec: BusSpec, kind: str, rate_hz: float, seed: int = 1, profile: Profile = DBC,
                  nodes: tuple[int, ...] = (1,)):
         super().__init__(name=f"fuzz-{kind}", daemon=True)
         self.spec, self.rate_hz = spec, rate_hz
@@ -161,20 +193,20 @@ class Sprayer(threading.Thread):
         self.join(5)
 
 
-def round_(spec: BusSpec, out: Path, kind: str, profile: str = "dbc", seconds: float = 2.0, rate_hz: float = 2000.0,
-           seed: int = 1, shared_bus: bool = False, nodes: tuple[int, ...] = (1, 2)) -> dict:
+def round_(spec: BusSpec, out: Path, kind: str, profile: Profile = DBC, seconds: float = 2.0,
+           rate_hz: float = 2000.0, seed: int = 1, shared_bus: bool = False) -> dict:
     """One fuzz round (module docstring): the drive, the controller for ``seconds`` of circle, and frames of
     ``kind`` from this process throughout the run."""
     from hilservo.loop.signal_log import SignalLog
     from hilservo.rig.processes import drive_report
     from hilservo.verify import faults
 
-    profile_args = [] if profile == "dbc" else ["--profile", "cia402", "--nodes", ",".join(map(str, nodes)),
-                                                "--period-ms", "1"]  # two nodes' frames fit 1 Mbit/s from 0.54 ms
+    own = profile_frames(profile)
+    profile_args = [*profile.drive_args(), *own.drive_args]
     shared = ["--shared-bus"] if shared_bus else []
     with faults._Rig(spec, out, profile_args + shared) as rig:
         ctl = rig.controller(["--seconds", str(seconds), *profile_args, *shared])  # once it cycles
-        spray = Sprayer(spec, kind, rate_hz, seed, profile, nodes if profile != "dbc" else (1,))
+        spray = Sprayer(spec, kind, rate_hz, seed, profile, profile.nodes or (profile.node_id,))
         spray.start()
         try:
             _, stderr = ctl.communicate(timeout=180)
@@ -186,9 +218,9 @@ def round_(spec: BusSpec, out: Path, kind: str, profile: str = "dbc", seconds: f
     s = json.loads(path.read_text()) if path.exists() else {}
     guard = s.get("own_ids", {})
     record = {
-        "kind": kind, "profile": profile, "seconds": seconds, "rate_hz": rate_hz, "seed": seed,
+        "kind": kind, "profile": profile.name, "seconds": seconds, "rate_hz": rate_hz, "seed": seed,
         "shared_bus": shared_bus, "thrown": spray.sent,
-        "thrown_at_rig_ids": sum(v for k, v in spray.by_id.items() if k in rig_ids(profile, nodes)),
+        "thrown_at_rig_ids": sum(v for k, v in spray.by_id.items() if k in own.ids()),
         "controller_exit_code": ctl.returncode, "controller_traceback": "Traceback" in stderr,
         "controller_error": stderr.strip().splitlines()[-1] if stderr.strip() else None,
         "drive_alive_at_the_end": drive_alive, "drive_exit_code": rig.drive_code,
@@ -206,8 +238,8 @@ def round_(spec: BusSpec, out: Path, kind: str, profile: str = "dbc", seconds: f
         from hilservo.analysis.summary import read_truth
 
         check = faults.applied_commands_check(SignalLog.load(out / "controller" / "signals.npy"),
-                                              read_truth(out / "truth.csv"), period_s=s.get("period_s", 0.0004),
-                                              modulo=256 if profile == "dbc" else o.SYNC_OVERFLOW)
+                                              read_truth(out / "truth.csv"), period_s=s.get("period_s", PERIOD_S),
+                                              modulo=profile.counter_modulo)
         record["commands"] = check
         record["applied_outside_the_rules"] = check["not_the_controllers"] + check["unmatched"] + \
             check["changed_without_command"]

@@ -26,11 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hilservo.bus.protocol import default_protocol
-from hilservo.bus.transport import BusSpec
 from hilservo.console.live import RunFolder
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive
-from hilservo.rt.clock import Pacing
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.protocol import default_protocol
+from hilservo.shared.transport import BusSpec
 
 
 def proc_sample(pid: int) -> tuple[int, int]:
@@ -104,7 +104,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     drive_cpu, _ = cpu_plan()
     drive = start_drive(spec, None, mode, out / "truth.csv", drive_cpu, [])
     t0 = time.monotonic()
-    ctl = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--mode", mode.value, "--seconds", repr(seconds),
+    ctl = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--clock", mode.value, "--seconds", repr(seconds),
                             "--out", str(out / "controller"), *spec.cli_args()],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pids = {"controller": ctl.pid, "drive": drive.proc.pid, "recorder": -1}  # the run's own recorder, its child
@@ -137,8 +137,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     circles = [_e_max_um(errors[j * n:(j + 1) * n]) for j in range(whole)]
     first, last = circles[0], circles[-1]
     # the best circle of the first and of the last few: a pause of the host spoils the circles it falls in
-    # (one missed cycle moved a circle's e_M 1.1 um in CI; a busy second at the start made three of the first
-    # five 7.6, 256 and 739 um), a drift spoils them all
+    # (one missed cycle moves a circle's e_M by about a micron), a drift spoils them all
     k = min(TRACKING_CIRCLES, whole)
     first_k, last_k = (np.min(part, axis=0).round(3).tolist() for part in (circles[:k], circles[-k:]))
     truth = truth_rows(out / "truth.csv")

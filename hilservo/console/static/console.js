@@ -242,6 +242,10 @@ function startForm() {
     $("l-seconds").hidden = $("f-kind").value === "experiment";
   });
   $("l-set").hidden = true;
+  api("GET", "/api/choices").then((c) => {  // the clocks and profiles the rig knows, the default first
+    for (const name of c.clocks) $("f-clock").append(new Option(name, name));
+    for (const name of c.profiles) $("f-profile").append(new Option(name, name));
+  });
   api("GET", "/api/laws").then((t) => {
     laws = t;
     for (const name of Object.keys(t)) $("f-controller").append(new Option(name, name));
@@ -254,7 +258,7 @@ function startForm() {
     const params = {};
     for (const input of $("f-params").querySelectorAll("input")) params[input.dataset.param] = Number(input.value);
     const body = { kind: $("f-kind").value, controller: $("f-controller").value, params,
-                   profile: $("f-profile").value, mode: $("f-mode").value };
+                   profile: $("f-profile").value, clock: $("f-clock").value };
     if (body.kind === "experiment") body.set = Number($("f-set").value);
     else if ($("f-seconds").value) body.seconds = Number($("f-seconds").value);
     api("POST", "/api/runs", body).then((r) => say(`started ${r.run}`, true)).catch((e) => say(e.message, false));

@@ -6,7 +6,7 @@ lacks fails the import. The controller, the emulated drive and the CiA 402 profi
 
 from __future__ import annotations
 
-from hilservo.bus.protocol import default_protocol
+from hilservo.shared.protocol import default_protocol
 
 _p = default_protocol()
 _state, _reason, _command = _p.states, _p.fault_reasons, _p.commands

@@ -231,13 +231,12 @@ class IdlePoller:
     ``idle=poll``.
 
     On a virtual machine an idle vCPU halts, and waking it (a timer expiring, a frame arriving) costs a
-    hypervisor exit: measured here, a 0.4 ms sleep-then-spin loop at SCHED_FIFO overshot its deadline by
-    more than 300 us 60 times in 10 s (worst 9 ms) with idle CPUs, and never (worst 121 us) with a
-    SCHED_IDLE poller on its CPU. The pollers run only when nothing else can, and exit with their parent.
+    hypervisor exit: a sleep-then-spin loop overshoots its deadline far less often with a SCHED_IDLE
+    poller on its CPU. The pollers run only when nothing else can, and exit with their parent.
 
     In the full rig, though (a polling drive already keeps the other vCPU busy), both vCPUs busy made the
-    host preempt them for ~8.6 ms slices more often: deadline misses rose from 0.05 % to 0.7 % in the same
-    bench. So it is off by default (``--idle-poll`` turns it on).
+    host preempt them more often, and deadline misses rose (docs/measurements.md). So it is off by default
+    (``--idle-poll`` turns it on).
     """
 
     def __init__(self, enabled: bool = True, cpus: list[int] | None = None):

@@ -7,10 +7,11 @@ import os
 import sys
 from collections.abc import Callable
 
-from hilservo.bus.profiles import PROFILES, Profile
-from hilservo.bus.protocol import ProtocolError
-from hilservo.bus.transport import BusError, BusSpec, resolve
-from hilservo.config import ConfigError
+from hilservo.shared.pacing import Pacing, pacing_or_none
+from hilservo.shared.profiles import PROFILES, Profile
+from hilservo.shared.protocol import ProtocolError
+from hilservo.shared.schema import ConfigError
+from hilservo.shared.transport import BusError, BusSpec, resolve
 
 
 class UsageError(Exception):
@@ -25,6 +26,29 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--shared-bus", action="store_true",
                    help="a bus shared on purpose: a frame with one of this node's own IDs that it did not send is "
                         "counted and logged, not the end of the run (default: it ends the run, the drive faults)")
+
+
+CLOCK_HELP = ("realtime: strict wall clock, for a real-time host; paced: SYNC on wall-clock deadlines, the table "
+              "one period per SYNC, so a pause of the host costs at most a missed cycle; lockstep: one period per "
+              "SYNC as fast as the round trip allows")
+
+
+def add_clock_argument(parser: argparse.ArgumentParser, default: str | None, words: tuple[str, ...] = (),
+                       help: str = CLOCK_HELP) -> None:
+    """``--clock`` (``--mode`` as before, on both processes): a ``Pacing``, or one of ``words`` (``direct``,
+    ``auto``) where the command has them; read back with ``clock_of`` or ``clock_or_none``."""
+    parser.add_argument("--clock", "--mode", dest="clock", choices=(*words, *(p.value for p in Pacing)),
+                        default=default, help=help)
+
+
+def clock_of(args: argparse.Namespace) -> Pacing:
+    """``--clock`` as a ``Pacing``."""
+    return Pacing.parse(args.clock)
+
+
+def clock_or_none(args: argparse.Namespace, none_word: str) -> Pacing | None:
+    """``--clock`` as a ``Pacing``, or None where it is ``none_word`` (``direct``, ``auto``)."""
+    return pacing_or_none(args.clock, none_word)
 
 
 def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
@@ -48,14 +72,17 @@ def profile_of(args: argparse.Namespace) -> Profile:
         raise UsageError(f"--node-id {args.node_id}: must be in [1, 127]")
     if not 0.1 <= args.torque_scale_v <= 65.0:
         raise UsageError(f"--torque-scale-v {args.torque_scale_v:g}: must be in [0.1, 65]")
-    return Profile.parse(args.profile, args.node_id, args.torque_scale_v, nodes_of(args))
+    try:
+        return Profile.parse(args.profile, args.node_id, args.torque_scale_v, nodes_of(args))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def nodes_of(args: argparse.Namespace) -> tuple[int, ...]:
-    """``--nodes X,Y``: two distinct node IDs (cia402 only), or () without it."""
+    """``--nodes X,Y``: two distinct node IDs (for a profile with per-axis nodes), or () without it."""
     nodes = _nodes(args.nodes) if getattr(args, "nodes", None) else ()
-    if nodes and args.profile != "cia402":
-        raise UsageError("--nodes: only with --profile cia402")
+    if nodes and not PROFILES[args.profile].per_axis_nodes:
+        raise UsageError(f"--nodes: the {args.profile} profile has no per-axis nodes")
     return nodes
 
 

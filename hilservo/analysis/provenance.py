@@ -18,8 +18,9 @@ import hilservo
 
 MODEL_PARTS = {  # package -> the parts of it (folders or files) whose bytes decide a run's results
     "hilservo": ("controllers", "motion", "loop", "analysis", "rig/experiment.py", "rig/runs.py", "rig/experiments",
-                 "sweep/dotted.py", "sweep/worker.py", "bus/protocol.py", "bus/codes.py", "bus/profiles.py",
-                 "rt/clock.py", "cia402/objects.py", "__init__.py"),
+                 "sweep/dotted.py", "sweep/worker.py", "shared/protocol.py", "shared/codes.py",
+                 "shared/profiles.py", "shared/pacing.py", "shared/commands.py", "shared/cia402/objects.py",
+                 "rt/clock.py", "__init__.py"),
     "firmware_sim": (".",),
 }
 SUFFIXES = (".py", ".toml", ".dbc", ".eds")

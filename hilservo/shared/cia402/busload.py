@@ -1,11 +1,11 @@
 """Worst-case bus load of a CiA 402 cycle (``hilservo busload --profile cia402``), beside the layouts that do
-not fit. Frame lengths as ``hilservo.bus.busload`` (can-utils canbusload's worst case: 55 + 10 DLC bits)."""
+not fit. Frame lengths as ``hilservo.shared.busload`` (can-utils canbusload's worst case: 55 + 10 DLC bits)."""
 
 from __future__ import annotations
 
-from hilservo import PERIOD_S
-from hilservo.bus.busload import BUDGET_FRACTION, worst_case_bits
-from hilservo.cia402 import objects as o
+from hilservo.shared.busload import BUDGET_FRACTION, worst_case_bits
+from hilservo.shared.cia402 import objects as o
+from hilservo.shared.pacing import PERIOD_S
 
 CHOSEN = (("SYNC + counter (0x1019)", o.SYNC_ID, 1), ("TPDO1 2 x position (INTEGER32)", o.TPDO1 + 1, 8),
           ("RPDO1 2 x target torque (INTEGER16)", o.RPDO1 + 1, 4))

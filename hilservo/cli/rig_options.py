@@ -5,15 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hilservo import PERIOD_S
-from hilservo.cli.args import UsageError
 from hilservo.rig.experiment import ControllerConfig
-from hilservo.rt.clock import Pacing
-
-MODES = tuple(p.value for p in Pacing)
-MODE_HELP = ("realtime: strict wall clock, for a real-time host; paced: SYNC on wall-clock deadlines, the table "
-             "one period per SYNC, so a pause of the host costs at most a missed cycle; lockstep: one period per "
-             "SYNC as fast as the round trip allows")
+from hilservo.shared.options import UsageError
+from hilservo.shared.pacing import PERIOD_S
 
 
 def add_controller_arguments(ap: argparse.ArgumentParser) -> None:
@@ -59,8 +53,8 @@ def controller_config(args) -> ControllerConfig:
 
 def machine_config(path: str, base: ControllerConfig) -> ControllerConfig:
     """``base`` designed from the machine in ``path`` (``hilservo.ident.design``); a bad file is one line."""
-    from hilservo.config import ConfigError
     from hilservo.ident.design import design, load_identified
+    from hilservo.shared.schema import ConfigError
 
     if not Path(path).is_file():
         raise UsageError(f"--machine {path}: no such file")

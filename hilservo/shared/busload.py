@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hilservo import PERIOD_S
-from hilservo.bus.protocol import Protocol
+from hilservo.shared.pacing import PERIOD_S
+from hilservo.shared.protocol import Protocol
 
 CYCLIC_FRAMES = ("SYNC", "ENCODER", "DAC_COMMAND")
 HEARTBEAT_PERIOD_S = 0.1

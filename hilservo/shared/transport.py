@@ -13,7 +13,6 @@ network.
 from __future__ import annotations
 
 import ipaddress
-import os
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -135,7 +134,3 @@ def open_bus(spec: BusSpec, **extra) -> can.BusABC:
             hint = f" (is {spec.channel} there and up? see tools/setup-vcan)"
         raise BusError(f"cannot open {spec.interface} channel {spec.channel}: {exc}{hint}") from None
 
-
-def describe_environment() -> dict:
-    return {"vcan0_up": interface_is_up(VCAN), "af_can": hasattr(socket, "AF_CAN"),
-            "can_interface_env": os.environ.get("CAN_INTERFACE")}
