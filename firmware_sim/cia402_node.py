@@ -40,6 +40,7 @@ class Cia402Node(DriveNode):
         self.first_error: str | None = None
         self.handlers = {}
         self.own_ids = set()
+        self.sync_id = o.SYNC_ID
         if nodes:
             if len(nodes) != 2 or len(set(nodes)) != 2:
                 raise ValueError(f"--nodes {','.join(map(str, nodes))}: two distinct node IDs, x first, then y")
@@ -78,10 +79,11 @@ class Cia402Node(DriveNode):
         self.own_ids = set().union(*(dev.tx_ids for dev in self.devices))
         self.guard.set_own_ids(self.own_ids)
 
-    def fault_foreign(self, fid: int, wall: float) -> None:
-        """The device whose ID another node used faults its axes: EMCY 0x8150 (CiA 301: CAN-ID collision)."""
+    def fault_foreign(self, fid: int, wall: float, every_axis: bool = False) -> None:
+        """The device whose ID another node used faults its axes: EMCY 0x8150 (CiA 301: CAN-ID collision);
+        ``every_axis`` (a second master's SYNC): every device does."""
         for dev in self.devices:
-            if fid in dev.tx_ids:
+            if every_axis or fid in dev.tx_ids:
                 dev.fault(o.ERROR_CODES["FOREIGN_FRAME"], fid.to_bytes(2, "little"))
 
     # -- the period (0x1006) ---------------------------------------------------------------------------
@@ -228,6 +230,7 @@ class Cia402Node(DriveNode):
         if d.state == DISABLED and any_powered:
             d.on_command(CMD_ENABLE, t)
             self.sync_clock.reset()
+            self.sync_floor.reset()
             self.last_sync_wall = wall
             self.running_at_sync = self.pauses.running(wall)
         elif d.state == ENABLED and not any_powered:

@@ -143,6 +143,7 @@ def _serve(args) -> int:
         scheduling.leave()
     report = {"cycles": drive.cycles, "state": protocol.state_name(drive.state),
               "fault_reason": protocol.reason_name(drive.reason), "drive": drive.counters,
+              "disowned_cycles": drive.disowned_cycles,
               "node": node.counters, "realtime": rt,
               "fault": None if math.isnan(drive.fault_t) else
               {"reason": protocol.reason_name(drive.reason), "t_s": round(drive.fault_t, 6),

@@ -31,6 +31,9 @@ SERVICE_BUDGET_S = 0.0001  # paced: a SYNC served later than this after its rece
 class DriveClock:
     pacing: Pacing
     polls = True  # may poll for frames near the next SYNC (lockstep always blocks)
+    # the master's SYNCs come on a wall-clock schedule, so one earlier than it allows is a second master's
+    # (``SyncFloor``); in lockstep they come as fast as the round trip allows, and only the order tells
+    sync_schedule = True
 
     def __init__(self, node: DriveNode):
         self.node = node
@@ -65,6 +68,7 @@ class DriveClock:
 class LockstepClock(DriveClock):
     pacing = Pacing.LOCKSTEP
     polls = False
+    sync_schedule = False
 
     def sync_time(self, counter: int, wall: float) -> tuple[float, bool]:
         d = self.node.drive

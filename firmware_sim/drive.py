@@ -39,6 +39,7 @@ from hilservo.shared.codes import (
 
 # What on_dac says about a command.
 APPLIED, STALE, NOT_ENABLED, REJECTED, CONTESTED = "applied", "stale", "not_enabled", "rejected", "contested"
+DISOWNED_KEPT = 10_000  # the cycles a shared bus made the drive revert, kept for the run's record
 
 AMPLIFIER_LIMIT_V = 10.0
 
@@ -74,6 +75,9 @@ class Drive:
         self._commanded = False
         self._commanded_values = (0.0, 0.0)
         self._contested = False  # two different commands for this SYNC: one is not the controller's
+        self._u_at_open = (0.0, 0.0, math.inf)  # the output in effect as the open cycle began, its expiry
+        self.disowned_cycles: list[int] = []  # the cycles whose output reverted (truth's ``cycle``), the first few
+        self._closed: tuple[int, tuple[float, float] | None, tuple] = (-1, None, self._u_at_open)
         self._refused_late = False
         self._rtt_us = math.nan
         self._latched = (0, 0)
@@ -81,6 +85,7 @@ class Drive:
         self._missing_in_row = 0
         self.last_command_t = 0.0
         self.counters = {"deadline_misses": 0, "stale_commands": 0, "contested_commands": 0,
+                         "contested_after_sync": 0,
                          "commands_while_not_enabled": 0, "bad_commands": 0, "served_late": 0, "stale_syncs": 0,
                          "late_commands": 0, "coasts": 0}
         self.state_changed = False  # set on every transition; the node clears it after telling the bus
@@ -100,6 +105,7 @@ class Drive:
                 self.counters[key] = 0
             self._set_state(ENABLED, NONE)
             self.sync_counter = -1  # a new session: its SYNC counter starts afresh
+            self._closed = (-1, None, self._u_at_open)
             self.last_command_t = t
             self._missing_in_row = 0
         elif command == CMD_DISABLE and self.state == ENABLED:
@@ -150,6 +156,22 @@ class Drive:
         self.counters["stale_syncs"] += 1
         return False
 
+    def repeats_commanded_cycle(self, counter: int) -> bool:
+        """SYNC ``counter`` is the open cycle's own, and that cycle has taken its command: the controller sends
+        each SYNC once, before its command (a copy of it on the bus comes at once), so this one, or the one
+        that opened the cycle, was another node's."""
+        return self.state == ENABLED and self._cycle_open and counter == self.sync_counter and self._commanded
+
+    def disown_open_cycle(self, t: float) -> None:
+        """The open cycle was opened, or commanded, by another node: from ``t`` the output reverts to what
+        held before it, and the cycle takes no command (a bus shared on purpose; otherwise the drive faults)."""
+        self.advance_to(max(t, self.t))
+        if len(self.disowned_cycles) < DISOWNED_KEPT:
+            self.disowned_cycles.append(self.cycles - 1)
+        self.u[0], self.u[1], self.hold_until = self._u_at_open
+        self._pending = self._pending_at_sync = None
+        self._contested, self._commanded = True, False
+
     def on_sync(self, counter: int, t: float, served_late: bool = False,
                 arrival_t: float = math.nan) -> tuple[int, int]:
         """Close the previous cycle, advance the table to ``t``, latch and return both encoder counts.
@@ -171,6 +193,9 @@ class Drive:
             if not (x_lo <= x <= x_hi and y_lo <= y <= y_hi):
                 self.fault(TRAVEL_LIMIT)  # soft travel limit: outputs zeroed from this SYNC on
         self._latched = counts
+        # the cycle this SYNC closed: its counter, the command it applied (None: none) and what held before it
+        self._closed = (self.sync_counter, self._commanded_values if self._commanded else None, self._u_at_open)
+        self._u_at_open = (self.u[0], self.u[1], self.hold_until)
         self.sync_counter = counter
         self.sync_t = t
         self._commanded = False
@@ -189,7 +214,20 @@ class Drive:
         """A DAC_COMMAND for cycle ``counter``; ``t_apply`` is when it takes effect (receipt time in real
         time, SYNC time + command delay in lockstep); ``rtt_s`` is SYNC received -> this received.
         A second, different command for the same SYNC means another node is commanding too: neither acts
-        (the one accepted is still pending until the cycle closes), the previous output holds, CONTESTED."""
+        (the one accepted is still pending until the cycle closes), the previous output holds, CONTESTED.
+        So does a command for the cycle the latest SYNC closed that is not the one that cycle applied: the
+        controller sends its SYNC only after its command, so that SYNC, or one of the two commands, was
+        another node's (a second master's SYNC closing a cycle it had commanded itself). The output reverts
+        to what held before that cycle, and the cycle now open takes no command."""
+        closed_counter, closed_values, before = self._closed
+        if (closed_values is not None and counter == closed_counter and counter != self.sync_counter
+                and self._cycle_open and (ux, uy) != closed_values):
+            self._u_at_open = before
+            self.disown_open_cycle(t_apply)
+            self._closed = (-1, None, before)
+            self.counters["contested_commands"] += 1
+            self.counters["contested_after_sync"] += 1
+            return CONTESTED
         pending = self._pending is not None or self._pending_at_sync is not None
         if (self._commanded and pending and self._cycle_open and counter == self.sync_counter
                 and (ux, uy) != self._commanded_values):

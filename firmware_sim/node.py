@@ -19,7 +19,7 @@ import can
 
 from firmware_sim.clocks import CLOCKS
 from firmware_sim.drive import Drive
-from firmware_sim.syncclock import SyncClock
+from firmware_sim.syncclock import SyncClock, SyncFloor
 from hilservo.shared import ownframes
 from hilservo.shared.codes import ENABLED, FAULT, FOREIGN_FRAME, INTERNAL, WATCHDOG
 from hilservo.shared.pacing import Pacing
@@ -60,6 +60,7 @@ class DriveNode:
     def __init__(self, bus: can.BusABC, protocol: Protocol, drive: Drive, pacing: Pacing):
         self.p, self.drive = protocol, drive
         self.own_ids = {protocol.encoder.frame_id, protocol.drive_state.frame_id, protocol.emergency.frame_id}
+        self.sync_id = protocol.sync.frame_id
         names = {m.frame_id: m.name for m in protocol.messages.values()}
         self.bus, self.guard = ownframes.guard(bus, self.own_ids, names)
         self.foreign_policy = ownframes.ForeignPolicy()
@@ -67,10 +68,12 @@ class DriveNode:
         self.pacing = pacing
         self.clock = CLOCKS[pacing](self)
         self.sync_clock = SyncClock(drive.period, drive.counter_modulo)
+        self.sync_floor = SyncFloor(drive.period, drive.counter_modulo)  # a second master's SYNC comes too soon
         self.pauses = PauseMeter()  # intervals in which this process did not run
         self.running_at_sync = 0.0  # the running clock at the latest SYNC (paced watchdog)
         self.service_excess = 0.0  # paced: how much later than SERVICE_BUDGET_S the latest SYNC was served
         self.now = time.perf_counter  # the clock of the receive times handed to handle()
+        self.arrival_exact = True  # the frame being handled carries its receive time (else: when it was read)
         self.master_lost = False  # set by the parent-death signal: the controller process is gone
         self.watchdog_silence_s = math.nan  # paced: the running time without SYNC when the watchdog tripped
         self.enc_msg = can.Message(arbitration_id=protocol.encoder.frame_id, is_extended_id=False,
@@ -86,7 +89,8 @@ class DriveNode:
         }
         self.bus_error: str | None = None
         self._send_errors_in_row = 0
-        self.counters = {"frames": 0, "unknown_ids": 0, "wrong_lengths": 0, "foreign_frames": 0, "send_errors": 0}
+        self.counters = {"frames": 0, "unknown_ids": 0, "wrong_lengths": 0, "foreign_frames": 0, "send_errors": 0,
+                         "second_master_syncs": 0}
         self.t0: float | None = None  # wall time of the first SYNC (its sample): the scenario's t = 0
         self.t0_arrival: float | None = None  # wall time at which the first SYNC arrived
         self.sync_wall = 0.0
@@ -150,7 +154,14 @@ class DriveNode:
             return
         d = self.drive
         if not d.accepts_sync(counter):
+            if d.repeats_commanded_cycle(counter):
+                self.second_master(wall, disown=True)
             return
+        if self.clock.sync_schedule and d.state == ENABLED:  # judged only on a frame's own receive time
+            if self.arrival_exact and self.sync_floor.too_soon(counter, wall):
+                self.second_master(wall)
+                return
+            self.sync_floor.add(counter, wall)
         if self.t0_arrival is None:
             self.t0_arrival = wall
         t, served_late = self.clock.sync_time(counter, wall)
@@ -183,6 +194,7 @@ class DriveNode:
         self.drive.on_command(command, self.frame_time(wall))
         if self.drive.state == ENABLED and not was_enabled:
             self.sync_clock.reset()  # a new session: the master's SYNC schedule starts afresh
+            self.sync_floor.reset()
         self.last_sync_wall = wall
         self.running_at_sync = self.pauses.running(wall)
 
@@ -239,7 +251,19 @@ class DriveNode:
         if self.foreign_policy.stop:
             self.fault_foreign(msg.arbitration_id, wall)
 
-    def fault_foreign(self, fid: int, wall: float) -> None:
+    def second_master(self, wall: float, disown: bool = False) -> None:
+        """A SYNC that the master would not send (sooner than its schedule allows, or again after its cycle's
+        command): another node is a master too. Counted and not served; the drive faults as for a foreign
+        frame, or on a bus shared on purpose (``disown``: the open cycle was the other master's) the output
+        reverts to what held before the open cycle."""
+        self.counters["second_master_syncs"] += 1
+        if self.foreign_policy.stop:
+            self.fault_foreign(self.sync_id, wall, every_axis=True)
+        elif disown:
+            self.drive.disown_open_cycle(self.frame_time(wall))
+
+    def fault_foreign(self, fid: int, wall: float, every_axis: bool = False) -> None:
+        """Fault for a foreign frame with ID ``fid`` (``every_axis``: not one axis's ID, the whole drive's)."""
         d = self.drive
         d.fault(FOREIGN_FRAME, self.frame_time(wall) if d.state == ENABLED else None)
 
@@ -309,7 +333,8 @@ class DriveNode:
                 # When the frame reached this node: its receive timestamp (CLOCK_REALTIME, so measured as an
                 # age against the wall clock now; NTP may slew that clock), else now.
                 age = wall_clock() - msg.timestamp
-                self.handle(msg, now - age if 0.0 <= age < 0.5 else now)
+                self.arrival_exact = 0.0 <= age < 0.5
+                self.handle(msg, now - age if self.arrival_exact else now)
                 last_id, last_timeout = msg.arbitration_id, timeout
                 if d.state_changed:  # a fault or a transition goes out at once (EMCY, DRIVE_STATE)
                     self.housekeeping(now, idle=False)

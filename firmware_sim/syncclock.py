@@ -59,3 +59,46 @@ class SyncClock:
         self.n, self.counter = n, counter
         self.last = self.base + n * self.period + minima[0][1]
         return self.last
+
+
+class SyncFloor:
+    """The earliest the master's SYNC of each slot can come. The master sends SYNC n at its deadline or
+    later, never before, and its schedule only ever moves later (a paced master re-anchors after a pause),
+    so the least ``arrival - n T`` seen this session is a floor under every SYNC it sends; one that comes
+    more than ``EARLY_FRACTION`` of a period before its slot's floor is another node's (a second master).
+    The floor is known only once it has seen SYNCs on time, so nothing is judged before ``SETTLE_SYNCS`` of
+    them (a master's first SYNCs may all come late). A SYNC that comes late, lost SYNCs and skipped slots are
+    all consistent with it."""
+
+    EARLY_FRACTION = 0.5
+    SETTLE_SYNCS = 64
+
+    def __init__(self, period_s: float, counter_modulo: int = 256):
+        self.period = period_s
+        self.modulo = counter_modulo
+        self.reset()
+
+    def reset(self) -> None:
+        self.n: int | None = None  # the latest slot of the session, counted from its first SYNC
+        self.counter = 0
+        self.least = 0.0  # the least arrival - n T
+        self.seen = 0  # SYNCs added this session
+
+    def _slot(self, counter: int) -> int:
+        assert self.n is not None
+        return self.n + ((counter - self.counter) % self.modulo or self.modulo)
+
+    def too_soon(self, counter: int, arrival: float) -> bool:
+        """SYNC ``counter`` at ``arrival`` comes more than ``EARLY_FRACTION`` of a period before its slot's floor."""
+        return (self.n is not None and self.seen >= self.SETTLE_SYNCS
+                and arrival < self.least + (self._slot(counter) - self.EARLY_FRACTION) * self.period)
+
+    def add(self, counter: int, arrival: float) -> None:
+        """SYNC ``counter``, accepted, came at ``arrival``."""
+        self.seen += 1
+        if self.n is None:
+            self.n, self.counter, self.least = 0, counter, arrival
+            return
+        self.n = self._slot(counter)
+        self.counter = counter
+        self.least = min(self.least, arrival - self.n * self.period)

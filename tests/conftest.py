@@ -6,11 +6,26 @@ import pytest
 
 from hilservo.shared.transport import LOCAL_GROUP, BusSpec
 
+PORTS = range(44000, 49000)  # the tests' UDP ports; each pytest-xdist worker draws from a slice of its own
+
+
+def worker_ports() -> range:
+    """This process's slice of ``PORTS``: all of it alone, a share of it as pytest-xdist worker gwN of M."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if not worker.startswith("gw") or count <= 1:
+        return PORTS
+    size = len(PORTS) // count
+    start = PORTS.start + int(worker[2:]) * size
+    return range(start, start + size)
+
 
 @pytest.fixture
 def local_bus() -> BusSpec:
-    """A udp_multicast bus on the interface-local group with a port of its own, so tests never cross."""
-    return BusSpec("udp_multicast", LOCAL_GROUP, {"port": random.randint(44000, 48999)}, "test")
+    """A udp_multicast bus on the interface-local group with a port of its own, so tests never cross (nor
+    do two pytest-xdist workers' tests: each draws from its own slice)."""
+    ports = worker_ports()
+    return BusSpec("udp_multicast", LOCAL_GROUP, {"port": random.randint(ports.start, ports.stop - 1)}, "test")
 
 
 @pytest.fixture(autouse=True)

@@ -15,6 +15,8 @@ import pytest
 from hilservo.analysis import timing
 from hilservo.verify.load import CpuHog, parse_hog
 
+pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
+
 CPUS = sorted(os.sched_getaffinity(0))
 
 

@@ -18,6 +18,8 @@ import canopen
 import pytest
 from canopen.sdo import SdoAbortedError
 
+pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
+
 ROOT = Path(__file__).resolve().parents[1]
 AXIS_EDS = str(ROOT / "dbc" / "hilservo_cia402_axis.eds")
 DUAL_EDS = str(ROOT / "dbc" / "hilservo_cia402.eds")

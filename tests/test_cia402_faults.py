@@ -6,6 +6,8 @@ import pytest
 
 from hilservo.verify import faults_cia402
 
+pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
+
 
 @pytest.mark.slow
 def test_master_killed_trips_the_watchdog_with_emcy_and_the_fault_bit(local_bus, tmp_path):

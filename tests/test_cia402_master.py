@@ -11,6 +11,8 @@ from pathlib import Path
 import canopen
 import pytest
 
+pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
+
 EDS = Path(__file__).resolve().parents[1] / "dbc" / "hilservo_cia402.eds"
 NODE = 3
 

@@ -165,3 +165,38 @@ def test_wall_drive_clock_samples_on_the_sync_schedule_and_refuses_a_command_aft
     assert n.clock.command_time(1, 1.0 + 1.5 * T, 0.0001) == pytest.approx(1.5 * T)
     assert n.clock.command_time(1, 1.0 + 2.5 * T, 0.0001) is None  # after the next sampling instant
     assert n.clock.frame_time(1.0 + 0.01) == pytest.approx(0.01)
+
+
+T = 0.0004
+
+
+def test_the_sync_floor_takes_every_sync_a_master_sends_late_lost_skipped_or_re_anchored():
+    """The master never sends a SYNC before its deadline, and its schedule only moves later: a late SYNC and
+    the on-time one right after it, lost SYNCs, skipped slots and a schedule re-anchored after a pause are
+    all the master's, across the 8-bit counter's wrap."""
+    from firmware_sim.syncclock import SyncFloor
+
+    floor = SyncFloor(T)
+    arrivals = [(0, 0.0), (1, T + 3e-5), (2, 2.9 * T), (3, 3 * T + 1e-5), (5, 5 * T), (9, 9.2 * T),
+                (10, 15 * T), (11, 16 * T)]  # late, then on time; a lost one; skipped slots; re-anchored
+    arrivals += [(n % 256, (n + 5) * T + 2e-5) for n in range(12, 600)]  # the counter wraps twice
+    for counter, arrival in arrivals:
+        assert not floor.too_soon(counter, arrival), (counter, arrival)
+        floor.add(counter, arrival)
+
+
+def test_the_sync_floor_refuses_a_sync_that_comes_before_its_slot_could():
+    from firmware_sim.syncclock import SyncFloor
+
+    floor = SyncFloor(T)
+    for n in range(SyncFloor.SETTLE_SYNCS - 1):
+        floor.add(n, n * T + 0.3 * T)  # the first SYNCs all late
+    assert not floor.too_soon(63, 62 * T + 0.31 * T)  # not judged yet: the floor is not known
+    floor.add(63, 63 * T + 5e-5)  # on time
+    floor.add(64, 64 * T + 5e-5)
+    assert floor.too_soon(65, 64 * T + 6e-5)  # right after the latest: a second master's
+    assert floor.too_soon(67, 65 * T)  # two slots ahead, a period later
+    assert not floor.too_soon(65, 64.9 * T)  # a little early against the fastest transit: jitter, not a master
+    assert floor.too_soon(65, 64.4 * T)
+    floor.reset()
+    assert not floor.too_soon(3, 0.0)  # a new session knows no schedule yet

@@ -21,6 +21,7 @@ def cli(spec, *args):
 
 
 @pytest.mark.slow
+@pytest.mark.host
 def test_estop_then_reset(local_bus):
     drive = start_drive(local_bus, None, Pacing.REALTIME, None)
     bus = open_bus(local_bus)

@@ -329,6 +329,7 @@ def _screenshot(driver, name, element=None):
 
 
 @pytest.mark.slow
+@pytest.mark.host
 def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_path):
     """A paced demo started from the page: its plot and values change while it runs; E-STOP faults the
     drive (truth.csv ends in FAULT); a second run, ARC, its K changed from the page while it runs; the two

@@ -40,8 +40,26 @@ def test_command_applies_only_for_the_latest_sync():
     assert d.on_dac(5, 1.0, -1.0, 1e-4, 1e-4) == D.STALE  # duplicate for the same cycle
     d.on_sync(6, T)
     assert d.u == [1.0, -1.0]
-    assert d.on_dac(5, 3.0, 3.0, T + 1e-4, 1e-4) == D.STALE  # late: after the next SYNC
-    assert d.counters["stale_commands"] == 3
+    assert d.on_dac(5, 1.0, -1.0, T + 1e-4, 1e-4) == D.STALE  # a late copy: after the next SYNC
+    assert d.counters["stale_commands"] == 3 and d.counters["contested_after_sync"] == 0
+
+
+def test_a_command_for_the_closed_cycle_unlike_the_one_it_applied_is_a_second_master():
+    """The controller sends its SYNC only after its command: a different command for the cycle the latest SYNC
+    closed means that SYNC, or one of the two commands, was another node's. The output reverts to what held
+    before that cycle, and the cycle now open takes no command."""
+    d, _ = enabled()
+    d.on_sync(4, 0.0)
+    d.on_dac(4, 0.5, 0.5, 1e-4, 1e-4)
+    d.on_sync(5, T)
+    assert d.on_dac(5, 5.0, 5.0, T + 1e-4, 1e-4) == D.APPLIED  # a stranger's, first in its cycle
+    d.on_sync(6, T + 1.5e-4)  # ... and its SYNC, before the controller's command for 5
+    assert d.u == [5.0, 5.0]
+    assert d.on_dac(5, 1.0, -1.0, T + 2e-4, 2e-4) == D.CONTESTED  # the controller's
+    assert d.u == [0.5, 0.5] and d.counters["contested_after_sync"] == 1
+    assert d.on_dac(6, 1.0, -1.0, T + 3e-4, 1e-4) == D.STALE  # the cycle the stranger opened takes none
+    d.on_sync(7, 2 * T)
+    assert d.on_dac(7, 1.0, -1.0, 2 * T + 1e-4, 1e-4) == D.APPLIED  # the next one is the controller's again
 
 
 def test_two_different_commands_for_one_sync_are_contested_and_neither_acts():

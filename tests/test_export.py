@@ -20,10 +20,13 @@ def hilservo(*args, cwd=None):
 def logged_run(tmp_path_factory):
     import random
 
+    from conftest import worker_ports
+
     from hilservo.shared.transport import LOCAL_GROUP
 
     d = tmp_path_factory.mktemp("logged")
-    port = str(random.randint(44000, 48999))
+    ports = worker_ports()
+    port = str(random.randint(ports.start, ports.stop - 1))
     res = hilservo("demo", "--mode", "lockstep", "--out", str(d / "run"), "--log", str(d / "run.blf"),
                    "--log", str(d / "run.asc"), "--log", str(d / "run.mf4"), "--interface", "udp_multicast",
                    "--channel", LOCAL_GROUP, "--port", port)

@@ -13,6 +13,8 @@ from hilservo.shared import codes
 from hilservo.shared.pacing import Pacing
 from hilservo.verify import faults
 
+pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
+
 MODES = [Pacing.PACED, Pacing.REALTIME]  # paced: the fault logic decides; realtime: strict wall clock, wide margins
 
 

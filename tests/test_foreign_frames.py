@@ -8,6 +8,8 @@ import pytest
 from hilservo.shared.profiles import Profile
 from hilservo.verify import fuzz
 
+pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
+
 CIA402_NODES = Profile.parse("cia402", nodes=(1, 2))
 
 

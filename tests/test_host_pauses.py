@@ -19,6 +19,8 @@ from hilservo.analysis.summary import read_truth
 from hilservo.shared.pacing import Pacing
 from hilservo.verify import faults
 
+pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
+
 T = 0.0004
 
 

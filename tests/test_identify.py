@@ -133,7 +133,7 @@ def test_no_drive_on_the_bus_is_one_clear_line(local_bus, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("profile, pacing", [("dbc", Pacing.LOCKSTEP), ("cia402", Pacing.LOCKSTEP),
-                                             ("dbc", Pacing.PACED)])
+                                             pytest.param("dbc", Pacing.PACED, marks=pytest.mark.host)])
 def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path):
     """A machine it has not seen, in a separate firmware-sim process, identified over the bus."""
     name = "unseen_heavy"

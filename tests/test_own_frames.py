@@ -1,9 +1,14 @@
 """A node's own IDs: its echoes are dropped, a frame with one of them that it did not send is foreign, on both
 sides and in both profiles; what the controller reports as the drive's is what it believes the drive sent."""
 
+import hashlib
+import os
+import random
+
 import can
+import hypothesis
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.cia402_node import Cia402Node
@@ -218,36 +223,77 @@ def test_after_the_run_the_report_is_the_drives_not_the_last_frame_on_its_id():
     assert link.counters["bad_payloads"] == 1 and link.counters["suspect_drive_frames"] == 1
 
 
-@settings(max_examples=300, deadline=None)
-@given(cycles=st.lists(st.lists(st.tuples(st.sampled_from([P.dac.frame_id, P.sync.frame_id, P.control_command.frame_id,
-                                                             P.encoder.frame_id, 0x123]),
+# Hypothesis drew this: in cycle 2 another node sent a DAC_COMMAND with the cycle's counter and then a SYNC of
+# its own (counter 3), both before the controller's command; the drive applied the spoofed (5.0, 5.0) V.
+SECOND_MASTER = [[], [], [(P.dac.frame_id, bytes(5), True), (P.sync.frame_id, b"\x03", True)]]
+# ... and the same two after the controller's command, with the stranger's SYNC first
+SECOND_MASTER_AFTER = [[], [(P.sync.frame_id, b"\x02", False), (P.dac.frame_id, bytes(5), False)], []]
+SAFETY_SEED = 20261218  # the fixed part of every safety property; the random part's seed is in the test's id
+# one random seed a run, the same in every pytest-xdist worker (they must collect the same test ids)
+RANDOM_SEED = (int(hashlib.sha256(os.environ["PYTEST_XDIST_TESTRUNUID"].encode()).hexdigest()[:8], 16)
+               if "PYTEST_XDIST_TESTRUNUID" in os.environ else random.SystemRandom().randrange(2**32))
+OTHER_FRAMES = st.lists(st.lists(st.tuples(st.sampled_from([P.dac.frame_id, P.sync.frame_id,
+                                                            P.control_command.frame_id, P.encoder.frame_id, 0x123]),
                                            st.binary(min_size=0, max_size=8), st.booleans()), max_size=4),
-                       min_size=3, max_size=12),
-       shared=st.booleans())
-def test_no_command_but_the_controllers_ever_acts_whatever_else_is_on_the_bus(cycles, shared):
+                        min_size=3, max_size=12)
+
+
+def only_the_controllers_commands_act(cycles, shared: bool, pacing: Pacing) -> None:
     """Each cycle: the controller's SYNC and command, and before or after it frames from another node
-    (well-formed spoofs with the cycle's own counter among them). After every cycle the output is the
-    controller's command for it, the one before (held: a contested cycle), or zero (a fault)."""
-    n = enabled_node()
+    (well-formed spoofs with the cycle's own counter among them). When the controller's next SYNC closes a
+    cycle, what acted through it was the controller's command for it, the one before (held: a contested
+    cycle), or zero (a fault)."""
+    now = [0.0]
+    n = DriveNode(LoopBus(), P, Drive(default_scenario()), pacing)
+    n.now = lambda: now[0]
     n.foreign_policy = ForeignPolicy.shared(shared)
-    n.drive.on_command(codes.CMD_ENABLE, 0.0)
-    outputs, t = [(0.0, 0.0)], 0.0
-    for k, others in enumerate(cycles):
-        t += 0.0004
-        n.handle(msg(P.sync.frame_id, P.sync.encode(k)), t)
-        mine = (round(0.1 * (k + 1), 3), -round(0.1 * (k + 1), 3))
-        before = [(fid, data) for fid, data, first in others if first]
-        after = [(fid, data) for fid, data, first in others if not first]
-        for fid, data in before:
-            n.handle(msg(fid, P.dac.encode(k, 5.0, 5.0) if fid == P.dac.frame_id and len(data) > 4 else data), t)
-        n.handle(msg(P.dac.frame_id, P.dac.encode(k, *mine)), t + 1e-4)
-        for fid, data in after:
-            n.handle(msg(fid, data), t + 2e-4)
-        n.drive.finish(t + 0.0004)
+    n.handle(msg(P.control_command.frame_id, P.control_command.encode(codes.CMD_ENABLE)), 0.0)
+
+    def at(m, t):
+        now[0] = t
+        n.handle(m, t)
+
+    outputs, sent = [(0.0, 0.0)], (0.0, 0.0)
+    for k in range(len(cycles) + 1):
+        t = 0.0004 * (k + 1)
+        at(msg(P.sync.frame_id, P.sync.encode(k % 256)), t)  # closes cycle k - 1
         u = tuple(round(v, 3) for v in n.drive.u)
-        sent = tuple(round(v, 3) for v in P.dac.decode(P.dac.encode(k, *mine))[1:])
-        assert u in (sent, outputs[-1], (0.0, 0.0)), (k, u, outputs[-1])
+        assert u in (sent, outputs[-1], (0.0, 0.0)), (pacing, k - 1, u, sent, outputs[-1])
         outputs.append(u)
+        if k == len(cycles):
+            break
+        mine = (round(0.1 * (k + 1), 3), -round(0.1 * (k + 1), 3))
+        for fid, data, first in cycles[k]:
+            if first:
+                at(msg(fid, P.dac.encode(k, 5.0, 5.0) if fid == P.dac.frame_id and len(data) > 4 else data), t)
+        at(msg(P.dac.frame_id, P.dac.encode(k, *mine)), t + 1e-4)
+        for fid, data, first in cycles[k]:
+            if not first:
+                at(msg(fid, P.dac.encode(k + 1, 5.0, 5.0) if fid == P.dac.frame_id and len(data) > 4 else data),
+                   t + 2e-4)
+        sent = tuple(round(v, 3) for v in P.dac.decode(P.dac.encode(k, *mine))[1:])
+
+
+@pytest.mark.parametrize("pacing", list(Pacing), ids=str)
+@pytest.mark.parametrize("shared", [False, True], ids=["stop", "shared-bus"])
+@pytest.mark.parametrize("cycles", [SECOND_MASTER, SECOND_MASTER_AFTER], ids=["before", "after"])
+def test_a_second_masters_sync_and_command_never_act(cycles, shared, pacing):
+    """The counterexamples, in every clock: a stranger's command followed by a SYNC of its own."""
+    only_the_controllers_commands_act(cycles, shared, pacing)
+
+
+@pytest.mark.parametrize("pacing", list(Pacing), ids=str)
+@pytest.mark.parametrize("seed", [SAFETY_SEED, RANDOM_SEED], ids=lambda s: f"seed={s}")
+def test_no_command_but_the_controllers_ever_acts_whatever_else_is_on_the_bus(seed, pacing):
+    @settings(max_examples=200, deadline=None, database=None)
+    @hypothesis.seed(seed)
+    @given(cycles=OTHER_FRAMES, shared=st.booleans())
+    @example(cycles=SECOND_MASTER, shared=False)
+    @example(cycles=SECOND_MASTER_AFTER, shared=True)
+    def draw(cycles, shared):
+        only_the_controllers_commands_act(cycles, shared, pacing)
+
+    draw()
 
 
 @settings(max_examples=300, deadline=None)
@@ -270,3 +316,29 @@ def test_an_emergency_after_a_skip_of_slots_names_a_sync_that_was_sent():
     link.bus.bus.frames.append(msg(P.emergency.frame_id, P.emergency.encode(codes.WATCHDOG, FAULT, 9)))
     with pytest.raises(DriveFault, match="drive emergency: WATCHDOG"):
         link.sync(110)  # 100 slots skipped
+
+
+@pytest.mark.parametrize("pacing", [Pacing.PACED, Pacing.REALTIME], ids=str)
+@pytest.mark.parametrize("shared", [False, True], ids=["stop", "shared-bus"])
+def test_a_sync_sooner_than_the_masters_schedule_allows_is_a_second_masters(pacing, shared):
+    """On a wall clock, once the drive knows the master's schedule: a SYNC half a period or more before its
+    slot could come is another node's. It is not served; the drive faults (FOREIGN_FRAME), or on a bus shared
+    on purpose counts it and carries on with the master's SYNCs."""
+    now = [0.0]
+    n = DriveNode(LoopBus(), P, Drive(default_scenario()), pacing)
+    n.now = lambda: now[0]
+    n.foreign_policy = ForeignPolicy.shared(shared)
+    n.handle(msg(P.control_command.frame_id, P.control_command.encode(codes.CMD_ENABLE)), 0.0)
+    for k in range(80):
+        now[0] = t = 0.0004 * (k + 1) + 3e-5
+        n.handle(msg(P.sync.frame_id, P.sync.encode(k % 256)), t)
+        n.handle(msg(P.dac.frame_id, P.dac.encode(k % 256, 0.1, 0.1)), t + 1e-4)
+    assert n.counters["second_master_syncs"] == 0 and n.drive.state == ENABLED
+    n.handle(msg(P.sync.frame_id, P.sync.encode(80)), t + 1.5e-4)  # right after the master's SYNC 79
+    assert n.counters["second_master_syncs"] == 1
+    assert n.drive.state == (ENABLED if shared else FAULT)
+    if not shared:
+        assert n.drive.reason == codes.FOREIGN_FRAME
+    else:
+        n.handle(msg(P.sync.frame_id, P.sync.encode(80)), t + 0.0004)  # the master's own, on time: served
+        assert n.drive.sync_counter == 80 and n.counters["second_master_syncs"] == 1

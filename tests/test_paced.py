@@ -243,7 +243,7 @@ def test_the_applied_commands_check_tells_a_coast_from_a_wrong_command():
     good = list(sig[:, INDEX["u_x_v"]])
     clean = faults.applied_commands_check(sig, truth(good, [1] * n))
     assert clean == {"applied": n, "not_the_controllers": 0, "unmatched": 0, "changed_without_command": 0,
-                     "coasts": 0}
+                     "coasts": 0, "disowned": 0}
     stale = good.copy()
     stale[4] = good[3]  # cycle 4 "on time" with cycle 3's command
     assert faults.applied_commands_check(sig, truth(stale, [1] * n))["not_the_controllers"] == 1
@@ -260,4 +260,14 @@ def test_the_applied_commands_check_tells_a_coast_from_a_wrong_command():
     expired[3] = 0.0
     r = faults.applied_commands_check(sig, truth(expired, on, times))
     assert r["coasts"] == 1 and r["changed_without_command"] == 0
+    taken_back = good.copy()
+    taken_back[3] = good[1]  # a shared bus: the drive took cycle 2's command back as another master's
+    records = {**truth(taken_back, on), "cycle": np.arange(n, dtype=float)}
+    assert faults.applied_commands_check(sig, records)["changed_without_command"] == 1  # unless the drive said so
+    r = faults.applied_commands_check(sig, records, disowned=[3])
+    assert r["changed_without_command"] == 0 and r["disowned"] == 1
+    taken_back[3] = 9.0  # not an output the controller ever commanded
+    assert faults.applied_commands_check(sig, {**records, "x_u_v": np.asarray(taken_back),
+                                               "y_u_v": np.asarray(taken_back)},
+                                         disowned=[3])["changed_without_command"] == 1
     assert faults.applied_commands_check(sig, truth(expired, on))["changed_without_command"] == 1  # 0.4 ms: no

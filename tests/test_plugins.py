@@ -116,7 +116,8 @@ def test_the_documented_example_is_the_shipped_file():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", [Pacing.LOCKSTEP, Pacing.PACED], ids=str)
+@pytest.mark.parametrize("mode", [Pacing.LOCKSTEP, pytest.param(Pacing.PACED, marks=pytest.mark.host)],
+                         ids=str)
 def test_the_documented_example_runs_on_the_bus(local_bus, tmp_path, mode):
     """Lockstep: bit-identical signals to the in-process run. Paced (the real-time path that this host
     can hold): it completes, stable, close to it."""

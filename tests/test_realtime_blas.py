@@ -13,6 +13,8 @@ import pytest
 LAW = '''
 import numpy as np
 
+pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
+
 
 class Law:
     """PD with the model's feedforward, its gains solved from a 2x2 system every cycle, and a 128 x 128

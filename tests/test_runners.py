@@ -78,6 +78,7 @@ def test_two_processes_in_lockstep_over_the_node_local_bus(direct_run, local_bus
 
 
 @pytest.mark.slow
+@pytest.mark.host
 def test_demo_in_real_time_from_the_command_line(local_bus, tmp_path):
     """THE main job, as a user runs it (``--mode auto``: it probes the host and runs paced where the host
     pauses); timing is recorded but not asserted (benchmarks do that). No retry: a pause of this host is

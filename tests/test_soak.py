@@ -6,6 +6,8 @@ import pytest
 
 from hilservo.verify.soak import soak
 
+pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
+
 MIB = 1024  # KiB
 SECONDS = 75.0
 

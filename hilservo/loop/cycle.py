@@ -73,6 +73,37 @@ class CycleLoop:
     tracking error is beyond ``following_error_m``, or the law raised or gave NaN or inf; ``log_missed``
     writes its row then. A step that ends the run says why in ``reason``."""
 
+    __slots__ = (
+        "clock",
+        "controller",
+        "cx",
+        "cy",
+        "data",
+        "drive_timeout_s",
+        "ex",
+        "ey",
+        "following_error_m",
+        "law_x",
+        "law_y",
+        "link",
+        "log",
+        "origin",
+        "perf",
+        "period",
+        "reason",
+        "res_x",
+        "res_y",
+        "rx",
+        "ry",
+        "t_dac",
+        "t_enc",
+        "t_sync",
+        "ux",
+        "uy",
+        "yd_x",
+        "yd_y",
+    )
+
     def __init__(self, controller: XYController, traj: Trajectory, link: Link, log: SignalLog, clock: CycleClock,
                  drive_timeout_s: float, following_error_m: float):
         self.controller, self.link, self.log, self.clock = controller, link, log, clock
@@ -122,14 +153,15 @@ class CycleLoop:
             self.reason = (f"following error {e * 1e3:+.3f} mm on {axis} at cycle {k} (limit "
                            f"{limit * 1e3:g} mm): drive faulted")
             return False
-        name = self.controller.name
         try:
             ux, uy = self.controller.step(k, self.cx, self.cy)
         except Exception as exc:  # a user's law that raises: stop safely, say where
+            name = self.controller.name
             self.reason = (f"controller {name} raised {type(exc).__name__}: {exc} at cycle {k}: nothing sent; "
                            f"the drive was disabled")
             return False
         if not (-1e300 < ux < 1e300 and -1e300 < uy < 1e300):  # NaN fails both comparisons
+            name = self.controller.name
             self.reason = (f"controller {name} produced a non-finite command (x {ux!r}, y {uy!r}) at cycle {k}: "
                            f"not sent; the drive was disabled")
             return False

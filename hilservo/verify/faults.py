@@ -287,12 +287,15 @@ def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str],
 
 
 def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s: float = PERIOD_S,
-                           modulo: int = 256) -> dict:
+                           modulo: int = 256, disowned: tuple[int, ...] | list[int] = ()) -> dict:
     """Every command the drive applied (truth ``on_time``) is the one the controller computed for that very
     SYNC; every cycle without its command holds the previous output. The one exception is the hold's
     expiry: ``hold_periods`` periods after the period of the last applied command the output is zero
     (``coasts``), which a row shows once its cycle lasts past that instant. Nothing stale, nothing else.
-    ``modulo``: the drive's SYNC counter's (256 in the DBC profile; CiA 402's drive counts 0-239)."""
+    ``modulo``: the drive's SYNC counter's (256 in the DBC profile; CiA 402's drive counts 0-239).
+    ``disowned``: the cycles (truth's ``cycle``) in which the drive, on a bus shared on purpose, took back
+    the previous cycle's command as another master's (firmware-sim's ``disowned_cycles``): there the output
+    is what held before that command, one of the controller's own, and is counted as ``disowned``."""
     import math
 
     import numpy as np
@@ -305,7 +308,9 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
     u = np.column_stack([truth["x_u_v"], truth["y_u_v"]])
     t, rtt = truth["t_s"], truth["rtt_us"]
     life = (1 + hold_periods) * period_s
-    mismatched, unmatched, changed_without_command, pointer, coasts = 0, 0, 0, 0, 0
+    mismatched, unmatched, changed_without_command, pointer, coasts, taken_back = 0, 0, 0, 0, 0, 0
+    disowned_rows = set(disowned)
+    earlier = [u[rows[0]]] if len(rows) else []  # the outputs in effect before each row, for a disowned one
     expires = math.inf  # when the output in effect runs out (the applied command's time + its life)
     for n, i in enumerate(rows):
         close = t[rows[n + 1]] if n + 1 < len(rows) else math.inf  # the row shows u at its cycle's close
@@ -320,7 +325,12 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
             expires = t[i] + (0.0 if math.isnan(rtt[i]) else rtt[i] * 1e-6) + life
         else:
             want = u[i - 1] if n else u[i]
+        earlier.append(u[i])
         if np.max(np.abs(u[i] - want)) <= 1e-6:
+            continue
+        if disowned_rows and int(truth["cycle"][i]) in disowned_rows and any(np.max(np.abs(u[i] - e)) <= 1e-6
+                                                             for e in earlier[-4:-1]):
+            taken_back += 1
             continue
         if close >= expires - 1e-9 and not np.any(u[i]):
             coasts += 1
@@ -330,7 +340,8 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
         else:
             changed_without_command += 1
     return {"applied": int(np.sum(truth["on_time"][rows] == 1)), "not_the_controllers": mismatched,
-            "unmatched": unmatched, "changed_without_command": changed_without_command, "coasts": coasts}
+            "unmatched": unmatched, "changed_without_command": changed_without_command, "coasts": coasts,
+            "disowned": taken_back}
 
 
 def frame_faults(spec_factory, out: Path, inject: str, seconds: float = 3.0, mode: Pacing = Pacing.PACED,

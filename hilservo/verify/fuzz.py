@@ -239,7 +239,8 @@ def round_(spec: BusSpec, out: Path, kind: str, profile: Profile = DBC, seconds:
 
         check = faults.applied_commands_check(SignalLog.load(out / "controller" / "signals.npy"),
                                               read_truth(out / "truth.csv"), period_s=s.get("period_s", PERIOD_S),
-                                              modulo=profile.counter_modulo)
+                                              modulo=profile.counter_modulo,
+                                              disowned=drive.get("disowned_cycles", ()))
         record["commands"] = check
         record["applied_outside_the_rules"] = check["not_the_controllers"] + check["unmatched"] + \
             check["changed_without_command"]
