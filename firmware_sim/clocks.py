@@ -58,6 +58,10 @@ class DriveClock:
     def watchdog(self, wall: float) -> None:
         """Enabled and idle at ``wall``: fault a master that went silent."""
 
+    def before_sync(self, wall: float) -> None:
+        """A SYNC received at ``wall`` (its own receive time), before it is served: a clock on which the
+        master's silence until then is already a fault says so here."""
+
     def idle(self, wall: float) -> None:
         """Nothing came by ``wall``: move the table on where the clock is the wall's."""
 
@@ -142,6 +146,14 @@ class WallClock(DriveClock):
         node = self.node
         if node.t0 is not None:
             node.drive.poll(wall - node.t0)
+
+    def before_sync(self, wall: float) -> None:
+        """Strict: the table moved in wall time, so a master silent past the watchdog until this SYNC came was
+        lost then, even where this process looks only now (the whole host paused, and the master's first SYNC
+        after it came before this node was idle again). A SYNC that came on time and was served late (this
+        node alone stalled) does not trip it."""
+        if self.node.arrival_exact:
+            self.watchdog(wall)
 
     def idle(self, wall: float) -> None:
         node = self.node

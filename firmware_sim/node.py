@@ -153,6 +153,10 @@ class DriveNode:
         if counter is None:
             return
         d = self.drive
+        if d.state == ENABLED:  # whatever this SYNC says, it came at a time the drive can judge its master by
+            self.clock.before_sync(wall)
+            if d.state != ENABLED:  # the master was lost before this SYNC came
+                return
         if not d.accepts_sync(counter):
             if d.repeats_commanded_cycle(counter):
                 self.second_master(wall, disown=True)

@@ -200,3 +200,49 @@ def test_the_sync_floor_refuses_a_sync_that_comes_before_its_slot_could():
     assert floor.too_soon(65, 64.4 * T)
     floor.reset()
     assert not floor.too_soon(3, 0.0)  # a new session knows no schedule yet
+
+
+def test_strict_drive_trips_its_watchdog_on_a_sync_that_comes_after_the_masters_silence():
+    """The whole host paused 60 ms and the master's first SYNC after it reached the drive before the drive was
+    idle again: the drive faults on its watchdog at the silence's limit, and does not serve that SYNC. A SYNC
+    that came on time but was handled late (the drive alone stalled) trips nothing."""
+    def node():
+        n = DriveNode(SentFrames(), default_protocol(), Drive(default_scenario()), Pacing.REALTIME)
+        n.now = lambda: n.clock_now
+        n.clock_now = 0.0
+        n.handle(msg_of(n.p.control_command.frame_id, n.p.control_command.encode(codes.CMD_ENABLE)), 0.0)
+        for k in range(5):
+            n.clock_now = t = T * (k + 1)
+            n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode(k)), t)
+            n.handle(msg_of(n.p.dac.frame_id, n.p.dac.encode(k, 0.5, 0.5)), t + 1e-4)
+        return n, t
+
+    n, t = node()
+    limit = n.drive.sc.watchdog_periods * T
+    n.clock_now = t + 0.060
+    n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode(154)), t + 0.060)  # the master's, 150 slots on
+    assert n.drive.state == codes.FAULT and n.drive.reason == codes.WATCHDOG
+    assert n.drive.fault_t == pytest.approx(n.drive.last_command_t + limit)
+    assert n.drive.sync_counter == 4  # not served
+    n, t = node()
+    n.clock_now = t + 0.060  # handled 60 ms late, received on time
+    n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode(5)), t + T)
+    assert n.drive.state == codes.ENABLED and n.drive.sync_counter == 5
+
+
+def msg_of(fid, data):
+    import can
+
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+
+
+class SentFrames:
+    """A bus that keeps what is sent and has nothing to receive."""
+
+    channel_info = "test"
+
+    def __init__(self):
+        self.sent = []
+
+    def send(self, m, timeout=None):
+        self.sent.append(m)

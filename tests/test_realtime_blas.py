@@ -10,10 +10,10 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
+
 LAW = '''
 import numpy as np
-
-pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
 
 
 class Law:

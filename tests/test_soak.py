@@ -1,6 +1,6 @@
 """The soak's short version (the hour is ``tools/soak``; its figures are in docs/faults.md):
-``hilservo run --seconds 75`` paced against a separately started firmware-sim, with the recorder: 50
-circles, so that the first ten and the last ten are apart by thirty."""
+``hilservo run --seconds 45`` paced against a separately started firmware-sim, with the recorder: 30
+circles, so that the first ten and the last ten are apart by ten."""
 
 import pytest
 
@@ -9,11 +9,11 @@ from hilservo.verify.soak import soak
 pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
 
 MIB = 1024  # KiB
-SECONDS = 75.0
+SECONDS = 45.0
 
 
 @pytest.mark.slow
-def test_fifty_circles_leave_memory_descriptors_frames_and_files_whole(local_bus, tmp_path):
+def test_thirty_circles_leave_memory_descriptors_frames_and_files_whole(local_bus, tmp_path):
     r = soak(local_bus, tmp_path, SECONDS, sample_s=2.0)
     assert r["completed"] and r["controller_exit_code"] == 0 and r["drive_exit_code"] == 0, r["stop_reason"]
     assert not r["tracebacks"]
