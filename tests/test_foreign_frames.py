@@ -46,6 +46,9 @@ def test_on_a_shared_bus_spoofed_commands_are_contested_never_applied_and_the_ru
     assert r["completed"] and r["controller_foreign"] > 500, r
     assert r["drive_contested"] >= 1 and r["drive_state"] == "DISABLED", r
     assert r["applied_outside_the_rules"] == 0, r["commands"]
+    # a spoof that guessed the counter of a cycle the controller left without a command met nothing of the
+    # controller's: on a shared bus it acts (the controller's own log shows that cycle empty)
+    assert r["commands"]["in_missed_cycles"] <= r["controller_misses"], r["commands"]
 
 
 @pytest.mark.slow

@@ -243,7 +243,7 @@ def test_the_applied_commands_check_tells_a_coast_from_a_wrong_command():
     good = list(sig[:, INDEX["u_x_v"]])
     clean = faults.applied_commands_check(sig, truth(good, [1] * n))
     assert clean == {"applied": n, "not_the_controllers": 0, "unmatched": 0, "changed_without_command": 0,
-                     "coasts": 0, "disowned": 0}
+                     "coasts": 0, "disowned": 0, "in_missed_cycles": 0}
     stale = good.copy()
     stale[4] = good[3]  # cycle 4 "on time" with cycle 3's command
     assert faults.applied_commands_check(sig, truth(stale, [1] * n))["not_the_controllers"] == 1
@@ -266,6 +266,13 @@ def test_the_applied_commands_check_tells_a_coast_from_a_wrong_command():
     assert faults.applied_commands_check(sig, records)["changed_without_command"] == 1  # unless the drive said so
     r = faults.applied_commands_check(sig, records, disowned=[3])
     assert r["changed_without_command"] == 0 and r["disowned"] == 1
+    stranger = sig.copy()
+    stranger[5, INDEX["enc_ok"]] = 0.0  # the controller sent nothing in cycle 5 ...
+    on_time_5 = truth(good, [1] * n)  # ... and the drive applied a command with cycle 5's counter
+    assert faults.applied_commands_check(stranger, on_time_5)["in_missed_cycles"] == 1
+    assert faults.applied_commands_check(stranger, on_time_5)["unmatched"] == 0
+    alone = sig[sig[:, INDEX["cycle"]] != 5]  # a cycle the controller's log does not have at all
+    assert faults.applied_commands_check(alone, on_time_5)["unmatched"] == 1
     taken_back[3] = 9.0  # not an output the controller ever commanded
     assert faults.applied_commands_check(sig, {**records, "x_u_v": np.asarray(taken_back),
                                                "y_u_v": np.asarray(taken_back)},

@@ -295,7 +295,11 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
     ``modulo``: the drive's SYNC counter's (256 in the DBC profile; CiA 402's drive counts 0-239).
     ``disowned``: the cycles (truth's ``cycle``) in which the drive, on a bus shared on purpose, took back
     the previous cycle's command as another master's (firmware-sim's ``disowned_cycles``): there the output
-    is what held before that command, one of the controller's own, and is counted as ``disowned``."""
+    is what held before that command, one of the controller's own, and is counted as ``disowned``.
+    An applied command whose counter is that of a cycle the controller left without a command (its own log
+    says so) is another node's that no drive could tell apart, as nothing of the controller's contests it:
+    ``in_missed_cycles``, which only a bus shared on purpose lets act (otherwise the stranger's frame faults
+    the drive first); any other command the controller did not send is ``unmatched``."""
     import math
 
     import numpy as np
@@ -304,11 +308,13 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
 
     sent = signals[signals[:, INDEX["enc_ok"]] == 1.0]
     counters = sent[:, INDEX["cycle"]].astype(int) % modulo
+    missed = signals[signals[:, INDEX["enc_ok"]] != 1.0, INDEX["cycle"]].astype(int)  # cycles it sent nothing in
     rows = np.flatnonzero(truth["state"] == "ENABLED")
     u = np.column_stack([truth["x_u_v"], truth["y_u_v"]])
     t, rtt = truth["t_s"], truth["rtt_us"]
     life = (1 + hold_periods) * period_s
     mismatched, unmatched, changed_without_command, pointer, coasts, taken_back = 0, 0, 0, 0, 0, 0
+    in_missed = 0
     disowned_rows = set(disowned)
     earlier = [u[rows[0]]] if len(rows) else []  # the outputs in effect before each row, for a disowned one
     expires = math.inf  # when the output in effect runs out (the applied command's time + its life)
@@ -318,7 +324,12 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
             j = next((j for j in range(max(0, pointer - 8), min(len(sent), pointer + 64))
                       if counters[j] == int(truth["sync_counter"][i])), None)
             if j is None:
-                unmatched += 1
+                near = int(sent[min(pointer, len(sent) - 1), INDEX["cycle"]]) if len(sent) else 0
+                window = missed[(missed >= near - 64) & (missed <= near + 64)]
+                if np.any(window % modulo == int(truth["sync_counter"][i])):
+                    in_missed += 1
+                else:
+                    unmatched += 1
                 continue
             pointer = j + 1
             want = sent[j, [INDEX["u_x_v"], INDEX["u_y_v"]]]
@@ -341,7 +352,7 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
             changed_without_command += 1
     return {"applied": int(np.sum(truth["on_time"][rows] == 1)), "not_the_controllers": mismatched,
             "unmatched": unmatched, "changed_without_command": changed_without_command, "coasts": coasts,
-            "disowned": taken_back}
+            "disowned": taken_back, "in_missed_cycles": in_missed}
 
 
 def frame_faults(spec_factory, out: Path, inject: str, seconds: float = 3.0, mode: Pacing = Pacing.PACED,

@@ -227,6 +227,7 @@ def round_(spec: BusSpec, out: Path, kind: str, profile: Profile = DBC, seconds:
         "drive_traceback": "Traceback" in (rig.drive_stdout or ""),
         "completed": s.get("completed"), "stop_reason": s.get("stop_reason"),
         "cycles": s.get("timing", {}).get("cycles"),
+        "controller_misses": s.get("timing", {}).get("deadline_misses"),
         "controller_foreign": guard.get("foreign_frames"),
         "controller_suspect": len(guard.get("suspect_drive_frames", [])),
         "drive_state": drive.get("state"), "drive_fault": (drive.get("fault") or {}).get("reason"),
