@@ -359,7 +359,7 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
         _wait("cycles to count", lambda: text("v-cycle") not in ("-", "") and int(text("v-cycle")) > 2000, 60)
         canvas = "return document.querySelector('#plot-e canvas').toDataURL()"
         look = lambda: (int(text("v-cycle")), text("v-ex"), driver.execute_script(canvas),
-                        driver.execute_script("return series.t.length"),
+                        driver.execute_script("return series.t[series.t.length - 1]"),  # the newest point
                         driver.execute_script("return consoleStats.events"), time.monotonic())
         first = look()
         time.sleep(3.0)
