@@ -13,6 +13,9 @@ import time
 import pytest
 
 from hilservo.analysis import timing
+from hilservo.rig.experiment import ControllerConfig
+from hilservo.shared.pacing import Pacing
+from hilservo.verify import records
 from hilservo.verify.load import CpuHog, parse_hog
 
 pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
@@ -49,6 +52,10 @@ def test_a_paced_demo_beside_a_busy_loop_completes_and_tells_the_truth_about_its
                                *local_bus.cli_args()], capture_output=True, text=True, timeout=300)
     s = json.loads((out / "summary.json").read_text())
     assert s["completed"] and s["stable"], proc.stdout + proc.stderr
+    # judged from both processes' records, not from its own summary: a regression on the bus path (a command
+    # applied that was not the controller's, counts garbled, a law answering other counts) fails here
+    judged = records.judge_demo(out, ControllerConfig(), Pacing.PACED)
+    assert judged, (judged.problems, judged.figures)
     twin, v = s["twin"], s["timing_verdict"]
     assert twin["available"] and twin["axes"]["x"]["e_max_um"] == pytest.approx(6.76, abs=0.01)  # Set 2 PD, direct
     worst = max([*twin["e_max_ratio"].values(), *twin["l2_e_ratio"].values()])

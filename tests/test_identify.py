@@ -3,16 +3,19 @@ known (paper_xy and five it has not seen), in-process, over the bus (DBC and CiA
 the laws designed from it, and the envelope."""
 
 import json
+import random
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from firmware_sim.scenario import builtin_scenario_path, load_scenario, parse_scenario
 from hilservo.ident.estimate import IdentificationError
 from hilservo.ident.program import Program
 from hilservo.ident.session import identify_bus, identify_direct, verify_bus, verify_direct
+from hilservo.loop.signal_log import INDEX
 from hilservo.rig.processes import start_drive
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.profiles import Profile
@@ -32,10 +35,17 @@ def truth(scenario, i: int) -> dict:
             "resonance_damping": p.resonance_damping, "amplifier_lag_s": p.amplifier_lag_s}
 
 
-# paced over the bus: the host's timing varies the data run to run (misses, the command delay's spread),
-# so twenty 95 % intervals would miss one by chance more often than not; the bounds, doubled but friction's
-PACED_BOUNDS = {"inertia": 10, "damping": 10, "coulomb": 15, "stiction": 15, "resonance_hz": 10,
-                "amplifier_lag_s": 60}
+
+
+def gap_mask(cycles: int, singles: int, bursts: int, burst_cycles: int, seed: int) -> frozenset[int]:
+    """Cycles whose measurement is lost, as a busy or paused host loses them over the bus: ``singles`` alone,
+    ``bursts`` runs of ``burst_cycles`` (a 10 ms pause is 25), drawn with ``seed``, none in the first 100."""
+    rng = random.Random(seed)
+    lost = set(rng.sample(range(100, cycles), singles))
+    for _ in range(bursts):
+        start = rng.randrange(100, cycles - burst_cycles)
+        lost.update(range(start, start + burst_cycles))
+    return frozenset(lost)
 
 
 def misses(result: dict, scenario, bounds: dict | None = None) -> list[str]:
@@ -124,6 +134,31 @@ def test_a_schedule_that_needs_more_travel_than_allowed_is_one_line_before_anyth
     assert "the schedule needs 32.8 mm of travel, more than travel_m = 20 mm" in out.stderr
 
 
+GAP_SEED = 20261220
+PROGRAM_CYCLES = Program().build()[0].cycles
+
+
+@pytest.mark.parametrize("name", ("paper_xy", "unseen_heavy"))
+def test_measurements_lost_as_a_busy_host_loses_them_leave_every_value_within_the_bounds(name, tmp_path):
+    """160 lost measurements (60 alone, four 10 ms bursts: what a busy CPU beside a paced run leaves), seeded:
+    every value within the issue's bounds and its own interval, as without them."""
+    scenario = load_scenario(builtin_scenario_path(name))
+    gaps = gap_mask(PROGRAM_CYCLES, 60, 4, 25, GAP_SEED)
+    r = identify_direct(scenario, Program(), tmp_path, gaps=gaps)
+    assert misses(r, scenario) == []
+    assert max(a["fit"]["cycles_filled"] for a in r["axes"].values()) > 0  # the gaps reached the fit
+
+
+def test_gaps_that_leave_a_value_undetermined_are_refused_and_nothing_is_written(tmp_path):
+    """150 singles and four bursts, seeded: y's damping is then known to +-15 %, wider than its bound allows:
+    the identification says so and writes no identified.toml for a law to be designed from."""
+    scenario = load_scenario(builtin_scenario_path("unseen_heavy"))
+    gaps = gap_mask(PROGRAM_CYCLES, 150, 4, 25, GAP_SEED)
+    with pytest.raises(IdentificationError, match=r"not determined: y damping .* cycles without a measurement"):
+        identify_direct(scenario, Program(), tmp_path, gaps=gaps)
+    assert (tmp_path / "identification.json").exists() and not (tmp_path / "identified.toml").exists()
+
+
 def test_no_drive_on_the_bus_is_one_clear_line(local_bus, tmp_path):
     out = subprocess.run([sys.executable, "-m", "hilservo", "identify", "--mode", "lockstep", "--out", str(tmp_path),
                           "--start-timeout-s", "1", *local_bus.cli_args()], capture_output=True, text=True, cwd=ROOT)
@@ -135,35 +170,40 @@ def test_no_drive_on_the_bus_is_one_clear_line(local_bus, tmp_path):
 @pytest.mark.parametrize("profile, pacing", [("dbc", Pacing.LOCKSTEP), ("cia402", Pacing.LOCKSTEP),
                                              pytest.param("dbc", Pacing.PACED, marks=pytest.mark.host)])
 def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path):
-    """A machine it has not seen, in a separate firmware-sim process, identified over the bus."""
+    """A machine it has not seen, in a separate firmware-sim process, identified over the bus; once, with the
+    issue's bounds. Paced, the host may leave cycles without a measurement: a refusal is then right only where
+    the twin refuses too (the same program direct, its measurements lost at the very cycles the run lost
+    them); what the gaps alone do is tested deterministically above, with seeded masks."""
     name = "unseen_heavy"
     prof = Profile.parse(profile)
+    scenario = load_scenario(builtin_scenario_path(name))
     drive = start_drive(local_bus, str(builtin_scenario_path(name)), pacing, None, None, prof.drive_args())
-    where = tmp_path
     try:
         try:
-            r = identify_bus(local_bus, Program(), pacing, where, prof)
-        except IdentificationError:
-            # paced, a busy or paused host leaves cycles without a measurement; when they leave a value
-            # undetermined (a CPU kept busy beside it: y's resonance +-3.2 Hz after 164 such cycles), the
-            # refusal is the identification's right answer, and the machine is looked for once more.
-            # Lockstep has no such gaps: there a refusal fails the test.
-            fits = json.loads((tmp_path / "identification.json").read_text())
-            gaps = max(a["fit"]["cycles_filled"] for a in fits["axes"].values())
-            if pacing is not Pacing.PACED or not gaps or not fits["undetermined"]:
+            r = identify_bus(local_bus, Program(), pacing, tmp_path, prof)
+        except IdentificationError as refusal:
+            if pacing is not Pacing.PACED:
                 raise
-            where = tmp_path / "again"
-            r = identify_bus(local_bus, Program(), pacing, where, prof)
+            data = np.load(tmp_path / "run" / "signals.npy")
+            lost = np.flatnonzero(data[:, INDEX["enc_ok"]] != 1.0).tolist()
+            with pytest.raises(IdentificationError, match="not determined") as twin:
+                identify_direct(scenario, Program(), tmp_path / "twin", prof, gaps=lost)
+            bus_names = {u.rsplit(" ", 3)[0] for u in json.loads(
+                (tmp_path / "identification.json").read_text())["undetermined"]}
+            twin_names = {u.rsplit(" ", 3)[0] for u in json.loads(
+                (tmp_path / "twin" / "identification.json").read_text())["undetermined"]}
+            assert bus_names & twin_names, (str(refusal), str(twin.value))
+            return
         if profile == "dbc" and pacing is Pacing.LOCKSTEP:  # --verify over the bus, against the same drive
             rows = verify_bus(r, local_bus, pacing, tmp_path / "verify", prof, laws=("arc",))
             assert max(rows["arc"]["ratio"]) <= 1.2 and all(rows["arc"]["stable"]), rows
     finally:
         code, _, err = drive.stop()
-    assert "Traceback" not in err, err
-    scenario = load_scenario(builtin_scenario_path(name))
-    bounds = PACED_BOUNDS if pacing is Pacing.PACED else None
-    assert misses(r, scenario, bounds) == [], (r["command_delay_s"], r["mode"])
-    assert r["profile"] == profile and (where / "run" / "bus.log").stat().st_size > 1_000_000
+        assert "Traceback" not in err, err
+    # lockstep: every value within the bound and its own interval; paced, within the bound (the round trip's
+    # spread run to run moves the values by about their intervals)
+    assert misses(r, scenario, BOUNDS if pacing is Pacing.PACED else None) == [], (r["command_delay_s"], r["mode"])
+    assert r["profile"] == profile and (tmp_path / "run" / "bus.log").stat().st_size > 1_000_000
 
 
 def test_an_experiment_takes_the_identified_file_as_its_nominal_model(tmp_path):

@@ -10,6 +10,11 @@ import sys
 
 import pytest
 
+from firmware_sim.scenario import default_scenario
+from hilservo.rig.experiment import ControllerConfig
+from hilservo.shared.pacing import PERIOD_S, Pacing
+from hilservo.verify import records
+
 pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
 
 LAW = '''
@@ -55,8 +60,9 @@ def test_bench_runs_to_the_end_in_strict_real_time():
 
 @pytest.mark.slow
 def test_a_plugin_law_with_numpy_linalg_runs_in_strict_real_time_to_the_end(tmp_path, local_bus):
-    """The run ends: its circle, or a stop this host's timing caused (the drive's 20 ms watchdog, or a
-    following error from missed commands, the verdict saying TIMING FAILED); a law waiting on BLAS threads
+    """The run ends, its records replaying to what both sides logged: its circle, or the drive's 20 ms
+    watchdog after a silence that long on its record (a pause of this host), or a following error after the
+    table coasted through one. A law waiting on BLAS threads
     would hang the controller at its first cycle, past the timeout."""
     law = tmp_path / "linalg_law.py"
     law.write_text(LAW)
@@ -66,8 +72,19 @@ def test_a_plugin_law_with_numpy_linalg_runs_in_strict_real_time_to_the_end(tmp_
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert s["realtime"]["blas_threads"] == 1 and s["realtime"]["sched"].startswith("SCHED_FIFO")
     assert s["timing"]["cycles"] > 100  # the law's step ran in real time, many times
+    # the law's linear algebra gave, at every cycle, what it gives on the same counts off real time
+    cfg = ControllerConfig(name=f"{law}:Law")
+    judged = records.judge_demo(tmp_path / "run", cfg, Pacing.REALTIME)
+    assert judged, (judged.problems, judged.figures)
     if s["completed"]:
-        assert res.returncode in (0, 3), res.stdout + res.stderr  # 3: this host failed the run's timing
-    else:  # this host's pauses stopped it: the record says why, and whose fault it was
+        assert res.returncode == (3 if s["timing_verdict"]["verdict"] == "failed" else 0), res.stdout + res.stderr
+    else:  # stopped by what a silence on the drive's own record explains: its watchdog, after one that long,
+        # or the following error of a table that coasted (a silence past the command's hold)
         assert res.returncode == 1, res.stdout + res.stderr
-        assert "WATCHDOG" in s["stop_reason"] or "TIMING FAILED" in res.stdout, res.stdout + res.stderr
+        sc = default_scenario()
+        silence = judged.figures["longest_silence_ms"]
+        if "WATCHDOG" in s["stop_reason"]:
+            assert silence >= sc.watchdog_periods * PERIOD_S * 1e3, judged.figures
+        else:
+            assert "following error" in s["stop_reason"], s["stop_reason"]
+            assert silence > (1 + sc.hold_periods) * PERIOD_S * 1e3, judged.figures

@@ -12,8 +12,9 @@ import pytest
 from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.rig.experiment import ControllerConfig
 from hilservo.rig.runs import demo, run_direct, run_virtual
-from hilservo.shared.pacing import Pacing
+from hilservo.shared.pacing import Pacing, pacing_of_label
 from hilservo.shared.protocol import DBC_PATH, default_protocol
+from hilservo.verify import records
 
 COMPARED = ("x_count", "y_count", "u_x_v", "u_y_v", "r_x_m", "r_y_m", "v_x_m_s", "v_y_m_s")
 
@@ -87,11 +88,15 @@ def test_demo_in_real_time_from_the_command_line(local_bus, tmp_path):
            "--channel", local_bus.channel, "--port", str(local_bus.options["port"])]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["completed"] and s["stable"], out.stderr + out.stdout
+    # both processes' records: each side's replay gives its logged values, no command outside the rules
+    judged = records.judge_demo(tmp_path, ControllerConfig(), pacing_of_label(s["mode"]))
+    assert judged, (judged.problems, judged.figures)
     # 0, or 3 where this host made the run's timing fail: then the headline says so first
     assert out.returncode == (3 if s["timing_verdict"]["verdict"] == "failed" else 0), out.stderr + out.stdout
     if out.returncode == 3:
         assert "TIMING FAILED: " in out.stdout
-    for key in ("mode", "controller", "stable"):
+    for key in ("mode", "controller"):
         assert key in s
     assert s["transport"]["interface"] == "udp_multicast" and s["transport"]["channel"].startswith("ff01:")
     for axis in ("x", "y"):

@@ -5,6 +5,7 @@ and the verification, the circle with the laws designed from it beside the hand-
 from __future__ import annotations
 
 import time
+from collections.abc import Collection
 from pathlib import Path
 
 from firmware_sim.scenario import Scenario, default_scenario
@@ -24,15 +25,17 @@ def law_config(program: Program, resolution_m: tuple[float, float] = (1e-6, 1e-6
     return ControllerConfig(name=LAW, resolution_m=resolution_m, params=tuple(sorted(program.params().items())))
 
 
-def identify_direct(scenario: Scenario | None, program: Program, out: Path, profile: Profile = DBC) -> dict:
-    """The program against ``scenario`` in this process (``run_direct``: lockstep, no bus)."""
+def identify_direct(scenario: Scenario | None, program: Program, out: Path, profile: Profile = DBC,
+                    gaps: Collection[int] = ()) -> dict:
+    """The program against ``scenario`` in this process (``run_direct``: lockstep, no bus); ``gaps``: the
+    cycles whose measurement is lost (a bus run's misses, or a seeded mask of them)."""
     from hilservo.rig.runs import run_direct_signals
 
     scenario = scenario or default_scenario()
     traj, _, _ = program.build()
     t0 = time.perf_counter()
     s, data = run_direct_signals(law_config(program, scenario.encoder_resolution_m), scenario, traj, out / "run",
-                                 profile=profile)
+                                 profile=profile, lost=gaps)
     return _finish(s, data, program, scenario.encoder_resolution_m, out, time.perf_counter() - t0,
                    {"mode": "direct", "profile": profile.name}, scenario.lockstep_command_delay_s)
 

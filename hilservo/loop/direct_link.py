@@ -4,7 +4,7 @@ bus runs apply bit-identical commands."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 
 from hilservo.loop.link import DriveFault, Link
 from hilservo.shared.codes import CMD_DISABLE, CMD_ENABLE, DAC_LIMIT_V, FAULT
@@ -15,12 +15,13 @@ class DirectLink(Link):
     """The drive model called in-process at lockstep times k*T (no bus, no wall clock)."""
 
     def __init__(self, drive, protocol: Protocol, period_s: float, command_delay_s: float, quantise=None,
-                 servo_loops=None):
+                 servo_loops=None, lost: Collection[int] = ()):
         """``quantise(ux, uy) -> (ux, uy)``: another profile's command resolution (CiA 402: 1 per mille of
         rated torque) instead of the DBC's 16-bit DAC. ``servo_loops``: the drive's own position loops
         (CiA 402 CSP, ``firmware_sim.servo_loop``): the commands are then target positions (counts from the
         start) for the next SYNC, and what comes back is the torque the drive reported at this one, as the
-        device's TPDO1 does."""
+        device's TPDO1 does. ``lost``: the cycles whose counts never reach the controller (the drive
+        latched them; the controller sends nothing and the drive holds), as a bus run records its misses."""
         self.drive, self.p = drive, protocol
         self.quantise = quantise
         self.servo = servo_loops
@@ -30,6 +31,7 @@ class DirectLink(Link):
         self.period, self.delay = period_s, command_delay_s
         self.buf = bytearray(protocol.dac.length)
         self.k = 0
+        self.lost = frozenset(lost)
         self.counters = {}
         self.before_sync: Callable[[int], None] | None = None  # called with the cycle before its SYNC (a replay)
 
@@ -49,7 +51,7 @@ class DirectLink(Link):
         counts = self.drive.on_sync(counter, self.t)
         if self.servo is not None:
             self._servo_cycle(counter, counts)
-        return counts
+        return None if self.k - 1 in self.lost else counts
 
     def _servo_cycle(self, counter: int, counts: tuple[int, int]) -> None:
         """The drive's loops at this SYNC, on the targets of the last cycle (the device's order: the torque

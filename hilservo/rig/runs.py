@@ -12,6 +12,7 @@ import dataclasses
 import datetime as _dt
 import os
 import tempfile
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -136,9 +137,10 @@ def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Tr
 def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
                        out: Path | None = None, timings: dict | None = None,
                        profile: Profile = DBC, ctrl_c: bool = True,
-                       tuning: list[dict] | None = None) -> tuple[dict, np.ndarray]:
+                       tuning: list[dict] | None = None, lost: Collection[int] = ()) -> tuple[dict, np.ndarray]:
     """``run_direct``, returning the signal log's rows too (in memory without ``out``). ``timings`` gets
-    the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``."""
+    the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``. ``lost``:
+    cycles whose counts never reach the controller (``DirectLink``), a bus run's misses made deterministic."""
     import time
 
     t0 = time.perf_counter()
@@ -158,7 +160,7 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
         gains = ServoGains.from_object(*ServoGains(*scenario.servo_gains).to_object())  # as 0x2100 holds them
         servo = [ServoLoop(gains, r, traj.period_s) for r in scenario.encoder_resolution_m]
     link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
-                      profile.quantiser(), servo)
+                      profile.quantiser(), servo, lost)
     t1 = time.perf_counter()
     with contextlib.ExitStack() as stack:
         tuner = None

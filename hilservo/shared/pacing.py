@@ -34,6 +34,11 @@ class Pacing(enum.Enum):
         return self is not Pacing.LOCKSTEP
 
     @property
+    def table_in_wall_time(self) -> bool:
+        """The table moves with the wall clock (strict real time): its plant time is the drive's wall time."""
+        return self is Pacing.REALTIME
+
+    @property
     def pause_handling(self) -> str:
         return PAUSE_HANDLING[self]
 

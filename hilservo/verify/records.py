@@ -1,0 +1,239 @@
+"""A run judged from both processes' records, not from its own verdict.
+
+Each process is deterministic given what reached it; only the bus's timing is not. So a run on any clock is
+judged by replaying each side from its own record and composing the two:
+
+- ``controller``: the law, fed the counts the controller logged (and nothing in the cycles it logged as
+  missed), gives every command it logged, bit for bit (``replay_controller``);
+- ``counts``: the counts the controller used at each cycle are the ones the drive latched at that cycle's
+  SYNC (truth.csv), relative to the run's first;
+- ``commands``: the drive applied no command but the controller's for that very SYNC, and held otherwise
+  (``hilservo.verify.faults.applied_commands_check``);
+- ``drive``: the drive's model, given the SYNCs and commands on its record at their times (plant time, the
+  applied command's round trip), latches the counts it logged (``replay_drive``): exactly in lockstep,
+  within ``COUNT_SLACK`` paced (its round trips are on record to 0.1 us); in strict real time the figure is
+  kept but not judged (the drive's wall-clock plant time is on record only through the SYNC's arrival);
+- ``twin``: the first cycle whose command differs from the deterministic twin's (``hilservo direct``) and
+  the first recorded event that can explain it (a cycle without its counts or without its command).
+
+``problems`` lists what broke; an empty list is a run every deviation of which from its twin falls on a
+recorded miss. Voltage commands (the DBC profile, CiA 402 CST) only: a CSP run's targets go through the
+drive's own loops.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from firmware_sim.drive import Drive
+from firmware_sim.scenario import Scenario, default_scenario
+from hilservo.analysis.summary import read_truth
+from hilservo.loop.cycle import run_cycles
+from hilservo.loop.link import Link
+from hilservo.loop.signal_log import INDEX, SignalLog
+from hilservo.motion.trajectory import Trajectory
+from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
+from hilservo.rig.runs import run_direct_signals
+from hilservo.shared.codes import CMD_ENABLE
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.profiles import DBC, Profile
+from hilservo.shared.protocol import default_protocol
+from hilservo.verify.faults import applied_commands_check
+
+COUNT_SLACK = 2  # paced: round trips on record to 0.1 us; the table's counts agree within this
+U = [INDEX["u_x_v"], INDEX["u_y_v"]]
+
+
+class ReplayLink(Link):
+    """The counts a run's controller logged, handed back cycle by cycle (None where it logged a miss); each
+    command quantised as the profile's link quantises it, and kept."""
+
+    def __init__(self, signals: np.ndarray, profile: Profile = DBC):
+        self.ok = signals[:, INDEX["enc_ok"]] == 1.0
+        self.counts = signals[:, [INDEX["x_count"], INDEX["y_count"]]]
+        self.quantise = profile.quantiser()
+        self.p = default_protocol()
+        self.buf = bytearray(self.p.dac.length)
+        self.k = 0
+        self.counters: dict[str, int] = {}
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        pass
+
+    def silent_for(self) -> float:
+        return 0.0
+
+    def sync(self, counter: int, timeout_s: float | None = None):
+        k, self.k = self.k, self.k + 1
+        if k >= len(self.ok) or not self.ok[k]:
+            return None
+        return int(self.counts[k, 0]), int(self.counts[k, 1])
+
+    def command(self, counter: int, ux: float, uy: float):
+        if self.quantise is not None:
+            return self.quantise(ux, uy)
+        _, qx, qy = self.p.dac.decode(self.p.dac.encode_into(self.buf, counter, ux, uy))
+        return qx, qy
+
+    def send_state_command(self, command: int) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def drive_report(self) -> dict:
+        return {}
+
+
+def replay_controller(signals: np.ndarray, cfg: ControllerConfig, traj: Trajectory,
+                      profile: Profile = DBC) -> dict:
+    """The law again on the logged counts: the cycles whose command differs from the logged one."""
+    ctl = build_controller(cfg, traj)
+    log = SignalLog(traj.cycles, None)
+    link = ReplayLink(signals, profile)
+    run_cycles(ctl, traj, link, log, ctrl_c=False, drive_timeout_s=math.inf)
+    n = len(signals)
+    ok = link.ok & (log.data[:n, INDEX["enc_ok"]] == 1.0)
+    differs = ok & np.any(log.data[:n][:, U] != signals[:, U], axis=1)
+    return {"commands": int(np.sum(ok)), "differ": int(np.sum(differs)),
+            "first": int(np.flatnonzero(differs)[0]) if differs.any() else None,
+            "missed_alike": bool(np.array_equal(link.ok, log.data[:n, INDEX["enc_ok"]] == 1.0))}
+
+
+def controller_cycles(signals: np.ndarray, truth: dict, rows: np.ndarray, modulo: int = 256) -> np.ndarray:
+    """For each truth row, the controller's cycle whose SYNC it is (-1: none of the controller's): the next
+    logged cycle with that counter, in order (a SYNC the clock skipped was never sent)."""
+    counters = signals[:, INDEX["cycle"]].astype(int) % modulo
+    out = np.full(len(rows), -1)
+    k = 0
+    for n, i in enumerate(rows):
+        c = int(truth["sync_counter"][i])
+        j = next((j for j in range(k, min(len(signals), k + modulo)) if counters[j] == c), None)
+        if j is not None:
+            out[n], k = j, j + 1
+    return out
+
+
+def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.ndarray, scenario: Scenario,
+                 pacing: Pacing) -> dict:
+    """The drive's model given the SYNCs on its record at their plant times and the controller's commands it
+    applied, at the SYNC's time plus the delay on record: how far its counts are from the logged ones."""
+    drive = Drive(scenario)
+    drive.on_command(CMD_ENABLE, 0.0)
+    p = default_protocol()
+    buf = bytearray(p.dac.length)
+    t_s, rtt, arrival = truth["t_s"], truth["rtt_us"], truth["sync_arrival_s"]
+    worst, first = 0, None
+    for n, i in enumerate(rows):
+        counts = drive.on_sync(int(truth["sync_counter"][i]), float(t_s[i]))
+        off = max(abs(counts[0] - int(truth["x_count"][i])), abs(counts[1] - int(truth["y_count"][i])))
+        if off > worst:
+            worst = off
+        if off and first is None:
+            first = n
+        k = cycles[n]
+        if truth["on_time"][i] == 1 and k >= 0:
+            if not pacing.on_wall_clock or math.isnan(rtt[i]):
+                delay, t_apply = scenario.lockstep_command_delay_s, t_s[i] + scenario.lockstep_command_delay_s
+            elif pacing.table_in_wall_time:  # the drive's plant time is its wall clock: received then
+                delay, t_apply = rtt[i] * 1e-6, arrival[i] + rtt[i] * 1e-6
+            else:  # paced: the plant's SYNC time plus the round trip
+                delay, t_apply = rtt[i] * 1e-6, t_s[i] + rtt[i] * 1e-6
+            _, qx, qy = p.dac.decode(p.dac.encode_into(buf, int(truth["sync_counter"][i]), *signals[k, U]))
+            drive.on_dac(int(truth["sync_counter"][i]), qx, qy, float(t_apply), delay)
+    return {"rows": len(rows), "worst_count_offset": worst, "first_row_off": first}
+
+
+def relative_counts_check(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.ndarray) -> int:
+    """The controller's cycles whose counts are not what the drive latched at their SYNC (relative to the
+    controller's first)."""
+    have = cycles >= 0
+    k = cycles[have]
+    ok = signals[k, INDEX["enc_ok"]] == 1.0
+    if not ok.any():
+        return 0
+    first = int(np.flatnonzero(signals[:, INDEX["enc_ok"]] == 1.0)[0])
+    first_row = np.flatnonzero(cycles == first)
+    if not len(first_row):
+        return int(np.sum(ok))
+    origin = truth["x_count"][rows[first_row[0]]], truth["y_count"][rows[first_row[0]]]
+    r = rows[have][ok]
+    dx = signals[k[ok], INDEX["x_count"]] - (truth["x_count"][r] - origin[0])
+    dy = signals[k[ok], INDEX["y_count"]] - (truth["y_count"][r] - origin[1])
+    return int(np.sum((dx != 0) | (dy != 0)))
+
+
+def longest_silence_ms(truth: dict, rows: np.ndarray) -> float:
+    """The longest stretch of the drive's plant time between two commands it applied (its watchdog's view)."""
+    applied = truth["t_s"][rows[truth["on_time"][rows] == 1]] if len(rows) else np.array([])
+    return float(np.max(np.diff(applied), initial=0.0) * 1e3) if len(applied) > 1 else 0.0
+
+
+@dataclass
+class Judged:
+    problems: list[str]
+    figures: dict
+
+    def __bool__(self) -> bool:
+        return not self.problems
+
+
+def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario, traj: Trajectory,
+          pacing: Pacing, profile: Profile = DBC, disowned: tuple[int, ...] = ()) -> Judged:
+    """``run``: the controller's folder (signals.npy); ``truth_csv``: the drive's record of the same run."""
+    signals = np.load(run / "signals.npy")
+    signals = signals[: int(np.max(np.flatnonzero(~np.isnan(signals[:, INDEX["cycle"]])), initial=-1)) + 1]
+    truth = read_truth(truth_csv, session=1)
+    rows = np.flatnonzero(truth["state"] == "ENABLED") if truth else np.array([], int)
+    modulo = profile.counter_modulo
+    cycles = controller_cycles(signals, truth, rows, modulo)
+    figures: dict = {"cycles": len(signals), "drive_rows": len(rows)}
+    figures["controller"] = replay_controller(signals, cfg, traj, profile)
+    figures["counts_differ"] = relative_counts_check(signals, truth, rows, cycles)
+    figures["commands"] = applied_commands_check(signals, truth, scenario.hold_periods, traj.period_s, modulo,
+                                                 disowned)
+    figures["drive"] = replay_drive(signals, truth, rows, cycles, scenario, pacing)
+    twin = run_direct_signals(cfg, scenario, traj, profile=profile, ctrl_c=False)[1]
+    n = min(len(twin), len(signals))
+    differs = np.flatnonzero(np.any(twin[:n][:, U] != signals[:n][:, U], axis=1)
+                             & (signals[:n, INDEX["enc_ok"]] == 1.0))
+    held = rows[truth["on_time"][rows] != 1] if len(rows) else rows
+    held_cycles = [int(c) for c in cycles[np.isin(rows, held)] if c >= 0]
+    lost = np.flatnonzero(signals[:, INDEX["enc_ok"]] != 1.0)
+    events = [*held_cycles, *lost.tolist()]
+    figures["twin"] = {"first_deviation": int(differs[0]) if len(differs) else None,
+                       "first_event": min(events) if events else None, "held": len(held_cycles),
+                       "without_counts": len(lost)}
+    problems = []
+    c = figures["controller"]
+    if c["differ"] or not c["missed_alike"]:
+        problems.append(f"the law on the logged counts gives other commands than logged: {c['differ']} of "
+                        f"{c['commands']} (first at cycle {c['first']})")
+    if figures["counts_differ"]:
+        problems.append(f"{figures['counts_differ']} cycles used counts the drive did not latch")
+    a = figures["commands"]
+    broken = {k: a[k] for k in ("not_the_controllers", "unmatched", "changed_without_command") if a[k]}
+    if broken:
+        problems.append(f"the drive applied commands outside the rules: {broken}")
+    slack = COUNT_SLACK if pacing.on_wall_clock else 0
+    if not pacing.table_in_wall_time and figures["drive"]["worst_count_offset"] > slack:
+        problems.append(f"the drive's model on its own record is {figures['drive']['worst_count_offset']} "
+                        f"counts off its logged counts (first at row {figures['drive']['first_row_off']})")
+    figures["longest_silence_ms"] = longest_silence_ms(truth, rows)
+    tw = figures["twin"]
+    if tw["first_deviation"] is not None and not pacing.on_wall_clock and (
+            tw["first_event"] is None or tw["first_deviation"] < tw["first_event"]):
+        problems.append(f"the run leaves its twin at cycle {tw['first_deviation']} with no miss before it")
+    return Judged(problems, figures)
+
+
+def judge_demo(out: Path, cfg: ControllerConfig, pacing: Pacing, profile: Profile = DBC,
+               scenario: Scenario | None = None, traj: Trajectory | None = None) -> Judged:
+    """``judge`` of a ``hilservo demo`` folder (signals.npy and truth.csv side by side), on the paper's
+    circle and default machine unless told."""
+    return judge(out, out / "truth.csv", cfg, scenario or default_scenario(), traj or paper_circle(), pacing,
+                 profile)

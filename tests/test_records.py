@@ -1,0 +1,80 @@
+"""The judge of a run from both processes' records (``hilservo.verify.records``): a clean lockstep run passes
+exactly, and each kind of defect in either record fails it with its own problem."""
+
+import random
+import shutil
+
+import numpy as np
+import pytest
+
+from hilservo.loop.signal_log import INDEX
+from hilservo.rig.experiment import ControllerConfig
+from hilservo.rig.runs import demo
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.transport import LOCAL_GROUP, BusSpec
+from hilservo.verify import records
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    from conftest import worker_ports  # a port of this pytest-xdist worker's own
+
+    ports = worker_ports()
+    spec = BusSpec("udp_multicast", LOCAL_GROUP, {"port": random.randint(ports.start, ports.stop - 1)}, "test")
+    out = tmp_path_factory.mktemp("lockstep")
+    s = demo(spec, ControllerConfig(), out, Pacing.LOCKSTEP)
+    assert s["completed"]
+    return out
+
+
+def tampered(run, tmp_path, signals=None, truth=None):
+    out = tmp_path / "tampered"
+    shutil.copytree(run, out)
+    if signals is not None:
+        data = np.load(out / "signals.npy")
+        signals(data)
+        np.save(out / "signals.npy", data)
+    if truth is not None:
+        lines = (out / "truth.csv").read_text().splitlines(keepends=True)
+        truth(lines)
+        (out / "truth.csv").write_text("".join(lines))
+    return records.judge_demo(out, ControllerConfig(), Pacing.LOCKSTEP)
+
+
+def test_a_clean_lockstep_run_replays_exactly_on_both_sides(lockstep_run):
+    judged = records.judge_demo(lockstep_run, ControllerConfig(), Pacing.LOCKSTEP)
+    assert judged, judged.problems
+    f = judged.figures
+    assert f["controller"]["differ"] == 0 and f["controller"]["commands"] == f["cycles"] == 3744
+    assert f["drive"]["worst_count_offset"] == 0 and f["counts_differ"] == 0
+    assert f["twin"] == {"first_deviation": None, "first_event": None, "held": 0, "without_counts": 0}
+
+
+def test_a_logged_command_the_law_would_not_give_fails(lockstep_run, tmp_path):
+    def edit(data):
+        data[1000, INDEX["u_x_v"]] += 0.01
+
+    judged = tampered(lockstep_run, tmp_path, signals=edit)
+    assert any("the law on the logged counts" in p and "first at cycle 1000" in p for p in judged.problems)
+    assert any("outside the rules" in p for p in judged.problems)  # the drive applied another command
+
+
+def test_counts_the_drive_did_not_latch_fail(lockstep_run, tmp_path):
+    def edit(lines):  # the drive's record of cycle 2000 (line 0 is the header)
+        cells = lines[2001].split(",")
+        cells[5] = str(int(cells[5]) + 3)
+        lines[2001] = ",".join(cells)
+
+    judged = tampered(lockstep_run, tmp_path, truth=edit)
+    assert any("did not latch" in p for p in judged.problems), judged.problems
+    assert any("counts off its logged counts" in p for p in judged.problems), judged.problems
+
+
+def test_a_command_applied_late_or_not_at_all_without_a_miss_fails(lockstep_run, tmp_path):
+    def edit(lines):  # the drive says it held cycle 1500's command: then its table is not where it logged
+        cells = lines[1501].split(",")
+        cells[11] = "0"
+        lines[1501] = ",".join(cells)
+
+    judged = tampered(lockstep_run, tmp_path, truth=edit)
+    assert any("counts off its logged counts" in p or "outside the rules" in p for p in judged.problems)
