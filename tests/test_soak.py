@@ -1,6 +1,6 @@
 """The soak's short version (the hour is ``tools/soak``; its figures are in docs/faults.md):
 ``hilservo run --seconds 45`` paced against a separately started firmware-sim, with the recorder: 30
-circles, so that the first ten and the last ten are apart by ten."""
+circles, judged from both processes' records."""
 
 import pytest
 
@@ -41,11 +41,13 @@ def test_thirty_circles_leave_memory_descriptors_frames_and_files_whole(local_bu
         assert r["memory_kib"][name]["growth"] < 4 * MIB, (name, r["memory_kib"][name],
                                                            [(x["t_s"], x["rows"], x[name][0]) for x in r["samples"]])
         assert r["fds"][name]["growth"] == 0, (name, r["fds"][name])
-    # the last circles track as the first did: the best of ten each (a pause of the host spoils the circles
-    # it falls in, a drift spoils them all)
-    first, last = r["e_max_um_first_circles_best"], r["e_max_um_last_circles_best"]
-    for a, b in zip(first, last):
-        assert abs(b - a) <= max(1.0, 0.1 * a), (first, last, r["e_max_um_first_circle"], r["e_max_um_last_circle"])
+    # judged from both processes' records: each side's replay gives what it logged over all 30 circles, and
+    # every command the drive applied was the controller's; the deterministic twin's last circle tracks as its
+    # first (its circles differ by the encoder's quantisation only: 6.74-6.93 um on x over the 30)
+    assert r["records"]["problems"] == [], r["records"]
+    assert r["records"]["controller"]["commands"] == r["commands_sent"]  # every command it sent, replayed
+    for a, b in zip(r["twin_e_max_um_first_circle"], r["twin_e_max_um_last_circle"]):
+        assert abs(b - a) <= 0.25, (r["twin_e_max_um_first_circle"], r["twin_e_max_um_last_circle"])
     assert (tmp_path / "soak.png").stat().st_size > 10_000
 
 

@@ -177,6 +177,7 @@ def longest_silence_ms(truth: dict, rows: np.ndarray) -> float:
 class Judged:
     problems: list[str]
     figures: dict
+    twin_signals: np.ndarray  # the deterministic twin's signal log
 
     def __bool__(self) -> bool:
         return not self.problems
@@ -228,7 +229,7 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
     if tw["first_deviation"] is not None and not pacing.on_wall_clock and (
             tw["first_event"] is None or tw["first_deviation"] < tw["first_event"]):
         problems.append(f"the run leaves its twin at cycle {tw['first_deviation']} with no miss before it")
-    return Judged(problems, figures)
+    return Judged(problems, figures, twin)
 
 
 def judge_demo(out: Path, cfg: ControllerConfig, pacing: Pacing, profile: Profile = DBC,

@@ -11,7 +11,9 @@ At the end it checks that
   a DAC_COMMAND for each command sent (the controller's own counts), or, if the recorder fell further behind
   than its receive buffer holds, the frames missing are no more than the kernel says it dropped;
 - truth.csv has one whole row a drive cycle, numbered without a gap, and signals.npy one a controller cycle;
-- the e_M of the last whole circles equals the first's within noise (the best of ten of each);
+- both processes' records replay to what they logged, every command the drive applied the controller's
+  (``hilservo.verify.records``): a drift of either side, or of the bus between them, is a problem there;
+- the run's deterministic twin (the same circles direct) tracks its last circle as its first;
 - the counters add up: the drive's cycles are the controller's, and its deadline misses the controller's.
 """
 
@@ -26,11 +28,15 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_sim.scenario import default_scenario
 from hilservo.console.live import RunFolder
+from hilservo.motion.trajectory import repeated
+from hilservo.rig.experiment import ControllerConfig, paper_circle
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.protocol import default_protocol
 from hilservo.shared.transport import BusSpec
+from hilservo.verify import records
 
 
 def proc_sample(pid: int) -> tuple[int, int]:
@@ -87,7 +93,6 @@ def truth_rows(path: Path) -> dict:
     return {"rows": rows, "broken_rows": broken, "numbering_gaps": gaps}
 
 
-TRACKING_CIRCLES = 10  # first and last circles compared, by the best e_M among them
 
 
 def _e_max_um(errors: np.ndarray) -> list[float]:
@@ -98,7 +103,6 @@ def _e_max_um(errors: np.ndarray) -> list[float]:
 def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: Pacing = Pacing.PACED) -> dict:
     """Run the soak (module docstring); its record, also written to ``out/soak.json``."""
     from hilservo.loop.signal_log import INDEX, SignalLog
-    from hilservo.rig.experiment import paper_circle
 
     out.mkdir(parents=True, exist_ok=True)
     drive_cpu, _ = cpu_plan()
@@ -136,11 +140,10 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     errors = data[:cycles, [INDEX["e_x_m"], INDEX["e_y_m"]]]
     circles = [_e_max_um(errors[j * n:(j + 1) * n]) for j in range(whole)]
     first, last = circles[0], circles[-1]
-    # the best circle of the first and of the last few: a pause of the host spoils the circles it falls in
-    # (one missed cycle moves a circle's e_M by about a micron), a drift spoils them all
-    k = min(TRACKING_CIRCLES, whole)
-    first_k, last_k = (np.min(part, axis=0).round(3).tolist() for part in (circles[:k], circles[-k:]))
     truth = truth_rows(out / "truth.csv")
+    traj = repeated(paper_circle(), seconds)
+    judged = records.judge(out / "controller", out / "truth.csv", ControllerConfig(), default_scenario(), traj, mode)
+    twin = [_e_max_um(part) for part in _twin_circles(judged.twin_signals, n, whole)]
     record = {
         "seconds": seconds, "wall_s": round(wall_s, 1), "mode": mode.value, "completed": s["completed"],
         "stop_reason": s["stop_reason"], "controller_exit_code": ctl.returncode, "drive_exit_code": code,
@@ -159,7 +162,8 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
                        "encoder_timeouts": s["counters"].get("encoder_timeouts"),
                        "foreign_frames": s.get("own_ids", {}).get("foreign_frames")},
         "e_max_um_first_circle": first, "e_max_um_last_circle": last,
-        "e_max_um_first_circles_best": first_k, "e_max_um_last_circles_best": last_k,
+        "records": {"problems": judged.problems, **judged.figures},
+        "twin_e_max_um_first_circle": twin[0], "twin_e_max_um_last_circle": twin[-1],
         "counters_add_up": bool(report.get("cycles") == cycles
                                 and report.get("drive", {}).get("deadline_misses") == s["timing"]["deadline_misses"]),
         "drive_report": report, "controller_timing": s["timing"],
@@ -171,6 +175,13 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     (out / "soak.json").write_text(json.dumps(record, indent=1))
     _figure(record, out / "soak.png")
     return record
+
+
+def _twin_circles(twin: np.ndarray, n: int, whole: int) -> list[np.ndarray]:
+    from hilservo.loop.signal_log import INDEX
+
+    errors = twin[:, [INDEX["e_x_m"], INDEX["e_y_m"]]]
+    return [errors[j * n:(j + 1) * n] for j in range(whole)]
 
 
 def _cycling(samples: list[dict]) -> list[dict]:
