@@ -124,6 +124,43 @@ def test_ctrl_c_is_a_controlled_stop():
     assert np.nanmax(np.abs(data[:, INDEX["e_x_m"]])) < 20e-6 and np.nanmax(np.abs(data[:, INDEX["e_y_m"]])) < 20e-6
 
 
+def _stop_with_lost_counts(lost: range) -> tuple[dict, np.ndarray]:
+    """The paper's PD on 10 s of circles, a controlled stop planned at cycle 2500 (full feed), the counts of
+    ``lost`` never reaching the controller (the drive's CPU stalled: it latched them and held, then coasted)."""
+    from hilservo.motion.trajectory import repeated
+    from hilservo.rig.experiment import paper_circle
+    from hilservo.rig.runs import run_direct_signals
+
+    return run_direct_signals(ControllerConfig(), traj=repeated(paper_circle(), 10.0), ctrl_c=False, stop_at=2500,
+                              lost=lost)
+
+
+def _rest_ptp_counts(data: np.ndarray) -> tuple[float, float]:
+    from hilservo.loop.signal_log import INDEX
+
+    last = np.flatnonzero(data[:, INDEX["enc_ok"]] == 1.0)[-40:]  # the last 16 ms the controller measured
+    return float(np.ptp(data[last, INDEX["x_count"]])), float(np.ptp(data[last, INDEX["y_count"]]))
+
+
+@pytest.mark.parametrize("lost, outcome", [
+    (range(0), ("stop", (0.0, 7.0))),  # at rest: the servo's hunting at standstill
+    (range(2510, 2556), ("stop", (20.0, 37.0))),  # CI's stall (46 cycles) in the ramp: a blind stop, not at rest
+    (range(2600, 2646), ("stop", (0.0, 1.0))),  # the same stall in the settling: at rest again by the disable
+    (range(2500, 2750), ("WATCHDOG", None)),  # 100 ms without a command: the drive's watchdog (20 ms) faults
+], ids=["none", "in-the-ramp", "in-the-settling", "past-the-watchdog"])
+def test_a_controlled_stop_with_the_drive_stalled_ends_as_its_record_says(lost, outcome):
+    """Ctrl-C's stop when the drive's CPU stalls in it, deterministic (what the strict Ctrl-C test with the
+    processes judges its run by, with the cycles that run lost): exact outcomes."""
+    s, data = _stop_with_lost_counts(lost)
+    assert s["stop_cycle"] == 2500 and not s["completed"]
+    kind, ptp = outcome
+    if kind == "stop":
+        assert "controlled stop from t = 1.000 s" in s["stop_reason"] and len(data) == 2500 + 125 + 125
+        assert _rest_ptp_counts(data) == ptp
+    else:
+        assert s["stop_reason"] == "drive fault: WATCHDOG"
+
+
 def test_following_error_faults_the_drive():
     """A 12 V disturbance on X saturates the amplifier; the error passes 1 mm and the drive faults with
     FOLLOWING_ERROR at that cycle."""

@@ -180,6 +180,7 @@ def build(pacing: Pacing | None, controller: dict, transport: dict, data: np.nda
         "stability": verdict,
         "completed": result.completed,
         "stop_reason": result.reason,
+        "stop_cycle": getattr(result, "stop_cycle", None),
         "axes": axes,
         "timing": timing,
         "counters": result.link_counters,

@@ -41,6 +41,7 @@ class RunResult:
     pauses: dict = field(default_factory=dict)  # PauseMeter.report(): host_pauses, host_pause_max_ms, ..._total_ms
     realtime_factor: float | None = None  # plant seconds per wall second over the cycling
     tuning: list = field(default_factory=list)  # live gain changes (LiveTuning.events), each with its cycle
+    stop_cycle: int | None = None  # the cycle a controlled stop (Ctrl-C, or ``stop_at``) was planned from
 
 
 class CtrlC:
@@ -190,7 +191,8 @@ class CycleLoop:
 def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: SignalLog,
                clock: CycleClock | None = None, start_delay_s: float = 0.005,
                drive_timeout_s: float = DRIVE_TIMEOUT_S, following_error_m: float = FOLLOWING_ERROR_M,
-               ctrl_c: bool = True, start_timeout_s: float = 10.0, tuner: LiveTuning | None = None) -> RunResult:
+               ctrl_c: bool = True, start_timeout_s: float = 10.0, tuner: LiveTuning | None = None,
+               stop_at: int | None = None) -> RunResult:
     """Run every cycle of ``traj`` on ``clock`` (default: lockstep), each read, update, write, log
     (``CycleLoop``); stop early, cleanly, on a drive fault, a silent drive, a following error, a failing law
     or Ctrl-C.
@@ -200,7 +202,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
     answers late is slow, not gone. Slots the clock skips (strict real time after a pause) are logged
     without a measurement and counted as ``overruns``. Ctrl-C is a controlled stop
     (``XYController.plan_stop``: to rest in ``STOP_S``, held for ``STOP_SETTLE_CYCLES``); a second Ctrl-C
-    stops at once. ``tuner``: ARC's K and Gamma changed between two cycles when asked
+    stops at once; ``stop_at`` plans that stop at a cycle, as a Ctrl-C there would (the replay of a stopped
+    run, or a test's). ``tuner``: ARC's K and Gamma changed between two cycles when asked
     (``hilservo.loop.live_tuning``), each change kept with its cycle.
     """
     n = traj.cycles
@@ -210,6 +213,7 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
     overruns = 0
     k = 0
     stop_end: int | None = None
+    stop_cycle: int | None = None
     t_stop = 0.0
     with CtrlC(ctrl_c) as interrupt:
         link.start(start_timeout_s)
@@ -218,13 +222,13 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
             while k < n:
                 if tuner is not None and tuner.seq[0] != tuner.seen:  # a cycle boundary: the laws are idle
                     tuner.apply(k)
-                if interrupt.count:  # Ctrl-C: bring the table to rest, then end the run
+                if interrupt.count or (stop_at is not None and k >= stop_at):  # bring the table to rest, end
                     if stop_end is None:
                         stop_end = controller.plan_stop(k, (cycle.yd_x, cycle.yd_y), STOP_S, STOP_SETTLE_CYCLES)
-                        t_stop = k * period
+                        t_stop, stop_cycle = k * period, k
                     if k >= stop_end or interrupt.count > 1:
                         cycle.reason = (f"interrupted (Ctrl-C): controlled stop from t = {t_stop:.3f} s in "
-                                        f"{STOP_S * 1e3:g} ms" if interrupt.count == 1 else
+                                        f"{STOP_S * 1e3:g} ms" if interrupt.count <= 1 else
                                         "interrupted twice (Ctrl-C): stopped at once")
                         break
                 skipped = clock.skipped(k, n - k)
@@ -261,4 +265,4 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
     completed = not reason and log.rows_written == n
     return RunResult(log.rows_written, completed, reason, link_counters=counters, drive=link.drive_report(),
                      pauses=clock.report(), realtime_factor=realtime_factor(log.rows_written * period, wall_s),
-                     tuning=list(tuner.events) if tuner is not None else [])
+                     tuning=list(tuner.events) if tuner is not None else [], stop_cycle=stop_cycle)

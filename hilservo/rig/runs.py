@@ -137,10 +137,12 @@ def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Tr
 def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
                        out: Path | None = None, timings: dict | None = None,
                        profile: Profile = DBC, ctrl_c: bool = True,
-                       tuning: list[dict] | None = None, lost: Collection[int] = ()) -> tuple[dict, np.ndarray]:
+                       tuning: list[dict] | None = None, lost: Collection[int] = (),
+                       stop_at: int | None = None) -> tuple[dict, np.ndarray]:
     """``run_direct``, returning the signal log's rows too (in memory without ``out``). ``timings`` gets
     the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``. ``lost``:
-    cycles whose counts never reach the controller (``DirectLink``), a bus run's misses made deterministic."""
+    cycles whose counts never reach the controller (``DirectLink``), a bus run's misses made deterministic;
+    ``stop_at``: a controlled stop planned at that cycle, as a Ctrl-C there (``run_cycles``)."""
     import time
 
     t0 = time.perf_counter()
@@ -170,7 +172,7 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
             if tuner is not None:
                 stack.callback(tuner.close)
                 link.before_sync = stack.enter_context(contextlib.closing(Replay(folder, tuning)))
-        result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c, tuner=tuner)
+        result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c, tuner=tuner, stop_at=stop_at)
     t2 = time.perf_counter()
     data = log.data[: log.rows_written]
     s = summary.build(None, controller_description(cfg, ctl), {"interface": None, "channel": None},
@@ -233,6 +235,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     s = summary.build(pacing, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
                       truth_cols, rt_report, drive)
     s["period_s"] = traj.period_s
+    s["limits"] = {"following_error_m": o.following_error_m, "drive_timeout_s": drive_timeout_s}
     if profile.master_view:
         s[profile.name] = result.drive
     s["own_ids"] = link.bus_report()

@@ -147,6 +147,7 @@ def controller_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, kil
         ctl = rig.controller([])
         time.sleep(kill_after_s)
         killed = ctl.poll() is None
+        t_kill = time.time()
         ctl.send_signal(signal.SIGKILL)
         ctl.communicate()
         time.sleep(limit_ms * 1e-3 + 0.2)
@@ -154,6 +155,7 @@ def controller_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, kil
     frames = bus_frames(out / "bus.log")
     t_dac = _last(frames, p.dac.frame_id)
     t_emcy = _first(frames, p.emergency.frame_id, after=t_dac or 0)
+    t_first_emcy = _first(frames, p.emergency.frame_id)
     t_state = _first(frames, p.drive_state.frame_id, after=t_dac or 0,
                      where=lambda m: p.drive_state.decode(m.data)[0] == 2)
     truth = read_truth(out / "truth.csv")
@@ -166,6 +168,8 @@ def controller_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, kil
     return {
         "killed_signal_rows": rows, "syncs_on_bus": syncs,
         "killed_mid_motion": killed,
+        # the drive's watchdog fired before the kill: a pause of the host silenced the master first
+        "fault_before_kill": t_first_emcy is not None and t_first_emcy < t_kill,
         "mode": mode.value,
         "fault_reason": fault.get("reason"),
         # paced: the drive's running time without SYNC; strict: last command -> fault (wall time)

@@ -23,6 +23,7 @@ drive's own loops.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +33,7 @@ import numpy as np
 from firmware_sim.drive import Drive
 from firmware_sim.scenario import Scenario, default_scenario
 from hilservo.analysis.summary import read_truth
-from hilservo.loop.cycle import run_cycles
+from hilservo.loop.cycle import FOLLOWING_ERROR_M, run_cycles
 from hilservo.loop.link import Link
 from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.motion.trajectory import Trajectory
@@ -90,12 +91,15 @@ class ReplayLink(Link):
 
 
 def replay_controller(signals: np.ndarray, cfg: ControllerConfig, traj: Trajectory,
-                      profile: Profile = DBC) -> dict:
-    """The law again on the logged counts: the cycles whose command differs from the logged one."""
+                      profile: Profile = DBC, stop_at: int | None = None,
+                      following_error_m: float = FOLLOWING_ERROR_M) -> dict:
+    """The law again on the logged counts (and its controlled stop at ``stop_at``, where the run had one):
+    the cycles whose command differs from the logged one."""
     ctl = build_controller(cfg, traj)
     log = SignalLog(traj.cycles, None)
     link = ReplayLink(signals, profile)
-    run_cycles(ctl, traj, link, log, ctrl_c=False, drive_timeout_s=math.inf)
+    run_cycles(ctl, traj, link, log, ctrl_c=False, drive_timeout_s=math.inf, stop_at=stop_at,
+               following_error_m=following_error_m)
     n = len(signals)
     ok = link.ok & (log.data[:n, INDEX["enc_ok"]] == 1.0)
     differs = ok & np.any(log.data[:n][:, U] != signals[:, U], axis=1)
@@ -185,7 +189,11 @@ class Judged:
 
 def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario, traj: Trajectory,
           pacing: Pacing, profile: Profile = DBC, disowned: tuple[int, ...] = ()) -> Judged:
-    """``run``: the controller's folder (signals.npy); ``truth_csv``: the drive's record of the same run."""
+    """``run``: the controller's folder (signals.npy, summary.json); ``truth_csv``: the drive's record of the
+    same run."""
+    summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+    stop_at = summary.get("stop_cycle")
+    following_error_m = summary.get("limits", {}).get("following_error_m", FOLLOWING_ERROR_M)
     signals = np.load(run / "signals.npy")
     signals = signals[: int(np.max(np.flatnonzero(~np.isnan(signals[:, INDEX["cycle"]])), initial=-1)) + 1]
     truth = read_truth(truth_csv, session=1)
@@ -193,12 +201,12 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
     modulo = profile.counter_modulo
     cycles = controller_cycles(signals, truth, rows, modulo)
     figures: dict = {"cycles": len(signals), "drive_rows": len(rows)}
-    figures["controller"] = replay_controller(signals, cfg, traj, profile)
+    figures["controller"] = replay_controller(signals, cfg, traj, profile, stop_at, following_error_m)
     figures["counts_differ"] = relative_counts_check(signals, truth, rows, cycles)
     figures["commands"] = applied_commands_check(signals, truth, scenario.hold_periods, traj.period_s, modulo,
                                                  disowned)
     figures["drive"] = replay_drive(signals, truth, rows, cycles, scenario, pacing)
-    twin = run_direct_signals(cfg, scenario, traj, profile=profile, ctrl_c=False)[1]
+    twin = run_direct_signals(cfg, scenario, traj, profile=profile, ctrl_c=False, stop_at=stop_at)[1]
     n = min(len(twin), len(signals))
     differs = np.flatnonzero(np.any(twin[:n][:, U] != signals[:n][:, U], axis=1)
                              & (signals[:n, INDEX["enc_ok"]] == 1.0))
