@@ -1,16 +1,23 @@
-"""The ``canopen`` library's own ``BaseNode402`` masters, used as its documentation shows (PDOs remapped by
-SDO, ``network.sync.start()`` as the SYNC producer, its state walk and ``op_mode`` setter), drive
-``firmware-sim --profile cia402 --nodes 1,2``: one single-axis node per axis, at 1 ms, in CST and in CSP.
+"""The ``canopen`` library's own ``BaseNode402`` masters, set up as its documentation shows (PDOs remapped by
+SDO, its state walk and ``op_mode`` setter), drive ``firmware-sim --profile cia402 --nodes 1,2``: one
+single-axis node per axis, in CST, CSP and CSV.
+
+The device runs in lockstep at its default watchdog (50 SYNCs without a target fault an axis), and the test
+steps the masters (``Stepper``): each cycle it sends every node's RPDO1, then the SYNC, and waits for every
+node's TPDO1 before the next, so no SYNC ever goes out without its targets, however the host schedules the
+threads, and every figure below is exact. The library's own SYNC and RPDO threads on a wall clock are a
+timing question this test does not ask.
 
 The masters here use nothing of hilservo's. One thing of the UDP bus is handled as a master on it must:
 udp_multicast hands a process its own frames back (a SocketCAN socket does not, CAN_RAW_RECV_OWN_MSGS
-being off), and the library would time its own RPDOs as if they came from elsewhere, take them for
-periodic and stop sending the controlword; so each master drops its subscription to its own RPDO.
+being off), and the library would take its own RPDO for one received; so each master drops its subscription
+to its own RPDO.
 """
 
 import contextlib
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,20 +25,18 @@ import canopen
 import pytest
 from canopen.sdo import SdoAbortedError
 
-pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
-
 ROOT = Path(__file__).resolve().parents[1]
 AXIS_EDS = str(ROOT / "dbc" / "hilservo_cia402_axis.eds")
 DUAL_EDS = str(ROOT / "dbc" / "hilservo_cia402.eds")
 MASTER_ID = 0x7F
 CSP, CSV, CST = "CYCLIC SYNCHRONOUS POSITION", "CYCLIC SYNCHRONOUS VELOCITY", "CYCLIC SYNCHRONOUS TORQUE"
-MASTER_WATCHDOG = ("--watchdog-periods", "250")  # targets may go missing this long (``two_nodes``)
+REPLY_TIMEOUT_S = 5.0  # an SDO answer or a TPDO, however slow the host: past it, a frame was lost
 
 
 def _firmware_sim(local_bus, *args):
-    proc = subprocess.Popen([sys.executable, "-m", "firmware_sim", "--profile", "cia402", "--clock", "paced",
-                             "--sync-timeout-ms", "300", "--interface", "udp_multicast", "--channel",
-                             local_bus.channel, "--port", str(local_bus.options["port"]), "--cpu", "-1", *args],
+    proc = subprocess.Popen([sys.executable, "-m", "firmware_sim", "--profile", "cia402", "--clock", "lockstep",
+                             "--interface", "udp_multicast", "--channel", local_bus.channel, "--port",
+                             str(local_bus.options["port"]), "--cpu", "-1", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     line = proc.stdout.readline()
     assert "ready" in line, line + proc.stderr.read()
@@ -47,7 +52,6 @@ def _device(local_bus, *args):
     try:
         yield network, proc
     finally:
-        network.sync.stop()
         network.disconnect()
         proc.terminate()
         out, err = proc.communicate(timeout=10)
@@ -56,18 +60,71 @@ def _device(local_bus, *args):
 
 @pytest.fixture
 def two_nodes(local_bus):
-    """Targets may go missing for 250 SYNCs (0.25 s) before the device faults, not the default 50: the
-    masters' threads (SYNC, two RPDOs, the test's own loop) share one GIL on a 2-core host that also runs
-    the device, and a loaded host can starve them past 50 ms. The watchdog has tests of its own, below."""
-    with _device(local_bus, "--nodes", "1,2", *MASTER_WATCHDOG) as rig:
+    with _device(local_bus, "--nodes", "1,2") as rig:
         yield rig
+
+
+class Stepper:
+    """The masters' cycles, sent by the test: RPDO1 of every node, the SYNC, then every node's TPDO1 awaited.
+    In a thread of its own (``running``) while the library walks the state machine, which waits for TPDOs;
+    else one ``step`` at a time. ``before(k)`` sets cycle k's targets."""
+
+    def __init__(self, network, nodes, before=None):
+        self.network, self.nodes, self.before = network, list(nodes), before
+        self.k = 0
+        self.heard = [0] * len(self.nodes)
+        self.cond = threading.Condition()
+        for i, node in enumerate(self.nodes):
+            node.tpdo[1].add_callback(lambda _map, i=i: self._heard(i))
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _heard(self, i: int) -> None:
+        with self.cond:
+            self.heard[i] += 1
+            self.cond.notify_all()
+
+    def step(self, rpdo: bool = True) -> None:
+        if self.before is not None:
+            self.before(self.k)
+        with self.cond:
+            want = [h + 1 for h in self.heard]
+        if rpdo:
+            for node in self.nodes:
+                node.rpdo[1].transmit()
+        self.network.sync.transmit()
+        with self.cond:
+            ok = self.cond.wait_for(lambda: all(h >= w for h, w in zip(self.heard, want)), REPLY_TIMEOUT_S)
+        assert ok, f"no TPDO1 from every node after SYNC {self.k}"
+        self.k += 1
+
+    def steps(self, n: int, rpdo: bool = True) -> None:
+        for _ in range(n):
+            self.step(rpdo)
+
+    @contextlib.contextmanager
+    def running(self):
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        try:
+            yield self
+        finally:
+            self._stop.set()
+            self._thread.join(REPLY_TIMEOUT_S + 1)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.step()
 
 
 def _master(network, node_id, eds, target, tpdo=("Statusword", "Position actual value")):
     """A BaseNode402 with RPDO1 = controlword + ``target``, TPDO1 = ``tpdo`` on every SYNC; 0x1019 untouched."""
     node = canopen.BaseNode402(node_id, eds)
     network.add_node(node)
-    node.sdo.RESPONSE_TIMEOUT = 1.0
+    node.sdo.RESPONSE_TIMEOUT = REPLY_TIMEOUT_S
+    node.TIMEOUT_SWITCH_STATE_SINGLE = node.TIMEOUT_SWITCH_STATE_FINAL = REPLY_TIMEOUT_S
+    node.TIMEOUT_SWITCH_OP_MODE = node.TIMEOUT_CHECK_TPDO = REPLY_TIMEOUT_S
     node.nmt.state = "PRE-OPERATIONAL"
     node.sdo[0x1006].raw = 1000  # the master's SYNC period, 1 ms
     node.tpdo.read()
@@ -91,38 +148,40 @@ def _master(network, node_id, eds, target, tpdo=("Statusword", "Position actual 
     return node
 
 
-def _enable(network, nodes, mode, target):
-    """SYNC, NMT operational, the cyclic ``target`` (RPDO1: where the axis stands in CSP, else 0), then the
-    402 walk. The target runs before the walk, as a master's must: one missing for the watchdog's 50 SYNCs
-    faults its axis (0x8250), and the walk by SDO may take longer than that on a slow host."""
-    network.sync.start(0.001)
+def _enable(network, nodes, mode, target, before=None) -> Stepper:
+    """NMT operational, the cyclic ``target`` (where the axis stands in CSP, else 0), then the library's
+    op_mode and 402 walk while the test steps the cycles; returns the stepper, stopped."""
+    stepper = Stepper(network, nodes, before)
     for node in nodes:
         node.nmt.state = "OPERATIONAL"
-    time.sleep(0.05)
+        node.sdo.upload(0x1000, 0)  # a fence: the NMT command is handled
+    stepper.step(rpdo=False)  # the first TPDO: where each axis stands
     for node in nodes:
         node.rpdo[1][target].raw = _position(node) if mode == CSP else 0
-        node.rpdo[1].start(0.001)
-    for node in nodes:
-        node.op_mode = mode
-        assert node.op_mode == mode
-        node.state = "OPERATION ENABLED"
-        assert node.state == "OPERATION ENABLED"
-
-
-def _emcy(node, code, timeout=3.0):
-    """The node's EMCY ``code``, already logged or within ``timeout``."""
-    end = time.time() + timeout
-    while time.time() < end:
-        for emcy in node.emcy.log:
-            if emcy.code == code:
-                return emcy
-        time.sleep(0.01)
-    return None
+    with stepper.running():
+        for node in nodes:
+            node.op_mode = mode
+            assert node.op_mode == mode
+            node.state = "OPERATION ENABLED"
+            assert node.state == "OPERATION ENABLED"
+    return stepper
 
 
 def _position(node, name="Position actual value"):
-    node.tpdo[1].wait_for_reception(1.0)
     return node.tpdo[1][name].raw
+
+
+def _codes(*nodes):
+    return [hex(e.code) for node in nodes for e in node.emcy.log]
+
+
+def _silent_until_fault(stepper, nodes) -> int:
+    """SYNCs without targets, each fenced by its TPDOs, until every node shows the fault bit: how many."""
+    for n in range(1, 200):
+        stepper.step(rpdo=False)
+        if all(_position(node, "Statusword") & 0x08 for node in nodes):
+            return n
+    return -1
 
 
 @pytest.mark.slow
@@ -131,23 +190,17 @@ def test_basenode402_masters_drive_two_single_axis_nodes_in_cst_then_go_silent(t
     x, y = (_master(network, n, AXIS_EDS, "Target torque") for n in (1, 2))
     assert x.sdo[0x1019].raw == 0 and y.sdo[0x1019].raw == 0  # CiA 301's default: the library's empty SYNC fits
     assert x.sdo[0x6502].raw & (1 << 7 | 1 << 8 | 1 << 9) == 0x380  # CSP, CSV, CST
-    _enable(network, (x, y), CST, "Target torque")
+    stepper = _enable(network, (x, y), CST, "Target torque")
     x0, y0 = _position(x), _position(y)
     x.rpdo[1]["Target torque"].raw = 300  # +300 per mille (3 V) on x, nothing on y
-    for node in (x, y):
-        node.rpdo[1].start(0.001)
-    end = time.time() + 5  # however many SYNCs this host lets the library's thread send meanwhile
-    while _position(x) - x0 < 2000 and time.time() < end:
-        time.sleep(0.01)
+    stepper.steps(300)  # 0.3 s of the table's time
     moved_x, moved_y = _position(x) - x0, _position(y) - y0
     assert moved_x >= 2000 and abs(moved_y) < moved_x / 50, (moved_x, moved_y)
-
-    for node in (x, y):  # the master goes silent: each node faults, with EMCY and the fault bit
-        node.rpdo[1].stop()
-    network.sync.stop()
+    # the master goes silent: SYNCs on, no targets; the 50th without one (the default watchdog) faults each
+    # node, with EMCY 0x8250 and the fault bit
+    assert _silent_until_fault(stepper, (x, y)) == 50, _codes(x, y)
     for node in (x, y):
-        emcy = _emcy(node, 0x8250)
-        assert emcy is not None, node.emcy.log
+        assert [e.code for e in node.emcy.log] == [0x8250], _codes(node)
         assert node.sdo[0x6041].raw & 0x08 and node.sdo[0x603F].raw == 0x8250
     assert proc.poll() is None
 
@@ -156,80 +209,78 @@ def test_basenode402_masters_drive_two_single_axis_nodes_in_cst_then_go_silent(t
 def test_a_1000_count_csp_ramp_ends_within_a_few_counts(two_nodes):
     network, proc = two_nodes
     x, y = (_master(network, n, AXIS_EDS, "Target position") for n in (1, 2))
-    _enable(network, (x, y), CSP, "Target position")
+    stepper = _enable(network, (x, y), CSP, "Target position")
     x0, y0 = _position(x), _position(y)
-    for node, start in ((x, x0), (y, y0)):
-        node.rpdo[1]["Target position"].raw = start
-        node.rpdo[1].start(0.001)
-    for k in range(1, 1001):  # 1 count a millisecond: 1 mm/s, then hold
+    for k in range(1, 1001):  # 1 count a SYNC: 1 mm/s at 1 ms, then hold for 0.5 s
         x.rpdo[1]["Target position"].raw = x0 + k
         y.rpdo[1]["Target position"].raw = y0 - k
-        time.sleep(0.001)
-    time.sleep(0.5)
+        stepper.step()
+    stepper.steps(500)
     assert abs(_position(x) - (x0 + 1000)) <= 3 and abs(_position(y) - (y0 - 1000)) <= 3, (
-        _position(x) - x0, _position(y) - y0, [hex(e.code) for e in x.emcy.log + y.emcy.log])
+        _position(x) - x0, _position(y) - y0, _codes(x, y))
     assert x.sdo[0x60F4].raw in range(-3, 4)  # following error actual
-    for node in (x, y):
-        node.rpdo[1].stop()
-    assert proc.poll() is None
+    assert _codes(x, y) == [] and proc.poll() is None
 
 
 @pytest.mark.slow
 def test_csv_holds_the_target_velocity(two_nodes):
     network, proc = two_nodes
     y = _master(network, 2, AXIS_EDS, "Target velocity")
-    _enable(network, (y,), CSV, "Target velocity")
+    stepper = _enable(network, (y,), CSV, "Target velocity")
     y.rpdo[1]["Target velocity"].raw = -20_000  # 20 mm/s, in counts/s
-    y.rpdo[1].start(0.001)
-    y0, end = _position(y), time.time() + 5
-    while y0 - _position(y) < 3000 and time.time() < end:  # well past the speed-up
-        time.sleep(0.01)
-    speeds = [y.sdo[0x606C].raw for _ in range(5)]  # velocity actual: counts per period / period
+    stepper.steps(300)  # well past the speed-up
+    speeds = []
+    for _ in range(5):
+        stepper.steps(7)
+        speeds.append(y.sdo[0x606C].raw)  # velocity actual: counts per period / period
     assert all(abs(v + 20_000) <= 1000 for v in speeds), speeds  # 1 count a period is 1000 counts/s at 1 ms
     y.rpdo[1]["Target velocity"].raw = 0
-    time.sleep(0.2)
-    y.rpdo[1].stop()
+    stepper.steps(200)
+    assert abs(y.sdo[0x606C].raw) <= 1000 and _codes(y) == []
 
 
 @pytest.mark.slow
+@pytest.mark.host  # a heartbeat is consumed in wall time (CiA 301): the test's sender is a thread on this host
 def test_a_lost_master_heartbeat_faults_the_node(two_nodes):
     network, proc = two_nodes
     x = _master(network, 1, AXIS_EDS, "Target torque")
     x.sdo[0x1016][1].raw = (MASTER_ID << 16) | 100  # consume the master's heartbeat, 100 ms
     beat = network.send_periodic(0x700 + MASTER_ID, [0x05], 0.02)
-    _enable(network, (x,), CST, "Target torque")
-    x.rpdo[1].start(0.001)
-    time.sleep(0.3)
+    stepper = _enable(network, (x,), CST, "Target torque")
+    stepper.steps(100)
     assert x.state == "OPERATION ENABLED"
-    beat.stop()
-    emcy = _emcy(x, 0x8130)
-    assert emcy is not None, x.emcy.log
+    with stepper.running():
+        beat.stop()
+        end = time.monotonic() + REPLY_TIMEOUT_S
+        while 0x8130 not in [e.code for e in x.emcy.log] and time.monotonic() < end:
+            time.sleep(0.01)
+    assert 0x8130 in [e.code for e in x.emcy.log], _codes(x)
     assert x.sdo[0x6041].raw & 0x08 and x.sdo[0x603F].raw == 0x8130
-    x.rpdo[1].stop()
 
 
 @pytest.mark.slow
 def test_a_sync_of_the_wrong_length_gives_emcy_8240_not_silence(two_nodes):
     network, proc = two_nodes
     node = network.add_node(1, AXIS_EDS)
+    node.sdo.RESPONSE_TIMEOUT = REPLY_TIMEOUT_S
     node.nmt.state = "OPERATIONAL"
-    time.sleep(0.05)
+    node.sdo.upload(0x1000, 0)  # a fence: operational now
     received = []
     network.subscribe(0x181, lambda cob, data, ts: received.append(bytes(data)))
     network.sync.transmit(1)  # a counter, but 0x1019 = 0
-    emcy = _emcy(node, 0x8240)
-    assert emcy is not None and emcy.data[:2] == bytes([1, 0])  # got 1 byte, expected 0
-    time.sleep(0.05)
+    node.sdo.upload(0x1000, 0)  # a fence: the SYNC is handled, and anything it brought is heard
+    assert [(e.code, e.data[:2]) for e in node.emcy.log] == [(0x8240, bytes([1, 0]))]  # got 1 byte, expected 0
     assert not received
     network.sync.transmit()  # the right one
-    time.sleep(0.1)
-    assert received
+    node.sdo.upload(0x1000, 0)
+    assert len(received) == 1
 
 
 @pytest.mark.slow
 def test_a_mapping_the_node_cannot_serve_is_refused_by_its_sdo_abort_code(two_nodes):
     network, proc = two_nodes
     node = network.add_node(2, AXIS_EDS)
+    node.sdo.RESPONSE_TIMEOUT = REPLY_TIMEOUT_S
     node.nmt.state = "PRE-OPERATIONAL"
     mapping = node.sdo[0x1A00]
     refused = {}
@@ -248,7 +299,7 @@ def test_a_mapping_the_node_cannot_serve_is_refused_by_its_sdo_abort_code(two_no
     assert exc.value.code == 0x06040042
     mapping[0].raw = 2  # 64 bits do
     node.nmt.state = "OPERATIONAL"
-    time.sleep(0.05)
+    node.sdo.upload(0x1000, 0)  # a fence: operational now
     with pytest.raises(SdoAbortedError) as exc:  # and not while operational
         mapping[0].raw = 1
     assert exc.value.code == 0x08000022
@@ -261,17 +312,13 @@ def test_a_mapping_the_node_cannot_serve_is_refused_by_its_sdo_abort_code(two_no
 @pytest.mark.slow
 def test_basenode402_on_axis_1_of_the_dual_node_maps_what_it_likes_and_moves_it(local_bus):
     """The mapping that once killed the device: RPDO1 = controlword + axis 1's torque, TPDO1 = statusword +
-    position; axis 1 has its own power stage, so a single-axis master moves it. The watchdog as in
-    ``two_nodes``: a CPU kept busy beside it starved the master's RPDO thread past 50 SYNCs."""
-    with _device(local_bus, "--node-id", "1", *MASTER_WATCHDOG) as (network, _):
+    position; axis 1 has its own power stage, so a single-axis master moves it, at the default watchdog."""
+    with _device(local_bus, "--node-id", "1") as (network, _):
         node = _master(network, 1, DUAL_EDS, "Target torque (axis 1)",
                        tpdo=("Statusword (axis 1)", "Position actual value (axis 1)"))
-        _enable(network, (node,), CST, "Target torque (axis 1)")
+        stepper = _enable(network, (node,), CST, "Target torque (axis 1)")
         x0 = _position(node, "Position actual value (axis 1)")
         node.rpdo[1]["Target torque (axis 1)"].raw = 300
-        node.rpdo[1].start(0.001)
-        end = time.time() + 5
-        while _position(node, "Position actual value (axis 1)") - x0 < 2000 and time.time() < end:
-            time.sleep(0.01)
-        assert _position(node, "Position actual value (axis 1)") - x0 >= 2000, [hex(e.code) for e in node.emcy.log]
-        node.rpdo[1].stop()
+        stepper.steps(300)
+        assert _position(node, "Position actual value (axis 1)") - x0 >= 2000, _codes(node)
+        assert _codes(node) == []

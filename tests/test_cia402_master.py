@@ -1,7 +1,12 @@
 """An independent CANopen master, written with the ``canopen`` library alone (none of hilservo's code),
 drives ``firmware-sim --profile cia402`` over the node-local UDP bus: it reads the EDS, remaps a PDO by
 SDO in pre-operational, walks both axes to Operation enabled in CST, runs SYNC / TPDO / RPDO cycles, and
-sees EMCY plus the fault bit when it goes silent; then a fault reset."""
+sees EMCY plus the fault bit when it goes silent; then a fault reset.
+
+The master is stepped from the test against a lockstep device, at the device's default watchdog (50 SYNCs):
+it sends each SYNC and RPDO itself, and before it looks at what came back (or that nothing did) it puts a
+``fence``, an SDO upload: the device handles its frames in order, and the library dispatches theirs in order,
+so once the answer is in, everything before it has been handled and heard. No sleep stands in for one."""
 
 import subprocess
 import sys
@@ -11,10 +16,14 @@ from pathlib import Path
 import canopen
 import pytest
 
-pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
-
 EDS = Path(__file__).resolve().parents[1] / "dbc" / "hilservo_cia402.eds"
 NODE = 3
+SDO_TIMEOUT_S = 5.0  # an answer, however slow the host: an SDO that times out is a lost frame, not a slow one
+
+
+def fence(node) -> None:
+    """Every frame sent to ``node`` before this is handled, and every frame it sent before its answer heard."""
+    node.sdo.upload(0x1000, 0)
 
 
 def state(sw: int) -> str:  # CiA 402 table 30, written out here on purpose (no hilservo code)
@@ -50,6 +59,7 @@ def test_an_independent_canopen_master_drives_the_emulated_cia402_device(device)
     boots = []
     network.subscribe(0x700 + NODE, lambda cob, data, ts: boots.append(bytes(data)) if data[0] == 0 else None)
     node = network.add_node(NODE, str(EDS))
+    node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
     node.nmt.send_command(0x82)  # reset communication: the device answers with a boot-up
     deadline = time.time() + 5
     while not boots and time.time() < deadline:
@@ -79,7 +89,7 @@ def test_an_independent_canopen_master_drives_the_emulated_cia402_device(device)
     for mode in (0x6060, 0x6860):
         node.sdo[mode].raw = 10
     node.nmt.state = "OPERATIONAL"
-    time.sleep(0.05)
+    fence(node)
 
     for word, want in ((0x06, "READY_TO_SWITCH_ON"), (0x07, "SWITCHED_ON"), (0x0F, "OPERATION_ENABLED")):
         for cw in (0x6040, 0x6840):
@@ -119,15 +129,20 @@ def test_an_independent_canopen_master_drives_the_emulated_cia402_device(device)
     node.nmt.state = "PRE-OPERATIONAL"
 
 
-def test_pdo_mapping_is_refused_while_operational(device):
-    network = device
+def _node(network):
     node = network.add_node(NODE, str(EDS))
+    node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
+    return node
+
+
+def test_pdo_mapping_is_refused_while_operational(device):
+    node = _node(device)
     node.nmt.state = "OPERATIONAL"
-    time.sleep(0.05)
+    fence(node)
     with pytest.raises(canopen.SdoAbortedError):
         node.sdo[0x1A00][0].raw = 0
     node.nmt.state = "PRE-OPERATIONAL"
-    time.sleep(0.05)
+    fence(node)
     node.sdo[0x1A00][0].raw = 2  # allowed again in pre-operational
     with pytest.raises(canopen.SdoAbortedError):  # a mode the device does not have (profile velocity)
         node.sdo[0x6060].raw = 3
@@ -137,7 +152,7 @@ def _walk_up(node):
     for mode in (0x6060, 0x6860):
         node.sdo[mode].raw = 10
     node.nmt.state = "OPERATIONAL"
-    time.sleep(0.05)
+    fence(node)
     for word in (0x06, 0x07, 0x0F):
         for cw in (0x6040, 0x6840):
             node.sdo[cw].raw = word
@@ -145,44 +160,69 @@ def _walk_up(node):
 
 
 def test_target_torques_lost_while_sync_runs_trip_the_watchdog(device):
-    """SYNC keeps coming, RPDO1 stops: the last torque holds, then zero, then the watchdog (50 periods)."""
+    """SYNC keeps coming, RPDO1 stops: the last torque holds 3 SYNCs (the hold), then zero, and the 50th SYNC
+    without a target (the default watchdog) faults both axes with EMCY 0x8250; each SYNC fenced, so exactly."""
     network = device
-    node = network.add_node(NODE, str(EDS))
+    node = _node(network)
     node.tpdo.read(from_od=False)
+    node.rpdo.read(from_od=False)
     _walk_up(node)
-    for _ in range(120):
+    node.rpdo[1]["Target torque (axis 1)"].raw = 150
+    node.rpdo[1]["Target torque (axis 2)"].raw = 0
+    for _ in range(5):
+        node.rpdo[1].transmit()
         network.sync.transmit()  # 0x1019 = 0: no counter
-        time.sleep(0.002)
-    deadline = time.time() + 3  # the EMCY came during the SYNCs: look in the library's log, not for a new one
-    while not any(e.code == 0x8250 for e in node.emcy.log) and time.time() < deadline:
-        time.sleep(0.01)
-    assert any(e.code == 0x8250 for e in node.emcy.log), node.emcy.log
-    assert state(node.sdo[0x6041].raw) == "FAULT" and node.sdo[0x603F].raw == 0x8250
+        fence(node)
+    assert node.sdo[0x6077].raw == 150
+    torques, states = [], []
+    for _ in range(50):
+        network.sync.transmit()
+        states.append(state(node.sdo[0x6041].raw))  # the upload is this SYNC's fence too
+        torques.append(node.sdo[0x6077].raw)
+    assert torques[:3] == [150] * 3 and set(torques[3:]) == {0}
+    assert states[:49] == ["OPERATION_ENABLED"] * 49 and states[49] == "FAULT"
+    assert [e.code for e in node.emcy.log] == [0x8250, 0x8250]  # one for each axis
+    assert node.sdo[0x603F].raw == 0x8250 and state(node.sdo[0x6841].raw) == "FAULT"
+
+
+def _wait_for(condition, timeout_s: float = 5.0) -> bool:
+    """``condition()`` true within ``timeout_s`` (a wall-clock producer's frame: the heartbeat)."""
+    end = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.005)
+    return True
 
 
 def test_nmt_stopped_silences_pdos_and_reset_node_restores_the_defaults(device):
     network = device
     beats = []
     network.subscribe(0x700 + NODE, lambda cob, data, ts: beats.append(data[0]))
-    node = network.add_node(NODE, str(EDS))
+    node = _node(network)
     node.sdo[0x1017].raw = 50  # heartbeat every 50 ms from now on
     node.tpdo.read(from_od=False)
     node.nmt.state = "OPERATIONAL"
-    time.sleep(0.05)
+    fence(node)
     received = []
     network.subscribe(0x180 + NODE, lambda cob, data, ts: received.append(bytes(data)))
     network.sync.transmit()
-    time.sleep(0.1)
+    fence(node)
     assert received, "no TPDO1 on SYNC while operational"
-    node.nmt.send_command(0x02)  # stop
-    time.sleep(0.15)
-    assert beats[-1] == 0x04  # STOPPED
+    node.nmt.send_command(0x02)  # stop: SDO is silent too now, so the heartbeat says when it is taken
+    beats.clear()
+    assert _wait_for(lambda: beats and beats[-1] == 0x04), beats  # STOPPED
     received.clear()
     network.sync.transmit()
-    time.sleep(0.1)
+    node.nmt.send_command(0x01)  # start again: the fence is the heartbeat that says so, after the SYNC
+    beats.clear()
+    assert _wait_for(lambda: beats and beats[-1] == 0x05), beats
+    fence(node)
     assert not received, "a TPDO while stopped"
+    node.nmt.send_command(0x02)
+    beats.clear()
+    assert _wait_for(lambda: beats and beats[-1] == 0x04), beats
     beats.clear()
     node.nmt.send_command(0x81)  # reset node: boot-up, then pre-operational, every object to its default
-    time.sleep(0.3)
-    assert 0x00 in beats and beats[-1] == 0x7F
+    assert _wait_for(lambda: 0x00 in beats and beats[-1] == 0x7F), beats
     assert node.sdo[0x1017].raw == 100
