@@ -107,7 +107,9 @@ class PacedClock(DriveClock):
         d = self.node.drive
         if rtt >= self.period and d.refuse_late(counter):  # later than its period: a miss, the previous holds
             return None
-        return d.sync_t + rtt
+        # within the open cycle: the table moves one period per SYNC, so nothing acts past the next SYNC's
+        # instant (a stranger's frame for another cycle, long after, takes effect by its end)
+        return d.sync_t + min(rtt, self.period)
 
     def frame_time(self, wall: float) -> float:
         d = self.node.drive

@@ -252,6 +252,8 @@ def only_the_controllers_commands_act(cycles, shared: bool, pacing: Pacing) -> N
     def at(m, t):
         now[0] = t
         n.handle(m, t)
+        if pacing is not Pacing.REALTIME:  # the table moves one period per SYNC: never past the next one's
+            assert n.drive.t <= n.drive.sync_t + n.drive.period + 1e-12, (pacing, n.drive.t, n.drive.sync_t)
 
     outputs, sent = [(0.0, 0.0)], (0.0, 0.0)
     for k in range(len(cycles) + 1):
@@ -316,6 +318,35 @@ def test_an_emergency_after_a_skip_of_slots_names_a_sync_that_was_sent():
     link.bus.bus.frames.append(msg(P.emergency.frame_id, P.emergency.encode(codes.WATCHDOG, FAULT, 9)))
     with pytest.raises(DriveFault, match="drive emergency: WATCHDOG"):
         link.sync(110)  # 100 slots skipped
+
+
+@pytest.mark.parametrize("pacing", [Pacing.PACED, Pacing.LOCKSTEP], ids=str)
+def test_a_strangers_command_for_the_closed_cycle_long_after_it_takes_it_back_within_the_open_cycle(pacing):
+    """Found by the shared-bus fuzz round (the rig paused 2 ms, then a spoof for the cycle the latest SYNC had
+    closed came): the drive took that cycle's command back at the spoof's round trip, 2.5 ms of plant time on,
+    so the table ran past the next SYNC's instant and the held output expired (zero) in a cycle one period
+    long. A frame acts within the open cycle: the output reverts by the next SYNC, to what held before."""
+    now = [0.0]
+    n = DriveNode(LoopBus(), P, Drive(default_scenario()), pacing)
+    n.now = lambda: now[0]
+    n.foreign_policy = ForeignPolicy.shared(True)
+    n.handle(msg(P.control_command.frame_id, P.control_command.encode(codes.CMD_ENABLE)), 0.0)
+
+    def at(m, t):
+        now[0] = t
+        n.handle(m, t)
+
+    for k in range(4):
+        t = 0.0004 * (k + 1)
+        at(msg(P.sync.frame_id, P.sync.encode(k)), t)
+        at(msg(P.dac.frame_id, P.dac.encode(k, 0.1 * (k + 1), -0.1 * (k + 1))), t + 1e-4)
+    at(msg(P.dac.frame_id, P.dac.encode(2, 5.0, 5.0)), 0.0016 + 2.5e-3)  # cycle 2's counter, 2.5 ms later
+    d = n.drive
+    assert d.counters["contested_after_sync"] == 1 and d.disowned_cycles == [3]
+    assert d.t <= d.sync_t + d.period + 1e-12  # the table stays within the open cycle
+    at(msg(P.sync.frame_id, P.sync.encode(4)), 0.0016 + 2.6e-3)  # the master's next SYNC closes it
+    held = tuple(round(v, 3) for v in P.dac.decode(P.dac.encode(1, 0.2, -0.2))[1:])
+    assert tuple(round(v, 3) for v in d.u) == held  # cycle 1's: what held before cycle 2's command
 
 
 @pytest.mark.parametrize("pacing", [Pacing.PACED, Pacing.REALTIME], ids=str)

@@ -290,66 +290,88 @@ def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str],
     return s, drive_report(rig.drive_stdout), read_truth(out / "truth.csv")
 
 
+def controller_cycles(signals, truth: dict, rows, modulo: int = 256, ahead: int | None = None):
+    """For each truth row (index in ``rows``), the row of the controller's log whose SYNC it is, -1 for none:
+    the next logged cycle with that counter, at most ``ahead`` cycles on (half the counter's range: further
+    is not a SYNC the drive would take as newer). Every cycle the controller logged sent its SYNC, with or
+    without a command after it; a cycle the clock skipped sent none and is not in the log."""
+    import numpy as np
+
+    from hilservo.loop.signal_log import INDEX
+
+    ahead = modulo // 2 if ahead is None else ahead
+    counters = signals[:, INDEX["cycle"]].astype(int) % modulo
+    out = np.full(len(rows), -1)
+    k = 0
+    for n, i in enumerate(rows):
+        c = int(truth["sync_counter"][i])
+        j = next((j for j in range(k, min(len(signals), k + ahead + 1)) if counters[j] == c), None)
+        if j is not None:
+            out[n], k = j, j + 1
+    return out
+
+
 def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s: float = PERIOD_S,
                            modulo: int = 256, disowned: tuple[int, ...] | list[int] = ()) -> dict:
     """Every command the drive applied (truth ``on_time``) is the one the controller computed for that very
     SYNC; every cycle without its command holds the previous output. The one exception is the hold's
     expiry: ``hold_periods`` periods after the period of the last applied command the output is zero
     (``coasts``), which a row shows once its cycle lasts past that instant. Nothing stale, nothing else.
+    Each truth row is the SYNC of one of the controller's cycles (``controller_cycles``), so a run that
+    lost many cycles in a row is matched as exactly as one that lost none.
     ``modulo``: the drive's SYNC counter's (256 in the DBC profile; CiA 402's drive counts 0-239).
     ``disowned``: the cycles (truth's ``cycle``) in which the drive, on a bus shared on purpose, took back
     the previous cycle's command as another master's (firmware-sim's ``disowned_cycles``): there the output
-    is what held before that command, one of the controller's own, and is counted as ``disowned``.
-    An applied command whose counter is that of a cycle the controller left without a command (its own log
-    says so) is another node's that no drive could tell apart, as nothing of the controller's contests it:
-    ``in_missed_cycles``, which only a bus shared on purpose lets act (otherwise the stranger's frame faults
-    the drive first); any other command the controller did not send is ``unmatched``."""
+    is what held before that command, one of the controller's own, with the expiry it had then, and is
+    counted as ``disowned``.
+    An applied command in a cycle the controller left without a command (its own log says so) is another
+    node's that no drive could tell apart, as nothing of the controller's contests it: ``in_missed_cycles``,
+    which only a bus shared on purpose lets act (otherwise the stranger's frame faults the drive first); one
+    in no cycle of the controller's is ``unmatched``."""
     import math
 
     import numpy as np
 
     from hilservo.loop.signal_log import INDEX
 
-    sent = signals[signals[:, INDEX["enc_ok"]] == 1.0]
-    counters = sent[:, INDEX["cycle"]].astype(int) % modulo
-    missed = signals[signals[:, INDEX["enc_ok"]] != 1.0, INDEX["cycle"]].astype(int)  # cycles it sent nothing in
+    enc_ok = signals[:, INDEX["enc_ok"]] == 1.0
     rows = np.flatnonzero(truth["state"] == "ENABLED")
+    mine = controller_cycles(signals, truth, rows, modulo)
     u = np.column_stack([truth["x_u_v"], truth["y_u_v"]])
     t, rtt = truth["t_s"], truth["rtt_us"]
     life = (1 + hold_periods) * period_s
-    mismatched, unmatched, changed_without_command, pointer, coasts, taken_back = 0, 0, 0, 0, 0, 0
-    in_missed = 0
+    mismatched, unmatched, changed_without_command, coasts, taken_back, in_missed = 0, 0, 0, 0, 0, 0
     disowned_rows = set(disowned)
-    earlier = [u[rows[0]]] if len(rows) else []  # the outputs in effect before each row, for a disowned one
     expires = math.inf  # when the output in effect runs out (the applied command's time + its life)
+    earlier = [(u[rows[0]], expires)] if len(rows) else []  # the outputs in effect before each row, and expiry
     for n, i in enumerate(rows):
         close = t[rows[n + 1]] if n + 1 < len(rows) else math.inf  # the row shows u at its cycle's close
         if truth["on_time"][i] == 1:
-            j = next((j for j in range(max(0, pointer - 8), min(len(sent), pointer + 64))
-                      if counters[j] == int(truth["sync_counter"][i])), None)
-            if j is None:
-                near = int(sent[min(pointer, len(sent) - 1), INDEX["cycle"]]) if len(sent) else 0
-                window = missed[(missed >= near - 64) & (missed <= near + 64)]
-                if np.any(window % modulo == int(truth["sync_counter"][i])):
-                    in_missed += 1
-                else:
-                    unmatched += 1
+            j = mine[n]
+            if j < 0:
+                unmatched += 1
                 continue
-            pointer = j + 1
-            want = sent[j, [INDEX["u_x_v"], INDEX["u_y_v"]]]
+            if not enc_ok[j]:
+                in_missed += 1
+                continue
+            want = signals[j, [INDEX["u_x_v"], INDEX["u_y_v"]]]
             expires = t[i] + (0.0 if math.isnan(rtt[i]) else rtt[i] * 1e-6) + life
         else:
             want = u[i - 1] if n else u[i]
-        earlier.append(u[i])
+        earlier.append((u[i], expires))
         if np.max(np.abs(u[i] - want)) <= 1e-6:
             continue
-        if disowned_rows and int(truth["cycle"][i]) in disowned_rows and any(np.max(np.abs(u[i] - e)) <= 1e-6
-                                                             for e in earlier[-4:-1]):
-            taken_back += 1
-            continue
+        if disowned_rows and int(truth["cycle"][i]) in disowned_rows:
+            back = next((e for e in reversed(earlier[-4:-1]) if np.max(np.abs(u[i] - e[0])) <= 1e-6), None)
+            if back is not None:
+                taken_back += 1
+                expires = back[1]  # the output taken back runs out when it would have
+                earlier[-1] = (u[i], expires)
+                continue
         if close >= expires - 1e-9 and not np.any(u[i]):
             coasts += 1
             expires = math.inf
+            earlier[-1] = (u[i], expires)
         elif truth["on_time"][i] == 1:
             mismatched += 1
         else:

@@ -214,6 +214,7 @@ def round_(spec: BusSpec, out: Path, kind: str, profile: Profile = DBC, seconds:
             spray.stop()
         drive_alive = rig.drive.alive()
     drive = drive_report(rig.drive_stdout)
+    (out / "drive.json").write_text(json.dumps(drive, indent=1))  # beside truth.csv: a round judged again later
     path = out / "controller" / "summary.json"
     s = json.loads(path.read_text()) if path.exists() else {}
     guard = s.get("own_ids", {})

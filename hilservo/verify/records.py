@@ -43,7 +43,7 @@ from hilservo.shared.codes import CMD_ENABLE
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.profiles import DBC, Profile
 from hilservo.shared.protocol import default_protocol
-from hilservo.verify.faults import applied_commands_check
+from hilservo.verify.faults import applied_commands_check, controller_cycles
 
 COUNT_SLACK = 2  # paced: round trips on record to 0.1 us; the table's counts agree within this
 U = [INDEX["u_x_v"], INDEX["u_y_v"]]
@@ -106,20 +106,6 @@ def replay_controller(signals: np.ndarray, cfg: ControllerConfig, traj: Trajecto
     return {"commands": int(np.sum(ok)), "differ": int(np.sum(differs)),
             "first": int(np.flatnonzero(differs)[0]) if differs.any() else None,
             "missed_alike": bool(np.array_equal(link.ok, log.data[:n, INDEX["enc_ok"]] == 1.0))}
-
-
-def controller_cycles(signals: np.ndarray, truth: dict, rows: np.ndarray, modulo: int = 256) -> np.ndarray:
-    """For each truth row, the controller's cycle whose SYNC it is (-1: none of the controller's): the next
-    logged cycle with that counter, in order (a SYNC the clock skipped was never sent)."""
-    counters = signals[:, INDEX["cycle"]].astype(int) % modulo
-    out = np.full(len(rows), -1)
-    k = 0
-    for n, i in enumerate(rows):
-        c = int(truth["sync_counter"][i])
-        j = next((j for j in range(k, min(len(signals), k + modulo)) if counters[j] == c), None)
-        if j is not None:
-            out[n], k = j, j + 1
-    return out
 
 
 def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.ndarray, scenario: Scenario,
