@@ -373,3 +373,52 @@ def test_a_sync_sooner_than_the_masters_schedule_allows_is_a_second_masters(paci
     else:
         n.handle(msg(P.sync.frame_id, P.sync.encode(80)), t + 0.0004)  # the master's own, on time: served
         assert n.drive.sync_counter == 80 and n.counters["second_master_syncs"] == 1
+
+
+def _sdo_write(n, node: int, index: int, value: int, size: int, t: float) -> None:
+    """An expedited SDO download, as a master sends it (CiA 301: 0x2F one byte, 0x2B two)."""
+    cmd = {1: 0x2F, 2: 0x2B}[size]
+    data = bytes([cmd, index & 0xFF, index >> 8, 0]) + value.to_bytes(size, "little", signed=True).ljust(4, b"\0")
+    n.handle(msg(o.SDO_RX + node, data), t)
+
+
+@pytest.mark.parametrize("pacing", [Pacing.PACED, Pacing.REALTIME], ids=str)
+@pytest.mark.parametrize("shared", [False, True], ids=["stop", "shared-bus"])
+def test_a_second_masters_sync_at_the_cia402_device_faults_every_axis_with_emcy_0x8150(pacing, shared):
+    """The CiA 402 profile's side of the second-master rule, at the device: its SYNC carries no counter
+    (0x1019 = 0, CiA 301's default), so the schedule is the tell. Both axes in CST, 80 cycles of SYNC and
+    target torques; a SYNC more than half a period before its slot is not served: every axis faults with EMCY
+    0x8150, or, on a bus shared on purpose, it is counted and the master's next SYNC is served as usual."""
+    now = [0.0]
+    n = Cia402Node(LoopBus(), P, Drive(default_scenario(), counter_modulo=o.SYNC_OVERFLOW), pacing, node_id=1)
+    n.now = lambda: now[0]
+    n.foreign_policy = ForeignPolicy.shared(shared)
+    n.handle(msg(o.NMT, bytes([0x01, 0])), 0.0)  # start: operational
+    for index in (0x6060, 0x6860):
+        _sdo_write(n, 1, index, 10, 1, 0.0)  # CST
+    for word in (0x06, 0x07, 0x0F):
+        for index in (0x6040, 0x6840):
+            _sdo_write(n, 1, index, word, 2, 0.0)
+    assert n.drive.state == ENABLED
+    torques = (100).to_bytes(2, "little", signed=True) + (-100).to_bytes(2, "little", signed=True)
+    t = 0.0
+    for k in range(80):
+        now[0] = t = 0.0004 * (k + 1) + 3e-5
+        n.handle(msg(o.SYNC_ID, b""), t)
+        n.handle(msg(o.RPDO1 + 1, torques), t + 1e-4)
+    assert n.counters["second_master_syncs"] == 0 and n.drive.state == ENABLED
+    n.bus.bus.sent.clear()
+    now[0] = t + 1.5e-4
+    n.handle(msg(o.SYNC_ID, b""), t + 1.5e-4)  # right after the master's SYNC 79 and its targets
+    assert n.counters["second_master_syncs"] == 1
+    emcy = [int.from_bytes(m.data[:2], "little") for m in n.bus.bus.sent if m.arbitration_id == o.EMCY_BASE + 1]
+    if not shared:
+        assert emcy == [0x8150]  # one EMCY for the node, both its axes faulted, the table's outputs off
+        assert all(ch.sm.state == o.FAULT for dev in n.devices for ch in dev.channels)
+        assert n.drive.state != ENABLED and n.drive.u == [0.0, 0.0]
+    else:
+        assert n.drive.state == ENABLED and emcy == []
+        counter = n.drive.sync_counter
+        now[0] = t + 4e-4
+        n.handle(msg(o.SYNC_ID, b""), t + 4e-4)  # the master's own, on time: served
+        assert n.drive.sync_counter == (counter + 1) % o.SYNC_OVERFLOW and n.counters["second_master_syncs"] == 1
