@@ -19,6 +19,7 @@ import can
 
 from firmware_sim.clocks import CLOCKS
 from firmware_sim.drive import Drive
+from firmware_sim.stamps import TIGHT_S, StampClock
 from firmware_sim.syncclock import SyncClock, SyncFloor
 from hilservo.shared import ownframes
 from hilservo.shared.codes import ENABLED, FAULT, FOREIGN_FRAME, INTERNAL, WATCHDOG
@@ -294,7 +295,8 @@ class DriveNode:
         a blocked process takes tens of microseconds, sometimes milliseconds, to wake, and polling takes
         that out of the round trip.
         """
-        recv, perf, wall_clock = self.bus.recv, time.perf_counter, time.time
+        recv, perf = self.bus.recv, time.perf_counter
+        stamps = StampClock(perf)
         poll_s = self.period / 2
         spin = spin_s > 0 and self.clock.polls
         last = handled = busy_housekeeping = perf()
@@ -334,11 +336,11 @@ class DriveNode:
             if d.state == ENABLED:  # a pause inside the wait counts before the watchdog reads the clock
                 pauses.gap(timeout, now - wall)
             if msg is not None:
-                # When the frame reached this node: its receive timestamp (CLOCK_REALTIME, so measured as an
-                # age against the wall clock now; NTP may slew that clock), else now.
-                age = wall_clock() - msg.timestamp
-                self.arrival_exact = 0.0 <= age < 0.5
-                self.handle(msg, now - age if self.arrival_exact else now)
+                # When the frame reached this node: its receive timestamp on this clock (``StampClock``), else
+                # now (a frame without a believable stamp)
+                arrival = stamps.arrival(msg.timestamp)
+                self.arrival_exact = -TIGHT_S <= now - arrival < 0.5
+                self.handle(msg, min(arrival, now) if self.arrival_exact else now)
                 last_id, last_timeout = msg.arbitration_id, timeout
                 if d.state_changed:  # a fault or a transition goes out at once (EMCY, DRIVE_STATE)
                     self.housekeeping(now, idle=False)
