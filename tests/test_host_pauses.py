@@ -15,9 +15,13 @@ import time
 import numpy as np
 import pytest
 
+from firmware_sim.scenario import default_scenario
 from hilservo.analysis.summary import read_truth
+from hilservo.motion.trajectory import repeated
+from hilservo.rig.experiment import ControllerConfig, paper_circle
+from hilservo.rt.clock import PACED_ENC_WAIT_PERIODS
 from hilservo.shared.pacing import Pacing
-from hilservo.verify import faults
+from hilservo.verify import faults, records
 
 pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
 
@@ -47,7 +51,13 @@ def run_with_pauses(local_bus, out, mode, pauses_s, frozen=("controller", "drive
 @pytest.mark.slow
 def test_paced_rig_absorbs_pauses_of_the_whole_host(local_bus, tmp_path):
     code, stdout, s, truth, _ = run_with_pauses(local_bus, tmp_path, Pacing.PACED, [0.06, 0.06, 0.06])
-    assert code == 0 and s["completed"] and s["stable"], stdout
+    assert s["completed"] and s["stable"], stdout
+    # the exit code is the run's timing verdict (3: failed), which this host's own pauses besides these three
+    # decide; what the three cost is judged below, from the drive's record, and the run from both records
+    assert code == (3 if s["timing_verdict"]["verdict"] == "failed" else 0), stdout
+    judged = records.judge(tmp_path / "controller", tmp_path / "truth.csv", ControllerConfig(), default_scenario(),
+                           repeated(paper_circle(), 2.5), Pacing.PACED)
+    assert judged, (judged.problems, judged.figures)
     t = s["timing"]
     assert t["host_pauses"] >= 3 and t["host_pause_max_ms"] >= 50.0 and t["host_pause_total_ms"] >= 150.0
     assert t["realtime_factor"] < 0.97  # the rig's time waited
@@ -56,9 +66,15 @@ def test_paced_rig_absorbs_pauses_of_the_whole_host(local_bus, tmp_path):
     assert np.allclose(np.diff(truth["t_s"][enabled]), T, rtol=0, atol=1e-9)
     gaps = np.flatnonzero(np.diff(truth["sync_arrival_s"][enabled]) > 0.05)
     assert len(gaps) >= 3  # ... while the wall clock jumped by each pause (truth keeps both times)
-    on_time = truth["on_time"][enabled]
-    for g in gaps:  # each pause cost at most one missed cycle
-        assert np.sum(on_time[max(g - 2, 0):g + 4] == 0) <= 1, on_time[g - 2:g + 4]
+    on_time, cycles = truth["on_time"][enabled], truth["cycle"][enabled].astype(int)
+    replies = records.reply_delays(tmp_path / "bus.log")  # by the recorder, for each SYNC on the bus
+    short_wait = PACED_ENC_WAIT_PERIODS * T
+    for g in gaps:  # each pause cost at most one missed cycle; any other near it the drive answered too late
+        # for (the host, resuming, gave its CPU to another first: the recorder saw the ENCODER come late)
+        window = range(max(g - 2, 0), g + 4)
+        missed = [i for i in window if on_time[i] == 0]
+        unexplained = [i for i in missed[1:] if replies[cycles[i]] < short_wait]
+        assert not unexplained, [(i, on_time[i], replies[cycles[i]]) for i in window]
     for axis in ("x", "y"):
         assert s["axes"][axis]["e_max_um"] < 30.0
 

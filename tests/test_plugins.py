@@ -18,6 +18,7 @@ from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.rig.runs import demo, run_direct
 from hilservo.shared.pacing import Pacing
+from hilservo.verify import records
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "pd_feedforward.py"
@@ -119,16 +120,17 @@ def test_the_documented_example_is_the_shipped_file():
 @pytest.mark.parametrize("mode", [Pacing.LOCKSTEP, pytest.param(Pacing.PACED, marks=pytest.mark.host)],
                          ids=str)
 def test_the_documented_example_runs_on_the_bus(local_bus, tmp_path, mode):
-    """Lockstep: bit-identical signals to the in-process run. Paced (the real-time path that this host
-    can hold): it completes, stable, close to it."""
+    """Lockstep: bit-identical signals to the in-process run. Paced (the real-time path): it completes,
+    stable, and both processes' records replay to what they logged (how close it tracks its twin is the
+    host's timing: ``timing_verdict``)."""
     cfg = ControllerConfig(name=EXAMPLE_SPEC)
-    direct = run_direct(cfg, out=tmp_path / "direct")
+    run_direct(cfg, out=tmp_path / "direct")
     s = demo(local_bus, cfg, tmp_path / mode.value, mode)
     assert s["completed"] and s["stable"], s["stop_reason"]
     a, b = SignalLog.load(tmp_path / "direct" / "signals.npy"), SignalLog.load(tmp_path / mode.value / "signals.npy")
     if mode is Pacing.LOCKSTEP:
         for col in ("x_count", "y_count", "u_x_v", "u_y_v", "v_x_m_s", "v_y_m_s"):
             np.testing.assert_array_equal(a[:, INDEX[col]], b[:, INDEX[col]], err_msg=col)
-    else:
-        for axis in "xy":
-            assert s["axes"][axis]["l2_e_um"] < 1.5 * direct["axes"][axis]["l2_e_um"]
+    else:  # the plug-in's every command its answer to the counts it got, and only its commands applied
+        judged = records.judge_demo(tmp_path / mode.value, cfg, mode)
+        assert judged, (judged.problems, judged.figures)

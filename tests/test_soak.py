@@ -15,7 +15,10 @@ SECONDS = 45.0
 @pytest.mark.slow
 def test_thirty_circles_leave_memory_descriptors_frames_and_files_whole(local_bus, tmp_path):
     r = soak(local_bus, tmp_path, SECONDS, sample_s=2.0)
-    assert r["completed"] and r["controller_exit_code"] == 0 and r["drive_exit_code"] == 0, r["stop_reason"]
+    assert r["completed"] and r["drive_exit_code"] == 0, r["stop_reason"]
+    # 3: the host's timing failed the run's (its verdict says so); the checks below hold either way
+    failed = r["controller_timing_verdict"] == "failed"
+    assert r["controller_exit_code"] == (3 if failed else 0), (r["controller_exit_code"], failed)
     assert not r["tracebacks"]
     n = r["cycles"]
     assert n == r["circles"] * 3744 and n * 0.0004 >= SECONDS  # whole circles of the paper's 3744 cycles

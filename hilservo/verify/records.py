@@ -157,6 +157,25 @@ def relative_counts_check(signals: np.ndarray, truth: dict, rows: np.ndarray, cy
     return int(np.sum((dx != 0) | (dy != 0)))
 
 
+def reply_delays(bus_log: Path) -> np.ndarray:
+    """The recorder's view of the drive: for each SYNC on the bus, in order (the drive's truth ``cycle``), how
+    long after it the ENCODER frame with its counter came (kernel receive stamps; inf: none before the
+    counter's next SYNC)."""
+    import can
+
+    p = default_protocol()
+    out: list[float] = []
+    pending: dict[int, tuple[int, float]] = {}
+    for m in can.LogReader(str(bus_log)):
+        if m.arbitration_id == p.sync.frame_id and len(m.data) >= 1:
+            pending[m.data[0]] = (len(out), m.timestamp)
+            out.append(math.inf)
+        elif m.arbitration_id == p.encoder.frame_id and len(m.data) >= 1 and m.data[0] in pending:
+            i, t = pending.pop(m.data[0])
+            out[i] = m.timestamp - t
+    return np.asarray(out)
+
+
 def longest_silence_ms(truth: dict, rows: np.ndarray) -> float:
     """The longest stretch of the drive's plant time between two commands it applied (its watchdog's view)."""
     applied = truth["t_s"][rows[truth["on_time"][rows] == 1]] if len(rows) else np.array([])

@@ -167,6 +167,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
         "counters_add_up": bool(report.get("cycles") == cycles
                                 and report.get("drive", {}).get("deadline_misses") == s["timing"]["deadline_misses"]),
         "drive_report": report, "controller_timing": s["timing"],
+        "controller_timing_verdict": s.get("timing_verdict", {}).get("verdict"),
         "samples": samples,
     }
     cycling = _cycling(samples)
