@@ -17,20 +17,19 @@ to its own RPDO.
 import contextlib
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import canopen
 import pytest
 from canopen.sdo import SdoAbortedError
+from canopen_stepper import REPLY_TIMEOUT_S, Stepper
 
 ROOT = Path(__file__).resolve().parents[1]
 AXIS_EDS = str(ROOT / "dbc" / "hilservo_cia402_axis.eds")
 DUAL_EDS = str(ROOT / "dbc" / "hilservo_cia402.eds")
 MASTER_ID = 0x7F
 CSP, CSV, CST = "CYCLIC SYNCHRONOUS POSITION", "CYCLIC SYNCHRONOUS VELOCITY", "CYCLIC SYNCHRONOUS TORQUE"
-REPLY_TIMEOUT_S = 5.0  # an SDO answer or a TPDO, however slow the host: past it, a frame was lost
 
 
 def _firmware_sim(local_bus, *args):
@@ -62,60 +61,6 @@ def _device(local_bus, *args):
 def two_nodes(local_bus):
     with _device(local_bus, "--nodes", "1,2") as rig:
         yield rig
-
-
-class Stepper:
-    """The masters' cycles, sent by the test: RPDO1 of every node, the SYNC, then every node's TPDO1 awaited.
-    In a thread of its own (``running``) while the library walks the state machine, which waits for TPDOs;
-    else one ``step`` at a time. ``before(k)`` sets cycle k's targets."""
-
-    def __init__(self, network, nodes, before=None):
-        self.network, self.nodes, self.before = network, list(nodes), before
-        self.k = 0
-        self.heard = [0] * len(self.nodes)
-        self.cond = threading.Condition()
-        for i, node in enumerate(self.nodes):
-            node.tpdo[1].add_callback(lambda _map, i=i: self._heard(i))
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def _heard(self, i: int) -> None:
-        with self.cond:
-            self.heard[i] += 1
-            self.cond.notify_all()
-
-    def step(self, rpdo: bool = True) -> None:
-        if self.before is not None:
-            self.before(self.k)
-        with self.cond:
-            want = [h + 1 for h in self.heard]
-        if rpdo:
-            for node in self.nodes:
-                node.rpdo[1].transmit()
-        self.network.sync.transmit()
-        with self.cond:
-            ok = self.cond.wait_for(lambda: all(h >= w for h, w in zip(self.heard, want)), REPLY_TIMEOUT_S)
-        assert ok, f"no TPDO1 from every node after SYNC {self.k}"
-        self.k += 1
-
-    def steps(self, n: int, rpdo: bool = True) -> None:
-        for _ in range(n):
-            self.step(rpdo)
-
-    @contextlib.contextmanager
-    def running(self):
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-        try:
-            yield self
-        finally:
-            self._stop.set()
-            self._thread.join(REPLY_TIMEOUT_S + 1)
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self.step()
 
 
 def _master(network, node_id, eds, target, tpdo=("Statusword", "Position actual value")):

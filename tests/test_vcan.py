@@ -243,12 +243,13 @@ def test_two_single_axis_nodes_at_1_ms_over_vcan0(tmp_path, two_nodes_on_vcan0):
 def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
     """The canopen library's BaseNode402, one per node, in CST on vcan0 (SocketCAN: a master does not hear
     its own frames, so no echo to drop), on the EDS's default PDOs (TPDO1 position, TPDO2 statusword,
-    RPDO1 target torque, RPDO2 controlword; remapping is tested on the UDP bus): the state walk, an empty
-    SYNC from network.sync.start(), torque on x moves x in CST, then y to a target in CSP, and the shipped
-    two-node DBC decodes every frame.
-    The device's clock is lockstep (the VM is slow), so the library's SYNC period is the VM's pace, not
-    the plant's."""
+    RPDO1 target torque, RPDO2 controlword; remapping is tested on the UDP bus): the library's state walk
+    and mode setter, an empty SYNC, torque on x moves x in CST, then y to a target in CSP, and the shipped
+    two-node DBC decodes every frame. The device runs in lockstep at its default watchdog and the test
+    steps the cycles (``canopen_stepper.Stepper``: the RPDOs, then the SYNC, then every TPDO1), so the VM's
+    emulated CPU sets the pace and no SYNC goes without its targets."""
     import canopen
+    from canopen_stepper import Stepper
 
     from hilservo.cia402 import dbcgen
     from hilservo.shared.cia402.eds import eds_path
@@ -274,39 +275,36 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
             node.rpdo.read(from_od=True)
             node.setup_402_state_machine(read_pdos=False)
             nodes.append(node)
-        network.sync.start(0.01)
+        stepper = Stepper(network, nodes)
         for node in nodes:
             node.nmt.state = "OPERATIONAL"
             node.rpdo[1]["Target torque"].raw = 0
-            node.rpdo[1].start(0.01)  # before enabling: a cyclic target missing for 50 SYNCs faults (0x8250)
-        time.sleep(0.1)
-        for node in nodes:
-            node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
-            node.state = "OPERATION ENABLED"
-            assert node.state == "OPERATION ENABLED"
+            node.sdo.upload(0x1000, 0)  # a fence: operational now
+        with stepper.running():  # the library's walk waits for TPDOs: the cycles go on meanwhile
+            for node in nodes:
+                node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+                node.state = "OPERATION ENABLED"
+                assert node.state == "OPERATION ENABLED"
         x, y = nodes
-        x.tpdo[1].wait_for_reception(5)
+        stepper.steps(200)  # at rest first: the test before left the table as its own stop left it
         x0, y0 = x.tpdo[1]["Position actual value"].raw, y.tpdo[1]["Position actual value"].raw
         x.rpdo[1]["Target torque"].raw = 300
-        end = time.time() + 60
-        while x.tpdo[1]["Position actual value"].raw - x0 < 500 and time.time() < end:
-            time.sleep(0.05)
+        stepper.steps(300)  # 0.3 s of the table's time
         moved = x.tpdo[1]["Position actual value"].raw - x0
         assert moved >= 500, (moved, [(n.id, n.state, [hex(e.code) for e in n.emcy.log]) for n in nodes])
         assert abs(y.tpdo[1]["Position actual value"].raw - y0) < 50
-        for node in nodes:
-            node.rpdo[1].stop()
+        x.rpdo[1]["Target torque"].raw = 0
         # CSP on the fly, the target written by SDO (not mapped: it holds); the drive's loop takes y there
-        y.op_mode = "CYCLIC SYNCHRONOUS POSITION"
+        with stepper.running():
+            y.op_mode = "CYCLIC SYNCHRONOUS POSITION"
         target = y.tpdo[1]["Position actual value"].raw + 1000
         y.sdo[0x607A].raw = target
-        end = time.time() + 60
-        while abs(y.tpdo[1]["Position actual value"].raw - target) > 2 and time.time() < end:
-            time.sleep(0.05)
+        stepper.steps(500)  # 0.5 s: from rest, it is there within 2 counts after 113
         assert abs(y.tpdo[1]["Position actual value"].raw - target) <= 2
-        for node in nodes:
-            node.state = "SWITCH ON DISABLED"
-        network.sync.stop()
+        assert [hex(e.code) for n in nodes for e in n.emcy.log] == []
+        with stepper.running():
+            for node in nodes:
+                node.state = "SWITCH ON DISABLED"
     finally:
         network.disconnect()
         _stop(None, candump)
