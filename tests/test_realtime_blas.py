@@ -82,9 +82,9 @@ def test_a_plugin_law_with_numpy_linalg_runs_in_strict_real_time_to_the_end(tmp_
         # or the following error of a table that coasted (a silence past the command's hold)
         assert res.returncode == 1, res.stdout + res.stderr
         sc = default_scenario()
-        silence = judged.figures["longest_silence_ms"]
-        if "WATCHDOG" in s["stop_reason"]:
-            assert silence >= sc.watchdog_periods * PERIOD_S * 1e3, judged.figures
+        if "WATCHDOG" in s["stop_reason"]:  # the drive's own record of the silence it faulted on
+            after = s["drive"]["fault"]["after_last_command_ms"]
+            assert after >= sc.watchdog_periods * PERIOD_S * 1e3 - 1e-6, s["drive"]["fault"]
         else:
             assert "following error" in s["stop_reason"], s["stop_reason"]
-            assert silence > (1 + sc.hold_periods) * PERIOD_S * 1e3, judged.figures
+            assert judged.figures["longest_silence_ms"] > (1 + sc.hold_periods) * PERIOD_S * 1e3, judged.figures

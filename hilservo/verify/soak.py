@@ -168,6 +168,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
                                 and report.get("drive", {}).get("deadline_misses") == s["timing"]["deadline_misses"]),
         "drive_report": report, "controller_timing": s["timing"],
         "controller_timing_verdict": s.get("timing_verdict", {}).get("verdict"),
+        "coasting_cycles_at_the_end": _trailing_misses(out / "truth.csv"),
         "samples": samples,
     }
     cycling = _cycling(samples)
@@ -176,6 +177,15 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     (out / "soak.json").write_text(json.dumps(record, indent=1))
     _figure(record, out / "soak.png")
     return record
+
+
+def _trailing_misses(path: Path) -> int:
+    """The drive's last enabled cycles without an applied command, in a row (the table held, then coasted)."""
+    from hilservo.analysis.summary import read_truth
+
+    truth = read_truth(path)
+    on = truth["on_time"][truth["state"] == "ENABLED"] if truth else np.array([])
+    return int(len(on) - 1 - np.flatnonzero(on == 1)[-1]) if np.any(on == 1) else len(on)
 
 
 def _twin_circles(twin: np.ndarray, n: int, whole: int) -> list[np.ndarray]:
