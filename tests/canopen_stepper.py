@@ -8,6 +8,12 @@ import threading
 REPLY_TIMEOUT_S = 5.0  # an SDO answer or a TPDO, however slow the host: past it, a frame was lost
 
 
+def fence(node) -> None:
+    """An SDO upload: the device answers it only after every frame sent to it before, and the library hears
+    every frame the device sent before its answer; so once it returns, all of them are handled and heard."""
+    node.sdo.upload(0x1000, 0)
+
+
 class Stepper:
     """The masters' cycles, sent by the test: RPDO1 of every node, the SYNC, then every node's TPDO1 awaited.
     In a thread of its own (``running``) while the library walks the state machine, which waits for TPDOs;

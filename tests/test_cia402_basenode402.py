@@ -23,7 +23,7 @@ from pathlib import Path
 import canopen
 import pytest
 from canopen.sdo import SdoAbortedError
-from canopen_stepper import REPLY_TIMEOUT_S, Stepper
+from canopen_stepper import REPLY_TIMEOUT_S, Stepper, fence
 
 ROOT = Path(__file__).resolve().parents[1]
 AXIS_EDS = str(ROOT / "dbc" / "hilservo_cia402_axis.eds")
@@ -99,7 +99,7 @@ def _enable(network, nodes, mode, target, before=None) -> Stepper:
     stepper = Stepper(network, nodes, before)
     for node in nodes:
         node.nmt.state = "OPERATIONAL"
-        node.sdo.upload(0x1000, 0)  # a fence: the NMT command is handled
+        fence(node)  # the NMT command is handled
     stepper.step(rpdo=False)  # the first TPDO: where each axis stands
     for node in nodes:
         node.rpdo[1][target].raw = _position(node) if mode == CSP else 0
@@ -209,15 +209,15 @@ def test_a_sync_of_the_wrong_length_gives_emcy_8240_not_silence(two_nodes):
     node = network.add_node(1, AXIS_EDS)
     node.sdo.RESPONSE_TIMEOUT = REPLY_TIMEOUT_S
     node.nmt.state = "OPERATIONAL"
-    node.sdo.upload(0x1000, 0)  # a fence: operational now
+    fence(node)  # operational now
     received = []
     network.subscribe(0x181, lambda cob, data, ts: received.append(bytes(data)))
     network.sync.transmit(1)  # a counter, but 0x1019 = 0
-    node.sdo.upload(0x1000, 0)  # a fence: the SYNC is handled, and anything it brought is heard
+    fence(node)  # the SYNC is handled, and anything it brought is heard
     assert [(e.code, e.data[:2]) for e in node.emcy.log] == [(0x8240, bytes([1, 0]))]  # got 1 byte, expected 0
     assert not received
     network.sync.transmit()  # the right one
-    node.sdo.upload(0x1000, 0)
+    fence(node)
     assert len(received) == 1
 
 
@@ -244,7 +244,7 @@ def test_a_mapping_the_node_cannot_serve_is_refused_by_its_sdo_abort_code(two_no
     assert exc.value.code == 0x06040042
     mapping[0].raw = 2  # 64 bits do
     node.nmt.state = "OPERATIONAL"
-    node.sdo.upload(0x1000, 0)  # a fence: operational now
+    fence(node)  # operational now
     with pytest.raises(SdoAbortedError) as exc:  # and not while operational
         mapping[0].raw = 1
     assert exc.value.code == 0x08000022

@@ -15,15 +15,11 @@ from pathlib import Path
 
 import canopen
 import pytest
+from canopen_stepper import fence
 
 EDS = Path(__file__).resolve().parents[1] / "dbc" / "hilservo_cia402.eds"
 NODE = 3
 SDO_TIMEOUT_S = 5.0  # an answer, however slow the host: an SDO that times out is a lost frame, not a slow one
-
-
-def fence(node) -> None:
-    """Every frame sent to ``node`` before this is handled, and every frame it sent before its answer heard."""
-    node.sdo.upload(0x1000, 0)
 
 
 def state(sw: int) -> str:  # CiA 402 table 30, written out here on purpose (no hilservo code)

@@ -238,20 +238,37 @@ OTHER_FRAMES = st.lists(st.lists(st.tuples(st.sampled_from([P.dac.frame_id, P.sy
                         min_size=3, max_size=12)
 
 
+def on_a_fake_clock(n, shared: bool):
+    """``n`` (a drive node) on a clock the test sets, its bus shared on purpose or not; returns ``at(m, t)``,
+    which hands it frame ``m`` received at ``t``, the node's clock then reading ``t``."""
+    now = [0.0]
+    n.now = lambda: now[0]
+    n.foreign_policy = ForeignPolicy.shared(shared)
+
+    def at(m, t):
+        now[0] = t
+        n.handle(m, t)
+
+    return at
+
+
+def enabled_dbc_node(pacing: Pacing, shared: bool):
+    """A DBC drive node on a fake clock (``on_a_fake_clock``), enabled at t = 0; (node, at)."""
+    n = DriveNode(LoopBus(), P, Drive(default_scenario()), pacing)
+    at = on_a_fake_clock(n, shared)
+    at(msg(P.control_command.frame_id, P.control_command.encode(codes.CMD_ENABLE)), 0.0)
+    return n, at
+
+
 def only_the_controllers_commands_act(cycles, shared: bool, pacing: Pacing) -> None:
     """Each cycle: the controller's SYNC and command, and before or after it frames from another node
     (well-formed spoofs with the cycle's own counter among them). When the controller's next SYNC closes a
     cycle, what acted through it was the controller's command for it, the one before (held: a contested
     cycle), or zero (a fault)."""
-    now = [0.0]
-    n = DriveNode(LoopBus(), P, Drive(default_scenario()), pacing)
-    n.now = lambda: now[0]
-    n.foreign_policy = ForeignPolicy.shared(shared)
-    n.handle(msg(P.control_command.frame_id, P.control_command.encode(codes.CMD_ENABLE)), 0.0)
+    n, handle = enabled_dbc_node(pacing, shared)
 
     def at(m, t):
-        now[0] = t
-        n.handle(m, t)
+        handle(m, t)
         if pacing is not Pacing.REALTIME:  # the table moves one period per SYNC: never past the next one's
             assert n.drive.t <= n.drive.sync_t + n.drive.period + 1e-12, (pacing, n.drive.t, n.drive.sync_t)
 
@@ -326,16 +343,7 @@ def test_a_strangers_command_for_the_closed_cycle_long_after_it_takes_it_back_wi
     closed came): the drive took that cycle's command back at the spoof's round trip, 2.5 ms of plant time on,
     so the table ran past the next SYNC's instant and the held output expired (zero) in a cycle one period
     long. A frame acts within the open cycle: the output reverts by the next SYNC, to what held before."""
-    now = [0.0]
-    n = DriveNode(LoopBus(), P, Drive(default_scenario()), pacing)
-    n.now = lambda: now[0]
-    n.foreign_policy = ForeignPolicy.shared(True)
-    n.handle(msg(P.control_command.frame_id, P.control_command.encode(codes.CMD_ENABLE)), 0.0)
-
-    def at(m, t):
-        now[0] = t
-        n.handle(m, t)
-
+    n, at = enabled_dbc_node(pacing, True)
     for k in range(4):
         t = 0.0004 * (k + 1)
         at(msg(P.sync.frame_id, P.sync.encode(k)), t)
@@ -355,15 +363,11 @@ def test_a_sync_sooner_than_the_masters_schedule_allows_is_a_second_masters(paci
     """On a wall clock, once the drive knows the master's schedule: a SYNC half a period or more before its
     slot could come is another node's. It is not served; the drive faults (FOREIGN_FRAME), or on a bus shared
     on purpose counts it and carries on with the master's SYNCs."""
-    now = [0.0]
-    n = DriveNode(LoopBus(), P, Drive(default_scenario()), pacing)
-    n.now = lambda: now[0]
-    n.foreign_policy = ForeignPolicy.shared(shared)
-    n.handle(msg(P.control_command.frame_id, P.control_command.encode(codes.CMD_ENABLE)), 0.0)
+    n, at = enabled_dbc_node(pacing, shared)
     for k in range(80):
-        now[0] = t = 0.0004 * (k + 1) + 3e-5
-        n.handle(msg(P.sync.frame_id, P.sync.encode(k % 256)), t)
-        n.handle(msg(P.dac.frame_id, P.dac.encode(k % 256, 0.1, 0.1)), t + 1e-4)
+        t = 0.0004 * (k + 1) + 3e-5
+        at(msg(P.sync.frame_id, P.sync.encode(k % 256)), t)
+        at(msg(P.dac.frame_id, P.dac.encode(k % 256, 0.1, 0.1)), t + 1e-4)
     assert n.counters["second_master_syncs"] == 0 and n.drive.state == ENABLED
     n.handle(msg(P.sync.frame_id, P.sync.encode(80)), t + 1.5e-4)  # right after the master's SYNC 79
     assert n.counters["second_master_syncs"] == 1
@@ -389,11 +393,9 @@ def test_a_second_masters_sync_at_the_cia402_device_faults_every_axis_with_emcy_
     (0x1019 = 0, CiA 301's default), so the schedule is the tell. Both axes in CST, 80 cycles of SYNC and
     target torques; a SYNC more than half a period before its slot is not served: every axis faults with EMCY
     0x8150, or, on a bus shared on purpose, it is counted and the master's next SYNC is served as usual."""
-    now = [0.0]
     n = Cia402Node(LoopBus(), P, Drive(default_scenario(), counter_modulo=o.SYNC_OVERFLOW), pacing, node_id=1)
-    n.now = lambda: now[0]
-    n.foreign_policy = ForeignPolicy.shared(shared)
-    n.handle(msg(o.NMT, bytes([0x01, 0])), 0.0)  # start: operational
+    at = on_a_fake_clock(n, shared)
+    at(msg(o.NMT, bytes([0x01, 0])), 0.0)  # start: operational
     for index in (0x6060, 0x6860):
         _sdo_write(n, 1, index, 10, 1, 0.0)  # CST
     for word in (0x06, 0x07, 0x0F):
@@ -403,13 +405,12 @@ def test_a_second_masters_sync_at_the_cia402_device_faults_every_axis_with_emcy_
     torques = (100).to_bytes(2, "little", signed=True) + (-100).to_bytes(2, "little", signed=True)
     t = 0.0
     for k in range(80):
-        now[0] = t = 0.0004 * (k + 1) + 3e-5
-        n.handle(msg(o.SYNC_ID, b""), t)
-        n.handle(msg(o.RPDO1 + 1, torques), t + 1e-4)
+        t = 0.0004 * (k + 1) + 3e-5
+        at(msg(o.SYNC_ID, b""), t)
+        at(msg(o.RPDO1 + 1, torques), t + 1e-4)
     assert n.counters["second_master_syncs"] == 0 and n.drive.state == ENABLED
     n.bus.bus.sent.clear()
-    now[0] = t + 1.5e-4
-    n.handle(msg(o.SYNC_ID, b""), t + 1.5e-4)  # right after the master's SYNC 79 and its targets
+    at(msg(o.SYNC_ID, b""), t + 1.5e-4)  # right after the master's SYNC 79 and its targets
     assert n.counters["second_master_syncs"] == 1
     emcy = [int.from_bytes(m.data[:2], "little") for m in n.bus.bus.sent if m.arbitration_id == o.EMCY_BASE + 1]
     if not shared:
@@ -419,6 +420,5 @@ def test_a_second_masters_sync_at_the_cia402_device_faults_every_axis_with_emcy_
     else:
         assert n.drive.state == ENABLED and emcy == []
         counter = n.drive.sync_counter
-        now[0] = t + 4e-4
-        n.handle(msg(o.SYNC_ID, b""), t + 4e-4)  # the master's own, on time: served
+        at(msg(o.SYNC_ID, b""), t + 4e-4)  # the master's own, on time: served
         assert n.drive.sync_counter == (counter + 1) % o.SYNC_OVERFLOW and n.counters["second_master_syncs"] == 1

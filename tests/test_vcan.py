@@ -249,7 +249,7 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
     steps the cycles (``canopen_stepper.Stepper``: the RPDOs, then the SYNC, then every TPDO1), so the VM's
     emulated CPU sets the pace and no SYNC goes without its targets."""
     import canopen
-    from canopen_stepper import Stepper
+    from canopen_stepper import Stepper, fence
 
     from hilservo.cia402 import dbcgen
     from hilservo.shared.cia402.eds import eds_path
@@ -279,7 +279,7 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
         for node in nodes:
             node.nmt.state = "OPERATIONAL"
             node.rpdo[1]["Target torque"].raw = 0
-            node.sdo.upload(0x1000, 0)  # a fence: operational now
+            fence(node)  # operational now
         with stepper.running():  # the library's walk waits for TPDOs: the cycles go on meanwhile
             for node in nodes:
                 node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"

@@ -312,7 +312,7 @@ def controller_cycles(signals, truth: dict, rows, modulo: int = 256, ahead: int 
 
 
 def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s: float = PERIOD_S,
-                           modulo: int = 256, disowned: tuple[int, ...] | list[int] = ()) -> dict:
+                           modulo: int = 256, disowned: tuple[int, ...] | list[int] = (), cycles=None) -> dict:
     """Every command the drive applied (truth ``on_time``) is the one the controller computed for that very
     SYNC; every cycle without its command holds the previous output. The one exception is the hold's
     expiry: ``hold_periods`` periods after the period of the last applied command the output is zero
@@ -323,7 +323,7 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
     ``disowned``: the cycles (truth's ``cycle``) in which the drive, on a bus shared on purpose, took back
     the previous cycle's command as another master's (firmware-sim's ``disowned_cycles``): there the output
     is what held before that command, one of the controller's own, with the expiry it had then, and is
-    counted as ``disowned``.
+    counted as ``disowned``. ``cycles``: ``controller_cycles`` of these records, where the caller has them.
     An applied command in a cycle the controller left without a command (its own log says so) is another
     node's that no drive could tell apart, as nothing of the controller's contests it: ``in_missed_cycles``,
     which only a bus shared on purpose lets act (otherwise the stranger's frame faults the drive first); one
@@ -336,7 +336,7 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
 
     enc_ok = signals[:, INDEX["enc_ok"]] == 1.0
     rows = np.flatnonzero(truth["state"] == "ENABLED")
-    mine = controller_cycles(signals, truth, rows, modulo)
+    mine = controller_cycles(signals, truth, rows, modulo) if cycles is None else cycles
     u = np.column_stack([truth["x_u_v"], truth["y_u_v"]])
     t, rtt = truth["t_s"], truth["rtt_us"]
     life = (1 + hold_periods) * period_s

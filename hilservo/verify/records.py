@@ -114,8 +114,6 @@ def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.
     applied, at the SYNC's time plus the delay on record: how far its counts are from the logged ones."""
     drive = Drive(scenario)
     drive.on_command(CMD_ENABLE, 0.0)
-    p = default_protocol()
-    buf = bytearray(p.dac.length)
     t_s, rtt, arrival = truth["t_s"], truth["rtt_us"], truth["sync_arrival_s"]
     worst, first = 0, None
     for n, i in enumerate(rows):
@@ -133,8 +131,8 @@ def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.
                 delay, t_apply = rtt[i] * 1e-6, arrival[i] + rtt[i] * 1e-6
             else:  # paced: the plant's SYNC time plus the round trip
                 delay, t_apply = rtt[i] * 1e-6, t_s[i] + rtt[i] * 1e-6
-            _, qx, qy = p.dac.decode(p.dac.encode_into(buf, int(truth["sync_counter"][i]), *signals[k, U]))
-            drive.on_dac(int(truth["sync_counter"][i]), qx, qy, float(t_apply), delay)
+            ux, uy = signals[k, U]  # logged as the link returned them: the volts the drive was sent
+            drive.on_dac(int(truth["sync_counter"][i]), float(ux), float(uy), float(t_apply), delay)
     return {"rows": len(rows), "worst_count_offset": worst, "first_row_off": first}
 
 
@@ -209,7 +207,7 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
     figures["controller"] = replay_controller(signals, cfg, traj, profile, stop_at, following_error_m)
     figures["counts_differ"] = relative_counts_check(signals, truth, rows, cycles)
     figures["commands"] = applied_commands_check(signals, truth, scenario.hold_periods, traj.period_s, modulo,
-                                                 disowned)
+                                                 disowned, cycles)
     figures["drive"] = replay_drive(signals, truth, rows, cycles, scenario, pacing)
     twin = run_direct_signals(cfg, scenario, traj, profile=profile, ctrl_c=False, stop_at=stop_at)[1]
     n = min(len(twin), len(signals))
