@@ -33,12 +33,14 @@ def test_thirty_circles_leave_memory_descriptors_frames_and_files_whole(local_bu
     f, log = r["frames"], r["bus_log"]
     assert log["frames"] == f["total"], log
     assert r["commands_sent"] >= n - r["controller"]["deadline_misses"], r["commands_sent"]
+    # and a DRIVE_STATE heartbeat every 100 ms of the drive's time, which is the rig's time or more (10 s spare)
     missing = [n - f["sync"], n - f["encoder"], r["commands_sent"] - f["dac_command"]]
+    heartbeats_short = max(0, round((n * 0.0004 - 10) * 10) - f["drive_state"])
     if log["whole"]:
-        assert missing == [0, 0, 0], (f, r["commands_sent"])
+        assert missing == [0, 0, 0] and heartbeats_short == 0, (f, r["commands_sent"])
     else:
-        assert min(missing) >= 0 and 0 < sum(missing) <= log["kernel_drops"], (f, log, r["commands_sent"])
-    assert f["drive_state"] >= (n * 0.0004 - 10) * 10  # heartbeats every 100 ms
+        assert min(missing) >= 0 and 0 < sum(missing) + heartbeats_short <= log["kernel_drops"], \
+            (f, log, r["commands_sent"])
     # the files are whole: a row a cycle on both sides, numbered without a gap
     assert r["signals_rows"] == n
     assert r["truth"] == {"rows": n, "broken_rows": 0, "numbering_gaps": 0} and r["drive"]["cycles"] == n

@@ -100,10 +100,12 @@ def start_drive(spec: BusSpec, scenario: str | None, clock: Pacing, truth: Path 
     return Child("firmware-sim", "firmware_sim", args + (extra or []))
 
 
-def start_recorder(spec: BusSpec, out: Path, cpu: int | None = None) -> Child:
-    """The recorder shares the controller's CPU, where it runs whenever the (SCHED_FIFO) controller sleeps,
-    and stays off the drive's CPU, where it would take CFS time slices from a polling drive."""
-    return Child("bus recorder", "hilservo.bus.recorder", spec.cli_args() + ["--out", str(out)], cpu=cpu)
+def start_recorder(spec: BusSpec, out: Path) -> Child:
+    """The recorder is pinned nowhere: it runs in whatever time the loops leave on either CPU. On the
+    controller's CPU alone (where a polling SCHED_FIFO controller leaves it a sixth of the CPU) it fell
+    behind the paced bus and lost frames; beside the drive it takes none of the drive's time, which runs
+    with the short slice and so preempts it at once (``scheduling.request_slice``)."""
+    return Child("bus recorder", "hilservo.bus.recorder", spec.cli_args() + ["--out", str(out)])
 
 
 def stop_recorder(recorder: Child) -> dict:

@@ -264,7 +264,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
             announce(host["verdict"])
     out.mkdir(parents=True, exist_ok=True)
     drive_cpu, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    recorder = start_recorder(spec, out / "bus.log")
     drive = None
     try:
         extra = [] if options.drive_spin_us is None else ["--spin-us", str(options.drive_spin_us)]
@@ -301,7 +301,7 @@ def run_recorded(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path
     recorder's report goes into the summary (``with_bus_log``). What ``hilservo run`` and ``identify`` do."""
     out.mkdir(parents=True, exist_ok=True)
     _, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, out / "bus.log", ctl_cpu)
+    recorder = start_recorder(spec, out / "bus.log")
     try:
         s = run_on_bus(spec, cfg, pacing, out, traj, options, cpu=ctl_cpu)
     finally:

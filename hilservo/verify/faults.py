@@ -75,7 +75,7 @@ class _Rig:
     def __enter__(self) -> _Rig:
         self.out.mkdir(parents=True, exist_ok=True)
         drive_cpu, self.ctl_cpu = cpu_plan()
-        self.recorder = start_recorder(self.spec, self.out / "bus.log", self.ctl_cpu)
+        self.recorder = start_recorder(self.spec, self.out / "bus.log")
         try:
             self.drive = start_drive(self.spec, None, self.mode, self.truth, drive_cpu, self.drive_args)
         except BaseException:
