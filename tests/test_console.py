@@ -310,14 +310,15 @@ def _need_browser():
         pytest.skip(f"no browser here: {why}")
 
 
-def _wait(what, fn, timeout_s=60.0):
+def _wait(what, fn, timeout_s=60.0, seen=None):
+    """``fn()`` once it is true; else fail, with what ``seen()`` shows then (the page's message, say)."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         v = fn()
         if v:
             return v
         time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
+    raise AssertionError(f"timed out waiting for {what}" + (f": {seen()}" if seen is not None else ""))
 
 
 def _screenshot(driver, name, element=None):
@@ -386,7 +387,7 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
         Select(driver.find_element(By.ID, "f-controller")).select_by_value("arc")
         field = driver.find_element(By.ID, "f-seconds")
         field.clear()
-        field.send_keys("8")
+        field.send_keys("15")
         _wait("start to be enabled again", lambda: driver.find_element(By.ID, "start").is_enabled(), 30)
         driver.find_element(By.ID, "start").click()
         _wait("the second run", lambda: text("run-name") != run_name, 60)
@@ -396,7 +397,8 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
         k_field.clear()
         k_field.send_keys("450")
         driver.find_element(By.ID, "tune").click()
-        applied = _wait("the change", lambda: re.search(r"gains applied at cycle (\d+)", text("message")), 30)
+        applied = _wait("the change", lambda: re.search(r"gains applied at cycle (\d+)", text("message")), 30,
+                        lambda: (text("message"), text("run-status"), text("v-cycle")))
         second = text("run-name")
         time.sleep(1.0)
         driver.execute_script("window.scrollTo(0, 0)")

@@ -111,3 +111,44 @@ def test_the_twin_of_a_tuned_run_replays_its_changes_at_their_cycles(tmp_path):
     assert s["tuning_events"] == tuned.tuning
     plain = run_direct_signals(ControllerConfig(name="arc"))[1]
     assert not np.array_equal(plain[:, u], after[:, u])
+
+
+class CyclingLink(DirectLink):
+    """The in-process drive, noting at each SYNC whether the box says the loop is cycling."""
+
+    def __init__(self, *args, folder=None):
+        super().__init__(*args)
+        self.folder, self.seen = folder, set()
+
+    def sync(self, counter, timeout_s):
+        self.seen.add(live_tuning.in_effect(self.folder)["cycling"])
+        return super().sync(counter, timeout_s)
+
+
+def test_the_box_says_whether_the_loop_is_cycling_and_a_tuner_is_told_when_not(tmp_path):
+    """Before the first cycle (the drive being enabled) and after the last nothing would take a change: the
+    box says so, and the console refuses a change then instead of waiting for an answer that cannot come."""
+    from firmware_sim.drive import Drive
+    from firmware_sim.scenario import default_scenario
+    from hilservo.console.server import Console, HttpError
+    from hilservo.shared.protocol import default_protocol
+
+    scenario, traj = default_scenario(), paper_circle()
+    ctl = build_controller(ControllerConfig(name="arc"), traj)
+    tuner = live_tuning.LiveTuning.for_laws(tmp_path, ctl.laws, traj.period_s)
+    assert live_tuning.in_effect(tmp_path)["cycling"] is False
+
+    class Run:
+        name, path = "r", tmp_path
+
+    console = Console.__new__(Console)
+    console.current, console.is_running = (lambda: Run()), (lambda run: True)
+    with pytest.raises(HttpError, match="is not cycling"):
+        console.tune({"k_per_j": 400.0})
+    link = CyclingLink(Drive(scenario), default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
+                       None, None, folder=tmp_path)
+    assert run_cycles(ctl, traj, link, SignalLog(traj.cycles), ctrl_c=False, tuner=tuner).completed
+    assert link.seen == {True}
+    assert live_tuning.in_effect(tmp_path)["cycling"] is False
+    tuner.close()
+    assert live_tuning.in_effect(tmp_path)["cycling"] is False

@@ -91,7 +91,8 @@ class Console:
                 out.update(run=run.name, run_status="running" if running else "finished", rows=rows,
                            late_syncs=run.pauses, late_max_ms=round(run.late_max_ms, 3),
                            started_here=self.launcher.run_dir == run.path)
-                out["live_tuning"] = live_tuning.in_effect(run.path) if running else None
+                tuning = live_tuning.in_effect(run.path) if running else None
+                out["live_tuning"] = tuning if tuning is not None and tuning["cycling"] else None
                 if rows:
                     r = run.row(rows - 1)
                     out.update(cycle=int(r["cycle"]), t_s=r["t_s"], e_x_um=_num(r["e_x_m"] * 1e6),
@@ -119,6 +120,9 @@ class Console:
         if now is None:
             raise HttpError(HTTPStatus.CONFLICT, f"run {run.name} takes no live changes (only ARC's K and Gamma can "
                                                  "change during a run)")
+        if not now["cycling"]:
+            raise HttpError(HTTPStatus.CONFLICT, f"run {run.name} is not cycling (its drive is being enabled, or "
+                                                 "its path has ended): no cycle would take the change")
         values = {"k_per_j": now["k_per_j"], "gamma_per_j": now["gamma_per_j"]}
         try:
             values.update(checked_params("arc", body))

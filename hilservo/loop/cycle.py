@@ -218,6 +218,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
     with CtrlC(ctrl_c) as interrupt:
         link.start(start_timeout_s)
         clock.start(start_delay_s)
+        if tuner is not None:
+            tuner.cycling(True)
         try:
             while k < n:
                 if tuner is not None and tuner.seq[0] != tuner.seen:  # a cycle boundary: the laws are idle
@@ -254,6 +256,8 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
             cycle.reason = str(exc)
         finally:
             wall_s = clock.wall_s()
+            if tuner is not None:
+                tuner.cycling(False)
             try:
                 link.stop()
             except Exception as exc:  # the bus may be gone; the log must still be saved

@@ -4,17 +4,18 @@ Only K (eq. 11's robust feedback, -K p) and Gamma (eq. 14's adaptation rate) can
 enter the law alone and are read afresh every step. The feedforward (ZPETC, designed from omega_n before
 the run) and the DOB's filter are left as they are; their gains change between runs.
 
-The request box is ``tuning.bin`` in the run's folder: 64 bytes that the controller maps and reads once
+The request box is ``tuning.bin`` in the run's folder: 72 bytes that the controller maps and reads once
 per cycle (one machine word; no system call, nothing allocated), and that a tuner (``hilservo console``)
 writes (``Box``, ``request``)::
 
     int64   [0] request number (0-255, the tuner's)     [3] the last request taken   [4] at cycle
-            [5] its status (1 applied, 2 refused)
+            [5] its status (1 applied, 2 refused)          [8] the loop: 0 not cycling yet, 1 cycling, 2 ended
     float64 [1] K / J requested  [2] Gamma / J requested  [6] K / J in effect  [7] Gamma / J in effect
 
 The tuner writes the values, then the number; the controller, seeing a new number at the top of a cycle,
 checks the values against ``LIMITS`` (again: the box is a file), applies them to both axes or refuses them,
-keeps the event, and answers with [3]-[5].
+keeps the event, and answers with [3]-[5]. A change is offered only while [8] is 1: before the first cycle
+(the drive being enabled) or after the last, nothing would take it.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ from pathlib import Path
 from typing import Any
 
 FILE = "tuning.bin"
-SIZE = 64
+SIZE = 72
+WAITING, CYCLING, ENDED = 0, 1, 2  # word [8]
 APPLIED, REFUSED = 1, 2
 # K / J_id and Gamma / J_id (the paper's 350 and 5000, Section V-C): bounds a change must stay in. Above
 # 500 the loop chatters (direct, paper_xy: c_u 0.33 at 500, 0.49 at 550, 0.66 at 600; docs/console.md)
@@ -46,6 +48,10 @@ class LiveTuning:
         self.values[2] = self.values[7] = self.laws[0].gamma / jref
         self.seen = 0
         self.events: list[dict] = []
+
+    def cycling(self, on: bool) -> None:
+        """The loop's first cycle is next (True), or it has ended (False)."""
+        self.seq[8] = CYCLING if on else ENDED
 
     @staticmethod
     def for_laws(folder: Path, laws, period_s: float) -> LiveTuning | None:
@@ -74,6 +80,7 @@ class LiveTuning:
         self.seq[3] = seq  # last: the answer is whole once the number is there
 
     def close(self) -> None:
+        self.seq[8] = ENDED
         _unmap(self._map, self.seq, self.values)
 
 
@@ -112,10 +119,10 @@ def in_effect(folder: Path) -> dict | None:
         return None
     if len(raw) != SIZE:
         return None
-    q, d = struct.unpack("<8q", raw), struct.unpack("<8d", raw)
+    q, d = struct.unpack("<9q", raw), struct.unpack("<9d", raw)
     answered = q[5] in (APPLIED, REFUSED)  # a request has been taken (its number alone wraps to 0)
     return {"k_per_j": d[6], "gamma_per_j": d[7], "last_request": q[3], "last_cycle": q[4] if answered else None,
-            "limits": LIMITS}
+            "cycling": q[8] == CYCLING, "limits": LIMITS}
 
 
 class TuningUnavailable(Exception):
