@@ -142,7 +142,7 @@ def test_the_box_says_whether_the_loop_is_cycling_and_a_tuner_is_told_when_not(t
         name, path = "r", tmp_path
 
     console = Console.__new__(Console)
-    console.current, console.is_running = (lambda: Run()), (lambda run: True)
+    console.current, console.is_running = Run, (lambda run: True)
     with pytest.raises(HttpError, match="is not cycling"):
         console.tune({"k_per_j": 400.0})
     link = CyclingLink(Drive(scenario), default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
