@@ -176,3 +176,19 @@ def test_soft_travel_limit_faults_the_drive():
     sc = dataclasses.replace(default_scenario(), travel_m=((-0.005, 0.25), (-0.25, 0.25)))
     s = run_direct(ControllerConfig(), sc)
     assert s["stop_reason"] == "drive fault: TRAVEL_LIMIT"
+
+
+def test_held_cycles_apply_no_command_and_the_drive_holds_the_one_before():
+    """``held``: a command that came after its cycle's end, as the drive's truth records it (on_time 0): the
+    controller computed and logged it, the drive applied none and held the previous output."""
+    from hilservo.loop.signal_log import INDEX
+    from hilservo.rig.runs import run_direct_signals
+
+    plain = run_direct_signals(ControllerConfig())[1]
+    s, held = run_direct_signals(ControllerConfig(), held=range(1000, 1003))
+    assert s["completed"]
+    cols = [INDEX["x_count"], INDEX["y_count"], INDEX["u_x_v"], INDEX["u_y_v"]]
+    assert np.array_equal(plain[:1001, cols], held[:1001, cols])  # the counts of 1000 were latched before
+    # the table, without its commands in 1000-1002, went elsewhere: the counts from 1001 on differ
+    assert not np.array_equal(plain[1001:1010, cols[:2]], held[1001:1010, cols[:2]])
+    assert np.all(held[:, INDEX["enc_ok"]] == 1.0)  # no measurement was lost: only the commands

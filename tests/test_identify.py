@@ -8,18 +8,17 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from firmware_sim.scenario import builtin_scenario_path, load_scenario, parse_scenario
 from hilservo.ident.estimate import IdentificationError
 from hilservo.ident.program import Program
 from hilservo.ident.session import identify_bus, identify_direct, verify_bus, verify_direct
-from hilservo.loop.signal_log import INDEX
 from hilservo.rig.processes import start_drive
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.profiles import Profile
 from hilservo.shared.schema import load_toml
+from hilservo.verify import records
 
 ROOT = Path(__file__).resolve().parents[1]
 UNSEEN = ("unseen_heavy", "unseen_light", "unseen_sticky", "unseen_soft", "unseen_stiff")
@@ -177,24 +176,28 @@ def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path)
     name = "unseen_heavy"
     prof = Profile.parse(profile)
     scenario = load_scenario(builtin_scenario_path(name))
-    drive = start_drive(local_bus, str(builtin_scenario_path(name)), pacing, None, None, prof.drive_args())
+    truth = tmp_path / "truth.csv"
+    drive = start_drive(local_bus, str(builtin_scenario_path(name)), pacing, truth, None, prof.drive_args())
+    stopped = None
     try:
         try:
             r = identify_bus(local_bus, Program(), pacing, tmp_path, prof)
         except IdentificationError as refusal:
             if pacing is not Pacing.PACED:
                 raise
-            data = np.load(tmp_path / "run" / "signals.npy")
-            lost = np.flatnonzero(data[:, INDEX["enc_ok"]] != 1.0).tolist()
-            with pytest.raises(IdentificationError) as twin:  # the twin, on the same gaps, cannot either
-                identify_direct(scenario, Program(), tmp_path / "twin", prof, gaps=lost)
-            print(f"refused, as its twin: {refusal} / {twin.value}")
+            stopped = drive.stop()  # its truth.csv whole
+            lost, held = records.run_misses(tmp_path / "run", truth, prof)
+            # the twin, its counts lost and its commands held where the run's were, cannot either
+            with pytest.raises(IdentificationError) as twin:
+                identify_direct(scenario, Program(), tmp_path / "twin", prof, gaps=lost, held=held)
+            print(f"refused, as its twin ({len(lost)} cycles without counts, {len(held)} commands late): "
+                  f"{refusal} / {twin.value}")
             return
         if profile == "dbc" and pacing is Pacing.LOCKSTEP:  # --verify over the bus, against the same drive
             rows = verify_bus(r, local_bus, pacing, tmp_path / "verify", prof, laws=("arc",))
             assert max(rows["arc"]["ratio"]) <= 1.2 and all(rows["arc"]["stable"]), rows
     finally:
-        code, _, err = drive.stop()
+        code, _, err = stopped or drive.stop()
         assert "Traceback" not in err, err
     # lockstep: every value within the bound and its own interval; paced, within the bound (the round trip's
     # spread run to run moves the values by about their intervals)

@@ -78,3 +78,21 @@ def test_a_command_applied_late_or_not_at_all_without_a_miss_fails(lockstep_run,
 
     judged = tampered(lockstep_run, tmp_path, truth=edit)
     assert any("counts off its logged counts" in p or "outside the rules" in p for p in judged.problems)
+
+
+def test_the_misses_a_twin_needs_are_read_from_both_records(lockstep_run, tmp_path):
+    """``run_misses``: a cycle the controller logged without counts is ``lost``; one the drive says it held
+    (a command that came after its cycle's end) is ``held``; a clean run has neither."""
+    assert records.run_misses(lockstep_run, lockstep_run / "truth.csv") == ([], [])
+    out = tmp_path / "edited"
+    shutil.copytree(lockstep_run, out)
+    data = np.load(out / "signals.npy")
+    data[700, INDEX["enc_ok"]] = 0.0
+    np.save(out / "signals.npy", data)
+    lines = (out / "truth.csv").read_text().splitlines(keepends=True)
+    for row in (701, 1501):  # cycle 700 sent no command (no counts), cycle 1500's came late
+        cells = lines[row].split(",")
+        cells[11] = "0"
+        lines[row] = ",".join(cells)
+    (out / "truth.csv").write_text("".join(lines))
+    assert records.run_misses(out, out / "truth.csv") == ([700], [1500])

@@ -15,13 +15,15 @@ class DirectLink(Link):
     """The drive model called in-process at lockstep times k*T (no bus, no wall clock)."""
 
     def __init__(self, drive, protocol: Protocol, period_s: float, command_delay_s: float, quantise=None,
-                 servo_loops=None, lost: Collection[int] = ()):
+                 servo_loops=None, lost: Collection[int] = (), held: Collection[int] = ()):
         """``quantise(ux, uy) -> (ux, uy)``: another profile's command resolution (CiA 402: 1 per mille of
         rated torque) instead of the DBC's 16-bit DAC. ``servo_loops``: the drive's own position loops
         (CiA 402 CSP, ``firmware_sim.servo_loop``): the commands are then target positions (counts from the
         start) for the next SYNC, and what comes back is the torque the drive reported at this one, as the
         device's TPDO1 does. ``lost``: the cycles whose counts never reach the controller (the drive
-        latched them; the controller sends nothing and the drive holds), as a bus run records its misses."""
+        latched them; the controller sends nothing and the drive holds), as a bus run records its misses.
+        ``held``: the cycles whose command reaches the drive after its cycle's end (the drive holds the one
+        before), as the drive's truth.csv records them (``on_time`` 0)."""
         self.drive, self.p = drive, protocol
         self.quantise = quantise
         self.servo = servo_loops
@@ -32,6 +34,7 @@ class DirectLink(Link):
         self.buf = bytearray(protocol.dac.length)
         self.k = 0
         self.lost = frozenset(lost)
+        self.held = frozenset(held)
         self.counters = {}
         self.before_sync: Callable[[int], None] | None = None  # called with the cycle before its SYNC (a replay)
 
@@ -77,7 +80,8 @@ class DirectLink(Link):
             qx, qy = self.quantise(ux, uy)
         else:
             _, qx, qy = self.p.dac.decode(self.p.dac.encode_into(self.buf, counter, ux, uy))
-        self.drive.on_dac(counter, qx, qy, self.t + self.delay, self.delay)
+        if self.k - 1 not in self.held:
+            self.drive.on_dac(counter, qx, qy, self.t + self.delay, self.delay)
         return qx, qy
 
     def send_state_command(self, command: int) -> None:

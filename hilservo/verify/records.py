@@ -190,6 +190,23 @@ class Judged:
         return not self.problems
 
 
+def misses(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.ndarray) -> tuple[list[int], list[int]]:
+    """The controller's cycles without their counts (``lost``), and those whose command the drive did not
+    apply in time (``held``: truth's ``on_time`` 0 where the controller had sent one): what a deterministic
+    twin needs to meet what the run met (``DirectLink(lost=, held=)``)."""
+    lost = np.flatnonzero(signals[:, INDEX["enc_ok"]] != 1.0).tolist()
+    late = cycles[(truth["on_time"][rows] != 1) & (cycles >= 0)] if len(rows) else np.array([], int)
+    return lost, sorted({int(c) for c in late} - set(lost))
+
+
+def run_misses(run: Path, truth_csv: Path, profile: Profile = DBC) -> tuple[list[int], list[int]]:
+    """``misses`` of the run in ``run`` (its signals.npy) and the drive's ``truth_csv``."""
+    signals = np.load(run / "signals.npy")
+    truth = read_truth(truth_csv, session=1)
+    rows = np.flatnonzero(truth["state"] == "ENABLED") if truth else np.array([], int)
+    return misses(signals, truth, rows, controller_cycles(signals, truth, rows, profile.counter_modulo))
+
+
 def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario, traj: Trajectory,
           pacing: Pacing, profile: Profile = DBC, disowned: tuple[int, ...] = ()) -> Judged:
     """``run``: the controller's folder (signals.npy, summary.json); ``truth_csv``: the drive's record of the
@@ -213,12 +230,10 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
     n = min(len(twin), len(signals))
     differs = np.flatnonzero(np.any(twin[:n][:, U] != signals[:n][:, U], axis=1)
                              & (signals[:n, INDEX["enc_ok"]] == 1.0))
-    held = rows[truth["on_time"][rows] != 1] if len(rows) else rows
-    held_cycles = [int(c) for c in cycles[np.isin(rows, held)] if c >= 0]
-    lost = np.flatnonzero(signals[:, INDEX["enc_ok"]] != 1.0)
-    events = [*held_cycles, *lost.tolist()]
+    lost, held = misses(signals, truth, rows, cycles)
+    events = lost + held
     figures["twin"] = {"first_deviation": int(differs[0]) if len(differs) else None,
-                       "first_event": min(events) if events else None, "held": len(held_cycles),
+                       "first_event": min(events) if events else None, "held": len(held),
                        "without_counts": len(lost)}
     problems = []
     c = figures["controller"]
