@@ -8,10 +8,11 @@ node's TPDO1 before the next, so no SYNC ever goes out without its targets, howe
 threads, and every figure below is exact. The library's own SYNC and RPDO threads on a wall clock are a
 timing question this test does not ask.
 
-The masters here use nothing of hilservo's. One thing of the UDP bus is handled as a master on it must:
-udp_multicast hands a process its own frames back (a SocketCAN socket does not, CAN_RAW_RECV_OWN_MSGS
-being off), and the library would take its own RPDO for one received; so each master drops its subscription
-to its own RPDO.
+The masters here use nothing of hilservo's but the bus they connect to by name, ``hilservo_udp``
+(hilservo.bus.udp): python-can's udp_multicast on the wire, the device's bus, that does not hand a process its
+own frames back, as a SocketCAN socket does not (CAN_RAW_RECV_OWN_MSGS being off). On udp_multicast the
+library takes its own RPDO for one received and never reaches OPERATION ENABLED; here the masters are as the
+library's documentation has them, nothing dropped.
 """
 
 import contextlib
@@ -47,7 +48,7 @@ def _device(local_bus, *args):
     """firmware-sim and a canopen network on its bus; the device must not have left a traceback."""
     proc = _firmware_sim(local_bus, *args)
     network = canopen.Network()
-    network.connect(interface="udp_multicast", channel=local_bus.channel, port=local_bus.options["port"])
+    network.connect(interface="hilservo_udp", channel=local_bus.channel, port=local_bus.options["port"])
     try:
         yield network, proc
     finally:
@@ -89,7 +90,6 @@ def _master(network, node_id, eds, target, tpdo=("Statusword", "Position actual 
     node.tpdo.save()
     node.rpdo.save()
     node.setup_402_state_machine(read_pdos=False)
-    network.unsubscribe(node.rpdo[1].cob_id)  # our own RPDO, echoed by the UDP bus (module docstring)
     return node
 
 
@@ -267,3 +267,100 @@ def test_basenode402_on_axis_1_of_the_dual_node_maps_what_it_likes_and_moves_it(
         stepper.steps(300)
         assert _position(node, "Position actual value (axis 1)") - x0 >= 2000, _codes(node)
         assert _codes(node) == []
+
+
+DOCUMENTED = {  # mode: the RPDO's target, its value at the enable (None: where the axis stands)
+    CST: ("Target torque", 0), CSP: ("Target position", None), CSV: ("Target velocity", 0)}
+
+
+@pytest.mark.slow
+@pytest.mark.host  # the library's own SYNC and RPDO threads, on the wall clock
+@pytest.mark.parametrize("mode", [CST, CSP, CSV], ids=["cst", "csp", "csv"])
+def test_basenode402_as_documented_with_its_own_sync_and_rpdo_threads_at_1_ms(two_nodes, mode):
+    """The library's way, nothing stepped by the test: ``network.sync.start(0.001)``, each RPDO1 sent every
+    1 ms by ``rpdo[1].start(0.001)``, the 402 walk and ``op_mode`` by its setters. On hilservo_udp no master
+    hears its own RPDO, so both nodes reach OPERATION ENABLED, and x moves while y stays: 300 per mille of
+    torque (CST), a target 500 counts on (CSP), 20000 counts/s (CSV). The device's watchdog is its default
+    (50 SYNCs without a target)."""
+    network, proc = two_nodes
+    target, start = DOCUMENTED[mode]
+    x, y = (_master(network, n, AXIS_EDS, target) for n in (1, 2))
+    network.sync.start(0.001)
+    try:
+        for node in (x, y):
+            node.nmt.state = "OPERATIONAL"
+            fence(node)
+            _until(lambda node=node: node.tpdo[1].timestamp, "the first TPDO1")
+            node.rpdo[1][target].raw = _position(node) if start is None else start
+            node.rpdo[1].start(0.001)  # before enabling: 50 SYNCs without a target fault the axis
+        for node in (x, y):
+            node.op_mode = mode
+            node.state = "OPERATION ENABLED"
+            assert node.state == "OPERATION ENABLED" and node.op_mode == mode
+        x0, y0 = _position(x), _position(y)
+        if mode == CST:
+            x.rpdo[1][target].raw = 300
+            _until(lambda: _position(x) - x0 >= 2000, "x to move 2000 counts")
+        elif mode == CSP:
+            for k in range(10, 501, 10):  # 10 counts each 10 ms: 1 mm/s
+                x.rpdo[1][target].raw = x0 + k
+                time.sleep(0.01)
+            _until(lambda: abs(_position(x) - (x0 + 500)) <= 3, "x at its target")
+        else:
+            x.rpdo[1][target].raw = 20_000
+            _until(lambda: _position(x) - x0 >= 4000, "x to move 4000 counts")
+        x.rpdo[1][target].raw = _position(x) if mode == CSP else 0
+        assert abs(_position(y) - y0) < 40, (_position(y) - y0)
+        assert _codes(x, y) == []
+    finally:
+        for node in (x, y):
+            node.rpdo[1].stop()
+        network.sync.stop()
+    assert proc.poll() is None
+
+
+@pytest.mark.slow
+@pytest.mark.host  # the library's own SYNC and RPDO threads, on the wall clock
+def test_basenode402_on_the_eds_default_pdos_as_documented_reaches_operation_enabled(two_nodes):
+    """The shortest documented master: ``setup_402_state_machine()`` reads the node's PDOs (the EDS's
+    defaults: RPDO1 the torque, RPDO2 the controlword; TPDO1 the position, TPDO2 the statusword), the library's
+    SYNC and RPDO1 every 1 ms, the 402 walk by its setter. On udp_multicast this very master times out in the
+    walk on both nodes (it hears its own RPDOs back; docs/measurements.md); here both enable and x moves."""
+    network, proc = two_nodes
+    nodes = []
+    for nid in (1, 2):
+        node = canopen.BaseNode402(nid, AXIS_EDS)
+        network.add_node(node)
+        node.sdo.RESPONSE_TIMEOUT = REPLY_TIMEOUT_S
+        node.TIMEOUT_SWITCH_STATE_SINGLE = node.TIMEOUT_SWITCH_STATE_FINAL = REPLY_TIMEOUT_S
+        node.TIMEOUT_SWITCH_OP_MODE = node.TIMEOUT_CHECK_TPDO = REPLY_TIMEOUT_S
+        node.nmt.state = "PRE-OPERATIONAL"
+        node.setup_402_state_machine()
+        nodes.append(node)
+    x, y = nodes
+    network.sync.start(0.001)
+    try:
+        for node in nodes:
+            node.nmt.state = "OPERATIONAL"
+            node.rpdo[1]["Target torque"].raw = 0
+            node.rpdo[1].start(0.001)
+        for node in nodes:
+            node.op_mode = CST
+            node.state = "OPERATION ENABLED"
+            assert node.state == "OPERATION ENABLED"
+        x0, y0 = _position(x), _position(y)
+        x.rpdo[1]["Target torque"].raw = 300
+        _until(lambda: _position(x) - x0 >= 2000, "x to move 2000 counts")
+        assert abs(_position(y) - y0) < 40 and _codes(x, y) == [], (_position(y) - y0, _codes(x, y))
+    finally:
+        for node in nodes:
+            node.rpdo[1].stop()
+        network.sync.stop()
+    assert proc.poll() is None
+
+
+def _until(condition, what, timeout_s=30.0):
+    end = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.01)
