@@ -22,10 +22,10 @@ def worker_ports() -> range:
 
 @pytest.fixture
 def local_bus() -> BusSpec:
-    """A udp_multicast bus on the interface-local group with a port of its own, so tests never cross (nor
-    do two pytest-xdist workers' tests: each draws from its own slice)."""
+    """The rig's default bus where there is no vcan0, hilservo_udp, on the interface-local group with a port
+    of its own, so tests never cross (nor do two pytest-xdist workers' tests: each draws from its own slice)."""
     ports = worker_ports()
-    return BusSpec("udp_multicast", LOCAL_GROUP, {"port": random.randint(ports.start, ports.stop - 1)}, "test")
+    return BusSpec("hilservo_udp", LOCAL_GROUP, {"port": random.randint(ports.start, ports.stop - 1)}, "test")
 
 
 @pytest.fixture(autouse=True)

@@ -75,7 +75,7 @@ def _frame_fault_spec(local_bus):
     from hilservo.shared.transport import LOCAL_GROUP, BusSpec
 
     port = local_bus.options["port"]
-    return lambda: BusSpec("udp_multicast", LOCAL_GROUP, {"port": port + random.randint(1, 50)}, "test")
+    return lambda: BusSpec("hilservo_udp", LOCAL_GROUP, {"port": port + random.randint(1, 50)}, "test")
 
 
 @pytest.mark.slow

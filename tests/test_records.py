@@ -20,7 +20,7 @@ def lockstep_run(tmp_path_factory):
     from conftest import worker_ports  # a port of this pytest-xdist worker's own
 
     ports = worker_ports()
-    spec = BusSpec("udp_multicast", LOCAL_GROUP, {"port": random.randint(ports.start, ports.stop - 1)}, "test")
+    spec = BusSpec("hilservo_udp", LOCAL_GROUP, {"port": random.randint(ports.start, ports.stop - 1)}, "test")
     out = tmp_path_factory.mktemp("lockstep")
     s = demo(spec, ControllerConfig(), out, Pacing.LOCKSTEP)
     assert s["completed"]

@@ -24,7 +24,7 @@ def test_default_is_vcan0_when_up_else_the_interface_local_group():
     if interface_is_up("vcan0"):
         assert (spec.interface, spec.channel) == ("socketcan", "vcan0")
     else:
-        assert (spec.interface, spec.channel) == ("udp_multicast", LOCAL_GROUP)
+        assert (spec.interface, spec.channel) == ("hilservo_udp", LOCAL_GROUP)
         assert spec.channel.startswith("ff01:")
 
 
@@ -39,13 +39,15 @@ def test_python_can_environment_configuration_is_honoured(monkeypatch):
 @pytest.mark.parametrize("group", ["239.1.2.3", "ff15::4853:5256", "ff0e::1", "ff02::1",
                                    "ff05::1234", "224.0.0.1", "not-an-address", "::1"])
 def test_groups_that_could_leave_the_machine_are_refused(group):
-    with pytest.raises(BusError) as err:
-        resolve("udp_multicast", group)
-    assert "\n" not in str(err.value)
+    for interface in ("hilservo_udp", "udp_multicast"):
+        with pytest.raises(BusError) as err:
+            resolve(interface, group)
+        assert "\n" not in str(err.value) and interface in str(err.value)
 
 
 @pytest.mark.parametrize("group", ["ff01::1", "ff01::4853:5256", "ff11::42"])
 def test_interface_local_groups_are_accepted(group):
+    check_stays_local(BusSpec("hilservo_udp", group))
     check_stays_local(BusSpec("udp_multicast", group))
 
 

@@ -6,7 +6,7 @@ socket still holds (a recorder that fell behind catches up before it exits). Its
 ``hilservo-recorder: stopped {"frames": N, "kernel_drops": M}``, says how many frames the kernel dropped
 because the recorder fell further behind than its receive buffer holds (None where the kernel does not say:
 SocketCAN); a log with drops is not the whole bus, and the run says so. The log's channel name is the
-SocketCAN interface, or ``udp0`` for the udp_multicast bus (candump format has no room for an IPv6 group).
+SocketCAN interface, or ``udp0`` for the UDP group (candump format has no room for an IPv6 group).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from hilservo.shared.transport import open_bus
 
 
 def log_channel_name(interface: str, channel: str) -> str:
-    return channel if interface == "socketcan" else "udp0"
+    return channel if interface == "socketcan" else "udp0"  # the UDP group (either interface) or another
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,12 +2,13 @@
 
 Choice, in order: ``--interface/--channel`` on the command line; python-can's own configuration
 (``can.ini`` / ``~/.canrc`` / ``CAN_INTERFACE`` and ``CAN_CHANNEL``); otherwise ``socketcan`` on ``vcan0``
-when that interface exists and is up; otherwise python-can's ``udp_multicast`` on the interface-local
-IPv6 group ``ff01::4853:5256`` ("HSRV"), which the kernel never lets leave this machine.
+when that interface exists and is up; otherwise ``hilservo_udp`` (``hilservo.bus.udp``: python-can's
+``udp_multicast`` on the wire, without the echo of a process's own frames, as SocketCAN) on the
+interface-local IPv6 group ``ff01::4853:5256`` ("HSRV"), which the kernel never lets leave this machine.
+python-can's ``udp_multicast`` itself works on the same group and port, and hears the same frames.
 
-A udp_multicast channel outside the interface-local scope (ff01::/16, ff11::/16, ...: scope nibble 1) is
-refused: python-can's default groups (site-local ff15:..., administrative 239.x) would put the bus on the
-network.
+A UDP channel outside the interface-local scope (ff01::/16, ff11::/16, ...: scope nibble 1) is refused:
+python-can's default groups (site-local ff15:..., administrative 239.x) would put the bus on the network.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import can
 
 LOCAL_GROUP = "ff01::4853:5256"
 LOCAL_PORT = 43131
+UDP_INTERFACES = ("hilservo_udp", "udp_multicast")  # one wire format: both hear each other on a group and port
 VCAN = "vcan0"
 IFF_UP = 0x1
 
@@ -67,15 +69,15 @@ def interface_is_up(name: str) -> bool:
 
 
 def check_stays_local(spec: BusSpec) -> None:
-    if spec.interface != "udp_multicast":
+    if spec.interface not in UDP_INTERFACES:
         return
     try:
         addr = ipaddress.ip_address(spec.channel)
     except ValueError:
-        raise BusError(f"udp_multicast channel {spec.channel!r} is not an IP address; "
+        raise BusError(f"{spec.interface} channel {spec.channel!r} is not an IP address; "
                        f"use an interface-local IPv6 group such as {LOCAL_GROUP}") from None
     if addr.version != 6 or not addr.is_multicast or (addr.packed[1] & 0x0F) != 1:
-        raise BusError(f"udp_multicast channel {spec.channel} would leave this machine; "
+        raise BusError(f"{spec.interface} channel {spec.channel} would leave this machine; "
                        f"only interface-local IPv6 groups (ff01::/16) are allowed, e.g. {LOCAL_GROUP}")
 
 
@@ -104,8 +106,8 @@ def resolve(interface: str | None = None, channel: str | None = None, port: int 
         elif interface_is_up(VCAN):
             interface, channel, source = "socketcan", channel or VCAN, f"auto: {VCAN} is up"
         else:
-            interface, source = "udp_multicast", f"auto: no {VCAN} on this machine"
-    if interface == "udp_multicast":
+            interface, source = "hilservo_udp", f"auto: no {VCAN} on this machine"
+    if interface in UDP_INTERFACES:
         channel = channel or LOCAL_GROUP
         options["port"] = port or LOCAL_PORT
     elif interface == "socketcan":
@@ -123,7 +125,7 @@ def open_bus(spec: BusSpec, **extra) -> can.BusABC:
     """Open the bus, or raise ``BusError`` with one line saying why not."""
     check_stays_local(spec)
     kwargs = dict(spec.options)
-    if spec.interface == "udp_multicast":
+    if spec.interface in UDP_INTERFACES:
         kwargs.setdefault("fd", False)
     kwargs.update(extra)
     try:
