@@ -10,7 +10,8 @@ What the node checks and how it answers (CiA 301 / CiA 402):
 - a SYNC whose length does not follow 0x1019 (0: no counter, else one byte) is not served: EMCY 0x8240,
   counted;
 - a PDO mapping entry of an object that does not exist, is not mappable or has another size is refused
-  at the SDO write (abort 0x06040041, 0x06040043), and so is a mapping over 8 bytes (0x06040042);
+  at the SDO write (abort 0x06040041, 0x06040043), and so is a mapping over 8 bytes (0x06040042) and an
+  entry written while the mapping is on, its sub-index 0 not 0 (0x06010000);
   PDO parameters only in pre-operational (0x08000022);
 - a mode other than CSP (8), CSV (9) and CST (10) is refused (0x06090030);
 - a consumed heartbeat (0x1016) that stops while an axis is enabled faults the node's axes (EMCY 0x8130);
@@ -41,6 +42,7 @@ ABORT_RANGE = 0x06090030  # value range of parameter exceeded
 ABORT_NOT_MAPPABLE = 0x06040041  # object cannot be mapped to the PDO
 ABORT_TOO_LONG = 0x06040042  # the objects to be mapped would exceed the PDO length
 ABORT_INCOMPATIBLE = 0x06040043  # general parameter incompatibility
+ABORT_UNSUPPORTED = 0x06010000  # unsupported access to an object: a mapping entry while the mapping is on
 PDO_DISABLED = 1 << 31  # COB-ID bit 31: the PDO does not exist
 RPDO_COMM, RPDO_MAP, TPDO_COMM, TPDO_MAP = 0x1400, 0x1600, 0x1800, 0x1A00
 TARGET_OF_MODE = {o.MODE_CSP: o.TARGET_POSITION, o.MODE_CSV: o.TARGET_VELOCITY, o.MODE_CST: o.TARGET_TORQUE}
@@ -102,6 +104,8 @@ class Cia402Device:
                                      ServoLoop(ServoGains(), d.resolution[axis], d.period))
                          for k, axis in enumerate(axes)]
         self.error_code = 0
+        self.active_errors: set[int] = set()  # error events in 0x1001 until cleared (each with its reset EMCY)
+        self.error_history: list[int] = []  # 0x1003: every EMCY's code, newest first
         self.nmt = o.BOOTUP
         self.rx: dict[int, tuple[int, codec.PdoCodec, list]] = {}  # COB-ID -> (length, codec, setters)
         self.tx: list[TxPdo] = []
@@ -160,8 +164,9 @@ class Cia402Device:
                 self._read_mapping()
             except (codec.MappingError, SdoAbortedError, KeyError) as exc:  # a mapping it cannot run: stay
                 self.counters["bad_mappings"] += 1
-                self.emergency(o.MAPPING_ERROR, str(exc).encode()[:5])
+                self.raise_error(o.MAPPING_ERROR, str(exc).encode()[:5])
                 return
+            self.clear_error(o.MAPPING_ERROR)
             self.nmt = o.OPERATIONAL
         elif cs == o.NMT_STOP:
             self.leave_operational()
@@ -308,14 +313,20 @@ class Cia402Device:
             total = sum(self._check_entry(index, self._raw(index, i)) for i in range(1, value + 1))
             if total > 64:
                 raise SdoAbortedError(ABORT_TOO_LONG)
-        elif value:
-            self._check_entry(index, value)
+        else:  # CiA 301's procedure: sub-index 0 to 0 (mapping off), then the entries, then the count
+            if self._raw(index, 0):
+                raise SdoAbortedError(ABORT_UNSUPPORTED)
+            if value:
+                self._check_entry(index, value)
 
     # -- SDO -----------------------------------------------------------------------------------------
     def _read(self, index: int, subindex: int, od):
         """Live values for SDO reads."""
         if index == 0x1001:
-            return o.ERROR_REGISTER_GENERIC | o.ERROR_REGISTER_COMMUNICATION if self.error_code else 0
+            return self.error_register()
+        if index == 0x1003:
+            history = self.error_history
+            return len(history) if subindex == 0 else history[subindex - 1] if subindex <= len(history) else 0
         ch = self._channel(index)
         if ch is None or index - ch.offset == o.SERVO_GAINS:
             return None
@@ -325,6 +336,10 @@ class Cia402Device:
     def _write(self, index: int, subindex: int, od, data: bytes) -> None:
         if 0x1400 <= index <= 0x1BFF or index == 0x1019:
             self._check_pdo_write(index, subindex, data)
+        elif index == 0x1003:  # CiA 301: only 0 may be written to sub-index 0, and it clears the history
+            if data[0]:
+                raise SdoAbortedError(ABORT_RANGE)
+            self.error_history.clear()
         elif index == 0x1006:
             (us,) = struct.unpack("<I", data)
             if us and not self.host.set_period(us * 1e-6):
@@ -427,9 +442,11 @@ class Cia402Device:
             self.counters["sync_length_errors"] += 1
             if not self.sync_refused:
                 self.sync_refused = True
-                self.emergency(o.SYNC_LENGTH_ERROR, bytes([len(data), self.sync_length]))
+                self.raise_error(o.SYNC_LENGTH_ERROR, bytes([len(data), self.sync_length]))
             return False
-        self.sync_refused = False
+        if self.sync_refused:
+            self.sync_refused = False
+            self.clear_error(o.SYNC_LENGTH_ERROR)
         return True
 
     def on_sync(self, commands: list) -> None:
@@ -525,6 +542,8 @@ class Cia402Device:
     def on_heartbeat(self, node: int, wall: float) -> None:
         if node in self.consumers:
             self.heard[node] = wall
+            if all(n in self.heard for n in self.consumers):  # every producer heard again
+                self.clear_error(o.HEARTBEAT_ERROR)
 
     def housekeeping(self, wall: float) -> float:
         """Heartbeat out, consumed heartbeats checked, event TPDOs; the wall time something is due next."""
@@ -541,7 +560,7 @@ class Cia402Device:
                 if any(ch.powered for ch in self.channels):
                     self.fault(o.HEARTBEAT_ERROR, bytes([node]))
                 else:
-                    self.emergency(o.HEARTBEAT_ERROR, bytes([node]))
+                    self.raise_error(o.HEARTBEAT_ERROR, bytes([node]))
             else:
                 due = min(due, limit)
         return min(due, self.tpdo_events(wall))
@@ -550,8 +569,30 @@ class Cia402Device:
         self.hb_msg.data[0] = self.nmt
         self.host.send(self.hb_msg)
 
+    def error_register(self) -> int:
+        """0x1001 from the errors active now: the fault's code, and each error event not yet cleared."""
+        reg = 0
+        for code in (self.error_code, *self.active_errors):
+            if code:
+                reg |= o.ERROR_REGISTER_GENERIC | (o.ERROR_REGISTER_COMMUNICATION if code & 0xF000 == 0x8000 else 0)
+        return reg
+
+    def raise_error(self, code: int, extra: bytes = b"") -> None:
+        """An error that is not a fault (the axes run on): active, in 0x1001, until ``clear_error``."""
+        self.active_errors.add(code)
+        self.emergency(code, extra)
+
+    def clear_error(self, code: int) -> None:
+        """The error is gone: the error-reset EMCY (code 0) with the register that is left, as CiA 301 has it."""
+        if code in self.active_errors:
+            self.active_errors.discard(code)
+            self.emergency(0x0000)
+
     def emergency(self, code: int, extra: bytes = b"") -> None:
-        reg = o.ERROR_REGISTER_GENERIC | (o.ERROR_REGISTER_COMMUNICATION if code & 0xF000 == 0x8000 else 0)
-        self.emcy_msg.data[:] = struct.pack("<HB5s", code, reg if code else 0, extra[:5].ljust(5, b"\0"))
+        """An EMCY: its error register is 0x1001's at that moment, so the two always agree."""
+        self.emcy_msg.data[:] = struct.pack("<HB5s", code, self.error_register(), extra[:5].ljust(5, b"\0"))
+        if code:
+            self.error_history.insert(0, code)
+            del self.error_history[o.ERROR_HISTORY:]
         self.host.send(self.emcy_msg)
 

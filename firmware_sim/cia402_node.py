@@ -1,7 +1,7 @@
 """The emulated drive as CANopen CiA 402 devices (``firmware-sim --profile cia402 [--node-id N | --nodes 1,2]``).
 
 One dual-axis node (the default; axis 2's objects at +0x800) or one single-axis node per listed ID (x on the
-first, y on the second), each a ``firmware_sim.cia402_device.Cia402Device`` with its own NMT state, SDO
+first, y on the second; one ID alone: x alone, y unpowered), each a ``firmware_sim.cia402_device.Cia402Device`` with its own NMT state, SDO
 server, PDOs, EMCY, heartbeat and 402 state machines. This host runs what they share: the ``DriveNode``
 clocks, watchdogs and hold-then-coast rule of the DBC profile, and one table.
 
@@ -42,8 +42,9 @@ class Cia402Node(DriveNode):
         self.own_ids = set()
         self.sync_id = o.SYNC_ID
         if nodes:
-            if len(nodes) != 2 or len(set(nodes)) != 2:
-                raise ValueError(f"--nodes {','.join(map(str, nodes))}: two distinct node IDs, x first, then y")
+            if not 1 <= len(nodes) <= 2 or len(set(nodes)) != len(nodes) or not all(1 <= n <= 127 for n in nodes):
+                raise ValueError(f"--nodes {','.join(map(str, nodes))}: one or two distinct node IDs in 1-127, one "
+                                 "a table axis (x first, then y); an axis without a node stays unpowered")
             self.devices = [Cia402Device(self, n, [axis]) for axis, n in enumerate(nodes)]
         else:
             self.devices = [Cia402Device(self, node_id, [0, 1])]

@@ -216,9 +216,21 @@ def test_a_sync_of_the_wrong_length_gives_emcy_8240_not_silence(two_nodes):
     fence(node)  # the SYNC is handled, and anything it brought is heard
     assert [(e.code, e.data[:2]) for e in node.emcy.log] == [(0x8240, bytes([1, 0]))]  # got 1 byte, expected 0
     assert not received
+    # 0x1001 agrees with the EMCY (generic and communication errors) until the error-reset EMCY says it cleared
+    assert node.emcy.log[0].register == 0x11 and node.sdo[0x1001].raw == 0x11
     network.sync.transmit()  # the right one
     fence(node)
     assert len(received) == 1
+    assert [(e.code, e.register) for e in node.emcy.log] == [(0x8240, 0x11), (0x0000, 0x00)]
+    assert node.sdo[0x1001].raw == 0 and node.emcy.active == []
+    # 0x1003, the pre-defined error field: the EMCY's code kept (the reset is not an error); only 0 clears it
+    history = node.sdo[0x1003]
+    assert history[0].raw == 1 and history[1].raw == 0x8240
+    with pytest.raises(SdoAbortedError) as exc:
+        history[0].raw = 2
+    assert exc.value.code == 0x06090030
+    history[0].raw = 0
+    assert history[0].raw == 0
 
 
 @pytest.mark.slow
@@ -228,6 +240,10 @@ def test_a_mapping_the_node_cannot_serve_is_refused_by_its_sdo_abort_code(two_no
     node.sdo.RESPONSE_TIMEOUT = REPLY_TIMEOUT_S
     node.nmt.state = "PRE-OPERATIONAL"
     mapping = node.sdo[0x1A00]
+    with pytest.raises(SdoAbortedError) as exc:  # CiA 301: an entry only once sub-index 0 is 0 (mapping off)
+        mapping[1].raw = 0x60640020
+    assert exc.value.code == 0x06010000 and mapping[0].raw == 1 and mapping[1].raw == 0x60640020
+    mapping[0].raw = 0
     refused = {}
     for name, value in (("not mappable (device type)", 0x10000020), ("no such object (axis 2)", 0x68640020),
                         ("wrong size", 0x60640010)):
@@ -236,7 +252,6 @@ def test_a_mapping_the_node_cannot_serve_is_refused_by_its_sdo_abort_code(two_no
         refused[name] = exc.value.code
     assert refused == {"not mappable (device type)": 0x06040041, "no such object (axis 2)": 0x06040041,
                        "wrong size": 0x06040043}
-    mapping[0].raw = 0
     for sub, index in ((1, 0x6064), (2, 0x607A), (3, 0x60F4)):
         mapping[sub].raw = (index << 16) | 32
     with pytest.raises(SdoAbortedError) as exc:  # 96 bits do not fit a frame
@@ -267,6 +282,24 @@ def test_basenode402_on_axis_1_of_the_dual_node_maps_what_it_likes_and_moves_it(
         stepper.steps(300)
         assert _position(node, "Position actual value (axis 1)") - x0 >= 2000, _codes(node)
         assert _codes(node) == []
+
+
+@pytest.mark.slow
+def test_one_node_alone_for_a_single_axis_master(local_bus):
+    """``--nodes 5``: one single-axis node, x, for a master of one axis; y has no node and stays unpowered.
+    Any other ID list than one or two distinct IDs in 1-127 is one line and exit 2."""
+    with _device(local_bus, "--nodes", "5") as (network, proc):
+        node = _master(network, 5, AXIS_EDS, "Target torque")
+        stepper = _enable(network, (node,), CST, "Target torque")
+        x0 = _position(node)
+        node.rpdo[1]["Target torque"].raw = 300
+        stepper.steps(300)
+        assert _position(node) - x0 >= 2000 and _codes(node) == [], _codes(node)
+    for bad in ("1,1", "0", "1,2,3", "128"):
+        res = subprocess.run([sys.executable, "-m", "firmware_sim", "--profile", "cia402", "--nodes", bad,
+                              "--interface", local_bus.interface, "--channel", local_bus.channel, "--port",
+                              str(local_bus.options["port"])], capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, (bad, res.stderr)
 
 
 DOCUMENTED = {  # mode: the RPDO's target, its value at the enable (None: where the axis stands)

@@ -78,7 +78,8 @@ def test_a_layout_that_does_not_fit_the_period_and_csp_over_the_dbc_profile_are_
     for extra, expect in ((["--profile", "cia402", "--nodes", "1,2"],
                            "the shortest period that fits is 0.54 ms (--period-ms)"),
                           (["--controller", "csp"], "carries amplifier volts only"),
-                          (["--profile", "cia402", "--controller", "csp"], "use one node per axis")):
+                          (["--profile", "cia402", "--controller", "csp"], "use one node per axis"),
+                          (["--profile", "cia402", "--nodes", "5"], "--nodes takes two IDs")):
         res = subprocess.run([sys.executable, "-m", "hilservo", "demo", *local_bus.cli_args(), *extra],
                              capture_output=True, text=True, timeout=60)
         assert res.returncode == 2 and expect in res.stderr and len(res.stderr.splitlines()) == 1, res.stderr

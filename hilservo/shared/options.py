@@ -19,10 +19,10 @@ class UsageError(Exception):
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("bus (default: socketcan vcan0 if up, else udp_multicast on ff01::4853:5256)")
-    g.add_argument("--interface", "-i", help="python-can interface (socketcan, udp_multicast, virtual, ...)")
+    g = parser.add_argument_group("bus (default: socketcan vcan0 if up, else hilservo_udp on ff01::4853:5256)")
+    g.add_argument("--interface", "-i", help="python-can interface (socketcan, hilservo_udp, udp_multicast, ...)")
     g.add_argument("--channel", "-c", help="python-can channel (vcan0, can0, an ff01:: group, ...)")
-    g.add_argument("--port", type=int, help="UDP port for udp_multicast (default 43131)")
+    g.add_argument("--port", type=int, help="UDP port for hilservo_udp and udp_multicast (default 43131)")
     g.add_argument("--shared-bus", action="store_true",
                    help="a bus shared on purpose: a frame with one of this node's own IDs that it did not send is "
                         "counted and logged, not the end of the run (default: it ends the run, the drive faults)")
@@ -59,7 +59,8 @@ def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--node-id", type=int, default=1, help="cia402: the drive's CANopen node ID (default 1)")
     g.add_argument("--nodes", metavar="X,Y",
                    help="cia402: one single-axis node per axis, x on the first ID, y on the second "
-                        "(dbc/hilservo_cia402_axis.eds), instead of the dual-axis node --node-id")
+                        "(dbc/hilservo_cia402_axis.eds), instead of the dual-axis node --node-id; firmware-sim "
+                        "also takes one ID alone (x; y unpowered)")
     g.add_argument("--torque-scale-v", type=float, default=10.0,
                    help="cia402: amplifier volts at 1000 per mille of rated torque (default 10)")
     g.add_argument("--bitrate", type=int, default=1_000_000,
@@ -79,7 +80,8 @@ def profile_of(args: argparse.Namespace) -> Profile:
 
 
 def nodes_of(args: argparse.Namespace) -> tuple[int, ...]:
-    """``--nodes X,Y``: two distinct node IDs (for a profile with per-axis nodes), or () without it."""
+    """``--nodes X,Y`` (or one ID, x alone: firmware-sim's single-axis node): distinct node IDs (for a profile
+    with per-axis nodes), or () without it."""
     nodes = _nodes(args.nodes) if getattr(args, "nodes", None) else ()
     if nodes and not PROFILES[args.profile].per_axis_nodes:
         raise UsageError(f"--nodes: the {args.profile} profile has no per-axis nodes")
@@ -90,9 +92,9 @@ def _nodes(text: str) -> tuple[int, ...]:
     try:
         nodes = tuple(int(n) for n in text.split(","))
     except ValueError:
-        raise UsageError(f"--nodes {text}: two node IDs, x then y, as 1,2") from None
-    if len(nodes) != 2 or len(set(nodes)) != 2 or not all(1 <= n <= 127 for n in nodes):
-        raise UsageError(f"--nodes {text}: two distinct node IDs in [1, 127], x then y, as 1,2")
+        raise UsageError(f"--nodes {text}: node IDs, x then y, as 1,2") from None
+    if not 1 <= len(nodes) <= 2 or len(set(nodes)) != len(nodes) or not all(1 <= n <= 127 for n in nodes):
+        raise UsageError(f"--nodes {text}: one or two distinct node IDs in [1, 127], x then y, as 1,2")
     return nodes
 
 

@@ -164,6 +164,9 @@ class Cia402Profile(Profile):
                                       nodes=self.nodes, period_s=period_s, commands=commands)
 
     def check_commands(self, commands: Commands) -> None:
+        if len(self.nodes) == 1:
+            raise ValueError("hilservo's master drives both axes of the X-Y table: --nodes takes two IDs, x then y "
+                             "(one ID alone is firmware-sim's, for a master of one axis)")
         if commands is Commands.POSITION and not self.nodes:
             raise ValueError("csp over the dual-axis node: its TPDO1 has no room for the torques it would "
                              "report; use one node per axis (--nodes X,Y)")

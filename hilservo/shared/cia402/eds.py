@@ -92,6 +92,9 @@ def objects(axes: int = 2) -> dict[int, Var | Record]:
     od: dict[int, Var | Record] = {
         0x1000: Var("Device type", UINT32, "ro", f"0x{o.DEVICE_TYPE:08X}"),
         0x1001: Var("Error register", UINT8, "ro", 0),
+        0x1003: Record("Pre-defined error field", (Var("Number of errors", UINT8, "rw", 0),
+                                                   *(Var(f"Standard error field {k}", UINT32, "ro", 0)
+                                                     for k in range(1, o.ERROR_HISTORY + 1))), object_type=0x8),
         0x1005: Var("COB-ID SYNC message", UINT32, "rw", f"0x{o.SYNC_ID:08X}"),
         0x1006: Var("Communication cycle period", UINT32, "rw", o.CYCLE_PERIOD_US),
         0x1014: Var("COB-ID EMCY", UINT32, "ro", "$NODEID+0x80"),

@@ -14,6 +14,7 @@ SYNC_OVERFLOW = 240  # 0x1019 as hilservo's master writes it: the SYNC carries a
 SYNC_OVERFLOW_DEFAULT = 0  # 0x1019's CiA 301 default: a SYNC without counter (0 bytes)
 HEARTBEAT_MS = 100  # 0x1017
 HEARTBEAT_CONSUMERS = 4  # 0x1016 sub 1..4: (node ID << 16) | time in ms
+ERROR_HISTORY = 8  # 0x1003 sub 1..8: the latest EMCY codes, newest first (CiA 301 pre-defined error field)
 MODE_CSP, MODE_CSV, MODE_CST = 8, 9, 10  # 0x6060: cyclic synchronous position, velocity, torque
 MODES_SUPPORTED = (MODE_CSP, MODE_CSV, MODE_CST)
 MODE_BITS = {MODE_CSP: 1 << 7, MODE_CSV: 1 << 8, MODE_CST: 1 << 9}  # 0x6502 (CiA 402)
