@@ -121,8 +121,8 @@ def test_the_documented_example_is_the_shipped_file():
                          ids=str)
 def test_the_documented_example_runs_on_the_bus(local_bus, tmp_path, mode):
     """Lockstep: bit-identical signals to the in-process run. Paced (the real-time path): it completes,
-    stable, and both processes' records replay to what they logged (how close it tracks its twin is the
-    host's timing: ``timing_verdict``)."""
+    stable, both processes' records replay to what they logged, and it tracks as its twin tracks when that
+    meets the run's recorded misses (lost counts, late commands)."""
     cfg = ControllerConfig(name=EXAMPLE_SPEC)
     run_direct(cfg, out=tmp_path / "direct")
     s = demo(local_bus, cfg, tmp_path / mode.value, mode)
@@ -134,3 +134,6 @@ def test_the_documented_example_runs_on_the_bus(local_bus, tmp_path, mode):
     else:  # the plug-in's every command its answer to the counts it got, and only its commands applied
         judged = records.judge_demo(tmp_path / mode.value, cfg, mode)
         assert judged, (judged.problems, judged.figures)
+        met = judged.figures["twin_with_the_runs_misses"]  # it tracks as its twin does, given the run's misses
+        for axis in "xy":
+            assert s["axes"][axis]["l2_e_um"] < 1.5 * met[axis]["l2_e_um"], (axis, met, judged.figures["twin"])

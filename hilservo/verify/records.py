@@ -14,7 +14,9 @@ judged by replaying each side from its own record and composing the two:
   within ``COUNT_SLACK`` paced (its round trips are on record to 0.1 us); in strict real time the figure is
   kept but not judged (the drive's wall-clock plant time is on record only through the SYNC's arrival);
 - ``twin``: the first cycle whose command differs from the deterministic twin's (``hilservo direct``) and
-  the first recorded event that can explain it (a cycle without its counts or without its command).
+  the first recorded event that can explain it (a cycle without its counts or without its command);
+  ``twin_with_the_runs_misses``: how that twin tracks when it meets the run's misses (``misses``), the
+  tracking the recorded misses explain.
 
 ``problems`` lists what broke; an empty list is a run every deviation of which from its twin falls on a
 recorded miss. Voltage commands (the DBC profile, CiA 402 CST) only: a CSP run's targets go through the
@@ -232,6 +234,10 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
                              & (signals[:n, INDEX["enc_ok"]] == 1.0))
     lost, held = misses(signals, truth, rows, cycles)
     events = lost + held
+    met = run_direct_signals(cfg, scenario, traj, profile=profile, ctrl_c=False, stop_at=stop_at, lost=lost,
+                             held=held)[0]
+    figures["twin_with_the_runs_misses"] = {a: {k: met["axes"][a][k] for k in ("e_max_um", "l2_e_um")}
+                                            for a in ("x", "y")}
     figures["twin"] = {"first_deviation": int(differs[0]) if len(differs) else None,
                        "first_event": min(events) if events else None, "held": len(held),
                        "without_counts": len(lost)}
