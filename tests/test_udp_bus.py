@@ -31,8 +31,8 @@ def frame(fid, data=b"\x01", **kw):
 
 
 def drain(bus, port):
-    """What ``bus`` received before a fence frame sent now from another bus object: multicast on the loopback
-    is in every member's queue once ``sendto`` returns, so what has not come before the fence never will."""
+    """What ``bus`` received up to a fence frame sent now from another bus object, and in the 0.1 s after it
+    (two senders' frames may interleave differently at two receivers, by microseconds)."""
     token = os.urandom(8)
     fence = HilservoUdpBus(LOCAL_GROUP, port)
     try:
@@ -44,6 +44,9 @@ def drain(bus, port):
         if msg.arbitration_id != FENCE_ID:  # an earlier drain's fence, heard by every bus
             out.append(msg)
     assert msg is not None, "the fence frame never came"
+    while (msg := bus.recv(0.1)) is not None:
+        if msg.arbitration_id != FENCE_ID:
+            out.append(msg)
     return out
 
 

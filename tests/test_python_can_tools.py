@@ -1,0 +1,105 @@
+"""python-can's own command-line tools against a running rig, on ``hilservo_udp`` by name, as their
+documentation has them: ``python -m can.logger`` hears every frame of a lockstep demo, each ID's in the
+order the rig's recorder wrote them, and ``python -m can.player``, replaying only the controller's frames of that log
+onto a fresh lockstep firmware-sim, drives it through the very same run: its truth.csv row for row."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+import pytest
+
+from hilservo.analysis.summary import read_truth
+from hilservo.rig.experiment import ControllerConfig
+from hilservo.rig.processes import start_drive
+from hilservo.rig.runs import demo
+from hilservo.shared.pacing import Pacing
+from hilservo.shared.protocol import default_protocol
+from hilservo.shared.transport import BusSpec
+
+DETERMINISTIC = ("cycle", "session", "t_s", "x_pos_m", "y_pos_m", "x_count", "y_count", "x_u_v", "y_u_v", "state",
+                 "on_time", "sync_counter")  # truth's columns that are not the wall clock's (round trip, arrival)
+
+
+def _tool(name: str, spec: BusSpec, *args: str) -> list[str]:
+    """``python -m can.NAME`` on the rig's bus, then ``args`` (the player's file last: what follows it goes to
+    the reader)."""
+    return [sys.executable, "-m", f"can.{name}", "-i", "hilservo_udp", "-c", spec.channel,
+            f"--bus-kwargs=port={spec.options['port']}", *args]
+
+
+def _frames(path) -> dict[int, list[bytes]]:
+    """Each ID's frames in order. Each sender's frames reach every receiver in order; frames of two senders
+    on two CPUs may interleave differently at two receivers (a SYNC and its ENCODER, say)."""
+    out: dict[int, list[bytes]] = {}
+    for m in can.LogReader(str(path)):
+        out.setdefault(m.arbitration_id, []).append(bytes(m.data))
+    return out
+
+
+def _queued(pid: int) -> int:
+    """Bytes waiting in the UDP sockets of process ``pid`` (/proc/net/udp6's rx_queue of each)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        link = os.readlink(f"/proc/{pid}/fd/{fd}")
+        if link.startswith("socket:["):
+            inodes.add(link[8:-1])
+    total = 0
+    with open("/proc/net/udp6") as fh:
+        next(fh)
+        for line in fh:
+            fields = line.split()
+            if fields[9] in inodes:
+                total += int(fields[4].split(":")[1], 16)
+    return total
+
+
+def _stop_once_read(proc: subprocess.Popen) -> None:
+    """SIGINT (the logger's own stop) once its socket holds nothing more to read: it has heard the lot."""
+    end = time.monotonic() + 120
+    while _queued(proc.pid) and time.monotonic() < end:
+        time.sleep(0.05)
+    time.sleep(0.2)  # the last frame read, through the writer
+    proc.send_signal(signal.SIGINT)
+
+
+@pytest.mark.slow
+def test_can_logger_hears_every_frame_and_can_player_replays_the_run_onto_a_fresh_drive(local_bus, tmp_path):
+    logger = subprocess.Popen(_tool("logger", local_bus, "-f", str(tmp_path / "logger.log")),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = logger.stdout.readline()  # "Connected to HilservoUdpBus: ..." once it listens
+        assert "Connected to HilservoUdpBus" in line, line + logger.stderr.read()
+        s = demo(local_bus, ControllerConfig(), tmp_path / "run", Pacing.LOCKSTEP)
+    finally:
+        _stop_once_read(logger)
+        _, err = logger.communicate(timeout=60)
+    assert s["completed"] and s["bus_log"]["whole"], s["bus_log"]
+    heard, recorded = _frames(tmp_path / "logger.log"), _frames(tmp_path / "run" / "bus.log")
+    count = {fid: len(frames) for fid, frames in heard.items()}
+    assert sum(count.values()) == s["bus_log"]["frames"] and heard == recorded, count
+
+    p = default_protocol()
+    controller_ids = {p.sync.frame_id, p.dac.frame_id, p.control_command.frame_id}
+    with can.CanutilsLogWriter(str(tmp_path / "controller.log"), channel="udp0") as out:
+        for msg in can.LogReader(str(tmp_path / "logger.log")):
+            if msg.arbitration_id in controller_ids:
+                msg.channel = None
+                out.on_message_received(msg)
+    replay = BusSpec("hilservo_udp", local_bus.channel, {"port": local_bus.options["port"] + 1}, "test")
+    drive = start_drive(replay, None, Pacing.LOCKSTEP, tmp_path / "replayed.csv")
+    try:
+        player = subprocess.run(_tool("player", replay, str(tmp_path / "controller.log")), capture_output=True,
+                                text=True, timeout=300)
+        assert player.returncode == 0, player.stderr
+    finally:
+        code, _, derr = drive.stop()
+    assert code == 0 and "Traceback" not in derr, derr
+    a, b = read_truth(tmp_path / "run" / "truth.csv"), read_truth(tmp_path / "replayed.csv")
+    assert len(a["cycle"]) == len(b["cycle"]) and np.sum(a["state"] == "ENABLED") == 3744
+    for col in DETERMINISTIC:
+        assert np.array_equal(a[col], b[col]), col
