@@ -43,8 +43,10 @@ def test_on_a_shared_bus_spoofed_commands_are_contested_never_applied_and_the_ru
     takes neither (the previous output holds) and counts the cycle as contested."""
     r = fuzz.round_(local_bus, tmp_path, "spoof-dac", seed=5, shared_bus=True, seconds=1.0)
     _alive(r)
-    assert r["completed"] and r["controller_foreign"] > 500, r
-    assert r["drive_contested"] >= 1 and r["drive_state"] == "DISABLED", r
+    # every contested cycle met a spoof the controller heard as foreign (how many the spoofer threw, on a
+    # busy host, is its own business: 97 of 2000 in one CI run)
+    assert r["completed"] and r["controller_foreign"] >= r["drive_contested"] >= 1, r
+    assert r["drive_state"] == "DISABLED", r
     assert r["applied_outside_the_rules"] == 0, r["commands"]
     # a spoof that guessed the counter of a cycle the controller left without a command met nothing of the
     # controller's: on a shared bus it acts (the controller's own log shows that cycle empty)
