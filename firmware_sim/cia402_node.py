@@ -1,9 +1,9 @@
 """The emulated drive as CANopen CiA 402 devices (``firmware-sim --profile cia402 [--node-id N | --nodes 1,2]``).
 
 One dual-axis node (the default; axis 2's objects at +0x800) or one single-axis node per listed ID (x on the
-first, y on the second; one ID alone: x alone, y unpowered), each a ``firmware_sim.cia402_device.Cia402Device`` with its own NMT state, SDO
-server, PDOs, EMCY, heartbeat and 402 state machines. This host runs what they share: the ``DriveNode``
-clocks, watchdogs and hold-then-coast rule of the DBC profile, and one table.
+first, y on the second; one ID alone: x alone, y unpowered), each a ``firmware_sim.cia402_device.Cia402Device``
+with its own NMT state, SDO server, PDOs, EMCY, heartbeat and 402 state machines. This host runs what they
+share: the ``DriveNode`` clocks, watchdogs and hold-then-coast rule of the DBC profile, and one table.
 
 Each axis has its own power stage: it drives while its state machine is in Operation enabled, with the
 command of its mode (CST: the target torque; CSP and CSV: the drive's own loops, ``firmware_sim.servo_loop``).
