@@ -5,6 +5,7 @@ on the same group and port included, and python-can finds it by name as any inte
 import json
 import os
 import random
+import shlex
 import subprocess
 import sys
 
@@ -142,5 +143,30 @@ def test_python_cans_configuration_names_it_so_a_bus_with_no_arguments_joins(por
         assert res.stdout.strip() == "HilservoUdpBus None"  # its own frame did not come back
         heard = [(m.arbitration_id, bytes(m.data)) for m in drain(listener, port)]
         assert heard == [(0x321, b"\x01"), (0x322, b"\x02")]
+    finally:
+        listener.shutdown()
+
+
+def test_hilservo_bus_prints_the_lines_that_make_a_bare_can_bus_join(port, tmp_path):
+    """``hilservo bus``: its export line, or its section in ~/.canrc, and ``can.Bus()`` with no arguments is
+    on the rig's bus."""
+    res = subprocess.run([sys.executable, "-m", "hilservo", "bus", "--port", str(port)], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    export = next(line for line in lines if line.startswith("export "))
+    section = lines[lines.index("[default]"):]
+    (tmp_path / ".canrc").write_text("\n".join(section) + "\n")
+    code = ("import can\nbus = can.Bus()\n"
+            "bus.send(can.Message(arbitration_id=0x123, data=b'\\x01', is_extended_id=False))\nbus.shutdown()\n")
+    listener = can.Bus(interface="hilservo_udp", channel=LOCAL_GROUP, port=port)
+    try:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+        for how, extra in (("shell", ["bash", "-c", f"{export} && {shlex.quote(sys.executable)} -c \"$0\"", code]),
+                           ("~/.canrc", [sys.executable, "-c", code])):
+            run_env = {**env, "HOME": str(tmp_path / "nowhere")} if how == "shell" else {**env, "HOME": str(tmp_path)}
+            done = subprocess.run(extra, env=run_env, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+            assert done.returncode == 0, (how, done.stderr)
+            assert [m.arbitration_id for m in drain(listener, port)] == [0x123], how
     finally:
         listener.shutdown()

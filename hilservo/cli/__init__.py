@@ -7,7 +7,7 @@ from __future__ import annotations
 import importlib
 
 MODULES = ("demo", "run", "direct", "experiment", "table", "claims", "latency", "busload", "bench", "sweep", "tune",
-           "robustness", "drive_state", "identify", "export",
+           "robustness", "drive_state", "identify", "export", "bus",
            "console")
 
 
