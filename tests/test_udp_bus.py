@@ -170,3 +170,19 @@ def test_hilservo_bus_prints_the_lines_that_make_a_bare_can_bus_join(port, tmp_p
             assert [m.arbitration_id for m in drain(listener, port)] == [0x123], how
     finally:
         listener.shutdown()
+
+
+def test_recv_without_waiting_takes_a_frame_queued_behind_the_buses_own(port):
+    """``recv(0)`` (a drain loop's) finds another's frame that came after one of the bus's own, which the
+    kernel still delivers to its socket: nothing queued is left behind for a later call."""
+    own = can.Bus(interface="hilservo_udp", channel=LOCAL_GROUP, port=port)
+    other = can.Bus(interface="hilservo_udp", channel=LOCAL_GROUP, port=port)
+    try:
+        own.send(frame(0x100))
+        other.send(frame(0x200))
+        drain(other, port)  # both frames are in own's socket by now
+        msg = own.recv(0.0)
+        assert msg is not None and msg.arbitration_id == 0x200
+    finally:
+        own.shutdown()
+        other.shutdown()

@@ -72,26 +72,22 @@ class HilservoUdpBus(UdpMulticastBus):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         end = None if timeout is None else time.monotonic() + timeout
         remaining = timeout
-        while True:
+        while True:  # past the deadline, one more look without waiting: a frame queued behind our own is taken
             result = self._multicast.recv(remaining)
-            if result:
-                data, sender, stamp = result
-                own = sender[1] == self._own_port
-                if not own or self.receive_own_messages:
-                    try:
-                        msg = unpack_message(data, replace={"timestamp": stamp}, check=True)
-                    except Exception as exc:  # not a frame: the one-line error python-can gives
-                        raise can.CanOperationError(f"could not unpack received message: {exc}") from exc
-                    if msg.is_fd and self._can_protocol is not can.CanProtocol.CAN_FD:
-                        pass  # an FD frame on a classic bus is not received, as udp_multicast does
-                    else:
-                        msg.is_rx = not own
-                        return msg, False
-            if end is None:
-                continue
-            remaining = end - time.monotonic()
-            if remaining <= 0:
+            if not result:
                 return None, False
+            data, sender, stamp = result
+            own = sender[1] == self._own_port
+            if not own or self.receive_own_messages:
+                try:
+                    msg = unpack_message(data, replace={"timestamp": stamp}, check=True)
+                except Exception as exc:  # not a frame: the one-line error python-can gives
+                    raise can.CanOperationError(f"could not unpack received message: {exc}") from exc
+                if not msg.is_fd or self._can_protocol is can.CanProtocol.CAN_FD:  # FD on a classic bus: dropped
+                    msg.is_rx = not own
+                    return msg, False
+            if end is not None:
+                remaining = max(0.0, end - time.monotonic())
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if msg.is_fd and self._can_protocol is not can.CanProtocol.CAN_FD:
