@@ -33,7 +33,12 @@ from hilservo.shared.options import (
 from hilservo.shared.ownframes import ForeignPolicy
 from hilservo.shared.protocol import default_protocol
 from hilservo.shared.schema import load_toml
-from hilservo.shared.transport import BusError, open_bus
+from hilservo.shared.transport import BusError, open_bus, set_receive_buffer
+
+# A stalled drive process (the host's doing) catches up on the frames queued meanwhile instead of the kernel
+# dropping them: 40 times the kernel's default of 208 KiB, which a master that does not wait for the drive
+# (python-can's player, on a loaded CI host) overran
+RECEIVE_BUFFER_BYTES = 8 << 20
 
 
 def parser() -> argparse.ArgumentParser:
@@ -114,6 +119,7 @@ def _serve(args) -> int:
     protocol = default_protocol()
     spec = bus_spec(args)
     bus = open_bus(spec)
+    set_receive_buffer(bus, RECEIVE_BUFFER_BYTES)
     truth = TruthWriter(args.truth, protocol.state_name) if args.truth else None
     drive = Drive(sc, truth.defer if truth else None, profile.node_type().sync_modulo(protocol))
     node = profile.node(bus, protocol, drive, clock)

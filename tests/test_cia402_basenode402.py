@@ -9,7 +9,7 @@ threads, and every figure below is exact. The library's own SYNC and RPDO thread
 timing question this test does not ask.
 
 The masters here use nothing of hilservo's but the bus they connect to by name, ``hilservo_udp``
-(hilservo.bus.udp): python-can's udp_multicast on the wire, the device's bus, that does not hand a process its
+(hilservo.shared.udp_bus): python-can's udp_multicast on the wire, the device's bus, that does not hand a process its
 own frames back, as a SocketCAN socket does not (CAN_RAW_RECV_OWN_MSGS being off). On udp_multicast the
 library takes its own RPDO for one received and never reaches OPERATION ENABLED; here the masters are as the
 library's documentation has them, nothing dropped.

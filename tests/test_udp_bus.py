@@ -1,4 +1,4 @@
-"""``hilservo_udp`` (hilservo.bus.udp): python-can's udp_multicast on the wire, SocketCAN's semantics in the
+"""``hilservo_udp`` (hilservo.shared.udp_bus): python-can's udp_multicast on the wire, SocketCAN's semantics in the
 process: a bus object never hears its own frames unless it asks, every other one does, udp_multicast buses
 on the same group and port included, and python-can finds it by name as any interface."""
 
@@ -12,8 +12,8 @@ import sys
 import can
 import pytest
 
-from hilservo.bus.udp import HilservoUdpBus
 from hilservo.shared.transport import LOCAL_GROUP
+from hilservo.shared.udp_bus import HilservoUdpBus
 
 FENCE_ID = 0x7FF
 WAIT_S = 5.0  # for the fence frame, however slow the host

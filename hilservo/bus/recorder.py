@@ -13,16 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
-import socket
 import sys
 import time
 
 import can
 
 from hilservo.shared.options import add_bus_arguments, bus_spec, run_main
-from hilservo.shared.transport import open_bus
+from hilservo.shared.transport import kernel_drops, open_bus, set_receive_buffer
 
 
 def log_channel_name(interface: str, channel: str) -> str:
@@ -44,43 +42,6 @@ def main(argv: list[str] | None = None) -> int:
 
 RECEIVE_BUFFER_BYTES = 64 << 20
 DRAIN_S = 5.0  # at most this long to write the socket's backlog when told to stop
-
-
-def set_receive_buffer(bus, size: int = RECEIVE_BUFFER_BYTES) -> int | None:
-    """Give the bus's socket a large receive buffer, so that a recorder that falls behind for a while (a
-    slow machine, a VM) catches up instead of the kernel dropping frames. Returns the size in effect."""
-    try:
-        sock = socket.socket(fileno=os.dup(bus.fileno()))
-    except (AttributeError, NotImplementedError, OSError, ValueError):
-        return None
-    with sock:
-        for option in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, option, size)
-                break
-            except OSError:
-                continue
-        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-
-
-def kernel_drops(bus) -> int | None:
-    """Datagrams the kernel dropped on the bus's UDP socket (its receive buffer was full): the ``drops``
-    column of /proc/net/udp6 (or udp) on the socket's inode; None for a socket the kernel does not list."""
-    try:
-        inode = os.fstat(bus.fileno()).st_ino
-    except (AttributeError, NotImplementedError, OSError, ValueError):
-        return None
-    for table in ("/proc/net/udp6", "/proc/net/udp"):
-        try:
-            with open(table) as fh:
-                next(fh)
-                for line in fh:
-                    fields = line.split()
-                    if len(fields) >= 13 and fields[9] == str(inode):
-                        return int(fields[-1])
-        except (OSError, StopIteration, ValueError):
-            continue
-    return None
 
 
 def record(args) -> int:

@@ -15,12 +15,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-from hilservo.bus.recorder import kernel_drops, set_receive_buffer
 from hilservo.shared.busload import worst_case_bits
 from hilservo.shared.cia402 import objects as o
 from hilservo.shared.profiles import DBC, Cia402Profile, DbcProfile, Profile
 from hilservo.shared.protocol import default_protocol
-from hilservo.shared.transport import BusSpec, open_bus
+from hilservo.shared.transport import BusSpec, kernel_drops, open_bus, set_receive_buffer
 
 LOAD_WINDOW_S = 1.0
 RECEIVE_BUFFER_BYTES = 16 << 20  # a console that falls behind for a while (it is niced) catches up

@@ -2,7 +2,7 @@
 
 Choice, in order: ``--interface/--channel`` on the command line; python-can's own configuration
 (``can.ini`` / ``~/.canrc`` / ``CAN_INTERFACE`` and ``CAN_CHANNEL``); otherwise ``socketcan`` on ``vcan0``
-when that interface exists and is up; otherwise ``hilservo_udp`` (``hilservo.bus.udp``: python-can's
+when that interface exists and is up; otherwise ``hilservo_udp`` (``hilservo.shared.udp_bus``: python-can's
 ``udp_multicast`` on the wire, without the echo of a process's own frames, as SocketCAN) on the
 interface-local IPv6 group ``ff01::4853:5256`` ("HSRV"), which the kernel never lets leave this machine.
 python-can's ``udp_multicast`` itself works on the same group and port, and hears the same frames.
@@ -14,6 +14,7 @@ python-can's default groups (site-local ff15:..., administrative 239.x) would pu
 from __future__ import annotations
 
 import ipaddress
+import os
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -136,3 +137,39 @@ def open_bus(spec: BusSpec, **extra) -> can.BusABC:
             hint = f" (is {spec.channel} there and up? see tools/setup-vcan)"
         raise BusError(f"cannot open {spec.interface} channel {spec.channel}: {exc}{hint}") from None
 
+
+def set_receive_buffer(bus, size: int) -> int | None:
+    """Give the bus's socket a large receive buffer, so that a recorder that falls behind for a while (a
+    slow machine, a VM) catches up instead of the kernel dropping frames. Returns the size in effect."""
+    try:
+        sock = socket.socket(fileno=os.dup(bus.fileno()))
+    except (AttributeError, NotImplementedError, OSError, ValueError):
+        return None
+    with sock:
+        for option in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, option, size)
+                break
+            except OSError:
+                continue
+        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
+def kernel_drops(bus) -> int | None:
+    """Datagrams the kernel dropped on the bus's UDP socket (its receive buffer was full): the ``drops``
+    column of /proc/net/udp6 (or udp) on the socket's inode; None for a socket the kernel does not list."""
+    try:
+        inode = os.fstat(bus.fileno()).st_ino
+    except (AttributeError, NotImplementedError, OSError, ValueError):
+        return None
+    for table in ("/proc/net/udp6", "/proc/net/udp"):
+        try:
+            with open(table) as fh:
+                next(fh)
+                for line in fh:
+                    fields = line.split()
+                    if len(fields) >= 13 and fields[9] == str(inode):
+                        return int(fields[-1])
+        except (OSError, StopIteration, ValueError):
+            continue
+    return None
