@@ -86,8 +86,8 @@ def test_paced_rig_absorbs_pauses_of_the_whole_host(local_bus, tmp_path):
 def test_strict_real_time_is_strict_a_pause_of_the_host_trips_the_watchdog(local_bus, tmp_path):
     """The same pause, strict: the table moved in wall time without commands (held 3 periods, then coasting)
     and the drive's 20 ms watchdog faulted it; the controller stops on the EMCY."""
-    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, Pacing.REALTIME, [0.06],
-                                                  drive_args=["--watchdog-periods", "50"])
+    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, Pacing.REALTIME, [0.06], seconds=5.0,
+                                                  drive_args=["--watchdog-periods", "50"])  # the pause well inside
     report = faults.drive_report(rig.drive_stdout)
     assert code == 1 and not s["completed"], (code, s["stop_reason"], report.get("fault"), report.get("pauses"),
                                               s["timing"], rig.drive_stdout[-2000:])
