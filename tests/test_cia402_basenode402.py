@@ -397,3 +397,35 @@ def _until(condition, what, timeout_s=30.0):
     while not condition():
         assert time.monotonic() < end, f"timed out waiting for {what}"
         time.sleep(0.01)
+
+
+@pytest.mark.slow
+def test_the_eds_lists_what_the_node_serves_and_nothing_else(two_nodes):
+    """Every readable object of the EDS uploads by SDO from the running node; objects the EDS does not list
+    are answered 'object does not exist' (0x06020000), as a conformance tool probes them."""
+    import canopen.objectdictionary as od_types
+
+    network, proc = two_nodes
+    node = network.add_node(1, AXIS_EDS)
+    node.sdo.RESPONSE_TIMEOUT = REPLY_TIMEOUT_S
+    uploaded, failed = 0, []
+    for obj in node.object_dictionary.values():
+        subs = [obj] if isinstance(obj, od_types.ODVariable) else list(obj.values())
+        for var in subs:
+            if not var.readable:
+                continue
+            try:
+                node.sdo.upload(var.index, var.subindex)
+                uploaded += 1
+            except SdoAbortedError as exc:
+                failed.append((hex(var.index), var.subindex, hex(exc.code)))
+    assert failed == [] and uploaded > 100, failed
+    listed = set(node.object_dictionary.keys())
+    unlisted = [i for i in (0x1002, 0x1008, 0x100C, 0x1010, 0x1200, 0x1402, 0x1802, 0x2500, 0x6080, 0x60B1)
+                if i not in listed]
+    assert len(unlisted) >= 8, unlisted
+    for index in unlisted:
+        with pytest.raises(SdoAbortedError) as exc:
+            node.sdo.upload(index, 0)
+        assert exc.value.code == 0x06020000, hex(index)
+    assert proc.poll() is None
