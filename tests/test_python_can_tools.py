@@ -1,8 +1,11 @@
 """python-can's own command-line tools against a running rig, on ``hilservo_udp`` by name, as their
 documentation has them: ``python -m can.logger`` hears every frame of a lockstep demo, each ID's in the
-order the rig's recorder wrote them, and ``python -m can.player``, replaying only the controller's frames of that log
-onto a fresh lockstep firmware-sim, drives it through the very same run: its truth.csv row for row."""
+order the rig's recorder wrote them; ``python -m can.player``, replaying only the controller's frames of that
+log onto a fresh lockstep firmware-sim, drives it through the very same run: its truth.csv row for row; and
+``python -m can.bridge`` from python-can's socketcand client (to ``hilservo.bus.socketcand``, the rig's bus
+over TCP) onto another bus carries every frame of a demo there."""
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -103,3 +106,68 @@ def test_can_logger_hears_every_frame_and_can_player_replays_the_run_onto_a_fres
     assert len(a["cycle"]) == len(b["cycle"]) and np.sum(a["state"] == "ENABLED") == 3744
     for col in DETERMINISTIC:
         assert np.array_equal(a[col], b[col]), col
+
+
+@contextlib.contextmanager
+def _socketcand(spec: BusSpec):
+    """``hilservo.bus.socketcand`` on ``spec``'s bus; yields its TCP port on 127.0.0.1."""
+    proc = subprocess.Popen([sys.executable, "-m", "hilservo.bus.socketcand", "--listen-port", "0",
+                             *spec.cli_args()], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert "ready on 127.0.0.1:" in line, line + proc.stderr.read()
+        yield int(line.split("127.0.0.1:")[1].split()[0])
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+        assert "Traceback" not in err, err
+
+
+@pytest.mark.slow
+def test_can_bridge_from_socketcand_carries_every_frame_of_a_demo_onto_another_bus(local_bus, tmp_path):
+    """The rig's bus -> hilservo.bus.socketcand -> ``python -m can.bridge`` (python-can's socketcand client to
+    hilservo_udp on another port) -> ``can.logger`` there: each ID's frames as the rig's recorder wrote them.
+    tools/vcan-vm's guest bridges the same way onto its vcan0."""
+    other = BusSpec("hilservo_udp", local_bus.channel, {"port": local_bus.options["port"] + 1}, "test")
+    with _socketcand(local_bus) as tcp:
+        bridge = subprocess.Popen([sys.executable, "-m", "can.bridge", "--bus1-interface", "socketcand",
+                                   "--bus1-channel", "udp0", "--bus1-bus-kwargs", "host=127.0.0.1", f"port={tcp}",
+                                   "--bus2-interface", "hilservo_udp", "--bus2-channel", other.channel,
+                                   f"--bus2-bus-kwargs=port={other.options['port']}"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        logger = subprocess.Popen(_tool("logger", other, "-f", str(tmp_path / "bridged.log")),
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert "Connected to HilservoUdpBus" in logger.stdout.readline(), logger.stderr.read()
+            _until_bridged(local_bus, other, bridge)
+            s = demo(local_bus, ControllerConfig(), tmp_path / "run", Pacing.LOCKSTEP)
+            _until_bridged(local_bus, other, bridge)  # a probe after the run's last frame: all of them are over
+            _stop_once_read(logger)
+            logger.communicate(timeout=60)
+        finally:
+            for proc in (bridge, logger):
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGINT)
+                    proc.communicate(timeout=30)
+    assert s["completed"] and s["bus_log"]["whole"], s["bus_log"]
+    bridged = _frames(tmp_path / "bridged.log")
+    bridged.pop(0x7FF, None)  # the probes of _until_bridged
+    assert bridged == _frames(tmp_path / "run" / "bus.log"), {k: len(v) for k, v in bridged.items()}
+
+
+def _until_bridged(spec: BusSpec, other: BusSpec, bridge: subprocess.Popen) -> None:
+    """A probe frame sent on the rig's bus until it comes out on the other: the bridge is connected."""
+    rig = can.Bus(interface="hilservo_udp", channel=spec.channel, port=spec.options["port"])
+    out = can.Bus(interface="hilservo_udp", channel=other.channel, port=other.options["port"])
+    try:
+        end = time.monotonic() + 120
+        while time.monotonic() < end:
+            assert bridge.poll() is None, bridge.stderr.read()
+            rig.send(can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False))
+            msg = out.recv(0.5)
+            if msg is not None and msg.arbitration_id == 0x7FF:
+                return
+        raise AssertionError("the bridge never carried a frame")
+    finally:
+        rig.shutdown()
+        out.shutdown()

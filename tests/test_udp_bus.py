@@ -186,3 +186,18 @@ def test_recv_without_waiting_takes_a_frame_queued_behind_the_buses_own(port):
     finally:
         own.shutdown()
         other.shutdown()
+
+
+def test_a_bus_gets_a_receive_buffer_that_lets_a_tool_fall_behind(port):
+    """8 MiB unless asked otherwise (the kernel's default, 208 KiB, holds tens of milliseconds of the rig's bus)."""
+    import socket
+
+    for asked in (None, 1 << 20):
+        kwargs = {} if asked is None else {"receive_buffer_bytes": asked}
+        bus = can.Bus(interface="hilservo_udp", channel=LOCAL_GROUP, port=port, **kwargs)
+        try:
+            with socket.socket(fileno=os.dup(bus.fileno())) as sock:
+                size = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)  # the kernel doubles what it grants
+        finally:
+            bus.shutdown()
+        assert size >= (4 << 20 if asked is None else 2 << 20), (asked, size)

@@ -10,7 +10,9 @@ datagram: a ``udp_multicast`` bus and a ``hilservo_udp`` bus on one group and po
 - frames a bus object sends never come back to it; every other bus object on the machine receives them;
 - ``receive_own_messages=True`` gives them back, marked ``is_rx = False``, as SocketCAN does;
 - classic and FD frames (``fd=False``: classic only, as ``udp_multicast``), filters as python-can has them;
-- only interface-local IPv6 groups (``ff01::/16``: scope 1), which the kernel never lets leave the machine.
+- only interface-local IPv6 groups (``ff01::/16``: scope 1), which the kernel never lets leave the machine;
+- a receive buffer of 8 MiB (``receive_buffer_bytes``), so that a tool that falls behind for a while loses
+  nothing.
 
 Registered as python-can's interface ``hilservo_udp`` (the ``can.interface`` entry point), so
 ``can.Bus(interface="hilservo_udp", channel="ff01::4853:5256", port=43131)``, ``can.ini`` and
@@ -29,8 +31,13 @@ import can
 from can.interfaces.udp_multicast import UdpMulticastBus
 from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
+from hilservo.shared.transport import set_receive_buffer
+
 DEFAULT_GROUP = "ff01::4853:5256"
 DEFAULT_PORT = 43131
+# 40 times the kernel's usual default (208 KiB): a logger or viewer that falls behind the rig's 7500 frames a
+# second for a while catches up instead of losing frames (python-can's tools set no buffer of their own)
+RECEIVE_BUFFER_BYTES = 8 << 20
 
 
 def interface_local(group: str) -> bool:
@@ -47,7 +54,10 @@ class HilservoUdpBus(UdpMulticastBus):
     does not echo a bus object's own frames (module docstring)."""
 
     def __init__(self, channel: str = DEFAULT_GROUP, port: int = DEFAULT_PORT, hop_limit: int = 1,
-                 receive_own_messages: bool = False, fd: bool = True, **kwargs: Any) -> None:
+                 receive_own_messages: bool = False, fd: bool = True, receive_buffer_bytes: int = RECEIVE_BUFFER_BYTES,
+                 **kwargs: Any) -> None:
+        """``receive_buffer_bytes``: how far a reader may fall behind before the kernel drops frames (asked
+        for with SO_RCVBUFFORCE where the process may, else up to the kernel's rmem_max)."""
         if not interface_local(str(channel)):
             raise can.CanInitializationError(
                 f"hilservo_udp: channel {channel!r} is not an interface-local IPv6 multicast group (ff01::/16); "
@@ -66,6 +76,7 @@ class HilservoUdpBus(UdpMulticastBus):
             super().shutdown()
             raise can.CanInitializationError(f"hilservo_udp: cannot open the sending socket: {exc}") from exc
         self._own_port = self._sender.getsockname()[1]
+        set_receive_buffer(self, int(receive_buffer_bytes))
         self._send_timeout: float | None = None
         self.channel_info = f"hilservo_udp {channel} port {port}"
 
