@@ -228,14 +228,14 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
     figures["commands"] = applied_commands_check(signals, truth, scenario.hold_periods, traj.period_s, modulo,
                                                  disowned, cycles)
     figures["drive"] = replay_drive(signals, truth, rows, cycles, scenario, pacing)
-    twin = run_direct_signals(cfg, scenario, traj, profile=profile, ctrl_c=False, stop_at=stop_at)[1]
+    twin_summary, twin = run_direct_signals(cfg, scenario, traj, profile=profile, ctrl_c=False, stop_at=stop_at)
     n = min(len(twin), len(signals))
     differs = np.flatnonzero(np.any(twin[:n][:, U] != signals[:n][:, U], axis=1)
                              & (signals[:n, INDEX["enc_ok"]] == 1.0))
     lost, held = misses(signals, truth, rows, cycles)
     events = lost + held
-    met = run_direct_signals(cfg, scenario, traj, profile=profile, ctrl_c=False, stop_at=stop_at, lost=lost,
-                             held=held)[0]
+    met = twin_summary if not events else run_direct_signals(cfg, scenario, traj, profile=profile, ctrl_c=False,
+                                                             stop_at=stop_at, lost=lost, held=held)[0]
     figures["twin_with_the_runs_misses"] = {a: {k: met["axes"][a][k] for k in ("e_max_um", "l2_e_um")}
                                             for a in ("x", "y")}
     figures["twin"] = {"first_deviation": int(differs[0]) if len(differs) else None,
