@@ -64,14 +64,20 @@ def two_nodes(local_bus):
         yield rig
 
 
-def _master(network, node_id, eds, target, tpdo=("Statusword", "Position actual value")):
-    """A BaseNode402 with RPDO1 = controlword + ``target``, TPDO1 = ``tpdo`` on every SYNC; 0x1019 untouched."""
+def _basenode402(network, node_id, eds):
+    """The library's BaseNode402 on ``network``, pre-operational, every wait of it REPLY_TIMEOUT_S."""
     node = canopen.BaseNode402(node_id, eds)
     network.add_node(node)
     node.sdo.RESPONSE_TIMEOUT = REPLY_TIMEOUT_S
     node.TIMEOUT_SWITCH_STATE_SINGLE = node.TIMEOUT_SWITCH_STATE_FINAL = REPLY_TIMEOUT_S
     node.TIMEOUT_SWITCH_OP_MODE = node.TIMEOUT_CHECK_TPDO = REPLY_TIMEOUT_S
     node.nmt.state = "PRE-OPERATIONAL"
+    return node
+
+
+def _master(network, node_id, eds, target, tpdo=("Statusword", "Position actual value")):
+    """A BaseNode402 with RPDO1 = controlword + ``target``, TPDO1 = ``tpdo`` on every SYNC; 0x1019 untouched."""
+    node = _basenode402(network, node_id, eds)
     node.sdo[0x1006].raw = 1000  # the master's SYNC period, 1 ms
     node.tpdo.read()
     node.rpdo.read()
@@ -360,16 +366,9 @@ def test_basenode402_on_the_eds_default_pdos_as_documented_reaches_operation_ena
     SYNC and RPDO1 every 1 ms, the 402 walk by its setter. On udp_multicast this very master times out in the
     walk on both nodes (it hears its own RPDOs back; docs/measurements.md); here both enable and x moves."""
     network, proc = two_nodes
-    nodes = []
-    for nid in (1, 2):
-        node = canopen.BaseNode402(nid, AXIS_EDS)
-        network.add_node(node)
-        node.sdo.RESPONSE_TIMEOUT = REPLY_TIMEOUT_S
-        node.TIMEOUT_SWITCH_STATE_SINGLE = node.TIMEOUT_SWITCH_STATE_FINAL = REPLY_TIMEOUT_S
-        node.TIMEOUT_SWITCH_OP_MODE = node.TIMEOUT_CHECK_TPDO = REPLY_TIMEOUT_S
-        node.nmt.state = "PRE-OPERATIONAL"
-        node.setup_402_state_machine()
-        nodes.append(node)
+    nodes = [_basenode402(network, nid, AXIS_EDS) for nid in (1, 2)]
+    for node in nodes:
+        node.setup_402_state_machine()  # reads the node's PDOs
     x, y = nodes
     network.sync.start(0.001)
     try:
