@@ -114,7 +114,7 @@ def test_a_fd_frame_reaches_an_fd_bus_whole(port):
         b.shutdown()
 
 
-@pytest.mark.parametrize("channel", ["ff15:7079:7468:6f6e:6465:6d6f:6d63:6173", "239.74.163.2", "ff02::1", "vcan0"])
+@pytest.mark.parametrize("channel", ["ff05::4853:5256", "ff0e::1", "224.0.0.1", "ff02::1", "vcan0"])
 def test_a_group_that_could_leave_the_machine_is_refused_in_one_line(channel):
     with pytest.raises(can.CanInitializationError) as err:
         can.Bus(interface="hilservo_udp", channel=channel, port=43131)
