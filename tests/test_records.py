@@ -96,3 +96,39 @@ def test_the_misses_a_twin_needs_are_read_from_both_records(lockstep_run, tmp_pa
         lines[row] = ",".join(cells)
     (out / "truth.csv").write_text("".join(lines))
     assert records.run_misses(out, out / "truth.csv") == ([700], [1500])
+
+
+def test_the_drives_model_is_replayed_without_a_watchdog_its_record_does_not_show(tmp_path):
+    """A stall of the drive's own CPU: it serves 60 SYNCs late, the controller had no counts for them and sent
+    no command, and the drive's watchdog does not hold that against the controller (``served_late``), nor
+    does its record show a fault. The replay, which cannot tell a late-served SYNC from the truth file,
+    follows the record's state: the model's counts are the logged ones, not a faulted table's coasting."""
+    from firmware_sim.drive import Drive
+    from firmware_sim.scenario import default_scenario
+    from firmware_sim.truth import TruthWriter
+    from hilservo.analysis.summary import read_truth
+    from hilservo.shared.codes import CMD_ENABLE
+    from hilservo.shared.protocol import default_protocol
+
+    sc = default_scenario()
+    stall = range(1000, 1060)
+    assert len(stall) > sc.watchdog_periods
+    writer = TruthWriter(tmp_path / "truth.csv", default_protocol().state_name)
+    drive = Drive(sc, row_sink=writer.row)
+    drive.on_command(CMD_ENABLE, 0.0)
+    n = 2000
+    signals = np.full((n, len(INDEX)), np.nan)
+    for k in range(n):
+        t = k * sc.period_s
+        drive.on_sync(k % 256, t, served_late=k in stall)
+        if k not in stall:
+            u = (2.0 * np.sin(k / 300), 1.5 * np.cos(k / 200))
+            signals[k, records.U] = u
+            drive.on_dac(k % 256, u[0], u[1], t + sc.lockstep_command_delay_s, sc.lockstep_command_delay_s)
+    drive.finish(n * sc.period_s)
+    writer.close()
+    truth = read_truth(tmp_path / "truth.csv", session=1)
+    rows = np.flatnonzero(truth["state"] == "ENABLED")
+    assert len(rows) == n  # the drive itself stayed enabled through the stall
+    r = records.replay_drive(signals, truth, rows, np.arange(n), sc, Pacing.LOCKSTEP)
+    assert r["worst_count_offset"] == 0 and r["first_row_off"] is None and r["model_left_enabled_at"] is None, r

@@ -25,8 +25,10 @@ drive's own loops.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,7 +43,7 @@ from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.rig.runs import run_direct_signals
-from hilservo.shared.codes import CMD_ENABLE
+from hilservo.shared.codes import CMD_ENABLE, ENABLED
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.profiles import DBC, Profile
 from hilservo.shared.protocol import default_protocol
@@ -113,13 +115,18 @@ def replay_controller(signals: np.ndarray, cfg: ControllerConfig, traj: Trajecto
 def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.ndarray, scenario: Scenario,
                  pacing: Pacing) -> dict:
     """The drive's model given the SYNCs on its record at their plant times and the controller's commands it
-    applied, at the SYNC's time plus the delay on record: how far its counts are from the logged ones."""
-    drive = Drive(scenario)
+    applied, at the SYNC's time plus the delay on record: how far its counts are from the logged ones.
+    The drive's state is the record's: the model has no watchdog of its own, since a run of SYNCs the drive
+    served late (its own CPU stalled) is not held against the controller and the record cannot tell them
+    apart; ``model_left_enabled_at`` is the row where the model faulted all the same (a travel limit)."""
+    drive = Drive(dataclasses.replace(scenario, watchdog_periods=sys.maxsize))
     drive.on_command(CMD_ENABLE, 0.0)
     t_s, rtt, arrival = truth["t_s"], truth["rtt_us"], truth["sync_arrival_s"]
-    worst, first = 0, None
+    worst, first, left = 0, None, None
     for n, i in enumerate(rows):
         counts = drive.on_sync(int(truth["sync_counter"][i]), float(t_s[i]))
+        if left is None and drive.state != ENABLED:
+            left = n
         off = max(abs(counts[0] - int(truth["x_count"][i])), abs(counts[1] - int(truth["y_count"][i])))
         if off > worst:
             worst = off
@@ -135,7 +142,7 @@ def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.
                 delay, t_apply = rtt[i] * 1e-6, t_s[i] + rtt[i] * 1e-6
             ux, uy = signals[k, U]  # logged as the link returned them: the volts the drive was sent
             drive.on_dac(int(truth["sync_counter"][i]), float(ux), float(uy), float(t_apply), delay)
-    return {"rows": len(rows), "worst_count_offset": worst, "first_row_off": first}
+    return {"rows": len(rows), "worst_count_offset": worst, "first_row_off": first, "model_left_enabled_at": left}
 
 
 def relative_counts_check(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.ndarray) -> int:
@@ -256,6 +263,9 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
     if not pacing.table_in_wall_time and figures["drive"]["worst_count_offset"] > slack:
         problems.append(f"the drive's model on its own record is {figures['drive']['worst_count_offset']} "
                         f"counts off its logged counts (first at row {figures['drive']['first_row_off']})")
+    if figures["drive"]["model_left_enabled_at"] is not None:
+        problems.append(f"the drive's model faulted at row {figures['drive']['model_left_enabled_at']} where "
+                        f"its record stays enabled")
     figures["longest_silence_ms"] = longest_silence_ms(truth, rows)
     tw = figures["twin"]
     if tw["first_deviation"] is not None and not pacing.on_wall_clock and (
