@@ -17,7 +17,7 @@ def _alive(r):
     assert not r["controller_traceback"] and not r["drive_traceback"], r
     assert r["drive_alive_at_the_end"] and r["drive_exit_code"] == 0, r  # it served to the end, then stopped
     assert r["controller_exit_code"] in (0, 1, 3) and r["controller_error"] is None, r  # a run, with its record
-    assert r["thrown"] > 500, r
+    assert r["thrown"] > 0, r  # how many the thrower got out, beside the rig on a busy host, is its own business
 
 
 @pytest.mark.slow
@@ -39,13 +39,13 @@ def test_spoofed_dac_commands_end_the_run_and_none_is_applied(local_bus, tmp_pat
 
 @pytest.mark.slow
 def test_on_a_shared_bus_spoofed_commands_are_contested_never_applied_and_the_run_completes(local_bus, tmp_path):
-    """A spoof that guesses the SYNC's counter meets the controller's command in the same cycle: the drive
-    takes neither (the previous output holds) and counts the cycle as contested."""
-    r = fuzz.round_(local_bus, tmp_path, "spoof-dac", seed=5, shared_bus=True, seconds=1.0)
+    """A spoofer that listens sends +5 V with the counter of the SYNC it just heard, 100 times a second: it
+    meets the controller's command in the same cycle, and the drive takes neither (the previous output holds)
+    and counts the cycle as contested. Each contested cycle is one of the spoofer's frames."""
+    r = fuzz.round_(local_bus, tmp_path, "spoof-heard", seed=5, shared_bus=True, seconds=1.0, rate_hz=100.0)
     _alive(r)
-    # every contested cycle met a spoof the controller heard as foreign (how many the spoofer threw, on a
-    # busy host, is its own business: 97 of 2000 in one CI run)
-    assert r["completed"] and r["controller_foreign"] >= r["drive_contested"] >= 1, r
+    assert r["completed"] and 1 <= r["drive_contested"] <= r["thrown"], r
+    assert r["controller_foreign"] >= 1, r  # and the controller heard them as another node's
     assert r["drive_state"] == "DISABLED", r
     assert r["applied_outside_the_rules"] == 0, r["commands"]
     # a spoof that guessed the counter of a cycle the controller left without a command met nothing of the

@@ -130,7 +130,7 @@ def test_sigkill_of_the_demo_takes_its_children_and_leaves_the_drive_faulted(loc
     demo = subprocess.Popen([sys.executable, "-m", "hilservo", "demo", "--mode", "paced", "--out", str(out),
                              *local_bus.cli_args()], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        faults.wait_cycling(out / "truth.csv", rows=600)
+        faults.wait_cycling(out / "truth.csv", rows=600, proc=demo)
         kids = children_of(demo.pid)
         assert len(kids) == 2  # firmware-sim and the recorder
         demo.send_signal(signal.SIGKILL)

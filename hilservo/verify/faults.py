@@ -98,19 +98,28 @@ class _Rig:
             self.recorder.stop()
 
 
-def wait_cycling(truth: Path, rows: int = 100, timeout_s: float = 60.0) -> None:
-    """Until the drive's truth file shows ``rows`` cycles: the run is under way (a cold machine may take
-    seconds to start the controller)."""
+def wait_cycling(truth: Path, rows: int = 100, timeout_s: float = 120.0,
+                 proc: subprocess.Popen | None = None) -> None:
+    """Until the drive's truth file shows ``rows`` cycles: the run is under way. A cold machine may take
+    seconds to start the controller; ``timeout_s`` is the rig's own allowance for its drive to get ready.
+    ``proc``: the process that runs it (a demo): if it ends first, say how, rather than wait on."""
     end = time.monotonic() + timeout_s
+    seen = 0
     while time.monotonic() < end:
         try:
             with open(truth) as fh:
-                if sum(1 for _ in fh) > rows:
+                seen = sum(1 for _ in fh) - 1
+                if seen >= rows:
                     return
         except FileNotFoundError:
             pass
+        if proc is not None and proc.poll() is not None:
+            err = proc.stderr.read().strip().splitlines() if proc.stderr else []
+            out = proc.stdout.read().strip().splitlines() if proc.stdout else []
+            raise RuntimeError(f"the run ended with code {proc.returncode} after {max(seen, 0)} cycles: "
+                               f"{(err or out or ['no message'])[-1]}")
         time.sleep(0.02)
-    raise RuntimeError(f"the run did not start within {timeout_s:g} s")
+    raise RuntimeError(f"the run did not start within {timeout_s:g} s ({max(seen, 0)} cycles on record)")
 
 
 def bus_frames(path: Path) -> list[can.Message]:

@@ -6,6 +6,8 @@ controller (``tools/fuzz-bus``, the foreign-frame rows of docs/faults.md).
 - ``random``: any 11-bit ID (a third of them the rig's own), any length, any bytes;
 - ``spoof-dac``: well-formed commands of +5 V on both axes (DBC: DAC_COMMAND with guessed counters; CiA 402:
   RPDO1 target torques of 500 per mille);
+- ``spoof-heard`` (DBC): a spoofer that listens: each DAC_COMMAND of +5 V carries the counter of the SYNC it
+  heard just before, so it lands in the open cycle, as one of a second master would;
 - ``mutate``: the profile's own frames, well formed, then one thing wrong (a bit flipped, a byte cut or
   added, the ID off by one);
 - ``cia402``: what a CANopen master may send a device: SDO requests of every command specifier, among them
@@ -20,7 +22,10 @@ how the run ended, and, in the DBC profile, whether any command outside the prot
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
+import os
 import random
 import threading
 import time
@@ -34,7 +39,7 @@ from hilservo.shared.profiles import DBC, Cia402Profile, DbcProfile, Profile
 from hilservo.shared.protocol import default_protocol
 from hilservo.shared.transport import BusSpec, open_bus
 
-KINDS = ("random", "spoof-dac", "mutate", "cia402")
+KINDS = ("random", "spoof-dac", "spoof-heard", "mutate", "cia402")
 SDO_INDEXES = (0x1006, 0x1016, 0x1017, 0x1019, 0x1400, 0x1401, 0x1600, 0x1601, 0x1800, 0x1801, 0x1A00, 0x1A01,
                0x6040, 0x6060, 0x6071, 0x607A, 0x60FF, 0x6065, 0x2100, 0x1000, 0x1018, 0x9999)
 
@@ -50,9 +55,11 @@ class DbcFrames:
     def ids(self) -> list[int]:
         return [m.frame_id for m in self.p.messages.values()]
 
-    def spoof(self, rng: random.Random) -> can.Message:
+    def spoof(self, rng: random.Random, counter: int | None = None) -> can.Message:
+        """+5 V on both axes, for SYNC ``counter`` (None: a guess)."""
+        counter = rng.randrange(256) if counter is None else counter
         return can.Message(arbitration_id=self.p.dac.frame_id, is_extended_id=False,
-                           data=self.p.dac.encode(rng.randrange(256), 5.0, 5.0))
+                           data=self.p.dac.encode(counter, 5.0, 5.0))
 
     def well_formed(self, rng: random.Random) -> can.Message:
         m = rng.choice(list(self.p.messages.values()))
@@ -137,15 +144,17 @@ def _cia402(rng: random.Random, nodes: tuple[int, ...]) -> can.Message:
 
 def frames(kind: str, rng: random.Random, profile: Profile = DBC, nodes: tuple[int, ...] = (1,)):
     """An endless stream of frames of ``kind`` (module docstring); ``nodes``: those the ``cia402`` kind
-    addresses."""
+    addresses. ``spoof-heard`` answers the bus (``Sprayer``): this stream guesses its counters."""
     if kind not in KINDS:
         raise ValueError(f"unknown kind {kind!r} (choose {', '.join(KINDS)})")
     own = profile_frames(profile)
+    if kind == "spoof-heard" and not isinstance(own, DbcFrames):
+        raise ValueError("spoof-heard speaks the DBC profile (a CiA 402 RPDO has no counter to hear)")
     ids = own.ids()
     while True:
         if kind == "random":
             yield _random(rng, ids)
-        elif kind == "spoof-dac":
+        elif kind in ("spoof-dac", "spoof-heard"):
             yield own.spoof(rng)
         elif kind == "mutate":
             yield _mutate(rng, own)
@@ -154,31 +163,58 @@ def frames(kind: str, rng: random.Random, profile: Profile = DBC, nodes: tuple[i
 
 
 class Sprayer(threading.Thread):
-    """Throws ``kind`` frames on ``spec`` at ``rate_hz`` until ``stop()``; ``sent`` counts them by ID."""
+    """Throws ``kind`` frames on ``spec`` at ``rate_hz`` until ``stop()``; ``sent`` counts them by ID.
+    ``spoof-heard`` answers a fresh SYNC (received within a quarter period) with a spoof for its counter, at
+    most ``rate_hz`` times a second; it runs at the lowest real-time priority where it may, as a second
+    master on hardware of its own would keep up with the bus (at nice 0 beside a polling drive at nice -20,
+    it read a tenth of the frames and answered none in time)."""
 
     def __init__(self, spec: BusSpec, kind: str, rate_hz: float, seed: int = 1, profile: Profile = DBC,
                  nodes: tuple[int, ...] = (1,)):
         super().__init__(name=f"fuzz-{kind}", daemon=True)
-        self.spec, self.rate_hz = spec, rate_hz
-        self.stream = frames(kind, random.Random(seed), profile, nodes)
+        self.spec, self.rate_hz, self.period = spec, rate_hz, PERIOD_S
+        self.listens = kind == "spoof-heard"
+        self.rng = random.Random(seed)
+        self.own = profile_frames(profile)
+        self.stream = frames(kind, self.rng, profile, nodes)
         self.sent = 0
         self.send_errors = 0
         self.by_id: dict[int, int] = {}
         self._halt = threading.Event()
 
+    def _send(self, bus: can.BusABC, m: can.Message) -> None:
+        try:
+            bus.send(m)
+        except (can.CanError, OSError):
+            self.send_errors += 1
+            return
+        self.sent += 1
+        self.by_id[m.arbitration_id] = self.by_id.get(m.arbitration_id, 0) + 1
+
+    def _answer_syncs(self, bus: can.BusABC) -> None:
+        assert isinstance(self.own, DbcFrames)
+        sync_id, fresh, gap = self.own.p.sync.frame_id, self.period / 4, 1.0 / self.rate_hz
+        last = -math.inf
+        with contextlib.suppress(OSError):  # not root: it answers what it can
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        while not self._halt.is_set():
+            m = bus.recv(0.05)
+            if m is None or m.arbitration_id != sync_id or len(m.data) < 1:
+                continue
+            now = time.time()
+            if now - m.timestamp <= fresh and now - last >= gap:
+                self._send(bus, self.own.spoof(self.rng, m.data[0]))
+                last = now
+
     def run(self) -> None:
         bus = open_bus(self.spec)
         try:
+            if self.listens:
+                self._answer_syncs(bus)
+                return
             period, t = 1.0 / self.rate_hz, time.perf_counter()
             while not self._halt.is_set():
-                m = next(self.stream)
-                try:
-                    bus.send(m)
-                except (can.CanError, OSError):
-                    self.send_errors += 1
-                    continue
-                self.sent += 1
-                self.by_id[m.arbitration_id] = self.by_id.get(m.arbitration_id, 0) + 1
+                self._send(bus, next(self.stream))
                 t += period
                 delay = t - time.perf_counter()
                 if delay > 0:
