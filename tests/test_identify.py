@@ -149,11 +149,12 @@ def test_measurements_lost_as_a_busy_host_loses_them_leave_every_value_within_th
 
 
 def test_gaps_that_leave_a_value_undetermined_are_refused_and_nothing_is_written(tmp_path):
-    """150 singles and four bursts, seeded: y's damping is then known to +-15 %, wider than its bound allows:
-    the identification says so and writes no identified.toml for a law to be designed from."""
+    """150 singles and four bursts, seeded: x's damping is then known to +-7.5 % and y's to +-15 %, wider than
+    the 5 % bound: the identification says so and writes no identified.toml for a law to be designed from."""
     scenario = load_scenario(builtin_scenario_path("unseen_heavy"))
     gaps = gap_mask(PROGRAM_CYCLES, 150, 4, 25, GAP_SEED)
-    with pytest.raises(IdentificationError, match=r"not determined: y damping .* cycles without a measurement"):
+    refusal = r"not determined: x damping .*; y damping .* cycles without a measurement"
+    with pytest.raises(IdentificationError, match=refusal):
         identify_direct(scenario, Program(), tmp_path, gaps=gaps)
     assert (tmp_path / "identification.json").exists() and not (tmp_path / "identified.toml").exists()
 
@@ -187,9 +188,12 @@ def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path)
                 raise
             stopped = drive.stop()  # its truth.csv whole
             lost, held = records.run_misses(tmp_path / "run", truth, prof)
-            # the twin, its counts lost and its commands held where the run's were, cannot either
+            spread = json.loads((tmp_path / "identification.json").read_text())["command_delay_uncertainty_s"]
+            # the twin, its counts lost and its commands held where the run's were and its command delay known
+            # as well as the run's, cannot either
             with pytest.raises(IdentificationError) as twin:
-                identify_direct(scenario, Program(), tmp_path / "twin", prof, gaps=lost, held=held)
+                identify_direct(scenario, Program(), tmp_path / "twin", prof, gaps=lost, held=held,
+                                delay_uncertainty_s=spread)
             print(f"refused, as its twin ({len(lost)} cycles without counts, {len(held)} commands late): "
                   f"{refusal} / {twin.value}")
             return

@@ -9,9 +9,10 @@ from hilservo.ident.program import Program
 from hilservo.loop.signal_log import INDEX
 from hilservo.shared.pacing import pacing_of_label
 
-# an estimate whose 95 % interval is wider than this share of its value is not determined: no
-# identified.toml is written, and the command says which and why
-DETERMINED = {"inertia": 0.1, "damping": 0.1, "coulomb": 0.3, "stiction": 0.3, "resonance_hz": 0.1,
+# an estimate whose 95 % interval is wider than this share of its value (the issue-19 tolerances; the lag's
+# interval has an absolute floor) is not determined: no identified.toml is written, and the command says
+# which and why
+DETERMINED = {"inertia": 0.05, "damping": 0.05, "coulomb": 0.15, "stiction": 0.15, "resonance_hz": 0.05,
               "amplifier_lag_s": 0.5}
 TRANSIT_UNCERTAINTY_S = 30e-6  # the frames' transit, which the controller does not see (udp_multicast, CAN)
 

@@ -26,10 +26,11 @@ def law_config(program: Program, resolution_m: tuple[float, float] = (1e-6, 1e-6
 
 
 def identify_direct(scenario: Scenario | None, program: Program, out: Path, profile: Profile = DBC,
-                    gaps: Collection[int] = (), held: Collection[int] = ()) -> dict:
+                    gaps: Collection[int] = (), held: Collection[int] = (), delay_uncertainty_s: float = 0.0) -> dict:
     """The program against ``scenario`` in this process (``run_direct``: lockstep, no bus); ``gaps``: the
     cycles whose measurement is lost (a bus run's misses, or a seeded mask of them); ``held``: the cycles
-    whose command the drive did not apply in time (its truth's misses: it held the one before)."""
+    whose command the drive did not apply in time (its truth's misses: it held the one before);
+    ``delay_uncertainty_s``: how well the command delay is known (exactly here; a bus run's, for its twin)."""
     from hilservo.rig.runs import run_direct_signals
 
     scenario = scenario or default_scenario()
@@ -38,7 +39,8 @@ def identify_direct(scenario: Scenario | None, program: Program, out: Path, prof
     s, data = run_direct_signals(law_config(program, scenario.encoder_resolution_m), scenario, traj, out / "run",
                                  profile=profile, lost=gaps, held=held)
     return _finish(s, data, program, scenario.encoder_resolution_m, out, time.perf_counter() - t0,
-                   {"mode": "direct", "profile": profile.name}, scenario.lockstep_command_delay_s)
+                   {"mode": "direct", "profile": profile.name}, scenario.lockstep_command_delay_s,
+                   delay_uncertainty_s)
 
 
 def identify_bus(spec, program: Program, pacing, out: Path, profile: Profile = DBC,
