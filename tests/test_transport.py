@@ -51,6 +51,17 @@ def test_interface_local_groups_are_accepted(group):
     check_stays_local(BusSpec("udp_multicast", group))
 
 
+def test_an_unknown_interface_is_named_in_one_line_with_those_python_can_knows(monkeypatch):
+    with pytest.raises(BusError) as err:
+        resolve("nosuch", "x")
+    assert str(err.value).startswith("unknown interface 'nosuch' (python-can knows ") and "\n" not in str(err.value)
+    assert "hilservo_udp" in str(err.value) and "socketcan" in str(err.value)
+    monkeypatch.setenv("CAN_INTERFACE", "nosuch")  # python-can's configuration naming it: its own line
+    monkeypatch.setenv("CAN_CHANNEL", "x")
+    with pytest.raises(BusError, match=r'^python-can configuration: Unknown interface type "nosuch"$'):
+        resolve()
+
+
 def test_missing_socketcan_interface_is_a_one_line_error():
     with pytest.raises(BusError) as err:
         open_bus(BusSpec("socketcan", "nosuchcan0"))

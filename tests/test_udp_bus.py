@@ -114,6 +114,23 @@ def test_a_fd_frame_reaches_an_fd_bus_whole(port):
         b.shutdown()
 
 
+@pytest.mark.parametrize("msg, what", [
+    (frame(0x123, bytes(9)), "classic CAN frame cannot carry 9 data bytes"),
+    (frame(0x123, bytes(65), is_fd=True), "CAN FD frame cannot carry 65 data bytes"),
+    (frame(0x800), "cannot carry ID 0x800"),
+    (can.Message(arbitration_id=1 << 29, data=b"\x01"), "cannot carry ID 0x20000000")])
+def test_a_frame_socketcan_would_refuse_is_refused_in_one_line_and_nothing_is_sent(port, msg, what):
+    a, b = (can.Bus(interface="hilservo_udp", channel=LOCAL_GROUP, port=port) for _ in range(2))
+    try:
+        with pytest.raises(can.CanOperationError, match=what) as err:
+            a.send(msg)
+        assert "\n" not in str(err.value)
+        assert drain(b, port) == []
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 @pytest.mark.parametrize("channel", ["ff05::4853:5256", "ff0e::1", "224.0.0.1", "ff02::1", "vcan0"])
 def test_a_group_that_could_leave_the_machine_is_refused_in_one_line(channel):
     with pytest.raises(can.CanInitializationError) as err:

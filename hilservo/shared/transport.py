@@ -115,6 +115,9 @@ def resolve(interface: str | None = None, channel: str | None = None, port: int 
         channel = channel or VCAN
     elif interface == "virtual":
         channel = channel or "hilservo"
+    if interface not in can.interfaces.VALID_INTERFACES:
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        raise BusError(f"unknown interface {interface!r} (python-can knows {known})")
     if not channel:
         raise BusError(f"interface {interface} needs --channel")
     spec = BusSpec(interface, str(channel), options, source)

@@ -10,6 +10,7 @@ datagram: a ``udp_multicast`` bus and a ``hilservo_udp`` bus on one group and po
 - frames a bus object sends never come back to it; every other bus object on the machine receives them;
 - ``receive_own_messages=True`` gives them back, marked ``is_rx = False``, as SocketCAN does;
 - classic and FD frames (``fd=False``: classic only, as ``udp_multicast``), filters as python-can has them;
+  a frame SocketCAN would refuse (over 8 data bytes classic or 64 FD, an ID beyond 11 or 29 bits) is refused;
 - only interface-local IPv6 groups (``ff01::/16``: scope 1), which the kernel never lets leave the machine;
 - a receive buffer of 8 MiB (``receive_buffer_bytes``), so that a tool that falls behind for a while loses
   nothing.
@@ -103,6 +104,12 @@ class HilservoUdpBus(UdpMulticastBus):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if msg.is_fd and self._can_protocol is not can.CanProtocol.CAN_FD:
             raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
+        limit = 64 if msg.is_fd else 8
+        if len(msg.data) > limit or not 0 <= msg.arbitration_id < (1 << 29 if msg.is_extended_id else 1 << 11):
+            # what SocketCAN refuses (EINVAL), refused here too: no receiver could take it for a frame
+            what = f"{len(msg.data)} data bytes" if len(msg.data) > limit else f"ID 0x{msg.arbitration_id:X}"
+            raise can.CanOperationError(f"hilservo_udp: a {'CAN FD' if msg.is_fd else 'classic CAN'} frame cannot "
+                                        f"carry {what}")
         if timeout != self._send_timeout:
             self._send_timeout = timeout
             self._sender.settimeout(timeout)
