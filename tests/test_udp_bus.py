@@ -131,6 +131,20 @@ def test_a_frame_socketcan_would_refuse_is_refused_in_one_line_and_nothing_is_se
         b.shutdown()
 
 
+def test_a_port_held_by_a_program_that_does_not_share_it_is_one_line_exit_2(port):
+    import socket
+
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as holder:
+        holder.bind(("::", port))  # without SO_REUSEADDR: no bus can join it
+        with pytest.raises(can.CanInitializationError) as err:
+            can.Bus(interface="hilservo_udp", channel=LOCAL_GROUP, port=port)
+        assert f"port {port} is held by a program that does not share it" in str(err.value)
+        run = subprocess.run([sys.executable, "-m", "hilservo", "estop", "--port", str(port)],
+                             capture_output=True, text=True)
+        assert run.returncode == 2 and run.stderr.count("\n") == 1, run.stderr
+        assert f"port {port} is held by a program that does not share it" in run.stderr
+
+
 @pytest.mark.parametrize("channel", ["ff05::4853:5256", "ff0e::1", "224.0.0.1", "ff02::1", "vcan0"])
 def test_a_group_that_could_leave_the_machine_is_refused_in_one_line(channel):
     with pytest.raises(can.CanInitializationError) as err:

@@ -22,6 +22,7 @@ Registered as python-can's interface ``hilservo_udp`` (the ``can.interface`` ent
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import socket
 import struct
@@ -65,7 +66,16 @@ class HilservoUdpBus(UdpMulticastBus):
                 f"a group of wider scope would put the bus on the network. Use e.g. {DEFAULT_GROUP}")
         if not 0 < int(port) < 65536:
             raise can.CanInitializationError(f"hilservo_udp: port {port} is not in 1-65535")
-        super().__init__(channel, int(port), hop_limit, False, fd, **kwargs)
+        try:
+            super().__init__(channel, int(port), hop_limit, False, fd, **kwargs)
+        except can.CanInitializationError as exc:
+            self._is_shutdown = True  # nothing was opened: no "not properly shut down" warning later
+            cause = exc.__cause__
+            if isinstance(cause, OSError) and cause.errno == errno.EADDRINUSE:
+                raise can.CanInitializationError(
+                    f"hilservo_udp: port {port} is held by a program that does not share it (not a CAN bus on "
+                    f"this group); choose another port") from cause
+            raise can.CanInitializationError(f"hilservo_udp: {exc}" + (f" ({cause})" if cause else "")) from exc
         self.receive_own_messages = receive_own_messages
         self._destination = (str(channel), int(port))
         self._sender = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
