@@ -92,6 +92,7 @@ def summarise(lates: list[np.ndarray], period_s: float = PERIOD_S, start_at: flo
         "late_over_period": int(np.sum(all_late > period_s)),
         "late_over_10ms": int(np.sum(all_late > 0.010)),
         "late_over_period_share": round(float(np.mean(all_late > period_s)), 5),
+        "late_over_half_period_share": round(float(np.mean(all_late > period_s / 2)), 5),
         "stalls_over_2ms": sum(len(s) for s in per_cpu),
         "stalls_on_both_cpus_share": overlap_share(per_cpu[0], per_cpu[1]) if len(per_cpu) == 2 else None,
     }
@@ -158,18 +159,44 @@ def measure(seconds: float = 10.0, cpus: list[int] | None = None, period_s: floa
     return report
 
 
+def beside(probe: dict, reference: dict) -> dict:
+    """The probe's figures over cyclictest's, measured one after the other in one session: how much of the
+    lateness is Python's rather than the host's (1: none)."""
+    def ratio(a: float, b: float) -> float | None:
+        return round(a / b, 2) if b > 0 else None
+
+    return {"p99_ratio": ratio(probe["late_us"]["p99"], reference["late_us"]["p99"]),
+            "p99.9_ratio": ratio(probe["late_us"]["p99.9"], reference["late_us"]["p99.9"]),
+            "late_share_ratio": ratio(probe["late_over_half_period_share"],
+                                      reference["late_over_half_period_share"])}
+
+
+def format_reference(r: dict, ratios: dict) -> list[str]:
+    late = r["late_us"]
+    return [f"{r['tool']}: {r['periods']} wake-ups at {r['period_us']:g} us on CPUs {r['cpu_ids']}, the same "
+            f"priority, just after",
+            f"late us   p50 {late['p50']:g}  p99 {late['p99']:g}  p99.9 {late['p99.9']:g}  max {late['max']:g}; "
+            f"later than half a period {100 * r['late_over_half_period_share']:.2f} %",
+            f"probe / cyclictest: p99 {ratios['p99_ratio']}x, p99.9 {ratios['p99.9_ratio']}x, share later than "
+            f"half a period {ratios['late_share_ratio']}x"]
+
+
 def format_report(r: dict) -> str:
     late = r["late_us"]
     both = r["stalls_on_both_cpus_share"]
+    reference = (format_reference(r["cyclictest"], r["beside_cyclictest"]) if r.get("cyclictest") else
+                 [f"cyclictest: {r['cyclictest_error']}"] if r.get("cyclictest_error") else [])
     return "\n".join([
         f"hilservo latency: {r['periods']} wake-ups at {r['period_us']:g} us on {r['cpus']} CPU(s) "
         f"{r['cpu_ids']}, {r['seconds']:g} s",
         f"late us   p50 {late['p50']}  p99 {late['p99']}  p99.9 {late['p99.9']}  max {late['max']}",
         f"late by more than one period: {r['late_over_period']} ({100 * r['late_over_period_share']:.2f} %); "
-        f"by more than 10 ms: {r['late_over_10ms']}",
+        f"by more than 10 ms: {r['late_over_10ms']}; later than half a period "
+        f"{100 * r['late_over_half_period_share']:.2f} %",
         f"stalls over 2 ms: {r['stalls_over_2ms']}; on both CPUs at once: "
         + ("-" if both is None else f"{100 * both:.0f} %"),
         r["verdict"],
+        *reference,
     ])
 
 
