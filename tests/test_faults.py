@@ -211,20 +211,24 @@ def test_ctrl_c_with_the_processes_is_a_controlled_stop_with_complete_results(lo
         machine = dataclasses.replace(machine, watchdog_periods=faults.STRICT_WATCHDOG_PERIODS)
     judged = records.judge(tmp_path / "ctl", tmp_path / "truth.csv", ControllerConfig(), machine, traj, mode)
     assert judged, (judged.problems, judged.figures)
-    # at rest by the disable wherever the run's twin is: the same stop direct, the counts lost at the cycles
-    # this run lost them (a stall of the drive's CPU in the ramp leaves a blind stop: test_direct has its
-    # exact outcomes); the drive's truth agrees with what the controller measured (the judge's counts)
+    # at rest by the disable wherever the run's twin is: the same stop direct, the counts lost and the commands
+    # held at the cycles this run lost and held them (a stall of the drive's CPU in the ramp leaves a blind
+    # stop: test_direct has its exact outcomes); the drive's truth agrees with what the controller measured
+    # (the judge's counts). A slot strict real time skipped (the table moved on in wall time, no cycle of the
+    # controller's: 258 of them in one CI run) no twin meets; the records judged above explain those
     data = SignalLog.load(tmp_path / "ctl" / "signals.npy")
-    lost = np.flatnonzero(data[: s["timing"]["cycles"], INDEX["enc_ok"]] != 1.0).tolist()
-    _, twin = run_direct_signals(ControllerConfig(), traj=traj, ctrl_c=False, stop_at=s["stop_cycle"], lost=lost)
+    lost, held = records.run_misses(tmp_path / "ctl", tmp_path / "truth.csv")
+    _, twin = run_direct_signals(ControllerConfig(), traj=traj, ctrl_c=False, stop_at=s["stop_cycle"], lost=lost,
+                                 held=held)
+    meets = mode is not Pacing.REALTIME or s["timing"]["overruns"] == 0
 
     def rest_ptp(d):
         last = np.flatnonzero(d[:, INDEX["enc_ok"]] == 1.0)[-40:]  # the last 16 ms measured, before the disable
         return max(np.ptp(d[last, INDEX["x_count"]]), np.ptp(d[last, INDEX["y_count"]]))
 
     # at full feed the table covers 1.9 mm in 16 ms; at rest it creeps a few um under the servo
-    if rest_ptp(twin) < 20:
-        assert rest_ptp(data[: s["timing"]["cycles"]]) < 20, (len(lost), rest_ptp(twin))
+    if meets and rest_ptp(twin) < 20:
+        assert rest_ptp(data[: s["timing"]["cycles"]]) < 20, (len(lost), len(held), rest_ptp(twin))
 
 
 @pytest.mark.slow
