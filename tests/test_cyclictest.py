@@ -66,4 +66,4 @@ def test_hilservo_latency_prints_cyclictests_figures_beside_its_own():
     assert set(r["beside_cyclictest"]) == {"p99_ratio", "p99.9_ratio", "late_share_ratio"}
     text = subprocess.run([sys.executable, "-m", "hilservo", "latency", "--seconds", "1"], capture_output=True,
                           text=True).stdout
-    assert "cyclictest 2." in text and "probe / cyclictest: p99 " in text, text
+    assert "cyclictest 2." in text and "probe / cyclictest: p99.9 " in text, text

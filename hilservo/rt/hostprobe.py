@@ -177,8 +177,9 @@ def format_reference(r: dict, ratios: dict) -> list[str]:
             f"priority, just after",
             f"late us   p50 {late['p50']:g}  p99 {late['p99']:g}  p99.9 {late['p99.9']:g}  max {late['max']:g}; "
             f"later than half a period {100 * r['late_over_half_period_share']:.2f} %",
-            f"probe / cyclictest: p99 {ratios['p99_ratio']}x, p99.9 {ratios['p99.9_ratio']}x, share later than "
-            f"half a period {ratios['late_share_ratio']}x"]
+            f"probe / cyclictest: p99.9 {ratios['p99.9_ratio']}x, share later than half a period "
+            f"{ratios['late_share_ratio']}x (the probe spins its last stretch to each deadline as the controller "
+            f"does, cyclictest sleeps: their tails, the host's stalls, compare; their medians do not)"]
 
 
 def format_report(r: dict) -> str:
