@@ -384,11 +384,11 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
         assert summary["controller"]["params"] == {"wn": 180.0}
         record = json.loads((runs / run_name / "console.json").read_text())
         assert record["request"]["params"] == {"wn": 180.0} and record["events"][0]["event"] == "estop"
-        # a second run, a different law, to the end; then the two compared
+        # a second run, a different law, stopped from the page; then the two compared
         Select(driver.find_element(By.ID, "f-controller")).select_by_value("arc")
         field = driver.find_element(By.ID, "f-seconds")
         field.clear()
-        field.send_keys("15")
+        field.send_keys("300")  # stopped from the page once its change is in: a slow host's page lags by seconds
         _wait("start to be enabled again", lambda: driver.find_element(By.ID, "start").is_enabled(), 30)
         driver.find_element(By.ID, "start").click()
         _wait("the second run", lambda: text("run-name") != run_name, 60)
@@ -404,8 +404,11 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
         time.sleep(1.0)
         driver.execute_script("window.scrollTo(0, 0)")
         _screenshot(driver, "console-live.png")
+        driver.find_element(By.ID, "stop").click()  # a controlled stop, as Ctrl-C
         _wait("it to finish", lambda: text("run-status") == "finished", 120)
-        events = json.loads((runs / second / "summary.json").read_text())["tuning_events"]
+        summary = json.loads((runs / second / "summary.json").read_text())
+        assert "controlled stop" in summary["stop_reason"], summary["stop_reason"]
+        events = summary["tuning_events"]
         assert [(e["cycle"], e["k_per_j"], e["status"]) for e in events] == [(int(applied.group(1)), 450.0,
                                                                               "applied")]
         assert "tune" in [e["event"] for e in json.loads((runs / second / "console.json").read_text())["events"]]
