@@ -10,10 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from firmware_sim.scenario import builtin_scenario_path, load_scenario, parse_scenario
+from firmware_sim.scenario import builtin_scenario_path, default_scenario, load_scenario, parse_scenario
+from hilservo.ident.analysis import command_delay_s
 from hilservo.ident.estimate import IdentificationError
 from hilservo.ident.program import Program
 from hilservo.ident.session import identify_bus, identify_direct, verify_bus, verify_direct
+from hilservo.loop.signal_log import SignalLog
 from hilservo.rig.processes import start_drive
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.profiles import Profile
@@ -184,16 +186,20 @@ def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path)
         try:
             r = identify_bus(local_bus, Program(), pacing, tmp_path, prof)
         except IdentificationError as refusal:
-            if pacing is not Pacing.PACED:
-                raise
+            if pacing is not Pacing.PACED or "the identification run stopped" in str(refusal):
+                raise  # a paced run waits out the host's pauses: it ends, whole, and only its analysis may refuse
             stopped = drive.stop()  # its truth.csv whole
             lost, held = records.run_misses(tmp_path / "run", truth, prof)
-            spread = json.loads((tmp_path / "identification.json").read_text())["command_delay_uncertainty_s"]
+            spread = command_delay_s(json.loads((tmp_path / "run" / "summary.json").read_text()),
+                                     SignalLog.load(tmp_path / "run" / "signals.npy"),
+                                     default_scenario().lockstep_command_delay_s)[1]
             # the twin, its counts lost and its commands held where the run's were and its command delay known
-            # as well as the run's, cannot either
+            # as well as the run's, cannot either; its drive trips no watchdog the run's did not (a run of SYNCs
+            # served late is not held against the controller)
             with pytest.raises(IdentificationError) as twin:
-                identify_direct(scenario, Program(), tmp_path / "twin", prof, gaps=lost, held=held,
-                                delay_uncertainty_s=spread)
+                identify_direct(records.without_watchdog(scenario), Program(), tmp_path / "twin", prof, gaps=lost,
+                                held=held, delay_uncertainty_s=spread)
+            assert "stopped" not in str(twin.value), twin.value  # it ran whole, and its analysis refused
             print(f"refused, as its twin ({len(lost)} cycles without counts, {len(held)} commands late): "
                   f"{refusal} / {twin.value}")
             return

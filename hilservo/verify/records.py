@@ -112,6 +112,12 @@ def replay_controller(signals: np.ndarray, cfg: ControllerConfig, traj: Trajecto
             "missed_alike": bool(np.array_equal(link.ok, log.data[:n, INDEX["enc_ok"]] == 1.0))}
 
 
+def without_watchdog(scenario: Scenario) -> Scenario:
+    """``scenario`` whose drive never trips its watchdog: for a model that follows a run's record, which says
+    whether the drive's did."""
+    return dataclasses.replace(scenario, watchdog_periods=sys.maxsize)
+
+
 def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.ndarray, scenario: Scenario,
                  pacing: Pacing) -> dict:
     """The drive's model given the SYNCs on its record at their plant times and the controller's commands it
@@ -119,7 +125,7 @@ def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.
     The drive's state is the record's: the model has no watchdog of its own, since a run of SYNCs the drive
     served late (its own CPU stalled) is not held against the controller and the record cannot tell them
     apart; ``model_left_enabled_at`` is the row where the model faulted all the same (a travel limit)."""
-    drive = Drive(dataclasses.replace(scenario, watchdog_periods=sys.maxsize))
+    drive = Drive(without_watchdog(scenario))
     drive.on_command(CMD_ENABLE, 0.0)
     t_s, rtt, arrival = truth["t_s"], truth["rtt_us"], truth["sync_arrival_s"]
     worst, first, left = 0, None, None
@@ -241,8 +247,10 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
                              & (signals[:n, INDEX["enc_ok"]] == 1.0))
     lost, held = misses(signals, truth, rows, cycles)
     events = lost + held
-    met = twin_summary if not events else run_direct_signals(cfg, scenario, traj, profile=profile, ctrl_c=False,
-                                                             stop_at=stop_at, lost=lost, held=held)[0]
+    # the twin that meets the run's misses has no watchdog of its own: the record says whether the drive's
+    # tripped (a run of SYNCs it served late is not held against the controller; ``replay_drive``)
+    met = twin_summary if not events else run_direct_signals(cfg, without_watchdog(scenario), traj, profile=profile,
+                                                             ctrl_c=False, stop_at=stop_at, lost=lost, held=held)[0]
     figures["twin_with_the_runs_misses"] = {a: {k: met["axes"][a][k] for k in ("e_max_um", "l2_e_um")}
                                             for a in ("x", "y")}
     figures["twin"] = {"first_deviation": int(differs[0]) if len(differs) else None,
