@@ -100,3 +100,23 @@ def test_drive_enabled_stays_enabled_under_garbage():
         if fid not in n.own_ids:  # those are another node speaking as this one: tests/test_own_frames.py
             n.handle(msg(fid, b"\xff" * 8), 0.0)
     assert n.drive.state == ENABLED
+
+
+def test_a_fuzz_kind_or_profile_it_cannot_make_is_refused_at_the_call_not_in_the_thrower():
+    """``fuzz.frames`` refuses before the stream's first frame, so a ``Sprayer`` built with it fails in the
+    caller, not later in its own thread."""
+    import random
+
+    import pytest
+
+    from hilservo.shared.profiles import Profile
+    from hilservo.shared.transport import LOCAL_GROUP, BusSpec
+    from hilservo.verify import fuzz
+
+    with pytest.raises(ValueError, match=r"unknown kind 'nope' \(choose random, spoof-dac, spoof-heard"):
+        fuzz.frames("nope", random.Random(1))
+    cia402 = Profile.parse("cia402", nodes=(1, 2))
+    with pytest.raises(ValueError, match="spoof-heard speaks the DBC profile"):
+        fuzz.Sprayer(BusSpec("hilservo_udp", LOCAL_GROUP, {"port": 43131}), "spoof-heard", 100.0, profile=cia402)
+    m = next(fuzz.frames("spoof-dac", random.Random(1)))
+    assert m.arbitration_id == P.dac.frame_id and P.dac.decode(bytes(m.data))[1:] == (5.0, 5.0)

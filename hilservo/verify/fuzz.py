@@ -144,12 +144,17 @@ def _cia402(rng: random.Random, nodes: tuple[int, ...]) -> can.Message:
 
 def frames(kind: str, rng: random.Random, profile: Profile = DBC, nodes: tuple[int, ...] = (1,)):
     """An endless stream of frames of ``kind`` (module docstring); ``nodes``: those the ``cia402`` kind
-    addresses. ``spoof-heard`` answers the bus (``Sprayer``): this stream guesses its counters."""
+    addresses. ``spoof-heard`` answers the bus (``Sprayer``): this stream guesses its counters. A kind or
+    profile it cannot make is refused here, at the call, not at the stream's first frame."""
     if kind not in KINDS:
         raise ValueError(f"unknown kind {kind!r} (choose {', '.join(KINDS)})")
     own = profile_frames(profile)
     if kind == "spoof-heard" and not isinstance(own, DbcFrames):
         raise ValueError("spoof-heard speaks the DBC profile (a CiA 402 RPDO has no counter to hear)")
+    return _stream(kind, rng, own, nodes)
+
+
+def _stream(kind: str, rng: random.Random, own: DbcFrames | Cia402Frames, nodes: tuple[int, ...]):
     ids = own.ids()
     while True:
         if kind == "random":
