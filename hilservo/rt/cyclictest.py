@@ -73,7 +73,8 @@ def percentile(us: np.ndarray, counts: np.ndarray, overflows: int, top_us: float
 
 def read(doc: dict, period_s: float = PERIOD_S) -> dict:
     """cyclictest's ``--json`` document as the probe's report has its figures (``hostprobe.summarise``)."""
-    threads = [histogram(t) for _, t in sorted(doc["thread"].items(), key=lambda kv: int(kv[0]))]
+    ordered = [t for _, t in sorted(doc["thread"].items(), key=lambda kv: int(kv[0]))]
+    threads = [histogram(t) for t in ordered]
     us = np.concatenate([t[0] for t in threads]) if threads else np.array([])
     counts = np.concatenate([t[1] for t in threads]) if threads else np.array([], np.int64)
     order = np.argsort(us, kind="stable")
@@ -95,5 +96,5 @@ def read(doc: dict, period_s: float = PERIOD_S) -> dict:
                     "max": float(top)},
         "late_over_half_period_share": share_over(half),
         "late_over_period_share": share_over(whole),
-        "cpu_ids": [int(t.get("cpu", -1)) for _, t in sorted(doc["thread"].items(), key=lambda kv: int(kv[0]))],
+        "cpu_ids": [int(t.get("cpu", -1)) for t in ordered],
     }
