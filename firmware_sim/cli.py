@@ -147,6 +147,8 @@ def _serve(args) -> int:
             truth.close()
         bus.shutdown()
         scheduling.leave()
+        if drive.fmu is not None:
+            drive.fmu.close()
     report = {"cycles": drive.cycles, "state": protocol.state_name(drive.state),
               "fault_reason": protocol.reason_name(drive.reason), "drive": drive.counters,
               "disowned_cycles": drive.disowned_cycles,
@@ -154,6 +156,7 @@ def _serve(args) -> int:
               "fault": None if math.isnan(drive.fault_t) else
               {"reason": protocol.reason_name(drive.reason), "t_s": round(drive.fault_t, 6),
                "after_last_command_ms": round(drive.fault_after_command_s * 1e3, 3),
+               "plant_error": drive.plant_error or None,
                "sync_silence_ms": None if math.isnan(node.watchdog_silence_s) else
                round(node.watchdog_silence_s * 1e3, 3)},
               "master_lost": node.master_lost,

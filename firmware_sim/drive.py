@@ -33,6 +33,7 @@ from hilservo.shared.codes import (
     FAULT,
     FOLLOWING_ERROR,
     NONE,
+    PLANT_MODEL,
     TRAVEL_LIMIT,
     WATCHDOG,
 )
@@ -52,7 +53,17 @@ sync_arrival_s): ``t_s`` is the sampling instant (plant time), ``sync_arrival_s`
 class Drive:
     def __init__(self, scenario: Scenario, row_sink: RowSink | None = None, counter_modulo: int = 256):
         self.sc = scenario
-        self.axes = [AxisPlant(p, x0) for p, x0 in zip(scenario.axes, scenario.initial_position_m)]
+        self.fmu = None
+        if scenario.plant is None:
+            self.axes: list = [AxisPlant(p, x0) for p, x0 in zip(scenario.axes, scenario.initial_position_m)]
+        else:
+            from firmware_sim.fmu import FmuTable
+
+            self.fmu = FmuTable(scenario.plant, scenario.period_s)
+            self.axes = self.fmu.axes  # x, y, then any more the FMU maps (they get no command here)
+            self._fmu_in = [0.0] * len(self.axes)
+            self._fmu_force = [0.0] * len(self.axes)
+        self.plant_error = ""  # why the FMU failed (then the drive faulted with PLANT_MODEL)
         self.resolution = scenario.encoder_resolution_m
         self.period = scenario.period_s
         self.counter_modulo = counter_modulo
@@ -62,7 +73,7 @@ class Drive:
         self.u = [0.0, 0.0]
         self._events = list(scenario.events)  # not started yet, by start time
         self._active: list = []  # force events acting now
-        self._max_substep = min(a.max_substep_s for a in scenario.axes)
+        self._max_substep = min((a.max_substep_s for a in scenario.axes), default=scenario.max_substep_s)
         self._pending: tuple[float, float, float] | None = None  # (t_apply, ux, uy)
         self._hold_s = (1 + scenario.hold_periods) * scenario.period_s  # a command's life: its period + hold
         self.hold_until = math.inf  # when the output in effect expires (then: zero, the table coasts)
@@ -326,11 +337,19 @@ class Drive:
                 t_next = self.t + self._max_substep
             t_mid = 0.5 * (self.t + t_next)
             dt = t_next - self.t
-            ax, ay = self.axes
             fx, fy = self.forces(t_mid)
             ux, uy = self.amplifier_inputs()
-            ax.advance(dt, ux, fx)
-            ay.advance(dt, uy, fy)
+            if self.fmu is None:
+                self.axes[0].advance(dt, ux, fx)
+                self.axes[1].advance(dt, uy, fy)
+            else:
+                self._fmu_in[0], self._fmu_in[1], self._fmu_force[0], self._fmu_force[1] = ux, uy, fx, fy
+                self.fmu.advance(dt, self._fmu_in, self._fmu_force)
+                if self.fmu.failed and not self.plant_error:
+                    self.plant_error = self.fmu.failed
+                    self.t = t_next
+                    self.fault(PLANT_MODEL)
+                    continue
             self.t = t_next
 
     def amplifier_inputs(self) -> tuple[float, float]:

@@ -6,6 +6,8 @@ Schema ``hilservo-scenario/1``::
     name = "..."
     [drive]          period, clock, when commands apply, watchdog, integration substep
     [axes.x], [axes.y]   J, B, friction, amplifier lag, encoder resolution, initial position
+    [plant]          optional: an FMU as the physics (``firmware_sim.fmu``); then [axes.*] give only the
+                     drive's parts (amplifier lag, encoder, travel limits) and J, B, friction are the FMU's
     [[events]]       at_s, axis, kind, and by kind:
                      "disturbance": force_v (a step) from at_s until until_s (default: for ever)
                      "amplifier_input": signal_v (volts) added to the amplifier's input, the same window:
@@ -25,8 +27,12 @@ import importlib.resources
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from firmware_sim.plant import AxisParams
+
+if TYPE_CHECKING:
+    from firmware_sim.fmu import FmuPlantSpec
 from hilservo.shared.pacing import PERIOD_S, Pacing
 from hilservo.shared.schema import ConfigError, Field, check_table, load_toml
 
@@ -135,7 +141,7 @@ class Scenario:
     lockstep_command_delay_s: float
     watchdog_periods: int
     lockstep_watchdog_s: float
-    axes: tuple[AxisParams, AxisParams]
+    axes: tuple[AxisParams, ...]  # x, y; empty when an FMU is the physics (``plant``)
     encoder_resolution_m: tuple[float, float]
     force_constant_n_per_v: tuple[float, float]
     initial_position_m: tuple[float, float]
@@ -145,12 +151,25 @@ class Scenario:
     hold_periods: int = 3
     paced_sync_timeout_s: float = 0.5
     servo_gains: tuple[float, float, float, float] = (120.0, 150.0, 0.008, 1.0)  # kp, kv, ti, velocity ff
+    plant: FmuPlantSpec | None = None  # an FMU as the table's physics (scenario ``[plant]``)
+    max_substep_s: float = 5e-5
+
+    def true_axes(self, what: str) -> tuple[AxisParams, ...]:
+        """The machine's own parameters, for ``what`` needs them; an FMU's are not hilservo's to know."""
+        if self.plant is not None:
+            raise ConfigError(f"{self.source}: {what} needs the machine's true parameters, but its physics is "
+                              f"the FMU {self.plant.path.name}: identify it (hilservo identify) and use the "
+                              "identified machine")
+        return self.axes
 
 
-def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
-    top = {k: v for k, v in data.items() if k not in ("drive", "axes", "events")}
+def parse_scenario(data: dict, source: str = "<scenario>", base_dir: Path | None = None) -> Scenario:
+    """``base_dir``: where a ``[plant]`` FMU's path starts (the scenario file's folder)."""
+    top = {k: v for k, v in data.items() if k not in ("drive", "axes", "events", "plant")}
     top = check_table(source, top, TOP_FIELDS, top=True)
     drive = check_table(f"{source}: drive", data.get("drive", {}), DRIVE_FIELDS)
+    if "plant" in data:
+        return _fmu_scenario(data, source, top, drive, base_dir or Path("."))
     axes_table = data.get("axes")
     if not isinstance(axes_table, dict):
         raise ConfigError(f"{source}: axes: missing (need [axes.x] and [axes.y])")
@@ -185,8 +204,48 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                     (params[0], params[1]), tuple(res), tuple(kf), tuple(x0), (travel[0], travel[1]), tuple(events),
                     source,
                     hold_periods=drive["hold_periods"], paced_sync_timeout_s=drive["paced_sync_timeout_s"],
-                    servo_gains=(drive["servo_position_gain_per_s"], drive["servo_velocity_gain_v_per_m_s"],
-                                 drive["servo_integral_time_s"], drive["servo_velocity_feedforward"]))
+                    servo_gains=_servo_gains(drive), max_substep_s=drive["max_substep_s"])
+
+
+def _servo_gains(drive: dict) -> tuple[float, float, float, float]:
+    return (drive["servo_position_gain_per_s"], drive["servo_velocity_gain_v_per_m_s"],
+            drive["servo_integral_time_s"], drive["servo_velocity_feedforward"])
+
+
+def _fmu_scenario(data: dict, source: str, top: dict, drive: dict, base_dir: Path) -> Scenario:
+    """A scenario whose physics is an FMU: ``[axes.*]`` keep the drive's parts only."""
+    from firmware_sim.fmu import AXIS_KEYS_WITH_FMU, parse_plant
+
+    axes_table = data.get("axes", {})
+    if not isinstance(axes_table, dict):
+        raise ConfigError(f"{source}: axes: must be a table of axes")
+    fields = {k: f for k, f in AXIS_FIELDS.items() if k in AXIS_KEYS_WITH_FMU}
+    checked = {}
+    for name, table in axes_table.items():
+        if isinstance(table, dict):
+            physics = sorted(set(table) - AXIS_KEYS_WITH_FMU)
+            if physics and physics[0] in AXIS_FIELDS:
+                raise ConfigError(f"{source}: axes.{name}.{physics[0]}: the FMU of [plant] is the physics; with it "
+                                  f"[axes.{name}] takes only {', '.join(sorted(AXIS_KEYS_WITH_FMU))}")
+        checked[name] = check_table(f"{source}: axes.{name}", table, fields)
+    plant = parse_plant(data["plant"], source, base_dir, axes_table)
+    stray = sorted(set(checked) - set(plant.axis_names))
+    if stray:
+        raise ConfigError(f"{source}: axes.{stray[0]}: not an axis of [plant.axes] ({', '.join(plant.axis_names)})")
+    axis = [checked.get(n) or {k: f.default for k, f in fields.items()} for n in ("x", "y")]
+    for name, a in zip(("x", "y"), axis):
+        if not a["travel_min_m"] < a["travel_max_m"]:
+            raise ConfigError(f"{source}: axes.{name}: need travel_min_m < travel_max_m")
+    if data.get("events"):
+        raise ConfigError(f"{source}: events: not with an FMU as the physics yet (its forces are the FMU's)")
+    return Scenario(top["name"], top["description"], drive["period_s"], Pacing.parse(drive["clock"]), drive["apply"],
+                    drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
+                    (), tuple(a["encoder_resolution_m"] for a in axis),
+                    tuple(a["force_constant_n_per_v"] for a in axis), (0.0, 0.0),
+                    ((axis[0]["travel_min_m"], axis[0]["travel_max_m"]),
+                     (axis[1]["travel_min_m"], axis[1]["travel_max_m"])), (), source,
+                    hold_periods=drive["hold_periods"], paced_sync_timeout_s=drive["paced_sync_timeout_s"],
+                    servo_gains=_servo_gains(drive), plant=plant, max_substep_s=drive["max_substep_s"])
 
 
 def parse_events(raw_events, params, kf, source: str) -> list[Event]:
@@ -236,7 +295,7 @@ def parse_events(raw_events, params, kf, source: str) -> list[Event]:
 
 
 def load_scenario(path: Path | str) -> Scenario:
-    return parse_scenario(load_toml(path), str(path))
+    return parse_scenario(load_toml(path), str(path), Path(path).resolve().parent)
 
 
 def builtin_scenario_path(name: str = "paper_xy") -> Path:
@@ -265,7 +324,9 @@ def experiment_scenario(data: dict, source: str, base_dir: Path, scenario_data: 
     if not isinstance(name, str):
         raise ConfigError(f"{source}: scenario: missing (a built-in name such as 'paper_xy', or a path)")
     path = resolve_scenario(name, base_dir)
-    sc = load_scenario(path) if scenario_data is None else parse_scenario(scenario_data, str(path))
+    sc = load_scenario(path) if scenario_data is None else parse_scenario(scenario_data, str(path), path.parent)
+    if sc.plant is not None and data.get("events"):
+        raise ConfigError(f"{source}: events: not with an FMU as the physics yet (its forces are the FMU's)")
     params = list(sc.axes)
     extra = parse_events(data.get("events", []), params, list(sc.force_constant_n_per_v), source)
     events = tuple(sorted(sc.events + tuple(extra), key=lambda ev: ev.at_s))

@@ -78,7 +78,7 @@ def test_the_codes_are_the_dbc_value_tables_as_cantools_reads_them():
     assert table("DRIVE_STATE", "fault_reason") == table("EMERGENCY", "fault_reason") == {
         "NONE": codes.NONE, "WATCHDOG": codes.WATCHDOG, "ESTOP": codes.ESTOP, "FOLLOWING_ERROR": codes.FOLLOWING_ERROR,
         "TRAVEL_LIMIT": codes.TRAVEL_LIMIT, "BAD_COMMAND": codes.BAD_COMMAND, "INTERNAL": codes.INTERNAL,
-        "FOREIGN_FRAME": codes.FOREIGN_FRAME}
+        "FOREIGN_FRAME": codes.FOREIGN_FRAME, "PLANT_MODEL": codes.PLANT_MODEL}
     assert table("CONTROL_COMMAND", "command") == {
         "NOP": codes.CMD_NOP, "ENABLE": codes.CMD_ENABLE, "DISABLE": codes.CMD_DISABLE,
         "FAULT_RESET": codes.CMD_FAULT_RESET, "ESTOP": codes.CMD_ESTOP, "FOLLOWING_ERROR": codes.CMD_FOLLOWING_ERROR}

@@ -37,8 +37,9 @@ def load_identified(path: Path | str) -> dict:
 def machine_of(scenario) -> dict:
     """Per axis the values ``design`` takes, from a scenario (an identified one, or a machine's own)."""
     out = {}
+    axes = scenario.true_axes("designing laws from the machine")
     for i, axis in enumerate(("x", "y")):
-        p = scenario.axes[i]
+        p = axes[i]
         out[axis] = {"inertia": p.inertia, "damping": p.damping, "coulomb": p.coulomb, "stiction": p.stiction,
                      "strengthening": p.strengthening_v, "resonance_hz": p.resonance_hz,
                      "table_fraction": p.table_fraction}

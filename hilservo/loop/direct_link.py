@@ -50,7 +50,8 @@ class DirectLink(Link):
         self.t = self.k * self.period
         self.k += 1
         if self.drive.state == FAULT:
-            raise DriveFault(f"drive fault: {self.p.reason_name(self.drive.reason)}")
+            why = f" ({self.drive.plant_error})" if self.drive.plant_error else ""
+            raise DriveFault(f"drive fault: {self.p.reason_name(self.drive.reason)}{why}")
         counts = self.drive.on_sync(counter, self.t)
         if self.servo is not None:
             self._servo_cycle(counter, counts)

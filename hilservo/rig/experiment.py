@@ -184,7 +184,8 @@ class Experiment:
         if c["machine"] or identify:
             from firmware_sim.scenario import load_scenario
 
-            found = (load_scenario(self.path.parent / c["machine"]) if c["machine"] else self.scenario()).axes
+            machine = load_scenario(self.path.parent / c["machine"]) if c["machine"] else self.scenario()
+            found = machine.true_axes("the controller's identified model (controller.machine, --identify)")
             jid = (found[0].inertia, found[1].inertia)
             bid = (found[0].damping, found[1].damping)
             friction = (found[0].stiction, found[1].stiction)

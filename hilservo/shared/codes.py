@@ -25,6 +25,7 @@ TRAVEL_LIMIT: int = _reason["TRAVEL_LIMIT"]
 BAD_COMMAND: int = _reason["BAD_COMMAND"]
 INTERNAL: int = _reason["INTERNAL"]
 FOREIGN_FRAME: int = _reason["FOREIGN_FRAME"]  # a frame with one of the node's own IDs that it did not send
+PLANT_MODEL: int = _reason["PLANT_MODEL"]  # the machine's FMU failed: a doStep's status, an output not finite
 
 # CONTROL_COMMAND.command
 CMD_NOP: int = _command["NOP"]

@@ -86,14 +86,14 @@ def statusword(state: str) -> int:
 # EMCY error codes (CiA 301 / CiA 402) by the drive's fault reason (the DBC profile's names)
 ERROR_CODES = {"NONE": 0x0000, "WATCHDOG": 0x8250, "ESTOP": 0x9000, "FOLLOWING_ERROR": 0x8611,
                "TRAVEL_LIMIT": 0x8612, "BAD_COMMAND": 0x8210, "INTERNAL": 0x6100,
-               "FOREIGN_FRAME": 0x8150}
+               "FOREIGN_FRAME": 0x8150, "PLANT_MODEL": 0xFF00}
 SYNC_LENGTH_ERROR, HEARTBEAT_ERROR, MAPPING_ERROR = 0x8240, 0x8130, 0x8200
 ERROR_TEXT = {0x8250: "RPDO timeout (SYNC or target torque lost)", 0x8240: "unexpected SYNC data length",
               0x8130: "life guard or heartbeat error", 0x8200: "protocol error (PDO mapping)",
               0x9000: "external error (e-stop)",
               0x8611: "following error", 0x8612: "reference limit (travel)", 0x8210: "PDO not processed",
               0x6100: "internal software", 0x8150: "CAN-ID collision (a frame with this node's ID it did not send)",
-              0x0000: "no error"}
+              0xFF00: "device specific: the machine's model (FMU) failed", 0x0000: "no error"}
 ERROR_REGISTER_GENERIC, ERROR_REGISTER_COMMUNICATION = 0x01, 0x10
 
 
