@@ -38,6 +38,12 @@ AXIS_MAP_FIELDS = {
     "position_to_m": Field(float, 1.0, -1e12, 1e12, "metres per FMU position unit"),
     "velocity": Field(str, "", doc="optional FMU output of the axis's speed (else: differences of position)"),
     "velocity_to_m_s": Field(float, 1.0, -1e12, 1e12, "m/s per FMU velocity unit"),
+    "force_input": Field(str, "", doc="optional FMU input for the scenario's external forces (else they add to "
+                                      "the amplifier output on 'input')"),
+    "force_per_volt": Field(float, 1.0, -1e12, 1e12, "FMU force units per volt of external force"),
+    "table_velocity": Field(str, "", doc="optional FMU output of the table side's speed (milling forces)"),
+    "table_velocity_to_m_s": Field(float, 1.0, -1e12, 1e12, "m/s per FMU table velocity unit"),
+    "inertia_parameter": Field(str, "", doc="optional tunable FMU parameter a load event sets (V/(m/s^2))"),
 }
 AXIS_KEYS_WITH_FMU = {"amplifier_lag_s", "encoder_resolution_m", "force_constant_n_per_v", "travel_min_m",
                       "travel_max_m"}
@@ -59,6 +65,12 @@ class AxisMap:
     velocity_vr: int | None
     velocity_to_m_s: float
     amplifier_lag_s: float = 0.0
+    force_vr: int | None = None
+    force_per_volt: float = 1.0
+    table_velocity_vr: int | None = None
+    table_velocity_to_m_s: float = 1.0
+    inertia_vr: int | None = None
+    inertia: float = math.nan  # the inertia parameter's value at the start (its start, or [plant.parameters])
 
 
 @dataclass(frozen=True)
@@ -174,17 +186,29 @@ def parse_plant(table: Any, source: str, base_dir: Path, axes_table: dict) -> Fm
         key = f"{where}.axes.{name}"
         vin = variable(f"{key}.input", a["input"], ("input",))
         vpos = variable(f"{key}.position", a["position"], ("output", "local"))
-        vvel = variable(f"{key}.velocity", a["velocity"], ("output", "local")) if a["velocity"] else None
-        for k, v in (("input", vin), ("position", vpos), ("velocity", vvel)):
+        optional = {k: variable(f"{key}.{k}", a[k], causes) if a[k] else None for k, causes in
+                    (("velocity", ("output", "local")), ("force_input", ("input",)),
+                     ("table_velocity", ("output", "local")), ("inertia_parameter", ("parameter",)))}
+        for k, v in (("input", vin), ("position", vpos), *optional.items()):
             if v is not None and v.type not in REAL_TYPES:
                 raise ConfigError(f"{key}.{k} = {v.name!r}: is of type {v.type}, need a real (Real, Float64)")
+        vj = optional["inertia_parameter"]
+        if vj is not None and vj.variability != "tunable":
+            raise ConfigError(f"{key}.inertia_parameter = {vj.name!r}: is {vj.variability!r}, need a tunable "
+                              "parameter (a load changes it during the run)")
+        inertia = math.nan
+        if vj is not None:
+            given = {vr: value for vr, _, value in params}
+            inertia = float(given.get(vj.valueReference, vj.start if vj.start is not None else math.nan))
         if a["input_per_volt"] == 0 or a["position_to_m"] == 0:
             raise ConfigError(f"{key}: input_per_volt and position_to_m must not be 0")
         lag = 0.0
         if isinstance(axes_table.get(name), dict):
             lag = float(axes_table[name].get("amplifier_lag_s", 0.0))
+        vr = {k: None if v is None else v.valueReference for k, v in optional.items()}
         axes.append(AxisMap(name, vin.valueReference, a["input_per_volt"], vpos.valueReference, a["position_to_m"],
-                            None if vvel is None else vvel.valueReference, a["velocity_to_m_s"], lag))
+                            vr["velocity"], a["velocity_to_m_s"], lag, vr["force_input"], a["force_per_volt"],
+                            vr["table_velocity"], a["table_velocity_to_m_s"], vr["inertia_parameter"], inertia))
     return FmuPlantSpec(path, md.fmiVersion, md.coSimulation.modelIdentifier, md.guid, top["substeps"],
                         tuple(params), tuple(axes), md.modelName)
 
@@ -207,26 +231,29 @@ class PlantFailure(Exception):
 
 
 class FmuAxis:
-    """One mapped axis, as the drive reads it: ``x`` (encoder side) and ``v``, ``table_x``, ``table_v``
-    (the same: the FMU's position is the encoder's), the amplifier output ``f``."""
+    """One mapped axis, as the drive reads it: ``x`` (encoder side) and ``v``; ``table_v``, the table side's
+    speed where the FMU gives it (else ``v``); the amplifier output ``f``; ``inertia``, where mapped, set by
+    a load event."""
 
-    __slots__ = ("f", "m", "v", "x")
+    __slots__ = ("_set_inertia", "_table_v", "f", "m", "v", "x")
 
-    def __init__(self, m: AxisMap):
-        self.m = m
-        self.x = self.v = self.f = 0.0
-
-    @property
-    def table_x(self) -> float:
-        return self.x
+    def __init__(self, m: AxisMap, set_inertia):
+        self.m, self._set_inertia = m, set_inertia
+        self.x = self.v = self.f = self._table_v = 0.0
 
     @property
     def table_v(self) -> float:
-        return self.v
+        return self.v if self.m.table_velocity_vr is None else self._table_v
 
     @property
     def inertia(self) -> float:
-        raise AttributeError("an FMU's inertia is the FMU's own: a load event cannot change it")
+        return self.m.inertia
+
+    @inertia.setter
+    def inertia(self, value: float) -> None:
+        if self.m.inertia_vr is None:
+            raise ValueError(f"axis {self.m.name}: a load needs [plant.axes.{self.m.name}].inertia_parameter")
+        self._set_inertia(self.m.inertia_vr, value)
 
 
 class FmuTable:
@@ -234,13 +261,17 @@ class FmuTable:
 
     def __init__(self, spec: FmuPlantSpec, period_s: float, instance_name: str = "hilservo"):
         self.spec, self.period = spec, period_s
-        self.axes = [FmuAxis(m) for m in spec.axes]
+        self.axes = [FmuAxis(m, self._set_real) for m in spec.axes]
         self.failed = ""  # why the FMU stopped (then it is not stepped again)
         self.t = 0.0
         n = len(spec.axes)
-        self._in_vr = (ctypes.c_uint * n)(*[m.input_vr for m in spec.axes])
-        self._in = (ctypes.c_double * n)()
-        out = [m.position_vr for m in spec.axes] + [m.velocity_vr for m in spec.axes if m.velocity_vr is not None]
+        forced = [m.force_vr for m in spec.axes if m.force_vr is not None]
+        self._in_vr = (ctypes.c_uint * (n + len(forced)))(*[m.input_vr for m in spec.axes], *forced)
+        self._in = (ctypes.c_double * (n + len(forced)))()
+        self._n_in = n + len(forced)
+        self._force_slot = [n + forced.index(m.force_vr) if m.force_vr is not None else -1 for m in spec.axes]
+        out = ([m.position_vr for m in spec.axes] + [m.velocity_vr for m in spec.axes if m.velocity_vr is not None]
+               + [m.table_velocity_vr for m in spec.axes if m.table_velocity_vr is not None])
         self._out_vr = (ctypes.c_uint * len(out))(*out)
         self._out = (ctypes.c_double * len(out))()
         self._n_out = len(out)
@@ -290,6 +321,10 @@ class FmuTable:
             else:
                 getattr(self.fmu, f"set{'Int32' if kind in ('Integer', 'Enumeration') else kind}")([vr], [value])
 
+    def _set_real(self, vr: int, value: float) -> None:
+        """A real parameter set during the run (a load's inertia), before the next doStep."""
+        (self.fmu.setReal if self.spec.fmi_version == "2.0" else self.fmu.setFloat64)([vr], [value])
+
     def _set3(self, component, vrs, n, values) -> None:
         self.fmu.fmi3SetFloat64(component, vrs, n, values, n)
 
@@ -314,9 +349,14 @@ class FmuTable:
                     a.f = u + (a.f - u) * decay
                 else:
                     mean = a.f = u
-                self._in[i] = a.m.input_per_volt * (mean + forces[i])
+                slot = self._force_slot[i]
+                if slot < 0:
+                    self._in[i] = a.m.input_per_volt * (mean + forces[i])
+                else:
+                    self._in[i] = a.m.input_per_volt * mean
+                    self._in[slot] = a.m.force_per_volt * forces[i]
             try:
-                self._set(self.fmu.component, self._in_vr, len(self.axes), self._in)
+                self._set(self.fmu.component, self._in_vr, self._n_in, self._in)
                 if self.spec.fmi_version == "2.0":
                     self.fmu.fmi2DoStep(self.fmu.component, self.t, h, 1)
                 else:
@@ -350,6 +390,10 @@ class FmuTable:
                 k += 1
             elif dt > 0.0:
                 a.v = (a.x - self._x_before[i]) / dt
+        for a in self.axes:
+            if a.m.table_velocity_vr is not None:
+                a._table_v = self._out[k] * a.m.table_velocity_to_m_s
+                k += 1
 
     def close(self) -> None:
         try:

@@ -35,14 +35,21 @@ from typing import Any
 
 import numpy as np
 
-if os.environ.get("NUMBA_DISABLE_JIT") == "1":  # numba's own switch: then its import (seconds on an emulated
-    def njit(*args: Any, **kwargs: Any) -> Any:  # CPU, tools/vcan-vm) would buy nothing
-        def plain(f: Any) -> Any:
-            f.py_func = f
-            return f
-        return plain(args[0]) if args and callable(args[0]) else plain
-else:
-    from numba import njit
+
+def _plain_njit(*args: Any, **kwargs: Any) -> Any:
+    """numba.njit's stand-in: the function itself, run as plain Python (its ``py_func`` is itself)."""
+    def plain(f: Any) -> Any:
+        f.py_func = f
+        return f
+    return plain(args[0]) if args and callable(args[0]) else plain
+
+
+njit = _plain_njit
+if os.environ.get("NUMBA_DISABLE_JIT") != "1":  # numba's own switch: then its import (seconds on an emulated
+    try:                                         # CPU, tools/vcan-vm) would buy nothing
+        from numba import njit
+    except ImportError:  # a copy of this module without numba beside it (an exported table FMU)
+        pass
 
 X1, V1, X2, V2, F = range(5)  # state: motor position and velocity, table position and velocity, lag output
 # parameter vector

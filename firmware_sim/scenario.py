@@ -236,16 +236,34 @@ def _fmu_scenario(data: dict, source: str, top: dict, drive: dict, base_dir: Pat
     for name, a in zip(("x", "y"), axis):
         if not a["travel_min_m"] < a["travel_max_m"]:
             raise ConfigError(f"{source}: axes.{name}: need travel_min_m < travel_max_m")
-    if data.get("events"):
-        raise ConfigError(f"{source}: events: not with an FMU as the physics yet (its forces are the FMU's)")
+    kf = [a["force_constant_n_per_v"] for a in axis]
+    events = parse_events(data.get("events", []), fmu_inertias(plant, source), kf, source)
     return Scenario(top["name"], top["description"], drive["period_s"], Pacing.parse(drive["clock"]), drive["apply"],
                     drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
                     (), tuple(a["encoder_resolution_m"] for a in axis),
                     tuple(a["force_constant_n_per_v"] for a in axis), (0.0, 0.0),
                     ((axis[0]["travel_min_m"], axis[0]["travel_max_m"]),
-                     (axis[1]["travel_min_m"], axis[1]["travel_max_m"])), (), source,
+                     (axis[1]["travel_min_m"], axis[1]["travel_max_m"])), tuple(events), source,
                     hold_periods=drive["hold_periods"], paced_sync_timeout_s=drive["paced_sync_timeout_s"],
                     servo_gains=_servo_gains(drive), plant=plant, max_substep_s=drive["max_substep_s"])
+
+
+class _LoadOnly:
+    """What a load event needs of an axis: its inertia; an FMU's, where it maps one, else none (refused)."""
+
+    def __init__(self, source: str, axis: str, inertia: float | None):
+        self.source, self.axis, self._inertia = source, axis, inertia
+
+    @property
+    def inertia(self) -> float:
+        if self._inertia is None or math.isnan(self._inertia):
+            raise ConfigError(f"{self.source}: a load event on {self.axis} needs the FMU's inertia: map "
+                              f"[plant.axes.{self.axis}].inertia_parameter to a tunable parameter with a start value")
+        return self._inertia
+
+
+def fmu_inertias(plant: FmuPlantSpec, source: str) -> list:
+    return [_LoadOnly(source, m.name, None if m.inertia_vr is None else m.inertia) for m in plant.axes[:2]]
 
 
 def parse_events(raw_events, params, kf, source: str) -> list[Event]:
@@ -283,7 +301,8 @@ def parse_events(raw_events, params, kf, source: str) -> list[Event]:
             continue
         for axis in ((0, 1) if e["axis"] == "both" else (("x", "y").index(e["axis"]),)):
             if e["kind"] == "load":
-                value = e["inertia_v_per_m_s2"] or params[axis].inertia + e["mass_kg"] / kf[axis]
+                base = params[axis].inertia  # an FMU without a mapped inertia refuses a load here
+                value = e["inertia_v_per_m_s2"] or base + e["mass_kg"] / kf[axis]
             elif e["kind"] == "amplifier_input":
                 value = e["signal_v"]
             else:
@@ -325,9 +344,7 @@ def experiment_scenario(data: dict, source: str, base_dir: Path, scenario_data: 
         raise ConfigError(f"{source}: scenario: missing (a built-in name such as 'paper_xy', or a path)")
     path = resolve_scenario(name, base_dir)
     sc = load_scenario(path) if scenario_data is None else parse_scenario(scenario_data, str(path), path.parent)
-    if sc.plant is not None and data.get("events"):
-        raise ConfigError(f"{source}: events: not with an FMU as the physics yet (its forces are the FMU's)")
-    params = list(sc.axes)
+    params = list(sc.axes) if sc.plant is None else fmu_inertias(sc.plant, source)
     extra = parse_events(data.get("events", []), params, list(sc.force_constant_n_per_v), source)
     events = tuple(sorted(sc.events + tuple(extra), key=lambda ev: ev.at_s))
     return dataclasses.replace(sc, events=events, source=f"{sc.source} + {source}")

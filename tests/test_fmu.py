@@ -20,13 +20,14 @@ import pytest
 from firmware_sim.scenario import load_scenario, parse_scenario
 from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.rig.experiment import ControllerConfig
-from hilservo.rig.runs import RunOptions, demo, run_direct_signals
+from hilservo.rig.runs import run_direct_signals
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.schema import ConfigError
 
 J = {"x": 0.58522, "y": 0.7216}  # the paper's identified J and B (Section V-A)
 B = {"x": 32.385, "y": 32.19}
 FAULTY_SOURCE = Path(__file__).parent / "fmus" / "faulty_table.py"
+RIGID3_SOURCE = Path(__file__).parent / "fmus" / "rigid_table3.py"
 
 
 def oscillator_fmu() -> Path:
@@ -69,11 +70,20 @@ def rigid_twin():
 COUNTS = ("x_count", "y_count", "u_x_v", "u_y_v")
 
 
+def direct_in_a_process(scenario: Path, out: Path) -> tuple[dict, np.ndarray]:
+    """``hilservo direct`` on ``scenario``, as a process of its own: PythonFMUs built by different PythonFMU
+    versions share an interpreter's modules, so this suite never loads one into a pytest worker."""
+    r = subprocess.run([sys.executable, "-m", "hilservo", "direct", "--scenario", str(scenario), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert "Traceback" not in r.stderr, r.stderr
+    return json.loads((out / "summary.json").read_text()), SignalLog.load(out / "signals.npy")
+
+
 @pytest.fixture(scope="module")
 def fmu_direct(tmp_path_factory):
     folder = tmp_path_factory.mktemp("fmu")
     path = oscillator_scenario(folder)
-    return path, run_direct_signals(ControllerConfig(), load_scenario(path))
+    return path, direct_in_a_process(path, folder / "direct")
 
 
 def test_a_third_party_fmu_behind_the_drive_gives_the_built_in_plants_counts_cycle_for_cycle(fmu_direct):
@@ -88,11 +98,30 @@ def test_a_third_party_fmu_behind_the_drive_gives_the_built_in_plants_counts_cyc
 @pytest.mark.slow
 def test_the_fmu_machine_over_the_bus_in_lockstep_is_its_direct_run_bit_for_bit(fmu_direct, local_bus, tmp_path):
     path, (_, direct) = fmu_direct
-    s = demo(local_bus, ControllerConfig(), tmp_path, Pacing.LOCKSTEP, options=RunOptions(scenario=str(path)))
+    r = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--clock", "lockstep", "--scenario", str(path),
+                        "--out", str(tmp_path), *local_bus.cli_args()], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    s = json.loads((tmp_path / "summary.json").read_text())
     assert s["completed"] and s["stable"], s.get("stop_reason")
     bus = SignalLog.load(tmp_path / "signals.npy")
     for name in COUNTS + ("r_x_m", "v_x_m_s", "v_y_m_s"):
         np.testing.assert_array_equal(bus[:, INDEX[name]], direct[:, INDEX[name]], err_msg=name)
+
+
+def test_an_fmi3_fmu_gives_the_built_in_plants_counts_too(tmp_path):
+    """FMI 3.0: two rigid axes built into an FMU by PythonFMU3."""
+    subprocess.run([sys.executable, "-m", "pythonfmu3", "build", "-f", str(RIGID3_SOURCE), "-d", str(tmp_path)],
+                   check=True, capture_output=True)
+    axes = "\n".join(f'[plant.axes.{a}]\ninput = "f_{a}"\nposition = "x_{a}"\nvelocity = "v_{a}"' for a in "xy")
+    scenario = tmp_path / "rigid3.toml"
+    scenario.write_text(f'schema = "hilservo-scenario/1"\nname = "rigid3"\n[plant]\nfmu = "RigidTable3.fmu"\n'
+                        f'[plant.parameters]\nJ_x = {J["x"]}\nB_x = {B["x"]}\nJ_y = {J["y"]}\nB_y = {B["y"]}\n{axes}\n')
+    assert load_scenario(scenario).plant.fmi_version == "3.0"
+    s, fmu = direct_in_a_process(scenario, tmp_path / "run")
+    assert s["completed"]
+    _, rigid = run_direct_signals(ControllerConfig(), rigid_twin())
+    for name in COUNTS:
+        np.testing.assert_array_equal(fmu[:, INDEX[name]], rigid[:, INDEX[name]], err_msg=name)
 
 
 def _faulty_fmu(folder: Path) -> Path:
@@ -123,13 +152,7 @@ position = "x1"
 
 @pytest.mark.parametrize("mode,why", [(1, "output x position is nan"), (2, "doStep at t = 0.5")])
 def test_an_fmu_that_fails_mid_run_faults_the_drive_with_plant_model_and_says_why(tmp_path, mode, why):
-    # in a process of its own: PythonFMUs of different PythonFMU versions share the interpreter's modules, so
-    # this one and crane-fmu's (0.6.9) do not load into one process (a drive process serves one machine)
-    scenario = _faulty_scenario(tmp_path, mode)
-    r = subprocess.run([sys.executable, "-m", "hilservo", "direct", "--scenario", str(scenario), "--out",
-                        str(tmp_path / "run")], capture_output=True, text=True, timeout=120)
-    assert "Traceback" not in r.stderr, r.stderr
-    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    s, _ = direct_in_a_process(_faulty_scenario(tmp_path, mode), tmp_path / "run")
     assert not s["completed"] and "PLANT_MODEL" in s["stop_reason"] and why in s["stop_reason"], s["stop_reason"]
     assert 1240 <= s["timing"]["cycles"] <= 1260  # it ran, then stopped at 0.5 s (1250 cycles): no hang
 

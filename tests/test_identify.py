@@ -23,7 +23,7 @@ from hilservo.shared.schema import load_toml
 from hilservo.verify import records
 
 ROOT = Path(__file__).resolve().parents[1]
-UNSEEN = ("unseen_heavy", "unseen_light", "unseen_sticky", "unseen_soft", "unseen_stiff")
+UNSEEN = ("unseen_heavy", "unseen_sticky", "unseen_soft", "unseen_stiff")
 # the issue's bounds, in per cent of the true value
 BOUNDS = {"inertia": 5, "damping": 5, "coulomb": 15, "stiction": 15, "resonance_hz": 5, "amplifier_lag_s": 30}
 
@@ -74,6 +74,40 @@ def test_each_machine_is_found_within_the_bounds_and_its_own_intervals(name, tmp
     assert found.axes[0].inertia == pytest.approx(r["axes"]["x"]["inertia"]["value"], rel=1e-5)
     assert json.loads((tmp_path / "identification.json").read_text())["travel_used_mm"] < 40
     assert (tmp_path / "bode.png").stat().st_size > 20_000
+
+
+def test_on_machines_unlike_the_papers_every_value_written_is_within_its_tolerance_or_nothing_is(tmp_path):
+    """The first five of the seeded family of issue 29 (tools/identify-family --family 20 --seed 29 runs all):
+    resonances of 19-139 Hz, lags of 0.13-1.8 ms, J and B from x0.32 to x2.99. Each identification writes
+    values within the issue-19 tolerances of the truth, or refuses and says why (a fit the model does not
+    explain, an interval too wide, a run that stopped); among them some are written, so the check can fail."""
+    from hilservo.ident import family
+
+    judged, written = [], 0
+    for m in family.draw(5, 29):
+        try:
+            r = identify_direct(m.scenario, Program(), tmp_path / m.name)
+        except IdentificationError as exc:
+            assert str(exc).startswith(("not determined: ", "the identification run stopped: ")), str(exc)
+            assert not (tmp_path / m.name / "identified.toml").exists()
+            judged.append(family.judge(None, m.scenario))
+            continue
+        written += 1
+        judged.append(family.judge(r, m.scenario))
+    counts = family.tally(judged)
+    assert all(c["wrong"] == 0 for c in counts.values()), counts
+    assert written >= 2 and counts["inertia"]["refused"] >= 2, counts  # both outcomes occur in these five
+
+
+def test_the_light_machine_is_refused_for_its_lags_interval_not_for_its_value(tmp_path):
+    """unseen_light: its lag found 1 % off, but with an interval of 34 % (the fit's reduced chi-square of 12
+    widens every interval), beyond the 30 % a written lag must hold: refused, and the reason names it."""
+    scenario = load_scenario(builtin_scenario_path("unseen_light"))
+    with pytest.raises(IdentificationError, match=r"not determined: y amplifier_lag_s 0\.000148\d \+- 5e-05"):
+        identify_direct(scenario, Program(), tmp_path)
+    found = json.loads((tmp_path / "identification.json").read_text())["axes"]["y"]["amplifier_lag_s"]
+    assert abs(found["value"] / 150e-6 - 1) < 0.05 and found["uncertainty"] / found["value"] > 0.30
+    assert not (tmp_path / "identified.toml").exists()
 
 
 def test_the_laws_designed_from_it_track_the_circle_as_the_hand_derived_ones_do():
@@ -219,8 +253,8 @@ def test_an_experiment_takes_the_identified_file_as_its_nominal_model(tmp_path):
     from hilservo.rig.experiment import builtin_experiment_path, load_experiment
     from hilservo.shared.schema import ConfigError
 
-    identify_direct(load_scenario(builtin_scenario_path("unseen_light")), Program(), tmp_path)
-    text = builtin_experiment_path(2).read_text().replace('scenario = "paper_xy"', 'scenario = "unseen_light"')
+    identify_direct(load_scenario(builtin_scenario_path("unseen_soft")), Program(), tmp_path)
+    text = builtin_experiment_path(2).read_text().replace('scenario = "paper_xy"', 'scenario = "unseen_soft"')
     (tmp_path / "exp.toml").write_text(text.replace("[controller]\n", '[controller]\nmachine = "identified.toml"\n'))
     cfg = load_experiment(tmp_path / "exp.toml").controller_config("arc")
     found = json.loads((tmp_path / "identification.json").read_text())["axes"]

@@ -7,7 +7,7 @@ from __future__ import annotations
 import importlib
 
 MODULES = ("demo", "run", "direct", "experiment", "table", "claims", "latency", "busload", "bench", "sweep", "tune",
-           "robustness", "drive_state", "identify", "export", "bus",
+           "robustness", "drive_state", "identify", "export", "export_fmu", "bus",
            "console")
 
 

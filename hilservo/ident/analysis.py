@@ -9,11 +9,15 @@ from hilservo.ident.program import Program
 from hilservo.loop.signal_log import INDEX
 from hilservo.shared.pacing import pacing_of_label
 
-# an estimate whose 95 % interval is wider than this share of its value (the issue-19 tolerances; the lag's
-# interval has an absolute floor) is not determined: no identified.toml is written, and the command says
-# which and why
+# an estimate whose 95 % interval is wider than this share of its value (the issue-19 tolerances) is not
+# determined: no identified.toml is written, and the command says which and why
 DETERMINED = {"inertia": 0.05, "damping": 0.05, "coulomb": 0.15, "stiction": 0.15, "resonance_hz": 0.05,
-              "amplifier_lag_s": 0.5}
+              "amplifier_lag_s": 0.30}
+# a fit whose reduced chi-square exceeds this is not the machine's model: the measured response is not what a
+# two-mass axis behind a first-order lag gives, and the intervals that assume it are not to be trusted (the
+# axes of a seeded family of 60 machines fitted at 0.2-31 where every value came within its tolerance; the
+# fits at 43-1900 held values up to 98 % off inside intervals of 3-30 %: docs/identify.md)
+CHI2_LIMIT = 30.0
 TRANSIT_UNCERTAINTY_S = 30e-6  # the frames' transit, which the controller does not see (udp_multicast, CAN)
 
 
@@ -69,9 +73,12 @@ def analyse(data: np.ndarray, program: Program, resolution_m: tuple[float, float
                              "lines_in_the_noise": frf.dropped_lines,
                              "friction_points": friction["points"]}
         frfs[axis], models[axis] = frf, fit["model"]
-    undetermined = [f"{axis} {key} {e['value']:.4g} +- {e['uncertainty']:.2g}" for axis in axes
-                    for key, e in axes[axis].items()
-                    if key in DETERMINED and e["uncertainty"] > DETERMINED[key] * abs(e["value"])]
+    undetermined = [f"{axis}: the model does not fit this machine (reduced chi-square "
+                    f"{axes[axis]['fit']['reduced_chi2']:.3g}, above {CHI2_LIMIT:g})" for axis in axes
+                    if axes[axis]["fit"]["reduced_chi2"] > CHI2_LIMIT]
+    undetermined += [f"{axis} {key} {e['value']:.4g} +- {e['uncertainty']:.2g}" for axis in axes
+                     for key, e in axes[axis].items()
+                     if key in DETERMINED and e["uncertainty"] > DETERMINED[key] * abs(e["value"])]
     result = {"schema": "hilservo-identification/1", "undetermined": undetermined, **about,
               "period_s": program.period_s,
               "cycles": traj.cycles, "seconds": traj.cycles * program.period_s, "command_delay_s": delay_s,

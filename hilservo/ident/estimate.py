@@ -289,6 +289,9 @@ def fit_response(frf: FrequencyResponse, damping: float, period_s: float, delay_
     return best
 
 
+RESONANCE_STARTS_HZ = (15.0, 22.0, 33.0, 50.0, 75.0, 110.0, 160.0)
+
+
 def _fit_response(frf: FrequencyResponse, damping: float, period_s: float, delay_s: float,
                   start: np.ndarray | None = None) -> dict:
     f, g = frf.freqs_hz, frf.response
@@ -311,8 +314,12 @@ def _fit_response(frf: FrequencyResponse, damping: float, period_s: float, delay
         r = np.log(model(p).response(f, period_s, delay_s) / g) / rel
         return np.concatenate([r.real, r.imag])
 
+    # the response's own peak, and a grid over the band: a resonance near the holding loop's or the low lines'
+    # frequencies (below about 30 Hz) leaves the peak search a local minimum
+    resonances = [f_r0] + [fr for fr in RESONANCE_STARTS_HZ if abs(math.log(fr / f_r0)) > 0.2]
     starts = ([list(start)] if start is not None else
-              [[math.log(j0), tf0, math.log(f_r0), math.log(z), lag] for z in (0.03, 0.1) for lag in (0.1, 0.4)])
+              [[math.log(j0), tf0, math.log(f_r0), math.log(z), lag] for z in (0.03, 0.1) for lag in (0.1, 0.4)]
+              + [[math.log(j0), 0.6, math.log(fr), math.log(0.08), 0.25] for fr in resonances[1:]])
     bounds = ([math.log(j0 / 5), 0.0, math.log(2.0), math.log(1e-3), 0.0],
               [math.log(j0 * 5), 0.95, math.log(0.45 / period_s), math.log(1.0), 5.0])
     fits = [least_squares(resid, st, bounds=bounds, x_scale=[0.1, 0.1, 0.1, 0.5, 0.1]) for st in starts]
