@@ -250,3 +250,14 @@ def test_the_command_line_says_it_in_one_line_and_starts_nothing(tmp_path):
         r = subprocess.run([sys.executable, "-m", *cmd], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1 and "has no such variable (nearest: f[0]" in r.stderr
+
+
+def test_the_plant_bench_measures_all_three_side_by_side():
+    """hilservo bench --plant's parts (no speed is asserted: figures are the bench's, not the suite's)."""
+    from hilservo.verify.bench_plant import bench_plant, format_bench_plant
+
+    r = bench_plant(rounds=1, periods=50)
+    assert set(r["plants"]) == {"built-in", "exported FMU", "third-party FMU"}
+    assert all("error" not in p and p["doStep"]["p50_us"] > 0 for p in r["plants"].values()), r
+    assert {"set", "get"} <= set(r["plants"]["third-party FMU"]) and "set" not in r["plants"]["built-in"]
+    assert "third-party FMU" in format_bench_plant(r)

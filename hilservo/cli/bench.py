@@ -27,6 +27,12 @@ def cmd_bench(args) -> int:
         result = bench_codec()
         print(json.dumps(result, indent=2) if args.json else format_bench_codec(result))
         return 0
+    if args.plant:
+        from hilservo.verify.bench_plant import bench_plant, format_bench_plant
+
+        result = bench_plant()
+        print(json.dumps(result, indent=2) if args.json else format_bench_plant(result))
+        return 0
     if args.direct:
         from hilservo.verify.bench_direct import bench_direct, format_bench_direct
 
@@ -51,6 +57,9 @@ def register(sub) -> None:
     p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
     p.add_argument("--direct", action="store_true",
                    help="instead: the speed of direct mode (compiled vs plain-Python plant) and of both tables")
+    p.add_argument("--plant", action="store_true",
+                   help="instead: the plant's cost per period, built-in against the table exported as an FMU and "
+                        "a third-party FMU (set, doStep, get), side by side")
     p.add_argument("--sweep", action="store_true",
                    help="instead: sweep throughput, runs per minute with 1 and 2 workers in one run")
     p.add_argument("--runs", type=int, default=150, help="--sweep: runs per sweep (default 150)")
