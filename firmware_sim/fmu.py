@@ -178,7 +178,7 @@ def parse_plant(table: Any, source: str, base_dir: Path, axes_table: dict) -> Fm
     raw_axes = table.get("axes")
     if not isinstance(raw_axes, dict) or not raw_axes:
         raise ConfigError(f"{where}.axes: missing (need [plant.axes.x] and [plant.axes.y])")
-    if list(raw_axes)[:2] != ["x", "y"] and not {"x", "y"} <= set(raw_axes):
+    if not {"x", "y"} <= set(raw_axes):
         raise ConfigError(f"{where}.axes: need x and y (then any more: z, ...); found {', '.join(raw_axes)}")
     axes = []
     for name in ["x", "y"] + [a for a in raw_axes if a not in ("x", "y")]:
@@ -235,10 +235,10 @@ class FmuAxis:
     speed where the FMU gives it (else ``v``); the amplifier output ``f``; ``inertia``, where mapped, set by
     a load event."""
 
-    __slots__ = ("_set_inertia", "_table_v", "f", "m", "v", "x")
+    __slots__ = ("_inertia", "_set_inertia", "_table_v", "f", "m", "v", "x")
 
     def __init__(self, m: AxisMap, set_inertia):
-        self.m, self._set_inertia = m, set_inertia
+        self.m, self._set_inertia, self._inertia = m, set_inertia, m.inertia
         self.x = self.v = self.f = self._table_v = 0.0
 
     @property
@@ -247,13 +247,14 @@ class FmuAxis:
 
     @property
     def inertia(self) -> float:
-        return self.m.inertia
+        return self._inertia
 
     @inertia.setter
     def inertia(self, value: float) -> None:
         if self.m.inertia_vr is None:
             raise ValueError(f"axis {self.m.name}: a load needs [plant.axes.{self.m.name}].inertia_parameter")
         self._set_inertia(self.m.inertia_vr, value)
+        self._inertia = value
 
 
 class FmuTable:
@@ -311,7 +312,7 @@ class FmuTable:
     def _set_parameters(self) -> None:
         for vr, kind, value in self.spec.parameters:
             if kind in REAL_TYPES:
-                (self.fmu.setReal if self.spec.fmi_version == "2.0" else self.fmu.setFloat64)([vr], [value])
+                self._set_real(vr, value)
             elif kind == "Boolean":
                 self.fmu.setBoolean([vr], [value])
             elif kind == "String":

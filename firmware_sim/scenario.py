@@ -199,17 +199,21 @@ def parse_scenario(data: dict, source: str = "<scenario>", base_dir: Path | None
         travel.append((a["travel_min_m"], a["travel_max_m"]))
         x0.append(a["initial_position_m"])
     events = parse_events(data.get("events", []), params, kf, source)
-    return Scenario(top["name"], top["description"], drive["period_s"], Pacing.parse(drive["clock"]), drive["apply"],
-                    drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
-                    (params[0], params[1]), tuple(res), tuple(kf), tuple(x0), (travel[0], travel[1]), tuple(events),
-                    source,
-                    hold_periods=drive["hold_periods"], paced_sync_timeout_s=drive["paced_sync_timeout_s"],
-                    servo_gains=_servo_gains(drive), max_substep_s=drive["max_substep_s"])
+    return Scenario(axes=(params[0], params[1]), encoder_resolution_m=tuple(res), force_constant_n_per_v=tuple(kf),
+                    initial_position_m=tuple(x0), travel_m=(travel[0], travel[1]), events=tuple(events),
+                    **_drive_fields(top, drive, source))
 
 
-def _servo_gains(drive: dict) -> tuple[float, float, float, float]:
-    return (drive["servo_position_gain_per_s"], drive["servo_velocity_gain_v_per_m_s"],
-            drive["servo_integral_time_s"], drive["servo_velocity_feedforward"])
+def _drive_fields(top: dict, drive: dict, source: str) -> dict:
+    """The Scenario's fields that do not depend on what the physics is: its name and its drive."""
+    return {"name": top["name"], "description": top["description"], "period_s": drive["period_s"],
+            "clock": Pacing.parse(drive["clock"]), "apply": drive["apply"],
+            "lockstep_command_delay_s": drive["lockstep_command_delay_s"],
+            "watchdog_periods": drive["watchdog_periods"], "lockstep_watchdog_s": drive["lockstep_watchdog_s"],
+            "source": source, "hold_periods": drive["hold_periods"],
+            "paced_sync_timeout_s": drive["paced_sync_timeout_s"], "max_substep_s": drive["max_substep_s"],
+            "servo_gains": (drive["servo_position_gain_per_s"], drive["servo_velocity_gain_v_per_m_s"],
+                            drive["servo_integral_time_s"], drive["servo_velocity_feedforward"])}
 
 
 def _fmu_scenario(data: dict, source: str, top: dict, drive: dict, base_dir: Path) -> Scenario:
@@ -238,14 +242,11 @@ def _fmu_scenario(data: dict, source: str, top: dict, drive: dict, base_dir: Pat
             raise ConfigError(f"{source}: axes.{name}: need travel_min_m < travel_max_m")
     kf = [a["force_constant_n_per_v"] for a in axis]
     events = parse_events(data.get("events", []), fmu_inertias(plant, source), kf, source)
-    return Scenario(top["name"], top["description"], drive["period_s"], Pacing.parse(drive["clock"]), drive["apply"],
-                    drive["lockstep_command_delay_s"], drive["watchdog_periods"], drive["lockstep_watchdog_s"],
-                    (), tuple(a["encoder_resolution_m"] for a in axis),
-                    tuple(a["force_constant_n_per_v"] for a in axis), (0.0, 0.0),
-                    ((axis[0]["travel_min_m"], axis[0]["travel_max_m"]),
-                     (axis[1]["travel_min_m"], axis[1]["travel_max_m"])), tuple(events), source,
-                    hold_periods=drive["hold_periods"], paced_sync_timeout_s=drive["paced_sync_timeout_s"],
-                    servo_gains=_servo_gains(drive), plant=plant, max_substep_s=drive["max_substep_s"])
+    return Scenario(axes=(), encoder_resolution_m=tuple(a["encoder_resolution_m"] for a in axis),
+                    force_constant_n_per_v=tuple(kf), initial_position_m=(0.0, 0.0),
+                    travel_m=((axis[0]["travel_min_m"], axis[0]["travel_max_m"]),
+                              (axis[1]["travel_min_m"], axis[1]["travel_max_m"])), events=tuple(events),
+                    plant=plant, **_drive_fields(top, drive, source))
 
 
 class _LoadOnly:

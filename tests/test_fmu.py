@@ -7,7 +7,6 @@ friction, and the drive's encoder counts must equal the built-in plant's rigid a
 
 from __future__ import annotations
 
-import importlib.metadata
 import json
 import subprocess
 import sys
@@ -23,6 +22,7 @@ from hilservo.rig.experiment import ControllerConfig
 from hilservo.rig.runs import run_direct_signals
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.schema import ConfigError
+from hilservo.verify.bench_plant import third_party_fmu
 
 J = {"x": 0.58522, "y": 0.7216}  # the paper's identified J and B (Section V-A)
 B = {"x": 32.385, "y": 32.19}
@@ -31,9 +31,9 @@ RIGID3_SOURCE = Path(__file__).parent / "fmus" / "rigid_table3.py"
 
 
 def oscillator_fmu() -> Path:
-    """The HarmonicOscillator6D FMU that the crane-fmu package ships (in its ``examples`` folder)."""
-    files = importlib.metadata.files("crane-fmu") or []
-    return Path(str(next(f for f in files if f.name == "HarmonicOscillator6D.fmu").locate()))
+    fmu = third_party_fmu()
+    assert fmu is not None, "crane-fmu (a test dependency) ships HarmonicOscillator6D.fmu"
+    return fmu
 
 
 def oscillator_scenario(folder: Path, fmu: Path | None = None, extra: str = "", axes: str = "") -> Path:

@@ -14,10 +14,9 @@ import random
 from dataclasses import dataclass
 
 from firmware_sim.scenario import Scenario, builtin_scenario_path, parse_scenario
+from hilservo.ident.analysis import DETERMINED as TOLERANCE  # the issue-19 tolerances, which intervals meet too
 from hilservo.shared.schema import load_toml
 
-TOLERANCE = {"inertia": 0.05, "damping": 0.05, "coulomb": 0.15, "stiction": 0.15, "resonance_hz": 0.05,
-             "amplifier_lag_s": 0.30}
 RANGES = {"inertia_factor": (0.3, 3.0), "damping_factor": (0.3, 3.0), "resonance_hz": (15.0, 150.0),
           "resonance_damping": (0.02, 0.3), "amplifier_lag_s": (0.05e-3, 3e-3)}
 TABLE_FRACTION = (0.3, 0.9)

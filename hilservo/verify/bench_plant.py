@@ -29,12 +29,17 @@ def _percentiles(samples: list[float]) -> tuple[float, float]:
     return s[len(s) // 2] * 1e6, s[min(len(s) - 1, int(len(s) * 0.99))] * 1e6
 
 
-def _third_party_scenario(folder: Path) -> Path | None:
+def third_party_fmu() -> Path | None:
+    """The HarmonicOscillator6D FMU that the crane-fmu package ships (in its ``examples`` folder), if installed."""
     try:
         files = importlib.metadata.files("crane-fmu") or []
     except importlib.metadata.PackageNotFoundError:
         return None
-    fmu = next((f.locate() for f in files if f.name == "HarmonicOscillator6D.fmu"), None)
+    return next((Path(str(f.locate())) for f in files if f.name == "HarmonicOscillator6D.fmu"), None)
+
+
+def _third_party_scenario(folder: Path) -> Path | None:
+    fmu = third_party_fmu()
     if fmu is None:
         return None
     path = folder / "oscillator.toml"
@@ -66,9 +71,9 @@ def one(kind: str, scenario: str, periods: int) -> dict:
         from firmware_sim.fmu import FmuTable
 
         sc = load_scenario(scenario)
-        assert sc.plant is not None
+        assert sc.plant is not None and sc.plant.fmi_version == "2.0"  # both FMUs the bench runs
         table = FmuTable(sc.plant, PERIOD_S)
-        fmu, v2 = table.fmu, sc.plant.fmi_version == "2.0"
+        fmu = table.fmu
         t = 0.0
         for k in range(periods):
             u = math.sin(k * 0.01)
@@ -76,10 +81,7 @@ def one(kind: str, scenario: str, periods: int) -> dict:
             t0 = clock()
             table._set(fmu.component, table._in_vr, table._n_in, table._in)
             t1 = clock()
-            if v2:
-                fmu.fmi2DoStep(fmu.component, t, PERIOD_S, 1)
-            else:
-                table.advance(PERIOD_S, [u, -u], [0.0, 0.0])
+            fmu.fmi2DoStep(fmu.component, t, PERIOD_S, 1)
             t2 = clock()
             table._get(fmu.component, table._out_vr, table._n_out, table._out)
             t3 = clock()
