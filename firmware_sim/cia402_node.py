@@ -23,6 +23,7 @@ import canopen
 
 from firmware_sim.cia402_device import AxisChannel, Cia402Device
 from firmware_sim.node import DriveNode
+from firmware_sim.truth import delay_in_ns
 from hilservo.shared.cia402 import objects as o
 from hilservo.shared.codes import CMD_DISABLE, CMD_ENABLE, CMD_FAULT_RESET, DISABLED, ENABLED, FAULT
 from hilservo.shared.pacing import Pacing
@@ -211,7 +212,7 @@ class Cia402Node(DriveNode):
         for ch in self.channels:
             if ch.powered:
                 u[ch.axis] = ch.u if ch.contributed else (d.u[ch.axis] if ch.missed <= d.sc.hold_periods else 0.0)
-        rtt = max(wall - self.sync_wall - self.service_excess, 0.0)
+        rtt = delay_in_ns(max(wall - self.sync_wall - self.service_excess, 0.0))  # as truth.csv records it
         t_apply = self.clock.command_time(d.sync_counter, wall, rtt)
         if t_apply is None:
             return

@@ -28,6 +28,12 @@ if TYPE_CHECKING:
 SERVICE_BUDGET_S = 0.0001  # paced: a SYNC served later than this after its receipt was the emulator's stall
 
 
+def slot_time(t: float, slots: int, period: float) -> float:
+    """The plant time ``slots`` periods after the slot at ``t``, on the grid k * period itself (not a sum of
+    periods), as ``hilservo direct`` counts it: a twin meets each SYNC's instant bit for bit."""
+    return (round(t / period) + slots) * period
+
+
 class DriveClock:
     pacing: Pacing
     polls = True  # may poll for frames near the next SYNC (lockstep always blocks)
@@ -76,7 +82,7 @@ class LockstepClock(DriveClock):
 
     def sync_time(self, counter: int, wall: float) -> tuple[float, bool]:
         d = self.node.drive
-        return (d.sync_t + self.period if d.cycles else 0.0), False
+        return (slot_time(d.sync_t, 1, self.period) if d.cycles else 0.0), False
 
     def command_time(self, counter: int, wall: float, rtt: float) -> float | None:
         d = self.node.drive
@@ -97,7 +103,7 @@ class PacedClock(DriveClock):
         controller could not answer is not taken for a silent controller by the watchdog."""
         d = self.node.drive
         slots = (counter - d.sync_counter) % d.counter_modulo if d.sync_counter >= 0 else 1
-        return ((d.sync_t + max(slots, 1) * self.period if d.cycles else 0.0),
+        return ((slot_time(d.sync_t, max(slots, 1), self.period) if d.cycles else 0.0),
                 self.node.now() - wall > self.period / 2)
 
     def service_excess(self, wall: float) -> float:

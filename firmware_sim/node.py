@@ -21,6 +21,7 @@ from firmware_sim.clocks import CLOCKS
 from firmware_sim.drive import Drive
 from firmware_sim.stamps import TIGHT_S, StampClock
 from firmware_sim.syncclock import SyncClock, SyncFloor
+from firmware_sim.truth import delay_in_ns
 from hilservo.shared import ownframes
 from hilservo.shared.codes import ENABLED, FAULT, FOREIGN_FRAME, INTERNAL, WATCHDOG
 from hilservo.shared.pacing import Pacing
@@ -183,7 +184,7 @@ class DriveNode:
     def _on_dac(self, data, wall: float) -> None:
         counter, ux, uy = self._command_values(data)
         d = self.drive
-        rtt = wall - self.sync_wall - self.service_excess
+        rtt = delay_in_ns(wall - self.sync_wall - self.service_excess)  # as truth.csv records it
         t_apply = self.clock.command_time(counter, wall, rtt)
         if t_apply is None:  # after its cycle: a miss, the previous command holds
             return

@@ -7,7 +7,10 @@ A killed drive loses at most the last 100 ms.
 
 ``t_s`` is the sampling instant of the row's SYNC (plant time), ``sync_arrival_s`` when that SYNC arrived
 (wall time since the first SYNC arrived): the two differ by the bus latency in real time, and by every
-pause the rig waited out in the paced clock."""
+pause the rig waited out in the paced clock. ``rtt_us``, SYNC received -> command received, is kept in whole
+nanoseconds (``delay_in_ns``), the resolution of the clock that measured it, so that the row says exactly
+when the command acted: a twin meeting the row's delay (``recorded_delay``) meets the drive's instant bit for
+bit."""
 
 from __future__ import annotations
 
@@ -19,6 +22,16 @@ from pathlib import Path
 
 HEADER = ("cycle", "session", "t_s", "x_pos_m", "y_pos_m", "x_count", "y_count", "x_u_v", "y_u_v", "state",
           "rtt_us", "on_time", "sync_counter", "sync_arrival_s")
+
+
+def delay_in_ns(seconds: float) -> float:
+    """``seconds`` in whole nanoseconds, as the drive takes and records a command's round trip."""
+    return round(seconds * 1e9) * 1e-9
+
+
+def recorded_delay(rtt_us: float) -> float:
+    """The round trip (s) a truth row's ``rtt_us`` stands for: the very float the drive used."""
+    return round(rtt_us * 1e3) * 1e-9
 
 
 class TruthWriter:
@@ -46,7 +59,7 @@ class TruthWriter:
 
     def row(self, cycle, session, t, x, y, cx, cy, ux, uy, state, rtt_us, on_time, sync_counter,
             arrival=math.nan) -> None:
-        rtt = "" if math.isnan(rtt_us) else f"{rtt_us:.1f}"
+        rtt = "" if math.isnan(rtt_us) else f"{rtt_us:.3f}"
         arr = "" if math.isnan(arrival) else f"{arrival:.7f}"
         self._lines.append(f"{cycle},{session},{t:.7f},{x:.10e},{y:.10e},{cx},{cy},{ux:.8g},{uy:.8g},"
                            f"{self.state_name(state)},{rtt},{on_time},{sync_counter},{arr}\n")

@@ -8,14 +8,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from firmware_sim.scenario import builtin_scenario_path, default_scenario, load_scenario, parse_scenario
-from hilservo.ident.analysis import command_delay_s
+from firmware_sim.scenario import builtin_scenario_path, load_scenario, parse_scenario
 from hilservo.ident.estimate import IdentificationError
 from hilservo.ident.program import Program
 from hilservo.ident.session import identify_bus, identify_direct, verify_bus, verify_direct
-from hilservo.loop.signal_log import SignalLog
+from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.rig.processes import start_drive
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.profiles import Profile
@@ -207,46 +207,59 @@ def test_no_drive_on_the_bus_is_one_clear_line(local_bus, tmp_path):
                                              pytest.param("dbc", Pacing.PACED, marks=pytest.mark.host)])
 def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path):
     """A machine it has not seen, in a separate firmware-sim process, identified over the bus; once, with the
-    issue's bounds. Paced, the host may leave cycles without a measurement: a refusal is then right only where
-    the twin refuses too (the same program direct, its measurements lost at the very cycles the run lost
-    them); what the gaps alone do is tested deterministically above, with seeded masks."""
+    issue's bounds. Paced, the host decides which cycles lose their counts or their command and when each
+    command acts: the run is then judged against its twin, the same program direct meeting the run's record
+    (those misses, and every command's round trip on the drive's record), which the run must equal count for
+    count, estimate for estimate, refusal for refusal; what the gaps alone do is tested above, seeded."""
     name = "unseen_heavy"
     prof = Profile.parse(profile)
     scenario = load_scenario(builtin_scenario_path(name))
     truth = tmp_path / "truth.csv"
     drive = start_drive(local_bus, str(builtin_scenario_path(name)), pacing, truth, None, prof.drive_args())
-    stopped = None
+    stopped, refusal = None, None
     try:
         try:
             r = identify_bus(local_bus, Program(), pacing, tmp_path, prof)
-        except IdentificationError as refusal:
-            if pacing is not Pacing.PACED or "the identification run stopped" in str(refusal):
+        except IdentificationError as refused:
+            if pacing is not Pacing.PACED or "the identification run stopped" in str(refused):
                 raise  # a paced run waits out the host's pauses: it ends, whole, and only its analysis may refuse
-            stopped = drive.stop()  # its truth.csv whole
-            lost, held = records.run_misses(tmp_path / "run", truth, prof)
-            spread = command_delay_s(json.loads((tmp_path / "run" / "summary.json").read_text()),
-                                     SignalLog.load(tmp_path / "run" / "signals.npy"),
-                                     default_scenario().lockstep_command_delay_s)[1]
-            # the twin, its counts lost and its commands held where the run's were and its command delay known
-            # as well as the run's, cannot either; its drive trips no watchdog the run's did not (a run of SYNCs
-            # served late is not held against the controller)
-            with pytest.raises(IdentificationError) as twin:
-                identify_direct(records.without_watchdog(scenario), Program(), tmp_path / "twin", prof, gaps=lost,
-                                held=held, delay_uncertainty_s=spread)
-            assert "stopped" not in str(twin.value), twin.value  # it ran whole, and its analysis refused
-            print(f"refused, as its twin ({len(lost)} cycles without counts, {len(held)} commands late): "
-                  f"{refusal} / {twin.value}")
-            return
+            refusal = refused
         if profile == "dbc" and pacing is Pacing.LOCKSTEP:  # --verify over the bus, against the same drive
             rows = verify_bus(r, local_bus, pacing, tmp_path / "verify", prof, laws=("arc",))
             assert max(rows["arc"]["ratio"]) <= 1.2 and all(rows["arc"]["stable"]), rows
+        if pacing is Pacing.PACED:
+            stopped = drive.stop()  # its truth.csv whole
+            run_twin(tmp_path, scenario, prof, refusal)
     finally:
         code, _, err = stopped or drive.stop()
         assert "Traceback" not in err, err
-    # lockstep: every value within the bound and its own interval; paced, within the bound (the round trip's
-    # spread run to run moves the values by about their intervals)
-    assert misses(r, scenario, BOUNDS if pacing is Pacing.PACED else None) == [], (r["command_delay_s"], r["mode"])
-    assert r["profile"] == profile and (tmp_path / "run" / "bus.log").stat().st_size > 1_000_000
+    if refusal is None:  # every value within the bound; lockstep, within its own interval too
+        assert misses(r, scenario, BOUNDS if pacing is Pacing.PACED else None) == [], (r["command_delay_s"], r["mode"])
+        assert r["profile"] == profile and (tmp_path / "run" / "bus.log").stat().st_size > 1_000_000
+
+
+def run_twin(out: Path, scenario, prof: Profile, refusal: IdentificationError | None) -> None:
+    """The paced run in ``out`` against its twin: the same signals, the same estimates, the same verdict."""
+    found = json.loads((out / "identification.json").read_text())
+    lost, held = records.run_misses(out / "run", out / "truth.csv", prof)
+    delays = records.run_command_delays(out / "run", out / "truth.csv", prof)
+    # each cycle has its command's round trip on record, or is a miss
+    assert sorted([*delays, *lost, *held]) == list(range(len(SignalLog.load(out / "run" / "signals.npy"))))
+    try:  # its drive trips no watchdog the run's did not: a run of SYNCs served late is not the controller's
+        identify_direct(records.without_watchdog(scenario), Program(), out / "twin", prof, gaps=lost, held=held,
+                        delays=delays, delay_s=found["command_delay_s"],
+                        delay_uncertainty_s=found["command_delay_uncertainty_s"])
+        twin_refusal = None
+    except IdentificationError as refused:
+        twin_refusal = refused
+    assert str(twin_refusal) .replace(str(out / "twin"), "") == str(refusal).replace(str(out), ""), (refusal,
+                                                                                                   twin_refusal)
+    run, twin = SignalLog.load(out / "run" / "signals.npy"), SignalLog.load(out / "twin" / "run" / "signals.npy")
+    for column in ("x_count", "y_count", "u_x_v", "u_y_v", "enc_ok"):
+        a, b = run[:, INDEX[column]], twin[:, INDEX[column]]
+        assert np.array_equal(a, b, equal_nan=True), (column, np.flatnonzero(~((a == b) | np.isnan(a)))[:5])
+    assert json.loads((out / "twin" / "identification.json").read_text())["axes"] == found["axes"]
+    print(f"paced: {len(lost)} cycles without counts, {len(held)} commands late; equal to its twin; {refusal}")
 
 
 def test_an_experiment_takes_the_identified_file_as_its_nominal_model(tmp_path):

@@ -132,3 +132,53 @@ def test_the_drives_model_is_replayed_without_a_watchdog_its_record_does_not_sho
     assert len(rows) == n  # the drive itself stayed enabled through the stall
     r = records.replay_drive(signals, truth, rows, np.arange(n), sc, Pacing.LOCKSTEP)
     assert r["worst_count_offset"] == 0 and r["first_row_off"] is None and r["model_left_enabled_at"] is None, r
+
+
+def test_a_paced_drive_on_its_record_is_replayed_bit_for_bit(tmp_path):
+    """Paced, the drive's instants are the grid k * period and each command's round trip in whole
+    nanoseconds, and truth.csv records exactly those: the model on the record meets the drive's every instant,
+    so its positions (not only its counts) are the drive's, float for float; a round trip a nanosecond off is
+    seen in them."""
+    from firmware_sim.clocks import slot_time
+    from firmware_sim.drive import Drive
+    from firmware_sim.scenario import default_scenario
+    from firmware_sim.truth import TruthWriter, delay_in_ns, recorded_delay
+    from hilservo.analysis.summary import read_truth
+    from hilservo.shared.codes import CMD_ENABLE
+    from hilservo.shared.protocol import default_protocol
+
+    sc = default_scenario()
+    rng = np.random.default_rng(28)
+    writer = TruthWriter(tmp_path / "truth.csv", default_protocol().state_name)
+    at_the_drive: list[float] = []
+    drive = Drive(sc, row_sink=lambda *row: (at_the_drive.append(row[3]), writer.row(*row)))
+    drive.on_command(CMD_ENABLE, 0.0)
+    n, t = 3000, 0.0
+    signals = np.full((n, len(INDEX)), np.nan)
+    for k in range(n):
+        t = slot_time(t, 1, sc.period_s) if k else 0.0  # as the paced clock sums no periods
+        assert t == k * sc.period_s
+        drive.on_sync(k % 256, t)
+        u = (2.0 * np.sin(k / 300) + rng.normal(0, 0.3), 1.5 * np.cos(k / 200))
+        signals[k, records.U] = u
+        rtt = delay_in_ns(rng.uniform(80e-6, 390e-6))
+        assert recorded_delay(float(f"{rtt * 1e6:.3f}")) == rtt  # the writer's format keeps it whole
+        drive.on_dac(k % 256, u[0], u[1], t + rtt, rtt)
+    drive.finish(n * sc.period_s)
+    writer.close()
+    truth = read_truth(tmp_path / "truth.csv", session=1)
+    rows = np.arange(n)
+    assert records.replay_drive(signals, truth, rows, rows, sc, Pacing.PACED)["worst_count_offset"] == 0
+    positions = []
+    for shift in (0.0, 1e-9):
+        model = Drive(sc, row_sink=lambda *row: positions.append(row[3]))
+        model.on_command(CMD_ENABLE, 0.0)
+        for k, delay in records.command_delays(truth, rows, rows).items():
+            tk = slot_time(truth["t_s"][k], 0, sc.period_s)
+            model.on_sync(k % 256, tk)
+            delay += shift if k == 1500 else 0.0
+            model.on_dac(k % 256, *signals[k, records.U], tk + delay, delay)
+        model.finish(n * sc.period_s)
+    exact, shifted = positions[:n], positions[n:]
+    assert exact == at_the_drive[:n]
+    assert shifted != at_the_drive[:n]  # a nanosecond moves the table: exact is exact

@@ -5,7 +5,7 @@ and the verification, the circle with the laws designed from it beside the hand-
 from __future__ import annotations
 
 import time
-from collections.abc import Collection
+from collections.abc import Collection, Mapping
 from pathlib import Path
 
 from firmware_sim.scenario import Scenario, default_scenario
@@ -26,21 +26,24 @@ def law_config(program: Program, resolution_m: tuple[float, float] = (1e-6, 1e-6
 
 
 def identify_direct(scenario: Scenario | None, program: Program, out: Path, profile: Profile = DBC,
-                    gaps: Collection[int] = (), held: Collection[int] = (), delay_uncertainty_s: float = 0.0) -> dict:
+                    gaps: Collection[int] = (), held: Collection[int] = (), delay_uncertainty_s: float = 0.0,
+                    delays: Mapping[int, float] | None = None, delay_s: float | None = None) -> dict:
     """The program against ``scenario`` in this process (``run_direct``: lockstep, no bus); ``gaps``: the
     cycles whose measurement is lost (a bus run's misses, or a seeded mask of them); ``held``: the cycles
-    whose command the drive did not apply in time (its truth's misses: it held the one before);
-    ``delay_uncertainty_s``: how well the command delay is known (exactly here; a bus run's, for its twin)."""
+    whose command the drive did not apply in time (its truth's misses: it held the one before); ``delays``:
+    per cycle, when its command acted (a bus run's round trips, ``records.run_misses``); ``delay_s`` and
+    ``delay_uncertainty_s``: the command delay the analysis assumes and how well it is known (the scenario's,
+    exactly, unless given: a bus run's, for its twin)."""
     from hilservo.rig.runs import run_direct_signals
 
     scenario = scenario or default_scenario()
     traj, _, _ = program.build()
     t0 = time.perf_counter()
     s, data = run_direct_signals(law_config(program, scenario.encoder_resolution_m), scenario, traj, out / "run",
-                                 profile=profile, lost=gaps, held=held)
+                                 profile=profile, lost=gaps, held=held, delays=delays)
     return _finish(s, data, program, scenario.encoder_resolution_m, out, time.perf_counter() - t0,
-                   {"mode": "direct", "profile": profile.name}, scenario.lockstep_command_delay_s,
-                   delay_uncertainty_s)
+                   {"mode": "direct", "profile": profile.name},
+                   scenario.lockstep_command_delay_s if delay_s is None else delay_s, delay_uncertainty_s)
 
 
 def identify_bus(spec, program: Program, pacing, out: Path, profile: Profile = DBC,

@@ -4,7 +4,7 @@ bus runs apply bit-identical commands."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Mapping
 
 from hilservo.loop.link import DriveFault, Link
 from hilservo.shared.codes import CMD_DISABLE, CMD_ENABLE, DAC_LIMIT_V, FAULT
@@ -15,7 +15,8 @@ class DirectLink(Link):
     """The drive model called in-process at lockstep times k*T (no bus, no wall clock)."""
 
     def __init__(self, drive, protocol: Protocol, period_s: float, command_delay_s: float, quantise=None,
-                 servo_loops=None, lost: Collection[int] = (), held: Collection[int] = ()):
+                 servo_loops=None, lost: Collection[int] = (), held: Collection[int] = (),
+                 delays: Mapping[int, float] | None = None):
         """``quantise(ux, uy) -> (ux, uy)``: another profile's command resolution (CiA 402: 1 per mille of
         rated torque) instead of the DBC's 16-bit DAC. ``servo_loops``: the drive's own position loops
         (CiA 402 CSP, ``firmware_sim.servo_loop``): the commands are then target positions (counts from the
@@ -23,7 +24,8 @@ class DirectLink(Link):
         device's TPDO1 does. ``lost``: the cycles whose counts never reach the controller (the drive
         latched them; the controller sends nothing and the drive holds), as a bus run records its misses.
         ``held``: the cycles whose command reaches the drive after its cycle's end (the drive holds the one
-        before), as the drive's truth.csv records them (``on_time`` 0)."""
+        before), as the drive's truth.csv records them (``on_time`` 0). ``delays``: per cycle, when its command
+        acts after its SYNC (s), where not ``command_delay_s``: a bus run's round trips on the drive's record."""
         self.drive, self.p = drive, protocol
         self.quantise = quantise
         self.servo = servo_loops
@@ -35,6 +37,7 @@ class DirectLink(Link):
         self.k = 0
         self.lost = frozenset(lost)
         self.held = frozenset(held)
+        self.delays = dict(delays or {})
         self.counters = {}
         self.before_sync: Callable[[int], None] | None = None  # called with the cycle before its SYNC (a replay)
 
@@ -82,7 +85,8 @@ class DirectLink(Link):
         else:
             _, qx, qy = self.p.dac.decode(self.p.dac.encode_into(self.buf, counter, ux, uy))
         if self.k - 1 not in self.held:
-            self.drive.on_dac(counter, qx, qy, self.t + self.delay, self.delay)
+            delay = self.delays.get(self.k - 1, self.delay)
+            self.drive.on_dac(counter, qx, qy, self.t + delay, delay)
         return qx, qy
 
     def send_state_command(self, command: int) -> None:

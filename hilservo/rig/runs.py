@@ -12,7 +12,7 @@ import dataclasses
 import datetime as _dt
 import os
 import tempfile
-from collections.abc import Collection
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -138,11 +138,13 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
                        out: Path | None = None, timings: dict | None = None,
                        profile: Profile = DBC, ctrl_c: bool = True,
                        tuning: list[dict] | None = None, lost: Collection[int] = (),
-                       stop_at: int | None = None, held: Collection[int] = ()) -> tuple[dict, np.ndarray]:
+                       stop_at: int | None = None, held: Collection[int] = (),
+                       delays: Mapping[int, float] | None = None) -> tuple[dict, np.ndarray]:
     """``run_direct``, returning the signal log's rows too (in memory without ``out``). ``timings`` gets
     the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``. ``lost``:
     cycles whose counts never reach the controller (``DirectLink``), a bus run's misses made deterministic;
-    ``held``: cycles whose command came too late for the drive (its truth's misses);
+    ``held``: cycles whose command came too late for the drive (its truth's misses); ``delays``: per cycle,
+    when its command acted after its SYNC (its round trip on the drive's record);
     ``stop_at``: a controlled stop planned at that cycle, as a Ctrl-C there (``run_cycles``)."""
     import time
 
@@ -163,7 +165,7 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
         gains = ServoGains.from_object(*ServoGains(*scenario.servo_gains).to_object())  # as 0x2100 holds them
         servo = [ServoLoop(gains, r, traj.period_s) for r in scenario.encoder_resolution_m]
     link = DirectLink(drive, default_protocol(), traj.period_s, scenario.lockstep_command_delay_s,
-                      profile.quantiser(), servo, lost, held)
+                      profile.quantiser(), servo, lost, held, delays)
     t1 = time.perf_counter()
     with contextlib.ExitStack() as stack:
         tuner = None

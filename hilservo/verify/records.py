@@ -10,13 +10,15 @@ judged by replaying each side from its own record and composing the two:
 - ``commands``: the drive applied no command but the controller's for that very SYNC, and held otherwise
   (``hilservo.verify.faults.applied_commands_check``);
 - ``drive``: the drive's model, given the SYNCs and commands on its record at their times (plant time, the
-  applied command's round trip), latches the counts it logged (``replay_drive``): exactly in lockstep,
-  within ``COUNT_SLACK`` paced (its round trips are on record to 0.1 us); in strict real time the figure is
-  kept but not judged (the drive's wall-clock plant time is on record only through the SYNC's arrival);
+  applied command's round trip), latches the counts it logged (``replay_drive``): exactly in lockstep, and
+  paced too (its round trips are on record to the nanosecond the drive used); in strict real time the
+  figure is kept but not judged (the drive's wall-clock plant time is on record only through the SYNC's
+  arrival);
 - ``twin``: the first cycle whose command differs from the deterministic twin's (``hilservo direct``) and
   the first recorded event that can explain it (a cycle without its counts or without its command);
   ``twin_with_the_runs_misses``: how that twin tracks when it meets the run's misses (``misses``), the
-  tracking the recorded misses explain.
+  tracking the recorded misses explain; paced, that twin meets the round trips too and must give the run's
+  commands exactly (``twin_with_the_runs_record``).
 
 ``problems`` lists what broke; an empty list is a run every deviation of which from its twin falls on a
 recorded miss. Voltage commands (the DBC profile, CiA 402 CST) only: a CSP run's targets go through the
@@ -34,8 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_sim.clocks import slot_time
 from firmware_sim.drive import Drive
 from firmware_sim.scenario import Scenario, default_scenario
+from firmware_sim.truth import recorded_delay
 from hilservo.analysis.summary import read_truth
 from hilservo.loop.cycle import FOLLOWING_ERROR_M, run_cycles
 from hilservo.loop.link import Link
@@ -49,7 +53,6 @@ from hilservo.shared.profiles import DBC, Profile
 from hilservo.shared.protocol import default_protocol
 from hilservo.verify.faults import applied_commands_check, controller_cycles
 
-COUNT_SLACK = 2  # paced: round trips on record to 0.1 us; the table's counts agree within this
 U = [INDEX["u_x_v"], INDEX["u_y_v"]]
 
 
@@ -129,8 +132,11 @@ def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.
     drive.on_command(CMD_ENABLE, 0.0)
     t_s, rtt, arrival = truth["t_s"], truth["rtt_us"], truth["sync_arrival_s"]
     worst, first, left = 0, None, None
+    period = scenario.period_s
     for n, i in enumerate(rows):
-        counts = drive.on_sync(int(truth["sync_counter"][i]), float(t_s[i]))
+        # on the grid k * period but in wall time: the very instants the drive used (``slot_time``)
+        t_sync = float(t_s[i]) if pacing.table_in_wall_time else slot_time(float(t_s[i]), 0, period)
+        counts = drive.on_sync(int(truth["sync_counter"][i]), t_sync)
         if left is None and drive.state != ENABLED:
             left = n
         off = max(abs(counts[0] - int(truth["x_count"][i])), abs(counts[1] - int(truth["y_count"][i])))
@@ -141,11 +147,13 @@ def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.
         k = cycles[n]
         if truth["on_time"][i] == 1 and k >= 0:
             if not pacing.on_wall_clock or math.isnan(rtt[i]):
-                delay, t_apply = scenario.lockstep_command_delay_s, t_s[i] + scenario.lockstep_command_delay_s
+                delay, t_apply = scenario.lockstep_command_delay_s, t_sync + scenario.lockstep_command_delay_s
             elif pacing.table_in_wall_time:  # the drive's plant time is its wall clock: received then
-                delay, t_apply = rtt[i] * 1e-6, arrival[i] + rtt[i] * 1e-6
+                delay = recorded_delay(rtt[i])
+                t_apply = arrival[i] + delay
             else:  # paced: the plant's SYNC time plus the round trip
-                delay, t_apply = rtt[i] * 1e-6, t_s[i] + rtt[i] * 1e-6
+                delay = recorded_delay(rtt[i])
+                t_apply = t_sync + delay
             ux, uy = signals[k, U]  # logged as the link returned them: the volts the drive was sent
             drive.on_dac(int(truth["sync_counter"][i]), float(ux), float(uy), float(t_apply), delay)
     return {"rows": len(rows), "worst_count_offset": worst, "first_row_off": first, "model_left_enabled_at": left}
@@ -214,12 +222,32 @@ def misses(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.ndarra
     return lost, sorted({int(c) for c in late} - set(lost))
 
 
-def run_misses(run: Path, truth_csv: Path, profile: Profile = DBC) -> tuple[list[int], list[int]]:
-    """``misses`` of the run in ``run`` (its signals.npy) and the drive's ``truth_csv``."""
+def command_delays(truth: dict, rows: np.ndarray, cycles: np.ndarray) -> dict[int, float]:
+    """Per controller cycle whose command the drive applied in time, when it acted after its SYNC (s): the
+    round trip on the drive's record, which a twin on the drive's plant time meets (``DirectLink(delays=)``)."""
+    if not len(rows):
+        return {}
+    rtt = truth["rtt_us"][rows]
+    use = (truth["on_time"][rows] == 1) & (cycles >= 0) & ~np.isnan(rtt)
+    return {int(k): recorded_delay(float(d)) for k, d in zip(cycles[use], rtt[use])}
+
+
+def _load(run: Path, truth_csv: Path, profile: Profile) -> tuple[np.ndarray, dict, np.ndarray, np.ndarray]:
     signals = np.load(run / "signals.npy")
     truth = read_truth(truth_csv, session=1)
     rows = np.flatnonzero(truth["state"] == "ENABLED") if truth else np.array([], int)
-    return misses(signals, truth, rows, controller_cycles(signals, truth, rows, profile.counter_modulo))
+    return signals, truth, rows, controller_cycles(signals, truth, rows, profile.counter_modulo)
+
+
+def run_misses(run: Path, truth_csv: Path, profile: Profile = DBC) -> tuple[list[int], list[int]]:
+    """``misses`` of the run in ``run`` (its signals.npy) and the drive's ``truth_csv``."""
+    return misses(*_load(run, truth_csv, profile))
+
+
+def run_command_delays(run: Path, truth_csv: Path, profile: Profile = DBC) -> dict[int, float]:
+    """``command_delays`` of the run in ``run`` and the drive's ``truth_csv``."""
+    _, truth, rows, cycles = _load(run, truth_csv, profile)
+    return command_delays(truth, rows, cycles)
 
 
 def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario, traj: Trajectory,
@@ -248,11 +276,20 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
     lost, held = misses(signals, truth, rows, cycles)
     events = lost + held
     # the twin that meets the run's misses has no watchdog of its own: the record says whether the drive's
-    # tripped (a run of SYNCs it served late is not held against the controller; ``replay_drive``)
-    met = twin_summary if not events else run_direct_signals(cfg, without_watchdog(scenario), traj, profile=profile,
-                                                             ctrl_c=False, stop_at=stop_at, lost=lost, held=held)[0]
+    # tripped (a run of SYNCs it served late is not held against the controller; ``replay_drive``); paced, it
+    # meets the round trips on the drive's record too, and is then the run itself, command for command
+    exact = pacing.on_wall_clock and not pacing.table_in_wall_time
+    delays = command_delays(truth, rows, cycles) if exact else None
+    met, met_signals = (twin_summary, twin) if not (events or delays) else run_direct_signals(
+        cfg, without_watchdog(scenario), traj, profile=profile, ctrl_c=False, stop_at=stop_at, lost=lost,
+        held=held, delays=delays)
     figures["twin_with_the_runs_misses"] = {a: {k: met["axes"][a][k] for k in ("e_max_um", "l2_e_um")}
                                             for a in ("x", "y")}
+    m = min(len(met_signals), len(signals))
+    unlike = np.flatnonzero(np.any(met_signals[:m][:, U] != signals[:m][:, U], axis=1)
+                            & (signals[:m, INDEX["enc_ok"]] == 1.0))
+    figures["twin_with_the_runs_record"] = {"round_trips": exact, "commands_differ": len(unlike),
+                                            "first": int(unlike[0]) if len(unlike) else None}
     figures["twin"] = {"first_deviation": int(differs[0]) if len(differs) else None,
                        "first_event": min(events) if events else None, "held": len(held),
                        "without_counts": len(lost)}
@@ -267,10 +304,13 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
     broken = {k: a[k] for k in ("not_the_controllers", "unmatched", "changed_without_command") if a[k]}
     if broken:
         problems.append(f"the drive applied commands outside the rules: {broken}")
-    slack = COUNT_SLACK if pacing.on_wall_clock else 0
-    if not pacing.table_in_wall_time and figures["drive"]["worst_count_offset"] > slack:
+    if not pacing.table_in_wall_time and figures["drive"]["worst_count_offset"]:
         problems.append(f"the drive's model on its own record is {figures['drive']['worst_count_offset']} "
                         f"counts off its logged counts (first at row {figures['drive']['first_row_off']})")
+    r = figures["twin_with_the_runs_record"]
+    if exact and r["commands_differ"]:
+        problems.append(f"the twin that meets the run's record (its misses and round trips) gives other commands: "
+                        f"{r['commands_differ']} cycles (first at cycle {r['first']})")
     if figures["drive"]["model_left_enabled_at"] is not None:
         problems.append(f"the drive's model faulted at row {figures['drive']['model_left_enabled_at']} where "
                         f"its record stays enabled")
