@@ -162,6 +162,8 @@ def _serve(args) -> int:
               "master_lost": node.master_lost,
               "own_ids": node.guard.report(),
               "loop_stalls": len(node.stalls),
+              "plant_step": {"over_half_period": node.plant_over_budget,
+                             "longest_us": round(node.plant_longest_s * 1e6, 1)},
               "pauses": node.pauses.report("host_pause"),
               "sync_relocks": node.sync_clock.relocks,
               "preempted": preemptions.report(),  # who took the CPU: other tasks, or the hypervisor

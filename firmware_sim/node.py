@@ -107,6 +107,8 @@ class DriveNode:
         # (t_s, gap_us, frame id or None if idle, recv timeout us): iterations that came later than the wait
         # they asked for (the recv timeout) by more than STALL_S, gap_us being that excess
         self.stalls = StallRecord()
+        self.plant_over_budget = 0  # SYNCs whose plant step took more than half the period
+        self.plant_longest_s = 0.0
 
     @staticmethod
     def sync_modulo(protocol: Protocol) -> int:
@@ -171,7 +173,13 @@ class DriveNode:
         if self.t0_arrival is None:
             self.t0_arrival = wall
         t, served_late = self.clock.sync_time(counter, wall)
+        began = self.now()
         cx, cy = d.on_sync(counter, t, served_late, wall - self.t0_arrival)
+        spent = self.now() - began  # the plant's step to this SYNC: an FMU's may cost more than the period
+        if spent > self.period / 2:
+            self.plant_over_budget += 1
+        if spent > self.plant_longest_s:
+            self.plant_longest_s = spent
         self._reply_positions(counter, cx, cy)
         self.sync_wall = self.last_sync_wall = wall
         # paced: the part of this node's own delay in serving the SYNC that no drive would have; a command

@@ -10,7 +10,7 @@ from firmware_sim import clocks as drive_clocks
 from firmware_sim.drive import Drive
 from firmware_sim.node import DriveNode
 from firmware_sim.scenario import default_scenario
-from hilservo.rt.clock import CycleClock, LockstepClock, PacedClock, StrictClock, cycle_clock
+from hilservo.rt.clock import REPLY_MARGIN, CycleClock, LockstepClock, PacedClock, StrictClock, cycle_clock
 from hilservo.shared import codes
 from hilservo.shared.pacing import AUTO, DIRECT, Pacing, mode_label, pacing_or_none
 from hilservo.shared.protocol import default_protocol
@@ -85,8 +85,10 @@ def test_paced_clock_waits_short_after_a_reply_long_after_a_miss_then_re_anchors
     fake = FakeTime()
     clock = PacedClock(T, fake, enc_wait_periods=2.5, miss_wait_s=0.02)
     clock.start(0.0)
-    assert clock.reply_timeout() == pytest.approx(2.5 * T)
+    assert clock.reply_timeout() == pytest.approx(0.02)  # the first: long, to learn the drive's reply time
+    clock.wait(0)
     clock.replied(0, True, fake.now())
+    assert clock.reply_timeout() == pytest.approx(2.5 * T)
     clock.replied(1, False, fake.now())  # one miss: a lost frame, still the short wait's schedule
     assert clock.reply_timeout() == pytest.approx(0.02)
     before = clock.deadline(3)
@@ -94,9 +96,43 @@ def test_paced_clock_waits_short_after_a_reply_long_after_a_miss_then_re_anchors
     now = fake.now()
     clock.replied(2, False, now)
     assert clock.deadline(3) == now != before  # the schedule carries on from the end of the wait
+    clock.wait(3)
     clock.replied(3, True, fake.now())
     assert clock.reply_timeout() == pytest.approx(2.5 * T)
     assert clock.report()["host_pauses"] == 0  # the wait was the rig's, not a pause of the host
+
+
+def test_paced_clock_waits_for_a_drive_slower_than_the_period_as_long_as_it_takes():
+    """A drive whose every reply takes 1.1 ms (an FMU dearer than the 0.4 ms period): after the first,
+    each is waited for REPLY_MARGIN times that, so none is a miss; a faster drive brings the wait back down."""
+    fake = FakeTime()
+    clock = PacedClock(T, fake, enc_wait_periods=2.5, miss_wait_s=0.02)
+    clock.start(0.0)
+    for k in range(200):
+        woke = clock.wait(k)
+        timeout = clock.reply_timeout()
+        assert timeout > 0.0011 - (fake.now() - woke), k  # the reply comes within the wait: never a miss
+        fake.t = woke + 0.0011
+        clock.replied(k, True, fake.now())
+    assert clock.reply_timeout() == pytest.approx(REPLY_MARGIN * 0.0011, rel=0.01)
+    r = clock.report()  # the drive set the pace: none of its replies is a pause of the host
+    assert r["host_pauses"] == 0 and r["drive_paced_cycles"] == 200, r
+    for k in range(200, 800):  # the drive now answers in 0.1 ms: the wait decays to the short one
+        woke = clock.wait(k)
+        fake.t = woke + 0.0001
+        clock.replied(k, True, fake.now())
+    assert clock.reply_timeout() == pytest.approx(2.5 * T)
+    woke = clock.wait(800)
+    fake.t = woke + 0.030  # a pause of the host while the drive was waited for: still a pause
+    clock.replied(800, True, fake.now())
+    clock.skipped(801, 100)
+    assert clock.report()["host_pauses"] == 1
+    fake.t = clock.deadline(801) + 0.030  # a pause before the SYNC went out: a pause too
+    woke = clock.wait(801)
+    fake.t = woke + 0.0001
+    clock.replied(801, True, fake.now())
+    clock.skipped(802, 100)
+    assert clock.report()["host_pauses"] == 2
 
 
 # -- the drive's clocks ------------------------------------------------------------------------------------
@@ -246,3 +282,4 @@ class SentFrames:
 
     def send(self, m, timeout=None):
         self.sent.append(m)
+

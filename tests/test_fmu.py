@@ -261,3 +261,64 @@ def test_the_plant_bench_measures_all_three_side_by_side():
     assert all("error" not in p and p["doStep"]["p50_us"] > 0 for p in r["plants"].values()), r
     assert {"set", "get"} <= set(r["plants"]["third-party FMU"]) and "set" not in r["plants"]["built-in"]
     assert "third-party FMU" in format_bench_plant(r)
+
+
+def test_auto_runs_paced_for_an_fmu_dearer_than_its_share_of_the_period(tmp_path, monkeypatch):
+    """The demo's auto on a host that holds the period: the crane FMU (about 1 ms a step, set alone half a
+    millisecond) is the drive's own lateness in strict real time, so it runs paced and says why."""
+    from firmware_sim import plant_cost
+    from hilservo.rig import runs
+    from hilservo.rt import hostprobe
+
+    monkeypatch.setattr(hostprobe, "measure", lambda *a, **k: {"holds_period": True, "others_busy_cpus": 0.0,
+                                                                "verdict": "the host holds 0.4 ms"})
+    pacing, host = runs.choose_mode(scenario=oscillator_scenario(tmp_path))
+    assert pacing is Pacing.PACED and host["chosen_mode"] == "paced"
+    assert host["plant_step_us"]["p99_us"] > plant_cost.BUDGET_SHARE * 400, host
+    assert "the plant FMU costs" in host["verdict"] and host["verdict"].endswith(": running paced"), host
+    assert runs.choose_mode(scenario=None)[0] is Pacing.REALTIME  # the same host, the built-in plant
+    assert plant_cost.within_budget({"period_us": 400.0, "p99_us": 200.0})
+    assert not plant_cost.within_budget({"period_us": 400.0, "p99_us": 201.0})
+    assert not plant_cost.within_budget({"error": "no [plant] FMU to measure"})
+
+
+def test_a_plant_that_cannot_be_timed_is_one_line(tmp_path):
+    from firmware_sim import plant_cost
+
+    assert plant_cost.measure_apart(tmp_path / "nope.toml") == {"error": f"plant cost: {tmp_path / 'nope.toml'}: "
+                                                                         "no such file"}
+
+
+JUDGE = """import json, sys
+from pathlib import Path
+from firmware_sim.scenario import load_scenario
+from hilservo.rig.experiment import ControllerConfig
+from hilservo.shared.pacing import Pacing
+from hilservo.verify import records
+j = records.judge_demo(Path(sys.argv[1]), ControllerConfig(), Pacing.PACED, scenario=load_scenario(sys.argv[2]))
+print(json.dumps({"problems": j.problems, "record": j.figures["twin_with_the_runs_record"]}))
+"""
+
+
+@pytest.mark.host
+@pytest.mark.slow
+def test_paced_with_an_fmu_slower_than_the_period_is_waited_for_and_exact(local_bus, tmp_path):
+    """The crane FMU costs about three periods a step: paced, the controller waits for each reply instead of
+    calling it a miss (before, every other cycle was one), the drive sets the rig's pace, and the run is its
+    twin meeting the run's record (its misses, if the host made any, and each command's round trip), command
+    for command; judged in a process of its own, as every FMU here is loaded."""
+    path = oscillator_scenario(tmp_path)
+    out = tmp_path / "paced"
+    r = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--clock", "paced", "--scenario", str(path),
+                        "--out", str(out), *local_bus.cli_args()], capture_output=True, text=True, timeout=600)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["completed"] and s["stable"], (r.stdout, r.stderr)
+    t = s["timing"]
+    assert t["drive_paced_cycles"] > t["cycles"] / 2, t  # the drive answered later than the period
+    judged = subprocess.run([sys.executable, "-c", JUDGE, str(out), str(path)], capture_output=True, text=True,
+                            timeout=600)
+    assert judged.returncode == 0, judged.stderr
+    verdict = json.loads(judged.stdout.strip().splitlines()[-1])
+    assert verdict["problems"] == [] and verdict["record"]["round_trips"], verdict
+    print(f"paced crane FMU: {t['cycles'] - t['cycles_with_encoder']} cycles without counts, "
+          f"{t.get('deadline_misses')} commands late, realtime factor {t['realtime_factor']}")

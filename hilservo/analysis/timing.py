@@ -20,6 +20,7 @@ HELD_RATIO, FAILED_RATIO = 1.5, 2.0
 HELD_MISSES, FAILED_MISSES = 0.01, 0.05
 RATIOS = {"e_max_ratio": ("e_M", "e_max_um"), "l2_e_ratio": ("L2[e]", "l2_e_um")}  # ratio -> (name, index)
 DRIVE_STALL_NOTE_MS = 1.0  # an emulated-drive stall this long or longer is named in the advice
+PLANT_LATE_SHARE = 0.01  # the plant's step is named in the advice when this share of SYNCs or more took over T/2
 
 
 def twin_record(s: dict, twin: dict | None, why: str = "") -> dict:
@@ -79,6 +80,13 @@ def advice(s: dict) -> list[str]:
     if drive.get("loop_stalls") and longest_ms >= DRIVE_STALL_NOTE_MS:
         out.append(f"the emulated drive's process was held up {drive['loop_stalls']} times (longest "
                    f"{longest_ms:.1f} ms): another process used the drive's CPU")
+    plant = drive.get("plant_step") or {}
+    if plant.get("over_half_period", 0) > PLANT_LATE_SHARE * (drive.get("cycles") or 0):  # not a pause or two
+        out.append(f"the drive's plant took more than half the period to step on {plant['over_half_period']} "
+                   f"SYNCs (longest {plant['longest_us'] / 1e3:.2f} ms): the drive's own lateness")
+    if t.get("drive_paced_cycles"):
+        out.append(f"the drive answered later than the period on {t['drive_paced_cycles']} cycles and paced the "
+                   "rig (waited for, not missed)")
     if t.get("host_pauses"):
         out.append(f"this host paused the controller {t['host_pauses']} times (longest {t['host_pause_max_ms']:g} ms)")
     strict = pacing_of_label(s["mode"]) is Pacing.REALTIME

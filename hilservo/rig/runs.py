@@ -78,10 +78,12 @@ def default_drive_timeout(pacing: Pacing) -> float:
     return PACED_DRIVE_TIMEOUT_S if pacing is Pacing.PACED else DRIVE_TIMEOUT_S
 
 
-def choose_mode(probe_s: float = PROBE_S) -> tuple[Pacing, dict]:
+def choose_mode(probe_s: float = PROBE_S, scenario: str | Path | None = None) -> tuple[Pacing, dict]:
     """The demo's ``auto``: a short host probe (``hilservo latency``), the drive's CPU at the drive's
-    scheduling and the controller's at the controller's; strict real time only where both hold the period,
+    scheduling and the controller's at the controller's; strict real time only where both hold the period
+    and the ``scenario``'s plant, if an FMU, costs at most its share of it (``firmware_sim.plant_cost``),
     else paced. Returns the clock and the probe's report (with its verdict line)."""
+    from firmware_sim import plant_cost
     from hilservo.rt import hostprobe
 
     drive_cpu, ctl_cpu = cpu_plan()
@@ -91,7 +93,16 @@ def choose_mode(probe_s: float = PROBE_S) -> tuple[Pacing, dict]:
         host = hostprobe.measure(probe_s, [drive_cpu, ctl_cpu], priorities=[scheduling.DRIVE_PRIORITY,
                                                                              scheduling.CONTROLLER_PRIORITY])
     quiet = (host.get("others_busy_cpus") or 0.0) < hostprobe.OTHERS_BUSY_CPUS
-    pacing = Pacing.REALTIME if host["holds_period"] and quiet else Pacing.PACED
+    plant_ok = True
+    if scenario is not None and load_scenario(scenario).plant is not None:
+        cost = host["plant_step_us"] = plant_cost.measure_apart(scenario)
+        plant_ok = plant_cost.within_budget(cost)
+        if not plant_ok:
+            host["verdict"] += ("; the plant FMU could not be timed (" + cost["error"] + ")" if "error" in cost else
+                                f"; the plant FMU costs {cost['p99_us']:.0f} us p99 of the "
+                                f"{cost['period_us']:.0f} us period (more than "
+                                f"{100 * plant_cost.BUDGET_SHARE:.0f} %)")
+    pacing = Pacing.REALTIME if host["holds_period"] and quiet and plant_ok else Pacing.PACED
     host["chosen_mode"] = pacing.value
     host["verdict"] += ": running " + ("in strict real time" if pacing is Pacing.REALTIME else "paced")
     return pacing, host
@@ -261,7 +272,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
     if scenario is not None:
         load_scenario(scenario)  # validate here, for a one-line error before anything starts
     if pacing is None:
-        pacing, host = choose_mode()
+        pacing, host = choose_mode(scenario=scenario)
         options = dataclasses.replace(options, host=host)
         if announce is not None:
             announce(host["verdict"])

@@ -11,7 +11,11 @@ Each policy is an object of its own, tested alone (as ros2_control names each sl
   time, not motion. It waits ``enc_wait_periods`` for an ENCODER after a cycle that had one (a lost frame
   costs a cycle and a millisecond), ``miss_wait_s`` after one that had none (a drive stalled alone is
   waited for, not flooded with SYNCs that would each cost it a period), then re-anchors: that wait is
-  the rig's, not a pause of the host.
+  the rig's, not a pause of the host. A drive slower than that (an FMU whose step costs more than the
+  period) is waited for as long as it takes: the short wait is at least ``REPLY_MARGIN`` times the drive's
+  reply time, learned from the first SYNC on (which is waited for long), so paced is exact at any plant
+  speed; the rig's wall time stretches instead. The next SYNC is then due no earlier than the drive's
+  usual reply (``drive_paced_cycles``): its slowness is the drive's, not a pause of the host.
 
 Time comes from a ``TimeSource`` (``now()``, ``sleep(s)``): the system's by default, a fake one in tests.
 Every scheduled clock counts the pauses it met (``PauseMeter``) for ``timing.host_pause*``.
@@ -28,6 +32,9 @@ from hilservo.shared.waiting import SPIN_S, PauseMeter, wait_until
 
 PACED_ENC_WAIT_PERIODS = 2.5
 PACED_MISS_WAIT_S = 0.02
+REPLY_MARGIN = 3.0  # paced: a drive whose replies take r is waited for at least this many r before a miss
+REPLY_DECAY = 1 / 64  # per reply: how fast the learned reply time comes down after a slow one (it rises at once)
+TYPICAL_GAIN = 1 / 16  # per reply: the drive's usual reply time, an average a pause of the host hardly moves
 
 
 class TimeSource(Protocol):
@@ -130,7 +137,11 @@ class PacedClock(_DeadlineClock):
         super().__init__(period_s, clock, spin_s)
         self.short_wait = enc_wait_periods * period_s
         self.miss_wait = miss_wait_s
-        self.missed_last = False
+        self.missed_last = True  # the first reply is waited for long: it tells how fast this drive answers
+        self.reply_s = 0.0  # the drive's reply time, learned (SYNC sent -> ENCODER received): the wait
+        self.typical_s = math.nan  # its usual reply time: what sets the pace of a drive slower than the period
+        self.drive_paced = 0
+        self.woke = 0.0
 
     def skipped(self, k: int, remaining: int) -> int:
         late = self._late(k)
@@ -138,13 +149,35 @@ class PacedClock(_DeadlineClock):
             self.anchor, self.k_anchor = self.deadline(k) + late, k
         return 0
 
+    def wait(self, k: int) -> float:
+        self.woke = super().wait(k)
+        return self.woke
+
     def reply_timeout(self) -> float | None:
-        return self.miss_wait if self.missed_last else self.short_wait
+        wait = max(self.short_wait, REPLY_MARGIN * self.reply_s)
+        return max(wait, self.miss_wait) if self.missed_last else wait
 
     def replied(self, k: int, ok: bool, now: float) -> None:
-        if not ok and self.missed_last:  # the schedule carries on from here; the wait was ours, not the host's
+        if ok:  # a reply held up by a pause of the host counts at most as long as a miss's wait
+            r = min(now - self.woke, self.miss_wait)
+            self.reply_s = r if r > self.reply_s else self.reply_s + (r - self.reply_s) * REPLY_DECAY
+            if math.isnan(self.typical_s):
+                self.typical_s = r
+            else:  # a reply held up by a pause moves it by a sixteenth of itself at most: a pause stays a pause
+                self.typical_s += (min(r, 2 * self.typical_s) - self.typical_s) * TYPICAL_GAIN
+            # from the slot's deadline, not from the wake-up: a pause of the host before the SYNC went out
+            # stays a pause (the next slot is late by it), and only the drive's usual reply moves the schedule
+            due = self.deadline(k) + self.typical_s
+            if self.deadline(k + 1) < due:  # a drive slower than the period: the next SYNC waits for it
+                self.anchor, self.k_anchor = due, k + 1
+                self.drive_paced += 1
+        elif self.missed_last:  # the schedule carries on from here; the wait was ours, not the host's
             self.anchor, self.k_anchor = now, k + 1
         self.missed_last = not ok
+
+
+    def report(self) -> dict:
+        return {**super().report(), "drive_paced_cycles": self.drive_paced}
 
 
 CLOCKS: dict[Pacing, type[CycleClock]] = {Pacing.LOCKSTEP: LockstepClock, Pacing.REALTIME: StrictClock,
