@@ -31,6 +31,7 @@ from hilservo.shared.waiting import PauseMeter
 HEARTBEAT_S = 0.1
 STALL_S = 0.0003
 BUSY_HOUSEKEEPING_S = 0.01
+DRAIN_FRAMES = 1024  # on a stop: at most this many frames already queued are still handled
 SEND_ERRORS_TO_GIVE_UP = 20  # sends failing in a row: the bus is gone, not congested
 BUS_GONE_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)  # at once (a full queue, ENOBUFS, is not)
 
@@ -360,7 +361,23 @@ class DriveNode:
             self.clock.idle(wall)
             self.housekeeping(now)
             last_id, last_timeout = None, timeout
+        if not self.running and not self.bus_error:  # asked to stop: take what had reached it first
+            self._drain(recv, perf)
         self.drive.finish(self.clock.end_time(perf()))
+
+    def _drain(self, recv, perf) -> None:
+        """The frames already in the socket when a stop was asked for, handled (the master's last word, a
+        DISABLE or an NMT command sent just before its process stopped this one, is not lost)."""
+        for _ in range(DRAIN_FRAMES):
+            try:
+                msg = recv(0.0)
+            except (can.CanError, OSError):
+                return
+            if msg is None:
+                return
+            self.handle(msg, perf())
+            if self.drive.state_changed:
+                self.housekeeping(perf(), idle=False)
 
     def stop(self) -> None:
         self.running = False

@@ -283,3 +283,24 @@ class SentFrames:
     def send(self, m, timeout=None):
         self.sent.append(m)
 
+
+class QueuedBus(NullBus):
+    """Frames already in the socket, handed out one by one."""
+
+    def __init__(self, frames):
+        self.frames = list(frames)
+
+    def recv(self, timeout=None):
+        return self.frames.pop(0) if self.frames else None
+
+
+def test_a_drive_asked_to_stop_takes_the_frames_that_reached_it_first():
+    """The master's last word (here a DISABLE) sent just before its process stopped the drive's: handled,
+    not lost with the process."""
+    p = default_protocol()
+    n = DriveNode(QueuedBus([msg_of(p.control_command.frame_id, p.control_command.encode(codes.CMD_ENABLE)),
+                             msg_of(p.control_command.frame_id, p.control_command.encode(codes.CMD_DISABLE))]),
+                  p, Drive(default_scenario()), Pacing.PACED)
+    n.stop()
+    n.serve()
+    assert n.counters["frames"] == 2 and n.drive.state == codes.DISABLED

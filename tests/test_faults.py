@@ -25,7 +25,7 @@ def test_controller_killed_mid_motion_trips_the_drive_watchdog(local_bus, tmp_pa
     # the master went silent while the table moved: by the kill, or (strict) by a pause of the host before it
     # that the drive's wall-clock watchdog rightly took for a lost master; the drive cannot tell, nor must it
     assert r["killed_mid_motion"] or r["fault_before_kill"], r
-    assert r["fault_reason"] == "WATCHDOG"
+    assert r["fault_reason"] == "WATCHDOG", r
     # paced: the drive's own running time without SYNC, so its pauses are already left out; strict: wall
     # time since the last command, which the drive's pauses (measured) may lengthen
     slack_ms = 5.0 + (r["drive_pause_total_ms"] if mode is Pacing.REALTIME else 0.0)
@@ -64,7 +64,7 @@ def test_estop_from_another_process_disables_the_drive_at_once(local_bus, tmp_pa
     r = faults.estop_during_motion(local_bus, tmp_path, mode)
     assert r["moving"], r
     assert r["estop_confirmed"]
-    assert r["fault_reason"] == "ESTOP"
+    assert r["fault_reason"] == "ESTOP", r
     assert r["commands_applied_after"] == 0  # no command moved the table after the e-stop
     assert r["controller_exit_code"] == 1 and "drive emergency: ESTOP" in r["controller_message"]
 

@@ -144,6 +144,13 @@ def _pauses(report: dict, prefix: str) -> dict:
             f"{prefix}_pause_total_ms": report.get("host_pause_total_ms")}
 
 
+def _foreign(report: dict) -> dict:
+    """What a FOREIGN_FRAME fault would rest on, for a failure's message: the frames with the drive's IDs it
+    did not send, and the SYNCs it took for a second master's."""
+    node = report.get("node") or {}
+    return {"second_master_syncs": node.get("second_master_syncs"), "own_ids": report.get("own_ids")}
+
+
 def controller_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, kill_after_s: float = 0.4,
                       sync_timeout_ms: float = 500.0) -> dict:
     """SIGKILL the controller while the table moves; the drive must fault on its watchdog: paced, after
@@ -190,6 +197,7 @@ def controller_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, kil
         "truth_last_state": last.get("state"),
         "truth_last_u_v": (last.get("x_u_v"), last.get("y_u_v")),
         "drive_exit_code": code,
+        "foreign": _foreign(report),
     }
 
 
@@ -287,6 +295,7 @@ def estop_during_motion(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, a
         "commands_applied_after": applied_after,
         "controller_exit_code": ctl.returncode,
         "controller_message": _headline(stdout),
+        "foreign": _foreign(report),
     }
 
 
