@@ -2,6 +2,8 @@
 the clock readings never moves an arrival (it once made a stalled strict drive take the master's next SYNC
 for a second master's, FOREIGN_FRAME, in CI)."""
 
+import math
+
 import pytest
 
 from firmware_sim.stamps import TIGHT_S, StampClock
@@ -52,3 +54,23 @@ def test_a_step_of_the_wall_clock_is_followed_at_the_next_tight_bracket():
     stamps.wall = lambda: clocks.wall() + 2.0  # NTP stepped the wall clock 2 s ahead
     stamps.sample()
     assert stamps.offset == pytest.approx(before - 2.0, abs=TIGHT_S)
+
+
+
+@pytest.mark.parametrize("step", [2.0, -0.001, 0.001], ids=["2 s ahead", "1 ms back", "1 ms ahead"])
+def test_a_frame_stamped_before_a_step_of_the_wall_clock_is_not_moved_by_it(step):
+    """A SYNC waiting in the socket while the wall clock stepped: mapped on the offset it was stamped under,
+    not a step away (ahead, it looked sent too soon: a second master's, FOREIGN_FRAME), or not at all where
+    the stamp could be either side of the step (NaN: the node uses its own receive time, judges nothing)."""
+    clocks = Clocks()
+    stamps = StampClock(clocks.perf, clocks.wall)
+    queued = clocks.wall() - 0.01  # stamped 10 ms before the step
+    stamps.sample()
+    wall = clocks.wall
+    stamps.wall = lambda: wall() + step
+    assert stamps.arrival(queued) == pytest.approx(queued + OFFSET, abs=TIGHT_S)
+    later = stamps.wall() + 0.01  # a frame stamped 10 ms after the step
+    assert stamps.arrival(later) == pytest.approx(later - step + OFFSET, abs=TIGHT_S)
+    assert stamps.arrival(queued) == pytest.approx(queued + OFFSET, abs=TIGHT_S)  # still, for the backlog
+    near = stamps.wall()  # stamped within a step's size of it: either side fits
+    assert math.isnan(stamps.arrival(near - 0.5 * abs(step) if step > 0 else near))
