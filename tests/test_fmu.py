@@ -322,3 +322,25 @@ def test_paced_with_an_fmu_slower_than_the_period_is_waited_for_and_exact(local_
     assert verdict["problems"] == [] and verdict["record"]["round_trips"], verdict
     print(f"paced crane FMU: {t['cycles'] - t['cycles_with_encoder']} cycles without counts, "
           f"{t.get('deadline_misses')} commands late, realtime factor {t['realtime_factor']}")
+
+
+@pytest.mark.slow
+def test_the_third_party_fmu_is_identified_and_the_laws_designed_from_it_track_the_circle(tmp_path):
+    """crane-fmu's oscillator as the paper's rigid table, identified over its own program: J and B within the
+    issue's 5 %, and friction, a table share (so a resonance) and the lag each "none", as the FMU has none;
+    the laws designed from that track the circle better than the paper's, which push against friction the
+    FMU does not have (in a process of its own, as every FMU here)."""
+    path = oscillator_scenario(tmp_path)
+    out = tmp_path / "identified"
+    r = subprocess.run([sys.executable, "-m", "hilservo", "identify", "--direct", str(path), "--out", str(out),
+                        "--verify"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    found = json.loads((out / "identification.json").read_text())["axes"]
+    for axis in "xy":
+        a = found[axis]
+        assert abs(a["inertia"]["value"] / J[axis] - 1) < 0.05 and abs(a["damping"]["value"] / B[axis] - 1) < 0.05, a
+        none = {k for k, e in a.items() if isinstance(e, dict) and e.get("none")}
+        assert none == {"coulomb", "stiction", "amplifier_lag_s", "table_fraction", "resonance_hz",
+                        "resonance_damping"}, none
+    rows = json.loads((out / "verify.json").read_text())
+    assert all(all(row["stable"]) and max(row["ratio"]) < 1.0 for row in rows.values()), rows

@@ -76,6 +76,33 @@ def test_each_machine_is_found_within_the_bounds_and_its_own_intervals(name, tmp
     assert (tmp_path / "bode.png").stat().st_size > 20_000
 
 
+def test_a_machine_without_friction_resonance_or_lag_is_found_to_have_none(tmp_path):
+    """The paper's J and B on a rigid, frictionless axis without amplifier lag: J and B within their bounds,
+    and friction, the table's share (so its resonance) and the lag each "none": written as 0, judged by an
+    absolute bound, where their share of a value that is not there refused the machine before. The laws
+    designed from it track the circle better than the paper's, whose friction compensation pushes against
+    friction that is not there."""
+    from hilservo.ident import family
+    from hilservo.ident.analysis import NONE_BELOW, RIGID_ONLY
+
+    scenario = parse_scenario({"schema": "hilservo-scenario/1", "name": "bare", "axes": {
+        a: {"inertia_v_per_m_s2": j, "damping_v_per_m_s": b} for a, (j, b) in
+        {"x": (0.58522, 32.385), "y": (0.7216, 32.19)}.items()}})
+    r = identify_direct(scenario, Program(), tmp_path)
+    for i, axis in enumerate(("x", "y")):
+        a = r["axes"][axis]
+        assert abs(a["inertia"]["value"] / scenario.axes[i].inertia - 1) < 0.05, a["inertia"]
+        assert abs(a["damping"]["value"] / scenario.axes[i].damping - 1) < 0.05, a["damping"]
+        none = {k for k, e in a.items() if isinstance(e, dict) and e.get("none")}
+        assert none == {*NONE_BELOW, *RIGID_ONLY} and a["fit"]["rigid"], none
+    found = parse_scenario(load_toml(tmp_path / "identified.toml"))
+    assert all(p.coulomb == p.stiction == p.table_fraction == p.amplifier_lag_s == 0.0 for p in found.axes)
+    judged = family.judge(r, scenario)
+    assert all(v["verdict"] == "within" for axis in judged.values() for v in axis.values()), judged
+    rows = verify_direct(r, scenario)
+    assert all(max(row["ratio"]) < 1.0 and all(row["stable"]) for row in rows.values()), rows
+
+
 def test_on_machines_unlike_the_papers_every_value_written_is_within_its_tolerance_or_nothing_is(tmp_path):
     """The first five of the seeded family of issue 29 (tools/identify-family --family 20 --seed 29 runs all):
     resonances of 19-139 Hz, lags of 0.13-1.8 ms, J and B from x0.32 to x2.99. Each identification writes

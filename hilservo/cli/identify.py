@@ -52,7 +52,7 @@ def format_result(r: dict) -> str:
         cells = []
         for axis in ("x", "y"):
             e = r["axes"][axis][key]
-            cells.append(f"{e['value'] * scale:.4g} +- {e['uncertainty'] * scale:.2g}")
+            cells.append("none" if e.get("none") else f"{e['value'] * scale:.4g} +- {e['uncertainty'] * scale:.2g}")
         lines.append(f"{label + (' ' + unit if unit else ''):<18}{cells[0]:>22}{cells[1]:>22}")
     return "\n".join(lines)
 

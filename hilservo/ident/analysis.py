@@ -18,6 +18,11 @@ DETERMINED = {"inertia": 0.05, "damping": 0.05, "coulomb": 0.15, "stiction": 0.1
 # axes of a seeded family of 60 machines fitted at 0.2-31 where every value came within its tolerance; the
 # fits at 43-1900 held values up to 98 % off inside intervals of 3-30 %: docs/identify.md)
 CHI2_LIMIT = 30.0
+# an estimate within this of zero, interval and all, is the machine having none of it: written as 0 and
+# called "none", judged by this absolute bound instead of a share of a value that is not there; an axis whose
+# response the rigid model fits as well has no table share and no resonance to find
+NONE_BELOW = {"coulomb": 0.01, "stiction": 0.01, "amplifier_lag_s": 40e-6}  # V, V, s (a tenth of the period)
+RIGID_ONLY = ("table_fraction", "resonance_hz", "resonance_damping")  # none where the axis fits as rigid
 TRANSIT_UNCERTAINTY_S = 30e-6  # the frames' transit, which the controller does not see (udp_multicast, CAN)
 
 
@@ -68,7 +73,16 @@ def analyse(data: np.ndarray, program: Program, resolution_m: tuple[float, float
                      "table_fraction": fit["table_fraction"], "resonance_hz": fit["resonance_hz"],
                      "resonance_damping": fit["resonance_damping"], "amplifier_lag_s": fit["amplifier_lag_s"]}
         axes[axis] = {k: est.with_floor(e).as_dict() for k, e in estimates.items()}
-        axes[axis]["fit"] = {"reduced_chi2": fit["reduced_chi2"], "operating_damping_v_per_m_s": damping,
+        for key, bound in NONE_BELOW.items():
+            e = axes[axis][key]
+            if abs(e["value"]) + e["uncertainty"] < bound:
+                e["none"] = True
+        if fit["rigid"]:  # the rigid axis fits the response as well (``estimate._rigid_f_ratio``)
+            for key in RIGID_ONLY:
+                axes[axis][key]["none"] = True
+        axes[axis]["fit"] = {"reduced_chi2": fit["reduced_chi2"], "rigid": fit["rigid"],
+                             "rigid_f_ratio": fit["rigid_f_ratio"],
+                             "operating_damping_v_per_m_s": damping,
                              "cycles_filled": filled, "lines_used": int(frf.freqs_hz.size),
                              "lines_in_the_noise": frf.dropped_lines,
                              "friction_points": friction["points"]}
@@ -78,7 +92,8 @@ def analyse(data: np.ndarray, program: Program, resolution_m: tuple[float, float
                     if axes[axis]["fit"]["reduced_chi2"] > CHI2_LIMIT]
     undetermined += [f"{axis} {key} {e['value']:.4g} +- {e['uncertainty']:.2g}" for axis in axes
                      for key, e in axes[axis].items()
-                     if key in DETERMINED and e["uncertainty"] > DETERMINED[key] * abs(e["value"])]
+                     if key in DETERMINED and not e.get("none")
+                     and e["uncertainty"] > DETERMINED[key] * abs(e["value"])]
     result = {"schema": "hilservo-identification/1", "undetermined": undetermined, **about,
               "period_s": program.period_s,
               "cycles": traj.cycles, "seconds": traj.cycles * program.period_s, "command_delay_s": delay_s,

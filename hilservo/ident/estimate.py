@@ -328,12 +328,38 @@ def _fit_response(frf: FrequencyResponse, damping: float, period_s: float, delay
     sd = np.sqrt(np.diag(cov))
     lj, tf, lfr, lz, lag_ms = fit.x
     chi2 = float(2 * fit.cost / max(1, 2 * f.size - 5))
+    rigid = _rigid_f_ratio(f, g, rel, damping, period_s, delay_s, j0, bounds, fit.cost) if start is None else None
     return {"inertia": Estimate(math.exp(lj), Z95 * math.exp(lj) * sd[0]),
             "table_fraction": Estimate(tf, Z95 * sd[1]),
             "resonance_hz": Estimate(math.exp(lfr), Z95 * math.exp(lfr) * sd[2]),
             "resonance_damping": Estimate(math.exp(lz), Z95 * math.exp(lz) * sd[3]),
             "amplifier_lag_s": Estimate(lag_ms * 1e-3, Z95 * sd[4] * 1e-3),
-            "reduced_chi2": chi2, "model": model(fit.x), "_x": fit.x}
+            "reduced_chi2": chi2, "model": model(fit.x), "_x": fit.x,
+            "rigid_f_ratio": None if rigid is None else rigid[0], "rigid": None if rigid is None else rigid[1]}
+
+
+RIGID_CONFIDENCE = 0.999  # a resonance is believed only beyond doubt: one in band gives F in the hundreds
+
+
+def _rigid_f_ratio(f, g, rel, damping: float, period_s: float, delay_s: float, j0: float, bounds,
+                   cost: float) -> tuple[float, bool]:
+    """Whether the response shows no resonance: the rigid axis (J and the lag alone) fits it as well as the
+    two-mass one, by the F-test of the nested models (the three parameters more do not lower the residuals
+    beyond chance at ``RIGID_CONFIDENCE``). Returns the F ratio and that verdict."""
+    from scipy.stats import f as f_dist
+
+    def resid(p):
+        lj, lag_ms = p
+        r = np.log(AxisModel(math.exp(lj), damping, lag_s=lag_ms * 1e-3).response(f, period_s, delay_s) / g) / rel
+        return np.concatenate([r.real, r.imag])
+
+    fit = least_squares(resid, [math.log(j0), 0.1], bounds=([bounds[0][0], 0.0], [bounds[1][0], 5.0]),
+                        x_scale=[0.1, 0.1])
+    n, extra = 2 * f.size, 3
+    if cost <= 0:
+        return (0.0 if fit.cost <= 0 else math.inf), fit.cost <= 0
+    ratio = float(((fit.cost - cost) / extra) / (cost / max(1, n - 5)))
+    return round(ratio, 3), bool(ratio < f_dist.ppf(RIGID_CONFIDENCE, extra, max(1, n - 5)))
 
 
 def _covariance(fit, n: int) -> np.ndarray:

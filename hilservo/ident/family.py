@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 from firmware_sim.scenario import Scenario, builtin_scenario_path, parse_scenario
 from hilservo.ident.analysis import DETERMINED as TOLERANCE  # the issue-19 tolerances, which intervals meet too
+from hilservo.ident.analysis import NONE_BELOW
 from hilservo.shared.schema import load_toml
 
 RANGES = {"inertia_factor": (0.3, 3.0), "damping_factor": (0.3, 3.0), "resonance_hz": (15.0, 150.0),
@@ -65,12 +66,16 @@ def judge(result: dict | None, scenario: Scenario) -> dict:
     out = {}
     for i, axis in enumerate(("x", "y")):
         t = truth(scenario, i)
-        row = {}
+        row: dict[str, dict] = {}
         for key, tol in TOLERANCE.items():
             if result is None:
                 row[key] = {"verdict": "refused"}
                 continue
             e = result["axes"][axis][key]
+            if e.get("none"):  # written as 0: right only where the truth is within the bound of none
+                row[key] = {"verdict": "within" if abs(t[key]) <= NONE_BELOW.get(key, 0.0) else "wrong",
+                            "none": True}
+                continue
             error = e["value"] / t[key] - 1
             row[key] = {"verdict": "within" if abs(error) <= tol else "wrong", "error": round(error, 4),
                         "half_width": round(e["uncertainty"] / t[key], 4)}

@@ -38,9 +38,12 @@ def scenario_toml(result: dict, name: str = "identified") -> str:
         lines.append(f"[axes.{axis}]")
         for key, est in SCENARIO_KEYS:
             e = a[est]
+            if e.get("none"):  # the machine has none of it (``analysis.NONE_BELOW``)
+                lines.append(f"{key} = 0  # none: {e['value']:.2g} +- {e['uncertainty']:.2g}")
+                continue
             value = max(e["value"], 0.0)
             if key == "stiction_v":  # the scenario needs breakaway >= Coulomb; equal within the intervals
-                value = max(value, a["coulomb"]["value"])
+                value = max(value, 0.0 if a["coulomb"].get("none") else a["coulomb"]["value"])
             lines.append(f"{key} = {value:.6g}  # +- {e['uncertainty']:.2g}")
         lines.append(f"encoder_resolution_m = {result['resolution_m'][('x', 'y').index(axis)]!r}")
         lines.append("")

@@ -83,8 +83,8 @@ def _finish(s: dict, data, program: Program, resolution_m, out: Path, wall_s: fl
 
 def designed(identified: dict, law: str) -> ControllerConfig:
     """Law ``law`` designed from an identification's result (``design``)."""
-    machine = {axis: {k: v["value"] for k, v in identified["axes"][axis].items() if isinstance(v, dict)
-                      and "value" in v} for axis in ("x", "y")}
+    machine = {axis: {k: 0.0 if v.get("none") else v["value"] for k, v in identified["axes"][axis].items()
+                      if isinstance(v, dict) and "value" in v} for axis in ("x", "y")}
     unc = {axis: {k: v["uncertainty"] for k, v in identified["axes"][axis].items() if isinstance(v, dict)
                   and "uncertainty" in v} for axis in ("x", "y")}
     return design(machine, ControllerConfig(name=law), unc)
@@ -96,6 +96,8 @@ def verify_direct(identified: dict, scenario: Scenario, laws=("pd", "dob", "arc"
     from hilservo.rig.runs import run_direct
 
     rows = _compare(laws, lambda cfg, _label: run_direct(cfg, scenario), identified)
+    if scenario.plant is not None:  # an FMU's parameters are not hilservo's to know: no such row
+        return rows
     truth = machine_of(scenario)
     for law in laws:  # the machine's own values, as a perfect identification would give them
         s = run_direct(design(truth, ControllerConfig(name=law)), scenario)
