@@ -16,6 +16,12 @@ PERIODS = 400  # 0.16 s of plant time; about 0.5 s of a 1 ms-a-step FMU
 BUDGET_SHARE = 0.5  # of the period: the rest is the bus's round trip and the controller's law
 
 
+def percentiles_us(samples: list[float]) -> tuple[float, float]:
+    """p50 and p99 (nearest rank) of ``samples`` in seconds, in us."""
+    s = sorted(samples)
+    return s[len(s) // 2] * 1e6, s[min(len(s) - 1, int(len(s) * 0.99))] * 1e6
+
+
 def measure(scenario_path: str, periods: int = PERIODS) -> dict:
     """In this process: ``periods`` periods of the scenario's FMU plant; their p50 and p99 (us)."""
     from firmware_sim.fmu import FmuTable
@@ -39,9 +45,8 @@ def measure(scenario_path: str, periods: int = PERIODS) -> dict:
                 raise ValueError(f"{scenario_path}: the FMU failed while measured: {table.failed}")
     finally:
         table.close()
-    spent.sort()
-    return {"period_us": sc.period_s * 1e6, "periods": periods, "p50_us": spent[len(spent) // 2] * 1e6,
-            "p99_us": spent[min(len(spent) - 1, int(len(spent) * 0.99))] * 1e6}
+    p50, p99 = percentiles_us(spent)
+    return {"period_us": sc.period_s * 1e6, "periods": periods, "p50_us": p50, "p99_us": p99}
 
 
 def measure_apart(scenario_path: str | Path, periods: int = PERIODS, timeout_s: float = 60.0) -> dict:

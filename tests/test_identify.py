@@ -268,8 +268,7 @@ def test_over_the_bus_against_firmware_sim(profile, pacing, local_bus, tmp_path)
 def run_twin(out: Path, scenario, prof: Profile, refusal: IdentificationError | None) -> None:
     """The paced run in ``out`` against its twin: the same signals, the same estimates, the same verdict."""
     found = json.loads((out / "identification.json").read_text())
-    lost, held = records.run_misses(out / "run", out / "truth.csv", prof)
-    delays = records.run_command_delays(out / "run", out / "truth.csv", prof)
+    lost, held, delays = records.run_record(out / "run", out / "truth.csv", prof)
     # each cycle has its command's round trip on record, or is a miss
     assert sorted([*delays, *lost, *held]) == list(range(len(SignalLog.load(out / "run" / "signals.npy"))))
     try:  # its drive trips no watchdog the run's did not: a run of SYNCs served late is not the controller's

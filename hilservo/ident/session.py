@@ -31,7 +31,7 @@ def identify_direct(scenario: Scenario | None, program: Program, out: Path, prof
     """The program against ``scenario`` in this process (``run_direct``: lockstep, no bus); ``gaps``: the
     cycles whose measurement is lost (a bus run's misses, or a seeded mask of them); ``held``: the cycles
     whose command the drive did not apply in time (its truth's misses: it held the one before); ``delays``:
-    per cycle, when its command acted (a bus run's round trips, ``records.run_misses``); ``delay_s`` and
+    per cycle, when its command acted (a bus run's round trips, ``records.run_record``); ``delay_s`` and
     ``delay_uncertainty_s``: the command delay the analysis assumes and how well it is known (the scenario's,
     exactly, unless given: a bus run's, for its twin)."""
     from hilservo.rig.runs import run_direct_signals

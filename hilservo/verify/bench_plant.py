@@ -20,13 +20,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from firmware_sim.plant_cost import percentiles_us
+
 PERIOD_S = 0.0004
 KINDS = ("built-in", "exported FMU", "third-party FMU")
-
-
-def _percentiles(samples: list[float]) -> tuple[float, float]:
-    s = sorted(samples)
-    return s[len(s) // 2] * 1e6, s[min(len(s) - 1, int(len(s) * 0.99))] * 1e6
 
 
 def third_party_fmu() -> Path | None:
@@ -90,7 +87,7 @@ def one(kind: str, scenario: str, periods: int) -> dict:
             parts["doStep"].append(t2 - t1)
             parts["get"].append(t3 - t2)
         table.close()
-    return {name: _percentiles(s) for name, s in parts.items() if s}
+    return {name: percentiles_us(s) for name, s in parts.items() if s}
 
 
 def bench_plant(rounds: int = 3, periods: int = 2500) -> dict:

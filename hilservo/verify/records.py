@@ -134,7 +134,7 @@ def replay_drive(signals: np.ndarray, truth: dict, rows: np.ndarray, cycles: np.
     worst, first, left = 0, None, None
     period = scenario.period_s
     for n, i in enumerate(rows):
-        # on the grid k * period but in wall time: the very instants the drive used (``slot_time``)
+        # the very instants the drive used: the grid k * period (``slot_time``), or its wall clock in real time
         t_sync = float(t_s[i]) if pacing.table_in_wall_time else slot_time(float(t_s[i]), 0, period)
         counts = drive.on_sync(int(truth["sync_counter"][i]), t_sync)
         if left is None and drive.state != ENABLED:
@@ -232,22 +232,25 @@ def command_delays(truth: dict, rows: np.ndarray, cycles: np.ndarray) -> dict[in
     return {int(k): recorded_delay(float(d)) for k, d in zip(cycles[use], rtt[use])}
 
 
-def _load(run: Path, truth_csv: Path, profile: Profile) -> tuple[np.ndarray, dict, np.ndarray, np.ndarray]:
-    signals = np.load(run / "signals.npy")
+def _beside(signals: np.ndarray, truth_csv: Path, profile: Profile) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The drive's record of the run whose controller logged ``signals``: its truth, its enabled rows and
+    the controller's cycle at each (``controller_cycles``)."""
     truth = read_truth(truth_csv, session=1)
     rows = np.flatnonzero(truth["state"] == "ENABLED") if truth else np.array([], int)
-    return signals, truth, rows, controller_cycles(signals, truth, rows, profile.counter_modulo)
+    return truth, rows, controller_cycles(signals, truth, rows, profile.counter_modulo)
 
 
 def run_misses(run: Path, truth_csv: Path, profile: Profile = DBC) -> tuple[list[int], list[int]]:
     """``misses`` of the run in ``run`` (its signals.npy) and the drive's ``truth_csv``."""
-    return misses(*_load(run, truth_csv, profile))
+    signals = np.load(run / "signals.npy")
+    return misses(signals, *_beside(signals, truth_csv, profile))
 
 
-def run_command_delays(run: Path, truth_csv: Path, profile: Profile = DBC) -> dict[int, float]:
-    """``command_delays`` of the run in ``run`` and the drive's ``truth_csv``."""
-    _, truth, rows, cycles = _load(run, truth_csv, profile)
-    return command_delays(truth, rows, cycles)
+def run_record(run: Path, truth_csv: Path, profile: Profile = DBC) -> tuple[list[int], list[int], dict[int, float]]:
+    """What a twin needs to be the run in ``run``: its ``misses`` and its ``command_delays``."""
+    signals = np.load(run / "signals.npy")
+    truth, rows, cycles = _beside(signals, truth_csv, profile)
+    return (*misses(signals, truth, rows, cycles), command_delays(truth, rows, cycles))
 
 
 def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario, traj: Trajectory,
@@ -259,10 +262,8 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
     following_error_m = summary.get("limits", {}).get("following_error_m", FOLLOWING_ERROR_M)
     signals = np.load(run / "signals.npy")
     signals = signals[: int(np.max(np.flatnonzero(~np.isnan(signals[:, INDEX["cycle"]])), initial=-1)) + 1]
-    truth = read_truth(truth_csv, session=1)
-    rows = np.flatnonzero(truth["state"] == "ENABLED") if truth else np.array([], int)
+    truth, rows, cycles = _beside(signals, truth_csv, profile)
     modulo = profile.counter_modulo
-    cycles = controller_cycles(signals, truth, rows, modulo)
     figures: dict = {"cycles": len(signals), "drive_rows": len(rows)}
     figures["controller"] = replay_controller(signals, cfg, traj, profile, stop_at, following_error_m)
     figures["counts_differ"] = relative_counts_check(signals, truth, rows, cycles)
