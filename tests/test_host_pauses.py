@@ -28,21 +28,26 @@ pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run a
 T = 0.0004
 
 
-def freeze(pids, seconds):
+def freeze(pids, seconds, last_behind_s=0.0):
+    """SIGSTOP ``pids`` for ``seconds``; they resume in reverse order, the first of them ``last_behind_s``
+    after the others (a process the host gives its CPU back to later)."""
     for pid in pids:
         os.kill(pid, signal.SIGSTOP)
     time.sleep(seconds)
-    for pid in reversed(pids):
+    for pid in reversed(pids[1:]):
         os.kill(pid, signal.SIGCONT)
+    time.sleep(last_behind_s)
+    os.kill(pids[0], signal.SIGCONT)
 
 
-def run_with_pauses(local_bus, out, mode, pauses_s, frozen=("controller", "drive"), seconds=2.5, drive_args=()):
+def run_with_pauses(local_bus, out, mode, pauses_s, frozen=("controller", "drive"), seconds=2.5, drive_args=(),
+                    last_behind_s=0.0):
     with faults._Rig(local_bus, out, list(drive_args), mode) as rig:
         ctl = rig.controller(["--seconds", str(seconds)])
         pids = {"controller": ctl.pid, "drive": rig.drive.proc.pid}
         for p in pauses_s:
             time.sleep(0.3)
-            freeze([pids[name] for name in frozen], p)
+            freeze([pids[name] for name in frozen], p, last_behind_s)
         stdout, _ = ctl.communicate(timeout=120)
     summary = json.loads((out / "controller" / "summary.json").read_text())
     return ctl.returncode, stdout, summary, read_truth(out / "truth.csv"), rig
@@ -94,6 +99,22 @@ def test_strict_real_time_is_strict_a_pause_of_the_host_trips_the_watchdog(local
     assert report["fault"]["reason"] == "WATCHDOG" and report["fault"]["after_last_command_ms"] >= 20.0
     assert truth["state"][-1] == "FAULT" and truth["x_u_v"][-1] == 0.0 and truth["y_u_v"][-1] == 0.0
     assert report["drive"]["coasts"] >= 1  # the output went to zero 1.6 ms after the last command
+
+
+@pytest.mark.slow
+def test_strict_a_drive_resumed_behind_its_controller_faults_and_the_run_ends_on_it(local_bus, tmp_path):
+    """The same pause, the drive resumed 20 ms after the controller (50 SYNCs queued for it): its watchdog
+    EMERGENCY names the last SYNC it took before the pause, which the controller cannot place among the
+    SYNCs it sent just now, yet the drive's FAULT heartbeat with it ends the run; the controller does not
+    go on commanding a faulted drive (a fresh clone's CI saw 2315 such commands refused)."""
+    code, stdout, s, truth, rig = run_with_pauses(local_bus, tmp_path, Pacing.REALTIME, [0.06], seconds=5.0,
+                                                  frozen=("drive", "controller"), last_behind_s=0.02,
+                                                  drive_args=["--watchdog-periods", "50"])
+    report = faults.drive_report(rig.drive_stdout)
+    assert code == 1 and s["stop_reason"].startswith("drive emergency: WATCHDOG"), (s["stop_reason"], s["own_ids"])
+    assert report["fault"]["reason"] == "WATCHDOG"
+    assert report["drive"]["commands_while_not_enabled"] <= 2, report["drive"]
+    assert truth["state"][-1] == "FAULT"
 
 
 @pytest.mark.slow

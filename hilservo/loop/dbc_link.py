@@ -4,7 +4,13 @@
 What it reports as the drive's comes from frames it has reason to believe are the drive's: an EMERGENCY
 whose cycle counter is not one of the latest SYNCs', a DRIVE_STATE whose deadline-miss counter runs back or
 jumps further than the cycles since the previous one allow, or that claims FAULT without the EMERGENCY a
-drive sends first, is suspect (counted and kept with its bytes), not the drive's word."""
+drive sends first, is suspect (counted and kept with its bytes), not the drive's word.
+
+A FAULT is never dismissed for good: a drive that fell behind (its process starved while the SYNCs queued)
+names a SYNC long past in its EMERGENCY, and a lost EMERGENCY leaves only the heartbeat. The drive sends
+its EMERGENCY and a FAULT heartbeat together and then repeats the heartbeat, so a suspect EMERGENCY that
+an in-sequence FAULT heartbeat of the same reason follows, or two such heartbeats in a row, end the run
+as the drive's fault. A one-off spoof does not repeat, and the drive's own next heartbeat clears it."""
 
 from __future__ import annotations
 
@@ -60,6 +66,8 @@ class DbcLink(BusLink):
         self._recent = [-1] * EMCY_COUNTER_WINDOW  # the counters of the latest SYNCs sent (a skip jumps them)
         self._believed_at = (0, 0.0)  # SYNCs sent and the time at the latest believed DRIVE_STATE
         self.heartbeat_rtt_max_us = 0.0
+        self._claimed: tuple | None = None  # a suspect EMERGENCY, until the drive's heartbeat confirms or clears it
+        self._held_fault: int | None = None  # the reason of an in-sequence FAULT heartbeat not yet confirmed
         self._counter = 0
         self._take = self._encoder  # bound once: the cycle allocates no method object
 
@@ -83,6 +91,7 @@ class DbcLink(BusLink):
             if self.syncs and emcy[2] not in self._recent:
                 self.mark_suspect(f"EMERGENCY names SYNC {emcy[2]}, none of the last {EMCY_COUNTER_WINDOW} sent "
                                   f"(the latest {self._counter})", msg)
+                self._claimed = emcy
                 return
             self.heard()
             self.emergency = emcy
@@ -96,7 +105,14 @@ class DbcLink(BusLink):
         if state is None:
             return
         if state[0] == FAULT:
-            raise DriveFault(f"drive fault: {self.p.reason_name(state[1])}")
+            reason = self.p.reason_name(state[1])
+            if self._claimed is not None and self._claimed[0] == state[1]:
+                self.emergency = self._claimed
+                raise DriveFault(f"drive emergency: {reason} (it named SYNC {self._claimed[2]}, the drive was "
+                                 f"behind; its FAULT heartbeat confirms it)")
+            if self._held_fault == state[1]:
+                raise DriveFault(f"drive fault: {reason} (two FAULT heartbeats; its EMERGENCY was not heard)")
+            raise DriveFault(f"drive fault: {reason}")
         rtt = state[3]
         if rtt < 1020 and rtt > self.heartbeat_rtt_max_us:
             self.heartbeat_rtt_max_us = rtt
@@ -114,17 +130,30 @@ class DbcLink(BusLink):
             syncs, t = self._believed_at
             allowed = max(self.syncs - syncs, (now - t) / self.period_s) + MISSES_SLACK
             grew = (state[2] - self.drive_state[2]) % 65536
+            why = None
             if grew > allowed:
-                self.mark_suspect(f"deadline misses {self.drive_state[2]} -> {state[2]} in "
-                                  f"{self.syncs - syncs} cycles", msg)
+                why = f"deadline misses {self.drive_state[2]} -> {state[2]} in {self.syncs - syncs} cycles"
+            elif cycling and state[0] == FAULT:
+                why = "FAULT without the drive's EMERGENCY"  # a drive sends it first, and that ended the run
+            if cycling and state[0] == FAULT:
+                # confirmed, it is the drive's, whatever its misses: a drive behind on its SYNCs missed them all
+                if self._confirms(state[1]):
+                    why = None
+                self._held_fault = state[1]
+            if why is not None:
+                self.mark_suspect(why, msg)
                 return None
-            if cycling and state[0] == FAULT:  # a drive sends its EMERGENCY first, and that ended the run
-                self.mark_suspect("FAULT without the drive's EMERGENCY", msg)
-                return None
+        if state[0] != FAULT:  # the drive's word that it is not faulted: what claimed so was not the drive
+            self._claimed = self._held_fault = None
         self.last_drive_frame = now
         self._believed_at = (self.syncs, now)
         self.drive_state = state
         return state
+
+    def _confirms(self, reason: int) -> bool:
+        """An in-sequence FAULT heartbeat confirms a suspect EMERGENCY, or the previous such heartbeat, of
+        the same reason."""
+        return (self._claimed is not None and self._claimed[0] == reason) or self._held_fault == reason
 
     def _sync(self, counter: int, timeout_s: float):
         self.sync_msg.data[0] = counter
