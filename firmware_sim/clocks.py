@@ -57,6 +57,15 @@ class DriveClock:
         """The plant time at which a command received at ``wall`` acts; None: refused, too late."""
         raise NotImplementedError
 
+    def answers(self, wall: float) -> bool:
+        """Whether the SYNC received at ``wall``, served now, gets its ENCODER reply."""
+        return True
+
+    def slots_since(self, wall: float) -> float | None:
+        """Periods from the latest SYNC taken to one received at ``wall``, where the wall clock is the
+        table's (``Drive.accepts_sync``); None elsewhere."""
+        return None
+
     def frame_time(self, wall: float) -> float:
         """The plant time at which a frame received at ``wall`` acts (CONTROL_COMMAND, a lost master)."""
         return self.node.drive.sync_t
@@ -146,6 +155,19 @@ class WallClock(DriveClock):
         if wall > node.sync_clock.next_sample and node.drive.refuse_late(counter):  # after its cycle's end
             return None
         return node.plant_time(wall)
+
+    def answers(self, wall: float) -> bool:
+        """Not a SYNC served a period or more after it came (this process stalled with SYNCs queued): a drive
+        latches and answers at once, and the controller has moved on by then. After the slots a pause
+        skipped, its counter may be the one the controller's current SYNC carries (modulo 256), and the
+        controller would take positions from the past for this cycle's."""
+        return self.node.now() - wall < self.period
+
+    def slots_since(self, wall: float) -> float | None:
+        """From the latest SYNC's slot on the schedule it came on, not from when it came: a SYNC held up by
+        the pause itself came late, just before the first one after the skip."""
+        last = self.node.sync_clock.scheduled
+        return (wall - last) / self.period if last is not None and self.node.arrival_exact else None
 
     def frame_time(self, wall: float) -> float:
         return self.node.plant_time(wall)

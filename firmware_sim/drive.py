@@ -43,6 +43,7 @@ APPLIED, STALE, NOT_ENABLED, REJECTED, CONTESTED = "applied", "stale", "not_enab
 DISOWNED_KEPT = 10_000  # the cycles a shared bus made the drive revert, kept for the run's record
 
 AMPLIFIER_LIMIT_V = 10.0
+SLOT_TOLERANCE = 8  # periods: how far a SYNC's slot may be from the wall clock's count after a long pause
 
 RowSink = Callable[[int, int, float, float, float, int, int, float, float, int, float, int, int, float], None]
 """sink(cycle, session, t_s, x_m, y_m, x_count, y_count, x_u_v, y_u_v, state, rtt_us, on_time, sync_counter,
@@ -155,15 +156,24 @@ class Drive:
         return self._cycle_open and not self._commanded
 
     # -- cycle ---------------------------------------------------------------------------------------
-    def accepts_sync(self, counter: int) -> bool:
+    def accepts_sync(self, counter: int, slots_elapsed: float | None = None) -> bool:
         """While enabled, a SYNC must be newer than the latest (counter ahead by 1 to half the modulo): a
         duplicated or reordered (older) SYNC is refused and counted, so it neither re-latches nor opens a
-        cycle. Skipped slots (the controller's overruns) are jumps ahead and accepted."""
+        cycle. Skipped slots (the controller's overruns) are jumps ahead and accepted.
+
+        ``slots_elapsed``: the periods since the latest SYNC by the wall clock (strict real time). A pause
+        of more than half the modulo's periods (52 ms) skips so many slots that the counter alone reads
+        older; it is the newer one where it agrees with the time passed (within ``SLOT_TOLERANCE``)."""
         if self.state != ENABLED or self.sync_counter < 0:
             return True
-        ahead = (counter - self.sync_counter) % self.counter_modulo
-        if 1 <= ahead <= self.counter_modulo // 2:
+        m = self.counter_modulo
+        ahead = (counter - self.sync_counter) % m
+        if 1 <= ahead <= m // 2:
             return True
+        if slots_elapsed is not None and slots_elapsed > m // 2 - SLOT_TOLERANCE:
+            off = (ahead - round(slots_elapsed)) % m
+            if min(off, m - off) <= SLOT_TOLERANCE:
+                return True
         self.counters["stale_syncs"] += 1
         return False
 

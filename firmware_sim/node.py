@@ -93,7 +93,7 @@ class DriveNode:
         self.bus_error: str | None = None
         self._send_errors_in_row = 0
         self.counters = {"frames": 0, "unknown_ids": 0, "wrong_lengths": 0, "foreign_frames": 0, "send_errors": 0,
-                         "second_master_syncs": 0}
+                         "second_master_syncs": 0, "replies_withheld": 0}
         self.t0: float | None = None  # wall time of the first SYNC (its sample): the scenario's t = 0
         self.t0_arrival: float | None = None  # wall time at which the first SYNC arrived
         self.sync_wall = 0.0
@@ -162,7 +162,7 @@ class DriveNode:
             self.clock.before_sync(wall)
             if d.state != ENABLED:  # the master was lost before this SYNC came
                 return
-        if not d.accepts_sync(counter):
+        if not d.accepts_sync(counter, self.clock.slots_since(wall)):
             if d.repeats_commanded_cycle(counter):
                 self.second_master(wall, disown=True)
             return
@@ -181,7 +181,10 @@ class DriveNode:
             self.plant_over_budget += 1
         if spent > self.plant_longest_s:
             self.plant_longest_s = spent
-        self._reply_positions(counter, cx, cy)
+        if self.clock.answers(wall):
+            self._reply_positions(counter, cx, cy)
+        else:
+            self.counters["replies_withheld"] += 1
         self.sync_wall = self.last_sync_wall = wall
         # paced: the part of this node's own delay in serving the SYNC that no drive would have; a command
         # is not held late for it (the controller's latency starts when the drive answered, less the budget)

@@ -27,6 +27,7 @@ class SyncClock:
         self.counter = 0
         self.minima: deque = deque()  # (slot, offset), offsets increasing: a sliding minimum
         self.last: float | None = None  # the latest sampling instant
+        self.scheduled: float | None = None  # the latest SYNC's instant on the schedule it came on, or broke
 
     @property
     def next_sample(self) -> float:
@@ -37,7 +38,7 @@ class SyncClock:
         self.base, self.n, self.counter = arrival, 0, counter
         self.minima.clear()
         self.minima.append((0, 0.0))
-        self.last = arrival
+        self.last = self.scheduled = arrival
         return arrival
 
     def sample(self, counter: int, arrival: float) -> float:
@@ -50,14 +51,17 @@ class SyncClock:
         minima = self.minima
         if abs(offset - minima[0][1]) > self.period:  # not the schedule this clock follows
             self.relocks += 1
-            return self._lock(counter, arrival)
+            predicted = self.base + n * self.period + minima[0][1]
+            self._lock(counter, arrival)
+            self.scheduled = predicted
+            return arrival
         while minima and minima[-1][1] >= offset:
             minima.pop()
         minima.append((n, offset))
         while minima[0][0] <= n - self.window:
             minima.popleft()
         self.n, self.counter = n, counter
-        self.last = self.base + n * self.period + minima[0][1]
+        self.last = self.scheduled = self.base + n * self.period + minima[0][1]
         return self.last
 
 

@@ -3,7 +3,7 @@
 The drive's loop only formats a row and queues it; a writer thread does the file I/O, flushing every
 100 ms and at once after a fault (so a fault's row is on disk while the drive idles in FAULT). The loop
 thus never waits on the disk: a write held up by the kernel's writeback once stalled the drive 262 ms.
-A killed drive loses at most the last 100 ms.
+A killed drive loses the last 100 ms, and what the writer had not yet had its turn for (the GIL, the CPU).
 
 ``t_s`` is the sampling instant of the row's SYNC (plant time), ``sync_arrival_s`` when that SYNC arrived
 (wall time since the first SYNC arrived): the two differ by the bus latency in real time, and by every

@@ -266,6 +266,54 @@ def test_strict_drive_trips_its_watchdog_on_a_sync_that_comes_after_the_masters_
     assert n.drive.state == codes.ENABLED and n.drive.sync_counter == 5
 
 
+def strict_node_cycling(cycles=5, watchdog_periods=250):
+    import dataclasses
+
+    scenario = dataclasses.replace(default_scenario(), watchdog_periods=watchdog_periods)  # the strict tests' 100 ms
+    n = DriveNode(SentFrames(), default_protocol(), Drive(scenario), Pacing.REALTIME)
+    n.now = lambda: n.clock_now
+    n.clock_now = 0.0
+    n.handle(msg_of(n.p.control_command.frame_id, n.p.control_command.encode(codes.CMD_ENABLE)), 0.0)
+    for k in range(cycles):
+        n.clock_now = t = T * (k + 1)
+        n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode(k)), t)
+        n.handle(msg_of(n.p.dac.frame_id, n.p.dac.encode(k, 0.5, 0.5)), t + 1e-4)
+    return n, t
+
+
+@pytest.mark.parametrize("late_s", [0.0, 0.05])
+def test_strict_drive_takes_the_sync_after_a_skip_past_half_the_counter_by_the_wall_clock(late_s):
+    """A 54 ms pause of the master: it skipped 136 slots, so its next SYNC's counter reads 120 behind the
+    latest. The drive refused that and every SYNC after it until the counter came round (48 ms more),
+    and its watchdog faulted a master that was sending all along. By the wall clock it is 136 slots on:
+    taken. ``late_s``: the SYNC before the pause was itself held up by it and came just before."""
+    n, t = strict_node_cycling()
+    if late_s:
+        n.clock_now = t + T + late_s
+        n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode(5)), t + T + late_s)
+        t += T
+    n.clock_now = t + 136 * T
+    n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode((4 + (1 if late_s else 0) + 136) % 256)), t + 136 * T)
+    assert n.drive.state == codes.ENABLED and n.drive.sync_counter == (140 + (1 if late_s else 0)) % 256
+    assert n.drive.counters["stale_syncs"] == 0
+    before = n.drive.sync_counter
+    n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode((before - 1) % 256)), t + 136.5 * T)  # reordered
+    assert n.drive.sync_counter == before and n.drive.counters["stale_syncs"] == 1
+
+
+def test_strict_drive_withholds_the_reply_to_a_sync_it_serves_a_period_late():
+    """The drive's process stalled with SYNCs queued: the ones it serves a period or more after they came get
+    no ENCODER (the controller has moved on, and after skipped slots their counters may be its current
+    one's); each still latches and opens its cycle."""
+    n, t = strict_node_cycling()
+    sent = len(n.bus.sent)
+    n.clock_now = t + 3 * T  # served two periods after it came
+    n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode(5)), t + T)
+    assert len(n.bus.sent) == sent and n.counters["replies_withheld"] == 1 and n.drive.sync_counter == 5
+    n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode(6)), t + 2.9 * T)  # served at once
+    assert [m.arbitration_id for m in n.bus.sent[sent:]] == [n.p.encoder.frame_id]
+
+
 def msg_of(fid, data):
     import can
 

@@ -182,3 +182,20 @@ def test_a_paced_drive_on_its_record_is_replayed_bit_for_bit(tmp_path):
     exact, shifted = positions[:n], positions[n:]
     assert exact == at_the_drive[:n]
     assert shifted != at_the_drive[:n]  # a nanosecond moves the table: exact is exact
+
+
+def test_each_drive_row_finds_its_cycle_across_a_skip_past_half_the_counter():
+    """Strict real time, a 54 ms pause: the controller logged 136 skipped slots, and the drive's next row is
+    the SYNC of the slot after them. Searching half the counter's range on found nothing, and every row after
+    it went unmatched; the table's time since the previous row says how far on to look."""
+    from hilservo.verify.faults import controller_cycles
+
+    T = 0.0004
+    slots = np.arange(400)
+    signals = np.full((len(slots), len(INDEX)), np.nan)
+    signals[:, INDEX["cycle"]] = slots
+    sent = np.r_[0:100, 236:400]  # the cycles that sent their SYNC (100-235 skipped)
+    truth = {"sync_counter": sent % 256, "t_s": sent * T}
+    rows = np.arange(len(sent))
+    assert list(controller_cycles(signals, truth, rows, period_s=T)) == list(sent)
+    assert list(controller_cycles(signals, truth, rows, period_s=1.0))[100] == -1  # the old reach: lost

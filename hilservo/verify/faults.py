@@ -308,22 +308,27 @@ def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str],
     return s, drive_report(rig.drive_stdout), read_truth(out / "truth.csv")
 
 
-def controller_cycles(signals, truth: dict, rows, modulo: int = 256, ahead: int | None = None):
+def controller_cycles(signals, truth: dict, rows, modulo: int = 256, ahead: int | None = None,
+                      period_s: float = PERIOD_S):
     """For each truth row (index in ``rows``), the row of the controller's log whose SYNC it is, -1 for none:
     the next logged cycle with that counter, at most ``ahead`` cycles on (half the counter's range: further
-    is not a SYNC the drive would take as newer). Every cycle the controller logged sent its SYNC, with or
-    without a command after it; a cycle the clock skipped sent none and is not in the log."""
+    is not a SYNC the drive would take as newer), or as many as the table's time since the previous row
+    says passed (a long pause of strict real time: the drive takes such a SYNC by the wall clock), short of
+    the counter's range. Every cycle the controller logged sent its SYNC, with or without a command after
+    it; a cycle the clock skipped sent none and is not in the log."""
     import numpy as np
 
     from hilservo.loop.signal_log import INDEX
 
     ahead = modulo // 2 if ahead is None else ahead
     counters = signals[:, INDEX["cycle"]].astype(int) % modulo
+    t = truth["t_s"]
     out = np.full(len(rows), -1)
     k = 0
     for n, i in enumerate(rows):
         c = int(truth["sync_counter"][i])
-        j = next((j for j in range(k, min(len(signals), k + ahead + 1)) if counters[j] == c), None)
+        reach = ahead if n == 0 else min(max(ahead, round((t[i] - t[rows[n - 1]]) / period_s) + 8), modulo - 1)
+        j = next((j for j in range(k, min(len(signals), k + reach + 1)) if counters[j] == c), None)
         if j is not None:
             out[n], k = j, j + 1
     return out
@@ -354,7 +359,7 @@ def applied_commands_check(signals, truth: dict, hold_periods: int = 3, period_s
 
     enc_ok = signals[:, INDEX["enc_ok"]] == 1.0
     rows = np.flatnonzero(truth["state"] == "ENABLED")
-    mine = controller_cycles(signals, truth, rows, modulo) if cycles is None else cycles
+    mine = controller_cycles(signals, truth, rows, modulo, period_s=period_s) if cycles is None else cycles
     u = np.column_stack([truth["x_u_v"], truth["y_u_v"]])
     t, rtt = truth["t_s"], truth["rtt_us"]
     life = (1 + hold_periods) * period_s

@@ -48,7 +48,7 @@ from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.rig.runs import run_direct_signals
 from hilservo.shared.codes import CMD_ENABLE, ENABLED
-from hilservo.shared.pacing import Pacing
+from hilservo.shared.pacing import PERIOD_S, Pacing
 from hilservo.shared.profiles import DBC, Profile
 from hilservo.shared.protocol import default_protocol
 from hilservo.verify.faults import applied_commands_check, controller_cycles
@@ -232,24 +232,30 @@ def command_delays(truth: dict, rows: np.ndarray, cycles: np.ndarray) -> dict[in
     return {int(k): recorded_delay(float(d)) for k, d in zip(cycles[use], rtt[use])}
 
 
-def _beside(signals: np.ndarray, truth_csv: Path, profile: Profile) -> tuple[dict, np.ndarray, np.ndarray]:
+def _beside(signals: np.ndarray, truth_csv: Path, profile: Profile,
+            period_s: float = PERIOD_S) -> tuple[dict, np.ndarray, np.ndarray]:
     """The drive's record of the run whose controller logged ``signals``: its truth, its enabled rows and
     the controller's cycle at each (``controller_cycles``)."""
     truth = read_truth(truth_csv, session=1)
     rows = np.flatnonzero(truth["state"] == "ENABLED") if truth else np.array([], int)
-    return truth, rows, controller_cycles(signals, truth, rows, profile.counter_modulo)
+    return truth, rows, controller_cycles(signals, truth, rows, profile.counter_modulo, period_s=period_s)
+
+
+def _run_period(run: Path) -> float:
+    summary = run / "summary.json"
+    return json.loads(summary.read_text()).get("period_s", PERIOD_S) if summary.exists() else PERIOD_S
 
 
 def run_misses(run: Path, truth_csv: Path, profile: Profile = DBC) -> tuple[list[int], list[int]]:
     """``misses`` of the run in ``run`` (its signals.npy) and the drive's ``truth_csv``."""
     signals = np.load(run / "signals.npy")
-    return misses(signals, *_beside(signals, truth_csv, profile))
+    return misses(signals, *_beside(signals, truth_csv, profile, _run_period(run)))
 
 
 def run_record(run: Path, truth_csv: Path, profile: Profile = DBC) -> tuple[list[int], list[int], dict[int, float]]:
     """What a twin needs to be the run in ``run``: its ``misses`` and its ``command_delays``."""
     signals = np.load(run / "signals.npy")
-    truth, rows, cycles = _beside(signals, truth_csv, profile)
+    truth, rows, cycles = _beside(signals, truth_csv, profile, _run_period(run))
     return (*misses(signals, truth, rows, cycles), command_delays(truth, rows, cycles))
 
 
@@ -262,7 +268,7 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
     following_error_m = summary.get("limits", {}).get("following_error_m", FOLLOWING_ERROR_M)
     signals = np.load(run / "signals.npy")
     signals = signals[: int(np.max(np.flatnonzero(~np.isnan(signals[:, INDEX["cycle"]])), initial=-1)) + 1]
-    truth, rows, cycles = _beside(signals, truth_csv, profile)
+    truth, rows, cycles = _beside(signals, truth_csv, profile, traj.period_s)
     modulo = profile.counter_modulo
     figures: dict = {"cycles": len(signals), "drive_rows": len(rows)}
     figures["controller"] = replay_controller(signals, cfg, traj, profile, stop_at, following_error_m)
