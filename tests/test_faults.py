@@ -54,8 +54,10 @@ def test_emulator_killed_mid_run_stops_the_controller_with_its_results(local_bus
     # pauses may lengthen); paced, the controller waits for the drive instead of sending more
     bound = r["drive_timeout_ms"] + r["controller_pause_total_ms"] + 5
     assert r["bus_sync_after_drive_ms"] <= bound, r
-    # the SIGKILLed drive's truth.csv (flushed every 100 ms): all but the last 100 ms = 250 cycles
-    assert r["encoders_on_bus"] - 250 <= r["killed_truth_rows"] <= r["encoders_on_bus"]
+    # the SIGKILLed drive's truth.csv (its writer thread flushes every 100 ms): all but the last 100 ms = 250
+    # cycles, and what the writer had not yet had its turn for (the drive's loop polls at nice -20 and hands
+    # the GIL over every 5 ms): 50 ms more at most (a CI run lost 267 rows)
+    assert r["encoders_on_bus"] - 375 <= r["killed_truth_rows"] <= r["encoders_on_bus"]
 
 
 @pytest.mark.slow
@@ -89,10 +91,13 @@ def test_lost_late_and_duplicated_frames_never_apply_a_stale_command(local_bus, 
     r = faults.frame_faults(_frame_fault_spec(local_bus), tmp_path, inject, seconds=1.5, mode=mode,
                             clean=False)
     bad = r["injected"]
-    # it completes, or (strict) a pause of the host past the margins stopped it, as the records show
+    # it completes, or (strict) a pause of the host past the margins stopped it, as the records show: past the
+    # drive's watchdog (100 ms; the controller then stops on the drive's fault) or the controller's 250 ms
     if not bad["completed"]:
         paused = max(bad.get("controller_pause_max_ms") or 0.0, bad.get("drive_pause_max_ms") or 0.0)
-        assert mode is Pacing.REALTIME and paused >= 250.0, (bad["stop_reason"], paused)
+        watchdog_ms = faults.STRICT_WATCHDOG_PERIODS * faults.PERIOD_S * 1e3
+        margin_ms = 0.9 * watchdog_ms if bad["stop_reason"].startswith("drive emergency: WATCHDOG") else 250.0
+        assert mode is Pacing.REALTIME and paused >= margin_ms, (bad["stop_reason"], paused)
     counts = bad["injected"]
     assert counts["dropped"] + counts["late"] + counts["duplicated"] > 50
     assert bad["commands"] == {**bad["commands"], "not_the_controllers": 0, "unmatched": 0,

@@ -61,26 +61,42 @@ def _queued(pid: int) -> int:
     return total
 
 
+# A tool at nice 0 beside another test's rig (a drive polling at nice -20, a controller at SCHED_FIFO) may get
+# a hundredth of a CPU for a while: these waits are for a tool that hangs, not for one that is slow.
+TOOL_WAIT_S = 600.0
+TOOL_ENV = {**os.environ, "PYTHONFAULTHANDLER": "1"}  # SIGABRT prints where a hung tool is
+
+
 def _stop_once_read(proc: subprocess.Popen) -> None:
     """SIGINT (the logger's own stop) once its socket holds nothing more to read: it has heard the lot."""
-    end = time.monotonic() + 120
+    end = time.monotonic() + TOOL_WAIT_S
     while _queued(proc.pid) and time.monotonic() < end:
         time.sleep(0.05)
     time.sleep(0.2)  # the last frame read, through the writer
     proc.send_signal(signal.SIGINT)
 
 
+def _ended(proc: subprocess.Popen) -> str:
+    """The tool's stderr once it has exited; a tool still running after ``TOOL_WAIT_S`` fails with its stacks."""
+    try:
+        return proc.communicate(timeout=TOOL_WAIT_S)[1]
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        _, err = proc.communicate(timeout=30)
+        raise AssertionError(f"{proc.args[2]} did not exit within {TOOL_WAIT_S:g} s of SIGINT:\n{err}") from None
+
+
 @pytest.mark.slow
 def test_can_logger_hears_every_frame_and_can_player_replays_the_run_onto_a_fresh_drive(local_bus, tmp_path):
     logger = subprocess.Popen(_tool("logger", local_bus, "-f", str(tmp_path / "logger.log")),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=TOOL_ENV)
     try:
         line = logger.stdout.readline()  # "Connected to HilservoUdpBus: ..." once it listens
         assert "Connected to HilservoUdpBus" in line, line + logger.stderr.read()
         s = demo(local_bus, ControllerConfig(), tmp_path / "run", Pacing.LOCKSTEP)
     finally:
         _stop_once_read(logger)
-        _, err = logger.communicate(timeout=60)
+        _ended(logger)
     assert s["completed"] and s["bus_log"]["whole"], s["bus_log"]
     heard, recorded = _frames(tmp_path / "logger.log"), _frames(tmp_path / "run" / "bus.log")
     count = {fid: len(frames) for fid, frames in heard.items()}
@@ -119,7 +135,7 @@ def _socketcand(spec: BusSpec):
         yield int(line.split("127.0.0.1:")[1].split()[0])
     finally:
         proc.terminate()
-        _, err = proc.communicate(timeout=30)
+        _, err = proc.communicate(timeout=TOOL_WAIT_S)
         assert "Traceback" not in err, err
 
 
@@ -134,21 +150,21 @@ def test_can_bridge_from_socketcand_carries_every_frame_of_a_demo_onto_another_b
                                    "--bus1-channel", "udp0", "--bus1-bus-kwargs", "host=127.0.0.1", f"port={tcp}",
                                    "--bus2-interface", "hilservo_udp", "--bus2-channel", other.channel,
                                    f"--bus2-bus-kwargs=port={other.options['port']}"],
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=TOOL_ENV)
         logger = subprocess.Popen(_tool("logger", other, "-f", str(tmp_path / "bridged.log")),
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=TOOL_ENV)
         try:
             assert "Connected to HilservoUdpBus" in logger.stdout.readline(), logger.stderr.read()
             _until_bridged(local_bus, other, bridge)
             s = demo(local_bus, ControllerConfig(), tmp_path / "run", Pacing.LOCKSTEP)
             _until_bridged(local_bus, other, bridge)  # a probe after the run's last frame: all of them are over
             _stop_once_read(logger)
-            logger.communicate(timeout=60)
+            _ended(logger)
         finally:
             for proc in (bridge, logger):
                 if proc.poll() is None:
                     proc.send_signal(signal.SIGINT)
-                    proc.communicate(timeout=30)
+                    _ended(proc)
     assert s["completed"] and s["bus_log"]["whole"], s["bus_log"]
     bridged = _frames(tmp_path / "bridged.log")
     bridged.pop(0x7FF, None)  # the probes of _until_bridged
