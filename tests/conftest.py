@@ -1,10 +1,18 @@
 import os
 import random
+import signal
 
 import can  # noqa: F401  (before hilservo: the tests read MF4 here, and python-can finds asammdf only if it loads first)
 import pytest
 
 from hilservo.shared.transport import LOCAL_GROUP, BusSpec
+
+# A suite started in the background of a non-interactive shell (`.ci/run &`, a CI runner's job) inherits SIGINT
+# ignored, and every program it starts would too: can.logger then never stops on the SIGINT its documentation
+# stops it with (found hung, with can.bridge busy beside it, 40 minutes after its test). A terminal's Ctrl-C is
+# what the tests stand for: this process takes it again, so its children start with the default action.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 PORTS = range(44000, 49000)  # the tests' UDP ports; each pytest-xdist worker draws from a slice of its own
 
