@@ -208,15 +208,20 @@ def test_an_emergency_for_a_sync_long_past_is_suspect_the_drives_own_ends_the_ru
         link.sync(101)
 
 
+def cycling_link(cycles: int):
+    """A link that heard the drive's ENABLED heartbeat (7 misses) and sent ``cycles`` SYNCs; and its feed."""
+    link = link_with([state(codes.ENABLED, codes.NONE, 7)])
+    link.wait_state(codes.ENABLED, 0.01)
+    for k in range(cycles):
+        link.sync(k)
+    return link, link.bus.bus.frames
+
+
 def test_a_drive_that_fell_behind_ends_the_run_its_fault_confirmed_by_its_heartbeat():
     """The fresh-clone red: the drive's process starved while the SYNCs queued, its watchdog tripped, and its
     EMERGENCY named the last SYNC it had taken, 197 back. The controller took it and the FAULT heartbeats for
     suspects and commanded a faulted drive to the end of the run (5803 commands refused as not enabled)."""
-    link = link_with([state(codes.ENABLED, codes.NONE, 7)])
-    link.wait_state(codes.ENABLED, 0.01)
-    for k in range(100):
-        link.sync(k)
-    feed = link.bus.bus.frames
+    link, feed = cycling_link(100)
     # sent together, as the drive does; its misses grew by the 300 queued SYNCs it served without commands
     feed += [msg(P.emergency.frame_id, P.emergency.encode(codes.WATCHDOG, FAULT, 20)),
              state(codes.FAULT, codes.WATCHDOG, 307)]
@@ -226,11 +231,7 @@ def test_a_drive_that_fell_behind_ends_the_run_its_fault_confirmed_by_its_heartb
 
 
 def test_two_fault_heartbeats_in_sequence_end_the_run_without_the_emergency():
-    link = link_with([state(codes.ENABLED, codes.NONE, 7)])
-    link.wait_state(codes.ENABLED, 0.01)
-    for k in range(3):
-        link.sync(k)
-    feed = link.bus.bus.frames
+    link, feed = cycling_link(3)
     feed.append(state(codes.FAULT, codes.WATCHDOG, 8))
     link.sync(3)  # one: held, not believed
     feed.append(state(codes.FAULT, codes.WATCHDOG, 8))
@@ -241,11 +242,7 @@ def test_two_fault_heartbeats_in_sequence_end_the_run_without_the_emergency():
 def test_a_spoofed_fault_the_drives_own_heartbeat_contradicts_is_forgotten():
     """A one-off FAULT (EMERGENCY or heartbeat) and then the drive's ENABLED heartbeat: the claim is gone, so
     a later lone FAULT heartbeat is again only a suspect."""
-    link = link_with([state(codes.ENABLED, codes.NONE, 7)])
-    link.wait_state(codes.ENABLED, 0.01)
-    for k in range(100):
-        link.sync(k)
-    feed = link.bus.bus.frames
+    link, feed = cycling_link(100)
     feed += [msg(P.emergency.frame_id, P.emergency.encode(codes.WATCHDOG, FAULT, 20)),
              state(codes.FAULT, codes.ESTOP, 8),  # another reason: confirms nothing
              state(codes.ENABLED, codes.NONE, 8)]  # the drive's own word
