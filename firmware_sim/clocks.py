@@ -57,8 +57,8 @@ class DriveClock:
         """The plant time at which a command received at ``wall`` acts; None: refused, too late."""
         raise NotImplementedError
 
-    def answers(self, wall: float) -> bool:
-        """Whether the SYNC received at ``wall``, served now, gets its ENCODER reply."""
+    def answers(self, wall: float, served: float) -> bool:
+        """Whether the SYNC received at ``wall``, its positions latched at ``served``, gets its ENCODER reply."""
         return True
 
     def slots_since(self, wall: float) -> float | None:
@@ -156,12 +156,12 @@ class WallClock(DriveClock):
             return None
         return node.plant_time(wall)
 
-    def answers(self, wall: float) -> bool:
+    def answers(self, wall: float, served: float) -> bool:
         """Not a SYNC served a period or more after it came (this process stalled with SYNCs queued): a drive
         latches and answers at once, and the controller has moved on by then. After the slots a pause
         skipped, its counter may be the one the controller's current SYNC carries (modulo 256), and the
         controller would take positions from the past for this cycle's."""
-        return self.node.now() - wall < self.period
+        return served - wall < self.period
 
     def slots_since(self, wall: float) -> float | None:
         """From the latest SYNC's slot on the schedule it came on, not from when it came: a SYNC held up by

@@ -176,12 +176,13 @@ class DriveNode:
         t, served_late = self.clock.sync_time(counter, wall)
         began = self.now()
         cx, cy = d.on_sync(counter, t, served_late, wall - self.t0_arrival)
-        spent = self.now() - began  # the plant's step to this SYNC: an FMU's may cost more than the period
+        served = self.now()
+        spent = served - began  # the plant's step to this SYNC: an FMU's may cost more than the period
         if spent > self.period / 2:
             self.plant_over_budget += 1
         if spent > self.plant_longest_s:
             self.plant_longest_s = spent
-        if self.clock.answers(wall):
+        if self.clock.answers(wall, served):
             self._reply_positions(counter, cx, cy)
         else:
             self.counters["replies_withheld"] += 1

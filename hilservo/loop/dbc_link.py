@@ -133,13 +133,12 @@ class DbcLink(BusLink):
             why = None
             if grew > allowed:
                 why = f"deadline misses {self.drive_state[2]} -> {state[2]} in {self.syncs - syncs} cycles"
-            elif cycling and state[0] == FAULT:
-                why = "FAULT without the drive's EMERGENCY"  # a drive sends it first, and that ended the run
             if cycling and state[0] == FAULT:
-                # confirmed, it is the drive's, whatever its misses: a drive behind on its SYNCs missed them all
-                if self._confirms(state[1]):
-                    why = None
+                # confirmed, it is the drive's, whatever its misses: a drive behind on its SYNCs missed them all;
+                # else suspect (a drive sends its EMERGENCY first, and that ended the run)
+                confirmed = self._confirms(state[1])
                 self._held_fault = state[1]
+                why = None if confirmed else why or "FAULT without the drive's EMERGENCY"
             if why is not None:
                 self.mark_suspect(why, msg)
                 return None
