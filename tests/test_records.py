@@ -199,3 +199,21 @@ def test_each_drive_row_finds_its_cycle_across_a_skip_past_half_the_counter():
     rows = np.arange(len(sent))
     assert list(controller_cycles(signals, truth, rows, period_s=T)) == list(sent)
     assert list(controller_cycles(signals, truth, rows, period_s=1.0))[100] == -1  # the old reach: lost
+
+
+def test_each_drive_row_finds_its_cycle_when_the_pause_ends_with_a_late_sync_then_the_jump():
+    """The controller paused 82 ms just before its SYNC of cycle 100: on resuming it sends that SYNC, 82 ms
+    late, then skips 206 slots. The drive's rows: 99, 100 (82 ms after 99), 307 (0.4 ms after 100). The
+    time since the row before says one slot; the time since 99 says 207 (a CI run judged all of its 5307
+    later commands "not the controller's" by the first)."""
+    from hilservo.verify.faults import controller_cycles
+
+    T = 0.0004
+    signals = np.full((500, len(INDEX)), np.nan)
+    signals[:, INDEX["cycle"]] = np.arange(500)
+    sent = np.r_[0:101, 307:500]
+    t = sent * T
+    t[100] = 99 * T + 0.082  # 100 goes out late
+    t[101:] = t[100] + (sent[101:] - 306) * T  # and 307 on the slot after it
+    truth = {"sync_counter": sent % 256, "t_s": t}
+    assert list(controller_cycles(signals, truth, np.arange(len(sent)), period_s=T)) == list(sent)

@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import can
@@ -308,14 +309,19 @@ def _run_with_drive(spec: BusSpec, out: Path, controller_args: list[str],
     return s, drive_report(rig.drive_stdout), read_truth(out / "truth.csv")
 
 
+ANCHORS = 16  # how many of the latest matched rows ``controller_cycles`` measures the time from
+
+
 def controller_cycles(signals, truth: dict, rows, modulo: int = 256, ahead: int | None = None,
                       period_s: float = PERIOD_S):
     """For each truth row (index in ``rows``), the row of the controller's log whose SYNC it is, -1 for none:
     the next logged cycle with that counter, at most ``ahead`` cycles on (half the counter's range: further
-    is not a SYNC the drive would take as newer), or as many as the table's time since the previous row
-    says passed (a long pause of strict real time: the drive takes such a SYNC by the wall clock), short of
-    the counter's range. Every cycle the controller logged sent its SYNC, with or without a command after
-    it; a cycle the clock skipped sent none and is not in the log."""
+    is not a SYNC the drive would take as newer), or as far as the table's time says passed since one of
+    the last ``ANCHORS`` rows matched (a long pause of strict real time: the drive takes such a SYNC by the
+    wall clock), short of the counter's range. Several anchors, as a pause often ends with the SYNC that
+    was due before it, sent late, and the jump right after it: the time since that row says nothing, the
+    time since the one before it says all. Every cycle the controller logged sent its SYNC, with or
+    without a command after it; a cycle the clock skipped is logged as missed and sent none."""
     import numpy as np
 
     from hilservo.loop.signal_log import INDEX
@@ -325,12 +331,15 @@ def controller_cycles(signals, truth: dict, rows, modulo: int = 256, ahead: int 
     t = truth["t_s"]
     out = np.full(len(rows), -1)
     k = 0
+    anchors: deque = deque(maxlen=ANCHORS)  # (log row, table time) of the latest rows matched
     for n, i in enumerate(rows):
         c = int(truth["sync_counter"][i])
-        reach = ahead if n == 0 else min(max(ahead, round((t[i] - t[rows[n - 1]]) / period_s) + 8), modulo - 1)
-        j = next((j for j in range(k, min(len(signals), k + reach + 1)) if counters[j] == c), None)
+        due = max((j + round((t[i] - tm) / period_s) + 8 for j, tm in anchors), default=0)  # the furthest
+        end = min(max(k + ahead, due), k + modulo - 1, len(signals) - 1)
+        j = next((j for j in range(k, end + 1) if counters[j] == c), None)
         if j is not None:
             out[n], k = j, j + 1
+            anchors.append((j, t[i]))
     return out
 
 
