@@ -35,7 +35,9 @@ def recorded_delay(rtt_us: float) -> float:
 
 
 class TruthWriter:
-    def __init__(self, path: Path | str, state_name: Callable[[int], str], flush_every_s: float = 0.1):
+    FLUSH_EVERY_S = 0.1  # the writer thread's period
+
+    def __init__(self, path: Path | str, state_name: Callable[[int], str], flush_every_s: float = FLUSH_EVERY_S):
         self.fh = open(path, "w", buffering=1 << 16)
         self.fh.write(",".join(HEADER) + "\n")
         self.fh.flush()

@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from firmware_sim.truth import TruthWriter
 from hilservo.shared import codes
 from hilservo.shared.pacing import Pacing
 from hilservo.verify import faults
@@ -54,10 +55,12 @@ def test_emulator_killed_mid_run_stops_the_controller_with_its_results(local_bus
     # pauses may lengthen); paced, the controller waits for the drive instead of sending more
     bound = r["drive_timeout_ms"] + r["controller_pause_total_ms"] + 5
     assert r["bus_sync_after_drive_ms"] <= bound, r
-    # the SIGKILLed drive's truth.csv (its writer thread flushes every 100 ms): all but the last 100 ms = 250
-    # cycles, and what the writer had not yet had its turn for (the drive's loop polls at nice -20 and hands
-    # the GIL over every 5 ms): 50 ms more at most (a CI run lost 267 rows)
-    assert r["encoders_on_bus"] - 375 <= r["killed_truth_rows"] <= r["encoders_on_bus"]
+    # the SIGKILLed drive's truth.csv (its writer thread flushes every 100 ms): all but the last 100 ms, and
+    # what the writer had not yet had its turn for: the GIL's switch interval (5 ms), and any stall of the
+    # drive's process, which the bus shows as a gap in its replies (CI lost 398 rows, 159 ms, on a day of
+    # 53 ms stalls)
+    assert r["truth_lost_ms"] is not None and r["killed_truth_rows"] > 0, r  # its last row's reply is on the bus
+    assert r["truth_lost_ms"] <= TruthWriter.FLUSH_EVERY_S * 1e3 + 10 + r["drive_stalled_in_lost_ms"], r
 
 
 @pytest.mark.slow

@@ -19,6 +19,7 @@ only the injected fault trips them; each result carries the pauses both processe
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import signal
@@ -222,7 +223,8 @@ def emulator_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, drive
     last_drive = _last(frames, p.encoder.frame_id)  # the drive's last reply
     last_sync = _last(frames, p.sync.frame_id)
     reason = s.get("stop_reason", "")
-    truth_rows = len(read_truth(out / "truth.csv").get("cycle", []))  # what the killed drive left on disk
+    truth = read_truth(out / "truth.csv")
+    truth_rows = len(truth.get("cycle", []))  # what the killed drive left on disk
     encoders = sum(1 for m in frames if m.arbitration_id == p.encoder.frame_id)
     # the kill, not an earlier scheduling stall, ended the run: the controller was still cycling at the kill
     by_the_kill = last_sync is not None and last_sync >= t_kill - 0.005
@@ -232,6 +234,7 @@ def emulator_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, drive
         # the drive's last reply this long before the kill (a stall of its CPU, not the kill, silenced it)
         "drive_silent_before_kill_ms": None if last_drive is None else round((t_kill - last_drive) * 1e3, 1),
         "killed_truth_rows": truth_rows, "encoders_on_bus": encoders,
+        **truth_lost(frames, truth),
         "exit_code": ctl.returncode,
         "message": _headline(stdout) or stderr.strip(),
         "stderr_lines": len(stderr.strip().splitlines()),
@@ -247,6 +250,27 @@ def emulator_killed(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, drive
         "mode": mode.value,
         **_pauses(s.get("timing", {}), "controller"),
     }
+
+
+def truth_lost(frames, truth: dict, period_s: float = PERIOD_S) -> dict:
+    """What a killed drive's truth.csv lacks, judged on the bus: from the ENCODER frame of its last row (by
+    the counter it echoes) to the drive's last frame, ``truth_lost_ms``; and how much of that the drive was
+    stalled (its replies' gaps past two periods, summed), ``drive_stalled_in_lost_ms``: its writer thread
+    stalls with it, so the loss is at most the writer's flush period plus that."""
+    p = default_protocol()
+    replies = [(m.timestamp, p.encoder.decode(m.data)[0]) for m in frames if m.arbitration_id == p.encoder.frame_id]
+    counters = list(truth.get("sync_counter", []))[-8:]  # the last rows' (a row's reply may have been withheld)
+    at = None
+    for c in reversed(counters):
+        at = next((q for q in range(len(replies) - 1, max(-1, len(replies) - 257), -1) if replies[q][1] == c), None)
+        if at is not None:
+            break
+    if at is None:
+        return {"truth_lost_ms": None, "drive_stalled_in_lost_ms": None}
+    times = [t for t, _ in replies[at:]]
+    stalled = sum(max(0.0, b - a - 2 * period_s) for a, b in itertools.pairwise(times))
+    return {"truth_lost_ms": round((times[-1] - times[0]) * 1e3, 1),
+            "drive_stalled_in_lost_ms": round(stalled * 1e3, 1)}
 
 
 def send_estop(spec: BusSpec) -> bool:
