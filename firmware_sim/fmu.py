@@ -270,6 +270,7 @@ class FmuTable:
         self._in_vr = (ctypes.c_uint * (n + len(forced)))(*[m.input_vr for m in spec.axes], *forced)
         self._in = (ctypes.c_double * (n + len(forced)))()
         self._n_in = n + len(forced)
+        self._held = [math.nan] * self._n_in  # the inputs the FMU holds (NaN: none set yet)
         self._force_slot = [n + forced.index(m.force_vr) if m.force_vr is not None else -1 for m in spec.axes]
         out = ([m.position_vr for m in spec.axes] + [m.velocity_vr for m in spec.axes if m.velocity_vr is not None]
                + [m.table_velocity_vr for m in spec.axes if m.table_velocity_vr is not None])
@@ -357,7 +358,9 @@ class FmuTable:
                     self._in[i] = a.m.input_per_volt * mean
                     self._in[slot] = a.m.force_per_volt * forces[i]
             try:
-                self._set(self.fmu.component, self._in_vr, self._n_in, self._in)
+                if self._in[:] != self._held:  # an FMU holds its inputs: set them only when they change (one
+                    self._set(self.fmu.component, self._in_vr, self._n_in, self._in)  # call costs as a step)
+                    self._held[:] = self._in[:]
                 if self.spec.fmi_version == "2.0":
                     self.fmu.fmi2DoStep(self.fmu.component, self.t, h, 1)
                 else:
