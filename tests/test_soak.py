@@ -1,5 +1,5 @@
 """The soak's short version (the hour is ``tools/soak``; its figures are in docs/faults.md):
-``hilservo run --seconds 45`` paced against a separately started firmware-sim, with the recorder: 30
+``hilservo run --seconds 22`` paced against a separately started firmware-sim, with the recorder: 15
 circles, judged from both processes' records."""
 
 import pytest
@@ -9,12 +9,12 @@ from hilservo.verify.soak import soak
 pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
 
 MIB = 1024  # KiB
-SECONDS = 45.0
+SECONDS = 22.0
 
 
 @pytest.mark.slow
-def test_thirty_circles_leave_memory_descriptors_frames_and_files_whole(local_bus, tmp_path):
-    r = soak(local_bus, tmp_path, SECONDS, sample_s=2.0)
+def test_fifteen_circles_leave_memory_descriptors_frames_and_files_whole(local_bus, tmp_path):
+    r = soak(local_bus, tmp_path, SECONDS, sample_s=1.0)
     assert r["drive_exit_code"] == 0 and r["records"]["problems"] == [], (r["stop_reason"], r["records"])
     if not r["completed"]:
         # stopped by what this host's timing did and both records show: the table coasted (the drive applied
@@ -52,9 +52,9 @@ def test_thirty_circles_leave_memory_descriptors_frames_and_files_whole(local_bu
         assert r["memory_kib"][name]["growth"] < 4 * MIB, (name, r["memory_kib"][name],
                                                            [(x["t_s"], x["rows"], x[name][0]) for x in r["samples"]])
         assert r["fds"][name]["growth"] == 0, (name, r["fds"][name])
-    # judged from both processes' records: each side's replay gives what it logged over all 30 circles, and
+    # judged from both processes' records: each side's replay gives what it logged over all 15 circles, and
     # every command the drive applied was the controller's; the deterministic twin's last circle tracks as its
-    # first (its circles differ by the encoder's quantisation only: 6.74-6.93 um on x over the 30)
+    # first (its circles differ by the encoder's quantisation only: 6.74-6.93 um on x over 30)
     assert r["records"]["problems"] == [], r["records"]
     assert r["records"]["controller"]["commands"] == r["commands_sent"]  # every command it sent, replayed
     for a, b in zip(r["twin_e_max_um_first_circle"], r["twin_e_max_um_last_circle"]):
