@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from scipy import signal
@@ -116,7 +116,7 @@ class XYController:
             law.reset()
             est.reset(c * res)
 
-    def plan_stop(self, k: int, desired: Sequence[list], stop_s: float, settle_cycles: int) -> int:
+    def plan_stop(self, k: int, desired: Sequence[Any], stop_s: float, settle_cycles: int) -> int:
         """Replace the run from cycle ``k`` by a controlled stop: each axis comes to rest in ``stop_s`` and
         holds for ``settle_cycles``; each law plans its own (``AxisLaw.plan_stop``) and rewrites ``desired``.
         Returns the cycle at which the run ends."""

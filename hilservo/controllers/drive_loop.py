@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from hilservo.controllers.base import cosine_stop
+from hilservo.controllers.window import Window
 from hilservo.shared.commands import Commands
 
 
@@ -24,7 +25,7 @@ class DrivePositionAxis:
     zpetc = None  # no feedforward of ours: the path itself is the command
 
     def __init__(self, desired_pos: np.ndarray, desired_vel: np.ndarray, period_s: float):
-        self.desired = np.asarray(desired_pos, dtype=float).tolist()
+        self.desired = Window.of(desired_pos)
         self.r = self.desired  # the reference it tracks: the path
         self.desired_vel = desired_vel
         self.period = period_s
@@ -38,5 +39,5 @@ class DrivePositionAxis:
 
     def plan_stop(self, k: int, end: int, stop_s: float, desired: list) -> None:
         p0, v0 = desired[k], float(self.desired_vel[k])
-        for j in range(k, len(desired)):
+        for j in range(k, min(len(desired), end + 1)):  # the run ends at ``end``; step reads one on
             desired[j] = self.desired[j] = cosine_stop(p0, v0, (j - k) * self.period, stop_s)[0]

@@ -16,6 +16,7 @@ import numpy as np
 from scipy import signal as scipy_signal
 
 from hilservo.controllers.base import AxisNominal, cosine_stop
+from hilservo.controllers.window import Window
 from hilservo.controllers.zpetc import Zpetc, design_for_pd, pd_discrete
 
 
@@ -40,8 +41,9 @@ class PdZpetcAxis:
         self.backward = discretisation == "backward"
         self.zpetc: Zpetc = design_for_pd(nominal.jn, nominal.bn, self.kp, self.kd, period_s, discretisation)
         self.desired_vel = desired_vel
-        self.r = self.zpetc.apply(desired_pos).tolist()
-        self.friction_ff = (friction_v * np.sign(desired_vel)).tolist()  # -F_f of eq. (29)
+        n = len(desired_pos)
+        self.r = Window(self.zpetc.stream(desired_pos), n)  # the reference, produced as the run reaches it
+        self.friction_ff = Window(lambda a, b: friction_v * np.sign(desired_vel[a:b]), n)  # -F_f of eq. (29)
         self.reset()
 
     def reset(self) -> None:

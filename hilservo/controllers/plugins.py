@@ -15,6 +15,7 @@ sees the bus: it runs unchanged in direct, lockstep, paced and real-time modes a
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib
 import importlib.metadata
@@ -29,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from hilservo.controllers.base import AxisNominal, cosine_stop
+from hilservo.controllers.window import Window
 
 ENTRY_POINT_GROUP = "hilservo.controllers"
 
@@ -39,7 +41,9 @@ class PluginError(Exception):
 
 @dataclass(frozen=True)
 class LawContext:
-    """What a law is built from, for one axis."""
+    """What a law is built from, for one axis. A user's law gets the desired motion as arrays of its
+    own (a controlled stop rewrites them), and holds the whole path so; the built-in laws read the
+    trajectory's own by slices (``hilservo.controllers.window``), and a run of any length holds a chunk."""
 
     axis: str  # "x" or "y"
     nominal: AxisNominal  # J_n, B_n of eq. (8): ``jn`` in V/(m/s^2), ``bn`` in V/(m/s)
@@ -49,6 +53,27 @@ class LawContext:
     desired_acc: np.ndarray  # m/s^2
     friction_v: float  # f_M of eq. (29), or 0 without friction compensation
     params: dict = field(default_factory=dict)  # --param KEY=VALUE and [controller.params]
+
+
+class Derivative:
+    """The derivative of ``values`` (sampled every ``period_s``) as ``np.gradient`` gives it, computed only
+    when asked for as an array: the built-in laws never read it."""
+
+    def __init__(self, values, period_s: float):
+        self.values, self.period_s = values, period_s
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        return np.gradient(np.asarray(self.values, dtype=float), self.period_s).astype(dtype or float)
+
+
+def with_own_arrays(ctx: LawContext) -> LawContext:
+    """``ctx`` with copies of the desired motion, as a user's law gets it."""
+    return dataclasses.replace(ctx, desired_pos=np.array(ctx.desired_pos, dtype=float),
+                               desired_vel=np.array(ctx.desired_vel, dtype=float),
+                               desired_acc=np.array(ctx.desired_acc, dtype=float))
 
 
 def parse_param(text: str) -> tuple[str, Any]:
@@ -142,7 +167,7 @@ class PluginAxis:
         self.law, self.ctx = law, ctx
         self.name = f"{law.name} ({spec})" if getattr(law, "name", None) else spec  # for logs and reasons
         self.r = ctx.desired_pos  # logged as the reference; the same array the law reads
-        self.friction_ff = [0.0] * len(ctx.desired_pos)
+        self.friction_ff = Window(lambda a, b: [0.0] * (b - a), len(ctx.desired_pos))
         self._step = law.step
 
     @property
@@ -163,7 +188,7 @@ class PluginAxis:
         """The same stop, written into the desired position, velocity and acceleration the law reads."""
         ctx = self.ctx
         p0, v0 = desired[k], float(ctx.desired_vel[k])
-        for j in range(k, len(desired)):
+        for j in range(k, min(len(desired), end + 1)):  # the run ends at ``end``
             pos, ctx.desired_vel[j], ctx.desired_acc[j] = cosine_stop(p0, v0, (j - k) * ctx.period_s, stop_s)
             desired[j] = ctx.desired_pos[j] = pos
 
@@ -171,6 +196,8 @@ class PluginAxis:
 def build(spec: str, ctx: LawContext):
     """One axis's law from ``spec``: a built-in comes back as it is, a user's law wrapped in PluginAxis."""
     factory = resolve(spec)
+    if not getattr(factory, "builtin", False):
+        ctx = with_own_arrays(ctx)
     try:
         law = factory(ctx)
     except PluginError:

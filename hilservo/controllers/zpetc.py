@@ -67,6 +67,31 @@ class Zpetc:
         r = signal.lfilter(self.fir, self.ba, padded)
         return r[self.preview:] + y0
 
+    def stream(self, yd, n: int | None = None):
+        """``apply`` produced in order, a range at a time: ``produce(a, b)`` gives r[a:b] for contiguous
+        ranges from 0 (a ``Window``'s producer), reading ``yd`` by slices ``preview`` samples ahead and
+        holding only the filter's state, so that the reference of a run of any length is never held
+        whole. Exactly ``apply(yd)[a:b]``: the same filter over the same samples, its state carried."""
+        n = len(yd) if n is None else n
+        y0, y_end = float(yd[0]), float(yd[n - 1])
+        zi = [np.zeros(max(self.fir.size, self.ba.size) - 1)]  # the filter's state, carried
+        fed = [0]  # samples fed to it
+        preview = self.preview
+
+        def produce(a: int, b: int) -> np.ndarray:
+            stop = b + preview  # r[a:b] is the filter's output at a + preview..b + preview
+            start = fed[0]
+            if start != (a + preview if a else 0):
+                raise ValueError(f"ZPETC stream: r[{a}:{b}] asked after {start - preview} samples")
+            part = np.asarray(yd[start:min(stop, n)], dtype=float) - y0
+            if stop > n:  # past the end: held at the last sample, as apply pads it
+                part = np.concatenate([part, np.full(stop - max(start, n), y_end - y0)])
+            out, zi[0] = signal.lfilter(self.fir, self.ba, part, zi=zi[0])
+            fed[0] = stop
+            return (out[preview:] if a == 0 else out) + y0
+
+        return produce
+
     def frequency_response(self, w: np.ndarray, period_s: float) -> np.ndarray:
         """G_closed(e^jwT) G_zpetc(e^jwT) at angular frequencies ``w`` (rad/s)."""
         zinv = np.exp(-1j * np.asarray(w) * period_s)

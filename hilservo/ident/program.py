@@ -255,7 +255,7 @@ class IdentificationAxis:
 
         self.stopped = True
         p0, v0 = desired[k], float(self.desired_vel[k])
-        for j in range(k, len(desired)):
+        for j in range(k, min(len(desired), end + 1)):  # the run ends at ``end``
             pos, self.desired_vel[j], _ = cosine_stop(p0, v0, (j - k) * self.program.period_s, stop_s)
             desired[j] = self.r[j] = pos
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hilservo.controllers.base import XYController
+from hilservo.controllers.window import Window
 from hilservo.loop.link import DriveFault, ForeignFrames, Link, LinkError
 from hilservo.loop.live_tuning import LiveTuning
 from hilservo.loop.signal_log import SignalLog, cycle_row, missed_row
@@ -109,7 +110,7 @@ class CycleLoop:
                  drive_timeout_s: float, following_error_m: float):
         self.controller, self.link, self.log, self.clock = controller, link, log, clock
         self.period = traj.period_s
-        self.yd_x, self.yd_y = traj.pos[0].tolist(), traj.pos[1].tolist()  # a controlled stop rewrites them
+        self.yd_x, self.yd_y = Window.of(traj.pos[0]), Window.of(traj.pos[1])  # a controlled stop rewrites them
         self.law_x, self.law_y = controller.laws
         self.rx, self.ry = self.law_x.r, self.law_y.r
         self.res_x, self.res_y = controller.resolution

@@ -20,7 +20,11 @@ from hilservo.shared.pacing import PERIOD_S
 
 @dataclass(frozen=True)
 class Trajectory:
-    """Sampled desired positions and velocities, one sample per control period, relative to the start."""
+    """Sampled desired positions and velocities, one sample per control period, relative to the start.
+
+    ``t``, ``pos`` and ``vel`` are arrays, or (``repeated``) produced on demand: an index or a slice of
+    them costs its own length, and ``np.asarray`` the whole run. The cycle reads them by slices, so a run
+    of any length holds one repetition of its path."""
 
     period_s: float
     t: np.ndarray
@@ -31,6 +35,63 @@ class Trajectory:
     @property
     def cycles(self) -> int:
         return self.t.size
+
+
+class Repeating:
+    """``base`` (shape (n,) or (rows, n)) back to back ``reps`` times along its last axis, never held whole:
+    indexing and slicing as a NumPy array of shape ``shape`` would, each result computed from ``base``."""
+
+    def __init__(self, base: np.ndarray, reps: int):
+        self.base, self.reps, self.n = base, reps, base.shape[-1]
+        self.shape = (*base.shape[:-1], self.n * reps)
+        self.ndim, self.size, self.dtype = base.ndim, int(np.prod(self.shape)), base.dtype
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def _wrap(self, key) -> np.ndarray | int:
+        """Indices along the last axis into ``base``."""
+        total = self.shape[-1]
+        if isinstance(key, slice):
+            return np.arange(*key.indices(total)) % self.n
+        k = int(key)
+        if not -total <= k < total:
+            raise IndexError(f"index {k} out of range for {total} samples")
+        return (k + total if k < 0 else k) % self.n
+
+    def __getitem__(self, key):
+        if self.ndim == 1:
+            return self.base[self._wrap(key)]
+        row, cols = key if isinstance(key, tuple) else (key, slice(None))
+        if isinstance(cols, slice) and cols == slice(None) and not isinstance(row, slice):
+            return Repeating(self.base[row], self.reps)  # one row: still repeating
+        return self.base[row][..., self._wrap(cols)]
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        whole = np.tile(self.base, (1,) * (self.ndim - 1) + (self.reps,))
+        return whole if dtype is None else whole.astype(dtype)
+
+
+class Ramp:
+    """``k * period_s`` for k < ``n``, as ``np.arange(n) * period_s`` gives it, never held whole."""
+
+    def __init__(self, n: int, period_s: float):
+        self.n, self.period_s = n, period_s
+        self.shape, self.ndim, self.size, self.dtype = (n,), 1, n, np.dtype(float)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, key):
+        if isinstance(key, slice):
+            return np.arange(*key.indices(self.n)) * self.period_s
+        k = int(key) + (self.n if int(key) < 0 else 0)
+        if not 0 <= k < self.n:
+            raise IndexError(f"index {key} out of range for {self.n} samples")
+        return np.float64(k) * self.period_s
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        return np.arange(self.n, dtype=dtype or float) * self.period_s
 
 
 def _smoothstep7(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -83,15 +144,15 @@ def velocity_reversals(traj: Trajectory, axis: int) -> list[float]:
 
 def repeated(traj: Trajectory, seconds: float) -> Trajectory:
     """``traj`` back to back, as many whole times as it takes to last ``seconds`` (it must end where it
-    starts, at rest, like the circle). Whole repetitions, so that the run ends at rest: a path cut in
-    mid-motion leaves the ZPETC's preview a step at its end (a full-scale command in the last cycle)."""
+    starts, at rest, like the circle), held as one repetition (``Repeating``). Whole repetitions, so that
+    the run ends at rest: a path cut in mid-motion leaves the ZPETC's preview a step at its end (a
+    full-scale command in the last cycle)."""
     if np.max(np.abs(traj.pos[:, -1] - traj.pos[:, 0])) > 1e-12 or np.max(np.abs(traj.vel[:, -1])) > 0:
         raise ValueError("only a trajectory that ends at rest where it started can be repeated")
     reps = max(1, -(-int(round(seconds / traj.period_s)) // traj.cycles))
-    n = reps * traj.cycles
-    pos = np.tile(traj.pos, reps)
-    vel = np.tile(traj.vel, reps)
-    return Trajectory(traj.period_s, np.arange(n) * traj.period_s, pos, vel, f"{traj.name}, repeated {seconds:g} s")
+    pos, vel = Repeating(np.asarray(traj.pos), reps), Repeating(np.asarray(traj.vel), reps)
+    return Trajectory(traj.period_s, Ramp(reps * traj.cycles, traj.period_s), pos, vel,  # type: ignore[arg-type]
+                      f"{traj.name}, repeated {seconds:g} s")
 
 
 def tangent_circle(period_s: float = PERIOD_S, radius_m: float = 0.02, feed_m_per_s: float = 7.0 / 60.0,

@@ -7,8 +7,6 @@ import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from firmware_sim.scenario import Scenario, experiment_scenario
 from hilservo.controllers import XYController, plugins
 from hilservo.controllers.base import PAPER_FRICTION_V, PAPER_NOMINAL, AxisNominal
@@ -62,8 +60,9 @@ class ControllerConfig:
 
 
 def axis_context(cfg: ControllerConfig, i: int, traj: Trajectory) -> plugins.LawContext:
-    """What axis ``i``'s law is built from: the nominal model, the desired motion (copies: a controlled
-    stop rewrites them), f_M, and the parameters (the config's fields, then ``cfg.params`` over them)."""
+    """What axis ``i``'s law is built from: the nominal model, the desired motion (the trajectory's own: a
+    user's law gets copies, ``plugins.build``), f_M, and the parameters (the config's fields, then
+    ``cfg.params`` over them)."""
     jref = cfg.gain_reference_j[i]
     params = {"wn": cfg.wn, "discretisation": cfg.discretisation, "tau_s": cfg.tau_s,
               "k": cfg.k_per_j * jref, "gamma": cfg.gamma_per_j * jref, "d_bounds_v": cfg.d_bounds_v,
@@ -75,9 +74,9 @@ def axis_context(cfg: ControllerConfig, i: int, traj: Trajectory) -> plugins.Law
     for name in ("k", "gamma"):  # a gain given per J (--param k_per_j=150) scales the reference J, as the config's
         if f"{name}_per_j" in user and name not in user:
             params[name] = user[f"{name}_per_j"] * params["gain_reference_j"]
-    vel = np.array(traj.vel[i])
-    return plugins.LawContext("xy"[i], AxisNominal(*cfg.nominal[i]), traj.period_s, np.array(traj.pos[i]),
-                              vel, np.gradient(vel, traj.period_s),
+    vel = traj.vel[i]
+    return plugins.LawContext("xy"[i], AxisNominal(*cfg.nominal[i]), traj.period_s, traj.pos[i], vel,
+                              plugins.Derivative(vel, traj.period_s),  # type: ignore[arg-type]
                               cfg.friction_v[i] if cfg.friction_compensation else 0.0, params)
 
 
