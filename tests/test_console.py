@@ -96,7 +96,7 @@ def write_run(root: Path, name: str, rows: int, total: int = 5000, summary: dict
         r[INDEX["yd_x_m"]], r[INDEX["yd_y_m"]] = 0.025 * np.cos(k / 1000), 0.025 * np.sin(k / 1000)
         r[INDEX["period_error_us"]] = 2500.0 if k == 7 else 3.0
     log.rows_written = rows
-    log.data.flush()
+    log.flush()
     if summary is not None:
         (d / "summary.json").write_text(json.dumps(summary))
     return log
@@ -205,7 +205,7 @@ def test_a_run_is_read_while_it_is_written(server):
     assert live["u_x_v"] == 0.5 and live["e_y_um"] == -2.0 and live["late_syncs"] == 1
     for k in range(120, 300):
         log.data[k, INDEX["cycle"]], log.data[k, INDEX["t_s"]] = k, k * 4e-4
-    log.data.flush()
+    log.flush()
     assert json.loads(request(srv, "GET", "/api/live")[1])["cycle"] == 299
     (root / "20261216-120000" / "summary.json").write_text(json.dumps(
         {"mode": "paced", "controller": {"law": "pd", "params": {"wn": 150.0}}, "completed": True,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hilservo.loop.signal_log import INDEX
+from hilservo.loop.signal_log import INDEX, blocks
 
 
 def _pyplot():
@@ -35,7 +35,55 @@ def _per_axis(data: np.ndarray, path: Path | str, title: str, draw) -> None:
     plt.close(fig)
 
 
+FULL_RATE_ROWS = 250_000  # up to this many cycles (100 s at 0.4 ms) a figure draws every one
+ENVELOPE_BINS = 4000  # a longer run: the least and the greatest error of each of this many spans
+
+
+def error_envelope(data: np.ndarray, bins: int = ENVELOPE_BINS) -> tuple[np.ndarray, dict]:
+    """Per span of ``len(data) / bins`` cycles: its start time, and per axis the least and the greatest
+    tracking error (um) where the encoder was read (NaN where it never was), in one pass of ``blocks``."""
+    n = len(data)
+    size = max(1, -(-n // bins))
+    count = -(-n // size)
+    low = {a: np.full(count, np.inf) for a in "xy"}
+    high = {a: np.full(count, -np.inf) for a in "xy"}
+    start = 0
+    for block in blocks(data):
+        which = (start + np.arange(len(block))) // size
+        ok = block[:, INDEX["enc_ok"]] == 1.0
+        for a in "xy":
+            e = block[ok, INDEX[f"e_{a}_m"]] * 1e6
+            np.minimum.at(low[a], which[ok], e)
+            np.maximum.at(high[a], which[ok], e)
+        start += len(block)
+    t = np.arange(count) * size * float(data[1, INDEX["t_s"]] - data[0, INDEX["t_s"]]) if n > 1 else np.zeros(count)
+    for a in "xy":
+        low[a][~np.isfinite(low[a])] = np.nan
+        high[a][~np.isfinite(high[a])] = np.nan
+    return t, {a: (low[a], high[a]) for a in "xy"}
+
+
 def tracking_errors(data: np.ndarray, path: Path | str, title: str = "") -> None:
+    """The tracking errors of a run: every cycle, or for a long run their envelope (``error_envelope``),
+    so that a figure of a day costs what one of a minute does."""
+    if len(data) > FULL_RATE_ROWS:
+        t, spans = error_envelope(data)
+        plt = _pyplot()
+        fig, axes = plt.subplots(2, 1, figsize=(7.5, 5.2), sharex=True)
+        for ax, axis in zip(axes, ("x", "y")):
+            ax.fill_between(t, *spans[axis], step="post", lw=0.0, alpha=0.8)
+            ax.set_ylabel(f"{axis.upper()} error (µm)")
+            ax.axhline(0, color="k", lw=0.5)
+            ax.grid(True, alpha=0.3)
+        axes[-1].set_xlabel(f"time (s); each span of {t[1] - t[0]:.3g} s shaded from its least to its greatest "
+                            "error")
+        if title:
+            axes[0].set_title(title, fontsize=10)
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        return
+
     def draw(ax, axis, i, t, ok):
         ax.plot(t, data[ok, INDEX[f"e_{axis}_m"]] * 1e6, lw=0.8)
         ax.set_ylabel(f"{axis.upper()} error (µm)")

@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from hilservo import __version__
-from hilservo.analysis.indexes import indexes
 from hilservo.analysis.provenance import model_fingerprint
-from hilservo.loop.signal_log import INDEX
+from hilservo.loop.signal_log import INDEX, blocks
 from hilservo.shared.pacing import NO_CLOCK_PAUSE_HANDLING, Pacing, mode_label
 
 SCHEMA = "hilservo-summary/1"  # keys are only added within a schema; a removed or changed key is a new one
@@ -35,13 +34,72 @@ GROWTH_MIN_RATIO = 2.0
 GROWTH_STEADY_SHARE = 0.7
 
 
+class Quantiles:
+    """p50, p99 and max of values given a block at a time, in memory bounded by the distinct values at
+    the reported resolution (0.01), not by their count: each value is counted at its nearest 0.01, and
+    the percentiles are NumPy's (linear between order statistics) over those; the max is exact."""
+
+    def __init__(self) -> None:
+        self.keys = np.empty(0, dtype=np.int64)  # value * 100, rounded, ascending
+        self.counts = np.empty(0, dtype=np.int64)
+        self.max = -math.inf
+
+    def add(self, values) -> Quantiles:
+        v = np.asarray(values, dtype=float)
+        v = v[np.isfinite(v)]
+        if v.size:
+            self.max = max(self.max, float(v.max()))
+            keys, counts = np.unique(np.rint(v * 100.0).astype(np.int64), return_counts=True)
+            merged, where = np.unique(np.concatenate([self.keys, keys]), return_inverse=True)
+            total = np.zeros(merged.size, dtype=np.int64)
+            np.add.at(total, where, np.concatenate([self.counts, counts]))
+            self.keys, self.counts = merged, total
+        return self
+
+    def _at_rank(self, rank: int) -> float:
+        return float(self.keys[np.searchsorted(np.cumsum(self.counts), rank, side="right")]) / 100.0
+
+    def report(self) -> dict:
+        n = int(self.counts.sum())
+        if n == 0:
+            return {"p50": None, "p99": None, "max": None}
+        out = {}
+        for name, q in (("p50", 50.0), ("p99", 99.0)):
+            pos = q / 100.0 * (n - 1)
+            lo = math.floor(pos)
+            a, b = self._at_rank(lo), self._at_rank(min(lo + 1, n - 1))
+            out[name] = round(a + (b - a) * (pos - lo), 2)
+        out["max"] = round(self.max, 2)
+        return out
+
+
 def percentiles(values) -> dict:
-    v = np.asarray(values, dtype=float)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return {"p50": None, "p99": None, "max": None}
-    p50, p99 = np.percentile(v, [50, 99])
-    return {"p50": round(float(p50), 2), "p99": round(float(p99), 2), "max": round(float(v.max()), 2)}
+    """p50, p99 and max of the finite ``values`` (``Quantiles``)."""
+    return Quantiles().add(values).report()
+
+
+def truth_figures(truth: dict | Path, block_rows: int = 65536) -> tuple[int, dict] | None:
+    """The drive's misses (rows ENABLED and not on time) and its round trips' quantiles, from truth's
+    columns or, a path, from truth.csv read a block of rows at a time (a run of any length); None for a
+    truth without rows."""
+    if not isinstance(truth, Path):
+        if not truth:
+            return None
+        misses = int(np.sum((truth["on_time"] == 0) & (truth["state"] == "ENABLED")))
+        return misses, percentiles(truth["rtt_us"])
+    misses, rtt, rows_read = 0, Quantiles(), 0
+    with open(truth, newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, [])
+        on_time, state, trip = (header.index(c) for c in ("on_time", "state", "rtt_us"))
+        while True:
+            rows = [r for r in itertools.islice(reader, block_rows) if len(r) == len(header)]  # a cut last line
+            if not rows:
+                break
+            rows_read += len(rows)
+            misses += sum(1 for r in rows if r[state] == "ENABLED" and float(r[on_time]) == 0.0)
+            rtt.add([float(r[trip]) for r in rows if r[trip]])
+    return (misses, rtt.report()) if rows_read else None
 
 
 def read_truth(path: Path | str, session: int | None = None) -> dict[str, np.ndarray]:
@@ -64,21 +122,77 @@ def read_truth(path: Path | str, session: int | None = None) -> dict[str, np.nda
     return out
 
 
+class AxisFigures:
+    """One axis's Section V-B indexes (``indexes``) and its saturated share, from the signal log a block
+    at a time: errors where the encoder was read, commands held (zero-order) through cycles without a
+    command, as the drive held them."""
+
+    def __init__(self, axis: str):
+        self.e_col, self.u_col = INDEX[f"e_{axis}_m"], INDEX[f"u_{axis}_v"]
+        self.e_n = self.u_n = self.finite_u = self.saturated = 0
+        self.e_max = self.e_sq = self.u_sq = self.du_sq = 0.0
+        self.u_last = 0.0  # the command in effect before the next block (0 before the first)
+
+    def add(self, block: np.ndarray, ok: np.ndarray) -> None:
+        e = block[ok, self.e_col]
+        if e.size:
+            self.e_n += e.size
+            self.e_max = max(self.e_max, float(np.max(np.abs(e))))
+            self.e_sq += float(np.dot(e, e))
+        raw = block[:, self.u_col]
+        finite = np.isfinite(raw)
+        self.finite_u += int(finite.sum())
+        self.saturated += int(np.sum(np.abs(raw[finite]) >= SATURATION_V))
+        held = np.where(finite, np.arange(raw.size), -1)  # forward fill: the latest finite command
+        np.maximum.accumulate(held, out=held)
+        u = np.where(held >= 0, raw[np.maximum(held, 0)], self.u_last)
+        du = np.diff(u, prepend=self.u_last) if self.u_n else np.diff(u)
+        self.u_n += u.size
+        self.u_sq += float(np.dot(u, u))
+        self.du_sq += float(np.dot(du, du))
+        self.u_last = float(u[-1]) if u.size else self.u_last
+
+    def report(self) -> dict:
+        if not self.e_n:
+            return {"e_max_um": None, "l2_e_um": None, "l2_u_v": None, "c_u": None}
+        l2_u = math.sqrt(self.u_sq / self.u_n) if self.u_n else 0.0
+        l2_du = math.sqrt(self.du_sq / (self.u_n - 1)) if self.u_n > 1 else 0.0
+        figures = {"e_max_um": self.e_max * 1e6, "l2_e_um": math.sqrt(self.e_sq / self.e_n) * 1e6,
+                   "l2_u_v": l2_u, "c_u": l2_du / l2_u if l2_u > 0 else 0.0}
+        return {k: round(v, 4) for k, v in figures.items()}
+
+
+class LogFigures:
+    """What ``build`` takes from the signal log, in one pass of ``blocks``: the axes' figures, the timing
+    columns' quantiles, and where the motion ended (for ``stability``)."""
+
+    def __init__(self, data: np.ndarray):
+        self.axes = {a: AxisFigures(a) for a in ("x", "y")}
+        self.timing = {c: Quantiles() for c in ("period_error_us", "enc_wait_us", "compute_us")}
+        self.cycles = self.with_encoder = 0
+        self.last_move = -1  # the last row whose desired position differs from the next one's
+        previous = None
+        for block in blocks(data):
+            ok = block[:, INDEX["enc_ok"]] == 1.0
+            self.with_encoder += int(ok.sum())
+            for fig in self.axes.values():
+                fig.add(block, ok)
+            for name, q in self.timing.items():
+                q.add(block[:, INDEX[name]])
+            yd = block[:, [INDEX["yd_x_m"], INDEX["yd_y_m"]]]
+            if previous is not None:
+                yd = np.vstack([previous, yd])
+            moves = np.flatnonzero(np.any(np.diff(yd, axis=0) != 0, axis=1))
+            if moves.size:
+                self.last_move = self.cycles - (1 if previous is not None else 0) + int(moves[-1])
+            previous = yd[-1:].copy()
+            self.cycles += len(block)
+
+
 def axis_indexes(data: np.ndarray) -> dict:
-    """Indexes per axis from the signal log rows: errors where the encoder was read, commands held
-    (zero-order) through cycles without a command, as the drive held them."""
-    ok = data[:, INDEX["enc_ok"]] == 1.0
-    out = {}
-    for axis in ("x", "y"):
-        e = data[ok, INDEX[f"e_{axis}_m"]]
-        u = data[:, INDEX[f"u_{axis}_v"]].copy()
-        if not np.isfinite(u).all():  # forward fill (rare gaps only)
-            for i in range(u.size):
-                if not math.isfinite(u[i]):
-                    u[i] = u[i - 1] if i else 0.0
-        out[axis] = {k: round(v, 4) for k, v in indexes(e, u).items()} if e.size else \
-            {"e_max_um": None, "l2_e_um": None, "l2_u_v": None, "c_u": None}
-    return out
+    """Indexes per axis from the signal log rows (``AxisFigures``)."""
+    figures = LogFigures(data)
+    return {a: f.report() for a, f in figures.axes.items()}
 
 
 def envelope_growth(t: np.ndarray, e_um: np.ndarray, start: float, end: float) -> tuple[float, float, float, float]:
@@ -101,32 +215,42 @@ def envelope_growth(t: np.ndarray, e_um: np.ndarray, start: float, end: float) -
     return slope, math.exp(logs[0]), math.exp(logs[-1]), rising
 
 
-def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "") -> dict:
+def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "",
+              figures: LogFigures | None = None) -> dict:
     """The run's verdict, and which test decided it: ``unstable`` (it did not complete, |e| reached 1 mm,
     or a command sat at the +-10 V limit for over 1 % of the cycles), ``diverging`` (the error envelope
-    grows, over the last part of the motion or over the rest: see ``envelope_growth``), else ``stable``."""
+    grows, over the last part of the motion or over the rest: see ``envelope_growth``), else ``stable``.
+    ``figures``: ``LogFigures(data)``, where the caller has them; only the rows from ``MOTION_SPAN_S``
+    before the motion's end are read again."""
     out = {"verdict": "stable", "reason": "", "growth_per_s": None}
     if not completed:
         return {**out, "verdict": "unstable", "reason": f"did not complete: {reason}" if reason else "did not complete"}
+    figures = LogFigures(data) if figures is None else figures
     for axis in ("x", "y"):
         e_max = axes[axis]["e_max_um"]
         if e_max is None or not e_max < STABLE_E_MAX_UM:
             return {**out, "verdict": "unstable", "reason": f"{axis}: |e| reached {STABLE_E_MAX_UM:g} um"}
-        u = data[:, INDEX[f"u_{axis}_v"]]
-        share = float(np.mean(np.abs(u[np.isfinite(u)]) >= SATURATION_V))
+        f = figures.axes[axis]
+        share = f.saturated / f.finite_u if f.finite_u else math.nan
         if share > STABLE_SATURATED_FRACTION:
             return {**out, "verdict": "unstable", "reason": f"{axis}: command saturated in {share:.1%} of the cycles"}
-    ok = data[:, INDEX["enc_ok"]] == 1.0
-    t = data[ok, INDEX["t_s"]]
-    moving = np.flatnonzero(np.diff(data[:, INDEX["yd_x_m"]]) != 0) if data.shape[0] > 1 else np.array([])
-    moving_y = np.flatnonzero(np.diff(data[:, INDEX["yd_y_m"]]) != 0) if data.shape[0] > 1 else np.array([])
-    last_move = max(moving.max(initial=-1), moving_y.max(initial=-1))
-    if t.size == 0 or last_move < 0:
+    last_move = figures.last_move
+    if figures.with_encoder == 0 or last_move < 0:
         return {**out, "reason": "no motion to judge"}
     motion_end = float(data[last_move + 1, INDEX["t_s"]])
+    lo, hi, col = 0, last_move + 1, INDEX["t_s"]  # the first row of the last MOTION_SPAN_S, by bisection
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if data[mid, col] < motion_end - MOTION_SPAN_S:
+            lo = mid + 1
+        else:
+            hi = mid
+    tail = data[max(0, lo - 1):]
+    ok = tail[:, INDEX["enc_ok"]] == 1.0
+    t = tail[ok, INDEX["t_s"]]
     worst, judged = -math.inf, []
     for axis in ("x", "y"):
-        e_um = data[ok, INDEX[f"e_{axis}_m"]] * 1e6
+        e_um = tail[ok, INDEX[f"e_{axis}_m"]] * 1e6
         for span, a, b in (("the last part of the motion", max(motion_end - MOTION_SPAN_S, 0.0), motion_end),
                            ("the rest", motion_end, float(t[-1]) + 1e-9)):
             g, first, last, rising = envelope_growth(t, e_um, a, b)
@@ -139,27 +263,24 @@ def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "") -
     return {**out, "growth_per_s": round(worst, 3), "reason": "no growing error envelope (" + ", ".join(judged) + ")"}
 
 
-def build(pacing: Pacing | None, controller: dict, transport: dict, data: np.ndarray, result, truth: dict | None = None,
-          realtime_report: dict | None = None, drive_report: dict | None = None) -> dict:
-    axes = axis_indexes(data)
-    col = lambda name: data[:, INDEX[name]]
+def build(pacing: Pacing | None, controller: dict, transport: dict, data: np.ndarray, result,
+          truth: dict | Path | None = None, realtime_report: dict | None = None,
+          drive_report: dict | None = None) -> dict:
+    figures = LogFigures(data)
+    axes = {a: f.report() for a, f in figures.axes.items()}
     timing = {
         "cycles": int(data.shape[0]),
-        "cycles_with_encoder": int(np.sum(col("enc_ok") == 1.0)),
-        "period_error_us": percentiles(col("period_error_us")),
-        "enc_wait_us": percentiles(col("enc_wait_us")),
-        "compute_us": percentiles(col("compute_us")),
+        "cycles_with_encoder": figures.with_encoder,
+        **{name: q.report() for name, q in figures.timing.items()},
         "overruns": int(result.link_counters.get("overruns", 0)),
         "host_pauses": 0, "host_pause_max_ms": 0.0, "host_pause_total_ms": 0.0,
         **(result.pauses or {}),
         "realtime_factor": result.realtime_factor,
         "pauses": NO_CLOCK_PAUSE_HANDLING if pacing is None else pacing.pause_handling,
     }
-    if truth:
-        on_time = truth["on_time"]
-        enabled = truth["state"] == "ENABLED"
-        drive_misses = int(np.sum((on_time == 0) & enabled))
-        timing["rtt_us"] = percentiles(truth["rtt_us"])
+    from_truth = truth_figures(truth) if truth is not None else None
+    if from_truth is not None:
+        drive_misses, timing["rtt_us"] = from_truth
         timing["rtt_source"] = "drive: SYNC received to DAC_COMMAND received, every cycle (truth.csv)"
     else:
         drive_misses = int((result.drive or {}).get("deadline_misses_mod_65536", 0))
@@ -169,7 +290,7 @@ def build(pacing: Pacing | None, controller: dict, transport: dict, data: np.nda
     if pacing is None or pacing is Pacing.LOCKSTEP:
         timing["rtt_source"] += "; lockstep: the plant sees the fixed command delay, not this"
     timing["deadline_misses"] = drive_misses + timing["overruns"]
-    verdict = stability(axes, data, result.completed, result.reason)
+    verdict = stability(axes, data, result.completed, result.reason, figures)
     return {
         "schema": SCHEMA,
         "hilservo": {"version": __version__, "model": model_fingerprint()},

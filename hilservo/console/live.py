@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hilservo.loop.signal_log import INDEX
+from hilservo.loop.signal_log import INDEX, written_rows
 from hilservo.shared.pacing import PERIOD_S
 from hilservo.shared.waiting import PAUSE_S
 
@@ -74,18 +74,9 @@ class RunFolder:
         return self._data
 
     def rows(self) -> int:
-        """Rows written so far: the first with ``cycle = -1`` (rows are written in order), by bisection."""
+        """Rows written so far (``signal_log.written_rows``)."""
         data = self._signals()
-        if data is None or len(data) == 0:
-            return 0
-        lo, hi = 0, len(data)
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if data[mid, 0] >= 0:
-                lo = mid + 1
-            else:
-                hi = mid
-        return lo
+        return 0 if data is None else written_rows(data)
 
     def since(self, start: int, end: int, every: int) -> np.ndarray:
         """Rows ``start, start + every, ...`` below ``end`` of the plotted columns (a copy)."""

@@ -142,7 +142,7 @@ def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Tr
     """Controller and drive model in one process, lockstep, no bus: the reference for bus runs (with the
     command resolution of ``profile``: a CiA 402 lockstep run is this, bit for bit). ``tuning``: a bus
     run's ``tuning_events``, applied again at their cycles (``live_tuning.Replay``)."""
-    return run_direct_signals(cfg, scenario, traj, out, profile=profile, tuning=tuning)[0]
+    return run_direct_signals(cfg, scenario, traj, out, profile=profile, tuning=tuning, rows_wanted=False)[0]
 
 
 def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
@@ -150,13 +150,15 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
                        profile: Profile = DBC, ctrl_c: bool = True,
                        tuning: list[dict] | None = None, lost: Collection[int] = (),
                        stop_at: int | None = None, held: Collection[int] = (),
-                       delays: Mapping[int, float] | None = None) -> tuple[dict, np.ndarray]:
+                       delays: Mapping[int, float] | None = None, rows_wanted: bool = True) -> tuple[dict, np.ndarray]:
     """``run_direct``, returning the signal log's rows too (in memory without ``out``). ``timings`` gets
     the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``. ``lost``:
     cycles whose counts never reach the controller (``DirectLink``), a bus run's misses made deterministic;
     ``held``: cycles whose command came too late for the drive (its truth's misses); ``delays``: per cycle,
     when its command acted after its SYNC (its round trip on the drive's record);
-    ``stop_at``: a controlled stop planned at that cycle, as a Ctrl-C there (``run_cycles``)."""
+    ``stop_at``: a controlled stop planned at that cycle, as a Ctrl-C there (``run_cycles``).
+    ``rows_wanted`` false (``run_direct``, a bus run's twin): without ``out`` the log is a file in a
+    scratch folder, so that a run of any length holds a chunk of it, and the rows returned are empty."""
     import time
 
     t0 = time.perf_counter()
@@ -167,7 +169,9 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     ctl = build_controller(cfg, traj)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    log = SignalLog(traj.cycles, out / "signals.npy" if out else None)
+    scratch = None if out is not None or rows_wanted else tempfile.TemporaryDirectory(prefix="hilservo-direct-")
+    log = SignalLog(traj.cycles, out / "signals.npy" if out else
+                    Path(scratch.name) / "signals.npy" if scratch is not None else None)
     drive = Drive(scenario)
     servo = None
     if ctl.commands is Commands.POSITION:  # the drive's own loops (CSP), as the emulated CiA 402 device runs them
@@ -195,6 +199,10 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     s["period_s"] = traj.period_s
     if timings is not None:
         timings.update(build_s=t1 - t0, cycles_s=t2 - t1, summary_s=time.perf_counter() - t2)
+    if scratch is not None:
+        del data
+        scratch.cleanup()
+        return s, np.empty((0, log.data.shape[1]))
     return (_finish(out, s, log, f"direct, {cfg.name}") if out is not None else s), data
 
 
@@ -243,11 +251,11 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     finally:
         bus.shutdown()
     drive = drive_stopper() if drive_stopper is not None else None
-    truth_cols = summary.read_truth(truth, session=None) if truth is not None and truth.exists() else None
+    truth_rows = truth if truth is not None and truth.exists() and truth.stat().st_size else None  # read as it goes
     transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source,
                  "profile": profile.describe()}
     s = summary.build(pacing, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
-                      truth_cols, rt_report, drive)
+                      truth_rows, rt_report, drive)
     s["period_s"] = traj.period_s
     s["limits"] = {"following_error_m": o.following_error_m, "drive_timeout_s": drive_timeout_s}
     if profile.master_view:
