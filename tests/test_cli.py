@@ -19,7 +19,7 @@ def run(*args, module="hilservo"):
     (("run", "--inject", "drop=1.5"), "must be a probability in [0, 1]"),
     (("run", "--inject", "lose=0.1"), "unknown fault 'lose'"),
     (("run", "--drive-timeout-ms", "0"), "must be in [0.4, 10000]"),
-    (("run", "--seconds", "-1"), "must be in [0.1, 3600]"),
+    (("run", "--seconds", "-1"), "must be in [0.1, 604800] (a week)"),
     (("run", "--following-error-mm", "0"), "--following-error-mm 0: must be in [0.001, 1000]"),
     (("demo", "--drive-timeout-ms", "1e9"), "--drive-timeout-ms"),
     (("experiment", "--set", "1", "--controller", "arc", "--mode", "lockstep", "--port", "0"), "--port"),

@@ -13,6 +13,7 @@ from hilservo.cli.rig_options import (
     add_period_argument,
     check_bus_load,
     controller_config,
+    disk_plan,
     drive_timeout,
     following_error,
     logs_of,
@@ -38,7 +39,8 @@ def cmd_demo(args) -> int:
     traj, profile, logs = trajectory_of(args), profile_of(args), logs_of(args)
     check_bus_load(profile, args, cfg)
     out = out_dir(args)
-    print(f"hilservo demo: bus {spec.describe()}; results in {out}/", flush=True)
+    writes = disk_plan(args, traj, out, ("signals.npy", "signals.csv", "truth.csv", "bus.log"))
+    print(f"hilservo demo: bus {spec.describe()}; results in {out}/; {writes}", flush=True)
     t = time.monotonic()
     options = RunOptions(profile, args.shared_bus, args.idle_poll, timeout, ferror, logs=logs, scenario=args.scenario,
                          drive_spin_us=args.drive_spin_us)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 from hilservo.analysis import summary
@@ -10,6 +9,7 @@ from hilservo.cli.rig_options import (
     add_controller_arguments,
     add_period_argument,
     controller_config,
+    disk_plan,
     trajectory_of,
 )
 
@@ -20,7 +20,11 @@ def cmd_direct(args) -> int:
 
     sc = load_scenario(args.scenario) if args.scenario else None
     out = Path(args.out) if args.out else None
-    s = run_direct(controller_config(args), sc, trajectory_of(args), out=out)
+    traj = trajectory_of(args)
+    if out is not None:
+        print(f"hilservo direct: results in {out}/; "
+              f"{disk_plan(args, traj, out, ('signals.npy', 'signals.csv'))}", flush=True)
+    s = run_direct(controller_config(args), sc, traj, out=out)
     print(summary.format_summary(s))
     return 0 if s["completed"] else 1
 
@@ -32,5 +36,7 @@ def register(sub) -> None:
     p.add_argument("--out", help="results folder (default: print only)")
     p.add_argument("--scenario", help="emulator scenario TOML")
     p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the circle")
-    p.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--seconds", type=float, default=None,
+                   help="repeat the circle back to back, whole circles, for at least this long (default: one "
+                        "circle, 1.5 s); a day of plant time runs here in about 40 minutes")
     p.set_defaults(func=cmd_direct)

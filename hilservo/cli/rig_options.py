@@ -126,6 +126,9 @@ def inject_of(args) -> dict | None:
         raise UsageError(str(exc)) from None
 
 
+MAX_SECONDS = 7 * 86400  # --seconds: memory does not grow with it, and the disk is checked
+
+
 def trajectory_of(args):
     from hilservo.motion.trajectory import repeated
     from hilservo.rig.experiment import paper_circle, path_trajectory
@@ -135,9 +138,18 @@ def trajectory_of(args):
         return path_trajectory(Path(args.path), period)
     if args.seconds is None:
         return None if period == PERIOD_S else paper_circle(period)
-    if not 0.1 <= args.seconds <= 3600:
-        raise UsageError(f"--seconds {args.seconds:g}: must be in [0.1, 3600]")
+    if not 0.1 <= args.seconds <= MAX_SECONDS:
+        raise UsageError(f"--seconds {args.seconds:g}: must be in [0.1, {MAX_SECONDS}] (a week)")
     return repeated(paper_circle(period), args.seconds)
+
+
+def disk_plan(args, traj, out: Path, files: tuple[str, ...]) -> str:
+    """``hilservo.rig.disk.plan`` for the run ``args`` and ``traj`` (None: the paper's circle) describe."""
+    from hilservo.rig import disk
+    from hilservo.rig.experiment import paper_circle
+
+    traj = traj if traj is not None else paper_circle(period_of(args))
+    return disk.plan(out, traj.cycles, traj.period_s, files)
 
 
 def out_dir(args) -> Path:

@@ -11,6 +11,7 @@ from hilservo.cli.rig_options import (
     add_period_argument,
     check_bus_load,
     controller_config,
+    disk_plan,
     drive_timeout,
     following_error,
     inject_of,
@@ -40,8 +41,9 @@ def cmd_run(args) -> int:
         raise UsageError(f"--start-timeout-s {args.start_timeout_s:g}: must be in [0.1, 600]")
     check_bus_load(profile, args, cfg)
     out = out_dir(args)
+    writes = disk_plan(args, traj, out, ("signals.npy", "signals.csv", "bus.log"))
     out.mkdir(parents=True, exist_ok=True)
-    print(f"hilservo run: bus {spec.describe()}; results in {out}/", flush=True)
+    print(f"hilservo run: bus {spec.describe()}; results in {out}/; {writes}", flush=True)
     options = RunOptions(profile, args.shared_bus, args.idle_poll, timeout, ferror, args.start_timeout_s, inject,
                          logs=logs)
     s = run_recorded(spec, cfg, clock_of(args), out, traj, options)
