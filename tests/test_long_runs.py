@@ -11,7 +11,7 @@ import pytest
 from hilservo.analysis import summary
 from hilservo.analysis.indexes import indexes
 from hilservo.controllers.window import Window
-from hilservo.loop.signal_log import CHUNK_ROWS, COLUMNS, INDEX, SignalLog, blocks, written_rows
+from hilservo.loop.signal_log import CHUNK_ROWS, COLUMNS, INDEX, WINDOW_ROWS, SignalLog, blocks, written_rows
 from hilservo.motion.trajectory import circle, repeated
 
 
@@ -129,40 +129,80 @@ def _rss_of(path: Path) -> int:
     return total
 
 
-def test_the_signal_log_holds_two_chunks_of_a_long_run_and_reads_back_whole(tmp_path):
-    n = 10 * CHUNK_ROWS + 123
+def _write_log(path, n, every=512):
+    """Write ``n`` rows as the cycle loop does (``upkeep`` before each); the largest resident size seen."""
+    log = SignalLog(n, path)
+    worst = 0
+    for k in range(n):
+        log.upkeep(k)
+        log.data[k] = (k,) * len(COLUMNS)
+        worst = max(worst, _rss_of(path)) if k % every == 0 else worst
+    log.rows_written = n
+    return log, worst
+
+
+WINDOW_BYTES = WINDOW_ROWS * len(COLUMNS) * 8
+
+
+def test_the_signal_log_maps_one_window_of_a_long_run_and_reads_back_whole(tmp_path):
+    n = 40 * WINDOW_ROWS + 123
     path = tmp_path / "signals.npy"
     log = SignalLog(n, path)
     assert written_rows(np.load(path, mmap_mode="r")) == 0  # a reader sees no row of cycle 0 in a new file
-    row_bytes = len(COLUMNS) * 8
-    worst = 0
-    for k in range(n):
-        if k >= log.ready:
-            log.prepare(k)
-        log.data[k, :] = k
-        worst = max(worst, _rss_of(path)) if k % 4096 == 0 else worst
-    log.rows_written = n
-    assert worst <= 3 * CHUNK_ROWS * row_bytes + 65536, worst  # not the 10 chunks written
-    half = np.load(path, mmap_mode="r")
-    assert written_rows(half) == n
+    del log
+    log, worst = _write_log(path, n)
+    assert worst <= WINDOW_BYTES + 8192, worst  # not the 40 windows written
+    assert written_rows(np.load(path, mmap_mode="r")) == n
     log.close()
     back = SignalLog.load(path)
     assert back.shape == (n, len(COLUMNS)) and np.array_equal(back[:, 0], np.arange(n))
+    rows = log.rows()
+    for _ in blocks(rows):  # a pass hands its pages back
+        pass
+    assert _rss_of(path) <= CHUNK_ROWS * len(COLUMNS) * 8 + 8192
+
+
+def test_under_mlockall_the_log_maps_one_window_and_a_pass_hands_its_pages_back(tmp_path):
+    """Real time locks and faults in every page mapped (mlockall): the whole file mapped once was the
+    whole run in memory, and a locked page cannot be dropped (madvise failed with EINVAL in the first
+    paced run past 13 s). One window is mapped; a pass after the run unlocks its pages first."""
+    import subprocess
+    import sys
+
+    script = f"""
+import ctypes, sys
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+libc = ctypes.CDLL(None, use_errno=True)
+if libc.mlockall(3) != 0:
+    print("no mlockall", "-"); raise SystemExit(0)
+from test_long_runs import _write_log, _rss_of
+from hilservo.loop.signal_log import blocks, WINDOW_ROWS
+from pathlib import Path
+path = Path({str(tmp_path / "signals.npy")!r})
+log, worst = _write_log(path, 30 * WINDOW_ROWS)
+for block in blocks(log.rows()):
+    pass
+print(worst, _rss_of(path))
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    worst, after = out.stdout.split()
+    if worst != "no":
+        assert int(worst) <= WINDOW_BYTES + 8192 and int(after) <= CHUNK_ROWS * len(COLUMNS) * 8 + 8192, out.stdout
 
 
 def test_a_log_left_mid_run_reads_back_its_written_rows_only(tmp_path):
-    """A killed run: rows ahead in the chunk being written say "not written" (cycle -1), and the file
+    """A killed run: rows ahead in the window being written say "not written" (cycle -1), and the file
     beyond it is a hole of zeros, which no reader takes for rows of cycle 0."""
     path = tmp_path / "signals.npy"
-    log = SignalLog(5 * CHUNK_ROWS, path)
-    w = CHUNK_ROWS + CHUNK_ROWS // 2
+    log = SignalLog(5 * WINDOW_ROWS, path)
+    w = WINDOW_ROWS + WINDOW_ROWS // 2
     for k in range(w):
-        if k >= log.ready:
-            log.prepare(k)
-        log.data[k, :] = k
+        log.upkeep(k)
+        log.data[k] = (k,) * len(COLUMNS)
     log.flush()
     raw = np.load(path, mmap_mode="r")
-    assert raw[w, 0] == -1 and raw[2 * CHUNK_ROWS + 5, 0] == 0  # ahead: unwritten; beyond: the hole
+    assert raw[w, 0] == -1 and raw[2 * WINDOW_ROWS + 5, 0] == 0  # ahead: unwritten; beyond: the hole
     assert written_rows(raw) == w and len(SignalLog.load(path)) == w
 
 

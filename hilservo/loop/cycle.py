@@ -234,11 +234,9 @@ def run_cycles(controller: XYController, traj: Trajectory, link: Link, log: Sign
                                         f"{STOP_S * 1e3:g} ms" if interrupt.count <= 1 else
                                         "interrupted twice (Ctrl-C): stopped at once")
                         break
-                if k >= log.ready:
-                    log.prepare(k)
+                log.upkeep(k)
                 skipped = clock.skipped(k, n - k)
                 if skipped:  # strict real time after a pause: these slots have passed
-                    log.prepare(k + skipped - 1)
                     for j in range(k, k + skipped):
                         cycle.log_missed(j, math.nan)
                     overruns += skipped

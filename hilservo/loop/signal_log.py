@@ -1,15 +1,19 @@
-"""The controller's per-cycle log: a preallocated array memory-mapped onto ``signals.npy``.
+"""The controller's per-cycle log: ``signals.npy``, written in place as the loop runs.
 
-Rows are written in place as the loop runs, so a killed process leaves every completed cycle on disk
-(the kernel writes back the mapped pages). A written row's ``cycle`` is its index; the rows ahead are
-made unwritten (NaN, ``cycle = -1``) a chunk at a time, and the file beyond them is a hole of zeros, so
-``written_rows`` finds the end by bisection. The pages of the rows a chunk behind are handed back to the
-kernel (they are in the file): a run of any length holds two chunks of its log. ``to_csv`` writes the
-human-readable copy at the end.
+A file run maps a window of ``WINDOW_ROWS`` rows of the file at a time, the one the loop writes in, so a
+killed process leaves every completed cycle on disk (the kernel writes back the mapped pages) and a run
+of any length maps one window: real time's ``mlockall`` locks and faults in every page mapped, so the
+whole file mapped once locked the whole run into memory. A window's rows are made unwritten (NaN,
+``cycle = -1``) when it is mapped, and the file beyond it is a hole of zeros: a written row is one whose
+``cycle`` is its index, and ``written_rows`` finds the end by bisection. After the run ``rows()`` maps the
+file to read, and ``blocks`` hands its pages back as a pass goes. ``to_csv`` writes the human-readable
+copy at the end.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import math
 import mmap
 import os
@@ -45,7 +49,8 @@ def missed_row(cycle: int, t_s: float, yd_x_m: float, yd_y_m: float, r_x_m: floa
                      period_error_us, NAN, NAN, 0.0, NAN, NAN, NAN, NAN)
 
 
-CHUNK_ROWS = 16384  # rows made ready at a time (6.6 s at 0.4 ms, 2.9 MB)
+CHUNK_ROWS = 16384  # rows a pass over the log reads at a time (``blocks``), 2.9 MB
+WINDOW_ROWS = 2048  # rows of the file mapped while the loop writes (0.8 s at 0.4 ms, 360 kB)
 
 
 def written_rows(data: np.ndarray) -> int:
@@ -61,15 +66,31 @@ def written_rows(data: np.ndarray) -> int:
     return lo
 
 
-def _mapping_of(data: np.ndarray) -> tuple[mmap.mmap | None, int]:
-    """The file mapping under ``data`` (a ``np.memmap`` or a view of one) and where ``data`` starts in it."""
+_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
+def _mapping_of(data: np.ndarray) -> int | None:
+    """The address of the file mapping under ``data`` (a ``np.memmap`` or a view of one), None for none."""
     base: Any = data
     while base is not None and not isinstance(getattr(base, "_mmap", None), mmap.mmap):
         base = getattr(base, "base", None)
     if base is None:
-        return None, 0
-    head = getattr(base, "offset", 0) % mmap.ALLOCATIONGRANULARITY
-    return base._mmap, head + data.ctypes.data - base.ctypes.data
+        return None
+    return base.ctypes.data - getattr(base, "offset", 0) % mmap.ALLOCATIONGRANULARITY
+
+
+def hand_back(mapping: int, lo: int, hi: int) -> None:
+    """Give the pages ``lo``..``hi`` (bytes, page-aligned) of a shared file mapping back to the kernel:
+    unlocked first (``mlockall`` locks every page, and a locked page cannot be dropped), then dropped (the
+    data is in the file: a later read maps it again). Best effort: a call that fails costs memory only."""
+    if hi > lo:
+        address, length = ctypes.c_void_p(mapping + lo), ctypes.c_size_t(hi - lo)
+        _libc.munlock(address, length)
+        _libc.madvise(address, length, mmap.MADV_DONTNEED)
+
+
+def _page(n: int) -> int:
+    return n // mmap.PAGESIZE * mmap.PAGESIZE
 
 
 def blocks(data: np.ndarray, end: int | None = None, rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
@@ -77,16 +98,66 @@ def blocks(data: np.ndarray, end: int | None = None, rows: int = CHUNK_ROWS) -> 
     ``np.load(mmap_mode="r")`` of it), a block's pages go back to the kernel once the next is asked for:
     a pass over a log of any length holds one block (a consumer keeps copies, not views)."""
     end = len(data) if end is None else end
-    mapped, head = _mapping_of(data)
-    stride = data.strides[0]
+    mapping = _mapping_of(data)
+    start, stride = (data.ctypes.data - mapping if mapping is not None else 0), data.strides[0]
     for a in range(0, end, rows):
         b = min(end, a + rows)
         yield data[a:b]
-        if mapped is not None:
-            lo = (head + a * stride) // mmap.PAGESIZE * mmap.PAGESIZE
-            hi = (head + b * stride) // mmap.PAGESIZE * mmap.PAGESIZE
-            if hi > lo:
-                mapped.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+        if mapping is not None:
+            hand_back(mapping, _page(start + a * stride), _page(start + b * stride))
+
+
+class _Window:
+    """The rows ``base``.. ``base + WINDOW_ROWS`` of the file as a plain array (a row written into a
+    ``np.memmap`` makes a memmap view of it first, 2 us a cycle), the mapping under it kept to move on."""
+
+    __slots__ = ("base", "mapped", "rows")
+
+    def __init__(self, path: Path, offset: int, base: int, count: int):
+        self.base = base
+        self.mapped = np.memmap(path, dtype=np.float64, mode="r+", offset=offset + base * 8 * len(COLUMNS),
+                                shape=(count, len(COLUMNS)))
+        self.rows = self.mapped.view(np.ndarray)
+        self.rows[:] = np.nan
+        self.rows[:, 0] = -1.0
+
+
+class FileRows:
+    """A file log's rows as the loop writes them, ``rows[k] = row`` in order, one window mapped."""
+
+    def __init__(self, path: Path, n: int, offset: int):
+        self.path, self.n, self.offset = path, n, offset
+        self.shape = (n, len(COLUMNS))
+        self.window = _Window(path, offset, 0, min(WINDOW_ROWS, n)) if n else None
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _at(self, k: int) -> _Window:
+        w = self.window
+        if w is None or not 0 <= k < self.n:
+            raise IndexError(f"row {k} of {self.n}")
+        if not w.base <= k < w.base + len(w.rows):
+            if k < w.base:
+                raise IndexError(f"row {k} is behind the mapped rows {w.base}..")
+            w.mapped.flush()
+            del w.rows
+            self.window = w = _Window(self.path, self.offset, k, min(WINDOW_ROWS, self.n - k))
+        return w
+
+    def __setitem__(self, key, value) -> None:
+        k, col = key if isinstance(key, tuple) else (key, slice(None))
+        w = self._at(k)
+        w.rows[k - w.base, col] = value
+
+    def __getitem__(self, key):
+        k, col = key if isinstance(key, tuple) else (key, slice(None))
+        w = self._at(k)
+        return w.rows[k - w.base, col]
+
+    def flush(self) -> None:
+        if self.window is not None:
+            self.window.mapped.flush()
 
 
 class SignalLog:
@@ -94,62 +165,64 @@ class SignalLog:
         self.path = Path(path) if path is not None else None
         shape = (rows, len(COLUMNS))
         self.storage = "memory"
-        data: np.ndarray | None = None
-        fresh = None
+        self.rows_written = 0
+        self.data: Any = None
         if self.path is not None:
             fresh = self.path.with_name(self.path.name + ".new")
             try:
-                data = np.lib.format.open_memmap(fresh, mode="w+", dtype=np.float64, shape=shape)  # a hole
+                with open(fresh, "wb") as fh:  # the header, then a hole the size of the rows
+                    np.lib.format.write_array_header_2_0(fh, {"descr": "<f8", "fortran_order": False,
+                                                              "shape": shape})
+                    offset = fh.tell()
+                    fh.truncate(offset + rows * 8 * len(COLUMNS))
+                self.data = FileRows(fresh, rows, offset)
+                self.data.path = self.path  # windows mapped from here on open it under its name
                 self.storage = "memory-mapped file, written as the loop runs"
+                # under its name only once its first rows say "not written": a reader (the console) never
+                # sees the zeros of a new file as rows of cycle 0
+                os.replace(fresh, self.path)
             except OSError:  # some filesystems (9p, some network mounts) cannot map files shared
                 self.storage = "memory, saved at the end (this filesystem cannot memory-map)"
-        self.mapped: Any = data  # the np.memmap, flushed at the end
-        # the rows as a plain array over the same pages: a row written into a np.memmap makes a memmap
-        # view of it first (2 us a cycle)
-        self.data: np.ndarray = np.empty(shape) if data is None else data.view(np.ndarray)
-        self.rows_written = 0
-        self.ready = 0  # rows made unwritten (NaN, cycle -1) so far
-        self._released = 0  # bytes of the mapping handed back to the kernel
-        self._mapped, self._head = _mapping_of(self.data)  # numpy's mmap of the file, for madvise
-        self.prepare(0 if data is not None else rows - 1)
-        if data is not None and fresh is not None and self.path is not None:
-            # under its name only once its first rows say "not written": a reader (the console) never sees
-            # the zeros of a new file as rows of cycle 0
-            os.replace(fresh, self.path)
+                self.data = None
+        if self.data is None:
+            self.data = np.full(shape, np.nan)
+            self.data[:, 0] = -1.0
+
+    def upkeep(self, k: int) -> None:
+        """Between two cycles, before row ``k`` is written: the next window mapped if ``k`` is past this
+        one (once every ``WINDOW_ROWS`` cycles, not in the middle of one)."""
+        if isinstance(self.data, FileRows) and k < self.data.n:
+            self.data._at(k)
 
     def prepare(self, k: int) -> None:
-        """Make the rows up to the chunk of row ``k`` unwritten, and hand back the pages a chunk behind it
-        (between two cycles, once a chunk: the cycle loop calls it when ``k`` reaches ``ready``)."""
-        n = len(self.data)
-        while self.ready <= min(k, n - 1):
-            a, b = self.ready, min(n, self.ready + CHUNK_ROWS)
-            self.data[a:b] = np.nan
-            self.data[a:b, 0] = -1.0
-            self.ready = b
-        if self._mapped is not None and k > 2 * CHUNK_ROWS:
-            upto = (self._head + (k - CHUNK_ROWS) * self.data.strides[0]) // mmap.PAGESIZE * mmap.PAGESIZE
-            if upto > self._released:
-                self._mapped.madvise(mmap.MADV_DONTNEED, self._released, upto - self._released)
-                self._released = upto
+        """Row ``k`` ready to be written (after skipped slots)."""
+        self.upkeep(k)
+
+    def rows(self) -> np.ndarray:
+        """The rows written, to read (the file's, mapped read-only, for ``blocks``)."""
+        if isinstance(self.data, FileRows):
+            self.flush()
+            return np.load(self.data.path, mmap_mode="r")[: self.rows_written]
+        return self.data[: self.rows_written]
 
     def column(self, name: str) -> np.ndarray:
-        return self.data[: self.rows_written, INDEX[name]]
+        return self.rows()[:, INDEX[name]]
 
     def flush(self) -> None:
         """The rows written so far onto the file now (the kernel writes them back anyway, in its time)."""
-        if self.mapped is not None:
-            self.mapped.flush()
+        if isinstance(self.data, FileRows):
+            self.data.flush()
 
     def close(self) -> None:
-        if self.mapped is not None:
-            self.mapped.flush()
+        if isinstance(self.data, FileRows):
+            self.data.flush()
         elif self.path is not None:
             np.save(self.path, self.data)
 
     def to_csv(self, path: Path | str) -> None:
         with open(path, "w") as fh:
             fh.write(",".join(COLUMNS) + "\n")
-            for block in blocks(self.data, self.rows_written):
+            for block in blocks(self.rows()):
                 np.savetxt(fh, block, delimiter=",", fmt="%.10g")
 
     @staticmethod

@@ -31,7 +31,7 @@ from hilservo.loop.cycle import (
 from hilservo.loop.dbc_link import DbcLink
 from hilservo.loop.direct_link import DirectLink
 from hilservo.loop.live_tuning import LiveTuning, Replay
-from hilservo.loop.signal_log import SignalLog
+from hilservo.loop.signal_log import COLUMNS, SignalLog
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, load_experiment, paper_circle
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder, stop_recorder
@@ -115,7 +115,7 @@ def default_out_dir() -> Path:
 def _finish(out: Path, s: dict, log: SignalLog, title: str) -> dict:
     """signals.csv, summary.json and errors.png (not where ``HILSERVO_NO_FIGURES`` is set: tools/vcan-vm,
     whose emulated CPU takes about a minute to import matplotlib and draw)."""
-    data = log.data[: log.rows_written]
+    data = log.rows()
     s["signal_log"] = log.storage
     log.to_csv(out / "signals.csv")
     summary.write(s, out / "summary.json")
@@ -192,7 +192,7 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
                 link.before_sync = stack.enter_context(contextlib.closing(Replay(folder, tuning)))
         result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c, tuner=tuner, stop_at=stop_at)
     t2 = time.perf_counter()
-    data = log.data[: log.rows_written]
+    data = log.rows()
     s = summary.build(None, controller_description(cfg, ctl), {"interface": None, "channel": None},
                       data, result)
     s["scenario"] = scenario.name
@@ -202,7 +202,7 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     if scratch is not None:
         del data
         scratch.cleanup()
-        return s, np.empty((0, log.data.shape[1]))
+        return s, np.empty((0, len(COLUMNS)))
     return (_finish(out, s, log, f"direct, {cfg.name}") if out is not None else s), data
 
 
@@ -254,7 +254,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     truth_rows = truth if truth is not None and truth.exists() and truth.stat().st_size else None  # read as it goes
     transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source,
                  "profile": profile.describe()}
-    s = summary.build(pacing, controller_description(cfg, ctl), transport, log.data[: log.rows_written], result,
+    s = summary.build(pacing, controller_description(cfg, ctl), transport, log.rows(), result,
                       truth_rows, rt_report, drive)
     s["period_s"] = traj.period_s
     s["limits"] = {"following_error_m": o.following_error_m, "drive_timeout_s": drive_timeout_s}
@@ -376,7 +376,7 @@ def run_virtual(cfg: ControllerConfig, scenario: Scenario | None = None, traj: T
         bus.shutdown()
         drive_bus.shutdown()
     s = summary.build(Pacing.LOCKSTEP, controller_description(cfg, ctl), {"interface": "virtual", "channel": channel},
-                      log.data[: log.rows_written], result, drive_report={"node": node.counters,
+                      log.rows(), result, drive_report={"node": node.counters,
                                                                          "drive": node.drive.counters})
     s["scenario"] = scenario.name
     return _finish(out, s, log, f"virtual bus, {cfg.name}") if out is not None else s
