@@ -117,6 +117,16 @@ def test_the_indexes_from_blocks_are_those_of_the_whole_log(monkeypatch):
     assert figures.with_encoder == int(np.sum(data[:, INDEX["enc_ok"]] == 1.0))
 
 
+def test_stability_with_no_count_near_the_motions_end_judges_only_what_came():
+    """A run whose counts stopped more than MOTION_SPAN_S before its motion ended (a drive that went
+    silent, or the twin of such a run): nothing is left there to judge, and the verdict says so (CI: an
+    IndexError in a strict demo's records judge)."""
+    data = _log(20_000)
+    data[12_000:, INDEX["enc_ok"]] = 0.0
+    v = summary.stability(summary.axis_indexes(data), data, True)
+    assert v["verdict"] == "stable" and v["growth_per_s"] == 0.0, v
+
+
 def _rss_of(path: Path) -> int:
     """The resident bytes of this process's mappings of ``path`` (``/proc/self/smaps``)."""
     total, inside = 0, False

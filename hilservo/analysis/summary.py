@@ -247,12 +247,12 @@ def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "",
             hi = mid
     tail = data[max(0, lo - 1):]
     ok = tail[:, INDEX["enc_ok"]] == 1.0
-    t = tail[ok, INDEX["t_s"]]
+    t = tail[ok, INDEX["t_s"]]  # none where no count came in the tail: nothing there to judge
     worst, judged = -math.inf, []
     for axis in ("x", "y"):
         e_um = tail[ok, INDEX[f"e_{axis}_m"]] * 1e6
         for span, a, b in (("the last part of the motion", max(motion_end - MOTION_SPAN_S, 0.0), motion_end),
-                           ("the rest", motion_end, float(t[-1]) + 1e-9)):
+                           ("the rest", motion_end, (float(t[-1]) if t.size else motion_end) + 1e-9)):
             g, first, last, rising = envelope_growth(t, e_um, a, b)
             worst = max(worst, g)
             judged.append(f"{axis} {span} {g:+.2f}/s")
