@@ -157,11 +157,13 @@ class WallClock(DriveClock):
         return node.plant_time(wall)
 
     def answers(self, wall: float, served: float) -> bool:
-        """Not a SYNC served a period or more after it came (this process stalled with SYNCs queued): a drive
-        latches and answers at once, and the controller has moved on by then. After the slots a pause
-        skipped, its counter may be the one the controller's current SYNC carries (modulo 256), and the
-        controller would take positions from the past for this cycle's."""
-        return served - wall < self.period
+        """Not a SYNC served half the counter's range of periods or more after it came (this process stalled
+        with SYNCs queued): by then the controller's counter, moved on in wall time, may read this one's
+        again (modulo 256), and it would take positions from the past for its cycle's. A reply only a few
+        periods late carries a counter the controller has passed, and it drops it; withholding every reply
+        served a period late silenced a drive that fell a period behind for good (a fresh clone's CI: no
+        ENCODER for 250 ms, "drive lost")."""
+        return served - wall < self.node.drive.counter_modulo // 2 * self.period
 
     def slots_since(self, wall: float) -> float | None:
         """From the latest SYNC's slot on the schedule it came on, not from when it came: a SYNC held up by

@@ -301,17 +301,20 @@ def test_strict_drive_takes_the_sync_after_a_skip_past_half_the_counter_by_the_w
     assert n.drive.sync_counter == before and n.drive.counters["stale_syncs"] == 1
 
 
-def test_strict_drive_withholds_the_reply_to_a_sync_it_serves_a_period_late():
-    """The drive's process stalled with SYNCs queued: the ones it serves a period or more after they came get
-    no ENCODER (the controller has moved on, and after skipped slots their counters may be its current
-    one's); each still latches and opens its cycle."""
+def test_strict_drive_withholds_the_reply_to_a_sync_it_serves_half_the_counters_range_late():
+    """The drive's process stalled with SYNCs queued: one it serves 128 periods or more after it came gets
+    no ENCODER (the controller's counter may read the same again by then); each still latches and opens
+    its cycle. One served a few periods late is answered: the controller has passed its counter and drops
+    it, and a drive that fell behind for good still answers."""
     n, t = strict_node_cycling()
     sent = len(n.bus.sent)
-    n.clock_now = t + 3 * T  # served two periods after it came
+    n.clock_now = t + 3 * T  # served two periods after it came: answered
     n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode(5)), t + T)
-    assert len(n.bus.sent) == sent and n.counters["replies_withheld"] == 1 and n.drive.sync_counter == 5
-    n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode(6)), t + 2.9 * T)  # served at once
     assert [m.arbitration_id for m in n.bus.sent[sent:]] == [n.p.encoder.frame_id]
+    assert n.counters["replies_withheld"] == 0 and n.drive.sync_counter == 5
+    n.clock_now = t + 140 * T  # served 138 periods after it came: withheld
+    n.handle(msg_of(n.p.sync.frame_id, n.p.sync.encode(6)), t + 2 * T)
+    assert len(n.bus.sent) == sent + 1 and n.counters["replies_withheld"] == 1 and n.drive.sync_counter == 6
 
 
 def msg_of(fid, data):
