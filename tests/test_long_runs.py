@@ -161,7 +161,7 @@ def test_the_signal_log_maps_one_window_of_a_long_run_and_reads_back_whole(tmp_p
     assert written_rows(np.load(path, mmap_mode="r")) == 0  # a reader sees no row of cycle 0 in a new file
     del log
     log, worst = _write_log(path, n)
-    assert worst <= WINDOW_BYTES + 8192, worst  # not the 40 windows written
+    assert worst <= 2 * WINDOW_BYTES + 8192, worst  # this window and the next, not the 40 written
     assert written_rows(np.load(path, mmap_mode="r")) == n
     log.close()
     back = SignalLog.load(path)
@@ -198,7 +198,7 @@ print(worst, _rss_of(path))
     assert out.returncode == 0, out.stderr
     worst, after = out.stdout.split()
     if worst != "no":
-        assert int(worst) <= WINDOW_BYTES + 8192 and int(after) <= CHUNK_ROWS * len(COLUMNS) * 8 + 8192, out.stdout
+        assert int(worst) <= 2 * WINDOW_BYTES + 8192 and int(after) <= CHUNK_ROWS * len(COLUMNS) * 8 + 8192, out.stdout
 
 
 def test_a_log_left_mid_run_reads_back_its_written_rows_only(tmp_path):

@@ -50,7 +50,8 @@ def missed_row(cycle: int, t_s: float, yd_x_m: float, yd_y_m: float, r_x_m: floa
 
 
 CHUNK_ROWS = 16384  # rows a pass over the log reads at a time (``blocks``), 2.9 MB
-WINDOW_ROWS = 2048  # rows of the file mapped while the loop writes (0.8 s at 0.4 ms, 360 kB)
+WINDOW_ROWS = 512  # rows of the file mapped while the loop writes (0.2 s at 0.4 ms, 90 kB), and the next
+FILL_ROWS = 8  # rows of the next window made ready a cycle, from half-way through this one
 
 
 def written_rows(data: np.ndarray) -> int:
@@ -108,41 +109,89 @@ def blocks(data: np.ndarray, end: int | None = None, rows: int = CHUNK_ROWS) -> 
 
 
 class _Window:
-    """The rows ``base``.. ``base + WINDOW_ROWS`` of the file as a plain array (a row written into a
-    ``np.memmap`` makes a memmap view of it first, 2 us a cycle), the mapping under it kept to move on."""
+    """Rows ``base``..``base + count`` of the file, mapped, as a plain array (a row written into a
+    ``np.memmap`` makes a memmap view of it first, 2 us a cycle). Made unwritten a few rows at a time
+    (``fill``) while the window before it is still written."""
 
-    __slots__ = ("base", "mapped", "rows")
+    __slots__ = ("base", "count", "filled", "mm", "rows")
 
-    def __init__(self, path: Path, offset: int, base: int, count: int):
-        self.base = base
-        self.mapped = np.memmap(path, dtype=np.float64, mode="r+", offset=offset + base * 8 * len(COLUMNS),
-                                shape=(count, len(COLUMNS)))
-        self.rows = self.mapped.view(np.ndarray)
-        self.rows[:] = np.nan
-        self.rows[:, 0] = -1.0
+    def __init__(self, fd: int, offset: int, base: int, count: int):
+        row_bytes = 8 * len(COLUMNS)
+        start = offset + base * row_bytes
+        aligned = start // mmap.ALLOCATIONGRANULARITY * mmap.ALLOCATIONGRANULARITY
+        self.mm = mmap.mmap(fd, start - aligned + count * row_bytes, offset=aligned)
+        self.rows = np.frombuffer(self.mm, dtype=np.float64, count=count * len(COLUMNS),
+                                  offset=start - aligned).reshape(count, len(COLUMNS))
+        self.base, self.count, self.filled = base, count, 0
+
+    def fill(self, rows: int) -> None:
+        """The next ``rows`` rows made unwritten (NaN, ``cycle = -1``)."""
+        a, b = self.filled, min(self.count, self.filled + rows)
+        self.rows[a:b] = np.nan
+        self.rows[a:b, 0] = -1.0
+        self.filled = b
+
+    def close(self) -> None:
+        """Unmapped: its pages stay in the page cache, dirty, for the kernel to write back (no msync: that
+        waits on the disk)."""
+        del self.rows
+        try:
+            self.mm.close()
+        except BufferError:  # a row read from it is still held: the mapping goes with the last such view
+            pass
 
 
 class FileRows:
-    """A file log's rows as the loop writes them, ``rows[k] = row`` in order, one window mapped."""
+    """A file log's rows as the loop writes them, ``rows[k] = row`` in order: the window being written,
+    and the next one, made ready ``FILL_ROWS`` rows a cycle, so that moving on is a switch."""
 
     def __init__(self, path: Path, n: int, offset: int):
         self.path, self.n, self.offset = path, n, offset
         self.shape = (n, len(COLUMNS))
-        self.window = _Window(path, offset, 0, min(WINDOW_ROWS, n)) if n else None
+        self.fd = os.open(path, os.O_RDWR)
+        self.window: _Window | None = self._map(0)
+        self.next: _Window | None = None
+        if self.window is not None:
+            self.window.fill(self.window.count)
+
+    def _map(self, base: int) -> _Window | None:
+        return _Window(self.fd, self.offset, base, min(WINDOW_ROWS, self.n - base)) if base < self.n else None
 
     def __len__(self) -> int:
         return self.n
+
+    def upkeep(self, k: int) -> None:
+        """Before row ``k``: the next window mapped from half-way through this one, and filled a little."""
+        w = self.window
+        if w is None:
+            return
+        if k >= w.base + w.count:
+            self._at(k)
+            return
+        if k >= w.base + w.count // 2:
+            if self.next is None:
+                self.next = self._map(w.base + w.count)
+            elif self.next.filled < self.next.count:
+                self.next.fill(FILL_ROWS)
 
     def _at(self, k: int) -> _Window:
         w = self.window
         if w is None or not 0 <= k < self.n:
             raise IndexError(f"row {k} of {self.n}")
-        if not w.base <= k < w.base + len(w.rows):
+        if not w.base <= k < w.base + w.count:
             if k < w.base:
                 raise IndexError(f"row {k} is behind the mapped rows {w.base}..")
-            w.mapped.flush()
-            del w.rows
-            self.window = w = _Window(self.path, self.offset, k, min(WINDOW_ROWS, self.n - k))
+            w.close()
+            nxt = self.next if self.next is not None and self.next.base <= k < self.next.base + self.next.count \
+                else None
+            if nxt is None:  # past the next window too (a long skip): map the one that holds k
+                if self.next is not None:
+                    self.next.close()
+                nxt = self._map(k)
+                assert nxt is not None
+            nxt.fill(nxt.count)
+            self.window, self.next = nxt, None
+            w = nxt
         return w
 
     def __setitem__(self, key, value) -> None:
@@ -156,8 +205,17 @@ class FileRows:
         return w.rows[k - w.base, col]
 
     def flush(self) -> None:
-        if self.window is not None:
-            self.window.mapped.flush()
+        for w in (self.window, self.next):
+            if w is not None:
+                w.mm.flush()
+
+    def close(self) -> None:
+        self.flush()
+        for w in (self.window, self.next):
+            if w is not None:
+                w.close()
+        self.window = self.next = None
+        os.close(self.fd)
 
 
 class SignalLog:
@@ -189,10 +247,10 @@ class SignalLog:
             self.data[:, 0] = -1.0
 
     def upkeep(self, k: int) -> None:
-        """Between two cycles, before row ``k`` is written: the next window mapped if ``k`` is past this
-        one (once every ``WINDOW_ROWS`` cycles, not in the middle of one)."""
-        if isinstance(self.data, FileRows) and k < self.data.n:
-            self.data._at(k)
+        """Between two cycles, before row ``k`` is written: a little of the next window's making
+        (``FileRows.upkeep``), so that no cycle does more than a few rows' work for the log."""
+        if isinstance(self.data, FileRows):
+            self.data.upkeep(k)
 
     def prepare(self, k: int) -> None:
         """Row ``k`` ready to be written (after skipped slots)."""
@@ -215,7 +273,7 @@ class SignalLog:
 
     def close(self) -> None:
         if isinstance(self.data, FileRows):
-            self.data.flush()
+            self.data.flush()  # the windows stay mapped: a reader of the rows may still write one (a test)
         elif self.path is not None:
             np.save(self.path, self.data)
 
