@@ -89,12 +89,13 @@ def write_run(root: Path, name: str, rows: int, total: int = 5000, summary: dict
     d.mkdir(parents=True, exist_ok=True)
     log = SignalLog(total, d / "signals.npy")
     for k in range(rows):
-        r = log.data[k]
+        r = log.data[k]  # a copy of the unwritten row: written back whole, as the loop writes a row
         r[INDEX["cycle"]], r[INDEX["t_s"]] = k, k * 4e-4
         r[INDEX["e_x_m"]], r[INDEX["e_y_m"]] = 3e-6 * np.sin(k / 50), -2e-6
         r[INDEX["u_x_v"]], r[INDEX["u_y_v"]] = 0.5, -0.25
         r[INDEX["yd_x_m"]], r[INDEX["yd_y_m"]] = 0.025 * np.cos(k / 1000), 0.025 * np.sin(k / 1000)
         r[INDEX["period_error_us"]] = 2500.0 if k == 7 else 3.0
+        log.data[k] = r
     log.rows_written = rows
     log.flush()
     if summary is not None:

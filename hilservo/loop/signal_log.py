@@ -68,6 +68,9 @@ def written_rows(data: np.ndarray) -> int:
 
 
 _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+_libc.mmap.restype = ctypes.c_void_p
+_libc.mmap.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long)
+MS_SYNC = 4  # msync's flag (Linux)
 
 
 def _mapping_of(data: np.ndarray) -> int | None:
@@ -109,18 +112,25 @@ def blocks(data: np.ndarray, end: int | None = None, rows: int = CHUNK_ROWS) -> 
 
 
 class _Window:
-    """Rows ``base``..``base + count`` of the file, mapped, as a plain array (a row written into a
-    ``np.memmap`` makes a memmap view of it first, 2 us a cycle). Made unwritten a few rows at a time
-    (``fill``) while the window before it is still written."""
+    """Rows ``base``..``base + count`` of the file, mapped (libc's mmap: Python's keeps a descriptor per
+    mapping, and a process's descriptors would come and go with its windows), as a plain array (a row
+    written into a ``np.memmap`` makes a memmap view of it first, 2 us a cycle). Made unwritten a few rows
+    at a time (``fill``) while the window before it is still written. Nothing outside holds a view of it
+    (``FileRows`` hands out copies): it is unmapped when the loop moves on."""
 
-    __slots__ = ("base", "count", "filled", "mm", "rows")
+    __slots__ = ("address", "base", "count", "filled", "length", "rows")
 
     def __init__(self, fd: int, offset: int, base: int, count: int):
         row_bytes = 8 * len(COLUMNS)
         start = offset + base * row_bytes
         aligned = start // mmap.ALLOCATIONGRANULARITY * mmap.ALLOCATIONGRANULARITY
-        self.mm = mmap.mmap(fd, start - aligned + count * row_bytes, offset=aligned)
-        self.rows = np.frombuffer(self.mm, dtype=np.float64, count=count * len(COLUMNS),
+        self.length = start - aligned + count * row_bytes
+        address = _libc.mmap(None, self.length, mmap.PROT_READ | mmap.PROT_WRITE, mmap.MAP_SHARED, fd, aligned)
+        if address in (None, ctypes.c_void_p(-1).value):
+            raise OSError(ctypes.get_errno(), f"mmap of the signal log: {os.strerror(ctypes.get_errno())}")
+        self.address = address
+        buffer = (ctypes.c_char * self.length).from_address(address)
+        self.rows = np.frombuffer(buffer, dtype=np.float64, count=count * len(COLUMNS),  # type: ignore[call-overload]
                                   offset=start - aligned).reshape(count, len(COLUMNS))
         self.base, self.count, self.filled = base, count, 0
 
@@ -131,14 +141,14 @@ class _Window:
         self.rows[a:b, 0] = -1.0
         self.filled = b
 
+    def flush(self) -> None:
+        _libc.msync(ctypes.c_void_p(self.address), ctypes.c_size_t(self.length), MS_SYNC)
+
     def close(self) -> None:
         """Unmapped: its pages stay in the page cache, dirty, for the kernel to write back (no msync: that
         waits on the disk)."""
         del self.rows
-        try:
-            self.mm.close()
-        except BufferError:  # a row read from it is still held: the mapping goes with the last such view
-            pass
+        _libc.munmap(ctypes.c_void_p(self.address), ctypes.c_size_t(self.length))
 
 
 class FileRows:
@@ -200,14 +210,15 @@ class FileRows:
         w.rows[k - w.base, col] = value
 
     def __getitem__(self, key):
+        """A copy: a view would outlive the window's mapping."""
         k, col = key if isinstance(key, tuple) else (key, slice(None))
         w = self._at(k)
-        return w.rows[k - w.base, col]
+        return np.array(w.rows[k - w.base, col])
 
     def flush(self) -> None:
         for w in (self.window, self.next):
             if w is not None:
-                w.mm.flush()
+                w.flush()
 
     def close(self) -> None:
         self.flush()
