@@ -263,10 +263,6 @@ class SignalLog:
         if isinstance(self.data, FileRows):
             self.data.upkeep(k)
 
-    def prepare(self, k: int) -> None:
-        """Row ``k`` ready to be written (after skipped slots)."""
-        self.upkeep(k)
-
     def rows(self) -> np.ndarray:
         """The rows written, to read (the file's, mapped read-only, for ``blocks``)."""
         if isinstance(self.data, FileRows):
