@@ -112,7 +112,7 @@ def test_the_indexes_from_blocks_are_those_of_the_whole_log(monkeypatch):
     for axis in "xy":
         for key, value in old[axis].items():
             assert got[axis][key] == pytest.approx(value, rel=1e-9, abs=1e-4), (axis, key)
-    figures = s.LogFigures(data)
+    figures = s.LogFigures.of(data)
     assert figures.last_move == 50_000 - 500 - 1 and figures.cycles == 50_000
     assert figures.with_encoder == int(np.sum(data[:, INDEX["enc_ok"]] == 1.0))
 

@@ -163,35 +163,48 @@ class AxisFigures:
 
 
 class LogFigures:
-    """What ``build`` takes from the signal log, in one pass of ``blocks``: the axes' figures, the timing
-    columns' quantiles, and where the motion ended (for ``stability``)."""
+    """What ``build`` takes from the signal log, a block at a time (``add``, in order; ``of`` a whole log
+    in one pass of ``blocks``): the axes' figures, the timing columns' quantiles, and where the motion
+    ended (for ``stability``). A keep policy's keeper (``hilservo.loop.keep``) feeds it every row before
+    it may drop any."""
 
-    def __init__(self, data: np.ndarray):
+    def __init__(self) -> None:
         self.axes = {a: AxisFigures(a) for a in ("x", "y")}
         self.timing = {c: Quantiles() for c in ("period_error_us", "enc_wait_us", "compute_us")}
         self.cycles = self.with_encoder = 0
         self.last_move = -1  # the last row whose desired position differs from the next one's
-        previous = None
+        self._previous: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, data: np.ndarray) -> LogFigures:
+        figures = cls()
         for block in blocks(data):
-            ok = block[:, INDEX["enc_ok"]] == 1.0
-            self.with_encoder += int(ok.sum())
-            for fig in self.axes.values():
-                fig.add(block, ok)
-            for name, q in self.timing.items():
-                q.add(block[:, INDEX[name]])
-            yd = block[:, [INDEX["yd_x_m"], INDEX["yd_y_m"]]]
-            if previous is not None:
-                yd = np.vstack([previous, yd])
-            moves = np.flatnonzero(np.any(np.diff(yd, axis=0) != 0, axis=1))
-            if moves.size:
-                self.last_move = self.cycles - (1 if previous is not None else 0) + int(moves[-1])
-            previous = yd[-1:].copy()
-            self.cycles += len(block)
+            figures.add(block)
+        return figures
+
+    def add(self, block: np.ndarray) -> None:
+        """The next rows of the log, after those added before."""
+        ok = block[:, INDEX["enc_ok"]] == 1.0
+        self.with_encoder += int(ok.sum())
+        for fig in self.axes.values():
+            fig.add(block, ok)
+        for name, q in self.timing.items():
+            q.add(block[:, INDEX[name]])
+        yd = block[:, [INDEX["yd_x_m"], INDEX["yd_y_m"]]]
+        previous = self._previous
+        if previous is not None:
+            yd = np.vstack([previous, yd])
+        moves = np.flatnonzero(np.any(np.diff(yd, axis=0) != 0, axis=1))
+        if moves.size:
+            self.last_move = self.cycles - (1 if previous is not None else 0) + int(moves[-1])
+        if len(block):
+            self._previous = yd[-1:].copy()
+        self.cycles += len(block)
 
 
 def axis_indexes(data: np.ndarray) -> dict:
     """Indexes per axis from the signal log rows (``AxisFigures``)."""
-    figures = LogFigures(data)
+    figures = LogFigures.of(data)
     return {a: f.report() for a, f in figures.axes.items()}
 
 
@@ -220,12 +233,12 @@ def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "",
     """The run's verdict, and which test decided it: ``unstable`` (it did not complete, |e| reached 1 mm,
     or a command sat at the +-10 V limit for over 1 % of the cycles), ``diverging`` (the error envelope
     grows, over the last part of the motion or over the rest: see ``envelope_growth``), else ``stable``.
-    ``figures``: ``LogFigures(data)``, where the caller has them; only the rows from ``MOTION_SPAN_S``
+    ``figures``: ``LogFigures.of(data)``, where the caller has them; only the rows from ``MOTION_SPAN_S``
     before the motion's end are read again."""
     out = {"verdict": "stable", "reason": "", "growth_per_s": None}
     if not completed:
         return {**out, "verdict": "unstable", "reason": f"did not complete: {reason}" if reason else "did not complete"}
-    figures = LogFigures(data) if figures is None else figures
+    figures = LogFigures.of(data) if figures is None else figures
     for axis in ("x", "y"):
         e_max = axes[axis]["e_max_um"]
         if e_max is None or not e_max < STABLE_E_MAX_UM:
@@ -265,11 +278,13 @@ def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "",
 
 def build(pacing: Pacing | None, controller: dict, transport: dict, data: np.ndarray, result,
           truth: dict | Path | None = None, realtime_report: dict | None = None,
-          drive_report: dict | None = None) -> dict:
-    figures = LogFigures(data)
+          drive_report: dict | None = None, figures: LogFigures | None = None) -> dict:
+    """summary.json's record of a run (docs/run-files.md). ``figures``: the whole run's, where a keep
+    policy's keeper took them before dropping rows (``data`` then holds the rows kept, at their cycles)."""
+    figures = LogFigures.of(data) if figures is None else figures
     axes = {a: f.report() for a, f in figures.axes.items()}
     timing = {
-        "cycles": int(data.shape[0]),
+        "cycles": figures.cycles,
         "cycles_with_encoder": figures.with_encoder,
         **{name: q.report() for name, q in figures.timing.items()},
         "overruns": int(result.link_counters.get("overruns", 0)),
