@@ -93,7 +93,7 @@ def export_mf4(run: Path, out: Path) -> dict:
     summary = json.loads((run / "summary.json").read_text())
     data = SignalLog.load(run / "signals.npy")
     rows = int(summary.get("timing", {}).get("cycles", len(data)))
-    data = np.ascontiguousarray(data[:rows])
+    data = np.ascontiguousarray(data[data[:, INDEX["cycle"]] < rows])  # under a keep policy, the rows kept
     t = data[:, INDEX["t_s"]]
     signals = []
     for a in "xy":

@@ -39,17 +39,19 @@ FULL_RATE_ROWS = 250_000  # up to this many cycles (100 s at 0.4 ms) a figure dr
 ENVELOPE_BINS = 4000  # a longer run: the least and the greatest error of each of this many spans
 
 
-def error_envelope(data: np.ndarray, bins: int = ENVELOPE_BINS) -> tuple[np.ndarray, dict]:
+def error_envelope(data: np.ndarray, bins: int = ENVELOPE_BINS, kept=None) -> tuple[np.ndarray, dict]:
     """Per span of ``len(data) / bins`` cycles: its start time, and per axis the least and the greatest
-    tracking error (um) where the encoder was read (NaN where it never was), in one pass of ``blocks``."""
+    tracking error (um) where the encoder was read (NaN where it never was), in one pass of ``blocks``
+    (``kept``: a keep policy's blocks of the rows kept, ``hilservo.loop.keep.kept_blocks``)."""
     n = len(data)
     size = max(1, -(-n // bins))
     count = -(-n // size)
     low = {a: np.full(count, np.inf) for a in "xy"}
     high = {a: np.full(count, -np.inf) for a in "xy"}
     start = 0
-    for block in blocks(data):
-        which = (start + np.arange(len(block))) // size
+    for block in blocks(data) if kept is None else kept:
+        rows = start + np.arange(len(block)) if kept is None else block[:, INDEX["cycle"]].astype(np.int64)
+        which = rows // size
         ok = block[:, INDEX["enc_ok"]] == 1.0
         for a in "xy":
             e = block[ok, INDEX[f"e_{a}_m"]] * 1e6
@@ -63,11 +65,12 @@ def error_envelope(data: np.ndarray, bins: int = ENVELOPE_BINS) -> tuple[np.ndar
     return t, {a: (low[a], high[a]) for a in "xy"}
 
 
-def tracking_errors(data: np.ndarray, path: Path | str, title: str = "") -> None:
-    """The tracking errors of a run: every cycle, or for a long run their envelope (``error_envelope``),
-    so that a figure of a day costs what one of a minute does."""
-    if len(data) > FULL_RATE_ROWS:
-        t, spans = error_envelope(data)
+def tracking_errors(data: np.ndarray, path: Path | str, title: str = "", kept=None) -> None:
+    """The tracking errors of a run: every cycle, or for a long run (or one under a keep policy, whose
+    ``kept`` blocks are its rows kept) their envelope (``error_envelope``), so that a figure of a day costs
+    what one of a minute does."""
+    if len(data) > FULL_RATE_ROWS or kept is not None:
+        t, spans = error_envelope(data, kept=kept)
         plt = _pyplot()
         fig, axes = plt.subplots(2, 1, figsize=(7.5, 5.2), sharex=True)
         for ax, axis in zip(axes, ("x", "y")):

@@ -8,6 +8,7 @@ from hilservo.analysis import summary
 from hilservo.analysis.timing import exit_code
 from hilservo.cli.rig_options import (
     add_controller_arguments,
+    add_keep_argument,
     add_limit_arguments,
     add_log_argument,
     add_period_argument,
@@ -16,6 +17,7 @@ from hilservo.cli.rig_options import (
     disk_plan,
     drive_timeout,
     following_error,
+    keep_of,
     logs_of,
     out_dir,
     trajectory_of,
@@ -43,7 +45,7 @@ def cmd_demo(args) -> int:
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/; {writes}", flush=True)
     t = time.monotonic()
     options = RunOptions(profile, args.shared_bus, args.idle_poll, timeout, ferror, logs=logs, scenario=args.scenario,
-                         drive_spin_us=args.drive_spin_us)
+                         drive_spin_us=args.drive_spin_us, keep=keep_of(args))
     s = demo(spec, cfg, out, clock_or_none(args, AUTO), traj, options,
              announce=lambda line: print(f"hilservo demo: {line}", flush=True))
     print(summary.format_summary(s))
@@ -59,6 +61,7 @@ def register(sub) -> None:
     add_bus_arguments(p)
     add_controller_arguments(p)
     add_period_argument(p)
+    add_keep_argument(p)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     add_clock_argument(p, AUTO, (AUTO,), "auto (default): a 0.5 s host probe, then realtime where the host holds "
                                          "0.4 ms, else paced. " + CLOCK_HELP)

@@ -7,9 +7,11 @@ from pathlib import Path
 from hilservo.analysis import summary
 from hilservo.cli.rig_options import (
     add_controller_arguments,
+    add_keep_argument,
     add_period_argument,
     controller_config,
     disk_plan,
+    keep_of,
     trajectory_of,
 )
 
@@ -24,7 +26,8 @@ def cmd_direct(args) -> int:
     if out is not None:
         print(f"hilservo direct: results in {out}/; "
               f"{disk_plan(args, traj, out, ('signals.npy', 'signals.csv'))}", flush=True)
-    s = run_direct(controller_config(args), sc, traj, out=out)
+    keep = keep_of(args)
+    s = run_direct(controller_config(args), sc, traj, out=out, keep=keep)
     print(summary.format_summary(s))
     return 0 if s["completed"] else 1
 
@@ -33,6 +36,7 @@ def register(sub) -> None:
     p = sub.add_parser("direct", help="controller and drive model in one process, no bus (lockstep)")
     add_controller_arguments(p)
     add_period_argument(p)
+    add_keep_argument(p)
     p.add_argument("--out", help="results folder (default: print only)")
     p.add_argument("--scenario", help="emulator scenario TOML")
     p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the circle")

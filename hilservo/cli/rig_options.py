@@ -149,7 +149,23 @@ def disk_plan(args, traj, out: Path, files: tuple[str, ...]) -> str:
     from hilservo.rig.experiment import paper_circle
 
     traj = traj if traj is not None else paper_circle(period_of(args))
-    return disk.plan(out, traj.cycles, traj.period_s, files)
+    return disk.plan(out, traj.cycles, traj.period_s, files, keep_of(args), traj.pass_cycles)
+
+
+def add_keep_argument(p) -> None:
+    p.add_argument("--keep", default="all", metavar="POLICY",
+                   help="what of the per-cycle rows stays on disk: 'all' (default), or 'recent' with any of "
+                        "last=S,head=S,around=S,excursion=UM,burst=N,burst_window=S (default "
+                        "last=600,head=60,around=5,excursion=50,burst=5,burst_window=0.1): the first and last "
+                        "seconds and every event at full rate, per-pass indexes of the whole run "
+                        "(docs/long_runs.md)")
+
+
+def keep_of(args):
+    """The keep policy object ``--keep`` names (``hilservo.analysis.keep.parse_keep``)."""
+    from hilservo.analysis.keep import KeepAll, parse_keep
+
+    return parse_keep(args.keep) if getattr(args, "keep", None) else KeepAll()
 
 
 def out_dir(args) -> Path:

@@ -6,6 +6,7 @@ from hilservo.analysis import summary
 from hilservo.analysis.timing import exit_code
 from hilservo.cli.rig_options import (
     add_controller_arguments,
+    add_keep_argument,
     add_limit_arguments,
     add_log_argument,
     add_period_argument,
@@ -15,6 +16,7 @@ from hilservo.cli.rig_options import (
     drive_timeout,
     following_error,
     inject_of,
+    keep_of,
     logs_of,
     out_dir,
     trajectory_of,
@@ -45,7 +47,7 @@ def cmd_run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(f"hilservo run: bus {spec.describe()}; results in {out}/; {writes}", flush=True)
     options = RunOptions(profile, args.shared_bus, args.idle_poll, timeout, ferror, args.start_timeout_s, inject,
-                         logs=logs)
+                         logs=logs, keep=keep_of(args))
     s = run_recorded(spec, cfg, clock_of(args), out, traj, options)
     print(summary.format_summary(s))
     for path, frames in s.get("logs", {}).items():
@@ -59,6 +61,7 @@ def register(sub) -> None:
     add_bus_arguments(p)
     add_controller_arguments(p)
     add_period_argument(p)
+    add_keep_argument(p)
     p.add_argument("--out", help="results folder (default runs/<timestamp>)")
     add_clock_argument(p, Pacing.REALTIME.value,
                        help="realtime (default; what real drives need). paced and lockstep need firmware-sim "

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hilservo.loop.signal_log import INDEX, written_rows
+from hilservo.loop.signal_log import INDEX, DroppedSpans, dropped_path, written_rows
 from hilservo.shared.pacing import PERIOD_S
 from hilservo.shared.waiting import PAUSE_S
 
@@ -33,6 +33,7 @@ class RunFolder:
 
     path: Path
     _data: np.ndarray | None = None
+    _dropped: DroppedSpans | None = None  # a keep policy's spans dropped (``hilservo.analysis.keep``)
     _mapped_size: int = -1
     _pause_rows: int = 0  # rows scanned for pauses so far
     pauses: int = 0
@@ -73,10 +74,18 @@ class RunFolder:
             self._pause_rows, self.pauses, self.late_max_ms = 0, 0, 0.0
         return self._data
 
+    def _spans(self) -> DroppedSpans | None:
+        if self._dropped is None and dropped_path(self.path / "signals.npy").exists():
+            self._dropped = DroppedSpans(self.path / "signals.npy")
+        return self._dropped
+
     def rows(self) -> int:
-        """Rows written so far (``signal_log.written_rows``)."""
+        """Rows written so far (``signal_log.written_rows``; under a keep policy from the rows kept last)."""
         data = self._signals()
-        return 0 if data is None else written_rows(data)
+        if data is None:
+            return 0
+        spans = self._spans()
+        return written_rows(data) if spans is None else spans.end(data)
 
     def since(self, start: int, end: int, every: int) -> np.ndarray:
         """Rows ``start, start + every, ...`` below ``end`` of the plotted columns (a copy)."""
@@ -96,11 +105,16 @@ class RunFolder:
         data = self._signals()
         if data is None or end <= self._pause_rows:
             return
-        late = np.asarray(data[self._pause_rows:end, INDEX["period_error_us"]])
-        late = late[np.isfinite(late)]
-        self.pauses += int(np.count_nonzero(late > PAUSE_S * 1e6))
-        if late.size:
-            self.late_max_ms = max(self.late_max_ms, float(late.max()) / 1e3)
+        spans = self._spans()
+        for a, b in [(0, end)] if spans is None else spans.kept(end):  # the rows kept: the holes say nothing
+            a = max(a, self._pause_rows)
+            if a >= b:
+                continue
+            late = np.asarray(data[a:b, INDEX["period_error_us"]])
+            late = late[np.isfinite(late)]
+            self.pauses += int(np.count_nonzero(late > PAUSE_S * 1e6))
+            if late.size:
+                self.late_max_ms = max(self.late_max_ms, float(late.max()) / 1e3)
         self._pause_rows = end
 
     def figures(self) -> list[str]:

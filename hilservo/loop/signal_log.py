@@ -52,12 +52,14 @@ def missed_row(cycle: int, t_s: float, yd_x_m: float, yd_y_m: float, r_x_m: floa
 CHUNK_ROWS = 16384  # rows a pass over the log reads at a time (``blocks``), 2.9 MB
 WINDOW_ROWS = 512  # rows of the file mapped while the loop writes (0.2 s at 0.4 ms, 90 kB), and the next
 FILL_ROWS = 8  # rows of the next window made ready a cycle, from half-way through this one
+KEEP_EVERY_ROWS = 4096  # a keeper beside the loop is given the rows written this often
 
 
-def written_rows(data: np.ndarray) -> int:
+def written_rows(data: np.ndarray, start: int = 0) -> int:
     """How many rows of a (possibly still growing or killed) log are written: rows are written in order,
-    and a written row's ``cycle`` is its index."""
-    lo, hi = 0, len(data)
+    and a written row's ``cycle`` is its index. ``start``: a row from which on every row written is kept
+    (a keep policy's, ``hilservo.analysis.keep.DroppedSpans.end``)."""
+    lo, hi = min(start, len(data)), len(data)
     while lo < hi:
         mid = (lo + hi) // 2
         if data[mid, 0] == mid:
@@ -109,6 +111,78 @@ def blocks(data: np.ndarray, end: int | None = None, rows: int = CHUNK_ROWS) -> 
         yield data[a:b]
         if mapping is not None:
             hand_back(mapping, _page(start + a * stride), _page(start + b * stride))
+
+
+# A keep policy's dropped rows (``hilservo.analysis.keep``): the spans listed in ``signals.dropped`` beside
+# ``signals.npy``, a ``first end`` line each; a dropped row reads as zeros, whose ``cycle`` is not its index,
+# so a reader that knows nothing of the policy takes it for a row never written.
+
+
+def dropped_path(npy: Path) -> Path:
+    return npy.with_name(npy.stem + ".dropped")
+
+
+class DroppedSpans:
+    """The spans a keeper dropped from ``npy`` so far, read from ``signals.dropped`` as it grows (only its
+    new lines each time)."""
+
+    def __init__(self, npy: Path):
+        self.path = dropped_path(Path(npy))
+        self.spans: list[tuple[int, int]] = []
+        self._read = 0
+
+    def update(self) -> list[tuple[int, int]]:
+        try:
+            with open(self.path, "rb") as fh:
+                fh.seek(self._read)
+                new = fh.read()
+        except OSError:
+            return self.spans
+        whole = new[: new.rfind(b"\n") + 1]  # a line still being written waits for the next look
+        self._read += len(whole)
+        for line in whole.decode().splitlines():
+            a, b = line.split()
+            self.spans.append((int(a), int(b)))
+        return self.spans
+
+    def end(self, data: np.ndarray) -> int:
+        """The rows written of ``data`` (the log's rows): after the last dropped span every row is kept."""
+        spans = self.update()
+        return written_rows(data, spans[-1][1] if spans else 0)
+
+    def kept(self, end: int) -> Iterator[tuple[int, int]]:
+        """The spans of rows kept below ``end``."""
+        a = 0
+        for first, last in self.update():
+            if first > a:
+                yield a, min(first, end)
+            a = last
+            if a >= end:
+                return
+        if a < end:
+            yield a, end
+
+
+def kept_blocks(data: np.ndarray, spans: DroppedSpans | None, end: int | None = None) -> Iterator[np.ndarray]:
+    """The rows kept of ``data`` below ``end``, a block at a time (``signal_log.blocks``): every row
+    without a keep policy's ``spans``; with them, only rows whose ``cycle`` is their index."""
+    end = (spans.end(data) if spans is not None else len(data)) if end is None else end
+    if spans is None:
+        yield from blocks(data, end)
+        return
+    for a, b in spans.kept(end):
+        for i, block in enumerate(blocks(data[a:b])):
+            first = a + i * CHUNK_ROWS
+            written = block[:, 0] == np.arange(first, first + len(block))
+            yield block if written.all() else block[written]
+
+
+def kept_rows(npy: Path) -> np.ndarray:
+    """Every row kept in ``npy`` (a copy; each row's ``cycle`` says which it is)."""
+    data = np.load(npy, mmap_mode="r")
+    spans = DroppedSpans(npy) if dropped_path(npy).exists() else None
+    parts = [np.array(b) for b in kept_blocks(data, spans)]
+    return np.concatenate(parts) if parts else np.empty((0, len(COLUMNS)))
 
 
 class _Window:
@@ -256,12 +330,17 @@ class SignalLog:
         if self.data is None:
             self.data = np.full(shape, np.nan)
             self.data[:, 0] = -1.0
+        self.keeper: Any = None  # a keep policy's ``LogKeeper`` run between cycles (a direct run's)
+        self._keep_at = KEEP_EVERY_ROWS
 
     def upkeep(self, k: int) -> None:
         """Between two cycles, before row ``k`` is written: a little of the next window's making
         (``FileRows.upkeep``), so that no cycle does more than a few rows' work for the log."""
         if isinstance(self.data, FileRows):
             self.data.upkeep(k)
+        if self.keeper is not None and k >= self._keep_at:
+            self.keeper.advance(k)
+            self._keep_at = k + KEEP_EVERY_ROWS
 
     def rows(self) -> np.ndarray:
         """The rows written, to read (the file's, mapped read-only, for ``blocks``)."""
@@ -285,13 +364,19 @@ class SignalLog:
             np.save(self.path, self.data)
 
     def to_csv(self, path: Path | str) -> None:
+        """The rows kept (every row, without a keep policy), as text."""
+        data = self.rows()
+        spans = DroppedSpans(self.path) if self.path is not None and dropped_path(self.path).exists() else None
         with open(path, "w") as fh:
             fh.write(",".join(COLUMNS) + "\n")
-            for block in blocks(self.rows()):
+            for block in kept_blocks(data, spans, len(data)):
                 np.savetxt(fh, block, delimiter=",", fmt="%.10g")
 
     @staticmethod
     def load(path: Path | str) -> np.ndarray:
-        """The rows a (possibly killed) run left in ``signals.npy``."""
+        """The rows a (possibly killed) run left in ``signals.npy``: under a keep policy the rows kept,
+        each row's ``cycle`` saying which (``hilservo.analysis.keep.kept_rows``)."""
+        if dropped_path(Path(path)).exists():
+            return kept_rows(Path(path))
         data = np.load(path, mmap_mode="r")
         return np.array(data[: written_rows(data)])

@@ -36,6 +36,11 @@ class Trajectory:
     def cycles(self) -> int:
         return self.t.size
 
+    @property
+    def pass_cycles(self) -> int:
+        """The cycles of one pass of the path: a repetition of a ``repeated`` one, else all of it."""
+        return self.pos.n if isinstance(self.pos, Repeating) else self.cycles
+
 
 class Repeating:
     """``base`` (shape (n,) or (rows, n)) back to back ``reps`` times along its last axis, never held whole:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from hilservo.analysis.keep import KEEP_ALL, Keep, KeepAll
 from hilservo.loop.signal_log import COLUMNS
 from hilservo.shared.options import UsageError
 
@@ -18,6 +19,8 @@ BYTES_PER_CYCLE = {
     "truth.csv": 116,  # the drive's row (firmware_sim.truth)
     "bus.log": 124,  # candump lines of a cycle's SYNC, ENCODER and DAC_COMMAND, a heartbeat every 100 ms
 }
+KEPT_FILES = ("signals.npy", "signals.csv")  # what a keep policy bounds (hilservo.analysis.keep)
+PASS_BYTES = 150  # a row of passes.csv
 MARGIN_BYTES = 64 << 20  # what the summary, the figure and the filesystem itself want beside the files
 
 
@@ -28,12 +31,17 @@ def _size(n: float) -> str:
     return f"{n:.0f} B"
 
 
-def plan(out: Path, cycles: int, period_s: float, files: tuple[str, ...]) -> str:
-    """The line that says what a run of ``cycles`` writes into ``out`` (and per hour); a ``UsageError``
-    in one line, with the numbers, where the free space of ``out``'s filesystem cannot hold it."""
-    per_cycle = sum(BYTES_PER_CYCLE[f] for f in files)
-    total = per_cycle * cycles
-    hourly = per_cycle * 3600.0 / period_s
+def plan(out: Path, cycles: int, period_s: float, files: tuple[str, ...], keep: Keep = KEEP_ALL,
+         pass_cycles: int | None = None) -> str:
+    """The line that says what a run of ``cycles`` writes into ``out`` (and per hour, once the policy
+    ``keep`` drops rows); a ``UsageError`` in one line, with the numbers, where the free space of
+    ``out``'s filesystem cannot hold it. Events a keep policy keeps add to it (``KeepRecent.around_s``)."""
+    kept = keep.rows_on_disk(cycles, period_s)
+    whole = sum(BYTES_PER_CYCLE[f] for f in files if f not in KEPT_FILES or isinstance(keep, KeepAll))
+    bounded = sum(BYTES_PER_CYCLE[f] for f in files if f in KEPT_FILES and not isinstance(keep, KeepAll))
+    passes = 0.0 if isinstance(keep, KeepAll) else PASS_BYTES / (pass_cycles or cycles)
+    total = whole * cycles + bounded * kept + passes * cycles
+    hourly = (whole + passes + (bounded if isinstance(keep, KeepAll) else 0)) * 3600.0 / period_s
     where = out
     while not where.exists():  # the folder is made later: ask its nearest existing parent
         where = where.parent
@@ -41,4 +49,8 @@ def plan(out: Path, cycles: int, period_s: float, files: tuple[str, ...]) -> str
     if total + MARGIN_BYTES > free:
         raise UsageError(f"{out}: this run writes about {_size(total)} ({_size(hourly)} per hour of it), and its "
                          f"filesystem has {_size(free)} free: shorten it, or give --out on a larger disk")
-    return f"it writes about {_size(total)} ({_size(hourly)} per hour: {', '.join(files)}; {_size(free)} free)"
+    if isinstance(keep, KeepAll):
+        return f"it writes about {_size(total)} ({_size(hourly)} per hour: {', '.join(files)}; {_size(free)} free)"
+    return (f"it writes about {_size(total)} ({', '.join(files)} and passes.csv, keeping the first "
+            f"{keep.head_s:g} s and the last {keep.last_s:g} s, {_size(bounded * keep.around_s * 2 / period_s)} "
+            f"more for each event; past them {_size(hourly)} per hour; {_size(free)} free)")

@@ -17,9 +17,13 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.transport import BusSpec
+
+if TYPE_CHECKING:
+    from hilservo.analysis.summary import LogFigures
 
 PR_SET_PDEATHSIG = 1
 _LIBC: ctypes.CDLL | None
@@ -106,6 +110,37 @@ def start_recorder(spec: BusSpec, out: Path) -> Child:
     behind the paced bus and lost frames; beside the drive it takes none of the drive's time, which runs
     with the short slice and so preempts it at once (``scheduling.request_slice``)."""
     return Child("bus recorder", "hilservo.bus.recorder", spec.cli_args() + ["--out", str(out)])
+
+
+def start_keeper(npy: Path, keep, period_s: float, pass_cycles: int) -> Child | None:
+    """A keep policy's keeper (``hilservo.analysis.keep``) beside a bus run, pinned nowhere like the
+    recorder; None for a policy that keeps every row."""
+    from hilservo.analysis.keep import KeepAll
+
+    if isinstance(keep, KeepAll):
+        return None
+    return Child("log keeper", "hilservo.analysis.keep",
+                 ["--npy", str(npy), "--policy", json.dumps(keep.describe()), "--period-s", repr(period_s),
+                  "--pass-cycles", str(pass_cycles), "--result", str(_keeper_result(npy))])
+
+
+def _keeper_result(npy: Path) -> Path:
+    return npy.with_name(".keeper.pickle")
+
+
+def stop_keeper(keeper: Child, npy: Path) -> tuple[dict, LogFigures]:
+    """Stop the keeper once the loop wrote its last row; (its report, the run's ``LogFigures``)."""
+    import pickle
+
+    code, _, err = keeper.stop(timeout_s=120.0)
+    path = _keeper_result(npy)
+    if code != 0 or not path.exists():
+        lines = err.strip().splitlines()
+        raise ChildError(f"log keeper exited with code {code}: {lines[-1] if lines else 'no message'}")
+    with open(path, "rb") as fh:
+        result = pickle.load(fh)
+    path.unlink()
+    return result["report"], result["figures"]
 
 
 def stop_recorder(recorder: Child) -> dict:

@@ -22,6 +22,7 @@ import numpy as np
 from firmware_sim.drive import Drive
 from firmware_sim.scenario import Scenario, default_scenario, load_scenario
 from hilservo.analysis import plots, summary, timing
+from hilservo.analysis.keep import KEEP_ALL, Keep, KeepAll, LogKeeper
 from hilservo.loop.cycle import (
     DRIVE_TIMEOUT_S,
     FOLLOWING_ERROR_M,
@@ -31,10 +32,18 @@ from hilservo.loop.cycle import (
 from hilservo.loop.dbc_link import DbcLink
 from hilservo.loop.direct_link import DirectLink
 from hilservo.loop.live_tuning import LiveTuning, Replay
-from hilservo.loop.signal_log import COLUMNS, SignalLog
+from hilservo.loop.signal_log import COLUMNS, DroppedSpans, SignalLog, dropped_path, kept_blocks
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, load_experiment, paper_circle
-from hilservo.rig.processes import cpu_plan, drive_report, start_drive, start_recorder, stop_recorder
+from hilservo.rig.processes import (
+    cpu_plan,
+    drive_report,
+    start_drive,
+    start_keeper,
+    start_recorder,
+    stop_keeper,
+    stop_recorder,
+)
 from hilservo.rt.clock import cycle_clock
 from hilservo.shared import scheduling
 from hilservo.shared.commands import Commands
@@ -68,6 +77,7 @@ class RunOptions:
     experiment: Path | None = None  # demo: the drive runs that experiment file's scenario and events
     drive_spin_us: float | None = None  # demo: firmware-sim --spin-us
     drive_args: tuple[str, ...] = ()  # demo: more firmware-sim arguments
+    keep: Keep = KEEP_ALL  # what of the per-cycle rows stays on disk (hilservo.analysis.keep)
 
 
 def default_drive_timeout(pacing: Pacing) -> float:
@@ -120,8 +130,18 @@ def _finish(out: Path, s: dict, log: SignalLog, title: str) -> dict:
     log.to_csv(out / "signals.csv")
     summary.write(s, out / "summary.json")
     if data.shape[0] and not os.environ.get("HILSERVO_NO_FIGURES"):
-        plots.tracking_errors(data, out / "errors.png", title)
+        spans = DroppedSpans(out / "signals.npy") if dropped_path(out / "signals.npy").exists() else None
+        plots.tracking_errors(data, out / "errors.png", title,
+                              None if spans is None else kept_blocks(data, spans, len(data)))
     return s
+
+
+def _keeper(keep: Keep, log: SignalLog, traj: Trajectory) -> LogKeeper | None:
+    """The keeper of a policy that drops rows, given the log's rows between cycles (a direct run's)."""
+    if isinstance(keep, KeepAll) or log.path is None:
+        return None
+    log.keeper = LogKeeper(log.path, keep, traj.period_s, traj.pass_cycles)
+    return log.keeper
 
 
 def controller_description(cfg: ControllerConfig, ctl) -> dict:
@@ -138,11 +158,14 @@ def controller_description(cfg: ControllerConfig, ctl) -> dict:
 
 
 def run_direct(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
-               out: Path | None = None, profile: Profile = DBC, tuning: list[dict] | None = None) -> dict:
+               out: Path | None = None, profile: Profile = DBC, tuning: list[dict] | None = None,
+               keep: Keep = KEEP_ALL) -> dict:
     """Controller and drive model in one process, lockstep, no bus: the reference for bus runs (with the
     command resolution of ``profile``: a CiA 402 lockstep run is this, bit for bit). ``tuning``: a bus
-    run's ``tuning_events``, applied again at their cycles (``live_tuning.Replay``)."""
-    return run_direct_signals(cfg, scenario, traj, out, profile=profile, tuning=tuning, rows_wanted=False)[0]
+    run's ``tuning_events``, applied again at their cycles (``live_tuning.Replay``); ``keep``: what of its
+    rows stays in ``out`` (``hilservo.analysis.keep``)."""
+    return run_direct_signals(cfg, scenario, traj, out, profile=profile, tuning=tuning, rows_wanted=False,
+                              keep=keep)[0]
 
 
 def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, traj: Trajectory | None = None,
@@ -150,7 +173,8 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
                        profile: Profile = DBC, ctrl_c: bool = True,
                        tuning: list[dict] | None = None, lost: Collection[int] = (),
                        stop_at: int | None = None, held: Collection[int] = (),
-                       delays: Mapping[int, float] | None = None, rows_wanted: bool = True) -> tuple[dict, np.ndarray]:
+                       delays: Mapping[int, float] | None = None, rows_wanted: bool = True,
+                       keep: Keep = KEEP_ALL) -> tuple[dict, np.ndarray]:
     """``run_direct``, returning the signal log's rows too (in memory without ``out``). ``timings`` gets
     the seconds of its parts: ``build_s`` (the laws, ZPETC design), ``cycles_s``, ``summary_s``. ``lost``:
     cycles whose counts never reach the controller (``DirectLink``), a bus run's misses made deterministic;
@@ -172,6 +196,7 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     scratch = None if out is not None or rows_wanted else tempfile.TemporaryDirectory(prefix="hilservo-direct-")
     log = SignalLog(traj.cycles, out / "signals.npy" if out else
                     Path(scratch.name) / "signals.npy" if scratch is not None else None)
+    keeper = _keeper(keep, log, traj)
     drive = Drive(scenario)
     servo = None
     if ctl.commands is Commands.POSITION:  # the drive's own loops (CSP), as the emulated CiA 402 device runs them
@@ -193,8 +218,10 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
         result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c, tuner=tuner, stop_at=stop_at)
     t2 = time.perf_counter()
     data = log.rows()
+    kept = keeper.finish(log.rows_written) if keeper is not None else None
     s = summary.build(None, controller_description(cfg, ctl), {"interface": None, "channel": None},
-                      data, result)
+                      data, result, figures=None if keeper is None else keeper.figures)
+    s["keep"] = kept if kept is not None else keep.describe()
     s["scenario"] = scenario.name
     s["period_s"] = traj.period_s
     if timings is not None:
@@ -222,6 +249,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     ctl = build_controller(cfg, traj)
     out.mkdir(parents=True, exist_ok=True)
     log = SignalLog(traj.cycles, out / "signals.npy")
+    keeper = start_keeper(out / "signals.npy", o.keep, traj.period_s, traj.pass_cycles)
     bus: Any = open_bus(spec)
     if o.inject:
         from hilservo.bus.faultbus import FaultInjectingBus
@@ -250,13 +278,15 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
                     tuner.close()
     finally:
         bus.shutdown()
+    kept, figures = stop_keeper(keeper, out / "signals.npy") if keeper is not None else (o.keep.describe(), None)
     drive = drive_stopper() if drive_stopper is not None else None
     truth_rows = truth if truth is not None and truth.exists() and truth.stat().st_size else None  # read as it goes
     transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source,
                  "profile": profile.describe()}
     s = summary.build(pacing, controller_description(cfg, ctl), transport, log.rows(), result,
-                      truth_rows, rt_report, drive)
+                      truth_rows, rt_report, drive, figures)
     s["period_s"] = traj.period_s
+    s["keep"] = kept
     s["limits"] = {"following_error_m": o.following_error_m, "drive_timeout_s": drive_timeout_s}
     if profile.master_view:
         s[profile.name] = result.drive
@@ -300,7 +330,7 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
         def direct_twin(tuning: list[dict]) -> dict:
             machine = (load_experiment(experiment).scenario() if experiment is not None else
                        load_scenario(scenario) if scenario is not None else default_scenario())
-            return run_direct(cfg, machine, traj, profile=profile, tuning=tuning)
+            return run_direct(cfg, machine, traj, profile=profile, tuning=tuning, keep=options.keep)
 
         def stop_drive() -> dict:
             code, stdout, _ = drive.stop()

@@ -1,0 +1,199 @@
+"""A keep policy: the first seconds, the last ones and every event kept at full rate, the rest of the
+rows dropped from the file's disk; the summary, the per-pass indexes and the events of the whole run
+taken from every row first (``hilservo.analysis.keep``)."""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hilservo.analysis.keep import DROP_ROWS, KeepAll, KeepRecent, LogKeeper, parse_keep
+from hilservo.analysis.summary import AxisFigures, LogFigures
+from hilservo.console.live import RunFolder
+from hilservo.loop.signal_log import COLUMNS, INDEX, DroppedSpans, SignalLog, kept_blocks
+from hilservo.shared.options import UsageError
+
+PERIOD = 0.0004
+N = 60_000
+BURST_AT, EXCURSION_AT, PASS = 20_000, 35_000, 3744
+POLICY = KeepRecent(last_s=4.0, head_s=2.0, around_s=0.4, excursion_um=50.0, burst=5, burst_window_s=0.1)
+
+
+def test_the_policy_is_parsed_from_its_option_or_refused_in_one_line():
+    assert parse_keep("all") == KeepAll()
+    assert parse_keep("recent") == KeepRecent()
+    assert parse_keep("last=120,head=10,around=2,excursion=30,burst=3") == \
+        KeepRecent(last_s=120.0, head_s=10.0, around_s=2.0, excursion_um=30.0, burst=3)
+    for bad in ("last=x", "colour=3", "last=-1", "around=700", "", "burst=0"):
+        with pytest.raises(UsageError) as err:
+            parse_keep(bad)
+        assert "\n" not in str(err.value) and "keep" in str(err.value)
+
+
+def _rows(n=N):
+    """A run's rows: small errors, every count read but for a burst of 8 misses and two lone misses (not a
+    burst), and one excursion of 80 um."""
+    k = np.arange(n)
+    data = np.zeros((n, len(COLUMNS)))
+    data[:, INDEX["cycle"]] = k
+    data[:, INDEX["t_s"]] = k * PERIOD
+    data[:, INDEX["enc_ok"]] = 1.0
+    for i, a in enumerate("xy"):
+        data[:, INDEX[f"e_{a}_m"]] = 5e-6 * np.sin(k * 2e-3 + i)
+        data[:, INDEX[f"u_{a}_v"]] = 2.0 * np.cos(k * 1.7e-3 + i)
+        data[:, INDEX[f"yd_{a}_m"]] = np.where(k < n - 700, 0.02 * np.sin(k * 1e-3 + i), 0.0)
+    data[:, INDEX["period_error_us"]] = 3.0
+    for c in (*range(BURST_AT, BURST_AT + 8), 12_000, 12_400):
+        data[c, INDEX["enc_ok"]] = 0.0
+        data[c, [INDEX["e_x_m"], INDEX["e_y_m"], INDEX["u_x_v"], INDEX["u_y_v"]]] = np.nan
+    data[EXCURSION_AT, INDEX["e_x_m"]] = 80e-6
+    return data
+
+
+def _write_and_keep(tmp_path: Path, rows: np.ndarray, policy=POLICY, step=4096):
+    """The rows written as a run writes them, the keeper given them every ``step``, as a direct run does."""
+    log = SignalLog(len(rows), tmp_path / "signals.npy")
+    keeper = LogKeeper(tmp_path / "signals.npy", policy, PERIOD, PASS)
+    for k in range(len(rows)):
+        log.upkeep(k)
+        log.data[k] = rows[k]
+        log.rows_written = k + 1
+        if (k + 1) % step == 0:
+            keeper.advance(k + 1)
+    log.close()
+    return log, keeper, keeper.finish(len(rows))
+
+
+def test_the_kept_rows_are_the_head_the_tail_and_each_event_and_nothing_else(tmp_path):
+    rows = _rows()
+    log, keeper, report = _write_and_keep(tmp_path, rows)
+    around, head, last = 1000, 5000, 10_000
+    spans = DroppedSpans(tmp_path / "signals.npy")
+    data = log.rows()
+    assert spans.end(data) == N
+    tail_from = spans.spans[-1][1]
+    assert N - last - DROP_ROWS <= tail_from <= N - last
+    expected = np.zeros(N, bool)
+    expected[:head] = True
+    expected[BURST_AT - around:BURST_AT + 7 + around + 1] = True
+    expected[EXCURSION_AT - around:EXCURSION_AT + around + 1] = True
+    expected[tail_from:] = True
+    kept = np.concatenate([b[:, 0] for b in kept_blocks(data, spans)]).astype(int)
+    assert np.array_equal(kept, np.flatnonzero(expected))
+    loaded = SignalLog.load(tmp_path / "signals.npy")  # every kept row as it was written, NaN for NaN
+    assert np.array_equal(loaded, rows[expected], equal_nan=True)
+    assert report["rows_kept"] == expected.sum() and report["rows_dropped"] == N - expected.sum()
+    assert report["events"] == 2 and report["events_kept_at_full_rate"] == 2
+    events = (tmp_path / "events.csv").read_text().splitlines()[1:]
+    assert [e.split(",")[:2] + e.split(",")[3:] for e in events] == \
+        [[str(BURST_AT), str(BURST_AT + 7), "misses", "1"], [str(EXCURSION_AT), str(EXCURSION_AT), "excursion", "1"]]
+    # the dropped rows take no disk: what is left is about the rows kept
+    assert os.stat(tmp_path / "signals.npy").st_blocks * 512 < (expected.sum() + 2 * 512) * 8 * len(COLUMNS)
+    log.to_csv(tmp_path / "signals.csv")
+    assert len((tmp_path / "signals.csv").read_text().splitlines()) == expected.sum() + 1
+
+
+def test_the_whole_runs_figures_and_each_passs_indexes_are_those_of_every_row(tmp_path):
+    rows = _rows()
+    _, keeper, report = _write_and_keep(tmp_path, rows)
+    whole = LogFigures.of(rows)
+    assert {a: f.report() for a, f in keeper.figures.axes.items()} == {a: f.report() for a, f in whole.axes.items()}
+    assert keeper.figures.last_move == whole.last_move and keeper.figures.cycles == N
+    assert {k: q.report() for k, q in keeper.figures.timing.items()} == {k: q.report() for k, q in whole.timing.items()}
+    lines = (tmp_path / "passes.csv").read_text().splitlines()
+    header, passes = lines[0].split(","), [dict(zip(lines[0].split(","), ln.split(","))) for ln in lines[1:]]
+    assert len(passes) == -(-N // PASS) == report["passes"]
+    for p in passes:
+        a = int(p["first_cycle"])
+        part = rows[a:a + PASS]
+        ok = part[:, INDEX["enc_ok"]] == 1.0
+        x = AxisFigures("x")
+        x.add(part, ok)
+        assert float(p["e_max_x_um"]) == pytest.approx(x.report()["e_max_um"], abs=1e-3), p
+        assert int(p["cycles_without_counts"]) == int((~ok).sum())
+    assert "c_u_y" in header
+    assert max(float(p["e_max_x_um"]) for p in passes) == pytest.approx(80.0)
+
+
+def test_a_burst_beyond_the_cap_is_listed_but_not_kept(tmp_path):
+    import dataclasses
+
+    _, _, report = _write_and_keep(tmp_path, _rows(), dataclasses.replace(POLICY, max_events=1))
+    assert report["events"] == 2 and report["events_kept_at_full_rate"] == 1
+    assert (tmp_path / "events.csv").read_text().splitlines()[2].endswith(",0")
+
+
+def test_the_console_reads_a_kept_run_while_it_is_written(tmp_path):
+    rows = _rows()
+    log = SignalLog(N, tmp_path / "signals.npy")
+    keeper = LogKeeper(tmp_path / "signals.npy", POLICY, PERIOD, PASS)
+    run = RunFolder(tmp_path)
+    for k in range(N):
+        log.upkeep(k)
+        log.data[k] = rows[k]
+        log.rows_written = k + 1
+        if (k + 1) % 4096 == 0:
+            keeper.advance(k + 1)
+        if (k + 1) % 9000 == 0:
+            assert run.rows() == k + 1
+            tail = run.since(k + 1 - 2500, k + 1, 10)  # what the page plots: the last second
+            assert np.array_equal(tail[:, 0], rows[k + 1 - 2500:k + 1:10, INDEX["t_s"]])
+            run.count_pauses(k + 1)
+    assert DroppedSpans(tmp_path / "signals.npy").update()  # rows were dropped while the console looked
+    keeper.finish(N)
+
+
+def test_a_direct_run_under_a_keep_policy_has_the_summary_of_one_that_keeps_everything(tmp_path):
+    from hilservo.motion.trajectory import repeated
+    from hilservo.rig.experiment import ControllerConfig, paper_circle
+    from hilservo.rig.runs import run_direct
+
+    traj = repeated(paper_circle(), 14.0)
+    every = run_direct(ControllerConfig(), traj=traj, out=tmp_path / "all")
+    kept = run_direct(ControllerConfig(), traj=traj, out=tmp_path / "kept",
+                      keep=KeepRecent(last_s=3.0, head_s=1.0, around_s=0.5))
+    for key in ("axes", "stability", "completed"):
+        assert kept[key] == every[key], key
+    assert kept["timing"]["cycles"] == every["timing"]["cycles"] == traj.cycles
+    assert kept["keep"]["rows_dropped"] > 0 and every["keep"] == {"policy": "all"}
+    a, b = SignalLog.load(tmp_path / "all" / "signals.npy"), SignalLog.load(tmp_path / "kept" / "signals.npy")
+    det = [i for i, c in enumerate(COLUMNS) if c not in ("period_error_us", "enc_wait_us", "compute_us")]
+    assert np.array_equal(a[b[:, 0].astype(int)][:, det], b[:, det], equal_nan=True)
+    assert json.loads((tmp_path / "kept" / "summary.json").read_text())["keep"]["policy"] == "recent"
+    assert (tmp_path / "kept" / "errors.png").stat().st_size > 0
+
+
+def test_the_disk_plan_counts_the_kept_rows_only(tmp_path):
+    from hilservo.rig import disk
+
+    day = round(86400 / PERIOD)
+    with pytest.raises(UsageError):  # a day of every row: 38 GB of signals.npy, 48 GB of signals.csv
+        disk.plan(tmp_path, day * 1000, PERIOD, ("signals.npy", "signals.csv"))
+    line = disk.plan(tmp_path, day, PERIOD, ("signals.npy", "signals.csv"), KeepRecent(), 3744)
+    assert "keeping the first 60 s and the last 600 s" in line and "per hour" in line
+
+
+@pytest.mark.slow
+def test_a_bus_runs_keeper_in_a_process_of_its_own_gives_the_figures_of_every_row(local_bus, tmp_path):
+    """Over the bus the keeper is a process beside the loop (``python -m hilservo.analysis.keep``); in
+    lockstep the run is direct's bit for bit, so its figures must be direct's, its kept rows too."""
+    from hilservo.motion.trajectory import repeated
+    from hilservo.rig.experiment import ControllerConfig, paper_circle
+    from hilservo.rig.runs import RunOptions, demo, run_direct
+    from hilservo.shared.pacing import Pacing
+
+    traj = repeated(paper_circle(), 12.0)
+    every = run_direct(ControllerConfig(), traj=traj, out=tmp_path / "direct")
+    policy = KeepRecent(last_s=3.0, head_s=1.0, around_s=0.5)
+    s = demo(local_bus, ControllerConfig(), tmp_path / "bus", Pacing.LOCKSTEP, traj, RunOptions(keep=policy))
+    assert s["completed"] and s["axes"] == every["axes"] and s["stability"] == every["stability"]
+    assert s["keep"]["rows_dropped"] > 0 and s["keep"]["rows"] == traj.cycles
+    assert s["twin"]["axes"]["x"] == {k: every["axes"]["x"][k] for k in ("e_max_um", "l2_e_um")}  # kept too
+    a, b = SignalLog.load(tmp_path / "direct" / "signals.npy"), SignalLog.load(tmp_path / "bus" / "signals.npy")
+    for name in ("x_count", "y_count", "u_x_v", "u_y_v"):
+        assert np.array_equal(a[b[:, 0].astype(int), INDEX[name]], b[:, INDEX[name]], equal_nan=True), name
+    passes = (tmp_path / "bus" / "passes.csv").read_text().splitlines()
+    assert len(passes) - 1 == -(-traj.cycles // traj.pass_cycles)
+    assert not (tmp_path / "bus" / ".keeper.pickle").exists()
