@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from hilservo import __version__
+from hilservo.analysis.indexes import from_sums
 from hilservo.analysis.provenance import model_fingerprint
 from hilservo.loop.signal_log import INDEX, blocks
 from hilservo.shared.pacing import NO_CLOCK_PAUSE_HANDLING, Pacing, mode_label
@@ -155,10 +156,7 @@ class AxisFigures:
     def report(self) -> dict:
         if not self.e_n:
             return {"e_max_um": None, "l2_e_um": None, "l2_u_v": None, "c_u": None}
-        l2_u = math.sqrt(self.u_sq / self.u_n) if self.u_n else 0.0
-        l2_du = math.sqrt(self.du_sq / (self.u_n - 1)) if self.u_n > 1 else 0.0
-        figures = {"e_max_um": self.e_max * 1e6, "l2_e_um": math.sqrt(self.e_sq / self.e_n) * 1e6,
-                   "l2_u_v": l2_u, "c_u": l2_du / l2_u if l2_u > 0 else 0.0}
+        figures = from_sums(self.e_n, self.e_max, self.e_sq, self.u_n, self.u_sq, self.du_sq)
         return {k: round(v, 4) for k, v in figures.items()}
 
 
