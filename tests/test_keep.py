@@ -197,3 +197,11 @@ def test_a_bus_runs_keeper_in_a_process_of_its_own_gives_the_figures_of_every_ro
     passes = (tmp_path / "bus" / "passes.csv").read_text().splitlines()
     assert len(passes) - 1 == -(-traj.cycles // traj.pass_cycles)
     assert not (tmp_path / "bus" / ".keeper.pickle").exists()
+
+
+def test_the_records_judge_refuses_a_run_that_kept_only_some_rows(tmp_path):
+    from hilservo.verify import records
+
+    _write_and_keep(tmp_path, _rows())
+    with pytest.raises(ValueError, match="keep policy"):
+        records.judge_demo(tmp_path, None, None)  # type: ignore[arg-type]

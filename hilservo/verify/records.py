@@ -43,7 +43,7 @@ from firmware_sim.truth import recorded_delay
 from hilservo.analysis.summary import read_truth
 from hilservo.loop.cycle import FOLLOWING_ERROR_M, run_cycles
 from hilservo.loop.link import Link
-from hilservo.loop.signal_log import INDEX, SignalLog
+from hilservo.loop.signal_log import INDEX, SignalLog, dropped_path
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 from hilservo.rig.runs import run_direct_signals
@@ -263,6 +263,9 @@ def judge(run: Path, truth_csv: Path, cfg: ControllerConfig, scenario: Scenario,
           pacing: Pacing, profile: Profile = DBC, disowned: tuple[int, ...] = ()) -> Judged:
     """``run``: the controller's folder (signals.npy, summary.json); ``truth_csv``: the drive's record of the
     same run."""
+    if dropped_path(run / "signals.npy").exists():
+        raise ValueError(f"{run}: a run under a keep policy kept only some of its rows; judging its records "
+                         "replays every row (run it with --keep all)")
     summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
     stop_at = summary.get("stop_cycle")
     following_error_m = summary.get("limits", {}).get("following_error_m", FOLLOWING_ERROR_M)
