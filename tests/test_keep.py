@@ -205,3 +205,24 @@ def test_the_records_judge_refuses_a_run_that_kept_only_some_rows(tmp_path):
     _write_and_keep(tmp_path, _rows())
     with pytest.raises(ValueError, match="keep policy"):
         records.judge_demo(tmp_path, None, None)  # type: ignore[arg-type]
+
+
+def test_the_mdf4_export_of_a_kept_run_holds_the_rows_kept_on_their_times(tmp_path):
+    """asammdf reads the export back: a channel's samples are the kept rows', at their plant times."""
+    from asammdf import MDF
+
+    from hilservo.analysis.mdf_export import export_mf4
+    from hilservo.motion.trajectory import repeated
+    from hilservo.rig.experiment import ControllerConfig, paper_circle
+    from hilservo.rig.runs import run_direct
+
+    run = tmp_path / "run"
+    run_direct(ControllerConfig(), traj=repeated(paper_circle(), 12.0), out=run,
+               keep=KeepRecent(last_s=3.0, head_s=1.0, around_s=0.5))
+    kept = SignalLog.load(run / "signals.npy")
+    export_mf4(run, tmp_path / "run.mf4")
+    with MDF(str(tmp_path / "run.mf4")) as mdf:
+        error = mdf.get("x_error")
+    assert len(error.samples) == len(kept) < 12.0 / PERIOD
+    assert np.array_equal(error.timestamps, kept[:, INDEX["t_s"]])
+    assert np.array_equal(error.samples, kept[:, INDEX["e_x_m"]], equal_nan=True)
