@@ -333,6 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     import json
     import pickle
     import signal
+    import sys
     import time
 
     ap = argparse.ArgumentParser(prog="python -m hilservo.analysis.keep")
@@ -345,7 +346,11 @@ def main(argv: list[str] | None = None) -> int:
     stopping: list[int] = []
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda signum, _frame: stopping.append(signum))
-    keeper = LogKeeper(Path(args.npy), policy_of(json.loads(args.policy)), args.period_s, args.pass_cycles)
+    try:
+        keeper = LogKeeper(Path(args.npy), policy_of(json.loads(args.policy)), args.period_s, args.pass_cycles)
+    except (UsageError, OSError, ValueError) as exc:
+        print(f"hilservo-keeper: {exc}", file=sys.stderr)
+        return 2
     print("hilservo-keeper: ready", flush=True)
     while not stopping:
         time.sleep(POLL_S)

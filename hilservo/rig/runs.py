@@ -249,14 +249,15 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     ctl = build_controller(cfg, traj)
     out.mkdir(parents=True, exist_ok=True)
     log = SignalLog(traj.cycles, out / "signals.npy")
-    keeper = start_keeper(out / "signals.npy", o.keep, traj.period_s, traj.pass_cycles)
     bus: Any = open_bus(spec)
     if o.inject:
         from hilservo.bus.faultbus import FaultInjectingBus
 
         bus = FaultInjectingBus(bus, **o.inject)  # python-can's interface, each sent frame through the faults
     rt_report = {}
+    keeper = None
     try:
+        keeper = start_keeper(out / "signals.npy", o.keep, traj.period_s, traj.pass_cycles)  # before real time
         wall = pacing.on_wall_clock  # scheduled on the wall clock, with the real-time settings
         link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if wall else ENC_TIMEOUT_LOCKSTEP_S, wall, traj.period_s,
                             ctl.commands)
@@ -276,6 +277,10 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
                     scheduling.leave()
                 if tuner is not None:
                     tuner.close()
+    except BaseException:
+        if keeper is not None:
+            keeper.stop()
+        raise
     finally:
         bus.shutdown()
     kept, figures = stop_keeper(keeper, out / "signals.npy") if keeper is not None else (o.keep.describe(), None)
