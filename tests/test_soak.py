@@ -74,3 +74,29 @@ def test_memory_is_judged_only_while_the_loop_runs():
     assert _flat([s["controller"][0] for s in judged])["growth"] == 0
     samples[6]["controller"] = (300 + 5000, 9)  # a leak while it runs is seen
     assert _flat([s["controller"][0] for s in _cycling(samples)])["growth"] == 5000
+
+
+def test_the_twins_circles_from_its_passes_are_those_of_its_rows(tmp_path):
+    """An hour's soak takes its twin's circles from the direct run's per-pass indexes (a keep policy):
+    the same e_M per circle as the twin's rows give."""
+    from hilservo.loop.signal_log import INDEX
+    from hilservo.motion.trajectory import repeated
+    from hilservo.rig.experiment import ControllerConfig, paper_circle
+    from hilservo.rig.runs import run_direct_signals
+    from hilservo.verify.soak import _e_max_um, _twin_passes
+
+    traj = repeated(paper_circle(), 6.0)
+    _, rows = run_direct_signals(ControllerConfig(), traj=traj)
+    n = traj.pass_cycles
+    errors = rows[:, [INDEX["e_x_m"], INDEX["e_y_m"]]]
+    expected = [_e_max_um(errors[j * n:(j + 1) * n]) for j in range(traj.cycles // n)]
+    assert _twin_passes(traj, tmp_path / "twin") == expected and len(expected) == 5
+
+
+def test_the_trailing_misses_are_counted_a_line_at_a_time(tmp_path):
+    from hilservo.verify.soak import _trailing_misses
+
+    path = tmp_path / "truth.csv"
+    states = ["ENABLED,1", "ENABLED,0", "ENABLED,1", "ENABLED,0", "ENABLED,0", "FAULT,0"]
+    path.write_text("cycle,state,on_time\n" + "".join(f"{i},{s}\n" for i, s in enumerate(states)))
+    assert _trailing_misses(path) == 2

@@ -100,8 +100,14 @@ def _e_max_um(errors: np.ndarray) -> list[float]:
     return [round(float(np.nanmax(np.abs(errors[:, a]))) * 1e6, 3) for a in (0, 1)]
 
 
-def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: Pacing = Pacing.PACED) -> dict:
-    """Run the soak (module docstring); its record, also written to ``out/soak.json``."""
+RECORDS_JUDGED_UP_TO_S = 600.0  # the records judge holds both records and its twin in memory: 6.7 GB for 17 min
+
+
+def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: Pacing = Pacing.PACED,
+         judge_records: bool | None = None) -> dict:
+    """Run the soak (module docstring); its record, also written to ``out/soak.json``. ``judge_records``
+    (default: for runs up to ``RECORDS_JUDGED_UP_TO_S``): judge both records (``hilservo.verify.records``);
+    without, the twin's circles come from a direct run's per-pass indexes (``--keep recent``)."""
     from hilservo.loop.signal_log import INDEX, SignalLog
 
     out.mkdir(parents=True, exist_ok=True)
@@ -142,8 +148,17 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     first, last = circles[0], circles[-1]
     truth = truth_rows(out / "truth.csv")
     traj = repeated(paper_circle(), seconds)
-    judged = records.judge(out / "controller", out / "truth.csv", ControllerConfig(), default_scenario(), traj, mode)
-    twin = [_e_max_um(part) for part in _twin_circles(judged.twin_signals, n, whole)]
+    judged_records: dict
+    if seconds <= RECORDS_JUDGED_UP_TO_S if judge_records is None else judge_records:
+        judged = records.judge(out / "controller", out / "truth.csv", ControllerConfig(), default_scenario(), traj,
+                               mode)
+        twin = [_e_max_um(part) for part in _twin_circles(judged.twin_signals, n, whole)]
+        judged_records = {"judged": True, "problems": judged.problems, **judged.figures}
+    else:
+        twin = _twin_passes(traj, out / "twin")
+        judged_records = {"judged": False, "problems": [],
+                          "why": f"longer than {RECORDS_JUDGED_UP_TO_S:g} s: the records judge holds both records "
+                                 "and its twin whole in memory"}
     record = {
         "seconds": seconds, "wall_s": round(wall_s, 1), "mode": mode.value, "completed": s["completed"],
         "stop_reason": s["stop_reason"], "controller_exit_code": ctl.returncode, "drive_exit_code": code,
@@ -162,7 +177,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
                        "encoder_timeouts": s["counters"].get("encoder_timeouts"),
                        "foreign_frames": s.get("own_ids", {}).get("foreign_frames")},
         "e_max_um_first_circle": first, "e_max_um_last_circle": last,
-        "records": {"problems": judged.problems, **judged.figures},
+        "records": judged_records,
         "twin_e_max_um_first_circle": twin[0], "twin_e_max_um_last_circle": twin[-1],
         "counters_add_up": bool(report.get("cycles") == cycles
                                 and report.get("drive", {}).get("deadline_misses") == s["timing"]["deadline_misses"]),
@@ -180,12 +195,32 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
 
 
 def _trailing_misses(path: Path) -> int:
-    """The drive's last enabled cycles without an applied command, in a row (the table held, then coasted)."""
-    from hilservo.analysis.summary import read_truth
+    """The drive's last enabled cycles without an applied command, in a row (the table held, then coasted),
+    read a line at a time."""
+    trailing = 0
+    with open(path) as fh:
+        names = fh.readline().rstrip("\n").split(",")
+        state, on_time = names.index("state"), names.index("on_time")
+        for line in fh:
+            fields = line.rstrip("\n").split(",")
+            if len(fields) == len(names) and fields[state] == "ENABLED":
+                trailing = 0 if fields[on_time] == "1" else trailing + 1
+    return trailing
 
-    truth = read_truth(path)
-    on = truth["on_time"][truth["state"] == "ENABLED"] if truth else np.array([])
-    return int(len(on) - 1 - np.flatnonzero(on == 1)[-1]) if np.any(on == 1) else len(on)
+
+def _twin_passes(traj, folder: Path) -> list[list[float]]:
+    """e_M per axis (um) of every whole circle of the run's twin, direct, from its per-pass indexes: a run
+    of any length, in bounded memory and disk (``KeepRecent``)."""
+    from hilservo.analysis.keep import KeepRecent
+    from hilservo.rig.runs import run_direct
+
+    run_direct(ControllerConfig(), default_scenario(), traj, out=folder,
+               keep=KeepRecent(last_s=10.0, head_s=10.0, around_s=1.0))
+    lines = (folder / "passes.csv").read_text().splitlines()
+    names = lines[0].split(",")
+    passes = [dict(zip(names, line.split(","))) for line in lines[1:]]
+    return [[round(float(p[f"e_max_{a}_um"]), 3) for a in "xy"] for p in passes
+            if int(p["cycles"]) == traj.pass_cycles]
 
 
 def _twin_circles(twin: np.ndarray, n: int, whole: int) -> list[np.ndarray]:
