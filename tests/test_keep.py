@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hilservo.analysis import summary
 from hilservo.analysis.keep import DROP_ROWS, KeepAll, KeepRecent, LogKeeper, parse_keep
 from hilservo.analysis.summary import AxisFigures, LogFigures
 from hilservo.console.live import RunFolder
@@ -226,3 +227,13 @@ def test_the_mdf4_export_of_a_kept_run_holds_the_rows_kept_on_their_times(tmp_pa
     assert len(error.samples) == len(kept) < 12.0 / PERIOD
     assert np.array_equal(error.timestamps, kept[:, INDEX["t_s"]])
     assert np.array_equal(error.samples, kept[:, INDEX["e_x_m"]], equal_nan=True)
+
+
+def test_stability_says_when_the_motions_end_was_dropped():
+    """A path that rests longer than the kept tail after its last move: its end reads as a dropped row's
+    zeros, and the verdict says it could not judge the envelope there rather than judge zeros."""
+    rows = _rows()
+    figures = LogFigures.of(rows)
+    rows[figures.last_move + 1] = 0.0  # as a punched row reads
+    v = summary.stability({a: f.report() for a, f in figures.axes.items()}, rows, True, figures=figures)
+    assert v["verdict"] == "stable" and "not kept" in v["reason"], v

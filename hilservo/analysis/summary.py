@@ -248,7 +248,7 @@ def stability(axes: dict, data: np.ndarray, completed: bool, reason: str = "",
     last_move = figures.last_move
     if figures.with_encoder == 0 or last_move < 0:
         return {**out, "reason": "no motion to judge"}
-    if data[last_move + 1, INDEX["cycle"]] != last_move + 1:  # a keep policy dropped it (a long rest after)
+    if not np.any(data[last_move + 1]):  # all zeros: a keep policy dropped it (a rest longer than it kept after)
         return {**out, "reason": "the motion's end was not kept (keep policy): no envelope to judge"}
     motion_end = float(data[last_move + 1, INDEX["t_s"]])
     lo, hi, col = 0, last_move + 1, INDEX["t_s"]  # the first row of the last MOTION_SPAN_S, by bisection
