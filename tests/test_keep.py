@@ -90,8 +90,10 @@ def test_the_kept_rows_are_the_head_the_tail_and_each_event_and_nothing_else(tmp
     events = (tmp_path / "events.csv").read_text().splitlines()[1:]
     assert [e.split(",")[:2] + e.split(",")[3:] for e in events] == \
         [[str(BURST_AT), str(BURST_AT + 7), "misses", "1"], [str(EXCURSION_AT), str(EXCURSION_AT), "excursion", "1"]]
-    # the dropped rows take no disk: what is left is about the rows kept
-    assert os.stat(tmp_path / "signals.npy").st_blocks * 512 < (expected.sum() + 2 * 512) * 8 * len(COLUMNS)
+    # the dropped rows take no disk: what is left is the rows kept, and at most the two pages each kept span
+    # shares with the holes beside it
+    on_disk = os.stat(tmp_path / "signals.npy").st_blocks * 512
+    assert expected.sum() * 8 * len(COLUMNS) <= on_disk <= expected.sum() * 8 * len(COLUMNS) + 4 * 2 * 4096
     log.to_csv(tmp_path / "signals.csv")
     assert len((tmp_path / "signals.csv").read_text().splitlines()) == expected.sum() + 1
 
@@ -237,3 +239,14 @@ def test_stability_says_when_the_motions_end_was_dropped():
     rows[figures.last_move + 1] = 0.0  # as a punched row reads
     v = summary.stability({a: f.report() for a, f in figures.axes.items()}, rows, True, figures=figures)
     assert v["verdict"] == "stable" and "not kept" in v["reason"], v
+
+
+def test_rows_dropped_a_span_at_a_time_leave_no_page_behind(tmp_path, monkeypatch):
+    """Many spans, each going on from the one before: the page two spans share is freed too."""
+    import hilservo.analysis.keep as keep
+
+    monkeypatch.setattr(keep, "DROP_ROWS", 600)
+    _, keeper, report = _write_and_keep(tmp_path, _rows(), step=700)
+    assert len(DroppedSpans(tmp_path / "signals.npy").update()) > 40
+    on_disk = os.stat(tmp_path / "signals.npy").st_blocks * 512
+    assert on_disk <= report["rows_kept"] * 8 * len(COLUMNS) + 4 * 2 * 4096, (on_disk, report)

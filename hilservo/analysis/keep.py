@@ -33,6 +33,7 @@ from hilservo.shared.options import UsageError
 DROP_ROWS = 16384  # the keeper drops rows this many at a time at least (6.6 s at 0.4 ms; 2.9 MB)
 FALLOC_FL_KEEP_SIZE, FALLOC_FL_PUNCH_HOLE = 0x01, 0x02
 ROW_BYTES = 8 * len(COLUMNS)
+PAGE = os.sysconf("SC_PAGE_SIZE")
 
 _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 _libc.fallocate.argtypes = (ctypes.c_int, ctypes.c_int, ctypes.c_long, ctypes.c_long)
@@ -194,6 +195,7 @@ class LogKeeper:
         self.event: list | None = None  # the event span still growing: [first, last, kinds]
         self.events = self.events_kept = 0
         self.rows_dropped = 0
+        self._last_span = (-1, -1)  # the rows dropped last
         self._misses = np.empty(0, dtype=np.int64)  # the latest burst - 1 cycles without counts
         self._check_punch()
 
@@ -293,11 +295,17 @@ class LogKeeper:
         self.drop_from = max(self.drop_from, a)
 
     def _punch(self, a: int, b: int) -> None:
+        """Rows ``a``..``b`` dropped. A span that goes on from the one before starts its hole at the page
+        they share, from the earlier one's start at most: a page half in each span is zeroed by each punch
+        but freed by neither (a page a span: 13 MB in 6 hours)."""
         self.dropped_fh.write(f"{a} {b}\n")
         self.dropped_fh.flush()
-        if _libc.fallocate(self.fd, FALLOC_FL_PUNCH_HOLE | FALLOC_FL_KEEP_SIZE, self.offset + a * ROW_BYTES,
-                           (b - a) * ROW_BYTES) != 0:
+        start, end = self.offset + a * ROW_BYTES, self.offset + b * ROW_BYTES
+        if self._last_span[1] == a:
+            start = max(start // PAGE * PAGE, self.offset + self._last_span[0] * ROW_BYTES)
+        if _libc.fallocate(self.fd, FALLOC_FL_PUNCH_HOLE | FALLOC_FL_KEEP_SIZE, start, end - start) != 0:
             raise OSError(ctypes.get_errno(), f"punching rows {a}..{b} out of {self.npy}")
+        self._last_span = (a, b)
         self.rows_dropped += b - a
 
     def finish(self, head: int) -> dict:
