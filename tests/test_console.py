@@ -352,7 +352,7 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
         _wait("the page to load the laws", lambda: driver.find_elements(By.CSS_SELECTOR, "#f-params input"))
         field = driver.find_element(By.ID, "f-seconds")
         field.clear()
-        field.send_keys("30")
+        field.send_keys("300")  # e-stopped from the page mid-run: on a pausing host its steps took over 30 s
         wn = driver.find_element(By.CSS_SELECTOR, "#f-params input[name=wn]")
         wn.clear()
         wn.send_keys("180")
