@@ -115,6 +115,13 @@ PASS_COLUMNS = ("pass", "first_cycle", "t_s", "cycles", "cycles_without_counts",
                 "period_error_max_us")
 
 
+def read_passes(path: Path) -> list[dict[str, str]]:
+    """The rows of a ``passes.csv`` (``PassIndexes``), each a dict of ``PASS_COLUMNS`` to its text."""
+    lines = Path(path).read_text().splitlines()
+    names = lines[0].split(",")
+    return [dict(zip(names, line.split(","))) for line in lines[1:]]
+
+
 class PassIndexes:
     """Section V-B's indexes (``AxisFigures``) of each pass of the path, ``pass_cycles`` rows each, a row
     of ``passes.csv`` as each pass ends (the last, if cut short, at ``close``)."""

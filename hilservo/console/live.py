@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hilservo.loop.signal_log import INDEX, DroppedSpans, dropped_path, written_rows
+from hilservo.loop.signal_log import INDEX, DroppedSpans, written_rows
 from hilservo.shared.pacing import PERIOD_S
 from hilservo.shared.waiting import PAUSE_S
 
@@ -75,8 +75,8 @@ class RunFolder:
         return self._data
 
     def _spans(self) -> DroppedSpans | None:
-        if self._dropped is None and dropped_path(self.path / "signals.npy").exists():
-            self._dropped = DroppedSpans(self.path / "signals.npy")
+        if self._dropped is None:
+            self._dropped = DroppedSpans.of(self.path / "signals.npy")
         return self._dropped
 
     def rows(self) -> int:

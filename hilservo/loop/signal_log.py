@@ -58,7 +58,7 @@ KEEP_EVERY_ROWS = 4096  # a keeper beside the loop is given the rows written thi
 def written_rows(data: np.ndarray, start: int = 0) -> int:
     """How many rows of a (possibly still growing or killed) log are written: rows are written in order,
     and a written row's ``cycle`` is its index. ``start``: a row from which on every row written is kept
-    (a keep policy's, ``hilservo.analysis.keep.DroppedSpans.end``)."""
+    (a keep policy's, ``DroppedSpans.end``)."""
     lo, hi = min(start, len(data)), len(data)
     while lo < hi:
         mid = (lo + hi) // 2
@@ -131,6 +131,11 @@ class DroppedSpans:
         self.spans: list[tuple[int, int]] = []
         self._read = 0
 
+    @classmethod
+    def of(cls, npy: Path | str | None) -> DroppedSpans | None:
+        """The spans of ``npy`` where a keep policy dropped rows from it, else None (every row kept)."""
+        return cls(Path(npy)) if npy is not None and dropped_path(Path(npy)).exists() else None
+
     def update(self) -> list[tuple[int, int]]:
         try:
             with open(self.path, "rb") as fh:
@@ -180,7 +185,7 @@ def kept_blocks(data: np.ndarray, spans: DroppedSpans | None, end: int | None = 
 def kept_rows(npy: Path) -> np.ndarray:
     """Every row kept in ``npy`` (a copy; each row's ``cycle`` says which it is)."""
     data = np.load(npy, mmap_mode="r")
-    spans = DroppedSpans(npy) if dropped_path(npy).exists() else None
+    spans = DroppedSpans.of(npy)
     parts = [np.array(b) for b in kept_blocks(data, spans)]
     return np.concatenate(parts) if parts else np.empty((0, len(COLUMNS)))
 
@@ -366,7 +371,7 @@ class SignalLog:
     def to_csv(self, path: Path | str) -> None:
         """The rows kept (every row, without a keep policy), as text."""
         data = self.rows()
-        spans = DroppedSpans(self.path) if self.path is not None and dropped_path(self.path).exists() else None
+        spans = DroppedSpans.of(self.path)
         with open(path, "w") as fh:
             fh.write(",".join(COLUMNS) + "\n")
             for block in kept_blocks(data, spans, len(data)):
@@ -375,7 +380,7 @@ class SignalLog:
     @staticmethod
     def load(path: Path | str) -> np.ndarray:
         """The rows a (possibly killed) run left in ``signals.npy``: under a keep policy the rows kept,
-        each row's ``cycle`` saying which (``hilservo.analysis.keep.kept_rows``)."""
+        each row's ``cycle`` saying which (``kept_rows``)."""
         if dropped_path(Path(path)).exists():
             return kept_rows(Path(path))
         data = np.load(path, mmap_mode="r")

@@ -32,7 +32,7 @@ from hilservo.loop.cycle import (
 from hilservo.loop.dbc_link import DbcLink
 from hilservo.loop.direct_link import DirectLink
 from hilservo.loop.live_tuning import LiveTuning, Replay
-from hilservo.loop.signal_log import COLUMNS, DroppedSpans, SignalLog, dropped_path, kept_blocks
+from hilservo.loop.signal_log import COLUMNS, DroppedSpans, SignalLog, kept_blocks
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, load_experiment, paper_circle
 from hilservo.rig.processes import (
@@ -130,7 +130,7 @@ def _finish(out: Path, s: dict, log: SignalLog, title: str) -> dict:
     log.to_csv(out / "signals.csv")
     summary.write(s, out / "summary.json")
     if data.shape[0] and not os.environ.get("HILSERVO_NO_FIGURES"):
-        spans = DroppedSpans(out / "signals.npy") if dropped_path(out / "signals.npy").exists() else None
+        spans = DroppedSpans.of(out / "signals.npy")
         plots.tracking_errors(data, out / "errors.png", title,
                               None if spans is None else kept_blocks(data, spans, len(data)))
     return s

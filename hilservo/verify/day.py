@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hilservo.analysis.keep import read_passes
 from hilservo.console.live import RunFolder
 from hilservo.loop.signal_log import INDEX, DroppedSpans, kept_blocks
 from hilservo.verify.memory import _status
@@ -63,12 +64,6 @@ def watch(out: Path, seconds: float, keep: str, sample_s: float = 10.0, extra: l
     return record
 
 
-def _passes(run: Path) -> list[dict]:
-    lines = (run / "passes.csv").read_text().splitlines()
-    names = lines[0].split(",")
-    return [dict(zip(names, line.split(","))) for line in lines[1:]]
-
-
 def _judge(run: Path) -> dict:
     s = json.loads((run / "summary.json").read_text())
     data = np.load(run / "signals.npy", mmap_mode="r")
@@ -78,7 +73,7 @@ def _judge(run: Path) -> dict:
         kept += len(block)
     written = spans.end(data)
     csv_lines = sum(1 for _ in open(run / "signals.csv")) - 1
-    passes = _passes(run)
+    passes = read_passes(run / "passes.csv")
     cycles = s["timing"]["cycles"]
     n = int(passes[1]["first_cycle"]) if len(passes) > 1 else cycles
     whole = (written == cycles and kept == s["keep"]["rows_kept"] == csv_lines
@@ -122,7 +117,7 @@ def _figure(record: dict, run: Path, path: Path) -> None:
     ax_d.plot(plant_h, [x["disk_mb"] for x in smp])
     ax_d.set_ylabel("MB on disk")
     ax_d.set_title("its folder on disk")
-    passes = _passes(run)
+    passes = read_passes(run / "passes.csv")
     t_h = [float(p["t_s"]) / 3600 for p in passes]
     for a in "xy":
         ax_p.plot(t_h, [float(p[f"e_max_{a}_um"]) for p in passes], lw=0.8, label=f"e_M {a}")

@@ -211,14 +211,12 @@ def _trailing_misses(path: Path) -> int:
 def _twin_passes(traj, folder: Path) -> list[list[float]]:
     """e_M per axis (um) of every whole circle of the run's twin, direct, from its per-pass indexes: a run
     of any length, in bounded memory and disk (``KeepRecent``)."""
-    from hilservo.analysis.keep import KeepRecent
+    from hilservo.analysis.keep import KeepRecent, read_passes
     from hilservo.rig.runs import run_direct
 
     run_direct(ControllerConfig(), default_scenario(), traj, out=folder,
                keep=KeepRecent(last_s=10.0, head_s=10.0, around_s=1.0))
-    lines = (folder / "passes.csv").read_text().splitlines()
-    names = lines[0].split(",")
-    passes = [dict(zip(names, line.split(","))) for line in lines[1:]]
+    passes = read_passes(folder / "passes.csv")
     return [[round(float(p[f"e_max_{a}_um"]), 3) for a in "xy"] for p in passes
             if int(p["cycles"]) == traj.pass_cycles]
 
