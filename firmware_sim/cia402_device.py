@@ -37,6 +37,15 @@ from hilservo.shared.cia402.eds import eds_path
 if TYPE_CHECKING:
     from firmware_sim.cia402_node import Cia402Node
 
+def watchdog_detail(axis: int, span_s: float, gap_s: float) -> bytes:
+    """A target watchdog's EMCY manufacturer bytes: the axis, then two u16 in ms (at most 65535): from the
+    first SYNC without a target to the one that faulted it, and the longest time between two of them. A
+    master whose RPDOs stopped shows a span of the watchdog's periods and a gap of one; a master whose whole
+    process stalled shows the stall as the gap and the rest of the span well short of the periods, its SYNC
+    thread sending what it owed at once (python-can's cyclic tasks do) before its RPDO thread did."""
+    return bytes([axis]) + struct.pack("<HH", *(min(max(round(v * 1e3), 0), 0xFFFF) for v in (span_s, gap_s)))
+
+
 ABORT_STATE = 0x08000022  # data cannot be transferred or stored because of the present device state
 ABORT_RANGE = 0x06090030  # value range of parameter exceeded
 ABORT_NOT_MAPPABLE = 0x06040041  # object cannot be mapped to the PDO
@@ -60,6 +69,9 @@ class AxisChannel:
     targets: dict = field(default_factory=lambda: {o.TARGET_TORQUE: 0, o.TARGET_POSITION: 0, o.TARGET_VELOCITY: 0})
     fresh: bool = False  # its cyclic target came since the last SYNC
     missed: int = 0  # SYNCs in a row without it
+    missed_since: float = 0.0  # when the first of them came (the wall clock)
+    missed_last: float = 0.0  # when the latest came
+    missed_gap: float = 0.0  # the longest time between two of them
     contributed: bool = False  # its command for the open cycle is in
     u: float = 0.0  # ... and the volts
     following_error: int = 0
@@ -461,9 +473,16 @@ class Cia402Device:
             if ch.cyclic and ch.mode:
                 ch.missed = 0 if ch.fresh else ch.missed + 1
                 ch.fresh = False
+                wall = self.host.sync_wall
+                if ch.missed == 1:
+                    ch.missed_since, ch.missed_gap = wall, 0.0
+                elif ch.missed > 1:
+                    ch.missed_gap = max(ch.missed_gap, wall - ch.missed_last)
+                ch.missed_last = wall
                 if ch.missed >= limit:
                     self.counters["target_timeouts"] += 1
-                    self.fault(o.ERROR_CODES["WATCHDOG"], bytes([ch.axis]), [ch])
+                    self.fault(o.ERROR_CODES["WATCHDOG"],
+                               watchdog_detail(ch.axis, wall - ch.missed_since, ch.missed_gap), [ch])
                     continue
             if ch.mode == o.MODE_CSP:
                 target = ch.targets[o.TARGET_POSITION]

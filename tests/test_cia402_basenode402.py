@@ -16,6 +16,7 @@ library's documentation has them, nothing dropped.
 """
 
 import contextlib
+import struct
 import subprocess
 import sys
 import time
@@ -153,6 +154,8 @@ def test_basenode402_masters_drive_two_single_axis_nodes_in_cst_then_go_silent(t
     for node in (x, y):
         assert [e.code for e in node.emcy.log] == [0x8250], _codes(node)
         assert node.sdo[0x6041].raw & 0x08 and node.sdo[0x603F].raw == 0x8250
+        axis, span_ms, gap_ms = struct.unpack("<BHH", bytes(node.emcy.log[0].data))  # the device's detail
+        assert axis == node.id - 1 and span_ms >= gap_ms, (axis, span_ms, gap_ms)  # node 1: x, node 2: y
     assert proc.poll() is None
 
 
@@ -320,7 +323,9 @@ def test_basenode402_as_documented_with_its_own_sync_and_rpdo_threads_at_1_ms(tw
     1 ms by ``rpdo[1].start(0.001)``, the 402 walk and ``op_mode`` by its setters. On hilservo_udp no master
     hears its own RPDO, so both nodes reach OPERATION ENABLED, and x moves while y stays: 300 per mille of
     torque (CST), a target 500 counts on (CSP), 20000 counts/s (CSV). The device's watchdog is its default
-    (50 SYNCs without a target)."""
+    (50 SYNCs without a target): after a stall of the whole host the library's SYNC thread may send 50 before
+    its RPDO thread sends one, and the axis faults. The EMCY's record tells that burst from a master that went
+    quiet (``_burst``); the master resets it as the library documents and x moves on. Any other fault fails."""
     network, proc = two_nodes
     target, start = DOCUMENTED[mode]
     x, y = (_master(network, n, AXIS_EDS, target) for n in (1, 2))
@@ -337,20 +342,28 @@ def test_basenode402_as_documented_with_its_own_sync_and_rpdo_threads_at_1_ms(tw
             node.state = "OPERATION ENABLED"
             assert node.state == "OPERATION ENABLED" and node.op_mode == mode
         x0, y0 = _position(x), _position(y)
-        if mode == CST:
-            x.rpdo[1][target].raw = 300
-            _until(lambda: _position(x) - x0 >= 2000, "x to move 2000 counts")
-        elif mode == CSP:
-            for k in range(10, 501, 10):  # 10 counts each 10 ms: 1 mm/s
-                x.rpdo[1][target].raw = x0 + k
-                time.sleep(0.01)
-            _until(lambda: abs(_position(x) - (x0 + 500)) <= 3, "x at its target")
-        else:
-            x.rpdo[1][target].raw = 20_000
-            _until(lambda: _position(x) - x0 >= 4000, "x to move 4000 counts")
+        BURSTS.clear()
+        for _ in range(5):  # a stall of the host may fault an axis, then reset (``_until``), and x moves on
+            if mode == CST:
+                x.rpdo[1][target].raw = 300
+                done = _until(lambda: _position(x) - x0 >= 2000, "x to move 2000 counts", nodes=(x, y))
+            elif mode == CSP:
+                here = _position(x)
+                for k in range(10, x0 + 500 - here + 10, 10):  # 10 counts each 10 ms: 1 mm/s
+                    x.rpdo[1][target].raw = min(here + k, x0 + 500)
+                    time.sleep(0.01)
+                done = _until(lambda: abs(_position(x) - (x0 + 500)) <= 3, "x at its target", nodes=(x, y))
+            else:
+                x.rpdo[1][target].raw = 20_000
+                done = _until(lambda: _position(x) - x0 >= 4000, "x to move 4000 counts", nodes=(x, y))
+            if done:
+                break
+        assert done, f"x faulted on a burst {len(BURSTS)} times"
         x.rpdo[1][target].raw = _position(x) if mode == CSP else 0
         assert abs(_position(y) - y0) < 40, (_position(y) - y0)
-        assert _codes(x, y) == []
+        late = [e for node in (x, y) for e in node.emcy.log]  # since the last reset: a burst at most
+        assert all(_burst(e) for e in late), _codes(x, y)
+        print(f"{mode}: {len(BURSTS) + len(late)} faults after a stall of the host ({len(BURSTS)} reset)")
     finally:
         for node in (x, y):
             node.rpdo[1].stop()
@@ -381,9 +394,14 @@ def test_basenode402_on_the_eds_default_pdos_as_documented_reaches_operation_ena
             node.state = "OPERATION ENABLED"
             assert node.state == "OPERATION ENABLED"
         x0, y0 = _position(x), _position(y)
-        x.rpdo[1]["Target torque"].raw = 300
-        _until(lambda: _position(x) - x0 >= 2000, "x to move 2000 counts")
-        assert abs(_position(y) - y0) < 40 and _codes(x, y) == [], (_position(y) - y0, _codes(x, y))
+        BURSTS.clear()
+        for _ in range(5):  # a stall of the host may fault an axis, then reset (``_until``), and x moves on
+            x.rpdo[1]["Target torque"].raw = 300
+            if _until(lambda: _position(x) - x0 >= 2000, "x to move 2000 counts", nodes=nodes):
+                break
+        assert _position(x) - x0 >= 2000, f"x faulted on a burst {len(BURSTS)} times"
+        assert abs(_position(y) - y0) < 40, (_position(y) - y0)
+        assert all(_burst(e) for node in nodes for e in node.emcy.log), _codes(x, y)
     finally:
         for node in nodes:
             node.rpdo[1].stop()
@@ -391,11 +409,46 @@ def test_basenode402_on_the_eds_default_pdos_as_documented_reaches_operation_ena
     assert proc.poll() is None
 
 
-def _until(condition, what, timeout_s=30.0):
+def _until(condition, what, timeout_s=30.0, nodes=()):
+    """Poll ``condition``; False (the node reset from its fault) where one of ``nodes`` faulted on a burst."""
     end = time.monotonic() + timeout_s
     while not condition():
-        assert time.monotonic() < end, f"timed out waiting for {what}"
+        for node in nodes:
+            if node.is_faulted():
+                _reset_after_a_burst(node)
+                return False
+        assert time.monotonic() < end, f"timed out waiting for {what}: {_codes(*nodes)}"
         time.sleep(0.01)
+    return True
+
+
+WATCHDOG_PERIODS, SYNC_PERIOD_S = 50, 0.001
+
+
+def _burst(emcy) -> bool:
+    """A target watchdog (0x8250) whose SYNCs without a target, but for the longest gap between two (the
+    stall), came in under half the master's periods: the library's SYNC thread paying what it owed after the
+    whole process stalled (python-can's cyclic task sends every missed period at once), before its RPDO
+    thread did. The device's fault is right; the stall is the host's (the EMCY's bytes: the device's
+    ``watchdog_detail``)."""
+    span_ms, gap_ms = struct.unpack_from("<HH", bytes(emcy.data), 1)
+    return emcy.code == 0x8250 and span_ms - gap_ms < 0.5 * (WATCHDOG_PERIODS - 2) * SYNC_PERIOD_S * 1e3
+
+
+def _reset_after_a_burst(node) -> None:
+    """A fault of ``node`` must be a burst (else the test fails on it); the master resets it as the library
+    documents (``reset_from_fault``), its cyclic target first set to where the axis stands (CSP) or 0."""
+    faults = [e for e in node.emcy.log if e.code]
+    assert faults and all(_burst(e) for e in faults), _codes(node)
+    (target,) = (v for v in node.rpdo[1].map if v.name.startswith("Target"))
+    target.raw = _position(node) if target.name == "Target position" else 0
+    node.reset_from_fault()
+    assert node.state == "OPERATION ENABLED"
+    node.emcy.log.clear()
+    BURSTS.append(node.id)
+
+
+BURSTS: list[int] = []  # the nodes reset after a burst, for the report
 
 
 @pytest.mark.slow
