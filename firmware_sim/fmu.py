@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hilservo.shared.options import skip_native_exit
 from hilservo.shared.schema import ConfigError, Field, check_table
 
 PLANT_FIELDS = {
@@ -280,6 +281,7 @@ class FmuTable:
         self._lags = [m.amplifier_lag_s for m in spec.axes]
         self._x_before = [0.0] * n
         unzipped = _unzip(spec.path)
+        skip_native_exit(f"FMU {spec.path.name}")
         try:
             if spec.fmi_version == "2.0":
                 from fmpy.fmi2 import FMU2Slave
@@ -400,9 +402,15 @@ class FmuTable:
                 k += 1
 
     def close(self) -> None:
+        """Terminate and free the instance; the FMU's library stays loaded until the process ends.
+
+        FMPy's ``freeInstance`` also unloads the library, and unloading a PythonFMU (crane-fmu's oscillator,
+        our own export) inside a Python process corrupts its heap now and then: glibc aborts the process at
+        exit ("corrupted double-linked list", PythonFMU issue 228), after the run's files are written."""
+        free = self.fmu.fmi3FreeInstance if self.spec.fmi_version.startswith("3") else self.fmu.fmi2FreeInstance
         try:
             self.fmu.terminate()
-            self.fmu.freeInstance()
+            free(self.fmu.component)
         except Exception:  # a failed FMU may refuse even this; the process is ending its use of it
             pass
 

@@ -67,8 +67,16 @@ def within_budget(cost: dict) -> bool:
     return "error" not in cost and cost["p99_us"] <= BUDGET_SHARE * cost["period_us"]
 
 
-if __name__ == "__main__":
+def _main() -> int:
     try:
         print(json.dumps(measure(sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else PERIODS)))
+        return 0
     except Exception as exc:  # one line for the caller's report, whatever the FMU raised
-        sys.exit(f"plant cost: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+        print(f"plant cost: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    from hilservo.shared.options import finish
+
+    sys.exit(finish(_main()))

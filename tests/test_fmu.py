@@ -312,7 +312,7 @@ def test_paced_with_an_fmu_slower_than_the_period_is_waited_for_and_exact(local_
     r = subprocess.run([sys.executable, "-m", "hilservo", "demo", "--clock", "paced", "--scenario", str(path),
                         "--out", str(out), *local_bus.cli_args()], capture_output=True, text=True, timeout=600)
     s = json.loads((out / "summary.json").read_text())
-    assert s["completed"] and s["stable"], (r.stdout, r.stderr)
+    assert s["completed"] and s["stable"], (s["stop_reason"], s["stability"], s["timing"], r.stderr)
     t = s["timing"]
     assert t["drive_paced_cycles"] > t["cycles"] / 2, t  # the drive answered later than the period
     judged = subprocess.run([sys.executable, "-c", JUDGE, str(out), str(path)], capture_output=True, text=True,
