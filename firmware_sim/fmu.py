@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hilservo.shared.options import skip_native_exit
+from hilservo.shared.process_exit import skip_native_exit
 from hilservo.shared.schema import ConfigError, Field, check_table
 
 PLANT_FIELDS = {

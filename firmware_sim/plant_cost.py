@@ -77,6 +77,6 @@ def _main() -> int:
 
 
 if __name__ == "__main__":
-    from hilservo.shared.options import finish
+    from hilservo.shared.process_exit import finish
 
     sys.exit(finish(_main()))

@@ -47,7 +47,8 @@ PURE = {
     "hilservo/ident/model.py": (),
     "hilservo/ident/estimate.py": ("hilservo.ident.model", "hilservo.ident.program"),
     "firmware_sim/plant.py": (),
-    "firmware_sim/fmu.py": ("hilservo.shared.schema",),  # a user's machine: FMPy, no bus
+    "firmware_sim/fmu.py": ("hilservo.shared.schema",  # a user's machine: FMPy, no bus
+                            "hilservo.shared.process_exit"),  # a PythonFMU's exit code must not run
     "firmware_sim/drive.py": ("firmware_sim.plant", "firmware_sim.fmu", "firmware_sim.scenario",
                               "hilservo.shared.codes"),
 }

@@ -8,6 +8,7 @@ import sys
 from collections.abc import Callable
 
 from hilservo.shared.pacing import Pacing, pacing_or_none
+from hilservo.shared.process_exit import finish
 from hilservo.shared.profiles import PROFILES, Profile
 from hilservo.shared.protocol import ProtocolError
 from hilservo.shared.schema import ConfigError
@@ -106,7 +107,7 @@ def bus_spec(args: argparse.Namespace) -> BusSpec:
 
 def run_main(prog: str, body: Callable[[], int], expected: tuple = ()) -> int:
     """Run ``body``; print known errors as one line ``prog: error: ...`` and return 2. A process that loaded
-    a library whose exit code must not run (``skip_native_exit``) ends here, with the code."""
+    a library whose exit code must not run (``process_exit.skip_native_exit``) ends here, with the code."""
     return finish(_run(prog, body, expected))
 
 
@@ -124,28 +125,3 @@ def _run(prog: str, body: Callable[[], int], expected: tuple) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
 
-
-_NATIVE_EXIT_UNSAFE: list[str] = []
-
-
-def skip_native_exit(reason: str) -> None:
-    """This process loaded a library whose exit code corrupts the heap (a PythonFMU's: its C++ statics are
-    destroyed after the interpreter they point into); ``finish`` ends it without that code."""
-    _NATIVE_EXIT_UNSAFE.append(reason)
-
-
-def finish(code: int) -> int:
-    """``code`` back to the caller, or, after ``skip_native_exit``: Python's exit functions, the streams
-    flushed, then ``os._exit(code)``, so no C library's exit code runs (glibc aborted such a process after
-    its work, 1 exit in about 30: "corrupted double-linked list")."""
-    if not _NATIVE_EXIT_UNSAFE:
-        return code
-    import atexit
-
-    atexit._run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-    os._exit(code)

@@ -143,7 +143,7 @@ def format_bench_plant(result: dict) -> str:
 
 
 if __name__ == "__main__":
-    from hilservo.shared.options import finish
+    from hilservo.shared.process_exit import finish
 
     print(json.dumps(one(sys.argv[1], sys.argv[2], int(sys.argv[3]))))
     sys.exit(finish(0))
