@@ -37,6 +37,7 @@ from hilservo.shared.cia402.eds import eds_path
 if TYPE_CHECKING:
     from firmware_sim.cia402_node import Cia402Node
 
+
 def watchdog_detail(axis: int, span_s: float, gap_s: float) -> bytes:
     """A target watchdog's EMCY manufacturer bytes: the axis, then two u16 in ms (at most 65535): from the
     first SYNC without a target to the one that faulted it, and the longest time between two of them. A

@@ -124,4 +124,3 @@ def _run(prog: str, body: Callable[[], int], expected: tuple) -> int:
     except BrokenPipeError:  # output piped into head and the like: stop quietly, as Unix tools do
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
-
