@@ -407,7 +407,7 @@ class FmuTable:
         FMPy's ``freeInstance`` also unloads the library, and unloading a PythonFMU (crane-fmu's oscillator,
         our own export) inside a Python process corrupts its heap now and then: glibc aborts the process at
         exit ("corrupted double-linked list", PythonFMU issue 228), after the run's files are written."""
-        free = self.fmu.fmi3FreeInstance if self.spec.fmi_version.startswith("3") else self.fmu.fmi2FreeInstance
+        free = self.fmu.fmi2FreeInstance if self.spec.fmi_version == "2.0" else self.fmu.fmi3FreeInstance
         try:
             self.fmu.terminate()
             free(self.fmu.component)

@@ -342,28 +342,26 @@ def test_basenode402_as_documented_with_its_own_sync_and_rpdo_threads_at_1_ms(tw
             node.state = "OPERATION ENABLED"
             assert node.state == "OPERATION ENABLED" and node.op_mode == mode
         x0, y0 = _position(x), _position(y)
-        BURSTS.clear()
-        for _ in range(5):  # a stall of the host may fault an axis, then reset (``_until``), and x moves on
-            if mode == CST:
+        if mode == CST:
+            def start():
                 x.rpdo[1][target].raw = 300
-                done = _until(lambda: _position(x) - x0 >= 2000, "x to move 2000 counts", nodes=(x, y))
-            elif mode == CSP:
+            resets = _move(start, lambda: _position(x) - x0 >= 2000, "x to move 2000 counts", (x, y))
+        elif mode == CSP:
+            def start():
                 here = _position(x)
                 for k in range(10, x0 + 500 - here + 10, 10):  # 10 counts each 10 ms: 1 mm/s
                     x.rpdo[1][target].raw = min(here + k, x0 + 500)
                     time.sleep(0.01)
-                done = _until(lambda: abs(_position(x) - (x0 + 500)) <= 3, "x at its target", nodes=(x, y))
-            else:
+            resets = _move(start, lambda: abs(_position(x) - (x0 + 500)) <= 3, "x at its target", (x, y))
+        else:
+            def start():
                 x.rpdo[1][target].raw = 20_000
-                done = _until(lambda: _position(x) - x0 >= 4000, "x to move 4000 counts", nodes=(x, y))
-            if done:
-                break
-        assert done, f"x faulted on a burst {len(BURSTS)} times"
+            resets = _move(start, lambda: _position(x) - x0 >= 4000, "x to move 4000 counts", (x, y))
         x.rpdo[1][target].raw = _position(x) if mode == CSP else 0
         assert abs(_position(y) - y0) < 40, (_position(y) - y0)
-        late = [e for node in (x, y) for e in node.emcy.log]  # since the last reset: a burst at most
+        late = [e for node in (x, y) for e in _faults(node)]  # since the last reset: a burst at most
         assert all(_burst(e) for e in late), _codes(x, y)
-        print(f"{mode}: {len(BURSTS) + len(late)} faults after a stall of the host ({len(BURSTS)} reset)")
+        print(f"{mode}: {resets + len(late)} faults after a stall of the host ({resets} reset)")
     finally:
         for node in (x, y):
             node.rpdo[1].stop()
@@ -394,19 +392,26 @@ def test_basenode402_on_the_eds_default_pdos_as_documented_reaches_operation_ena
             node.state = "OPERATION ENABLED"
             assert node.state == "OPERATION ENABLED"
         x0, y0 = _position(x), _position(y)
-        BURSTS.clear()
-        for _ in range(5):  # a stall of the host may fault an axis, then reset (``_until``), and x moves on
+        def start():
             x.rpdo[1]["Target torque"].raw = 300
-            if _until(lambda: _position(x) - x0 >= 2000, "x to move 2000 counts", nodes=nodes):
-                break
-        assert _position(x) - x0 >= 2000, f"x faulted on a burst {len(BURSTS)} times"
+        _move(start, lambda: _position(x) - x0 >= 2000, "x to move 2000 counts", nodes)
         assert abs(_position(y) - y0) < 40, (_position(y) - y0)
-        assert all(_burst(e) for node in nodes for e in node.emcy.log), _codes(x, y)
+        assert all(_burst(e) for node in nodes for e in _faults(node)), _codes(x, y)
     finally:
         for node in nodes:
             node.rpdo[1].stop()
         network.sync.stop()
     assert proc.poll() is None
+
+
+def _move(start, condition, what, nodes, tries=5) -> int:
+    """``start()`` a move and wait for ``condition``; where a stall of the host faulted a node on a burst
+    (reset by ``_until``), start it again from where it stands. How many resets it took."""
+    for resets in range(tries):
+        start()
+        if _until(condition, what, nodes=nodes):
+            return resets
+    raise AssertionError(f"{what}: a node faulted on a burst {tries} times")
 
 
 def _until(condition, what, timeout_s=30.0, nodes=()):
@@ -438,17 +443,18 @@ def _burst(emcy) -> bool:
 def _reset_after_a_burst(node) -> None:
     """A fault of ``node`` must be a burst (else the test fails on it); the master resets it as the library
     documents (``reset_from_fault``), its cyclic target first set to where the axis stands (CSP) or 0."""
-    faults = [e for e in node.emcy.log if e.code]
+    faults = _faults(node)
     assert faults and all(_burst(e) for e in faults), _codes(node)
     (target,) = (v for v in node.rpdo[1].map if v.name.startswith("Target"))
     target.raw = _position(node) if target.name == "Target position" else 0
     node.reset_from_fault()
     assert node.state == "OPERATION ENABLED"
     node.emcy.log.clear()
-    BURSTS.append(node.id)
 
 
-BURSTS: list[int] = []  # the nodes reset after a burst, for the report
+def _faults(node) -> list:
+    """The EMCYs ``node`` logged that name an error (not the error reset, code 0)."""
+    return [e for e in node.emcy.log if e.code]
 
 
 @pytest.mark.slow

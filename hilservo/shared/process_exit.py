@@ -7,13 +7,13 @@ import atexit
 import os
 import sys
 
-_NATIVE_EXIT_UNSAFE: list[str] = []
+_NATIVE_EXIT_UNSAFE: set[str] = set()  # what was loaded: one entry per library, however many instances
 
 
 def skip_native_exit(reason: str) -> None:
     """This process loaded a library whose exit code corrupts the heap (a PythonFMU's: its C++ statics are
     destroyed after the interpreter they point into); ``finish`` ends it without that code."""
-    _NATIVE_EXIT_UNSAFE.append(reason)
+    _NATIVE_EXIT_UNSAFE.add(reason)
 
 
 def finish(code: int) -> int:
