@@ -32,6 +32,19 @@ pytestmark = [pytest.mark.vcan,
 VCAN = BusSpec("socketcan", "vcan0", {}, "test")
 
 
+def patient_scenario(directory) -> str:
+    """The paper's table with a lockstep watchdog of 60 s of wall time, not 1 s: the VM's one emulated CPU
+    serves the controller, the drive and candump, and a stall of the host stops the guest whole, so a second
+    without a SYNC is no sign of a dead master there. These tests assert function, never timing."""
+    from firmware_sim.scenario import builtin_scenario_path
+
+    text = builtin_scenario_path().read_text()
+    assert text.count("[drive]\n") == 1
+    path = directory / "paper_xy_patient.toml"
+    path.write_text(text.replace("[drive]\n", "[drive]\nlockstep_watchdog_s = 60.0\n"))
+    return str(path)
+
+
 def parse_candump(path):
     """(frame id, data) of every frame in a ``candump -L`` log."""
     frames = []
@@ -72,7 +85,8 @@ def circle_on_vcan0(tmp_path_factory):
     out = tmp_path_factory.mktemp("vcan")
     candump, dump_dir = _candump(out)
     try:
-        s = demo(VCAN, ControllerConfig(), out / "run", Pacing.LOCKSTEP, traj=SHORT_CIRCLE)
+        s = demo(VCAN, ControllerConfig(), out / "run", Pacing.LOCKSTEP, traj=SHORT_CIRCLE,
+                 options=RunOptions(scenario=patient_scenario(out)))
     finally:
         _stop(None, candump)
     (log,) = dump_dir.glob("candump-*.log")
@@ -149,7 +163,7 @@ def test_results_equal_direct_mode(circle_on_vcan0, tmp_path):
 def test_vcan0_going_down_mid_run_stops_cleanly(tmp_path):
     """Both processes: the controller stops with a one-line bus error and its results; firmware-sim zeroes
     its outputs, faults, writes its truth and exits non-zero with one line on stderr. No hang."""
-    drive = start_drive(VCAN, None, Pacing.LOCKSTEP, tmp_path / "truth.csv")
+    drive = start_drive(VCAN, patient_scenario(tmp_path), Pacing.LOCKSTEP, tmp_path / "truth.csv")
     started = time.monotonic()
     timer = threading.Timer(4.0, lambda: subprocess.run(["ip", "link", "set", "down", "vcan0"], check=True))
     try:
@@ -200,10 +214,11 @@ def _decoded(dump_dir, dbc):
 
 
 @pytest.fixture(scope="module")
-def two_nodes_on_vcan0():
+def two_nodes_on_vcan0(tmp_path_factory):
     """One firmware-sim --nodes 1,2 (lockstep) for both masters below: a process start costs the VM tens of
     seconds. Each master resets the nodes' communication first; the drive must end without a traceback."""
-    drive = start_drive(VCAN, None, Pacing.LOCKSTEP, None, None, ["--profile", "cia402", "--nodes", "1,2"])
+    scenario = patient_scenario(tmp_path_factory.mktemp("nodes"))
+    drive = start_drive(VCAN, scenario, Pacing.LOCKSTEP, None, None, ["--profile", "cia402", "--nodes", "1,2"])
     yield drive
     err = drive.stop()[2]
     assert "Traceback" not in err, err
