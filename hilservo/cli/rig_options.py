@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from hilservo.rig.experiment import ControllerConfig
 from hilservo.shared.options import UsageError
 from hilservo.shared.pacing import PERIOD_S
+
+if TYPE_CHECKING:  # the rig (scipy with it) loads when a command runs it, not for `hilservo estop`
+    from hilservo.rig.experiment import ControllerConfig
 
 
 def add_controller_arguments(ap: argparse.ArgumentParser) -> None:
@@ -38,7 +41,7 @@ def params_of(args) -> dict:
 def controller_config(args) -> ControllerConfig:
     """The controller the arguments name, checked by building it once on the circle: a plug-in that does
     not import, or whose law lacks step(), is one line and exit 2 before any process starts."""
-    from hilservo.rig.experiment import build_controller, paper_circle
+    from hilservo.rig.experiment import ControllerConfig, build_controller, paper_circle
 
     if not 1.0 <= args.wn <= 20000.0:
         raise UsageError(f"--wn {args.wn:g}: must be in [1, 20000] rad/s")
