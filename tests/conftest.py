@@ -57,3 +57,51 @@ class FakeTime:
     def sleep(self, s: float) -> None:
         self.slept.append(s)
         self.t += max(s, 0.0)
+
+
+class HostStalls:
+    """A thread that wakes every 50 ms and notes each wake that came over 0.5 s late: the whole host (or this
+    process) stood still. A failed test's report says which of them fell within it, so a red run tells a
+    defect from a host that stopped; nothing passes or skips because of it."""
+
+    LATE_S = 0.5
+
+    def __init__(self):
+        import threading
+        import time
+
+        self.clock = time.monotonic
+        self.seen: list[tuple[float, float]] = []  # (when it ended, how long the thread slept past its wake)
+        threading.Thread(target=self._watch, args=(time.sleep,), name="host-stalls", daemon=True).start()
+
+    def _watch(self, sleep) -> None:
+        last = self.clock()
+        while True:
+            sleep(0.05)
+            now = self.clock()
+            if now - last - 0.05 > self.LATE_S:
+                self.seen.append((now, now - last - 0.05))
+            last = now
+
+    def within(self, start: float, end: float) -> list[float]:
+        return [late for when, late in self.seen if start <= when <= end + self.LATE_S]
+
+
+_STALLS = HostStalls()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+    start = _STALLS.clock()
+    yield
+    item._host_stalls = _STALLS.within(start, _STALLS.clock())  # type: ignore[attr-defined]
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    stalls = getattr(item, "_host_stalls", [])
+    if report.when == "call" and report.failed and stalls:
+        report.sections.append(("host stalls", f"the host stood still {len(stalls)} times during this test: "
+                                + ", ".join(f"{s:.1f} s" for s in sorted(stalls, reverse=True)[:10])))

@@ -56,9 +56,10 @@ def test_a_sync_with_a_counter_while_0x1019_is_0_is_one_emcy_8240_and_no_tpdo(lo
 def test_estop_from_any_terminal_stops_both_single_axis_nodes(local_bus, tmp_path):
     """``hilservo estop --profile cia402 --nodes 1,2`` while hilservo's master cycles both nodes: both axes
     leave Operation enabled, and the master's next statusword says so."""
-    import subprocess
     import sys
     import threading
+
+    import children
 
     from hilservo.cia402.link import Cia402Link
     from hilservo.loop.link import DriveFault
@@ -84,8 +85,8 @@ def test_estop_from_any_terminal_stops_both_single_axis_nodes(local_bus, tmp_pat
 
         cycler = threading.Thread(target=cycle, daemon=True)
         cycler.start()
-        res = subprocess.run([sys.executable, "-m", "hilservo", "estop", "--profile", "cia402", "--nodes", "1,2",
-                              *local_bus.cli_args()], capture_output=True, text=True, timeout=60)
+        res = children.run([sys.executable, "-m", "hilservo", "estop", "--profile", "cia402", "--nodes", "1,2",
+                            *local_bus.cli_args()], timeout=60)
         cycler.join(5)
         assert res.returncode == 0 and "confirmed by the drive" in res.stdout, res.stdout + res.stderr
         assert ended and "left Operation enabled" in ended[0], ended

@@ -1,8 +1,8 @@
 """The state commands from another terminal: estop, reset, against a running firmware-sim."""
 
-import subprocess
 import sys
 
+import children
 import pytest
 
 from hilservo.loop.dbc_link import DbcLink
@@ -15,9 +15,8 @@ from hilservo.shared.transport import open_bus
 
 
 def cli(spec, *args):
-    return subprocess.run([sys.executable, "-m", "hilservo", *args, "--interface", spec.interface,
-                           "--channel", spec.channel, "--port", str(spec.options["port"])],
-                          capture_output=True, text=True, timeout=60)
+    return children.run([sys.executable, "-m", "hilservo", *args, "--interface", spec.interface,
+                         "--channel", spec.channel, "--port", str(spec.options["port"])], timeout=60)
 
 
 @pytest.mark.slow
