@@ -44,15 +44,11 @@ pytestmark = [pytest.mark.vcan, pytest.mark.slow,
 
 
 def far_side(host: str, port: int) -> str:
-    """The far side's shell script: candump logging vcan0, the bridge, the handshake, then both stopped. In
-    the guest (host 10.0.2.2) it first waits for the user network, which comes up beside it."""
+    """The far side's shell script: candump logging vcan0, the bridge, the handshake, then both stopped."""
     bridge = [sys.executable, "-m", "can.bridge", "--bus1-interface", "socketcand", "--bus1-channel", "rig",
               "--bus1-bus-kwargs", f"host={host}", f"port={port}", "--bus2-interface", "socketcan",
               "--bus2-channel", "vcan0"]
     return "\n".join([
-        # the guest's user network comes up beside the script: the bridge connects once it has a route
-        "i=0; until [ $i -ge 240 ] || ip route | grep -q '^default'; do i=$((i + 1)); sleep 0.5; done"
-        if host != "127.0.0.1" else "",
         "candump -l vcan0 & dump=$!",
         f"PYTHONFAULTHANDLER=1 {shlex.join(bridge)} > bridge.out 2> bridge.err & bridge=$!",
         f"candump -n 1 vcan0,{GO:03X}:7FF > /dev/null & go=$!",
