@@ -13,6 +13,7 @@ import sys
 import time
 
 import can
+import children
 import numpy as np
 import pytest
 
@@ -64,7 +65,7 @@ def _queued(pid: int) -> int:
 # A tool at nice 0 beside another test's rig (a drive polling at nice -20, a controller at SCHED_FIFO) may get
 # a hundredth of a CPU for a while: these waits are for a tool that hangs, not for one that is slow.
 TOOL_WAIT_S = 600.0
-TOOL_ENV = {**os.environ, "PYTHONFAULTHANDLER": "1"}  # SIGABRT prints where a hung tool is
+TOOL_ENV = children.ENV  # SIGABRT prints where a hung tool is
 
 
 def _stop_once_read(proc: subprocess.Popen) -> None:
@@ -78,12 +79,7 @@ def _stop_once_read(proc: subprocess.Popen) -> None:
 
 def _ended(proc: subprocess.Popen) -> str:
     """The tool's stderr once it has exited; a tool still running after ``TOOL_WAIT_S`` fails with its stacks."""
-    try:
-        return proc.communicate(timeout=TOOL_WAIT_S)[1]
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGABRT)
-        _, err = proc.communicate(timeout=30)
-        raise AssertionError(f"{proc.args[2]} did not exit within {TOOL_WAIT_S:g} s of SIGINT:\n{err}") from None
+    return children.communicate(proc, TOOL_WAIT_S, f"{proc.args[2]}, stopped with SIGINT")[1]
 
 
 @pytest.mark.slow

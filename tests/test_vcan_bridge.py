@@ -20,19 +20,17 @@ from pathlib import Path
 import can
 import pytest
 from test_python_can_tools import _frames, _socketcand
+from test_vcan import SHORT_CIRCLE  # 445 cycles: the guest emulates its CPU
 
-from hilservo.motion.trajectory import circle
 from hilservo.rig.experiment import ControllerConfig
 from hilservo.rig.runs import demo
-from hilservo.shared.pacing import PERIOD_S, Pacing
+from hilservo.shared.pacing import Pacing
 from hilservo.shared.transport import interface_is_up
 
 REPO = Path(__file__).resolve().parents[1]
 VM = REPO / "tools" / "vcan-vm"
 HERE = interface_is_up("vcan0")
 UP, GO, END = 0x7FE, 0x7FC, 0x7FF
-# The guest emulates its CPU (Python ~45x slower): a short circle, 445 cycles, about 1,400 frames
-SHORT_CIRCLE = circle(PERIOD_S, 0.002, ramp_s=0.05, dwell_s=0.02)
 FAR_WAIT_S = 900.0  # the guest's boot and python-can's import there, on a host whose other core may be busy
 
 VM_READY = shutil.which("qemu-system-x86_64") is not None and (
