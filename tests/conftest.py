@@ -17,15 +17,34 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 PORTS = range(44000, 49000)  # the tests' UDP ports; each pytest-xdist worker draws from a slice of its own
 
 
+def session_ports() -> range:
+    """``PORTS``, or ``HILSERVO_TEST_PORTS`` (``START-STOP``): what tools/run-tests gives a pytest run that
+    runs beside another on this machine (the bridge suite beside the host suite), so their buses never meet."""
+    text = os.environ.get("HILSERVO_TEST_PORTS", "")
+    if not text:
+        return PORTS
+    start, _, stop = text.partition("-")
+    return range(int(start), int(stop))
+
+
 def worker_ports() -> range:
-    """This process's slice of ``PORTS``: all of it alone, a share of it as pytest-xdist worker gwN of M."""
+    """This session's ports (``session_ports``): all of them alone, a share as pytest-xdist worker gwN of M."""
+    ports = session_ports()
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     if not worker.startswith("gw") or count <= 1:
-        return PORTS
-    size = len(PORTS) // count
-    start = PORTS.start + int(worker[2:]) * size
+        return ports
+    size = len(ports) // count
+    start = ports.start + int(worker[2:]) * size
     return range(start, start + size)
+
+
+def pytest_collection_modifyitems(items):
+    """On pytest-xdist's workers, the tests marked slow first (a stable sort): they are handed out in this order,
+    and a minute-long test drawn last kept one worker busy alone at the end of the fast suite. A run without
+    workers keeps the files' order, where each module's fixtures are built once."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 @pytest.fixture
