@@ -202,6 +202,81 @@ def test_a_bus_runs_keeper_in_a_process_of_its_own_gives_the_figures_of_every_ro
     assert not (tmp_path / "bus" / ".keeper.pickle").exists()
 
 
+def _keeper_of_this_process() -> int | None:
+    for entry in Path("/proc").iterdir():
+        try:
+            stat = (entry / "stat").read_text()
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError):
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid() and b"hilservo.analysis.keep" in argv:
+            return int(entry.name)
+    return None
+
+
+def test_the_figures_of_a_log_with_dropped_rows_are_those_of_the_rows_on_disk():
+    """Where the keeper died before it gave its figures of every row, the summary takes them from the rows
+    on disk: a punched span (zeros, its ``cycle`` not its index) is skipped, not read as rows of zeros."""
+    rows = _rows()
+    punched = rows.copy()
+    punched[10_000:30_000] = 0.0  # both the burst and nothing else of the run's events
+    punched[50_001:50_002] = 0.0
+    kept = np.concatenate([rows[:10_000], rows[30_000:50_001], rows[50_002:]])
+    kept[:, INDEX["cycle"]] = np.arange(len(kept))
+    got, expected = LogFigures.of(punched), LogFigures.of(kept)
+    assert {a: f.report() for a, f in got.axes.items()} == {a: f.report() for a, f in expected.axes.items()}
+    assert got.with_encoder == expected.with_encoder and got.cycles == N
+    assert got.last_move == expected.last_move + 20_001
+    assert {n: q.report() for n, q in got.timing.items()} == {n: q.report() for n, q in expected.timing.items()}
+
+
+def _keeper_of_this_process() -> int | None:
+    for entry in Path("/proc").iterdir():
+        try:
+            stat = (entry / "stat").read_text()
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError):
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid() and b"hilservo.analysis.keep" in argv:
+            return int(entry.name)
+    return None
+
+
+def test_a_bus_run_whose_keeper_dies_still_writes_its_summary_and_says_so(local_bus, tmp_path):
+    """The keeper SIGKILLed once the loop runs: the run goes on to its end, keeps every row, and writes its
+    summary: the keeper's failure in it and first on screen, and the exit status 1; its figures are those
+    of the rows on disk, here every row, so in lockstep direct's."""
+    import signal
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from hilservo.analysis.timing import exit_code
+    from hilservo.motion.trajectory import repeated
+    from hilservo.rig.experiment import ControllerConfig, paper_circle
+    from hilservo.rig.runs import RunOptions, demo, run_direct
+    from hilservo.shared.pacing import Pacing
+
+    traj = repeated(paper_circle(), 3.0)
+    every = run_direct(ControllerConfig(), traj=traj, out=tmp_path / "direct")
+    out = tmp_path / "bus"
+    policy = KeepRecent(last_s=1.0, head_s=0.5, around_s=0.25)
+    with ThreadPoolExecutor(1) as pool:
+        run = pool.submit(demo, local_bus, ControllerConfig(), out, Pacing.LOCKSTEP, traj, RunOptions(keep=policy))
+        killed, folder = None, RunFolder(out)
+        while not run.done() and killed is None:
+            time.sleep(0.01)
+            if folder.rows() > 100 and (pid := _keeper_of_this_process()):  # the loop runs: the keeper is up
+                os.kill(pid, signal.SIGKILL)
+                killed = pid
+        s = run.result()
+    assert killed is not None and s["completed"], s.get("stop_reason")
+    assert s["keep"]["failed"].startswith("log keeper exited with code -9"), s["keep"]
+    assert exit_code(s) == 1 and summary.format_summary(s).splitlines()[0].startswith("KEEP FAILED: log keeper")
+    assert json.loads((out / "summary.json").read_text())["keep"] == s["keep"]
+    assert len(SignalLog.load(out / "signals.npy")) == traj.cycles
+    assert s["axes"] == every["axes"] and s["stability"] == every["stability"]
+
+
 def test_the_records_judge_refuses_a_run_that_kept_only_some_rows(tmp_path):
     from hilservo.verify import records
 

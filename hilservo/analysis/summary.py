@@ -175,10 +175,27 @@ class LogFigures:
 
     @classmethod
     def of(cls, data: np.ndarray) -> LogFigures:
+        """The figures of the rows written of ``data``: a row a keep policy dropped (zeros, its ``cycle`` not
+        its index) is skipped, where its keeper died before it gave the figures it took of every row."""
         figures = cls()
+        first = 0
         for block in blocks(data):
-            figures.add(block)
+            written = block[:, INDEX["cycle"]] == np.arange(first, first + len(block))
+            if written.all():
+                figures.add(block)
+            else:
+                edges = np.flatnonzero(np.diff(np.concatenate(([False], written, [False])).astype(np.int8)))
+                for a, b in zip(edges[::2], edges[1::2]):
+                    figures.skip_to(first + int(a))
+                    figures.add(block[a:b])
+            first += len(block)
+        figures.skip_to(first)
         return figures
+
+    def skip_to(self, row: int) -> None:
+        """Rows up to ``row`` (not included) counted as cycles the figures did not see (dropped ones)."""
+        if row > self.cycles:
+            self.cycles, self._previous = row, None
 
     def add(self, block: np.ndarray) -> None:
         """The next rows of the log, after those added before."""
@@ -336,6 +353,9 @@ def format_summary(s: dict) -> str:
     t = s["timing"]
     first = headline(s)
     lines = [first] if first else []
+    if (s.get("keep") or {}).get("failed"):
+        lines.append(f"KEEP FAILED: {s['keep']['failed']}; the figures are those of the rows on disk (every row "
+                     "after the keeper stopped, none of those it had dropped)")
     lines += [f"mode {s['mode']}, controller {s['controller'].get('name')}, bus {s['transport'].get('interface')} "
              f"{s['transport'].get('channel')}: {'stable' if s['stable'] else 'NOT STABLE'}"
              + (f" ({s['stop_reason']})" if s["stop_reason"] else "")

@@ -104,9 +104,10 @@ EXIT_OK, EXIT_STOPPED, EXIT_TIMING_FAILED = 0, 1, 3  # 2: a bad argument, file o
 
 
 def exit_code(s: dict) -> int:
-    """A run's exit status: 0 completed with its timing held or degraded, 1 stopped early, 3 completed but
-    its timing failed (its figures say more about the host than about the controller)."""
-    if not s["completed"]:
+    """A run's exit status: 0 completed with its timing held or degraded, 1 stopped early or its keep
+    policy's keeper failed (its record is not the one asked for), 3 completed but its timing failed (its
+    figures say more about the host than about the controller)."""
+    if not s["completed"] or (s.get("keep") or {}).get("failed"):
         return EXIT_STOPPED
     return EXIT_TIMING_FAILED if (s.get("timing_verdict") or {}).get("verdict") == "failed" else EXIT_OK
 

@@ -36,6 +36,7 @@ from hilservo.loop.signal_log import COLUMNS, DroppedSpans, SignalLog, kept_bloc
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, load_experiment, paper_circle
 from hilservo.rig.processes import (
+    ChildError,
     cpu_plan,
     drive_report,
     start_drive,
@@ -283,7 +284,12 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
         raise
     finally:
         bus.shutdown()
-    kept, figures = stop_keeper(keeper, out / "signals.npy") if keeper is not None else (o.keep.describe(), None)
+    kept, figures = o.keep.describe(), None
+    if keeper is not None:
+        try:
+            kept, figures = stop_keeper(keeper, out / "signals.npy")
+        except ChildError as exc:  # the run's record is still written: its figures those of the rows on disk
+            kept["failed"] = str(exc)
     drive = drive_stopper() if drive_stopper is not None else None
     truth_rows = truth if truth is not None and truth.exists() and truth.stat().st_size else None  # read as it goes
     transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source,
