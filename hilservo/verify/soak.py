@@ -30,6 +30,7 @@ import numpy as np
 
 from firmware_sim.scenario import default_scenario
 from hilservo.console.live import RunFolder
+from hilservo.loop.signal_log import INDEX, blocks
 from hilservo.motion.trajectory import repeated
 from hilservo.rig.experiment import ControllerConfig, paper_circle
 from hilservo.rig.processes import cpu_plan, drive_report, start_drive
@@ -95,6 +96,26 @@ def truth_rows(path: Path) -> dict:
 
 
 
+def log_circles(npy: Path, cycles: int, n: int) -> tuple[int, int, list[list[float]]]:
+    """Of the controller's ``signals.npy`` (every row kept): the commands it sent in its first ``cycles``
+    (the cycles with their counts), the rows written, and e_M per axis (um) of each whole circle of ``n``
+    cycles, read a block at a time (``signal_log.blocks``): a log of any length in bounded memory."""
+    data = np.load(npy, mmap_mode="r")
+    whole = cycles // n
+    peaks = np.full((whole, 2), np.nan)
+    sent = written = first = 0
+    for block in blocks(data):
+        rows = np.arange(first, first + len(block))
+        written += int(np.sum(block[:, INDEX["cycle"]] == rows))
+        sent += int(np.sum(block[rows < cycles, INDEX["enc_ok"]] == 1.0))
+        errors = np.abs(block[:, [INDEX["e_x_m"], INDEX["e_y_m"]]])
+        for j in range(first // n, min(whole, -(-(first + len(block)) // n))):
+            part = errors[max(0, j * n - first):(j + 1) * n - first]
+            peaks[j] = np.fmax(peaks[j], np.nanmax(part, axis=0, initial=-np.inf))
+        first += len(block)
+    return sent, written, [[round(float(v) * 1e6, 3) for v in peak] for peak in peaks]
+
+
 def _e_max_um(errors: np.ndarray) -> list[float]:
     """e_M per axis over the cycles that had their encoder counts (a missed one has no error: NaN)."""
     return [round(float(np.nanmax(np.abs(errors[:, a]))) * 1e6, 3) for a in (0, 1)]
@@ -108,8 +129,6 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     """Run the soak (module docstring); its record, also written to ``out/soak.json``. ``judge_records``
     (default: for runs up to ``RECORDS_JUDGED_UP_TO_S``): judge both records (``hilservo.verify.records``);
     without, the twin's circles come from a direct run's per-pass indexes (``--keep recent``)."""
-    from hilservo.loop.signal_log import INDEX, SignalLog
-
     out.mkdir(parents=True, exist_ok=True)
     drive_cpu, _ = cpu_plan()
     drive = start_drive(spec, None, mode, out / "truth.csv", drive_cpu, [])
@@ -137,14 +156,11 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     s = json.loads((out / "controller" / "summary.json").read_text())
     report = drive_report(drive_stdout)
     cycles = s["timing"]["cycles"]
-    data = SignalLog.load(out / "controller" / "signals.npy")
-    sent = int(np.sum(data[:cycles, INDEX["enc_ok"]] == 1.0))
     p = default_protocol()
     frames = count_frames(out / "controller" / "bus.log")
     n = paper_circle().cycles
     whole = cycles // n
-    errors = data[:cycles, [INDEX["e_x_m"], INDEX["e_y_m"]]]
-    circles = [_e_max_um(errors[j * n:(j + 1) * n]) for j in range(whole)]
+    sent, signals_rows, circles = log_circles(out / "controller" / "signals.npy", cycles, n)
     first, last = circles[0], circles[-1]
     truth = truth_rows(out / "truth.csv")
     traj = repeated(paper_circle(), seconds)
@@ -168,7 +184,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
                    "dac_command": frames.get(p.dac.frame_id, 0), "drive_state": frames.get(p.drive_state.frame_id, 0),
                    "total": sum(frames.values())},
         "bus_log": s.get("bus_log", {}),
-        "signals_rows": int(np.sum(data[:, INDEX["cycle"]] == np.arange(len(data)))),
+        "signals_rows": signals_rows,
         "truth": truth,
         "drive": {"cycles": report.get("cycles"), "deadline_misses": report.get("drive", {}).get("deadline_misses"),
                   "stale_commands": report.get("drive", {}).get("stale_commands"),
@@ -222,8 +238,6 @@ def _twin_passes(traj, folder: Path) -> list[list[float]]:
 
 
 def _twin_circles(twin: np.ndarray, n: int, whole: int) -> list[np.ndarray]:
-    from hilservo.loop.signal_log import INDEX
-
     errors = twin[:, [INDEX["e_x_m"], INDEX["e_y_m"]]]
     return [errors[j * n:(j + 1) * n] for j in range(whole)]
 
