@@ -223,7 +223,7 @@ def test_the_figures_of_a_log_with_dropped_rows_are_those_of_the_rows_on_disk():
     punched[50_001:50_002] = 0.0
     kept = np.concatenate([rows[:10_000], rows[30_000:50_001], rows[50_002:]])
     kept[:, INDEX["cycle"]] = np.arange(len(kept))
-    got, expected = LogFigures.of(punched), LogFigures.of(kept)
+    got, expected = LogFigures.of(punched, written_only=True), LogFigures.of(kept)
     assert {a: f.report() for a, f in got.axes.items()} == {a: f.report() for a, f in expected.axes.items()}
     assert got.with_encoder == expected.with_encoder and got.cycles == N
     assert got.last_move == expected.last_move + 20_001

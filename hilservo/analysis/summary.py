@@ -174,14 +174,15 @@ class LogFigures:
         self._previous: np.ndarray | None = None
 
     @classmethod
-    def of(cls, data: np.ndarray) -> LogFigures:
-        """The figures of the rows written of ``data``: a row a keep policy dropped (zeros, its ``cycle`` not
-        its index) is skipped, where its keeper died before it gave the figures it took of every row."""
+    def of(cls, data: np.ndarray, written_only: bool = False) -> LogFigures:
+        """The figures of the rows of ``data``. ``written_only``: of the rows on disk of a log that a keep
+        policy punched (its keeper died before it gave the figures it took of every row): a dropped row
+        (zeros, its ``cycle`` not its index) is skipped rather than read as a cycle of zeros."""
         figures = cls()
         first = 0
         for block in blocks(data):
-            written = block[:, INDEX["cycle"]] == np.arange(first, first + len(block))
-            if written.all():
+            written = block[:, INDEX["cycle"]] == np.arange(first, first + len(block)) if written_only else None
+            if written is None or written.all():
                 figures.add(block)
             else:
                 edges = np.flatnonzero(np.diff(np.concatenate(([False], written, [False])).astype(np.int8)))

@@ -290,6 +290,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
             kept, figures = stop_keeper(keeper, out / "signals.npy")
         except ChildError as exc:  # the run's record is still written: its figures those of the rows on disk
             kept["failed"] = str(exc)
+            figures = summary.LogFigures.of(log.rows(), written_only=True)
     drive = drive_stopper() if drive_stopper is not None else None
     truth_rows = truth if truth is not None and truth.exists() and truth.stat().st_size else None  # read as it goes
     transport = {"interface": spec.interface, "channel": spec.channel, **spec.options, "source": spec.source,
