@@ -161,6 +161,25 @@ def test_a_killed_sweep_resumes_with_only_the_missing_runs(tmp_path):
     assert "20 finished before, 0 to run" in nothing.stdout
 
 
+def test_a_sweep_killed_between_a_runs_timing_and_its_result_runs_it_again_with_one_timing_row(tmp_path):
+    """The state a kill leaves between the two flushes (timing.csv written first), and a line cut short."""
+    spec = write_spec(tmp_path, 'name = "three"\nset = 2\ncontroller = "pd"\n[grid]\n'
+                                '"controller.wn" = [150, 200, 250]\n')
+    out = tmp_path / "o"
+    assert hilservo("sweep", str(spec), "--out", str(out), "--no-progress", "--no-figures").returncode == 0
+    whole = (out / "results.csv").read_bytes()
+    lines = whole.decode().splitlines(keepends=True)
+    (out / "results.csv").write_text("".join(lines[:2]))  # one run's result; all three runs' timing
+    with (out / "timing.csv").open("a") as fh:
+        fh.write("2,cut-short")
+    again = hilservo("sweep", str(spec), "--out", str(out), "--no-progress", "--no-figures")
+    assert again.returncode == 0, again.stderr
+    assert "3 runs, 1 finished before, 2 to run" in again.stdout
+    timing = rows(out / "timing.csv")
+    assert sorted(r["key"] for r in timing) == sorted(r["key"] for r in rows(out / "results.csv"))
+    assert len(timing) == 3 and (out / "results.csv").read_bytes() == whole
+
+
 def test_a_results_file_of_another_sweep_is_refused(tmp_path):
     out = tmp_path / "o"
     assert hilservo("sweep", str(write_spec(tmp_path, WN_SPEC)), "--out", str(out), "--no-figures").returncode == 0

@@ -134,6 +134,21 @@ def read_finished(path: Path, columns: list[str], keys: set[str]) -> dict[str, d
     return rows
 
 
+def _keep_timing_of(path: Path, finished: set[str]) -> None:
+    """Rewrite ``timing.csv`` with the rows of the runs in ``finished`` only: a run killed after its timing
+    was written and before its result runs again, and its row with it."""
+    if not path.exists():
+        return
+    with path.open(newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r.get("key") in finished and None not in r.values() and None not in r]
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, TIMING_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
 def _chunks(points: list, workers: int) -> list[list]:
     size = max(1, min(16, math.ceil(len(points) / (workers * 8))))
     return [points[i:i + size] for i in range(0, len(points), size)]
@@ -156,6 +171,7 @@ def run_sweep(plan: Plan, out: Path, workers: int | None = None, scheduler: str 
     t0 = time.perf_counter()
     new_header = not results.exists() or results.stat().st_size == 0
     timing_path = out / TIMING
+    _keep_timing_of(timing_path, set(finished))
     new_timing = not timing_path.exists()
     with results.open("a", newline="") as fh, timing_path.open("a", newline="") as th:
         writer = csv.DictWriter(fh, columns)
@@ -181,8 +197,8 @@ def run_sweep(plan: Plan, out: Path, workers: int | None = None, scheduler: str 
                     finished[row["key"]] = {k: _cell(row.get(k)) for k in columns}
                     timing.writerow({"run": row["run"], "key": row["key"],
                                      **{k: (round(v, 6) if isinstance(v, float) else v) for k, v in t.items()}})
+                th.flush()  # a run's timing before its result: a kill between them runs it again, once
                 fh.flush()
-                th.flush()
                 bar.update(len(done))
         except BaseException:
             for f in futures:
