@@ -230,18 +230,6 @@ def test_the_figures_of_a_log_with_dropped_rows_are_those_of_the_rows_on_disk():
     assert {n: q.report() for n, q in got.timing.items()} == {n: q.report() for n, q in expected.timing.items()}
 
 
-def _keeper_of_this_process() -> int | None:
-    for entry in Path("/proc").iterdir():
-        try:
-            stat = (entry / "stat").read_text()
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-        except (OSError, ValueError):
-            continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid() and b"hilservo.analysis.keep" in argv:
-            return int(entry.name)
-    return None
-
-
 def test_a_bus_run_whose_keeper_dies_still_writes_its_summary_and_says_so(local_bus, tmp_path):
     """The keeper SIGKILLed once the loop runs: the run goes on to its end, keeps every row, and writes its
     summary: the keeper's failure in it and first on screen, and the exit status 1; its figures are those

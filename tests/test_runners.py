@@ -79,6 +79,35 @@ def test_two_processes_in_lockstep_over_the_node_local_bus(direct_run, local_bus
 
 
 @pytest.mark.slow
+def test_a_demo_stopped_early_is_judged_against_a_twin_stopped_at_the_same_cycle(local_bus, tmp_path):
+    """Ctrl-C 2000 cycles into a 60 s lockstep demo: its twin is the same stop direct, not the whole path (a
+    300 s demo stopped at 8 s waited 25 s for that, and was judged degraded against the circle's e_M)."""
+    import signal
+    import time
+
+    import children
+
+    from hilservo.console.live import RunFolder
+
+    out = tmp_path / "demo"
+    proc = subprocess.Popen([sys.executable, "-m", "hilservo", "demo", "--clock", "lockstep", "--seconds", "60",
+                             "--out", str(out), *local_bus.cli_args()], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=children.ENV)
+    folder, deadline = RunFolder(out), time.monotonic() + 300
+    while folder.rows() < 2000 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)  # the loop runs (a fence on its rows, not a sleep): Ctrl-C lands mid-path
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = children.communicate(proc, 300, "the stopped demo")
+    s = json.loads((out / "summary.json").read_text())
+    assert "controlled stop" in s["stop_reason"] and s["stop_cycle"] >= 2000, (s["stop_reason"], stderr)
+    assert s["timing"]["cycles"] < 60 / 0.0004 // 10
+    # lockstep is its twin bit for bit, the stop included: every ratio exactly 1
+    assert set(s["twin"]["e_max_ratio"].values()) == set(s["twin"]["l2_e_ratio"].values()) == {1.0}, s["twin"]
+    assert s["twin"]["axes"]["y"]["e_max_um"] == s["axes"]["y"]["e_max_um"]
+    assert s["timing_verdict"]["verdict"] == "held" and proc.returncode == 1, stdout
+
+
+@pytest.mark.slow
 @pytest.mark.host
 def test_demo_in_real_time_from_the_command_line(local_bus, tmp_path):
     """THE main job, as a user runs it (``--mode auto``: it probes the host and runs paced where the host

@@ -240,9 +240,10 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     """The controller alone against whatever drive answers on the bus (emulator or real drives), on the clock
     ``pacing`` (a real drive runs in wall time: ``Pacing.REALTIME``), made as ``options`` say. What a demo
     composes around it: ``truth`` (the emulator's truth.csv, read into the summary), ``cpu`` (the
-    controller's), ``drive_stopper()`` (stops the emulator, returns its report) and ``twin(tuning_events)``
-    (the run's deterministic twin: the same experiment direct, with the same live gain changes at the same
-    cycles, ``hilservo.analysis.timing``); without a twin (real drives) the record says so."""
+    controller's), ``drive_stopper()`` (stops the emulator, returns its report) and
+    ``twin(tuning_events, stop_at)`` (the run's deterministic twin: the same experiment direct, with the same
+    live gain changes at the same cycles, stopped where the run stopped, ``hilservo.analysis.timing``);
+    without a twin (real drives) the record says so."""
     o = options
     profile = o.profile
     drive_timeout_s = default_drive_timeout(pacing) if o.drive_timeout_s is None else o.drive_timeout_s
@@ -307,7 +308,10 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
         s["injected"] = {"settings": o.inject, **bus.counters, "by_id": bus.by_id}
     if o.host is not None:
         s["host"] = o.host
-    s["twin"] = timing.twin_record(s, twin(result.tuning) if twin is not None else None,
+    # a run that ended early has a twin that ends there too (a controlled stop from the same cycle), not one
+    # of the whole path: a 300 s demo stopped at 8 s waited 25 s for its twin
+    twin_stop = None if result.completed else result.stop_cycle if result.stop_cycle is not None else result.cycles
+    s["twin"] = timing.twin_record(s, twin(result.tuning, twin_stop) if twin is not None else None,
                                    "no emulator of this run's own: the drive's physics is not known here")
     s["timing_verdict"] = timing.verdict(s)
     return _finish(out, s, log, f"{pacing} over {spec.interface}, {cfg.name}")
@@ -339,10 +343,11 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
             extra += ["--period-ms", repr(traj.period_s * 1e3)]
         drive = start_drive(spec, scenario, pacing, out / "truth.csv", drive_cpu, extra)
 
-        def direct_twin(tuning: list[dict]) -> dict:
+        def direct_twin(tuning: list[dict], stop_at: int | None) -> dict:
             machine = (load_experiment(experiment).scenario() if experiment is not None else
                        load_scenario(scenario) if scenario is not None else default_scenario())
-            return run_direct(cfg, machine, traj, profile=profile, tuning=tuning, keep=options.keep)
+            return run_direct_signals(cfg, machine, traj, profile=profile, tuning=tuning, keep=options.keep,
+                                      stop_at=stop_at, rows_wanted=False)[0]
 
         def stop_drive() -> dict:
             code, stdout, _ = drive.stop()
