@@ -4,8 +4,11 @@ device's watchdog counts SYNCs without a target), and a lockstep device's every 
 
 import contextlib
 import threading
+import time
 
-REPLY_TIMEOUT_S = 5.0  # an SDO answer or a TPDO, however slow the host: past it, a frame was lost
+REPLY_TIMEOUT_S = 5.0  # a TPDO, of this process's running time (a pause of the host or VM is not counted)
+SLICE_S = 0.05
+PAUSE_S = 0.01  # a slice this much longer than asked: this process did not run meanwhile
 
 
 def fence(node) -> None:
@@ -24,10 +27,36 @@ class Stepper:
         self.k = 0
         self.heard = [0] * len(self.nodes)
         self.cond = threading.Condition()
+        self.seen: dict[int, list[str]] = {}  # each node's EMCYs and heartbeat states, for a failure's message
         for i, node in enumerate(self.nodes):
             node.tpdo[1].add_callback(lambda _map, i=i: self._heard(i))
+            for cob in (0x80 + node.id, 0x700 + node.id):
+                network.subscribe(cob, self._note)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._failure: BaseException | None = None
+
+    def _note(self, cob: int, data: bytearray, _ts: float) -> None:
+        kind = "EMCY" if cob < 0x700 else "heartbeat"
+        notes = self.seen.setdefault(cob & 0x7F, [])
+        text = f"{kind} {bytes(data).hex()}"
+        if not notes or notes[-1] != text:
+            notes.append(text)
+            del notes[:-6]
+
+    def _wait_heard(self, want: list[int]) -> bool:
+        """Every node's TPDO1 count at ``want`` within ``REPLY_TIMEOUT_S`` of this process's running time."""
+        left, last, asked = REPLY_TIMEOUT_S, time.perf_counter(), 0.0
+        with self.cond:
+            while not all(h >= w for h, w in zip(self.heard, want)):
+                now = time.perf_counter()
+                gap = now - last
+                left -= asked if gap > asked + PAUSE_S else gap
+                if left <= 0.0:
+                    return False
+                last, asked = now, min(SLICE_S, left)
+                self.cond.wait(asked)
+        return True
 
     def _heard(self, i: int) -> None:
         with self.cond:
@@ -43,9 +72,8 @@ class Stepper:
             for node in self.nodes:
                 node.rpdo[1].transmit()
         self.network.sync.transmit()
-        with self.cond:
-            ok = self.cond.wait_for(lambda: all(h >= w for h, w in zip(self.heard, want)), REPLY_TIMEOUT_S)
-        assert ok, f"no TPDO1 from every node after SYNC {self.k}"
+        assert self._wait_heard(want), (f"no TPDO1 from every node after SYNC {self.k} (heard {self.heard}, "
+                                        f"wanted {want}; the nodes' EMCYs and heartbeats: {self.seen})")
         self.k += 1
 
     def steps(self, n: int, rpdo: bool = True) -> None:
@@ -62,7 +90,12 @@ class Stepper:
         finally:
             self._stop.set()
             self._thread.join(REPLY_TIMEOUT_S + 1)
+        if self._failure is not None:  # the cycles stopped while the library walked: that is the failure
+            raise self._failure
 
     def _run(self) -> None:
-        while not self._stop.is_set():
-            self.step()
+        try:
+            while not self._stop.is_set():
+                self.step()
+        except BaseException as exc:
+            self._failure = exc

@@ -355,3 +355,49 @@ def test_a_drive_asked_to_stop_takes_the_frames_that_reached_it_first():
     n.stop()
     n.serve()
     assert n.counters["frames"] == 2 and n.drive.state == codes.DISABLED
+
+
+class _FrozenHost:
+    """A fake ``recv`` and ``perf``: each recv sleeps what it was asked (or returns the reply once this
+    process has been awake ``reply_after_s``), and the ``freeze_at``-th call stands still ``freeze_s`` more,
+    as a whole VM does on a host that pauses it."""
+
+    def __init__(self, reply_after_s, freeze_at, freeze_s):
+        self.t, self.awake, self.calls = 0.0, 0.0, 0
+        self.reply_after, self.freeze_at, self.freeze_s = reply_after_s, freeze_at, freeze_s
+
+    def perf(self):
+        return self.t
+
+    def recv(self, timeout):
+        self.calls += 1
+        if self.calls == self.freeze_at:
+            self.t += self.freeze_s
+        if self.awake + timeout >= self.reply_after:
+            self.t += self.reply_after - self.awake
+            self.awake = self.reply_after
+            return "ENCODER"
+        self.t += timeout
+        self.awake += timeout
+        return None
+
+
+@pytest.mark.parametrize("spin", [False, True], ids=["blocking", "polling"])
+def test_a_reply_wait_does_not_count_the_time_the_host_stood_still(spin):
+    """Lockstep's 2 s wait for the ENCODER, blocking or polling, across a 10.9 s freeze of the VM (one CI
+    run's guest): the reply 1.5 s of running time after the SYNC is taken; with no reply, the wait ends
+    after 2 s of running time, the freeze on top."""
+    from hilservo.loop.link import receive_reply
+
+    take = lambda msg: msg
+    host = _FrozenHost(reply_after_s=1.5, freeze_at=3, freeze_s=10.9)
+    if spin:  # a poll returns at once: the fake's sleep stands for the time between two polls
+        recv = lambda timeout: host.recv(0.0005)
+    else:
+        recv = host.recv
+    assert receive_reply(recv, 2.0, spin, take, perf=host.perf) == "ENCODER"
+    assert host.t == pytest.approx(1.5 + 10.9, abs=0.002)
+    silent = _FrozenHost(reply_after_s=math.inf, freeze_at=3, freeze_s=10.9)
+    recv = (lambda timeout: silent.recv(0.0005)) if spin else silent.recv
+    assert receive_reply(recv, 2.0, spin, take, perf=silent.perf) is None
+    assert silent.awake == pytest.approx(2.0, abs=0.002) and silent.t == pytest.approx(12.9, abs=0.002)

@@ -240,7 +240,8 @@ def test_two_single_axis_nodes_at_1_ms_over_vcan0(tmp_path, two_nodes_on_vcan0):
     finally:
         _stop(None, candump)
     assert s["completed"] and s["stable"], s["stop_reason"]
-    assert s["axes"] == run_direct(ControllerConfig(), traj=traj, profile=profile)["axes"]
+    assert s["axes"] == run_direct(ControllerConfig(), traj=traj, profile=profile)["axes"], \
+        ({k: s["timing"].get(k) for k in ("cycles", "cycles_with_encoder", "deadline_misses")}, s["counters"])
     dbc = tmp_path / "two_nodes_sync_counter.dbc"  # hilservo's master sends the SYNC counter
     assert dbcgen.main(["--nodes", "1,2", "--sync-counter", "--out", str(dbc)]) == 0
     log, lines = _decoded(dump_dir, dbc)

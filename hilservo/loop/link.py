@@ -169,20 +169,26 @@ class BusLink(Link):
         """Send cycle ``counter``'s command; what the drive will apply."""
 
 
-def receive_reply(recv, timeout_s: float, spin: bool, take):
+REPLY_SLICE_S = 0.05  # a blocking wait's longest single sleep: a pause within it is seen and not counted
+
+
+def receive_reply(recv, timeout_s: float, spin: bool, take, perf=time.perf_counter):
     """Receive frames until ``take(msg)`` returns a value (returned), for up to ``timeout_s``; None after.
-    Polling (``spin``), the wait counts this process's running time: a pause of the process between two
-    polls extends it. Either way a frame that arrived by the end is still taken."""
-    perf = time.perf_counter
+    The wait counts this process's running time: a pause of the process (the host or a VM standing still)
+    extends it, seen polling (``spin``) as a gap between two polls, blocking as a ``recv`` that returned
+    over ``PAUSE_S`` later than it was asked to, in slices of ``REPLY_SLICE_S``. Either way a frame that
+    arrived by the end is still taken."""
     last = perf()
     end = last + timeout_s
+    asked = 0.0
     while True:
         now = perf()
-        if spin and now - last > PAUSE_S:  # between two polls: this process did not run meanwhile
-            end += now - last
+        if now - last > asked + PAUSE_S:  # since the last poll or sleep: this process did not run meanwhile
+            end += now - last - asked
         remaining = end - now
         last = now
-        msg = recv(0.0 if spin or remaining <= 0.0 else remaining)
+        asked = 0.0 if spin or remaining <= 0.0 else min(remaining, REPLY_SLICE_S)
+        msg = recv(asked)
         if msg is None:
             if remaining > 0.0:
                 continue
