@@ -321,6 +321,11 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
         with stepper.running():
             for node in nodes:
                 node.state = "SWITCH ON DISABLED"
+    except AssertionError as exc:  # what vcan0 carried last says which side went quiet
+        _stop(None, candump)
+        (log,) = dump_dir.glob("candump-*.log")
+        tail = "\n".join(log.read_text().splitlines()[-40:])
+        raise AssertionError(f"{exc}\nthe last frames on vcan0 (candump -l):\n{tail}") from None
     finally:
         network.disconnect()
         _stop(None, candump)
