@@ -113,6 +113,7 @@ def log_circles(npy: Path, cycles: int, n: int) -> tuple[int, int, list[list[flo
             part = errors[max(0, j * n - first):(j + 1) * n - first]
             peaks[j] = np.fmax(peaks[j], np.nanmax(part, axis=0, initial=-np.inf))
         first += len(block)
+    peaks[np.isneginf(peaks)] = np.nan  # a circle without a count, as nanmax of it gave
     return sent, written, [[round(float(v) * 1e6, 3) for v in peak] for peak in peaks]
 
 
