@@ -81,7 +81,7 @@ def test_two_processes_in_lockstep_over_the_node_local_bus(direct_run, local_bus
 @pytest.mark.slow
 def test_a_demo_stopped_early_is_judged_against_a_twin_stopped_at_the_same_cycle(local_bus, tmp_path):
     """Ctrl-C 2000 cycles into a 60 s lockstep demo: its twin is the same stop direct, not the whole path (a
-    300 s demo stopped at 8 s waited 25 s for that, and was judged degraded against the circle's e_M)."""
+    300 s demo stopped at 8 s took 15.8 s to exit for that, and was judged degraded against the circle's e_M)."""
     import signal
     import time
 

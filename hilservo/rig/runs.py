@@ -309,7 +309,7 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     if o.host is not None:
         s["host"] = o.host
     # a run that ended early has a twin that ends there too (a controlled stop from the same cycle), not one
-    # of the whole path: a 300 s demo stopped at 8 s waited 25 s for its twin
+    # of the whole path: that cost the whole path's time, and judged the stop's error against the circle's
     twin_stop = None if result.completed else result.stop_cycle if result.stop_cycle is not None else result.cycles
     s["twin"] = timing.twin_record(s, twin(result.tuning, twin_stop) if twin is not None else None,
                                    "no emulator of this run's own: the drive's physics is not known here")
