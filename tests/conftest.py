@@ -62,6 +62,16 @@ def _no_python_can_config(monkeypatch):
     monkeypatch.setenv("HOME", os.environ.get("HOME", "/root"))
 
 
+@pytest.fixture(autouse=True)
+def _figures_where_asserted(request, monkeypatch):
+    """A run's errors.png (and identification's bode.png) only in the tests marked ``figures``, which assert
+    them: drawing one costs a run about a second of its process's time, and the other runs never look."""
+    if request.node.get_closest_marker("figures") is None:
+        monkeypatch.setenv("HILSERVO_NO_FIGURES", "1")
+    else:
+        monkeypatch.delenv("HILSERVO_NO_FIGURES", raising=False)
+
+
 class FakeTime:
     """A time source for the clocks (``now``, ``sleep``): every reading costs 2 us, a sleep advances it."""
 

@@ -170,6 +170,7 @@ def test_soft_travel_limit_with_the_processes(local_bus, tmp_path):
     assert s["drive"]["fault"]["reason"] == "TRAVEL_LIMIT"
 
 
+@pytest.mark.figures
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", MODES)
 def test_ctrl_c_with_the_processes_is_a_controlled_stop_with_complete_results(local_bus, tmp_path, mode):

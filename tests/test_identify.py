@@ -64,6 +64,7 @@ def misses(result: dict, scenario, bounds: dict | None = None) -> list[str]:
     return bad
 
 
+@pytest.mark.figures
 @pytest.mark.parametrize("name", ("paper_xy", *UNSEEN))
 def test_each_machine_is_found_within_the_bounds_and_its_own_intervals(name, tmp_path):
     scenario = load_scenario(builtin_scenario_path(name))

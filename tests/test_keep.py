@@ -148,6 +148,7 @@ def test_the_console_reads_a_kept_run_while_it_is_written(tmp_path):
     keeper.finish(N)
 
 
+@pytest.mark.figures
 def test_a_direct_run_under_a_keep_policy_has_the_summary_of_one_that_keeps_everything(tmp_path):
     from hilservo.motion.trajectory import repeated
     from hilservo.rig.experiment import ControllerConfig, paper_circle

@@ -137,6 +137,7 @@ def test_the_shipped_part_runs_with_each_controller(controller):
     assert max(s["axes"][a]["e_max_um"] for a in "xy") < 15.0
 
 
+@pytest.mark.figures
 @pytest.mark.slow
 def test_a_part_program_through_the_processes_is_bit_identical_to_direct(local_bus, tmp_path):
     """``hilservo demo --path`` in lockstep: firmware-sim and the bus carry a G-code path exactly as the

@@ -107,6 +107,7 @@ def test_a_demo_stopped_early_is_judged_against_a_twin_stopped_at_the_same_cycle
     assert s["timing_verdict"]["verdict"] == "held" and proc.returncode == 1, stdout
 
 
+@pytest.mark.figures
 @pytest.mark.slow
 @pytest.mark.host
 def test_demo_in_real_time_from_the_command_line(local_bus, tmp_path):

@@ -51,7 +51,8 @@ def cmd_demo(args) -> int:
     print(summary.format_summary(s))
     for path, frames in s.get("logs", {}).items():
         print(f"hilservo demo: {path}: {frames} frames")
-    print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log, errors.png ({time.monotonic() - t:.1f} s)")
+    figure = ", errors.png" if (out / "errors.png").exists() else ""
+    print(f"wrote {out}/summary.json, signals.csv, truth.csv, bus.log{figure} ({time.monotonic() - t:.1f} s)")
     return exit_code(s)
 
 

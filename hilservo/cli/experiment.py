@@ -41,7 +41,7 @@ def cmd_experiment(args) -> int:
     print(f"hilservo experiment: {exp.title}, {args.controller}, clock {args.clock}; results in {out}/", flush=True)
     s = run_experiment(exp, args.controller, pacing, out, spec, params, traj, profile=profile_of(args))
     print(summary.format_summary(s))
-    print(f"wrote {out}/summary.json, signals.csv, errors.png")
+    print(f"wrote {out}/summary.json, signals.csv" + (", errors.png" if (out / "errors.png").exists() else ""))
     return exit_code(s)
 
 
