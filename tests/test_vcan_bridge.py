@@ -6,7 +6,11 @@ has one, here. The run's own bus.log and candump's log hold each ID's frames ali
 
 The two sides agree by three frames no rig sends: the far side sends 0x7FE (bridged, both ways) until the
 test's 0x7FC says it was heard; after the run the test sends 0x7FF, which candump in the far side waits for
-(the TCP stream and the bridge keep the bus's order, so every frame of the run came before it)."""
+(the TCP stream and the bridge keep the bus's order, so every frame of the run came before it).
+
+Where ``HILSERVO_FAR_SIDE`` names a directory (tools/run-tests sets it), the far side runs in the guest that
+runs the vcan0 suite, after it: one boot of the VM, not two. The test leaves its script there as
+``far_side.sh``; the guest runs it and leaves its exit code in ``far_side.rc`` (``tools/run-tests``)."""
 
 import os
 import shlex
@@ -32,6 +36,8 @@ VM = REPO / "tools" / "vcan-vm"
 HERE = interface_is_up("vcan0")
 UP, GO, END = 0x7FE, 0x7FC, 0x7FF
 FAR_WAIT_S = 900.0  # the guest's boot and python-can's import there, on a host whose other core may be busy
+MAILBOX = os.environ.get("HILSERVO_FAR_SIDE")  # the shared guest's mailbox, where tools/run-tests gives one
+MAILBOX_WAIT_S = 1800.0  # the vcan0 suite first, in the same guest
 
 VM_READY = shutil.which("qemu-system-x86_64") is not None and (
     Path(os.environ.get("HILSERVO_VM_CACHE", Path.home() / ".cache/hilservo-vcan-vm")) / "venv/bin/vng").exists()
@@ -60,18 +66,51 @@ def far_side(host: str, port: int) -> str:
     ]) + "\n"
 
 
-def start_far_side(out: Path, port: int) -> subprocess.Popen:
+class MailboxFarSide:
+    """The far side as the vcan0 suite's guest runs it after the suite (``HILSERVO_FAR_SIDE``): the script is
+    left in the mailbox; ``far_side.rc`` says it ended, ``vm_exited`` (from tools/run-tests) that it never will."""
+
+    def __init__(self, mailbox: Path, script: str):
+        self.mailbox = mailbox
+        mailbox.mkdir(parents=True, exist_ok=True)
+        ready = mailbox / "far_side.sh.new"
+        ready.write_text(script)
+        ready.rename(mailbox / "far_side.sh")  # whole, or not there at all
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        rc = self.mailbox / "far_side.rc"
+        if rc.exists() and rc.read_text().strip():
+            self.returncode = int(rc.read_text())
+        elif (self.mailbox / "vm_exited").exists():
+            self.returncode = 125  # the guest ended without running the script
+        return self.returncode
+
+    def wait(self, timeout: float) -> int | None:
+        end = time.monotonic() + timeout
+        while self.poll() is None and time.monotonic() < end:
+            time.sleep(0.5)
+        return self.returncode
+
+    def kill(self) -> None:
+        (self.mailbox / "abandoned").touch()  # the guest stops the script
+
+
+def start_far_side(out: Path, port: int):
+    cd, body = f"cd {shlex.quote(str(out))}\n", far_side("127.0.0.1" if HERE else "10.0.2.2", port)
+    if MAILBOX and not HERE:
+        return MailboxFarSide(Path(MAILBOX), cd + "exec > far_side.log 2>&1\n" + body)
     script = out / "far_side.sh"
-    script.write_text(f"cd {shlex.quote(str(out))}\n" + far_side("127.0.0.1" if HERE else "10.0.2.2", port))
+    script.write_text(cd + body)
     cmd = ["sh", str(script)] if HERE else [str(VM), "sh", str(script)]
     env = {**os.environ, "HILSERVO_VM_NET": "user", "HILSERVO_VM_TIMEOUT": str(int(FAR_WAIT_S))}
     return subprocess.Popen(cmd, stdout=(out / "far_side.log").open("w"), stderr=subprocess.STDOUT, env=env,
                             cwd=REPO)
 
 
-def wait_for_the_bridge(bus: can.BusABC, far: subprocess.Popen, out: Path) -> None:
+def wait_for_the_bridge(bus: can.BusABC, far, out: Path) -> None:
     """0x7FE from the far side means its bridge carries frames both ways; 0x7FC answers it until it is quiet."""
-    end = time.monotonic() + FAR_WAIT_S
+    end = time.monotonic() + (MAILBOX_WAIT_S if isinstance(far, MailboxFarSide) else FAR_WAIT_S)
     while (msg := bus.recv(1.0)) is None or msg.arbitration_id != UP:
         assert far.poll() is None and time.monotonic() < end, (out / "far_side.log").read_text()[-4000:]
     quiet_since = time.monotonic()
