@@ -220,7 +220,7 @@ def two_nodes_on_vcan0(tmp_path_factory):
     scenario = patient_scenario(tmp_path_factory.mktemp("nodes"))
     drive = start_drive(VCAN, scenario, Pacing.LOCKSTEP, None, None, ["--profile", "cia402", "--nodes", "1,2"])
     yield drive
-    err = drive.stop()[2]
+    err = getattr(drive, "stopped", None) or drive.stop()[2]
     assert "Traceback" not in err, err
 
 
@@ -325,7 +325,10 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
         _stop(None, candump)
         (log,) = dump_dir.glob("candump-*.log")
         tail = "\n".join(log.read_text().splitlines()[-40:])
-        raise AssertionError(f"{exc}\nthe last frames on vcan0 (candump -l):\n{tail}") from None
+        _, out, err = two_nodes_on_vcan0.stop()  # the device's report: its counters, a handler's first error
+        two_nodes_on_vcan0.stopped = err
+        raise AssertionError(f"{exc}\nthe last frames on vcan0 (candump -l):\n{tail}\n"
+                             f"the device's report:\n{out[-3000:]}\n{err[-2000:]}") from None
     finally:
         network.disconnect()
         _stop(None, candump)
