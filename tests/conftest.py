@@ -1,6 +1,7 @@
 import os
 import random
 import signal
+import time
 
 import can  # noqa: F401  (before hilservo: the tests read MF4 here, and python-can finds asammdf only if it loads first)
 import pytest
@@ -37,6 +38,15 @@ def worker_ports() -> range:
     size = len(ports) // count
     start = ports.start + int(worker[2:]) * size
     return range(start, start + size)
+
+
+def pytest_collection_finish(session):
+    """``HILSERVO_TESTS_WAIT_FOR`` (a path): the tests start once it exists. tools/run-tests starts the vcan0
+    suite's VM beside the fast suite, so that the guest's boot and collection (minutes of an emulated CPU)
+    are done by the time that suite ends, and the tests themselves run only beside the host suite."""
+    go = os.environ.get("HILSERVO_TESTS_WAIT_FOR")
+    while go and not os.path.exists(go):
+        time.sleep(1.0)
 
 
 def pytest_collection_modifyitems(items):
