@@ -88,8 +88,10 @@ class Stepper:
         try:
             yield self
         finally:
+            # no wall-clock timeout: the thread's step ends within REPLY_TIMEOUT_S of its running time, and a
+            # join that gave up across a pause of the machine left it stepping beside the test's own steps
             self._stop.set()
-            self._thread.join(REPLY_TIMEOUT_S + 1)
+            self._thread.join()
         if self._failure is not None:  # the cycles stopped while the library walked: that is the failure
             raise self._failure
 
