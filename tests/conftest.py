@@ -15,7 +15,9 @@ from hilservo.shared.transport import LOCAL_GROUP, BusSpec
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
-PORTS = range(44000, 49000)  # the tests' UDP ports; each pytest-xdist worker draws from a slice of its own
+# The tests' UDP ports; each pytest-xdist worker draws from a slice of its own. Below the kernel's ephemeral
+# ports (ip_local_port_range, 32768-60999 by default): any program's socket may take one of those for itself.
+PORTS = range(24000, 29000)
 
 
 def session_ports() -> range:
