@@ -6,6 +6,8 @@ import contextlib
 import threading
 import time
 
+from hilservo.shared.waiting import PauseMeter
+
 REPLY_TIMEOUT_S = 5.0  # a TPDO, of this process's running time (a pause of the host or VM is not counted)
 SLICE_S = 0.05
 PAUSE_S = 0.01  # a slice this much longer than asked: this process did not run meanwhile
@@ -46,12 +48,14 @@ class Stepper:
 
     def _wait_heard(self, want: list[int]) -> bool:
         """Every node's TPDO1 count at ``want`` within ``REPLY_TIMEOUT_S`` of this process's running time."""
-        left, last, asked = REPLY_TIMEOUT_S, time.perf_counter(), 0.0
+        pauses = PauseMeter(PAUSE_S)
+        start = last = time.perf_counter()
+        asked = 0.0
         with self.cond:
             while not all(h >= w for h, w in zip(self.heard, want)):
                 now = time.perf_counter()
-                gap = now - last
-                left -= asked if gap > asked + PAUSE_S else gap
+                pauses.gap(asked, now - last)
+                left = REPLY_TIMEOUT_S - (pauses.running(now) - start)
                 if left <= 0.0:
                     return False
                 last, asked = now, min(SLICE_S, left)
