@@ -220,7 +220,7 @@ def two_nodes_on_vcan0(tmp_path_factory):
     scenario = patient_scenario(tmp_path_factory.mktemp("nodes"))
     drive = start_drive(VCAN, scenario, Pacing.LOCKSTEP, None, None, ["--profile", "cia402", "--nodes", "1,2"])
     yield drive
-    err = getattr(drive, "stopped", None) or drive.stop()[2]
+    err = drive.stopped if hasattr(drive, "stopped") else drive.stop()[2]  # a failed test may have stopped it
     assert "Traceback" not in err, err
 
 
