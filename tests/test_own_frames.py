@@ -195,6 +195,16 @@ def test_a_drive_state_that_contradicts_the_drives_sequence_is_suspect_not_the_d
     assert [s["why"].split()[0] for s in link.bus_report()["suspect_drive_frames"]] == ["deadline", "FAULT"]
 
 
+def test_stop_ends_at_the_drives_fault_not_after_two_seconds_of_a_disable_that_cannot_take():
+    """An e-stopped drive has its outputs off and stays in FAULT whatever DISABLE says: that ends the stop."""
+    link = link_with([state(codes.FAULT, codes.ESTOP, 7)])
+    link.stop()
+    link.stop()  # the drive's FAULT is known now: nothing more to send
+    disables = [m for m in link.bus.bus.sent if m.arbitration_id == P.control_command.frame_id]
+    assert [P.control_command.decode(m.data)[0] for m in disables] == [codes.CMD_DISABLE]  # else one per 100 ms
+    assert link.drive_report()["state"] == "FAULT" and link.drive_report()["fault_reason"] == "ESTOP"
+
+
 def test_an_emergency_for_a_sync_long_past_is_suspect_the_drives_own_ends_the_run():
     link = link_with([])
     for k in range(100):

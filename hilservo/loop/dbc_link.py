@@ -192,8 +192,8 @@ class DbcLink(BusLink):
                           data=self.p.control_command.encode(command))
         self.bus.send(msg)
 
-    def wait_state(self, want: int, timeout_s: float, resend: int | None = None) -> bool:
-        """Wait for a heartbeat in state ``want``, re-sending ``resend`` every 100 ms."""
+    def wait_state(self, want: int, timeout_s: float, resend: int | None = None, settled: tuple[int, ...] = ()) -> bool:
+        """Wait for a heartbeat in state ``want`` (or one of ``settled``), re-sending ``resend`` every 100 ms."""
         end = time.perf_counter() + timeout_s
         next_send = 0.0
         while time.perf_counter() < end:
@@ -207,7 +207,7 @@ class DbcLink(BusLink):
             state = self._believed(msg, cycling=False)
             if state is None:
                 continue
-            if state[0] == want:
+            if state[0] == want or state[0] in settled:
                 return True
             if state[0] == FAULT and want == ENABLED:
                 raise DriveFault(f"drive is in FAULT ({self.p.reason_name(state[1])}); "
@@ -222,8 +222,12 @@ class DbcLink(BusLink):
         self.heard()
 
     def stop(self) -> None:
+        """DISABLE until the drive says DISABLED; a drive in FAULT has its outputs off already (an e-stop,
+        a limit): that ends the wait too, rather than the 2 s in which DISABLE could never take."""
+        if self.drive_state is not None and self.drive_state[0] == FAULT:
+            return
         try:
-            self.wait_state(DISABLED, 2.0, resend=CMD_DISABLE)
+            self.wait_state(DISABLED, 2.0, resend=CMD_DISABLE, settled=(FAULT,))
         except DriveFault:
             pass
 
