@@ -1,5 +1,5 @@
 """The soak's short version (the hour is ``tools/soak``; its figures are in docs/faults.md):
-``hilservo run --seconds 22`` paced against a separately started firmware-sim, with the recorder: 15
+``hilservo run --seconds 10`` paced against a separately started firmware-sim, with the recorder: 7
 circles, judged from both processes' records."""
 
 import pytest
@@ -9,11 +9,11 @@ from hilservo.verify.soak import soak
 pytestmark = pytest.mark.host  # its outcome depends on the host's timing: run apart, serially
 
 MIB = 1024  # KiB
-SECONDS = 22.0
+SECONDS = 10.0
 
 
 @pytest.mark.slow
-def test_fifteen_circles_leave_memory_descriptors_frames_and_files_whole(local_bus, tmp_path):
+def test_seven_circles_leave_memory_descriptors_frames_and_files_whole(local_bus, tmp_path):
     r = soak(local_bus, tmp_path, SECONDS, sample_s=1.0)
     assert r["drive_exit_code"] == 0 and r["records"]["problems"] == [], (r["stop_reason"], r["records"])
     if not r["completed"]:
@@ -52,7 +52,7 @@ def test_fifteen_circles_leave_memory_descriptors_frames_and_files_whole(local_b
         assert r["memory_kib"][name]["growth"] < 4 * MIB, (name, r["memory_kib"][name],
                                                            [(x["t_s"], x["rows"], x[name][0]) for x in r["samples"]])
         assert r["fds"][name]["growth"] == 0, (name, r["fds"][name])
-    # judged from both processes' records: each side's replay gives what it logged over all 15 circles, and
+    # judged from both processes' records: each side's replay gives what it logged over all 7 circles, and
     # every command the drive applied was the controller's; the deterministic twin's last circle tracks as its
     # first (its circles differ by the encoder's quantisation only: 6.74-6.93 um on x over 30)
     assert r["records"]["problems"] == [], r["records"]

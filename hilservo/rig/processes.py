@@ -50,15 +50,26 @@ class ChildError(Exception):
 
 
 class Child:
-    """A Python module run as a child process that prints one line containing ``ready`` when listening."""
+    """A Python module run as a child process that prints one line containing ``ready`` when listening.
+
+    ``wait=False``: return once it is started; ``wait_ready()`` then waits for that line, so that another
+    process starts meanwhile (each takes a second or two to import what it runs)."""
 
     def __init__(self, name: str, module: str, args: list[str], ready_timeout_s: float = 120.0,
-                 cpu: int | None = None):
+                 cpu: int | None = None, wait: bool = True):
         self.name = name
+        self.ready_timeout_s = ready_timeout_s
+        self.ready_line: str | None = None
         self.proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True, bufsize=1,
                                      preexec_fn=_die_with(os.getpid(), cpu))  # noqa: PLW1509 (prctl, affinity)
-        self._wait_ready(ready_timeout_s)
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self) -> None:
+        """Until it printed its ``ready`` line (at once if it did); ChildError if it exits or times out first."""
+        if self.ready_line is None:
+            self._wait_ready(self.ready_timeout_s)
 
     def _wait_ready(self, timeout_s: float) -> None:
         end = time.monotonic() + timeout_s
@@ -94,14 +105,14 @@ class Child:
 
 
 def start_drive(spec: BusSpec, scenario: str | None, clock: Pacing, truth: Path | None,
-                cpu: int | None = None, extra: list[str] | None = None) -> Child:
+                cpu: int | None = None, extra: list[str] | None = None, wait: bool = True) -> Child:
     args = spec.cli_args() + ["--clock", clock.value]
     if scenario:
         args += ["--scenario", scenario]
     if truth is not None:
         args += ["--truth", str(truth)]
     args += ["--cpu", str(-1 if cpu is None else cpu)]
-    return Child("firmware-sim", "firmware_sim", args + (extra or []))
+    return Child("firmware-sim", "firmware_sim", args + (extra or []), wait=wait)
 
 
 def start_recorder(spec: BusSpec, out: Path) -> Child:

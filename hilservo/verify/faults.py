@@ -67,7 +67,10 @@ def _wait_started(proc: subprocess.Popen) -> None:
 class _Rig:
     """firmware-sim (clock ``mode``, truth.csv) and a bus recorder as children in ``out``; ``controller``
     starts ``hilservo run`` in the same mode as a third process. After the ``with`` block, ``drive_code``
-    and ``drive_stdout`` hold what firmware-sim said when it stopped (or had said when it was killed)."""
+    and ``drive_stdout`` hold what firmware-sim said when it stopped (or had said when it was killed).
+
+    The drive is started, not waited for: ``controller`` starts its process first and then waits for the
+    drive (the two start side by side); a master in this process calls ``ready()`` before it speaks."""
 
     def __init__(self, spec: BusSpec, out: Path, drive_args: list[str], mode: Pacing = Pacing.PACED):
         margins = STRICT_DRIVE_ARGS if mode is Pacing.REALTIME else []
@@ -79,15 +82,26 @@ class _Rig:
         drive_cpu, self.ctl_cpu = cpu_plan()
         self.recorder = start_recorder(self.spec, self.out / "bus.log")
         try:
-            self.drive = start_drive(self.spec, None, self.mode, self.truth, drive_cpu, self.drive_args)
+            self.drive = start_drive(self.spec, None, self.mode, self.truth, drive_cpu, self.drive_args, wait=False)
         except BaseException:
             self.recorder.stop()
             raise
         return self
 
+    def ready(self) -> None:
+        """Until the drive is listening."""
+        self.drive.wait_ready()
+
     def controller(self, extra: list[str], wait: bool = True) -> subprocess.Popen:
-        """``hilservo run`` in the rig's mode; with ``wait``, return once the drive's truth shows it cycling."""
+        """``hilservo run`` in the rig's mode, started beside the drive's start (its ENABLE waits up to 10 s for
+        the drive); with ``wait``, return once the drive's truth shows it cycling."""
         proc = _controller(self.spec, self.out / "controller", extra, self.mode)
+        try:
+            self.ready()
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
         if wait:
             _wait_started(proc)
             wait_cycling(self.truth)

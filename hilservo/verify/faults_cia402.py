@@ -76,6 +76,7 @@ def sync_lost(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, cycles: int
     from hilservo.loop.link import DriveFault
 
     with _Rig(spec, out, PROFILE, mode) as rig:
+        rig.ready()
         bus = open_bus(spec)
         try:
             link = Cia402Link(bus, N, enc_timeout_s=0.05)
@@ -187,6 +188,7 @@ def _walk_up(node) -> None:
 
 def heartbeat_lost(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, run_s: float = 0.5) -> dict:
     with _Rig(spec, out, PROFILE, mode) as rig:
+        rig.ready()
         network, node = _canopen_master(spec)
         try:
             node.sdo[0x1016][1].raw = (MASTER_ID << 16) | CONSUMER_MS
@@ -227,6 +229,7 @@ def heartbeat_lost(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, run_s:
 
 def wrong_sync(spec: BusSpec, out: Path, mode: Pacing = Pacing.PACED, wrong: int = 200) -> dict:
     with _Rig(spec, out, PROFILE, mode) as rig:
+        rig.ready()
         network, node = _canopen_master(spec)
         try:
             node.nmt.state = "OPERATIONAL"

@@ -132,11 +132,17 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     without, the twin's circles come from a direct run's per-pass indexes (``--keep recent``)."""
     out.mkdir(parents=True, exist_ok=True)
     drive_cpu, _ = cpu_plan()
-    drive = start_drive(spec, None, mode, out / "truth.csv", drive_cpu, [])
+    drive = start_drive(spec, None, mode, out / "truth.csv", drive_cpu, [], wait=False)
     t0 = time.monotonic()
     ctl = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--clock", mode.value, "--seconds", repr(seconds),
                             "--out", str(out / "controller"), *spec.cli_args()],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        drive.wait_ready()  # the two started side by side: the controller's ENABLE waits for it
+    except BaseException:
+        ctl.kill()
+        ctl.wait()
+        raise
     pids = {"controller": ctl.pid, "drive": drive.proc.pid, "recorder": -1}  # the run's own recorder, its child
     signals = RunFolder(out / "controller")  # its rows, read from the pages the controller writes
     samples: list[dict] = []
