@@ -32,6 +32,21 @@ def test_bad_values_are_one_line_errors(args, words):
     assert len(lines) == 1 and words in lines[0]
 
 
+CHEAP_MISTAKES = [("demo", "--port", "70000"), ("run", "--drive-timeout-ms", "0"), ("demo", "--seconds", "-1"),
+                  ("run", "--following-error-mm", "0")]
+
+
+def test_a_mistake_in_a_plain_value_is_told_before_the_laws_are_loaded():
+    """The bus, the limits and the run's length are checked before the controller is built: those answers
+    do not wait for scipy and numba (seconds of imports) to load."""
+    probe = ("import sys; from hilservo.cli.main import main; codes = [main(list(a)) for a in %r]; "
+             "print(codes, sorted(m for m in ('scipy.signal', 'numba', 'hilservo.rig.runs') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe % (CHEAP_MISTAKES,)], capture_output=True, text=True,
+                         timeout=60)
+    assert out.stdout.strip() == "[2, 2, 2, 2] []", (out.stdout, out.stderr)
+    assert out.stderr.count("hilservo: error: ") == 4 and "Traceback" not in out.stderr, out.stderr
+
+
 def test_run_without_a_drive_says_so(local_bus):
     out = run("run", "--interface", "udp_multicast", "--channel", local_bus.channel, "--port",
               str(local_bus.options["port"]), "--mode", "lockstep", "--out", "/tmp/hilservo-no-drive",

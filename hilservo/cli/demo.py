@@ -35,11 +35,12 @@ from hilservo.shared.pacing import AUTO
 
 
 def cmd_demo(args) -> int:
+    spec, timeout, ferror = bus_spec(args), drive_timeout(args), following_error(args)
+    traj, profile, logs = trajectory_of(args), profile_of(args), logs_of(args)
+    cfg = controller_config(args)  # last of the checks: it builds the law, with the laws' imports
+    check_bus_load(profile, args, cfg)
     from hilservo.rig.runs import RunOptions, demo
 
-    spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
-    traj, profile, logs = trajectory_of(args), profile_of(args), logs_of(args)
-    check_bus_load(profile, args, cfg)
     out = out_dir(args)
     writes = disk_plan(args, traj, out, ("signals.npy", "signals.csv", "truth.csv", "bus.log"))
     print(f"hilservo demo: bus {spec.describe()}; results in {out}/; {writes}", flush=True)

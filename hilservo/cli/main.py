@@ -23,14 +23,14 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+# by name: their modules (the laws with scipy, the sweep, the estimator) load only where a command uses them
+EXPECTED = (DriveFault, ChildError, "hilservo.controllers.plugins:PluginError", "hilservo.sweep.run:SweepError",
+            "hilservo.ident.estimate:IdentificationError")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    from hilservo.controllers.plugins import PluginError
-    from hilservo.ident.estimate import IdentificationError
-    from hilservo.sweep.run import SweepError
-
-    return run_main("hilservo", lambda: args.func(args),
-                    expected=(DriveFault, ChildError, PluginError, SweepError, IdentificationError))
+    return run_main("hilservo", lambda: args.func(args), expected=EXPECTED)
 
 
 if __name__ == "__main__":

@@ -133,16 +133,16 @@ MAX_SECONDS = 7 * 86400  # --seconds: memory does not grow with it, and the disk
 
 
 def trajectory_of(args):
+    period = period_of(args)
+    if args.seconds is not None and not getattr(args, "path", None) and not 0.1 <= args.seconds <= MAX_SECONDS:
+        raise UsageError(f"--seconds {args.seconds:g}: must be in [0.1, {MAX_SECONDS}] (a week)")
     from hilservo.motion.trajectory import repeated
     from hilservo.rig.experiment import paper_circle, path_trajectory
 
-    period = period_of(args)
     if getattr(args, "path", None):
         return path_trajectory(Path(args.path), period)
     if args.seconds is None:
         return None if period == PERIOD_S else paper_circle(period)
-    if not 0.1 <= args.seconds <= MAX_SECONDS:
-        raise UsageError(f"--seconds {args.seconds:g}: must be in [0.1, {MAX_SECONDS}] (a week)")
     return repeated(paper_circle(period), args.seconds)
 
 

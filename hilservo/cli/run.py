@@ -35,13 +35,14 @@ from hilservo.shared.pacing import Pacing
 
 
 def cmd_run(args) -> int:
-    from hilservo.rig.runs import RunOptions, run_recorded
-
-    spec, cfg, timeout, ferror = bus_spec(args), controller_config(args), drive_timeout(args), following_error(args)
+    spec, timeout, ferror = bus_spec(args), drive_timeout(args), following_error(args)
     traj, inject, profile, logs = trajectory_of(args), inject_of(args), profile_of(args), logs_of(args)
     if not 0.1 <= args.start_timeout_s <= 600:
         raise UsageError(f"--start-timeout-s {args.start_timeout_s:g}: must be in [0.1, 600]")
+    cfg = controller_config(args)  # last of the checks: it builds the law, with the laws' imports
     check_bus_load(profile, args, cfg)
+    from hilservo.rig.runs import RunOptions, run_recorded
+
     out = out_dir(args)
     writes = disk_plan(args, traj, out, ("signals.npy", "signals.csv", "bus.log"))
     out.mkdir(parents=True, exist_ok=True)

@@ -106,21 +106,38 @@ def bus_spec(args: argparse.Namespace) -> BusSpec:
 
 
 def run_main(prog: str, body: Callable[[], int], expected: tuple = ()) -> int:
-    """Run ``body``; print known errors as one line ``prog: error: ...`` and return 2. A process that loaded
-    a library whose exit code must not run (``process_exit.skip_native_exit``) ends here, with the code."""
+    """Run ``body``; print known errors as one line ``prog: error: ...`` and return 2. ``expected``: more
+    error classes, or ``"module:Class"`` names of classes in modules that ``body`` may never import (a
+    class whose module did not load cannot have been raised), so that naming them costs no import. A
+    process that loaded a library whose exit code must not run (``process_exit.skip_native_exit``) ends
+    here, with the code."""
     return finish(_run(prog, body, expected))
 
 
+def _known(expected: tuple) -> tuple[type, ...]:
+    known: list[type] = [BusError, ConfigError, ProtocolError, UsageError]
+    for item in expected:
+        if isinstance(item, str):
+            module, name = item.split(":")
+            loaded = sys.modules.get(module)
+            if loaded is not None:
+                known.append(getattr(loaded, name))
+        else:
+            known.append(item)
+    return tuple(known)
+
+
 def _run(prog: str, body: Callable[[], int], expected: tuple) -> int:
-    known = (BusError, ConfigError, ProtocolError, UsageError) + tuple(expected)
     try:
         return body()
-    except known as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # output piped into head and the like: stop quietly, as Unix tools do
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    except Exception as exc:
+        if not isinstance(exc, _known(expected)):
+            raise
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
