@@ -134,16 +134,17 @@ MAX_SECONDS = 7 * 86400  # --seconds: memory does not grow with it, and the disk
 
 def trajectory_of(args):
     period = period_of(args)
-    if args.seconds is not None and not getattr(args, "path", None) and not 0.1 <= args.seconds <= MAX_SECONDS:
-        raise UsageError(f"--seconds {args.seconds:g}: must be in [0.1, {MAX_SECONDS}] (a week)")
+    path, seconds = getattr(args, "path", None), getattr(args, "seconds", None)
+    if not path and seconds is not None and not 0.1 <= seconds <= MAX_SECONDS:
+        raise UsageError(f"--seconds {seconds:g}: must be in [0.1, {MAX_SECONDS}] (a week)")
     from hilservo.motion.trajectory import repeated
     from hilservo.rig.experiment import paper_circle, path_trajectory
 
-    if getattr(args, "path", None):
-        return path_trajectory(Path(args.path), period)
-    if args.seconds is None:
+    if path:
+        return path_trajectory(Path(path), period)
+    if seconds is None:
         return None if period == PERIOD_S else paper_circle(period)
-    return repeated(paper_circle(period), args.seconds)
+    return repeated(paper_circle(period), seconds)
 
 
 def disk_plan(args, traj, out: Path, files: tuple[str, ...]) -> str:
