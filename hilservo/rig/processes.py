@@ -66,13 +66,21 @@ class Child:
         if wait:
             self.wait_ready()
 
-    def wait_ready(self) -> None:
-        """Until it printed its ``ready`` line (at once if it did); ChildError if it exits or times out first."""
-        if self.ready_line is None:
-            self._wait_ready(self.ready_timeout_s)
+    def wait_ready(self, beside: subprocess.Popen | None = None) -> None:
+        """Until it printed its ``ready`` line (at once if it did); ChildError if it exits or times out first.
+        ``beside``: a process started meanwhile, killed too if this one never gets ready."""
+        try:
+            self._wait_ready()
+        except BaseException:
+            if beside is not None:
+                beside.kill()
+                beside.wait()
+            raise
 
-    def _wait_ready(self, timeout_s: float) -> None:
-        end = time.monotonic() + timeout_s
+    def _wait_ready(self) -> None:
+        if self.ready_line is not None:
+            return
+        end = time.monotonic() + self.ready_timeout_s
         stdout, stderr = self.proc.stdout, self.proc.stderr
         assert stdout is not None and stderr is not None  # both are pipes (__init__)
         while time.monotonic() < end:
@@ -87,7 +95,7 @@ class Child:
                 raise ChildError(f"{self.name} exited with code {self.proc.returncode}: "
                                  f"{err[-1] if err else 'no message'}")
         self.proc.kill()
-        raise ChildError(f"{self.name} did not get ready within {timeout_s:g} s")
+        raise ChildError(f"{self.name} did not get ready within {self.ready_timeout_s:g} s")
 
     def alive(self) -> bool:
         return self.proc.poll() is None

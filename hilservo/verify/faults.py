@@ -88,20 +88,15 @@ class _Rig:
             raise
         return self
 
-    def ready(self) -> None:
-        """Until the drive is listening."""
-        self.drive.wait_ready()
+    def ready(self, beside: subprocess.Popen | None = None) -> None:
+        """Until the drive is listening (``beside``: killed if it never is)."""
+        self.drive.wait_ready(beside)
 
     def controller(self, extra: list[str], wait: bool = True) -> subprocess.Popen:
         """``hilservo run`` in the rig's mode, started beside the drive's start (its ENABLE waits up to 10 s for
         the drive); with ``wait``, return once the drive's truth shows it cycling."""
         proc = _controller(self.spec, self.out / "controller", extra, self.mode)
-        try:
-            self.ready()
-        except BaseException:
-            proc.kill()
-            proc.wait()
-            raise
+        self.ready(beside=proc)
         if wait:
             _wait_started(proc)
             wait_cycling(self.truth)

@@ -137,12 +137,7 @@ def soak(spec: BusSpec, out: Path, seconds: float, sample_s: float = 5.0, mode: 
     ctl = subprocess.Popen([sys.executable, "-m", "hilservo", "run", "--clock", mode.value, "--seconds", repr(seconds),
                             "--out", str(out / "controller"), *spec.cli_args()],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        drive.wait_ready()  # the two started side by side: the controller's ENABLE waits for it
-    except BaseException:
-        ctl.kill()
-        ctl.wait()
-        raise
+    drive.wait_ready(beside=ctl)  # the two started side by side: the controller's ENABLE waits for it
     pids = {"controller": ctl.pid, "drive": drive.proc.pid, "recorder": -1}  # the run's own recorder, its child
     signals = RunFolder(out / "controller")  # its rows, read from the pages the controller writes
     samples: list[dict] = []
