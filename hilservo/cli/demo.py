@@ -37,7 +37,7 @@ from hilservo.shared.pacing import AUTO
 def cmd_demo(args) -> int:
     spec, timeout, ferror = bus_spec(args), drive_timeout(args), following_error(args)
     traj, profile, logs = trajectory_of(args), profile_of(args), logs_of(args)
-    cfg = controller_config(args)  # last of the checks: it builds the law, with the laws' imports
+    cfg = controller_config(args)  # after the plain values: it builds the law, with the laws' imports
     check_bus_load(profile, args, cfg)
     from hilservo.rig.runs import RunOptions, demo
 

@@ -39,7 +39,7 @@ def cmd_run(args) -> int:
     traj, inject, profile, logs = trajectory_of(args), inject_of(args), profile_of(args), logs_of(args)
     if not 0.1 <= args.start_timeout_s <= 600:
         raise UsageError(f"--start-timeout-s {args.start_timeout_s:g}: must be in [0.1, 600]")
-    cfg = controller_config(args)  # last of the checks: it builds the law, with the laws' imports
+    cfg = controller_config(args)  # after the plain values: it builds the law, with the laws' imports
     check_bus_load(profile, args, cfg)
     from hilservo.rig.runs import RunOptions, run_recorded
 
