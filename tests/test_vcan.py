@@ -302,12 +302,12 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
                 node.state = "OPERATION ENABLED"
                 assert node.state == "OPERATION ENABLED"
         x, y = nodes
-        stepper.steps(200)  # at rest first: the test before left the table as its own stop left it
+        stepper.steps(100)  # at rest first: the test before left the table as its own stop left it
         x0, y0 = x.tpdo[1]["Position actual value"].raw, y.tpdo[1]["Position actual value"].raw
         x.rpdo[1]["Target torque"].raw = 300
-        stepper.steps(300)  # 0.3 s of the table's time
+        stepper.steps(100)  # 0.1 s of the table's time: 6685 counts in the same steps on the UDP bus
         moved = x.tpdo[1]["Position actual value"].raw - x0
-        assert moved >= 500, (moved, [(n.id, n.state, [hex(e.code) for e in n.emcy.log]) for n in nodes])
+        assert moved >= 5000, (moved, [(n.id, n.state, [hex(e.code) for e in n.emcy.log]) for n in nodes])
         assert abs(y.tpdo[1]["Position actual value"].raw - y0) < 50
         x.rpdo[1]["Target torque"].raw = 0
         # CSP on the fly, the target written by SDO (not mapped: it holds); the drive's loop takes y there
@@ -315,7 +315,7 @@ def test_canopen_basenode402_masters_on_vcan0(tmp_path, two_nodes_on_vcan0):
             y.op_mode = "CYCLIC SYNCHRONOUS POSITION"
         target = y.tpdo[1]["Position actual value"].raw + 1000
         y.sdo[0x607A].raw = target
-        stepper.steps(500)  # 0.5 s: from rest, it is there within 2 counts after 113
+        stepper.steps(200)  # 0.2 s: from rest, it is there within 2 counts after 113
         assert abs(y.tpdo[1]["Position actual value"].raw - target) <= 2
         assert [hex(e.code) for n in nodes for e in n.emcy.log] == []
         with stepper.running():

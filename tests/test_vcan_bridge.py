@@ -9,8 +9,9 @@ test's 0x7FC says it was heard; after the run the test sends 0x7FF, which candum
 (the TCP stream and the bridge keep the bus's order, so every frame of the run came before it).
 
 Where ``HILSERVO_FAR_SIDE`` names a directory (tools/run-tests sets it), the far side runs in the guest that
-runs the vcan0 suite, after it: one boot of the VM, not two. The test leaves its script there as
-``far_side.sh``; the guest runs it and leaves its exit code in ``far_side.rc`` (``tools/run-tests``)."""
+runs the vcan0 suite, beside it from the guest's start: one boot of the VM, not two. The test leaves its
+script there as ``far_side.sh``; the guest runs it and leaves its exit code in ``far_side.rc``
+(``tools/run-tests``)."""
 
 import os
 import shlex
@@ -37,7 +38,6 @@ HERE = interface_is_up("vcan0")
 UP, GO, END = 0x7FE, 0x7FC, 0x7FF
 FAR_WAIT_S = 900.0  # the guest's boot and python-can's import there, on a host whose other core may be busy
 MAILBOX = os.environ.get("HILSERVO_FAR_SIDE")  # the shared guest's mailbox, where tools/run-tests gives one
-MAILBOX_WAIT_S = 1800.0  # the vcan0 suite first, in the same guest
 
 VM_READY = shutil.which("qemu-system-x86_64") is not None and (
     Path(os.environ.get("HILSERVO_VM_CACHE", Path.home() / ".cache/hilservo-vcan-vm")) / "venv/bin/vng").exists()
@@ -67,8 +67,8 @@ def far_side(host: str, port: int) -> str:
 
 
 class MailboxFarSide:
-    """The far side as the vcan0 suite's guest runs it after the suite (``HILSERVO_FAR_SIDE``): the script is
-    left in the mailbox; ``far_side.rc`` says it ended, ``vm_exited`` (from tools/run-tests) that it never will."""
+    """The far side as the vcan0 suite's guest runs it (``HILSERVO_FAR_SIDE``): the script is left in the
+    mailbox; ``far_side.rc`` says it ended, ``vm_exited`` (from tools/run-tests) that it never will."""
 
     def __init__(self, mailbox: Path, script: str):
         self.mailbox = mailbox
@@ -110,7 +110,7 @@ def start_far_side(out: Path, port: int):
 
 def wait_for_the_bridge(bus: can.BusABC, far, out: Path) -> None:
     """0x7FE from the far side means its bridge carries frames both ways; 0x7FC answers it until it is quiet."""
-    end = time.monotonic() + (MAILBOX_WAIT_S if isinstance(far, MailboxFarSide) else FAR_WAIT_S)
+    end = time.monotonic() + FAR_WAIT_S
     while (msg := bus.recv(1.0)) is None or msg.arbitration_id != UP:
         assert far.poll() is None and time.monotonic() < end, (out / "far_side.log").read_text()[-4000:]
     quiet_since = time.monotonic()
