@@ -22,8 +22,9 @@ the substep, the velocity-strengthening friction at its value at the substep's s
 moves exactly under that force plus the coupling force, which is held at its value predicted for the
 middle of the substep (stick-slip resolved at the instant the velocity reaches zero); the table moves
 under the opposite coupling force, so momentum passes between the bodies exactly. The kernel is compiled
-by numba (``advance_axis``); ``advance_axis.py_func`` is the same code in plain Python, which the tests
-compare it with.
+by numba (``advance_axis``) when the first plant is built (``compile_kernels``): a process that only reads
+a machine's parameters (a controller parsing its scenario) never imports numba. ``advance_axis.py_func`` is
+the same code in plain Python, which the tests compare it with.
 """
 
 from __future__ import annotations
@@ -44,12 +45,7 @@ def _plain_njit(*args: Any, **kwargs: Any) -> Any:
     return plain(args[0]) if args and callable(args[0]) else plain
 
 
-njit = _plain_njit
-if os.environ.get("NUMBA_DISABLE_JIT") != "1":  # numba's own switch: then its import (seconds on an emulated
-    try:                                         # CPU, tools/vcan-vm) would buy nothing
-        from numba import njit
-    except ImportError:  # a copy of this module without numba beside it (an exported table FMU)
-        pass
+njit = _plain_njit  # the kernels below as plain Python until ``compile_kernels``
 
 X1, V1, X2, V2, F = range(5)  # state: motor position and velocity, table position and velocity, lag output
 # parameter vector
@@ -171,6 +167,26 @@ def advance_axis(s, p, dt, u, d):
             _rigid_body(s, p[P_J1], p[P_B], p[P_COULOMB], p[P_STICTION], h, f_avg + d)
 
 
+_compiled = False
+
+
+def compile_kernels() -> None:
+    """numba's compiled kernels (its cache, once built) in place of the plain-Python ones, once per process.
+    Call it before taking ``advance_axis`` by name (``AxisPlant`` does): what was taken before is plain."""
+    global _compiled, _rigid_body, advance_axis
+    if _compiled:
+        return
+    _compiled = True
+    if os.environ.get("NUMBA_DISABLE_JIT") == "1":  # numba's own switch: then its import (seconds on an
+        return                                      # emulated CPU, tools/vcan-vm) would buy nothing
+    try:
+        from numba import njit as numba_njit
+    except ImportError:  # a copy of this module without numba beside it (an exported table FMU)
+        return
+    _rigid_body = numba_njit(cache=True)(_rigid_body.py_func)  # first: advance_axis calls it by this name
+    advance_axis = numba_njit(cache=True)(advance_axis.py_func)
+
+
 class AxisPlant:
     """State: motor (encoder) position ``x`` (m) and velocity ``v`` (m/s), amplifier output ``f`` (V);
     the table's ``table_x`` and ``table_v`` (equal to the motor's on a rigid axis)."""
@@ -182,6 +198,7 @@ class AxisPlant:
         self.s = np.array([x0, 0.0, x0, 0.0, 0.0])
         self._inertia = params.inertia
         self.vec = params.vector()
+        compile_kernels()
         advance_axis(self.s, self.vec, 0.0, 0.0, 0.0)  # compile (or load the cached kernel) now, not mid-run
 
     def advance(self, dt: float, u: float, d: float) -> None:

@@ -16,9 +16,12 @@ from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
 from table_machine import MACHINE  # written by firmware_sim.fmu_export, beside this file in the FMU
 
 try:
-    from firmware_sim.plant import V1, V2, X1, X2, AxisParams, advance_axis
+    from firmware_sim import plant as kernel
 except ImportError:
-    from table_plant import V1, V2, X1, X2, AxisParams, advance_axis  # type: ignore[no-redef]
+    import table_plant as kernel  # type: ignore[no-redef]
+kernel.compile_kernels()
+V1, V2, X1, X2, AxisParams, advance_axis = (kernel.V1, kernel.V2, kernel.X1, kernel.X2, kernel.AxisParams,
+                                            kernel.advance_axis)
 
 AXES = ("x", "y")
 

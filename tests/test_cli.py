@@ -55,6 +55,19 @@ def test_run_without_a_drive_says_so(local_bus):
     assert "no drive answered ENABLE within 1 s" in out.stderr and "Traceback" not in out.stderr
 
 
+def test_a_controller_without_a_plant_never_imports_numba(local_bus, tmp_path):
+    """``hilservo run`` imports the scenario and the plant's module (a machine's parameters) but runs no plant:
+    the kernel's compiler (numba) is not imported. With ``-X importtime`` its stderr lists every import; it
+    gets as far as asking for a drive."""
+    out = subprocess.run([sys.executable, "-X", "importtime", "-m", "hilservo", "run", *local_bus.cli_args(),
+                          "--mode", "lockstep", "--out", str(tmp_path), "--start-timeout-s", "1"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "no drive answered ENABLE" in out.stderr, out.stderr[-2000:]
+    imported = {line.rsplit("|", 1)[1].strip() for line in out.stderr.splitlines() if line.startswith("import time:")}
+    assert {"firmware_sim.scenario", "firmware_sim.plant", "can", "hilservo.rig.runs"} <= imported
+    assert not {m for m in imported if m.split(".")[0] == "numba"}
+
+
 def test_firmware_sim_bad_watchdog():
     out = run("--watchdog-periods", "0", module="firmware_sim")
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "[1, 10000]" in out.stderr

@@ -19,6 +19,7 @@ from hilservo.shared.pacing import PERIOD_S
 @contextlib.contextmanager
 def plain_python_plant():
     """Run the plant kernel as plain Python (its numba source), for the reference figures."""
+    plant.compile_kernels()
     compiled = plant.advance_axis, plant._rigid_body
     plant.advance_axis, plant._rigid_body = compiled[0].py_func, compiled[1].py_func
     original = plant.AxisPlant.advance
