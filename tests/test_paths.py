@@ -160,3 +160,39 @@ def test_a_part_program_through_the_processes_is_bit_identical_to_direct(local_b
         np.testing.assert_array_equal(a[:, INDEX[col]], b[:, INDEX[col]], err_msg=col)
     assert json.loads((tmp_path / "bus" / "summary.json").read_text())["stable"]
     assert (tmp_path / "bus" / "errors.png").stat().st_size > 0
+
+
+CLOSED = "G21 G90\nG1 X5 F3000\nG3 X5 Y5 R2.5\nG2 X0 Y0 I-2.5 J-2.5\n"  # back at the start, X0 Y0
+
+
+def test_a_path_that_ends_where_it_starts_repeats_for_seconds_one_pass_a_row(tmp_path):
+    """``--path`` with ``--seconds``: whole passes back to back, as the circle repeats; under ``--keep recent``
+    a row of Section V-B's indexes for every pass, each pass's errors those of the first."""
+    import json
+
+    from hilservo.analysis.keep import read_passes
+
+    part = tmp_path / "closed.nc"
+    part.write_text(CLOSED)
+    one = load_path(part, T).cycles
+    out = subprocess.run([sys.executable, "-m", "hilservo", "direct", "--path", str(part), "--seconds", "2",
+                          "--keep", "recent", "--out", str(tmp_path / "run")], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    passes = read_passes(tmp_path / "run" / "passes.csv")
+    reps = -(-round(2 / T) // one)
+    assert s["completed"] and s["timing"]["cycles"] == reps * one and reps >= 2
+    assert len(passes) == reps and all(int(p["cycles"]) == one for p in passes)
+    first, last = passes[0], passes[-1]
+    assert abs(float(last["e_max_x_um"]) - float(first["e_max_x_um"])) <= 1.0, (first, last)
+
+
+@pytest.mark.parametrize("command", ["direct", "run", "demo"])
+def test_seconds_with_a_path_that_ends_elsewhere_is_one_line(tmp_path, command):
+    part = tmp_path / "open.nc"
+    part.write_text("G21 G90\nG1 X5 F3000\n")
+    out = subprocess.run([sys.executable, "-m", "hilservo", command, "--path", str(part), "--seconds", "2",
+                          "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+    assert f"{part} ends 5 mm from where it starts" in out.stderr and not (tmp_path / "run").exists()

@@ -76,6 +76,7 @@ def register(sub) -> None:
     add_limit_arguments(p)
     p.add_argument("--path", help="a part program (G-code) or a CSV path (t_s,x_m,y_m) instead of the circle")
     p.add_argument("--seconds", type=float, default=None,
-                   help="the circle repeated for this long (default: one circle, 1.5 s)")
+                   help="the circle, or --path if it ends where it starts, repeated for this long (default: "
+                        "once; the circle is 1.5 s)")
     add_profile_arguments(p)
     p.set_defaults(func=cmd_demo)

@@ -41,6 +41,6 @@ def register(sub) -> None:
     p.add_argument("--scenario", help="emulator scenario TOML")
     p.add_argument("--path", help="a part program (G-code) or a CSV path instead of the circle")
     p.add_argument("--seconds", type=float, default=None,
-                   help="repeat the circle back to back, whole circles, for at least this long (default: one "
-                        "circle, 1.5 s); a day of plant time runs here in about 40 minutes")
+                   help="repeat the circle (or --path, if it ends where it starts) back to back, whole passes, "
+                        "for at least this long (default: once; the circle is 1.5 s)")
     p.set_defaults(func=cmd_direct)

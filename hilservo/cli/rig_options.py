@@ -133,18 +133,31 @@ MAX_SECONDS = 7 * 86400  # --seconds: memory does not grow with it, and the disk
 
 
 def trajectory_of(args):
+    """The run's path: ``--path`` or the paper's circle, repeated back to back for ``--seconds`` if given
+    (a path only if it ends at rest where it starts, as the circle does; else one line saying how far off)."""
     period = period_of(args)
     path, seconds = getattr(args, "path", None), getattr(args, "seconds", None)
-    if not path and seconds is not None and not 0.1 <= seconds <= MAX_SECONDS:
+    if seconds is not None and not 0.1 <= seconds <= MAX_SECONDS:
         raise UsageError(f"--seconds {seconds:g}: must be in [0.1, {MAX_SECONDS}] (a week)")
     from hilservo.motion.trajectory import repeated
     from hilservo.rig.experiment import paper_circle, path_trajectory
 
-    if path:
-        return path_trajectory(Path(path), period)
+    if not path:
+        if seconds is None:
+            return None if period == PERIOD_S else paper_circle(period)
+        return repeated(paper_circle(period), seconds)
+    traj = path_trajectory(Path(path), period)
     if seconds is None:
-        return None if period == PERIOD_S else paper_circle(period)
-    return repeated(paper_circle(period), seconds)
+        return traj
+    gap_mm = 1e3 * float(max(abs(traj.pos[0][-1] - traj.pos[0][0]), abs(traj.pos[1][-1] - traj.pos[1][0])))
+    if gap_mm > 1e-9:
+        raise UsageError(f"--seconds {seconds:g}: repeats the path back to back, and {path} ends {gap_mm:.4g} mm "
+                         "from where it starts: end it where it starts (a last G0 to the start), or leave out "
+                         "--seconds")
+    try:
+        return repeated(traj, seconds)
+    except ValueError as exc:  # not at rest at its end
+        raise UsageError(f"--seconds {seconds:g}: {path}: {exc}") from None
 
 
 def disk_plan(args, traj, out: Path, files: tuple[str, ...]) -> str:

@@ -70,9 +70,10 @@ def register(sub) -> None:
     p.add_argument("--idle-poll", action="store_true", help="see demo --idle-poll")
     add_log_argument(p)
     add_limit_arguments(p)
+    p.add_argument("--path", help="a part program (G-code) or a CSV path (t_s,x_m,y_m) instead of the circle")
     p.add_argument("--seconds", type=float, default=None,
-                   help="repeat the circle back to back, whole circles, for at least this long (default: "
-                        "one circle, 1.5 s)")
+                   help="repeat the circle (or --path, if it ends where it starts) back to back, whole passes, "
+                        "for at least this long (default: once; the circle is 1.5 s)")
     p.add_argument("--inject", help="fault injection on the frames this controller sends, e.g. "
                                      "drop=0.01,late=0.01,dup=0.01,seed=1 (probabilities per frame)")
     p.add_argument("--start-timeout-s", type=float, default=10.0,
