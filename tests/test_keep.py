@@ -169,6 +169,29 @@ def test_a_direct_run_under_a_keep_policy_has_the_summary_of_one_that_keeps_ever
     assert (tmp_path / "kept" / "errors.png").stat().st_size > 0
 
 
+def test_a_live_gain_change_is_an_event_whose_rows_are_kept_around_it(tmp_path):
+    """ARC's K changed mid-run (the console's live tuning; here replayed at its cycle, as a bus run's twin
+    replays it): under a keep policy the rows either side of it stay at full rate, and events.csv lists it as
+    a tuning event; a refused change is no event."""
+    from hilservo.motion.trajectory import repeated
+    from hilservo.rig.experiment import ControllerConfig, paper_circle
+    from hilservo.rig.runs import run_direct
+
+    k, around = 15_000, 1250  # 6 s in: after the head, before the tail
+    tuning = [{"cycle": k, "k_per_j": 450.0, "gamma_per_j": 5000.0, "status": "applied"},
+              {"cycle": 25_000, "k_per_j": 900.0, "gamma_per_j": 5000.0, "status": "applied"}]  # out of bounds
+    s = run_direct(ControllerConfig(name="arc"), traj=repeated(paper_circle(), 30.0), out=tmp_path, tuning=tuning,
+                   keep=KeepRecent(last_s=3.0, head_s=1.0, around_s=0.5))
+    assert [(e["cycle"], e["status"][:7]) for e in s["tuning_events"]] == [(k, "applied"), (25_000, "refused")]
+    events = [line.split(",") for line in (tmp_path / "events.csv").read_text().splitlines()[1:]]
+    assert [(e[0], e[1], e[3], e[4]) for e in events] == [(str(k), str(k), "tuning", "1")]
+    spans = DroppedSpans(tmp_path / "signals.npy")
+    data = np.load(tmp_path / "signals.npy", mmap_mode="r")
+    kept = np.concatenate([b[:, 0] for b in kept_blocks(data, spans, len(data))]).astype(int)
+    assert set(range(k - around, k + around + 1)) <= set(kept.tolist())
+    assert k - around - 1 not in kept and k + around + 1 not in kept and 25_000 not in kept
+
+
 def test_the_disk_plan_counts_the_kept_rows_only(tmp_path):
     from hilservo.rig import disk
 

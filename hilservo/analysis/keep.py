@@ -5,7 +5,8 @@ the run, its last ``last_s`` and ``around_s`` either side of every event; of the
 Section V-B indexes of every pass of the path (``passes.csv``), every event (``events.csv``) and the
 summary's figures, all taken from every row before any is dropped. An event is a burst of cycles without
 encoder counts (``burst`` within ``burst_window_s``: a drive fault or a silent drive, lost frames, a host
-pause) or an excursion (|e| of either axis above ``excursion_um``).
+pause), an excursion (|e| of either axis above ``excursion_um``), or a live change of ARC's gains
+(``tuning.csv``, which ``live_tuning`` writes a line to as each is applied).
 
 Dropped rows are punched out of ``signals.npy`` (``fallocate(PUNCH_HOLE)``): the file keeps its layout
 (row k is cycle k), a dropped row takes no disk and reads as zeros, whose ``cycle`` 0 is not its index,
@@ -27,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from hilservo.analysis.summary import AxisFigures, LogFigures
+from hilservo.loop.live_tuning import EVENTS_FILE as TUNING_EVENTS
 from hilservo.loop.signal_log import CHUNK_ROWS, COLUMNS, INDEX, blocks, dropped_path, written_rows
 from hilservo.shared.options import UsageError
 
@@ -204,6 +206,9 @@ class LogKeeper:
         self.rows_dropped = 0
         self._last_span = (-1, -1)  # the rows dropped last
         self._misses = np.empty(0, dtype=np.int64)  # the latest burst - 1 cycles without counts
+        self.tuning_path = folder / TUNING_EVENTS  # the gains changed during the run (live_tuning), if any
+        self._tuning_read = 0  # bytes of it read
+        self._tuning: list[int] = []  # their cycles, read and not yet reached
         self._check_punch()
 
     def _check_punch(self) -> None:
@@ -218,6 +223,7 @@ class LogKeeper:
     def advance(self, head: int) -> None:
         """Rows up to ``head`` (not included: the rows written) read; what the policy lets go dropped."""
         if head > self.done:
+            self._read_tuning()
             for i, block in enumerate(blocks(self.data[self.done:head])):
                 first = self.done + i * CHUNK_ROWS
                 self.figures.add(block)
@@ -241,13 +247,36 @@ class LogKeeper:
         self._misses = misses[len(misses) - (p.burst - 1):] if p.burst > 1 else misses[:0]
         e = np.abs(block[:, [INDEX["e_x_m"], INDEX["e_y_m"]]]).max(axis=1)
         over = first + np.flatnonzero(ok & (e > p.excursion_um * 1e-6))
-        if hits.size or over.size:
-            cycles = np.concatenate([hits, over])
-            kinds = np.concatenate([np.zeros(hits.size, dtype=np.int8), np.ones(over.size, dtype=np.int8)])
+        end, n = first + len(block), 0
+        while n < len(self._tuning) and self._tuning[n] < end:
+            n += 1
+        tuned = np.maximum(np.array(self._tuning[:n], dtype=np.int64), first)  # never before this block
+        del self._tuning[:n]
+        if hits.size or over.size or tuned.size:
+            cycles = np.concatenate([hits, over, tuned])
+            kinds = np.concatenate([np.zeros(hits.size, dtype=np.int8), np.ones(over.size, dtype=np.int8),
+                                    np.full(tuned.size, 2, dtype=np.int8)])
             order = np.argsort(cycles, kind="stable")
             self._spans(cycles[order], kinds[order])
 
-    KINDS = ("misses", "excursion")
+    KINDS = ("misses", "excursion", "tuning")
+
+    def _read_tuning(self) -> None:
+        """The gain changes applied since the last look (``live_tuning`` writes each before the row of its
+        cycle), in cycle order; a line still being written waits for the next look."""
+        try:
+            with open(self.tuning_path, "rb") as fh:
+                fh.seek(self._tuning_read)
+                new = fh.read()
+        except OSError:  # no tunable law, or not yet
+            return
+        whole = new[: new.rfind(b"\n") + 1]
+        self._tuning_read += len(whole)
+        for line in whole.decode().splitlines():
+            fields = line.split(",")
+            if len(fields) == 5 and fields[0].isdigit() and fields[4] == "applied":
+                self._tuning.append(int(fields[0]))
+        self._tuning.sort()
 
     def _spans(self, cycles: np.ndarray, kinds: np.ndarray) -> None:
         """Event cycles (sorted, after every earlier one) into event spans: one span while they come within

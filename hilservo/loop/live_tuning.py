@@ -29,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 FILE = "tuning.bin"
+EVENTS_FILE = "tuning.csv"  # every change taken, a line each as it is taken: a keep policy's events (keep.py)
+EVENTS_HEADER = "cycle,t_s,k_per_j,gamma_per_j,status\n"
 SIZE = 72
 WAITING, CYCLING, ENDED = 0, 1, 2  # word [8]
 APPLIED, REFUSED = 1, 2
@@ -48,6 +50,10 @@ class LiveTuning:
         self.values[2] = self.values[7] = self.laws[0].gamma / jref
         self.seen = 0
         self.events: list[dict] = []
+        self.events_path = path.with_name(EVENTS_FILE)
+        self.events_fh = open(self.events_path, "w")
+        self.events_fh.write(EVENTS_HEADER)
+        self.events_fh.flush()
 
     def cycling(self, on: bool) -> None:
         """The loop's first cycle is next (True), or it has ended (False)."""
@@ -74,13 +80,19 @@ class LiveTuning:
                 law.k = k_per_j * law.gain_reference_j
                 law.gamma = gamma_per_j * law.gain_reference_j
             self.values[6], self.values[7] = k_per_j, gamma_per_j
-        self.events.append({"cycle": k, "t_s": round(k * self.period, 6), "k_per_j": k_per_j,
-                            "gamma_per_j": gamma_per_j, "status": "applied" if why is None else f"refused: {why}"})
+        t_s = round(k * self.period, 6)
+        self.events.append({"cycle": k, "t_s": t_s, "k_per_j": k_per_j, "gamma_per_j": gamma_per_j,
+                            "status": "applied" if why is None else f"refused: {why}"})
         self.seq[4], self.seq[5] = k, APPLIED if why is None else REFUSED
         self.seq[3] = seq  # last: the answer is whole once the number is there
+        # one write at a change, none in any other cycle; before row k is written, so a keeper reading the
+        # rows up to k finds it (a refused change is listed too: the run's record, not a keep event)
+        self.events_fh.write(f"{k},{t_s},{k_per_j!r},{gamma_per_j!r},{'applied' if why is None else 'refused'}\n")
+        self.events_fh.flush()
 
     def close(self) -> None:
         self.seq[8] = ENDED
+        self.events_fh.close()
         _unmap(self._map, self.seq, self.values)
 
 

@@ -215,6 +215,8 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
             tuner = LiveTuning.for_laws(folder, ctl.laws, traj.period_s)
             if tuner is not None:
                 stack.callback(tuner.close)
+                if keeper is not None:  # the changes are keep events here as in the bus run
+                    keeper.tuning_path = tuner.events_path
                 link.before_sync = stack.enter_context(contextlib.closing(Replay(folder, tuning)))
         result = run_cycles(ctl, traj, link, log, ctrl_c=ctrl_c, tuner=tuner, stop_at=stop_at)
     t2 = time.perf_counter()
