@@ -169,6 +169,35 @@ def test_a_direct_run_under_a_keep_policy_has_the_summary_of_one_that_keeps_ever
     assert (tmp_path / "kept" / "errors.png").stat().st_size > 0
 
 
+def test_the_keeper_reads_the_gain_changes_the_controller_writes_beside_the_log(tmp_path):
+    """A bus run's keeper, in its own process, finds the changes in the run's folder (``tuning.csv``), each
+    written before the row of its cycle: an applied one is an event, kept either side; a refused one is not."""
+    from hilservo.loop.live_tuning import EVENTS_FILE, EVENTS_HEADER
+
+    rows, at = _rows(), {27_000: "applied", 30_000: "refused"}
+    log = SignalLog(N, tmp_path / "signals.npy")
+    keeper = LogKeeper(tmp_path / "signals.npy", POLICY, PERIOD, PASS)
+    with open(tmp_path / EVENTS_FILE, "w") as fh:
+        fh.write(EVENTS_HEADER)
+        for k in range(N):
+            if k in at:
+                fh.write(f"{k},{k * PERIOD:.6f},450.0,5000.0,{at[k]}\n")
+                fh.flush()
+            log.upkeep(k)
+            log.data[k] = rows[k]
+            log.rows_written = k + 1
+            if (k + 1) % 4096 == 0:
+                keeper.advance(k + 1)
+    log.close()
+    keeper.finish(N)
+    events = [line.split(",") for line in (tmp_path / "events.csv").read_text().splitlines()[1:]]
+    assert [(e[0], e[3]) for e in events] == [(str(BURST_AT), "misses"), ("27000", "tuning"),
+                                              (str(EXCURSION_AT), "excursion")]
+    spans = DroppedSpans(tmp_path / "signals.npy")
+    kept = np.concatenate([b[:, 0] for b in kept_blocks(log.rows(), spans)]).astype(int)
+    assert set(range(26_000, 28_001)) <= set(kept.tolist()) and 25_999 not in kept and 30_000 not in kept
+
+
 def test_a_live_gain_change_is_an_event_whose_rows_are_kept_around_it(tmp_path):
     """ARC's K changed mid-run (the console's live tuning; here replayed at its cycle, as a bus run's twin
     replays it): under a keep policy the rows either side of it stay at full rate, and events.csv lists it as
