@@ -221,6 +221,18 @@ def test_a_live_gain_change_is_an_event_whose_rows_are_kept_around_it(tmp_path):
     assert k - around - 1 not in kept and k + around + 1 not in kept and 25_000 not in kept
 
 
+def test_an_earlier_runs_gain_changes_in_the_folder_are_no_events_of_this_one(tmp_path):
+    from hilservo.motion.trajectory import repeated
+    from hilservo.rig.experiment import ControllerConfig, paper_circle
+    from hilservo.rig.runs import run_direct
+
+    (tmp_path / "tuning.csv").write_text("cycle,t_s,k_per_j,gamma_per_j,status\n15000,6.0,450.0,5000.0,applied\n")
+    run_direct(ControllerConfig(), traj=repeated(paper_circle(), 30.0), out=tmp_path,
+               keep=KeepRecent(last_s=3.0, head_s=1.0, around_s=0.5))
+    assert (tmp_path / "events.csv").read_text().splitlines()[1:] == []
+    assert not (tmp_path / "tuning.csv").exists()  # PD takes no changes: it writes none
+
+
 def test_the_disk_plan_counts_the_kept_rows_only(tmp_path):
     from hilservo.rig import disk
 
