@@ -149,15 +149,11 @@ def trajectory_of(args):
     traj = path_trajectory(Path(path), period)
     if seconds is None:
         return traj
-    gap_mm = 1e3 * float(max(abs(traj.pos[0][-1] - traj.pos[0][0]), abs(traj.pos[1][-1] - traj.pos[1][0])))
-    if gap_mm > 1e-9:
-        raise UsageError(f"--seconds {seconds:g}: repeats the path back to back, and {path} ends {gap_mm:.4g} mm "
-                         "from where it starts: end it where it starts (a last G0 to the start), or leave out "
-                         "--seconds")
     try:
         return repeated(traj, seconds)
-    except ValueError as exc:  # not at rest at its end
-        raise UsageError(f"--seconds {seconds:g}: {path}: {exc}") from None
+    except ValueError as exc:  # it ends elsewhere, or moving
+        raise UsageError(f"--seconds {seconds:g}: repeats the path back to back, and {path} {exc}: end it at "
+                         "rest where it starts (a last G0 to the start), or leave out --seconds") from None
 
 
 def disk_plan(args, traj, out: Path, files: tuple[str, ...]) -> str:

@@ -152,8 +152,13 @@ def repeated(traj: Trajectory, seconds: float) -> Trajectory:
     starts, at rest, like the circle), held as one repetition (``Repeating``). Whole repetitions, so that
     the run ends at rest: a path cut in mid-motion leaves the ZPETC's preview a step at its end (a
     full-scale command in the last cycle)."""
-    if np.max(np.abs(traj.pos[:, -1] - traj.pos[:, 0])) > 1e-12 or np.max(np.abs(traj.vel[:, -1])) > 0:
-        raise ValueError("only a trajectory that ends at rest where it started can be repeated")
+    gap_m = float(np.max(np.abs(traj.pos[:, -1] - traj.pos[:, 0])))
+    if gap_m > 1e-12:
+        raise ValueError(f"ends {gap_m * 1e3:.4g} mm from where it starts (only a trajectory that ends at rest "
+                         "where it started can be repeated)")
+    if np.max(np.abs(traj.vel[:, -1])) > 0:
+        raise ValueError("does not end at rest (only a trajectory that ends at rest where it started can be "
+                         "repeated)")
     reps = max(1, -(-int(round(seconds / traj.period_s)) // traj.cycles))
     pos, vel = Repeating(np.asarray(traj.pos), reps), Repeating(np.asarray(traj.vel), reps)
     return Trajectory(traj.period_s, Ramp(reps * traj.cycles, traj.period_s), pos, vel,  # type: ignore[arg-type]
