@@ -207,6 +207,9 @@ class LogKeeper:
         self._last_span = (-1, -1)  # the rows dropped last
         self._misses = np.empty(0, dtype=np.int64)  # the latest burst - 1 cycles without counts
         self.tuning_path = folder / TUNING_EVENTS  # the gains changed during the run (live_tuning), if any
+        # written after the keeper starts (a bus run's waits for its ready line): one here now is an earlier
+        # run's, as stale as the events.csv and passes.csv opened afresh above
+        self.tuning_path.unlink(missing_ok=True)
         self._tuning_read = 0  # bytes of it read
         self._tuning: list[int] = []  # their cycles, read and not yet reached
         self._check_punch()

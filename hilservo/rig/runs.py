@@ -31,7 +31,7 @@ from hilservo.loop.cycle import (
 )
 from hilservo.loop.dbc_link import DbcLink
 from hilservo.loop.direct_link import DirectLink
-from hilservo.loop.live_tuning import EVENTS_FILE, LiveTuning, Replay
+from hilservo.loop.live_tuning import LiveTuning, Replay
 from hilservo.loop.signal_log import COLUMNS, DroppedSpans, SignalLog, kept_blocks
 from hilservo.motion.trajectory import Trajectory
 from hilservo.rig.experiment import ControllerConfig, build_controller, load_experiment, paper_circle
@@ -197,8 +197,6 @@ def run_direct_signals(cfg: ControllerConfig, scenario: Scenario | None = None, 
     scratch = None if out is not None or rows_wanted else tempfile.TemporaryDirectory(prefix="hilservo-direct-")
     log = SignalLog(traj.cycles, out / "signals.npy" if out else
                     Path(scratch.name) / "signals.npy" if scratch is not None else None)
-    if out is not None:  # an earlier run's gain changes in this folder are no events of this one (keep.py)
-        (out / EVENTS_FILE).unlink(missing_ok=True)
     keeper = _keeper(keep, log, traj)
     drive = Drive(scenario)
     servo = None
@@ -263,7 +261,6 @@ def run_on_bus(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path, 
     rt_report = {}
     keeper = None
     try:
-        (out / EVENTS_FILE).unlink(missing_ok=True)  # an earlier run's gain changes here are not this one's
         keeper = start_keeper(out / "signals.npy", o.keep, traj.period_s, traj.pass_cycles)  # before real time
         wall = pacing.on_wall_clock  # scheduled on the wall clock, with the real-time settings
         link = profile.link(bus, ENC_TIMEOUT_REALTIME_S if wall else ENC_TIMEOUT_LOCKSTEP_S, wall, traj.period_s,
