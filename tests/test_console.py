@@ -15,6 +15,7 @@ import threading
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -30,6 +31,7 @@ from hilservo.loop.signal_log import INDEX, SignalLog
 from hilservo.rig.processes import start_drive
 from hilservo.shared.pacing import Pacing
 from hilservo.shared.profiles import DBC, Profile
+from hilservo.shared.protocol import default_protocol
 from hilservo.verify.browser import ConsoleProcess, browser_available, chromium
 
 TOKEN = "t0ken-for-the-tests-0123456789"
@@ -322,6 +324,14 @@ def _wait(what, fn, timeout_s=60.0, seen=None):
     raise AssertionError(f"timed out waiting for {what}" + (f": {seen()}" if seen is not None else ""))
 
 
+def console_live(console):
+    """The console's own ``/api/live`` (what its bus monitor heard), for a failure's message."""
+    conn = http.client.HTTPConnection("127.0.0.1", console.port, timeout=10)
+    conn.request("GET", "/api/live", headers={"Authorization": f"Bearer {console.token}"})
+    live = json.loads(conn.getresponse().read())
+    return {k: live.get(k) for k in ("run", "run_status", "state", "cycle", "bus")}
+
+
 def _screenshot(driver, name, element=None):
     folder = os.environ.get("HILSERVO_SCREENSHOTS")
     if folder:
@@ -375,7 +385,7 @@ def test_the_page_in_a_real_browser_drives_and_stops_the_machine(local_bus, tmp_
         run_name = text("run-name")
         assert not driver.find_element(By.ID, "tune-form").is_displayed()  # PD: no gain changes mid-run
         driver.find_element(By.ID, "estop").click()
-        _wait("the drive to fault", lambda: text("state") == "FAULT", 30)
+        _wait("the drive to fault", lambda: text("state") == "FAULT", 30, seen=lambda: console_live(console))
         _wait("the run to end", lambda: text("run-status") == "finished", 60)
         assert "E-STOP" in text("message")
         truth = read_truth(runs / run_name / "truth.csv")
@@ -488,6 +498,71 @@ def test_the_bus_monitor_decodes_the_drive_and_survives_anything(tmp_path):
     finally:
         sender.shutdown()
         monitor.close()
+
+
+class _QueuedBus:
+    """A bus whose socket holds ``frames`` already: (state, seconds before the recv that takes it)."""
+
+    def __init__(self, frames):
+        self.frames, self.taken, self.shut = list(frames), 0, False
+
+    def recv(self, timeout):
+        if not self.frames:
+            time.sleep(min(timeout, 0.01))
+            return None
+        state, ago = self.frames.pop(0)
+        self.taken += 1
+        p = default_protocol()
+        data = bytearray(p.drive_state.length)
+        p.drive_state.encode_into(data, p.states[state], 0, 0, 0)
+        return can.Message(arbitration_id=p.drive_state.frame_id, data=bytes(data), is_extended_id=False,
+                           timestamp=time.time() - ago)
+
+    def fileno(self):
+        raise NotImplementedError
+
+    def shutdown(self):
+        self.shut = True
+
+
+def test_a_monitor_that_fell_behind_skips_to_the_present_and_hears_the_drives_last_word(monkeypatch):
+    """A console starved for seconds takes a frame long after it was on the bus: the queue behind it is
+    history (and its buffer, once full, drops the newest frames, the drive's FAULT at a run's end among
+    them), so it reopens the bus and goes on from the frames sent now."""
+    import hilservo.console.monitor as monitor_module
+    from hilservo.shared.transport import BusSpec
+
+    backlog = [("DISABLED", 0.0), ("ENABLED", 3.0)] + [("ENABLED", 2.9)] * 50  # taken 3 s late, and 50 behind it
+    buses = [_QueuedBus(backlog), _QueuedBus([("FAULT", 0.0)]), _QueuedBus([])]
+    opened = iter(buses)
+    monkeypatch.setattr(monitor_module, "open_bus", lambda spec: next(opened))
+    monkeypatch.setattr(monitor_module, "set_receive_buffer", lambda bus, size: size)
+    monitor = monitor_module.BusMonitor(BusSpec("virtual", "unused", {}, "test"), DBC)
+    try:
+        snap = _wait("the drive's FAULT", lambda: monitor.snapshot() if monitor.view.state == "FAULT" else None, 10,
+                     seen=lambda: (monitor.snapshot(), [b.taken for b in buses]))
+        assert buses[0].shut and buses[0].taken <= 2 and len(buses[0].frames) >= 50  # the history left unread
+        assert snap["resyncs"] >= 1 and snap["state"] == "FAULT"
+    finally:
+        monitor.close()
+
+
+def test_the_consoles_bus_listener_keeps_its_nice_and_the_page_is_niced(local_bus, tmp_path):
+    """``--nice`` yields the page's work to other programs; the listener that must keep up with every frame
+    on the bus keeps the nice the console was started with (Linux's nice is each thread's own)."""
+    console = ConsoleProcess(local_bus, tmp_path / "runs", cwd=tmp_path, extra=["--nice", "7"])
+    try:
+        tasks = Path(f"/proc/{console.proc.pid}/task")
+        nice = {}
+        for task in tasks.iterdir():
+            name = (task / "comm").read_text().strip()
+            nice.setdefault(name, set()).add(int((task / "stat").read_text().rsplit(")", 1)[1].split()[16]))
+        start = os.getpriority(os.PRIO_PROCESS, 0)
+        assert nice.get("console-bus") == {start}, nice
+        main = int((tasks / str(console.proc.pid) / "stat").read_text().rsplit(")", 1)[1].split()[16])
+        assert main == min(start + 7, 19), nice
+    finally:
+        assert console.stop() == 0
 
 
 def test_the_stream_keeps_its_rate_and_sends_no_burst_after_a_stall():

@@ -28,15 +28,17 @@ def cmd_console(args) -> int:
         raise UsageError(f"--runs {args.runs}: not a folder")
     if not 0 <= args.nice <= 19:
         raise UsageError(f"--nice {args.nice}: must be in [0, 19]")
-    try:
-        os.nice(args.nice)
-    except OSError:
-        pass
     token = secrets.token_urlsafe(24)
     try:
         monitor = BusMonitor(spec, profile, args.bitrate)
     except BusError as exc:
         raise UsageError(f"the console listens on the bus: {exc}") from None
+    # after the monitor's thread started: Linux's nice is a thread's own, and this thread's value passes to
+    # the threads it starts later (the page's), not to the listener, which must keep up with every frame
+    try:
+        os.nice(args.nice)
+    except OSError:
+        pass
     follow = monitor.set_profile
     console = Console(root, monitor, Launcher(root, spec, profile, on_profile=follow), token)
     try:
@@ -76,6 +78,7 @@ def register(sub) -> None:
     p.add_argument("--runs", default="runs",
                    help="the runs folder it watches and starts runs in (default runs/ under the working directory)")
     p.add_argument("--nice", type=int, default=NICE,
-                   help=f"the console's nice value (default {NICE}): the loop and the drive run SCHED_FIFO "
-                        "above it either way; higher yields more to the recorder and other programs")
+                   help=f"the nice value of the console's page (default {NICE}; its bus listener keeps the nice it "
+                        "was started with): the loop and the drive run SCHED_FIFO above it either way; higher "
+                        "yields more to the recorder and other programs")
     p.set_defaults(func=cmd_console)

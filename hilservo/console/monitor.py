@@ -3,11 +3,14 @@
 Per frame it counts bits for the load (can-utils canbusload's worst case, ``hilservo.shared.busload``) and
 decodes only what says how the drive is: the DBC's DRIVE_STATE and EMERGENCY, or a CiA 402 node's
 statuswords (TPDO2) and EMCY. Whatever else is on the bus is counted and left alone; nothing a frame holds
-can stop the thread.
+can stop the thread. A listener that falls a second behind the bus skips its queue and goes on from the
+present (``RESYNC_BEHIND_S``): the page shows the drive as it is, never a backlog's history.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import threading
 import time
 from collections import deque
@@ -22,7 +25,15 @@ from hilservo.shared.protocol import default_protocol
 from hilservo.shared.transport import BusSpec, kernel_drops, open_bus, set_receive_buffer
 
 LOAD_WINDOW_S = 1.0
-RECEIVE_BUFFER_BYTES = 16 << 20  # a console that falls behind for a while (it is niced) catches up
+RECEIVE_BUFFER_BYTES = 16 << 20  # about 40 000 frames queued, 5 s of the rig's bus: a console that lags catches up
+# a frame taken this long after it was on the bus: what is queued behind it is history, and a buffer that
+# fills drops the newest frames (the drive's last word when a run ends), so the monitor reopens its bus and
+# goes on from the present. Well inside the 5 s the buffer holds.
+RESYNC_BEHIND_S = 1.0
+THREAD_NAME = b"console-bus"  # as top -H and /proc/PID/task/TID/comm show the listener
+_LIBC_NAME = ctypes.util.find_library("c")
+_LIBC = ctypes.CDLL(_LIBC_NAME, use_errno=True) if _LIBC_NAME else None
+PR_SET_NAME = 15
 
 
 @dataclass
@@ -54,9 +65,11 @@ class BusMonitor:
         self._p = p
         self._handlers: dict[int, Callable[[bytes, int], None]] = {}
         self.set_profile(profile)
-        self._bus = open_bus(spec)
-        set_receive_buffer(self._bus, RECEIVE_BUFFER_BYTES)
+        self.resyncs = 0  # times it skipped the queue to the present
+        self._bus = self._open()
+        self._offset = float("inf")  # the least (now - frame's stamp) seen: the stamps' clock against ours
         self._drops: tuple[float, int | None] = (0.0, None)
+        self._dropped_before = 0  # kernel drops of the sockets that resyncs closed
         self._thread = threading.Thread(target=self._run, name="console-bus", daemon=True)
         self._thread.start()
 
@@ -81,11 +94,31 @@ class BusMonitor:
 
     _handlers_of: ClassVar[dict] = {DbcProfile: _dbc_handlers, Cia402Profile: _cia402_handlers}  # by profile
 
+    def _open(self):
+        bus = open_bus(self.spec)
+        set_receive_buffer(bus, RECEIVE_BUFFER_BYTES)
+        return bus
+
+    def _resync(self) -> None:
+        """Drop the queue (history by now) with the socket that holds it and listen again from the present."""
+        old = self._bus
+        try:
+            bus = self._open()
+        except Exception:  # the bus cannot be opened again just now: go on with the queue
+            return
+        dropped = kernel_drops(old)
+        with self._lock:
+            self._bus, self.resyncs = bus, self.resyncs + 1
+            self._dropped_before += dropped or 0
+            self._drops = (0.0, None)
+        old.shutdown()
+
     def _run(self) -> None:
-        recv = self._bus.recv
+        if _LIBC is not None and hasattr(_LIBC, "prctl"):
+            _LIBC.prctl(PR_SET_NAME, THREAD_NAME)
         while not self._stop.is_set():
             try:
-                msg = recv(0.2)
+                msg = self._bus.recv(0.2)
             except Exception:  # a bus that went away: say so in the view, keep the console up
                 self.view.state = "NO BUS"
                 time.sleep(0.5)
@@ -93,6 +126,8 @@ class BusMonitor:
             if msg is None:
                 continue
             now = time.monotonic()
+            late = time.time() - msg.timestamp
+            self._offset = min(self._offset, late)  # a clock of the interface's own, not ours: its offset
             with self._lock:
                 self.frames += 1  # the load by when the frame was on the bus, not when this thread got to it
                 self._bits.append((msg.timestamp, worst_case_bits(msg.dlc, msg.is_extended_id)))
@@ -103,6 +138,8 @@ class BusMonitor:
                         self.view.heard_s = now
                     except (ValueError, KeyError, IndexError):
                         self.malformed += 1
+            if late - self._offset > RESYNC_BEHIND_S:
+                self._resync()
 
     def _drive_state(self, data: bytes, cob_id: int) -> None:
         if len(data) != self._p.drive_state.length:
@@ -154,9 +191,10 @@ class BusMonitor:
 
     def snapshot(self) -> dict:
         now, wall = time.monotonic(), time.time()
-        if now - self._drops[0] > 1.0:
-            self._drops = (now, kernel_drops(self._bus))
         with self._lock:
+            if now - self._drops[0] > 1.0:
+                dropped = kernel_drops(self._bus)
+                self._drops = (now, None if dropped is None else dropped + self._dropped_before)
             # the second before the newest frame heard: the load is right even while this thread lags
             newest = self._bits[-1][0] if self._bits else wall
             while self._bits and self._bits[0][0] < min(newest, wall) - LOAD_WINDOW_S:
@@ -170,7 +208,8 @@ class BusMonitor:
                     "axes": {str(k): s for k, s in v.axes.items()}, "nmt": {str(k): s for k, s in v.nmt.items()},
                     "profile": self.profile.name, "frames": self.frames,
                     "frames_per_s": round(len(self._bits) / LOAD_WINDOW_S), "malformed": self.malformed,
-                    "kernel_drops": self._drops[1], "behind_s": behind, "bitrate": self.bitrate,
+                    "kernel_drops": self._drops[1], "resyncs": self.resyncs, "behind_s": behind,
+                    "bitrate": self.bitrate,
                     "bus_load": round(bits / (self.bitrate * LOAD_WINDOW_S), 4)}
 
     def close(self) -> None:

@@ -146,8 +146,10 @@ function show(live) {
   $("v-load").textContent = live.bus && live.bus.bus_load !== undefined ? fmt(live.bus.bus_load * 100, 1) + " %" : "-";
   const behind = live.bus && live.bus.behind_s > 0.2 ? `heard ${fmt(live.bus.behind_s, 1)} s late` : "";
   const lost = live.bus && live.bus.kernel_drops ? `${live.bus.kernel_drops} frames lost` : "";
-  $("v-load").title = [behind, lost].filter(Boolean).join("; ") || "as heard, the last second";
-  $("v-load-note").textContent = [behind, lost].filter(Boolean).join("; ");
+  const skipped = live.bus && live.bus.resyncs ? `skipped to the present ${live.bus.resyncs}x` : "";
+  const notes = [behind, lost, skipped].filter(Boolean).join("; ");
+  $("v-load").title = notes || "as heard, the last second";
+  $("v-load-note").textContent = notes;
   if (live.bus && live.bus.bitrate) $("l-load").textContent = `bus load at ${live.bus.bitrate / 1e6} Mbit/s`;
   $("v-fps").textContent = live.bus && live.bus.frames_per_s !== undefined ? String(live.bus.frames_per_s) : "-";
   $("stop").disabled = !(live.started_here && live.run_status === "running");
