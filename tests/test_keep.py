@@ -254,7 +254,7 @@ def test_a_bus_runs_keeper_in_a_process_of_its_own_gives_the_figures_of_every_ro
 
     traj = repeated(paper_circle(), 12.0)
     every = run_direct(ControllerConfig(), traj=traj, out=tmp_path / "direct")
-    policy = KeepRecent(last_s=3.0, head_s=1.0, around_s=0.5)
+    policy = KeepRecent(last_s=3.0, head_s=1.0, around_s=0.5, segment_s=0.25)
     s = demo(local_bus, ControllerConfig(), tmp_path / "bus", Pacing.LOCKSTEP, traj, RunOptions(keep=policy))
     assert s["completed"] and s["axes"] == every["axes"] and s["stability"] == every["stability"]
     assert s["keep"]["rows_dropped"] > 0 and s["keep"]["rows"] == traj.cycles
@@ -265,6 +265,18 @@ def test_a_bus_runs_keeper_in_a_process_of_its_own_gives_the_figures_of_every_ro
     passes = (tmp_path / "bus" / "passes.csv").read_text().splitlines()
     assert len(passes) - 1 == -(-traj.cycles // traj.pass_cycles)
     assert not (tmp_path / "bus" / ".keeper.pickle").exists()
+    # the bus log kept by the same policy, in segments of bus time: a SYNC a cycle, so its SYNCs are the
+    # run's cycles, and the export reads the segments kept as one log
+    from hilservo.analysis.run_logs import convert_logs
+    from hilservo.bus.kept_log import read_manifest
+
+    rows = read_manifest(tmp_path / "bus")
+    kept = s["bus_log"]["kept"]
+    assert rows[0]["kept"] == "head" and rows[-1]["kept"] == "last" and int(rows[-1]["end_sync"]) == traj.cycles
+    assert s["bus_log"]["whole"] == (kept["dropped_segments"] == 0) and not s["bus_log"]["kernel_drops"]
+    assert sum(int(r["frames"]) for r in rows) == s["bus_log"]["frames"]
+    assert convert_logs(tmp_path / "bus" / "bus.log", (tmp_path / "bus.asc",)) == {
+        str(tmp_path / "bus.asc"): kept["frames_on_disk"]}
 
 
 def _keeper_of_this_process() -> int | None:

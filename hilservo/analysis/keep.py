@@ -64,18 +64,21 @@ class KeepRecent:
     burst: int = 5
     burst_window_s: float = 0.1
     max_events: int = 1000
+    segment_s: float = 10.0  # the bus log's segments (hilservo.bus.kept_log): the most an event keeps either side
 
     def __post_init__(self) -> None:
         if not (self.last_s > 0 and self.head_s >= 0 and 0 <= self.around_s <= self.last_s):
             raise UsageError(f"keep: need last > 0, head >= 0 and 0 <= around <= last (seconds), "
                              f"not last={self.last_s:g}, head={self.head_s:g}, around={self.around_s:g}")
-        if not (self.excursion_um > 0 and self.burst >= 1 and self.burst_window_s > 0 and self.max_events >= 0):
-            raise UsageError("keep: need excursion > 0 um, burst >= 1 cycles, burst_window > 0 s, max_events >= 0")
+        if not (self.excursion_um > 0 and self.burst >= 1 and self.burst_window_s > 0 and self.max_events >= 0
+                and self.segment_s > 0):
+            raise UsageError("keep: need excursion > 0 um, burst >= 1 cycles, burst_window > 0 s, max_events >= 0, "
+                             "segment > 0 s")
 
     def describe(self) -> dict:
         return {"policy": "recent", "last_s": self.last_s, "head_s": self.head_s, "around_s": self.around_s,
                 "excursion_um": self.excursion_um, "burst": self.burst, "burst_window_s": self.burst_window_s,
-                "max_events": self.max_events}
+                "max_events": self.max_events, "segment_s": self.segment_s}
 
     def rows_on_disk(self, cycles: int, period_s: float) -> int:
         """The rows kept of a run of ``cycles`` without an event (each kept event adds at most
@@ -86,12 +89,13 @@ class KeepRecent:
 Keep = KeepAll | KeepRecent
 KEEP_ALL = KeepAll()  # the default policy
 _FIELDS = {"last": "last_s", "head": "head_s", "around": "around_s", "excursion": "excursion_um",
-           "burst": "burst", "burst_window": "burst_window_s", "max_events": "max_events"}
+           "burst": "burst", "burst_window": "burst_window_s", "max_events": "max_events", "segment": "segment_s"}
 
 
 def parse_keep(text: str) -> Keep:
     """``all``, or ``recent`` / ``last=S[,head=S][,around=S][,excursion=UM][,burst=N][,burst_window=S]
-    [,max_events=N]`` (seconds, um, cycles) as the policy object; a ``UsageError`` in one line otherwise."""
+    [,max_events=N][,segment=S]`` (seconds, um, cycles) as the policy object; a ``UsageError`` in one line
+    otherwise."""
     text = text.strip()
     if text == "all":
         return KeepAll()

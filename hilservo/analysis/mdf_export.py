@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hilservo.bus.kept_log import log_files
 from hilservo.bus.logfiles import LogFileError as ExportError
 from hilservo.loop.signal_log import INDEX, SignalLog
 
@@ -115,7 +116,7 @@ def export_mf4(run: Path, out: Path) -> dict:
             tmp = Path(tmpdir)
             raw = tmp / "frames.mf4"
             writer = can.Logger(str(raw))
-            for msg in can.LogReader(str(run / "bus.log")):
+            for msg in (m for part in log_files(run / "bus.log") for m in can.LogReader(str(part))):
                 msg.channel = 0
                 writer.on_message_received(msg)
                 frames += 1

@@ -34,13 +34,16 @@ def asammdf_installed() -> bool:
 
 
 def convert(log: Path, paths: tuple[Path, ...]) -> dict[str, int]:
-    """Write ``log``'s frames to each of ``paths`` in the format of its suffix; the frames written to each."""
+    """Write ``log``'s frames to each of ``paths`` in the format of its suffix; the frames written to each.
+    A kept run's ``bus.log`` is read with its segments (``kept_log.log_files``)."""
     import can
+
+    from hilservo.bus.kept_log import log_files
 
     writers = [can.Logger(str(path)) for path in paths]
     frames = 0
     try:
-        for msg in can.LogReader(str(log)):
+        for msg in (m for part in log_files(log) for m in can.LogReader(str(part))):
             for w in writers:
                 w.on_message_received(msg)
             frames += 1

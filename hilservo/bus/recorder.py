@@ -7,6 +7,10 @@ socket still holds (a recorder that fell behind catches up before it exits). Its
 because the recorder fell further behind than its receive buffer holds (None where the kernel does not say:
 SocketCAN); a log with drops is not the whole bus, and the run says so. The log's channel name is the
 SocketCAN interface, or ``udp0`` for the UDP group (candump format has no room for an IPv6 group).
+
+``--keep`` with a policy that drops rows (``hilservo.analysis.keep``'s description, as the run's keeper
+takes it) writes the log in segments and keeps the head, the last minutes and the events
+(``hilservo.bus.kept_log``); its report then says what stayed (``kept``).
 """
 
 from __future__ import annotations
@@ -31,20 +35,42 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="hilservo-recorder", description="Record the bus to a candump log.")
     add_bus_arguments(ap)
     ap.add_argument("--out", required=True, help="candump-format log file to write")
+    ap.add_argument("--keep", default='{"policy": "all"}',
+                    help="the run's keep policy, as JSON (hilservo.analysis.keep's description; default all)")
+    ap.add_argument("--period-s", type=float, default=0.0004, help="the run's period (a cycle per SYNC)")
+    ap.add_argument("--sync-id", type=lambda t: int(t, 0), default=0x080, help="the SYNC frame's ID")
     ap.add_argument("--receive-buffer-mib", type=float, default=RECEIVE_BUFFER_BYTES / (1 << 20),
                     help="the socket's receive buffer, how far the recorder may fall behind before the kernel "
                          "drops frames (default %(default)g; the kernel doubles it)")
     args = ap.parse_args(argv)
     if not 0.001 <= args.receive_buffer_mib <= 1024:
         ap.error(f"--receive-buffer-mib {args.receive_buffer_mib:g}: must be in [0.001, 1024]")
-    return run_main("hilservo-recorder", lambda: record(args))
+    try:
+        keep = json.loads(args.keep)
+        if not isinstance(keep, dict) or keep.get("policy") not in ("all", "recent"):
+            raise ValueError("not a keep policy's description")
+    except ValueError as exc:
+        ap.error(f"--keep {args.keep!r}: {exc}")
+    return run_main("hilservo-recorder", lambda: record(args, keep))
 
 
 RECEIVE_BUFFER_BYTES = 64 << 20
 DRAIN_S = 5.0  # at most this long to write the socket's backlog when told to stop
 
 
-def record(args) -> int:
+def _writer(args, spec, keep: dict):
+    channel = log_channel_name(spec.interface, spec.channel)
+    if keep.get("policy") != "recent":
+        return can.CanutilsLogWriter(args.out, channel=channel)
+    from pathlib import Path
+
+    from hilservo.bus.kept_log import SEGMENT_S, KeptBusLog
+
+    return KeptBusLog(Path(args.out), float(keep["head_s"]), float(keep["last_s"]), float(keep["around_s"]),
+                      args.period_s, args.sync_id, float(keep.get("segment_s", SEGMENT_S)), channel=channel)
+
+
+def record(args, keep: dict) -> int:
     spec = bus_spec(args)
     bus = open_bus(spec)
     rcvbuf = set_receive_buffer(bus, int(args.receive_buffer_mib * (1 << 20)))
@@ -52,7 +78,7 @@ def record(args) -> int:
     signal.signal(signal.SIGTERM, lambda *_: running.clear())
     signal.signal(signal.SIGINT, lambda *_: running.clear())
     signal.signal(signal.SIGHUP, lambda *_: running.clear())  # the parent died (hilservo.rig.processes)
-    writer = can.CanutilsLogWriter(args.out, channel=log_channel_name(spec.interface, spec.channel))
+    writer = _writer(args, spec, keep)
     frames = 0
     print(f"hilservo-recorder: ready on {spec.describe()}, receive buffer {rcvbuf} bytes", flush=True)
     next_flush = time.monotonic() + 0.1
@@ -79,7 +105,10 @@ def record(args) -> int:
     finally:
         writer.stop()
         bus.shutdown()
-    print(f"hilservo-recorder: stopped {json.dumps({'frames': frames, 'kernel_drops': drops})}", flush=True)
+    report = {"frames": frames, "kernel_drops": drops}
+    if not isinstance(writer, can.CanutilsLogWriter):
+        report["kept"] = writer.report()
+    print(f"hilservo-recorder: stopped {json.dumps(report)}", flush=True)
     return 0
 
 

@@ -168,10 +168,10 @@ def disk_plan(args, traj, out: Path, files: tuple[str, ...]) -> str:
 def add_keep_argument(p) -> None:
     p.add_argument("--keep", default="all", metavar="POLICY",
                    help="what of the per-cycle rows stays on disk: 'all' (default), or 'recent' with any of "
-                        "last=S,head=S,around=S,excursion=UM,burst=N,burst_window=S (default "
-                        "last=600,head=60,around=5,excursion=50,burst=5,burst_window=0.1): the first and last "
-                        "seconds and every event at full rate, per-pass indexes of the whole run "
-                        "(docs/long_runs.md)")
+                        "last=S,head=S,around=S,excursion=UM,burst=N,burst_window=S,max_events=N,segment=S "
+                        "(default last=600,head=60,around=5,excursion=50,burst=5,burst_window=0.1,max_events=1000,"
+                        "segment=10): the first and last seconds and every event at full rate, per-pass indexes "
+                        "of the whole run; bus.log the same, in segments of bus time (docs/long_runs.md)")
 
 
 def keep_of(args):

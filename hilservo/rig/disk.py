@@ -19,7 +19,9 @@ BYTES_PER_CYCLE = {
     "truth.csv": 116,  # the drive's row (firmware_sim.truth)
     "bus.log": 124,  # candump lines of a cycle's SYNC, ENCODER and DAC_COMMAND, a heartbeat every 100 ms
 }
-KEPT_FILES = ("signals.npy", "signals.csv")  # what a keep policy bounds (hilservo.analysis.keep)
+KEPT_FILES = ("signals.npy", "signals.csv", "bus.log")  # what a keep policy bounds (hilservo.analysis.keep,
+# hilservo.bus.kept_log); the drive's truth.csv stays whole
+SEGMENT_FILES = ("bus.log",)  # kept in whole segments (KeepRecent.segment_s): up to one more each side of a span
 PASS_BYTES = 150  # a row of passes.csv
 MARGIN_BYTES = 64 << 20  # what the summary, the figure and the filesystem itself want beside the files
 
@@ -39,8 +41,11 @@ def plan(out: Path, cycles: int, period_s: float, files: tuple[str, ...], keep: 
     kept = keep.rows_on_disk(cycles, period_s)
     whole = sum(BYTES_PER_CYCLE[f] for f in files if f not in KEPT_FILES or isinstance(keep, KeepAll))
     bounded = sum(BYTES_PER_CYCLE[f] for f in files if f in KEPT_FILES and not isinstance(keep, KeepAll))
+    # a file kept in segments keeps up to a segment more at each end of the head, the last minutes and an event
+    segment_bytes = 0.0 if isinstance(keep, KeepAll) else sum(
+        BYTES_PER_CYCLE[f] * 2 * keep.segment_s / period_s for f in files if f in SEGMENT_FILES)
     passes = 0.0 if isinstance(keep, KeepAll) else PASS_BYTES / (pass_cycles or cycles)
-    total = whole * cycles + bounded * kept + passes * cycles
+    total = whole * cycles + bounded * kept + min(segment_bytes * 2, bounded * cycles) + passes * cycles
     hourly = (whole + passes + (bounded if isinstance(keep, KeepAll) else 0)) * 3600.0 / period_s
     where = out
     while not where.exists():  # the folder is made later: ask its nearest existing parent
@@ -51,6 +56,10 @@ def plan(out: Path, cycles: int, period_s: float, files: tuple[str, ...], keep: 
                          f"filesystem has {_size(free)} free: shorten it, or give --out on a larger disk")
     if isinstance(keep, KeepAll):
         return f"it writes about {_size(total)} ({_size(hourly)} per hour: {', '.join(files)}; {_size(free)} free)"
-    return (f"it writes about {_size(total)} ({', '.join(files)} and passes.csv, keeping the first "
-            f"{keep.head_s:g} s and the last {keep.last_s:g} s, {_size(bounded * keep.around_s * 2 / period_s)} "
-            f"more for each event; past them {_size(hourly)} per hour; {_size(free)} free)")
+    kept_files = [f for f in files if f in KEPT_FILES]
+    per_event = bounded * keep.around_s * 2 / period_s + segment_bytes
+    rest = [f for f in files if f not in KEPT_FILES]
+    return (f"it writes about {_size(total)} ({', '.join(kept_files)} and passes.csv, keeping the first "
+            f"{keep.head_s:g} s and the last {keep.last_s:g} s, {_size(per_event)} more for each event"
+            + (f"; {', '.join(rest)} whole" if rest else "")
+            + f"; past them {_size(hourly)} per hour; {_size(free)} free)")

@@ -123,12 +123,19 @@ def start_drive(spec: BusSpec, scenario: str | None, clock: Pacing, truth: Path 
     return Child("firmware-sim", "firmware_sim", args + (extra or []), wait=wait)
 
 
-def start_recorder(spec: BusSpec, out: Path) -> Child:
+def start_recorder(spec: BusSpec, out: Path, keep=None, period_s: float | None = None) -> Child:
     """The recorder is pinned nowhere: it runs in whatever time the loops leave on either CPU. On the
     controller's CPU alone (where a polling SCHED_FIFO controller leaves it a sixth of the CPU) it fell
     behind the paced bus and lost frames; beside the drive it takes none of the drive's time, which runs
-    with the short slice and so preempts it at once (``scheduling.request_slice``)."""
-    return Child("bus recorder", "hilservo.bus.recorder", spec.cli_args() + ["--out", str(out)])
+    with the short slice and so preempts it at once (``scheduling.request_slice``). ``keep``: the run's
+    keep policy, which the log follows too (``hilservo.bus.kept_log``), with the run's ``period_s``."""
+    args = spec.cli_args() + ["--out", str(out)]
+    if keep is not None and keep.describe()["policy"] != "all":
+        from hilservo.shared.protocol import default_protocol
+
+        args += ["--keep", json.dumps(keep.describe()), "--sync-id", hex(default_protocol().sync.frame_id)]
+        args += [] if period_s is None else ["--period-s", repr(period_s)]
+    return Child("bus recorder", "hilservo.bus.recorder", args)
 
 
 def start_keeper(npy: Path, keep, period_s: float, pass_cycles: int) -> Child | None:
@@ -172,7 +179,8 @@ def stop_recorder(recorder: Child) -> dict:
                 report = json.loads(line.split("stopped ", 1)[1])
             except json.JSONDecodeError:
                 break
-            report["whole"] = not report.get("kernel_drops")
+            # every frame of the run on disk: none dropped by the kernel, no segment by a keep policy
+            report["whole"] = not report.get("kernel_drops") and not report.get("kept", {}).get("dropped_segments")
             return report
     return {}
 

@@ -49,7 +49,7 @@ from hilservo.rt.clock import cycle_clock
 from hilservo.shared import scheduling
 from hilservo.shared.commands import Commands
 from hilservo.shared.ownframes import ForeignPolicy
-from hilservo.shared.pacing import Pacing
+from hilservo.shared.pacing import PERIOD_S, Pacing
 from hilservo.shared.profiles import DBC, Profile
 from hilservo.shared.protocol import default_protocol
 from hilservo.shared.transport import BusSpec, open_bus
@@ -334,7 +334,8 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
             announce(host["verdict"])
     out.mkdir(parents=True, exist_ok=True)
     drive_cpu, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, out / "bus.log")
+    recorder = start_recorder(spec, out / "bus.log", options.keep,
+                               traj.period_s if traj is not None else PERIOD_S)
     drive = None
     try:
         extra = [] if options.drive_spin_us is None else ["--spin-us", str(options.drive_spin_us)]
@@ -372,7 +373,8 @@ def run_recorded(spec: BusSpec, cfg: ControllerConfig, pacing: Pacing, out: Path
     recorder's report goes into the summary (``with_bus_log``). What ``hilservo run`` and ``identify`` do."""
     out.mkdir(parents=True, exist_ok=True)
     _, ctl_cpu = cpu_plan()
-    recorder = start_recorder(spec, out / "bus.log")
+    recorder = start_recorder(spec, out / "bus.log", options.keep,
+                               traj.period_s if traj is not None else PERIOD_S)
     try:
         s = run_on_bus(spec, cfg, pacing, out, traj, options, cpu=ctl_cpu)
     finally:
