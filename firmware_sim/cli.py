@@ -17,7 +17,7 @@ from firmware_sim.scenario import (
     experiment_scenario,
     load_scenario,
 )
-from firmware_sim.truth import TruthWriter
+from firmware_sim.truth import TruthKeep, TruthWriter
 from hilservo.shared import scheduling
 from hilservo.shared.codes import FAULT
 from hilservo.shared.options import (
@@ -66,6 +66,9 @@ def parser() -> argparse.ArgumentParser:
                          "scenario's drive.paced_sync_timeout_s; default 500 ms)")
     add_profile_arguments(ap)  # the same options, help and checks as hilservo's
     ap.add_argument("--truth", help="write the ground-truth CSV here (one row per period)")
+    ap.add_argument("--truth-keep", default=None, metavar="JSON",
+                    help="the run's keep policy (hilservo.analysis.keep's description): under one that drops "
+                         "rows, the truth CSV is kept in segments and its figures in truth.figures.json")
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds")
     ap.add_argument("--rt-priority", type=int, default=scheduling.DRIVE_PRIORITY,
                     help="SCHED_FIFO priority; 0 (default): SCHED_OTHER at nice -20, which may poll a whole "
@@ -86,6 +89,18 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     return run_main("firmware-sim", lambda: _serve(args))
+
+
+def _truth_keep(args, period_s: float) -> TruthKeep | None:
+    if args.truth_keep is None:
+        return None
+    try:
+        described = json.loads(args.truth_keep)
+        if not isinstance(described, dict):
+            raise ValueError("not an object")
+        return TruthKeep.of_description(described, period_s)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise UsageError(f"--truth-keep {args.truth_keep!r}: not a keep policy's description ({exc})") from None
 
 
 def _serve(args) -> int:
@@ -117,10 +132,11 @@ def _serve(args) -> int:
         sc = dataclasses.replace(sc, paced_sync_timeout_s=args.sync_timeout_ms * 1e-3)
     profile = profile_of(args)
     protocol = default_protocol()
+    truth_keep = _truth_keep(args, sc.period_s)  # every option checked before the bus is opened
     spec = bus_spec(args)
     bus = open_bus(spec)
     set_receive_buffer(bus, RECEIVE_BUFFER_BYTES)
-    truth = TruthWriter(args.truth, protocol.state_name) if args.truth else None
+    truth = TruthWriter(args.truth, protocol.state_name, keep=truth_keep) if args.truth else None
     drive = Drive(sc, truth.defer if truth else None, profile.node_type().sync_modulo(protocol))
     node = profile.node(bus, protocol, drive, clock)
     node.foreign_policy = ForeignPolicy.shared(args.shared_bus)

@@ -272,11 +272,19 @@ def test_a_bus_runs_keeper_in_a_process_of_its_own_gives_the_figures_of_every_ro
 
     rows = read_manifest(tmp_path / "bus")
     kept = s["bus_log"]["kept"]
-    assert rows[0]["kept"] == "head" and rows[-1]["kept"] == "last" and int(rows[-1]["end_sync"]) == traj.cycles
+    assert rows[0]["kept"] == "head" and rows[-1]["kept"] == "last" and int(rows[-1]["end_cycle"]) == traj.cycles
     assert s["bus_log"]["whole"] == (kept["dropped_segments"] == 0) and not s["bus_log"]["kernel_drops"]
-    assert sum(int(r["frames"]) for r in rows) == s["bus_log"]["frames"]
+    assert sum(int(r["rows"]) for r in rows) == s["bus_log"]["frames"]
     assert convert_logs(tmp_path / "bus" / "bus.log", (tmp_path / "bus.asc",)) == {
         str(tmp_path / "bus.asc"): kept["frames_on_disk"]}
+    # and the drive's truth.csv, in segments of plant time: its figures are the drive's of every row
+    from hilservo.shared import segments
+
+    truth = segments.read_manifest(tmp_path / "bus" / "truth.csv")
+    figures = json.loads((tmp_path / "bus" / "truth.figures.json").read_text())
+    assert truth[0]["kept"] == "head" and {"dropped", "last"} <= {r["kept"] for r in truth}
+    assert figures["rows"] == sum(int(r["rows"]) for r in truth) == traj.cycles and figures["misses"] == 0
+    assert s["timing"]["rtt_us"] == figures["rtt_us"] and s["timing"]["deadline_misses"] == 0
 
 
 def _keeper_of_this_process() -> int | None:

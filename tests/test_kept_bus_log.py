@@ -48,7 +48,7 @@ def test_the_head_the_last_seconds_and_the_events_stay_whole_and_the_rest_goes(t
     # each kept segment holds exactly its span of the frames sent, in order, as python-can reads candump
     expected = [(round(m.timestamp, 6), m.arbitration_id, bytes(m.data)) for m in sent]
     got = _read(segments(tmp_path))
-    kept_spans = [(int(r["first_sync"]), int(r["end_sync"])) for r in rows if r["kept"] != "dropped"]
+    kept_spans = [(int(r["first_cycle"]), int(r["end_cycle"])) for r in rows if r["kept"] != "dropped"]
     assert got == [f for a, b in kept_spans for f in expected[2 * a:2 * b]]
     assert log.report() == {"policy": "recent", "segment_s": 0.5, "segments": 20, "dropped_segments": 10,
                             "frames_on_disk": len(got)}
@@ -100,11 +100,11 @@ def test_the_recorder_keeps_its_log_as_the_run_does_and_loses_no_frame_it_keeps(
     kept = [r for r in rows if r["kept"] != "dropped"]
     assert rows[0]["kept"] == "head" and rows[-1]["kept"] == "last" and report["kept"]["dropped_segments"] >= 1
     numbers = [int.from_bytes(m.data, "little") for p in segments(tmp_path) for m in can.LogReader(str(p))]
-    assert len(numbers) == report["kept"]["frames_on_disk"] == sum(int(r["frames"]) for r in kept)
+    assert len(numbers) == report["kept"]["frames_on_disk"] == sum(int(r["rows"]) for r in kept)
     spans, at = [], 0
     for r in kept:  # each kept segment: consecutive numbers, from its first SYNC on
-        part = numbers[at:at + int(r["frames"])]
-        assert part == list(range(int(r["first_sync"]), int(r["end_sync"]))), r
+        part = numbers[at:at + int(r["rows"])]
+        assert part == list(range(int(r["first_cycle"]), int(r["end_cycle"]))), r
         spans.append(part)
         at += len(part)
-    assert (tmp_path / MANIFEST).exists() and sum(int(r["frames"]) for r in rows) == n
+    assert (tmp_path / MANIFEST).exists() and sum(int(r["rows"]) for r in rows) == n

@@ -15,7 +15,9 @@ from hilservo import __version__
 from hilservo.analysis.indexes import from_sums
 from hilservo.analysis.provenance import model_fingerprint
 from hilservo.loop.signal_log import INDEX, blocks
+from hilservo.shared import segments
 from hilservo.shared.pacing import NO_CLOCK_PAUSE_HANDLING, Pacing, mode_label
+from hilservo.shared.quantiles import Quantiles
 
 SCHEMA = "hilservo-summary/1"  # keys are only added within a schema; a removed or changed key is a new one
 SATURATION_V = 9.99
@@ -27,51 +29,13 @@ STABLE_SATURATED_FRACTION = 0.01
 # doubled over the span and rising from window to window (GROWTH_STEADY_SHARE of the steps: a transient, such
 # as a disturbance switched off, jumps once and then decays), is a growing oscillation: the run diverges,
 # whatever its errors so far.
+TRUTH_FIGURES = "truth.figures.json"  # a kept truth.csv's whole-run figures, from the drive (firmware_sim.truth)
 ENVELOPE_WINDOW_S = 0.05
 ENVELOPE_FLOOR_UM = 5.0
 MOTION_SPAN_S = 0.5
 GROWTH_LIMIT_PER_S = 1.0
 GROWTH_MIN_RATIO = 2.0
 GROWTH_STEADY_SHARE = 0.7
-
-
-class Quantiles:
-    """p50, p99 and max of values given a block at a time, in memory bounded by the distinct values at
-    the reported resolution (0.01), not by their count: each value is counted at its nearest 0.01, and
-    the percentiles are NumPy's (linear between order statistics) over those; the max is exact."""
-
-    def __init__(self) -> None:
-        self.keys = np.empty(0, dtype=np.int64)  # value * 100, rounded, ascending
-        self.counts = np.empty(0, dtype=np.int64)
-        self.max = -math.inf
-
-    def add(self, values) -> Quantiles:
-        v = np.asarray(values, dtype=float)
-        v = v[np.isfinite(v)]
-        if v.size:
-            self.max = max(self.max, float(v.max()))
-            keys, counts = np.unique(np.rint(v * 100.0).astype(np.int64), return_counts=True)
-            merged, where = np.unique(np.concatenate([self.keys, keys]), return_inverse=True)
-            total = np.zeros(merged.size, dtype=np.int64)
-            np.add.at(total, where, np.concatenate([self.counts, counts]))
-            self.keys, self.counts = merged, total
-        return self
-
-    def _at_rank(self, rank: int) -> float:
-        return float(self.keys[np.searchsorted(np.cumsum(self.counts), rank, side="right")]) / 100.0
-
-    def report(self) -> dict:
-        n = int(self.counts.sum())
-        if n == 0:
-            return {"p50": None, "p99": None, "max": None}
-        out = {}
-        for name, q in (("p50", 50.0), ("p99", 99.0)):
-            pos = q / 100.0 * (n - 1)
-            lo = math.floor(pos)
-            a, b = self._at_rank(lo), self._at_rank(min(lo + 1, n - 1))
-            out[name] = round(a + (b - a) * (pos - lo), 2)
-        out["max"] = round(self.max, 2)
-        return out
 
 
 def percentiles(values) -> dict:
@@ -88,28 +52,36 @@ def truth_figures(truth: dict | Path, block_rows: int = 65536) -> tuple[int, dic
             return None
         misses = int(np.sum((truth["on_time"] == 0) & (truth["state"] == "ENABLED")))
         return misses, percentiles(truth["rtt_us"])
+    kept = truth.with_name(TRUTH_FIGURES)
+    if segments.read_manifest(truth) and kept.exists():  # kept in segments: the drive's figures of every row
+        figures = json.loads(kept.read_text())
+        return (int(figures["misses"]), figures["rtt_us"]) if figures["rows"] else None
     misses, rtt, rows_read = 0, Quantiles(), 0
-    with open(truth, newline="") as fh:
-        reader = csv.reader(fh)
-        header = next(reader, [])
-        on_time, state, trip = (header.index(c) for c in ("on_time", "state", "rtt_us"))
-        while True:
-            rows = [r for r in itertools.islice(reader, block_rows) if len(r) == len(header)]  # a cut last line
-            if not rows:
-                break
-            rows_read += len(rows)
-            misses += sum(1 for r in rows if r[state] == "ENABLED" and float(r[on_time]) == 0.0)
-            rtt.add([float(r[trip]) for r in rows if r[trip]])
+    for part in segments.files(truth):  # a drive killed before its figures: the rows on disk
+        with open(part, newline="") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, [])
+            on_time, state, trip = (header.index(c) for c in ("on_time", "state", "rtt_us"))
+            while True:
+                rows = [r for r in itertools.islice(reader, block_rows) if len(r) == len(header)]  # a cut line
+                if not rows:
+                    break
+                rows_read += len(rows)
+                misses += sum(1 for r in rows if r[state] == "ENABLED" and float(r[on_time]) == 0.0)
+                rtt.add([float(r[trip]) for r in rows if r[trip]])
     return (misses, rtt.report()) if rows_read else None
 
 
 def read_truth(path: Path | str, session: int | None = None) -> dict[str, np.ndarray]:
-    """The drive's truth CSV as columns (``state`` stays text); only ``session`` if given."""
-    with open(path, newline="") as fh:
-        text = fh.read()
-    if text and not text.endswith("\n"):  # a drive killed while writing leaves its last line cut short
-        text = text[: text.rfind("\n") + 1]
-    rows = list(csv.DictReader(io.StringIO(text)))
+    """The drive's truth CSV as columns (``state`` stays text); only ``session`` if given. A truth kept in
+    segments (``hilservo.shared.segments``) is read from every segment on disk, in order."""
+    rows = []
+    for part in segments.files(Path(path)):
+        with open(part, newline="") as fh:
+            text = fh.read()
+        if text and not text.endswith("\n"):  # a drive killed while writing leaves its last line cut short
+            text = text[: text.rfind("\n") + 1]
+        rows += list(csv.DictReader(io.StringIO(text)))
     if session is not None:
         rows = [r for r in rows if r["session"] == str(session)]
     out: dict[str, np.ndarray] = {}

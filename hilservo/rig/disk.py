@@ -19,9 +19,10 @@ BYTES_PER_CYCLE = {
     "truth.csv": 116,  # the drive's row (firmware_sim.truth)
     "bus.log": 124,  # candump lines of a cycle's SYNC, ENCODER and DAC_COMMAND, a heartbeat every 100 ms
 }
-KEPT_FILES = ("signals.npy", "signals.csv", "bus.log")  # what a keep policy bounds (hilservo.analysis.keep,
-# hilservo.bus.kept_log); the drive's truth.csv stays whole
-SEGMENT_FILES = ("bus.log",)  # kept in whole segments (KeepRecent.segment_s): up to one more each side of a span
+# what a keep policy bounds: the controller's rows (hilservo.analysis.keep), the bus log (hilservo.bus.kept_log)
+# and the drive's truth.csv (firmware_sim.truth)
+KEPT_FILES = ("signals.npy", "signals.csv", "truth.csv", "bus.log")
+SEGMENT_FILES = ("bus.log", "truth.csv")  # kept in whole segments (KeepRecent.segment_s): one more each side
 PASS_BYTES = 150  # a row of passes.csv
 MARGIN_BYTES = 64 << 20  # what the summary, the figure and the filesystem itself want beside the files
 

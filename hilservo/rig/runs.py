@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as _dt
+import json
 import os
 import tempfile
 from collections.abc import Collection, Mapping
@@ -342,6 +343,8 @@ def demo(spec: BusSpec, cfg: ControllerConfig, out: Path, pacing: Pacing | None 
         if experiment is not None:
             extra += ["--experiment", str(experiment)]
         extra += profile.drive_args() + list(options.drive_args) + (["--shared-bus"] if options.shared_bus else [])
+        if not isinstance(options.keep, KeepAll):  # the drive's truth.csv kept as the run's rows are
+            extra += ["--truth-keep", json.dumps(options.keep.describe())]
         if traj is not None and traj.period_s != default_scenario().period_s:
             extra += ["--period-ms", repr(traj.period_s * 1e3)]
         drive = start_drive(spec, scenario, pacing, out / "truth.csv", drive_cpu, extra)
