@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hilservo.shared import segments
 from hilservo.shared.quantiles import Quantiles
 from hilservo.shared.segments import SegmentRing
 
@@ -136,6 +137,8 @@ class TruthWriter:
     def __init__(self, path: Path | str, state_name: Callable[[int], str], flush_every_s: float = FLUSH_EVERY_S,
                  keep: TruthKeep | None = None):
         self.path = Path(path)
+        segments.clear(self.path)  # an earlier run's in this folder: neither its segments nor its figures
+        self.path.with_name(FIGURES_FILE).unlink(missing_ok=True)
         self.fh = self._open()
         self._kept = None if keep is None else _KeptTruth(self.path, keep)
         self.state_name = state_name

@@ -108,3 +108,17 @@ def test_the_recorder_keeps_its_log_as_the_run_does_and_loses_no_frame_it_keeps(
         spans.append(part)
         at += len(part)
     assert (tmp_path / MANIFEST).exists() and sum(int(r["rows"]) for r in rows) == n
+
+
+def test_a_log_into_a_folder_with_an_earlier_kept_log_has_none_of_its_segments(tmp_path):
+    log = KeptBusLog(tmp_path / "bus.log", head_s=0.0, last_s=5.0, around_s=0.0, period_s=0.001, sync_id=SYNC,
+                     segment_s=0.5, channel="vcan0")
+    for msg in _frames(3000):
+        log.on_message_received(msg)
+    log.stop()
+    later = KeptBusLog(tmp_path / "bus.log", head_s=0.0, last_s=5.0, around_s=0.0, period_s=0.001, sync_id=SYNC,
+                       segment_s=10.0, channel="vcan0")
+    for msg in _frames(100):
+        later.on_message_received(msg)
+    later.stop()
+    assert segments(tmp_path) == [tmp_path / "bus.log"] and len(_read(segments(tmp_path))) == 200

@@ -71,3 +71,14 @@ def test_firmware_sim_takes_the_runs_keep_policy_and_refuses_a_bad_one_in_one_li
     assert TruthKeep.of_description({"policy": "all"}, PERIOD) is None
     keep = TruthKeep.of_description({"policy": "recent", "head_s": 1, "last_s": 2, "around_s": 0.5}, PERIOD)
     assert keep == TruthKeep(1.0, 2.0, 0.5, 10.0, PERIOD)
+
+
+def test_a_run_into_a_folder_with_an_earlier_kept_run_reads_none_of_its_segments(tmp_path):
+    """An earlier run's segments and figures in the same folder are removed when the next run's writer
+    starts, kept or not: else its rows would read as the new run's."""
+    _write(tmp_path / "truth.csv", TruthKeep(head_s=0.5, last_s=1.0, around_s=0.0, segment_s=0.5, period_s=PERIOD),
+           n=4000, fault_at=10**9)
+    assert len(segments.files(tmp_path / "truth.csv")) > 2
+    _write(tmp_path / "truth.csv", None, n=300, fault_at=10**9)
+    assert segments.files(tmp_path / "truth.csv") == [tmp_path / "truth.csv"]
+    assert not (tmp_path / FIGURES_FILE).exists() and len(read_truth(tmp_path / "truth.csv")["cycle"]) == 300

@@ -20,9 +20,11 @@ import json
 import signal
 import sys
 import time
+from pathlib import Path
 
 import can
 
+from hilservo.shared import segments
 from hilservo.shared.options import add_bus_arguments, bus_spec, run_main
 from hilservo.shared.transport import kernel_drops, open_bus, set_receive_buffer
 
@@ -61,9 +63,8 @@ DRAIN_S = 5.0  # at most this long to write the socket's backlog when told to st
 def _writer(args, spec, keep: dict):
     channel = log_channel_name(spec.interface, spec.channel)
     if keep.get("policy") != "recent":
+        segments.clear(Path(args.out))  # an earlier kept run's segments in this folder are not this log's
         return can.CanutilsLogWriter(args.out, channel=channel)
-    from pathlib import Path
-
     from hilservo.bus.kept_log import SEGMENT_S, KeptBusLog
 
     return KeptBusLog(Path(args.out), float(keep["head_s"]), float(keep["last_s"]), float(keep["around_s"]),

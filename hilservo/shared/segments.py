@@ -45,6 +45,16 @@ def files(path: Path) -> list[Path]:
     return [p for _, p in found] + ([path] if path.exists() else [])
 
 
+def clear(path: Path) -> None:
+    """Remove an earlier run's segments of ``path`` and their list (a run written into the same folder
+    would read them as its own)."""
+    manifest_path(path).unlink(missing_ok=True)
+    pattern = re.compile(rf"^{re.escape(path.stem)}-\d{{6}}{re.escape(path.suffix)}$")
+    for old in path.parent.glob(f"{path.stem}-*{path.suffix}"):
+        if pattern.match(old.name):
+            old.unlink(missing_ok=True)
+
+
 def read_manifest(path: Path) -> list[dict[str, str]]:
     """``path``'s list of segments (``MANIFEST_COLUMNS``, as text); empty where it was written whole."""
     try:
@@ -73,6 +83,7 @@ class SegmentRing:
             raise ValueError(f"segments of {path.name}: need last > 0 s, head >= 0 s, around >= 0 cycles, "
                              f"not {last_s}, {head_s}, {around_cycles}")
         self.path, self.head_s, self.last_s, self.around = path, head_s, last_s, around_cycles
+        clear(path)
         self.first_t: float | None = None
         self.ring: list[dict] = []  # finished, within last_s of the newest row, oldest first
         self.marks: list[int] = []  # cycles the writer marked as events of its own
