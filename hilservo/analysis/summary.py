@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_sim.truth import FIGURES_FILE as TRUTH_FIGURES
 from hilservo import __version__
 from hilservo.analysis.indexes import from_sums
 from hilservo.analysis.provenance import model_fingerprint
@@ -29,7 +30,6 @@ STABLE_SATURATED_FRACTION = 0.01
 # doubled over the span and rising from window to window (GROWTH_STEADY_SHARE of the steps: a transient, such
 # as a disturbance switched off, jumps once and then decays), is a growing oscillation: the run diverges,
 # whatever its errors so far.
-TRUTH_FIGURES = "truth.figures.json"  # a kept truth.csv's whole-run figures, from the drive (firmware_sim.truth)
 ENVELOPE_WINDOW_S = 0.05
 ENVELOPE_FLOOR_UM = 5.0
 MOTION_SPAN_S = 0.5
@@ -52,7 +52,7 @@ def truth_figures(truth: dict | Path, block_rows: int = 65536) -> tuple[int, dic
             return None
         misses = int(np.sum((truth["on_time"] == 0) & (truth["state"] == "ENABLED")))
         return misses, percentiles(truth["rtt_us"])
-    kept = truth.with_name(TRUTH_FIGURES)
+    kept = truth.with_name(TRUTH_FIGURES)  # the drive's, where it kept truth.csv in segments
     if segments.read_manifest(truth) and kept.exists():  # kept in segments: the drive's figures of every row
         figures = json.loads(kept.read_text())
         return (int(figures["misses"]), figures["rtt_us"]) if figures["rows"] else None
