@@ -285,6 +285,7 @@ def test_a_bus_runs_keeper_in_a_process_of_its_own_gives_the_figures_of_every_ro
     assert truth[0]["kept"] == "head" and {"dropped", "last"} <= {r["kept"] for r in truth}
     assert figures["rows"] == sum(int(r["rows"]) for r in truth) == traj.cycles and figures["misses"] == 0
     assert s["timing"]["rtt_us"] == figures["rtt_us"] and s["timing"]["deadline_misses"] == 0
+    assert segments.read_judged(tmp_path / "bus") == traj.cycles  # the keeper judged every cycle by the end
 
 
 def _keeper_of_this_process() -> int | None:

@@ -12,6 +12,7 @@ import pytest
 
 from hilservo.analysis.keep import KeepRecent, parse_keep
 from hilservo.bus.kept_log import MANIFEST, KeptBusLog, log_files, read_manifest, segments
+from hilservo.shared.segments import JUDGED_FILE
 
 SYNC, ENCODER = 0x080, 0x181
 
@@ -32,6 +33,7 @@ def test_the_head_the_last_seconds_and_the_events_stay_whole_and_the_rest_goes(t
     # 10 s of a 1 ms cycle in 0.5 s segments; an event at cycles 5000-5010, 0.1 s either side
     (tmp_path / "events.csv").write_text("first_cycle,last_cycle,t_s,kinds,kept\n"
                                          "5000,5010,5.0,burst,1\n7200,7201,7.2,excursion,0\n")
+    (tmp_path / JUDGED_FILE).write_text("1000000\n")  # the keeper has judged every cycle
     log = KeptBusLog(tmp_path / "bus.log", head_s=1.0, last_s=2.0, around_s=0.1, period_s=0.001, sync_id=SYNC,
                      segment_s=0.5, channel="vcan0")
     sent = list(_frames(10_000))
@@ -55,18 +57,21 @@ def test_the_head_the_last_seconds_and_the_events_stay_whole_and_the_rest_goes(t
     assert log_files(tmp_path / "bus.log") == segments(tmp_path)
 
 
-def test_a_segment_pinned_by_an_event_the_keeper_lists_late_stays(tmp_path):
-    """The keeper lists an event once it judged its cycles; the log decides on a segment only when the ring
-    leaves it, ``last_s`` later, and reads the list then."""
+def test_the_ring_waits_for_the_keepers_judgement_and_then_keeps_what_an_event_meets(tmp_path):
+    """The keeper lists an event only once no later cycle can join it; a segment the ring leaves stays
+    until the keeper says every event that could meet it is listed (``events.judged``)."""
     log = KeptBusLog(tmp_path / "bus.log", head_s=0.0, last_s=1.0, around_s=0.0, period_s=0.001, sync_id=SYNC,
                      segment_s=0.5, channel="vcan0")
-    frames = list(_frames(4000))
-    for i, msg in enumerate(frames):
-        if i == 2 * 1200:  # 1.2 s in: the event at cycle 100 is listed now, after its segment finished
+    for i, msg in enumerate(_frames(4000)):
+        if i == 2 * 2500:  # 2.5 s in, a second after the ring would have let segment 0 go: the event listed
             (tmp_path / "events.csv").write_text("first_cycle,last_cycle,t_s,kinds,kept\n100,100,0.1,burst,1\n")
+            (tmp_path / JUDGED_FILE).write_text("2400\n")
+        if i == 2 * 2000:
+            assert not read_manifest(tmp_path)  # nothing judged yet: nothing decided, nothing deleted
         log.on_message_received(msg)
     log.stop()
-    assert [r["kept"] for r in read_manifest(tmp_path)][:3] == ["event", "dropped", "dropped"]
+    kinds = [r["kept"] for r in read_manifest(tmp_path)]
+    assert kinds[:4] == ["event", "dropped", "dropped", "dropped"] and set(kinds[4:]) == {"last"}, kinds
 
 
 def test_a_keep_policy_names_the_bus_logs_segment_and_refuses_a_bad_one():
@@ -79,6 +84,7 @@ def test_the_recorder_keeps_its_log_as_the_run_does_and_loses_no_frame_it_keeps(
     """``python -m hilservo.bus.recorder --keep``: the frames it heard are on disk or in a segment listed
     as dropped, every kept segment whole (the frames carry their number)."""
     policy = {**KeepRecent(last_s=0.6, head_s=0.3, around_s=0.0, segment_s=0.2).describe()}
+    (tmp_path / JUDGED_FILE).write_text("1000000\n")  # a keeper that judged every cycle, none an event
     rec = subprocess.Popen([sys.executable, "-m", "hilservo.bus.recorder", "--out", str(tmp_path / "bus.log"),
                             "--keep", json.dumps(policy), "--period-s", "0.001", *local_bus.cli_args()],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -113,6 +119,7 @@ def test_the_recorder_keeps_its_log_as_the_run_does_and_loses_no_frame_it_keeps(
 def test_a_log_into_a_folder_with_an_earlier_kept_log_has_none_of_its_segments(tmp_path):
     log = KeptBusLog(tmp_path / "bus.log", head_s=0.0, last_s=5.0, around_s=0.0, period_s=0.001, sync_id=SYNC,
                      segment_s=0.5, channel="vcan0")
+    (tmp_path / JUDGED_FILE).write_text("1000000\n")
     for msg in _frames(3000):
         log.on_message_received(msg)
     log.stop()

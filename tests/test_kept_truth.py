@@ -13,6 +13,7 @@ from hilservo.analysis.summary import read_truth, truth_figures
 from hilservo.shared import segments
 from hilservo.shared.codes import ENABLED, FAULT
 from hilservo.shared.protocol import default_protocol
+from hilservo.shared.segments import JUDGED_FILE
 
 PERIOD = 0.001
 
@@ -35,6 +36,7 @@ def test_the_kept_truth_is_whole_where_it_stays_and_its_figures_are_every_rows(t
     keep = TruthKeep(head_s=1.0, last_s=2.0, around_s=0.1, segment_s=0.5, period_s=PERIOD)
     (tmp_path / "kept").mkdir()
     (tmp_path / "kept" / "events.csv").write_text("first_cycle,last_cycle,t_s,kinds,kept\n5000,5010,5.0,burst,1\n")
+    (tmp_path / "kept" / JUDGED_FILE).write_text("1000000\n")  # the keeper has judged every cycle
     _write(tmp_path / "kept" / "truth.csv", keep)
     _write(tmp_path / "truth.csv", None)  # the same rows, every one kept
     rows = segments.read_manifest(tmp_path / "kept" / "truth.csv")
@@ -56,6 +58,7 @@ def test_the_kept_truth_is_whole_where_it_stays_and_its_figures_are_every_rows(t
 
 def test_a_drive_killed_before_its_figures_leaves_the_figures_of_its_rows_on_disk(tmp_path):
     keep = TruthKeep(head_s=0.5, last_s=1.0, around_s=0.0, segment_s=0.5, period_s=PERIOD)
+    (tmp_path / JUDGED_FILE).write_text("1000000\n")
     _write(tmp_path / "truth.csv", keep, n=4000, fault_at=10**9)
     (tmp_path / FIGURES_FILE).unlink()
     misses, rtt = truth_figures(tmp_path / "truth.csv")
@@ -76,6 +79,7 @@ def test_firmware_sim_takes_the_runs_keep_policy_and_refuses_a_bad_one_in_one_li
 def test_a_run_into_a_folder_with_an_earlier_kept_run_reads_none_of_its_segments(tmp_path):
     """An earlier run's segments and figures in the same folder are removed when the next run's writer
     starts, kept or not: else its rows would read as the new run's."""
+    (tmp_path / JUDGED_FILE).write_text("1000000\n")
     _write(tmp_path / "truth.csv", TruthKeep(head_s=0.5, last_s=1.0, around_s=0.0, segment_s=0.5, period_s=PERIOD),
            n=4000, fault_at=10**9)
     assert len(segments.files(tmp_path / "truth.csv")) > 2

@@ -31,6 +31,7 @@ from hilservo.analysis.summary import AxisFigures, LogFigures
 from hilservo.loop.live_tuning import EVENTS_FILE as TUNING_EVENTS
 from hilservo.loop.signal_log import CHUNK_ROWS, COLUMNS, INDEX, blocks, dropped_path, written_rows
 from hilservo.shared.options import UsageError
+from hilservo.shared.segments import JUDGED_FILE
 
 DROP_ROWS = 16384  # the keeper drops rows this many at a time at least (6.6 s at 0.4 ms; 2.9 MB)
 FALLOC_FL_KEEP_SIZE, FALLOC_FL_PUNCH_HOLE = 0x01, 0x02
@@ -201,6 +202,8 @@ class LogKeeper:
         folder = self.npy.parent
         self.passes = PassIndexes(folder / "passes.csv", pass_cycles)
         self.events_fh = open(folder / "events.csv", "w")
+        self.judged_path = folder / JUDGED_FILE
+        self.judged_path.unlink(missing_ok=True)  # an earlier run's
         self.events_fh.write("first_cycle,last_cycle,t_s,kinds,kept\n")
         self.dropped_fh = open(dropped_path(self.npy), "w")
         self.done = 0
@@ -314,6 +317,7 @@ class LogKeeper:
             self.protect.append((max(0, ev[0] - self.around_rows), ev[1] + self.around_rows + 1))
         self.events_fh.write(f"{ev[0]},{ev[1]},{ev[0] * self.period_s:.6f},{'+'.join(sorted(ev[2]))},"
                              f"{int(kept)}\n")
+        self.events_fh.flush()  # the bus log's and the drive's segments read it while the run goes on
 
     def _drop_to(self, limit: int) -> None:
         """Every row from ``drop_from`` below ``limit`` dropped, but those around an event. An event span
@@ -336,6 +340,14 @@ class LogKeeper:
             self._punch(a, b)
             a = b
         self.drop_from = max(self.drop_from, a)
+        self._judged(self.event[0] if self.event is not None else self.done)
+
+    def _judged(self, cycle: int) -> None:
+        """Every event that begins before ``cycle`` is in events.csv (``hilservo.shared.segments`` waits for
+        it before it drops a segment)."""
+        tmp = self.judged_path.with_name(self.judged_path.name + ".tmp")
+        tmp.write_text(f"{cycle}\n")
+        tmp.replace(self.judged_path)
 
     def _punch(self, a: int, b: int) -> None:
         """Rows ``a``..``b`` dropped. A span that goes on from the one before starts its hole at the page
@@ -356,6 +368,7 @@ class LogKeeper:
         what was kept."""
         self.advance(head)
         self._close_event()
+        self._judged(head)
         self.passes.close()
         self.events_fh.close()
         self.dropped_fh.close()

@@ -9,8 +9,9 @@ it holds (``first_cycle`` up to ``end_cycle``, exclusive), its rows and what bec
 - ``head``: it began in the first ``head_s``;
 - ``last``: it was within ``last_s`` of the newest row when the file ended (the newest segment too);
 - ``event``: a kept event met it (the keeper's ``events.csv`` beside the file, ``around`` cycles either
-  side, read when the ring leaves the segment, ``last_s`` after it ended: the keeper has judged those
-  cycles by then), or a cycle the writer itself marked (``mark``: a drive's change of state);
+  side), or a cycle the writer itself marked (``marks``: a drive's change of state). The ring leaves a
+  segment ``last_s`` after it ended, and decides once the keeper says (``events.judged``: every event
+  that begins before that cycle is listed) that no event can still meet it; a segment nobody judges stays;
 - ``dropped``: none of these; the file is deleted once the ring has passed it.
 
 Each segment kept is whole. ``files`` gives a file's segments on disk in order.
@@ -23,6 +24,7 @@ import os
 import re
 from pathlib import Path
 
+JUDGED_FILE = "events.judged"  # the keeper's: every event beginning before this cycle is in events.csv
 MANIFEST_COLUMNS = ("index", "file", "first_t", "last_t", "first_cycle", "end_cycle", "rows", "kept")
 
 
@@ -74,6 +76,14 @@ def read_events(folder: Path) -> list[tuple[int, int]]:
         return []
 
 
+def read_judged(folder: Path) -> int | None:
+    """The cycle before which the keeper has listed every event, or None (no keeper yet, or none)."""
+    try:
+        return int((folder / JUDGED_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+
+
 class SegmentRing:
     """The finished segments of ``path`` (module docstring): ``finished`` as each is renamed, ``close`` with
     the newest at the end."""
@@ -110,11 +120,13 @@ class SegmentRing:
             self._write(seg, "head")
         else:
             self.ring.append(seg)
-        events = None
+        events, judged = None, read_judged(self.path.parent)
         while self.ring and newest_t - self.ring[0]["last_t"] > self.last_s:
+            a, b = self.ring[0]["first_cycle"], self.ring[0]["end_cycle"]
+            if judged is None or judged < b + self.around:  # an event may still be listed that meets it
+                break
             old = self.ring.pop(0)
             events = read_events(self.path.parent) + [(c, c) for c in self.marks] if events is None else events
-            a, b = old["first_cycle"], old["end_cycle"]
             if any(first - self.around < b and last + self.around >= a for first, last in events):
                 self._write(old, "event")
             else:
