@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from hilservo.cia402.link import Cia402Link
 from hilservo.shared.cia402 import codec
+from hilservo.shared.cia402 import objects as o
 
 
 class FakeBus:
@@ -104,3 +105,43 @@ def test_nothing_on_the_bus_makes_the_cia402_link_raise_but_a_fault_it_reports(f
         assert not shared and exc.at_cycle(k).startswith("foreign ")
     except DriveFault:
         pass
+
+
+class _Walk:
+    """What ``Cia402Link._wait_state`` reads of its link: axes that reach the state asked for once the
+    clock says so; a clock of the test's own that one poll moves by a stall of the host."""
+
+    def __init__(self, answer_after_s, stall_s, dead=False):
+        self.t, self.answer_after, self.stall, self.dead = 100.0, answer_after_s, stall_s, dead
+        self.polls, self.ran = 0, 0.0
+        self.statuswords = [o.statusword(o.SWITCHED_ON)] * 2
+        self.sent = []
+
+    def clock(self):
+        return self.t
+
+    def listen(self, dt):
+        self.polls += 1
+        self.t += dt
+        self.ran += dt
+        if self.polls == 10:
+            self.t += self.stall  # the whole host (or the VM) stood still: the node with it
+        if not self.dead and self.ran >= self.answer_after:
+            self.statuswords = [o.statusword(o.OPERATION_ENABLED)] * 2
+
+    def _send_controlwords(self, word):
+        self.sent.append(word)
+
+
+def test_a_walk_step_counts_the_time_the_host_ran_not_a_stall_of_it(monkeypatch):
+    """A 3 s stall of the host inside a 2 s walk step (vcan0's VM saw 1.4 + 0.5 s in one) is no timeout: the
+    node stood still with it. A node that never answers still times out after 2 s of running time."""
+    import hilservo.cia402.link as link_module
+
+    walk = _Walk(answer_after_s=0.5, stall_s=3.0)
+    monkeypatch.setattr(link_module.time, "perf_counter", walk.clock)
+    assert Cia402Link._wait_state(walk, o.CW_ENABLE_OPERATION, o.OPERATION_ENABLED, 2.0, listen=walk.listen)
+    dead = _Walk(answer_after_s=0.0, stall_s=3.0, dead=True)
+    monkeypatch.setattr(link_module.time, "perf_counter", dead.clock)
+    assert not Cia402Link._wait_state(dead, o.CW_ENABLE_OPERATION, o.OPERATION_ENABLED, 2.0, listen=dead.listen)
+    assert 1.99 <= dead.ran <= 2.02 and 4.99 <= dead.t - 100.0 <= 5.02

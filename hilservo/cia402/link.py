@@ -32,10 +32,13 @@ from hilservo.shared.cia402.eds import eds_path
 from hilservo.shared.codes import CMD_DISABLE, CMD_ESTOP, CMD_FAULT_RESET, CMD_FOLLOWING_ERROR
 from hilservo.shared.commands import Commands
 from hilservo.shared.pacing import PERIOD_S
+from hilservo.shared.waiting import PauseMeter
 
 STALE_SLACK_S = 20e-6
 MAX_UNANSWERED = 4  # a drive that misses more SYNCs than this in a row has lost them, not delayed them
-WALK_STEP_TIMEOUT_S = 2.0
+WALK_STEP_TIMEOUT_S = 2.0  # of the time this process ran (a stall of the host is not counted)
+WALK_POLL_S = 0.005
+WALK_STALL_S = 0.05  # a poll this much longer than it asked for: the host stood still
 SDO_TIMEOUT_S = 1.0  # the library's 0.3 s is short for a paused host or an emulated CPU (the vcan VM)
 
 
@@ -285,20 +288,25 @@ class Cia402Link(BusLink):
         return " / ".join(o.state_of(sw) for sw in self.statuswords)
 
     def _wait_state(self, word: int, want: str, timeout_s: float, listen=None) -> bool:
-        """Send every controlword ``word`` (again every 100 ms) until every axis is in ``want``."""
-        end, resend = time.perf_counter() + timeout_s, 0.0
-        while time.perf_counter() < end:
-            now = time.perf_counter()
+        """Send every controlword ``word`` (again every 100 ms) until every axis is in ``want``, for
+        ``timeout_s`` of the time this process ran: a stall of the host (or of the VM the rig runs in) stops
+        the node too, and is not the node's silence."""
+        stalls = PauseMeter(WALK_STALL_S)
+        now = time.perf_counter()
+        end, resend = now + timeout_s, 0.0
+        while stalls.running(now) < end:
+            before, now = now, time.perf_counter()
+            stalls.gap(WALK_POLL_S, now - before)
             if now >= resend:
                 self._send_controlwords(word)
                 resend = now + 0.1
             if listen is None:  # the notifier runs: read the library's copy of TPDO2
-                time.sleep(0.005)
+                time.sleep(WALK_POLL_S)
                 for n in self.nodes:
                     assert n.remote is not None
                     n.statuswords = [n.remote.tpdo[2].map[at].raw for at in n.status_at]
             else:
-                listen(0.005)
+                listen(WALK_POLL_S)
             sw = self.statuswords
             if all(o.state_of(s) == want for s in sw):
                 return True
