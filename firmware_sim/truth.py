@@ -70,7 +70,7 @@ class TruthKeep:
         if described.get("policy") != "recent":
             return None
         return TruthKeep(float(described["head_s"]), float(described["last_s"]), float(described["around_s"]),
-                         float(described.get("segment_s", 10.0)), period_s)
+                         float(described.get("segment_s", segments.SEGMENT_S)), period_s)
 
 
 class _KeptTruth:

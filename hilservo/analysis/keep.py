@@ -31,7 +31,7 @@ from hilservo.analysis.summary import AxisFigures, LogFigures
 from hilservo.loop.live_tuning import EVENTS_FILE as TUNING_EVENTS
 from hilservo.loop.signal_log import CHUNK_ROWS, COLUMNS, INDEX, blocks, dropped_path, written_rows
 from hilservo.shared.options import UsageError
-from hilservo.shared.segments import JUDGED_FILE
+from hilservo.shared.segments import JUDGED_FILE, SEGMENT_S
 
 DROP_ROWS = 16384  # the keeper drops rows this many at a time at least (6.6 s at 0.4 ms; 2.9 MB)
 FALLOC_FL_KEEP_SIZE, FALLOC_FL_PUNCH_HOLE = 0x01, 0x02
@@ -65,7 +65,7 @@ class KeepRecent:
     burst: int = 5
     burst_window_s: float = 0.1
     max_events: int = 1000
-    segment_s: float = 10.0  # the bus log's segments (hilservo.bus.kept_log): the most an event keeps either side
+    segment_s: float = SEGMENT_S  # bus.log's and truth.csv's segments (hilservo.shared.segments)
 
     def __post_init__(self) -> None:
         if not (self.last_s > 0 and self.head_s >= 0 and 0 <= self.around_s <= self.last_s):

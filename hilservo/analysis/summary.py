@@ -53,7 +53,7 @@ def truth_figures(truth: dict | Path, block_rows: int = 65536) -> tuple[int, dic
         misses = int(np.sum((truth["on_time"] == 0) & (truth["state"] == "ENABLED")))
         return misses, percentiles(truth["rtt_us"])
     kept = truth.with_name(TRUTH_FIGURES)  # the drive's, where it kept truth.csv in segments
-    if segments.read_manifest(truth) and kept.exists():  # kept in segments: the drive's figures of every row
+    if segments.manifest_path(truth).exists() and kept.exists():  # kept in segments: the figures of every row
         figures = json.loads(kept.read_text())
         return (int(figures["misses"]), figures["rtt_us"]) if figures["rows"] else None
     misses, rtt, rows_read = 0, Quantiles(), 0

@@ -18,7 +18,7 @@ from can.io.logger import BaseRotatingLogger
 
 from hilservo.shared import segments as seg
 
-SEGMENT_S = 10.0  # bus time per segment: 3.1 MB of the rig's frames, the most an event keeps either side
+SEGMENT_S = seg.SEGMENT_S  # bus time per segment
 MANIFEST = "bus.segments.csv"
 
 

@@ -24,6 +24,7 @@ import os
 import re
 from pathlib import Path
 
+SEGMENT_S = 10.0  # a segment's span by default: 3.1 MB of the rig's bus, the most an event keeps either side
 JUDGED_FILE = "events.judged"  # the keeper's: every event beginning before this cycle is in events.csv
 MANIFEST_COLUMNS = ("index", "file", "first_t", "last_t", "first_cycle", "end_cycle", "rows", "kept")
 
